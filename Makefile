@@ -1,0 +1,28 @@
+# Two commands for a fresh machine: `make demo` and `make test` (both run `make setup` first).
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+PYTHON ?= python3
+
+.PHONY: setup demo test bench clean
+
+setup: $(STAMP)
+
+$(STAMP): requirements.txt setup.py setup.cfg package.xml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --disable-pip-version-check -q -r requirements.txt
+	$(PY) -m pip install --disable-pip-version-check -q --no-deps --no-build-isolation -e .
+	touch $(STAMP)
+
+demo: setup
+	$(VENV)/bin/drisf-demo --out out/demo
+
+# In CI a skipped test is a failure (the shared data must be there); elsewhere it is reported.
+test: setup
+	$(PY) -m pytest test -q -rs $(if $(CI),--no-skips,)
+
+bench: setup
+	$(VENV)/bin/drisf-bench solver
+
+clean:
+	rm -rf $(VENV) build install log out *.egg-info

@@ -1,0 +1,171 @@
+"""`drisf-bench`: solver, cue and end-to-end timing commands (benchmarks, not tests).
+
+    drisf-bench solver [--instances 1 4 16 64] [--points 1000 10000 20000 100000]
+                       [--iterations 10] [--device cpu] [--json FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import replace
+
+import torch
+
+from drisf_ros.core.gauss_newton import GaussNewtonConfig, solve
+from drisf_ros.core.geometry import StereoCamera, from_rotation_translation, se3_exp, transform_points
+from drisf_ros.core.problem import InstanceProblem, image_gradients
+from drisf_ros.core.ransac import RansacConfig, ransac
+
+KITTI = StereoCamera(fx=721.5377, fy=721.5377, cx=609.5593, cy=172.854, baseline=0.5372, width=1242, height=375)
+
+
+def random_problem(instances: int, points: int, *, chunk: int = 2048, device: str = 'cpu', seed: int = 0,
+                   dtype: torch.dtype = torch.float32) -> tuple[InstanceProblem, torch.Tensor]:
+    """A solver problem with ``instances`` x ``points`` synthetic correspondences and its true motions.
+
+    Points lie 10-30 m ahead inside the image; each instance has its own motion; flow and t1
+    points follow that motion exactly, and the t1 image is a smooth random texture.
+    """
+    gen = torch.Generator().manual_seed(seed)
+    cam = KITTI
+    per = -(-points // chunk)
+    k = instances * per
+    c = chunk
+    z = 10 + 20 * torch.rand(k, c, generator=gen, dtype=torch.float64)
+    u = torch.rand(k, c, generator=gen, dtype=torch.float64) * (cam.width - 1)
+    v = torch.rand(k, c, generator=gen, dtype=torch.float64) * (cam.height - 1)
+    x0 = torch.stack([(u - cam.cx) * z / cam.fx, (v - cam.cy) * z / cam.fy, z], dim=-1)
+    xi = torch.randn(instances, 6, generator=gen, dtype=torch.float64) * torch.tensor([0.3, 0.05, 0.5, 0.01, 0.02, 0.01], dtype=torch.float64)
+    motions = se3_exp(xi)
+    ci = torch.arange(instances).repeat_interleave(per)
+    x1 = transform_points(motions[ci], x0)
+    uv1 = torch.stack([cam.fx * x1[..., 0] / x1[..., 2] + cam.cx, cam.fy * x1[..., 1] / x1[..., 2] + cam.cy], dim=-1)
+    pixels = torch.stack([u, v], dim=-1)
+    valid = torch.zeros(k, c, dtype=torch.bool)
+    for i in range(instances):
+        rows = torch.nonzero(ci == i)[:, 0]
+        flat = torch.zeros(per * c, dtype=torch.bool)
+        flat[:points] = True
+        valid[rows] = flat.reshape(per, c)
+    small = torch.rand(1, 1, cam.height // 8, cam.width // 8, generator=gen)
+    grey1 = torch.nn.functional.interpolate(small, size=(cam.height, cam.width), mode='bicubic', align_corners=True)[0, 0]
+    gx, gy = image_gradients(grey1)
+    prob = InstanceProblem(
+        instance_ids=torch.arange(instances, device=device),
+        chunk_instance=ci.to(device),
+        pixels=pixels.to(device, dtype),
+        points0=x0.to(device, dtype),
+        points1=x1.to(device, dtype),
+        flow=(uv1 - pixels).to(device, dtype),
+        intensity0=torch.rand(k, c, generator=gen).to(device, dtype),
+        valid=valid.to(device),
+        flow_valid=valid.to(device),
+        rigid_valid=valid.to(device),
+        image1=torch.stack([grey1, gx, gy])[None].to(device, dtype),
+        camera=cam,
+    )
+    return prob, motions.to(device, dtype)
+
+
+def _sync(device: str) -> None:
+    if device.startswith('cuda'):
+        torch.cuda.synchronize()
+
+
+def bench_solver(instances: list[int], points: list[int], iterations: int, device: str, repeats: int = 3) -> list[dict]:
+    records = []
+    config = GaussNewtonConfig(max_iterations=iterations, fixed_iterations=True)
+    for n_inst in instances:
+        for n_pts in points:
+            prob, truth = random_problem(n_inst, n_pts, device=device)
+            weights = torch.ones(n_inst, 3, device=device)
+            alpha = prob.valid.to(prob.points0.dtype)
+            active = torch.ones(n_inst, dtype=torch.bool, device=device)
+            init = se3_exp(torch.full((n_inst, 6), 0.01, device=device)) @ truth
+            rs_cfg = RansacConfig()
+            ransac(prob, prob.rigid_valid, rs_cfg)  # warm-up
+            solve(prob, init, alpha, weights, active, replace(config, max_iterations=1))
+            gn_ms, rs_ms = [], []
+            for _ in range(repeats):
+                _sync(device)
+                t = time.perf_counter()
+                ransac(prob, prob.rigid_valid, rs_cfg)
+                _sync(device)
+                rs_ms.append((time.perf_counter() - t) * 1e3)
+                t = time.perf_counter()
+                result = solve(prob, init, alpha, weights, active, config)
+                _sync(device)
+                gn_ms.append((time.perf_counter() - t) * 1e3)
+            records.append({
+                'device': device,
+                'instances': n_inst,
+                'points': n_pts,
+                'iterations': int(result.iterations.max()),
+                'ms': min(gn_ms),
+                'ransac_ms': min(rs_ms),
+            })
+            print(f"{device:>5} {n_inst:>4} inst x {n_pts:>7} pts  GN {records[-1]['iterations']:>2} it "
+                  f"{records[-1]['ms']:9.1f} ms   RANSAC {records[-1]['ransac_ms']:9.1f} ms", flush=True)
+    return records
+
+
+def streaming_floor_ms(device: str, repeats: int = 5) -> float:
+    """Time of ten sums over a 16 x 20000 x 16 float32 tensor: the memory-streaming floor."""
+    x = torch.rand(16, 20000, 16, device=device)
+    best = float('inf')
+    for _ in range(repeats):
+        _sync(device)
+        t = time.perf_counter()
+        for _ in range(10):
+            x.sum(dim=1)
+        _sync(device)
+        best = min(best, (time.perf_counter() - t) * 1e3)
+    return best
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog='drisf-bench', description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest='command', required=True)
+    sp = sub.add_parser('solver', help='Gauss-Newton and RANSAC time vs instances and points')
+    sp.add_argument('--instances', type=int, nargs='+', default=[1, 4, 16, 64])
+    sp.add_argument('--points', type=int, nargs='+', default=[1000, 10000, 20000, 100000])
+    sp.add_argument('--iterations', type=int, default=10)
+    sp.add_argument('--device', nargs='+', default=None, help='cpu and/or cuda (default: cpu, plus cuda when present)')
+    sp.add_argument('--json', type=str, default=None)
+    _add_cue_parsers(sub)
+    args = parser.parse_args(argv)
+    if args.command == 'solver':
+        devices = args.device or (['cpu', 'cuda'] if torch.cuda.is_available() else ['cpu'])
+        records = []
+        for device in devices:
+            floor = streaming_floor_ms(device)
+            print(f'{device}: streaming floor (10 x sum of 16x20000x16 float32): {floor:.2f} ms  threads={torch.get_num_threads()}')
+            records += bench_solver(args.instances, args.points, args.iterations, device)
+            records.append({'device': device, 'floor_ms': floor})
+        if args.json:
+            with open(args.json, 'w') as fh:
+                json.dump(records, fh, indent=2)
+        return 0
+    return _run_cue_command(args)
+
+
+def _add_cue_parsers(sub) -> None:
+    """Subcommands defined by other modules (cues, end-to-end) register here."""
+    try:
+        from drisf_ros import bench_cues
+    except ImportError:
+        return
+    bench_cues.add_parsers(sub)
+
+
+def _run_cue_command(args) -> int:
+    from drisf_ros import bench_cues
+
+    return bench_cues.run(args)
+
+
+if __name__ == '__main__':
+    sys.exit(main())

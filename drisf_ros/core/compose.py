@@ -1,0 +1,223 @@
+"""Final scene flow from the instance motions (paper §3.3, Eq. 10) and the motion outputs.
+
+Conventions (DESIGN.md): T_i maps cam0 points of instance i to cam1 (ego motion included);
+the ego motion is E = T_0^-1 (pose of cam1 in cam0); an object's motion in the world is
+T_i^world = E T_i. Dense outputs live on the t0 left grid.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from drisf_ros.core.geometry import (
+    MIN_DEPTH,
+    StereoCamera,
+    backproject,
+    hat,
+    pixel_grid,
+    se3_inverse,
+    so3_log,
+    transform_points,
+)
+from drisf_ros.core.solver import FrameSolution, InstanceStatus
+
+# Covariance (per unit) given to an output whose estimate is unusable.
+UNKNOWN_VARIANCE = 1e6
+
+
+@dataclass
+class DenseSceneFlow:
+    """(H, W) maps on the t0 left grid, NaN where ``valid`` is False.
+
+    disparity0: D0 (px); disparity_warp: disparity at t1 of each t0 pixel's point (px);
+    flow_rigid (H, W, 2): pi(T X0) - p (px); scene_flow (H, W, 3): X_cam1 - X_cam0 (m, in cam0
+    axes, ego motion included, KITTI semantics); instances: the instance map used (int).
+    ``motion_source`` (H, W) int: the instance whose motion each pixel took (a failed object
+    takes the background's, as the paper does for a missed object; -1 where none).
+    """
+
+    disparity0: torch.Tensor
+    disparity_warp: torch.Tensor
+    flow_rigid: torch.Tensor
+    scene_flow: torch.Tensor
+    valid: torch.Tensor
+    instances: torch.Tensor
+    motion_source: torch.Tensor
+
+
+@dataclass
+class ObjectMotion:
+    """One object (instance id > 0) between t0 and t1.
+
+    motion: T_i (4, 4); world_motion: E T_i; motion_covariance (6, 6) in the left tangent of
+    T_i; centroid (3,): mean of the object's points at t1 in cam1 (the published pose;
+    orientation identity); linear (3,) m/s: centroid velocity with ego motion removed, in cam1;
+    angular (3,) rad/s: angular velocity of T_i^world in cam1; twist_covariance (6, 6) of
+    [linear, angular] (ego uncertainty included). ``ok`` False means every motion field is a
+    placeholder with UNKNOWN_VARIANCE covariance; ``status`` says why.
+    """
+
+    instance_id: int
+    ok: bool
+    motion: torch.Tensor
+    world_motion: torch.Tensor
+    motion_covariance: torch.Tensor
+    centroid: torch.Tensor
+    linear: torch.Tensor
+    angular: torch.Tensor
+    twist_covariance: torch.Tensor
+    pixels: int
+    status: InstanceStatus
+
+
+@dataclass
+class EgoMotion:
+    """E = T_0^-1, the pose of cam1 in cam0, with its covariance in E's right tangent
+    (cam1 frame); the twist (linear, angular) in cam1 over dt and its covariance."""
+
+    ok: bool
+    motion: torch.Tensor
+    covariance: torch.Tensor
+    linear: torch.Tensor
+    angular: torch.Tensor
+    twist_covariance: torch.Tensor
+    status: InstanceStatus
+
+
+def dense_scene_flow(
+    camera: StereoCamera,
+    solution: FrameSolution,
+    instance_map: torch.Tensor,
+    disparity0: torch.Tensor,
+    valid0: torch.Tensor,
+) -> DenseSceneFlow:
+    """Eq. 10: D0, D_warp = z_K(T X0), F_rigid = pi(T X0) - p for every pixel of the t0 grid."""
+    h, w = instance_map.shape
+    dtype, device = disparity0.dtype, disparity0.device
+    ok = torch.tensor([s.ok for s in solution.statuses], dtype=torch.bool, device=device)
+    ids = torch.tensor(solution.instance_ids, dtype=torch.long, device=device)
+    bg = solution.index_of(0) if 0 in solution.instance_ids else -1
+    # Map instance ids -> row in the solution; unknown or failed ids fall back to the background.
+    lut_size = int(max(int(instance_map.max()) if instance_map.numel() else 0, int(ids.max()))) + 1
+    lut = torch.full((lut_size,), bg, dtype=torch.long, device=device)
+    rows = torch.arange(len(ids), device=device)
+    lut[ids] = torch.where(ok, rows, torch.full_like(rows, bg))
+    source_row = lut[instance_map.clamp_min(0)]
+    has_motion = source_row >= 0
+    if bg >= 0 and not bool(ok[bg]):
+        has_motion = has_motion & (source_row != bg)
+    row = source_row.clamp_min(0)
+    motions = solution.motions.to(dtype)
+    u, v = pixel_grid(h, w, dtype, device)
+    x0, ok0 = backproject(camera, u, v, disparity0)
+    rot = motions[row][..., :3, :3]
+    trans = motions[row][..., :3, 3]
+    x1 = (rot @ x0[..., None])[..., 0] + trans
+    z1 = x1[..., 2]
+    front = z1 > MIN_DEPTH
+    zs = torch.where(front, z1, torch.ones_like(z1))
+    uv1 = torch.stack([camera.fx * x1[..., 0] / zs + camera.cx, camera.fy * x1[..., 1] / zs + camera.cy], dim=-1)
+    valid = valid0 & ok0 & front & has_motion
+    nan = torch.tensor(float('nan'), dtype=dtype, device=device)
+    source_id = torch.where(has_motion, ids[row], torch.full_like(row, -1))
+    return DenseSceneFlow(
+        disparity0=torch.where(valid0 & ok0, disparity0, nan),
+        disparity_warp=torch.where(valid, camera.fxb / zs, nan),
+        flow_rigid=torch.where(valid[..., None], uv1 - torch.stack([u, v], dim=-1), nan),
+        scene_flow=torch.where(valid[..., None], x1 - x0, nan),
+        valid=valid,
+        instances=instance_map,
+        motion_source=source_id,
+    )
+
+
+def _centroid(solution: FrameSolution, index: int) -> tuple[torch.Tensor, int]:
+    """Mean of the instance's usable t0 points (cam0) and their number."""
+    prob = solution.problem
+    sel = prob.chunk_instance == index
+    pts = prob.points0[sel]
+    mask = prob.valid[sel].to(pts.dtype)
+    n = float(mask.sum())
+    if n == 0:
+        return torch.zeros(3, dtype=pts.dtype, device=pts.device), 0
+    return (pts * mask[..., None]).sum(dim=(0, 1)) / n, int(n)
+
+
+def _velocity_jacobian(point_t1: torch.Tensor, dt: float) -> torch.Tensor:
+    """d [v, w] / d delta for a left perturbation delta of a motion that carries a point to ``point_t1``."""
+    eye = torch.eye(3, dtype=point_t1.dtype, device=point_t1.device)
+    zero = torch.zeros_like(eye)
+    top = torch.cat([eye, -hat(point_t1)], dim=1)
+    bottom = torch.cat([zero, eye], dim=1)
+    return torch.cat([top, bottom], dim=0) / dt
+
+
+def motion_outputs(solution: FrameSolution, dt: float) -> tuple[EgoMotion, list[ObjectMotion]]:
+    """Ego motion from the background (instance 0) and each object's world motion and twist.
+
+    Twist about the centroid c (DESIGN.md): with c0 the centroid at t0 (cam0), the object's
+    centroid at t1 is c1 = T_i c0, and where a static point at c0 would appear is T_0 c0, so
+    v = (T_i c0 - T_0 c0) / dt in cam1; omega is the rotation of T_i^world = E T_i (a rotation
+    vector in cam0 axes) expressed in cam1: omega = R_E^T log(R_E R_i) / dt.
+    """
+    if not dt > 0:
+        msg = f'time step must be positive to form velocities, got {dt} s'
+        raise ValueError(msg)
+    dtype = solution.motions.dtype
+    device = solution.motions.device
+    eye4 = torch.eye(4, dtype=dtype, device=device)
+    unknown6 = torch.eye(6, dtype=dtype, device=device) * UNKNOWN_VARIANCE
+    zero3 = torch.zeros(3, dtype=dtype, device=device)
+
+    bg = solution.index_of(0) if 0 in solution.instance_ids else None
+    if bg is not None and solution.statuses[bg].ok:
+        t0 = solution.motions[bg]
+        cov0 = solution.covariances[bg]
+        ego_motion = se3_inverse(t0)
+        # E = T_0^-1; T_0 <- exp(d) T_0 gives E <- E exp(-d): the right-tangent covariance is cov0.
+        # cam1's origin sits at t_E in cam0, i.e. -t_0 = R_E^T t_E in cam1 axes.
+        ego_linear = -t0[:3, 3] / dt
+        ego_angular = so3_log(ego_motion[:3, :3]) / dt
+        twist_jac = _velocity_jacobian(zero3, dt)
+        ego = EgoMotion(
+            ok=True,
+            motion=ego_motion,
+            covariance=cov0,
+            linear=ego_linear,
+            angular=ego_angular,
+            twist_covariance=twist_jac @ cov0 @ twist_jac.T,
+            status=solution.statuses[bg],
+        )
+        bg_ok = True
+    else:
+        t0, cov0 = eye4, unknown6
+        status = solution.statuses[bg] if bg is not None else InstanceStatus(0, False, False, 0, 0.0, 'no_background', 0, 0)
+        ego = EgoMotion(False, eye4, unknown6, zero3, zero3, unknown6, status)
+        bg_ok = False
+
+    objects = []
+    for index, inst_id in enumerate(solution.instance_ids):
+        if inst_id == 0:
+            continue
+        status = solution.statuses[index]
+        c0, n = _centroid(solution, index)
+        ok = status.ok and bg_ok
+        if not ok:
+            objects.append(ObjectMotion(inst_id, False, eye4, eye4, unknown6, zero3, zero3, zero3, unknown6, n, status))
+            continue
+        ti = solution.motions[index]
+        cov_i = solution.covariances[index]
+        ego_motion = ego.motion
+        world = ego_motion @ ti
+        c1 = transform_points(ti, c0[None])[0]
+        static_c1 = transform_points(t0, c0[None])[0]
+        linear = (c1 - static_c1) / dt
+        r_e = ego_motion[:3, :3]
+        angular = r_e.T @ so3_log(world[:3, :3]) / dt
+        j_i = _velocity_jacobian(c1, dt)
+        j_0 = -_velocity_jacobian(static_c1, dt)
+        twist_cov = j_i @ cov_i @ j_i.T + j_0 @ cov0 @ j_0.T
+        objects.append(ObjectMotion(inst_id, True, ti, world, cov_i, c1, linear, angular, twist_cov, n, status))
+    return ego, objects

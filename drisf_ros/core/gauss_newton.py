@@ -1,0 +1,226 @@
+"""Batched IRLS Gauss-Newton on se(3) for all instances of a frame (paper §3.3, Eq. 9).
+
+Each instance i minimises
+    E_i(T) = sum_terms lambda_{t,i} sum_p alpha_p rho(|r_t(p; T)|)
+(alpha_p only on the photometric and rigid terms, as in the paper) with the update
+    delta = -(H + damping * diag(H) + epsilon * I)^-1 b,   T <- exp(delta^) T,
+where H = sum w J^T J and b = sum w J^T r use the IRLS weights at the current T.
+``damping`` starts at its configured value (default 0: plain Gauss-Newton, which converges in a
+few steps on the ill-conditioned systems of small, distant objects where diagonal damping
+crawls). A step that raises an instance's energy is undone and that instance's damping becomes
+max(10 x damping, ``rejected_damping``) (Levenberg-Marquardt); an accepted step divides it by
+ten, down to the configured value. An instance stops when its
+relative energy decrease falls below ``plateau`` (the paper's early stop) or its damping
+exceeds ``max_damping``. The loop is plain tensor code, so it is differentiable end to end.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+from drisf_ros.core.energies import NormalEquations, normal_equations
+from drisf_ros.core.geometry import from_rotation_translation, se3_exp
+from drisf_ros.core.problem import InstanceProblem, segment_sum
+from drisf_ros.core.robust import Charbonnier
+
+# Failure reasons, in the order they are checked.
+OK = 'ok'
+TOO_FEW_POINTS = 'too_few_points'
+RANSAC_FAILED = 'ransac_failed'
+DEGENERATE = 'degenerate'
+SOLVE_FAILED = 'cholesky_failed'
+NONFINITE = 'nonfinite'
+
+
+@dataclass(frozen=True)
+class GaussNewtonConfig:
+    max_iterations: int = 50
+    damping: float = 0.0
+    rejected_damping: float = 1e-4
+    epsilon: float = 1e-9
+    max_damping: float = 1e4
+    plateau: float = 1e-6
+    fixed_iterations: bool = False
+    # Jacobi-normalised H with an eigenvalue below this is rank deficient (e.g. collinear points).
+    degenerate_eigenvalue: float = 1e-6
+    covariance: str = 'sandwich'  # or 'gauss_newton': sigma^2 (J^T W J)^-1
+    alpha_on_flow: bool = True
+    robust: Charbonnier = field(default_factory=Charbonnier)
+
+
+@dataclass
+class GaussNewtonResult:
+    """Per instance: motion (B, 4, 4), covariance (B, 6, 6) in the left tangent [tau, phi] of
+    the motion, energy (B,), iterations (B,) long, converged (B,) bool, ok (B,) bool,
+    reasons list[str], residual_count (B,)."""
+
+    motion: torch.Tensor
+    covariance: torch.Tensor
+    energy: torch.Tensor
+    iterations: torch.Tensor
+    converged: torch.Tensor
+    ok: torch.Tensor
+    reasons: list[str]
+    residual_count: torch.Tensor
+
+
+def _reduce(problem: InstanceProblem, ne: NormalEquations) -> tuple[torch.Tensor, ...]:
+    b = problem.n_instances
+    ci = problem.chunk_instance
+    return (
+        segment_sum(ne.energy, ci, b),
+        segment_sum(ne.hessian, ci, b),
+        segment_sum(ne.gradient, ci, b),
+        segment_sum(ne.residual_count, ci, b),
+        segment_sum(ne.weighted_sq, ci, b),
+    )
+
+
+def _evaluate(problem, motion, alpha_c, lam_c, config, point_gradients=False):
+    mc = motion[problem.chunk_instance]
+    ne = normal_equations(
+        problem, mc[:, :3, :3], mc[:, :3, 3], alpha_c, lam_c, config.robust,
+        point_gradients=point_gradients, alpha_on_flow=config.alpha_on_flow,
+    )
+    return ne, _reduce(problem, ne)
+
+
+def solve(
+    problem: InstanceProblem,
+    init: torch.Tensor,
+    alpha: torch.Tensor,
+    weights: torch.Tensor,
+    active: torch.Tensor,
+    config: GaussNewtonConfig,
+) -> GaussNewtonResult:
+    """Solve all instances together.
+
+    init (B, 4, 4) initial motions (RANSAC); alpha (K, C) inlier indicator; weights (B, 3)
+    term weights [photometric, rigid, flow]; active (B,) bool, instances to solve (inactive
+    ones keep ``init`` and are reported failed by the caller).
+    """
+    dtype = problem.points0.dtype
+    device = problem.points0.device
+    b = problem.n_instances
+    alpha_c = alpha.to(dtype)
+    lam_c = weights.to(dtype)[problem.chunk_instance]
+    eye6 = torch.eye(6, dtype=dtype, device=device)
+
+    motion = init
+    damping = torch.full((b,), config.damping, dtype=dtype, device=device)
+    running = active.clone()
+    iterations = torch.zeros(b, dtype=torch.long, device=device)
+    solve_failed = torch.zeros(b, dtype=torch.bool, device=device)
+    _, (energy, hess, grad, _, _) = _evaluate(problem, motion, alpha_c, lam_c, config)
+
+    for _ in range(config.max_iterations):
+        if not config.fixed_iterations and not bool(running.any()):
+            break
+        a = hess + damping[:, None, None] * torch.diag_embed(hess.diagonal(dim1=-2, dim2=-1)) + config.epsilon * eye6
+        chol, info = torch.linalg.cholesky_ex(a)
+        good = info == 0
+        chol = torch.where(good[:, None, None], chol, eye6.expand_as(chol))
+        delta = -torch.cholesky_solve(grad[..., None], chol)[..., 0]
+        delta = torch.where((good & running)[:, None], delta, torch.zeros_like(delta))
+        solve_failed = solve_failed | (running & ~good)
+        candidate = se3_exp(delta) @ motion
+        _, (e_new, h_new, g_new, _, _) = _evaluate(problem, candidate, alpha_c, lam_c, config)
+        finite = torch.isfinite(e_new) & torch.isfinite(candidate).all(-1).all(-1)
+        accept = running & good & finite & (e_new <= energy)
+        if config.fixed_iterations:
+            accept = accept | (running & good & finite)
+        rel = (energy - e_new) / energy.abs().clamp_min(1e-30)
+        iterations = iterations + running.long()
+        motion = torch.where(accept[:, None, None], candidate, motion)
+        energy = torch.where(accept, e_new, energy)
+        hess = torch.where(accept[:, None, None], h_new, hess)
+        grad = torch.where(accept[:, None], g_new, grad)
+        shrunk = torch.where(damping / 10 < config.rejected_damping, torch.full_like(damping, config.damping), damping / 10)
+        damping = torch.where(accept, shrunk, torch.clamp_min(damping * 10, config.rejected_damping))
+        if not config.fixed_iterations:
+            plateau = accept & (rel < config.plateau)
+            stuck = ~accept & (damping > config.max_damping)
+            running = running & good & ~plateau & ~stuck
+
+    converged = active & ~running & ~solve_failed
+    if config.fixed_iterations:
+        converged = active & ~solve_failed
+
+    ne, (energy, hess, grad, count, wsq) = _evaluate(
+        problem, motion, alpha_c, lam_c, config, point_gradients=config.covariance == 'sandwich'
+    )
+    cov, degenerate = _covariance(problem, ne, hess, count, wsq, config)
+    ok = active & ~solve_failed & ~degenerate & torch.isfinite(motion).all(-1).all(-1)
+    reasons = []
+    for i in range(b):
+        if not bool(active[i]):
+            reasons.append('inactive')
+        elif bool(solve_failed[i]):
+            reasons.append(SOLVE_FAILED)
+        elif bool(degenerate[i]):
+            reasons.append(DEGENERATE)
+        elif not bool(torch.isfinite(motion[i]).all()):
+            reasons.append(NONFINITE)
+        else:
+            reasons.append(OK)
+    # A failed instance keeps its initial motion and gets a covariance that says "unknown".
+    motion = torch.where(ok[:, None, None], motion, init)
+    motion = torch.where(torch.isfinite(motion), motion, torch.eye(4, dtype=dtype, device=device).expand_as(motion))
+    cov = torch.where(ok[:, None, None], cov, eye6 * 1e6)
+    return GaussNewtonResult(motion, cov, energy, iterations, converged & ok, ok, reasons, count)
+
+
+def _covariance(
+    problem: InstanceProblem,
+    ne: NormalEquations,
+    hess: torch.Tensor,
+    count: torch.Tensor,
+    wsq: torch.Tensor,
+    config: GaussNewtonConfig,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Covariance of the left-tangent error of each motion, and a rank-deficiency flag.
+
+    'gauss_newton': sigma^2 (J^T W J)^-1 with sigma^2 = sum w r^2 / (n - 6).
+    'sandwich': A^-1 S A^-1 with S = sum_p g_p g_p^T, g_p = sum_terms w J^T r of pixel p, and A
+    the Gauss-Newton approximation of the true Hessian of the robust energy (IRLS H plus the
+    rho'' correction; H alone where that is not positive definite) — the M-estimator
+    covariance, consistent where the IRLS weights are not inverse variances (they are not:
+    they depend on the residuals) and where depth noise makes the residuals heteroscedastic.
+    """
+    b = hess.shape[0]
+    dtype = hess.dtype
+    h64 = hess.detach().to(torch.float64)
+    diag = h64.diagonal(dim1=-2, dim2=-1).clamp_min(1e-300)
+    scale = diag.rsqrt()
+    normed = h64 * scale[:, :, None] * scale[:, None, :]
+    finite = torch.isfinite(normed).all(-1).all(-1)
+    normed = torch.where(finite[:, None, None], normed, torch.eye(6, dtype=torch.float64).expand_as(normed))
+    eig = torch.linalg.eigvalsh(normed)
+    degenerate = ~finite | (eig[:, 0] < config.degenerate_eigenvalue) | (count < 6)
+    eye6 = torch.eye(6, dtype=dtype, device=hess.device)
+    h_safe = torch.where(degenerate[:, None, None], eye6.expand(b, 6, 6), hess)
+    h_inv = torch.linalg.inv(h_safe)
+    if config.covariance == 'sandwich':
+        g = ne.point_gradient
+        assert g is not None and ne.curvature is not None
+        s_chunk = torch.bmm(g.transpose(1, 2), g)
+        s = segment_sum(s_chunk, problem.chunk_instance, b)
+        true_h = h_safe + torch.where(
+            degenerate[:, None, None], torch.zeros_like(h_safe), segment_sum(ne.curvature, problem.chunk_instance, b)
+        )
+        _, not_pd = torch.linalg.cholesky_ex(true_h)
+        a_inv = torch.where((not_pd == 0)[:, None, None], torch.linalg.inv(torch.where((not_pd == 0)[:, None, None], true_h, h_safe)), h_inv)
+        cov = a_inv @ s @ a_inv
+    else:
+        sigma2 = wsq / (count - 6).clamp_min(1)
+        cov = sigma2[:, None, None] * h_inv
+    cov = 0.5 * (cov + cov.transpose(1, 2))
+    return cov, degenerate
+
+
+def identity_motions(b: int, dtype: torch.dtype, device: torch.device | str) -> torch.Tensor:
+    return from_rotation_translation(
+        torch.eye(3, dtype=dtype, device=device).expand(b, 3, 3), torch.zeros(b, 3, dtype=dtype, device=device)
+    )

@@ -1,0 +1,266 @@
+"""SE(3) and the pinhole stereo camera, batched in torch.
+
+Layouts, fixed for the whole package:
+- transform: a (..., 4, 4) homogeneous matrix; batch shape = ``shape[:-2]``.
+- tangent: (..., 6) as ``[tau, phi]`` (translation part first, then rotation).
+- pose vector: (..., 7) as ``[tx, ty, tz, qx, qy, qz, qw]`` (geometry_msgs order).
+- points: (..., 3) in a REP-103 optical frame (x right, y down, z forward).
+
+Perturbations are on the left: ``T <- exp(delta^) @ T``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import torch
+
+# Below this rotation angle (rad) the closed forms are replaced by their Taylor series.
+SMALL_ANGLE = 1e-4
+# Points closer than this (m) to the camera plane project to nothing.
+MIN_DEPTH = 0.1
+
+
+def hat(phi: torch.Tensor) -> torch.Tensor:
+    """(..., 3) -> (..., 3, 3) skew-symmetric matrix with hat(a) @ b = a x b."""
+    x, y, z = phi.unbind(-1)
+    o = torch.zeros_like(x)
+    return torch.stack([o, -z, y, z, o, -x, -y, x, o], dim=-1).reshape(*phi.shape[:-1], 3, 3)
+
+
+def _exp_coefficients(theta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A = sin t / t, B = (1 - cos t) / t^2, C = (t - sin t) / t^3 with small-angle series."""
+    small = theta < SMALL_ANGLE
+    t = torch.where(small, torch.ones_like(theta), theta)
+    t2 = theta * theta
+    a = torch.where(small, 1 - t2 / 6 + t2 * t2 / 120, torch.sin(t) / t)
+    b = torch.where(small, 0.5 - t2 / 24 + t2 * t2 / 720, (1 - torch.cos(t)) / (t * t))
+    c = torch.where(small, 1.0 / 6 - t2 / 120 + t2 * t2 / 5040, (t - torch.sin(t)) / (t * t * t))
+    return a, b, c
+
+
+def _safe_norm(v: torch.Tensor) -> torch.Tensor:
+    """Euclidean norm over the last axis whose gradient stays finite at zero."""
+    sq = (v * v).sum(-1)
+    tiny = sq < 1e-30
+    return torch.where(tiny, torch.zeros_like(sq), torch.sqrt(torch.where(tiny, torch.ones_like(sq), sq)))
+
+
+def so3_exp(phi: torch.Tensor) -> torch.Tensor:
+    """Rodrigues: (..., 3) rotation vector -> (..., 3, 3) rotation matrix."""
+    theta = _safe_norm(phi)
+    a, b, _ = _exp_coefficients(theta)
+    k = hat(phi)
+    eye = torch.eye(3, dtype=phi.dtype, device=phi.device).expand(k.shape)
+    return eye + a[..., None, None] * k + b[..., None, None] * (k @ k)
+
+
+def matrix_to_quaternion(rot: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) -> (..., 4) unit quaternion [qx, qy, qz, qw] with qw >= 0 (Shepperd's method)."""
+    m = rot
+    m00, m11, m22 = m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]
+    trace = m00 + m11 + m22
+    # Four candidate formulas; each is well conditioned where its denominator is the largest.
+    cands = torch.stack(
+        [
+            torch.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1], 1 + trace], -1),
+            torch.stack([1 + m00 - m11 - m22, m[..., 0, 1] + m[..., 1, 0], m[..., 0, 2] + m[..., 2, 0], m[..., 2, 1] - m[..., 1, 2]], -1),
+            torch.stack([m[..., 0, 1] + m[..., 1, 0], 1 - m00 + m11 - m22, m[..., 1, 2] + m[..., 2, 1], m[..., 0, 2] - m[..., 2, 0]], -1),
+            torch.stack([m[..., 0, 2] + m[..., 2, 0], m[..., 1, 2] + m[..., 2, 1], 1 - m00 - m11 + m22, m[..., 1, 0] - m[..., 0, 1]], -1),
+        ],
+        dim=-2,
+    )
+    diag = torch.stack([trace, m00, m11, m22], -1)
+    best = diag.argmax(-1)
+    q = torch.gather(cands, -2, best[..., None, None].expand(*best.shape, 1, 4)).squeeze(-2)
+    q = q / _safe_norm(q)[..., None].clamp_min(1e-30)
+    return torch.where(q[..., 3:4] < 0, -q, q)
+
+
+def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
+    """(..., 4) quaternion [qx, qy, qz, qw] (normalised here) -> (..., 3, 3) rotation matrix."""
+    q = q / _safe_norm(q)[..., None]
+    x, y, z, w = q.unbind(-1)
+    return torch.stack(
+        [
+            1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+            2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+            2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
+        ],
+        dim=-1,
+    ).reshape(*q.shape[:-1], 3, 3)
+
+
+def so3_log(rot: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) rotation -> (..., 3) rotation vector, stable near 0 and near pi (via quaternion)."""
+    q = matrix_to_quaternion(rot)
+    v, w = q[..., :3], q[..., 3]
+    s = _safe_norm(v)
+    theta = 2 * torch.atan2(s, w)
+    small = s < 1e-7
+    # phi = theta * v / s; for tiny s, theta / s -> 2 / w.
+    scale = torch.where(small, 2 / w.clamp_min(1e-30), theta / torch.where(small, torch.ones_like(s), s))
+    return v * scale[..., None]
+
+
+def se3_exp(xi: torch.Tensor) -> torch.Tensor:
+    """(..., 6) tangent [tau, phi] -> (..., 4, 4) transform."""
+    tau, phi = xi[..., :3], xi[..., 3:]
+    theta = _safe_norm(phi)
+    a, b, c = _exp_coefficients(theta)
+    k = hat(phi)
+    k2 = k @ k
+    eye = torch.eye(3, dtype=xi.dtype, device=xi.device).expand(k.shape)
+    rot = eye + a[..., None, None] * k + b[..., None, None] * k2
+    v = eye + b[..., None, None] * k + c[..., None, None] * k2
+    t = (v @ tau[..., None])[..., 0]
+    return from_rotation_translation(rot, t)
+
+
+def se3_log(transform: torch.Tensor) -> torch.Tensor:
+    """(..., 4, 4) transform -> (..., 6) tangent [tau, phi]."""
+    rot, t = transform[..., :3, :3], transform[..., :3, 3]
+    phi = so3_log(rot)
+    theta = _safe_norm(phi)
+    small = theta < 1e-3
+    th = torch.where(small, torch.ones_like(theta), theta)
+    half = th / 2
+    # V^-1 = I - K/2 + coef K^2 with coef = (1 - (t/2) cot(t/2)) / t^2, finite up to and at pi.
+    coef = torch.where(
+        small,
+        1.0 / 12 + theta**2 / 720 + theta**4 / 30240,
+        (1 - half * torch.cos(half) / torch.sin(half)) / (th * th),
+    )
+    k = hat(phi)
+    eye = torch.eye(3, dtype=transform.dtype, device=transform.device).expand(k.shape)
+    v_inv = eye - 0.5 * k + coef[..., None, None] * (k @ k)
+    tau = (v_inv @ t[..., None])[..., 0]
+    return torch.cat([tau, phi], dim=-1)
+
+
+def from_rotation_translation(rot: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) and (..., 3) -> (..., 4, 4)."""
+    top = torch.cat([rot, t[..., None]], dim=-1)
+    bottom = torch.zeros(*rot.shape[:-2], 1, 4, dtype=rot.dtype, device=rot.device)
+    bottom[..., 0, 3] = 1
+    return torch.cat([top, bottom], dim=-2)
+
+
+def se3_inverse(transform: torch.Tensor) -> torch.Tensor:
+    """Closed-form inverse of (..., 4, 4) rigid transforms."""
+    rot_t = transform[..., :3, :3].transpose(-1, -2)
+    t = transform[..., :3, 3]
+    return from_rotation_translation(rot_t, -(rot_t @ t[..., None])[..., 0])
+
+
+def transform_points(transform: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """Apply (B..., 4, 4) to (B..., N, 3) points: R p + t."""
+    rot, t = transform[..., :3, :3], transform[..., :3, 3]
+    return points @ rot.transpose(-1, -2) + t[..., None, :]
+
+
+def matrix_to_pose(transform: torch.Tensor) -> torch.Tensor:
+    """(..., 4, 4) -> (..., 7) [tx, ty, tz, qx, qy, qz, qw]."""
+    return torch.cat([transform[..., :3, 3], matrix_to_quaternion(transform[..., :3, :3])], dim=-1)
+
+
+def pose_to_matrix(pose: torch.Tensor) -> torch.Tensor:
+    """(..., 7) [tx, ty, tz, qx, qy, qz, qw] -> (..., 4, 4)."""
+    return from_rotation_translation(quaternion_to_matrix(pose[..., 3:]), pose[..., :3])
+
+
+def adjoint(transform: torch.Tensor) -> torch.Tensor:
+    """(..., 6, 6) adjoint for tangent order [tau, phi]: Ad_T xi = log(T exp(xi) T^-1)."""
+    rot, t = transform[..., :3, :3], transform[..., :3, 3]
+    top = torch.cat([rot, hat(t) @ rot], dim=-1)
+    bottom = torch.cat([torch.zeros_like(rot), rot], dim=-1)
+    return torch.cat([top, bottom], dim=-2)
+
+
+def rotation_angle(transform: torch.Tensor) -> torch.Tensor:
+    """Rotation angle (rad) of (..., 4, 4) transforms."""
+    return _safe_norm(so3_log(transform[..., :3, :3]))
+
+
+@dataclass(frozen=True)
+class StereoCamera:
+    """Rectified pinhole stereo rig, left camera as reference.
+
+    ``baseline`` (m) is positive; disparities used everywhere in this package are
+    corrected ones, ``d = x_l - x_r - doffs`` with ``doffs = cx_left - cx_right``, so that
+    depth ``z = fx * baseline / d``.
+    """
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    baseline: float
+    width: int
+    height: int
+    doffs: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (self.fx > 0 and self.fy > 0):
+            msg = f'focal lengths must be positive, got fx={self.fx}, fy={self.fy}'
+            raise ValueError(msg)
+        if not self.baseline > 0:
+            msg = f'baseline must be positive, got {self.baseline} m'
+            raise ValueError(msg)
+        if self.width <= 0 or self.height <= 0:
+            msg = f'image size must be positive, got {self.width}x{self.height}'
+            raise ValueError(msg)
+
+    @property
+    def fxb(self) -> float:
+        """fx * baseline: disparity (px) times depth (m)."""
+        return self.fx * self.baseline
+
+    def scaled(self, scale: float) -> 'StereoCamera':
+        """The same rig for images resized by ``scale`` (pixel centres kept consistent)."""
+        w, h = max(1, round(self.width * scale)), max(1, round(self.height * scale))
+        sx, sy = w / self.width, h / self.height
+        return replace(
+            self,
+            fx=self.fx * sx,
+            fy=self.fy * sy,
+            cx=(self.cx + 0.5) * sx - 0.5,
+            cy=(self.cy + 0.5) * sy - 0.5,
+            doffs=self.doffs * sx,
+            width=w,
+            height=h,
+        )
+
+
+def backproject(
+    camera: StereoCamera, u: torch.Tensor, v: torch.Tensor, disparity: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pixel (u, v) with disparity d -> (..., 3) point in the left optical frame, and validity (d > 0)."""
+    valid = torch.isfinite(disparity) & (disparity > camera.fxb / 1e4)
+    d = torch.where(valid, disparity, torch.ones_like(disparity))
+    z = camera.fxb / d
+    x = (u - camera.cx) * z / camera.fx
+    y = (v - camera.cy) * z / camera.fy
+    return torch.stack([x, y, z], dim=-1), valid
+
+
+def project(
+    camera: StereoCamera, points: torch.Tensor, check_bounds: bool = True
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(..., 3) points -> pixels (..., 2), disparity (...), validity (depth > MIN_DEPTH, inside image)."""
+    x, y, z = points.unbind(-1)
+    valid = z > MIN_DEPTH
+    zs = torch.where(valid, z, torch.ones_like(z))
+    u = camera.fx * x / zs + camera.cx
+    v = camera.fy * y / zs + camera.cy
+    if check_bounds:
+        valid = valid & (u >= 0) & (u <= camera.width - 1) & (v >= 0) & (v <= camera.height - 1)
+    return torch.stack([u, v], dim=-1), camera.fxb / zs, valid
+
+
+def pixel_grid(height: int, width: int, dtype: torch.dtype = torch.float32, device: str | torch.device = 'cpu') -> tuple[torch.Tensor, torch.Tensor]:
+    """(u, v) coordinate images of shape (H, W): u = column, v = row."""
+    v, u = torch.meshgrid(
+        torch.arange(height, dtype=dtype, device=device), torch.arange(width, dtype=dtype, device=device), indexing='ij'
+    )
+    return u, v

@@ -1,0 +1,239 @@
+"""The per-frame rigid-instance problem in a chunked layout that batches all instances.
+
+Every instance's pixels are laid out contiguously and padded to a multiple of ``chunk``
+points, so point tensors have shape (K, C, ...) with K chunks of C points and each chunk
+belongs to exactly one instance (``chunk_instance``). Per-point work is one batched tensor
+program over (K, C); per-instance sums are a ``bmm`` per chunk followed by an ``index_add``
+over chunks (a segment sum), so a 100k-pixel background and 2k-pixel cars share one batch
+without padding every instance to the largest.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from drisf_ros.core.geometry import StereoCamera, backproject
+
+# Points per chunk: large enough for efficient bmm, small enough that padding waste stays low.
+DEFAULT_CHUNK = 2048
+# Largest disparity spread (px) among the four pixels a bilinear D1 sample mixes.
+D1_EDGE_PX = 2.0
+
+
+@dataclass
+class InstanceProblem:
+    """All inputs of one frame's solve (paper §3.2), on one device and dtype.
+
+    Shapes: B instances, K chunks of C points.
+    - ``instance_ids`` (B,) the ids in the instance map (0 = background);
+    - ``chunk_instance`` (K,) long, index 0..B-1 of each chunk's instance;
+    - ``pixels`` (K, C, 2) pixel p = (u, v) on the t0 left grid;
+    - ``points0`` (K, C, 3) X0 = pi^-1(p, D0(p)) in cam0 (m);
+    - ``points1`` (K, C, 3) X1 = pi^-1(q, D1(q)), q = p + F_L(p), in cam1 (m);
+    - ``flow`` (K, C, 2) F_L(p) (px);
+    - ``intensity0`` (K, C) L0(p), grey in [0, 1];
+    - ``valid`` (K, C) bool, real point with a valid D0 (enough for the photometric term);
+    - ``flow_valid`` (K, C) bool, additionally a valid flow (the flow-consistency term);
+    - ``rigid_valid`` (K, C) bool, additionally D1(q) valid and q inside the image (rigid term);
+    - ``image1`` (1, 3, H, W): L1 and its x/y gradients (per pixel) for the photometric term;
+    - ``camera``.
+    """
+
+    instance_ids: torch.Tensor
+    chunk_instance: torch.Tensor
+    pixels: torch.Tensor
+    points0: torch.Tensor
+    points1: torch.Tensor
+    flow: torch.Tensor
+    intensity0: torch.Tensor
+    valid: torch.Tensor
+    flow_valid: torch.Tensor
+    rigid_valid: torch.Tensor
+    image1: torch.Tensor
+    camera: StereoCamera
+
+    @property
+    def n_instances(self) -> int:
+        return int(self.instance_ids.shape[0])
+
+    def counts(self, mask: torch.Tensor) -> torch.Tensor:
+        """(K, C) bool -> (B,) number of True points per instance."""
+        per_chunk = mask.sum(dim=1).to(self.points0.dtype)
+        return segment_sum(per_chunk, self.chunk_instance, self.n_instances)
+
+    def per_chunk(self, per_instance: torch.Tensor) -> torch.Tensor:
+        """(B, ...) -> (K, ...) by each chunk's instance."""
+        return per_instance[self.chunk_instance]
+
+
+def segment_sum(values: torch.Tensor, chunk_instance: torch.Tensor, n_instances: int) -> torch.Tensor:
+    """(K, ...) per-chunk values -> (B, ...) per-instance sums (differentiable)."""
+    out = torch.zeros((n_instances, *values.shape[1:]), dtype=values.dtype, device=values.device)
+    return out.index_add(0, chunk_instance, values)
+
+
+def image_gradients(image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Central differences of an (H, W) image, one-sided at the border (per pixel)."""
+    padded = F.pad(image[None, None], (1, 1, 1, 1), mode='replicate')[0, 0]
+    gx = 0.5 * (padded[1:-1, 2:] - padded[1:-1, :-2])
+    gy = 0.5 * (padded[2:, 1:-1] - padded[:-2, 1:-1])
+    return gx, gy
+
+
+def sample_image(image: torch.Tensor, pixels: torch.Tensor) -> torch.Tensor:
+    """Bilinear sampling of (1, Ch, H, W) at (..., 2) pixel coordinates -> (..., Ch).
+
+    Pixel centres are integers (align_corners=True); outside the image the border is repeated
+    (callers mask those points).
+    """
+    h, w = image.shape[-2:]
+    shape = pixels.shape[:-1]
+    grid = pixels.reshape(1, 1, -1, 2)
+    norm = torch.stack([2 * grid[..., 0] / max(w - 1, 1) - 1, 2 * grid[..., 1] / max(h - 1, 1) - 1], dim=-1)
+    out = F.grid_sample(image, norm, mode='bilinear', padding_mode='border', align_corners=True)
+    return out[0, :, 0, :].transpose(0, 1).reshape(*shape, image.shape[1])
+
+
+def _neighbour_spread(image: torch.Tensor) -> torch.Tensor:
+    """(H, W) -> max - min over the 2x2 block whose top-left pixel is each pixel (border replicated)."""
+    padded = F.pad(image[None, None].detach(), (0, 1, 0, 1), mode='replicate')
+    hi = F.max_pool2d(padded, 2, stride=1)
+    lo = -F.max_pool2d(-padded, 2, stride=1)
+    return (hi - lo)[0, 0]
+
+
+def inside_image(pixels: torch.Tensor, width: int, height: int) -> torch.Tensor:
+    u, v = pixels[..., 0], pixels[..., 1]
+    return (u >= 0) & (u <= width - 1) & (v >= 0) & (v <= height - 1)
+
+
+def build_problem(
+    *,
+    camera: StereoCamera,
+    instance_map: torch.Tensor,
+    instance_ids: list[int],
+    disparity0: torch.Tensor,
+    valid0: torch.Tensor,
+    disparity1: torch.Tensor,
+    valid1: torch.Tensor,
+    flow: torch.Tensor,
+    flow_valid: torch.Tensor,
+    grey0: torch.Tensor,
+    grey1: torch.Tensor,
+    keep: torch.Tensor | None = None,
+    chunk: int = DEFAULT_CHUNK,
+    d1_edge_px: float = D1_EDGE_PX,
+) -> InstanceProblem:
+    """Gather each instance's pixels from dense (H, W) cues into the chunked layout.
+
+    ``keep`` (H, W) bool optionally removes pixels (e.g. the occlusion test) before layout.
+    Gradients flow from the returned points back to ``disparity0``, ``disparity1`` and ``flow``.
+    """
+    h, w = instance_map.shape
+    dtype, device = disparity0.dtype, disparity0.device
+    usable = valid0 & torch.isfinite(disparity0) & (disparity0 > 0)
+    if keep is not None:
+        usable = usable & keep
+    flat_ids = instance_map.reshape(-1)
+    flat_usable = usable.reshape(-1)
+    index_lists = []
+    for inst in instance_ids:
+        idx = torch.nonzero((flat_ids == inst) & flat_usable, as_tuple=False)[:, 0]
+        index_lists.append(idx)
+    # Pad each instance to a whole number of chunks (at least one, so empty instances keep a slot).
+    n_chunks = [max(1, -(-int(idx.numel()) // chunk)) for idx in index_lists]
+    total = sum(n_chunks) * chunk
+    gather = torch.zeros(total, dtype=torch.long, device=device)
+    real = torch.zeros(total, dtype=torch.bool, device=device)
+    chunk_instance = torch.repeat_interleave(
+        torch.arange(len(instance_ids), device=device), torch.tensor(n_chunks, device=device)
+    )
+    start = 0
+    for idx, n in zip(index_lists, n_chunks):
+        gather[start : start + idx.numel()] = idx
+        real[start : start + idx.numel()] = True
+        start += n * chunk
+    k = sum(n_chunks)
+
+    u = (gather % w).to(dtype)
+    v = torch.div(gather, w, rounding_mode='floor').to(dtype)
+    pixels = torch.stack([u, v], dim=-1)
+    d0 = disparity0.reshape(-1)[gather]
+    d0 = torch.where(real, d0, torch.ones_like(d0))
+    points0, ok0 = backproject(camera, u, v, d0)
+    fl = flow.reshape(-1, 2)[gather]
+    fl_ok = flow_valid.reshape(-1)[gather] & torch.isfinite(fl).all(-1)
+    fl = torch.where(fl_ok[:, None], fl, torch.zeros_like(fl))
+    q = pixels + fl
+    q_inside = inside_image(q, w, h)
+    d1_clean = disparity1.nan_to_num(0.0)
+    d1_stack = torch.stack([d1_clean, valid1.to(dtype)], dim=0)[None]
+    d1_sampled = sample_image(d1_stack, q)
+    d1 = d1_sampled[..., 0]
+    # The four bilinear neighbours must all be valid (a partial weight means a hole) and agree
+    # within ``d1_edge_px`` (interpolating across a depth edge invents a point between surfaces).
+    spread = _neighbour_spread(d1_clean)
+    qi = (q[:, 1].detach().floor().clamp(0, h - 1).long() * w + q[:, 0].detach().floor().clamp(0, w - 1).long())
+    d1_ok = (d1_sampled[..., 1] > 1 - 1e-6) & q_inside & (d1 > 0) & (spread.reshape(-1)[qi] <= d1_edge_px)
+    points1, ok1 = backproject(camera, q[:, 0], q[:, 1], torch.where(d1_ok, d1, torch.ones_like(d1)))
+    i0 = grey0.reshape(-1)[gather]
+
+    gx, gy = image_gradients(grey1)
+    image1 = torch.stack([grey1, gx, gy], dim=0)[None]
+
+    valid = real & ok0
+    flow_ok = valid & fl_ok
+    rigid_valid = flow_ok & d1_ok & ok1
+    return InstanceProblem(
+        instance_ids=torch.tensor(instance_ids, dtype=torch.long, device=device),
+        chunk_instance=chunk_instance,
+        pixels=pixels.reshape(k, chunk, 2),
+        points0=points0.reshape(k, chunk, 3),
+        points1=points1.reshape(k, chunk, 3),
+        flow=fl.reshape(k, chunk, 2),
+        intensity0=i0.reshape(k, chunk),
+        valid=valid.reshape(k, chunk),
+        flow_valid=flow_ok.reshape(k, chunk),
+        rigid_valid=rigid_valid.reshape(k, chunk),
+        image1=image1,
+        camera=camera,
+    )
+
+
+def smooth_disparity(
+    disparity: torch.Tensor,
+    valid: torch.Tensor,
+    radius: int,
+    tolerance: float,
+    segments: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Edge-preserving mean of D over a (2r+1)^2 window: neighbours count only when valid, within
+    ``tolerance`` px of the centre and (if given) in the same segment.
+
+    Why: D0 enters the photometric and flow terms as an exact regressor (the depth of X0); per-pixel
+    disparity noise then biases the motion (regression dilution: the parallax t/z is shrunk and
+    the rotation absorbs the rest, consistently across noise draws). Averaging within a surface
+    cuts that noise without mixing objects. Differentiable in ``disparity``.
+    """
+    if radius <= 0:
+        return disparity
+    h, w = disparity.shape
+    d = torch.where(valid, disparity, torch.zeros_like(disparity))
+    pad = radius
+    dp = F.pad(d[None, None], (pad, pad, pad, pad))[0, 0]
+    vp = F.pad(valid[None, None].to(d.dtype), (pad, pad, pad, pad))[0, 0]
+    sp = F.pad(segments[None, None].to(torch.float64), (pad, pad, pad, pad), value=-1.0)[0, 0] if segments is not None else None
+    total = torch.zeros_like(d)
+    count = torch.zeros_like(d)
+    for dy in range(2 * radius + 1):
+        for dx in range(2 * radius + 1):
+            nd = dp[dy : dy + h, dx : dx + w]
+            ok = vp[dy : dy + h, dx : dx + w] * ((nd - d).abs() <= tolerance).to(d.dtype)
+            if sp is not None:
+                ok = ok * (sp[dy : dy + h, dx : dx + w] == segments.to(torch.float64)).to(d.dtype)
+            total = total + ok * nd
+            count = count + ok
+    return torch.where(valid & (count > 0), total / count.clamp_min(1.0), disparity)

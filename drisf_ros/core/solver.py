@@ -1,0 +1,171 @@
+"""One frame's rigid-instance solve: occlusion test -> RANSAC -> IRLS Gauss-Newton (paper §3.3).
+
+Instance 0 is the static background, whose motion is the inverse ego motion; every other id
+is an object. All instances are solved together in one batch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+from drisf_ros.core.gauss_newton import (
+    RANSAC_FAILED,
+    TOO_FEW_POINTS,
+    GaussNewtonConfig,
+    solve,
+)
+from drisf_ros.core.geometry import StereoCamera, from_rotation_translation
+from drisf_ros.core.problem import DEFAULT_CHUNK, InstanceProblem, build_problem, smooth_disparity
+from drisf_ros.core.ransac import RansacConfig, occlusion_mask, ransac
+
+
+@dataclass(frozen=True)
+class SolverConfig:
+    """Paper defaults: foreground uses all three energies with weight 1, background the
+    photometric term only; occlusion threshold 30 px; RANSAC 5 restarts; up to 50 GN steps."""
+
+    foreground_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)  # photometric, rigid, flow
+    background_weights: tuple[float, float, float] = (1.0, 0.0, 0.0)
+    occlusion_threshold: float = 30.0
+    # Edge-preserving disparity averaging before backprojection (see problem.smooth_disparity).
+    smooth_radius: int = 2
+    smooth_tolerance_px: float = 2.0
+    min_points: int = 50
+    chunk: int = DEFAULT_CHUNK
+    ransac: RansacConfig = field(default_factory=RansacConfig)
+    gauss_newton: GaussNewtonConfig = field(default_factory=GaussNewtonConfig)
+
+
+@dataclass
+class InstanceStatus:
+    instance_id: int
+    ok: bool
+    converged: bool
+    iterations: int
+    energy: float
+    reason: str
+    points: int
+    inliers: int
+
+
+@dataclass
+class FrameSolution:
+    """instance_ids (B,), motions (B, 4, 4) with X_cam1 = T_i X_cam0, covariances (B, 6, 6)
+    in the left tangent [tau, phi] of T_i, statuses per instance, the problem it came from,
+    and the RANSAC initial motions (B, 4, 4)."""
+
+    instance_ids: list[int]
+    motions: torch.Tensor
+    covariances: torch.Tensor
+    statuses: list[InstanceStatus]
+    problem: InstanceProblem
+    initial_motions: torch.Tensor
+    inliers: torch.Tensor
+
+    def index_of(self, instance_id: int) -> int:
+        return self.instance_ids.index(instance_id)
+
+
+def solve_frame(
+    *,
+    camera: StereoCamera,
+    instance_map: torch.Tensor,
+    disparity0: torch.Tensor,
+    valid0: torch.Tensor,
+    disparity1: torch.Tensor,
+    valid1: torch.Tensor,
+    flow: torch.Tensor,
+    flow_valid: torch.Tensor,
+    grey0: torch.Tensor,
+    grey1: torch.Tensor,
+    config: SolverConfig,
+    instance_ids: list[int] | None = None,
+) -> FrameSolution:
+    """Dense (H, W) cues of one pair -> a motion, covariance and status per instance.
+
+    All float tensors share dtype and device; gradients flow back to the disparities and
+    flow. ``instance_ids`` defaults to the ids present in ``instance_map`` (0 always first).
+    """
+    if instance_ids is None:
+        present = sorted(int(i) for i in torch.unique(instance_map).tolist() if int(i) >= 0)
+        instance_ids = [0] + [i for i in present if i != 0]
+    occluded = occlusion_mask(disparity0.detach(), disparity1.detach(), flow.detach(), config.occlusion_threshold)
+    d0 = smooth_disparity(disparity0, valid0, config.smooth_radius, config.smooth_tolerance_px, instance_map)
+    d1 = smooth_disparity(disparity1, valid1, config.smooth_radius, config.smooth_tolerance_px)
+    problem = build_problem(
+        camera=camera,
+        instance_map=instance_map,
+        instance_ids=instance_ids,
+        disparity0=d0,
+        valid0=valid0,
+        disparity1=d1,
+        valid1=valid1,
+        flow=flow,
+        flow_valid=flow_valid,
+        grey0=grey0,
+        grey1=grey1,
+        keep=~occluded,
+        chunk=config.chunk,
+    )
+    return solve_problem(problem, config)
+
+
+def solve_problem(problem: InstanceProblem, config: SolverConfig) -> FrameSolution:
+    dtype, device = problem.points0.dtype, problem.points0.device
+    b = problem.n_instances
+    points = problem.counts(problem.valid).round().long()
+    rigid_points = problem.counts(problem.rigid_valid).round().long()
+    rs = ransac(problem, problem.rigid_valid, config.ransac)
+    init = from_rotation_translation(rs.rotation, rs.translation).detach()
+    enough = rigid_points >= config.min_points
+    active = enough & rs.ok
+    is_bg = problem.instance_ids == 0
+    weights = torch.where(
+        is_bg[:, None],
+        torch.tensor(config.background_weights, dtype=dtype, device=device),
+        torch.tensor(config.foreground_weights, dtype=dtype, device=device),
+    )
+    # alpha_p: RANSAC inliers. For the photometric term, pixels without a 3D correspondence
+    # (no flow or no D1) cannot be tested by RANSAC; they stay in when the instance uses
+    # photometry only (the background default), so a flow hole does not blank a road region.
+    photo_only = (weights[:, 1] == 0) & (weights[:, 2] == 0)
+    untested = problem.valid & ~problem.rigid_valid & problem.per_chunk(photo_only)[:, None]
+    alpha = (rs.inliers | untested).to(dtype)
+    gn = solve(problem, init, alpha, weights, active, config.gauss_newton)
+    inlier_counts = rs.inlier_count.round().long()
+    statuses = []
+    for i in range(b):
+        if not bool(enough[i]):
+            reason = TOO_FEW_POINTS
+        elif not bool(rs.ok[i]):
+            reason = RANSAC_FAILED
+        else:
+            reason = gn.reasons[i]
+        ok = bool(active[i]) and bool(gn.ok[i])
+        statuses.append(
+            InstanceStatus(
+                instance_id=int(problem.instance_ids[i]),
+                ok=ok,
+                converged=bool(gn.converged[i]) and ok,
+                iterations=int(gn.iterations[i]),
+                energy=float(gn.energy[i]) if bool(torch.isfinite(gn.energy[i])) else 0.0,
+                reason=reason,
+                points=int(points[i]),
+                inliers=int(inlier_counts[i]),
+            )
+        )
+    ok_mask = torch.tensor([s.ok for s in statuses], dtype=torch.bool, device=device)
+    eye4 = torch.eye(4, dtype=dtype, device=device).expand(b, 4, 4)
+    motions = torch.where(ok_mask[:, None, None], gn.motion, eye4)
+    cov = torch.where(ok_mask[:, None, None], gn.covariance, torch.eye(6, dtype=dtype, device=device) * 1e6)
+    return FrameSolution(
+        instance_ids=[int(i) for i in problem.instance_ids.tolist()],
+        motions=motions,
+        covariances=cov,
+        statuses=statuses,
+        problem=problem,
+        initial_motions=init,
+        inliers=rs.inliers,
+    )

@@ -1,0 +1,78 @@
+"""The three cue interfaces (paper §3.1). Each provider returns arrays plus a validity mask.
+
+Every provider has a ``name`` (the string the configuration selects it by) and raises
+``CueUnavailableError`` at construction when a dependency or its weights are missing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from drisf_ros.core.geometry import StereoCamera
+
+
+class CueError(Exception):
+    """A cue provider failed on its input."""
+
+
+class CueUnavailableError(CueError):
+    """A provider cannot be built: its dependency or weights are absent. The message says how to get them."""
+
+
+class StereoProvider(Protocol):
+    name: str
+
+    def disparity(self, left: np.ndarray, right: np.ndarray, camera: StereoCamera) -> tuple[np.ndarray, np.ndarray]:
+        """Rectified pair -> (disparity (H, W) float32 px, corrected by ``camera.doffs``; valid (H, W) bool)."""
+        ...
+
+
+class FlowProvider(Protocol):
+    name: str
+
+    def flow(self, left0: np.ndarray, left1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Left t0, left t1 -> (flow (H, W, 2) float32 (du, dv) px; valid (H, W) bool)."""
+        ...
+
+
+class MatchProvider(Protocol):
+    name: str
+
+    def matches(self, left0: np.ndarray, left1: np.ndarray) -> np.ndarray:
+        """Left t0, left t1 -> (N, 4) float32 rows [u0, v0, u1, v1] of sparse correspondences."""
+        ...
+
+
+@dataclass
+class InstanceMap:
+    """(H, W) int32 ids on the left t0 image, 0 = background; optional class and score per id."""
+
+    ids: np.ndarray
+    classes: dict[int, str] = field(default_factory=dict)
+    scores: dict[int, float] = field(default_factory=dict)
+
+
+@dataclass
+class InstanceContext:
+    """What an instance provider may look at: the t0 left image and the other cues at t0."""
+
+    left0: np.ndarray
+    left1: np.ndarray
+    camera: StereoCamera
+    disparity0: np.ndarray
+    valid0: np.ndarray
+    disparity1: np.ndarray
+    valid1: np.ndarray
+    flow: np.ndarray
+    flow_valid: np.ndarray
+    external: np.ndarray | None = None
+
+
+class InstanceProvider(Protocol):
+    name: str
+
+    def instances(self, context: InstanceContext) -> InstanceMap:
+        ...

@@ -1,0 +1,114 @@
+"""Classic optical flow: OpenCV DIS (dense inverse search) with a forward-backward check.
+
+The fast CPU flow cue F_L (left t0 -> left t1) of paper §3.1.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+
+import cv2
+import numpy as np
+
+from drisf_ros.cues.base import CueError
+from drisf_ros.cues.stereo import grey_uint8
+
+_PRESETS = {
+    'ultrafast': cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
+    'fast': cv2.DISOPTICAL_FLOW_PRESET_FAST,
+    'medium': cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
+}
+
+
+def sample_flow(flow: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Bilinear sample of an (H, W, 2) flow at float pixel coordinates (H', W') -> (H', W', 2)."""
+    return cv2.remap(flow, u.astype(np.float32), v.astype(np.float32), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
+def forward_backward_valid(forward: np.ndarray, backward: np.ndarray, tolerance: float | None) -> np.ndarray:
+    """Validity of a forward flow F given the backward flow B (both (H, W, 2), px).
+
+    True where p + F(p) lies inside the image ([0, W-1] x [0, H-1]) and, unless ``tolerance``
+    is None, ``|F(p) + B(p + F(p))| <= tolerance`` with B sampled bilinearly.
+    """
+    h, w = forward.shape[:2]
+    u = np.arange(w, dtype=np.float32)[None, :] + forward[..., 0]
+    v = np.arange(h, dtype=np.float32)[:, None] + forward[..., 1]
+    valid = np.isfinite(u) & np.isfinite(v) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
+    if tolerance is not None:
+        round_trip = forward + sample_flow(backward, u, v)
+        valid &= np.linalg.norm(round_trip, axis=-1) <= tolerance
+    return valid
+
+
+class DISFlow:
+    """OpenCV DISOpticalFlow on grey uint8 images.
+
+    ``preset``: 'ultrafast', 'fast' or 'medium' (OpenCV's presets). The optional overrides
+    (``None`` keeps the preset's value) map to the DIS setters of the same names.
+    ``fb_check``: also compute the backward flow and invalidate pixels whose round trip
+    misses by more than ``fb_tolerance`` px; this doubles the CPU time (the backward pass runs
+    in a second thread). Pixels that flow
+    out of the image are invalid either way.
+    """
+
+    name = 'dis'
+
+    def __init__(
+        self,
+        *,
+        preset: str = 'medium',
+        fb_check: bool = True,
+        fb_tolerance: float = 1.0,
+        finest_scale: int | None = None,
+        patch_size: int | None = None,
+        patch_stride: int | None = None,
+        gradient_descent_iterations: int | None = None,
+        variational_refinement_iterations: int | None = None,
+    ) -> None:
+        if preset not in _PRESETS:
+            msg = f"unknown DIS preset '{preset}'; choose one of: {', '.join(_PRESETS)}"
+            raise ValueError(msg)
+        if not fb_tolerance > 0:
+            msg = f'fb_tolerance must be > 0 px, got {fb_tolerance}'
+            raise ValueError(msg)
+        self.preset = preset
+        self.fb_check = fb_check
+        self.fb_tolerance = float(fb_tolerance)
+        overrides = {
+            'setFinestScale': finest_scale,
+            'setPatchSize': patch_size,
+            'setPatchStride': patch_stride,
+            'setGradientDescentIterations': gradient_descent_iterations,
+            'setVariationalRefinementIterations': variational_refinement_iterations,
+        }
+        # One DIS object per direction: OpenCV's DIS runs on one core, so the backward pass
+        # runs in a second thread (the binding releases the GIL) and the check costs little wall time.
+        self._dis = [cv2.DISOpticalFlow_create(_PRESETS[preset]) for _ in range(2)]
+        for dis in self._dis:
+            for setter, value in overrides.items():
+                if value is not None:
+                    getattr(dis, setter)(int(value))
+
+    def _calc(self, direction: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        try:
+            return self._dis[direction].calc(a, b, None)
+        except cv2.error as err:
+            msg = f'OpenCV DIS flow failed on a {a.shape[1]}x{a.shape[0]} pair: {err}'
+            raise CueError(msg) from err
+
+    def flow(self, left0: np.ndarray, left1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Left t0, left t1 -> (flow (H, W, 2) float32 (du, dv) px on the t0 grid; valid (H, W) bool)."""
+        if left0.shape[:2] != left1.shape[:2]:
+            msg = f'left t0 is {left0.shape[1]}x{left0.shape[0]} but left t1 is {left1.shape[1]}x{left1.shape[0]}'
+            raise CueError(msg)
+        g0, g1 = grey_uint8(left0), grey_uint8(left1)
+        if self.fb_check:
+            with ThreadPoolExecutor(max_workers=1) as pool:
+                pending = pool.submit(self._calc, 1, g1, g0)
+                forward = self._calc(0, g0, g1)
+                backward = pending.result()
+        else:
+            forward = backward = self._calc(0, g0, g1)
+        valid = forward_backward_valid(forward, backward, self.fb_tolerance if self.fb_check else None)
+        return np.ascontiguousarray(forward, dtype=np.float32), valid

@@ -1,0 +1,163 @@
+"""Sparse feature correspondences (SIFT or ORB), left t0 -> left t1.
+
+They seed the RANSAC initialisation where car motions are too large for small-window dense
+flow. Rows are ``[u0, v0, u1, v1]`` in pixels (float32).
+"""
+
+from __future__ import annotations
+
+import hashlib
+
+import cv2
+import numpy as np
+
+from drisf_ros.cues.base import CueError
+from drisf_ros.cues.stereo import grey_uint8
+
+
+# Rows of desc0 per distance block: bounds memory at CHUNK x N1 float32.
+CHUNK = 2048
+
+
+def descriptor_vectors(desc: np.ndarray, norm: int) -> np.ndarray:
+    """Descriptors as float32 vectors whose Euclidean geometry gives the matcher's distance.
+
+    SIFT (NORM_L2) as they are; binary descriptors (NORM_HAMMING, packed uint8) unpacked to
+    0/1 bits, for which the squared Euclidean distance is the Hamming distance.
+    """
+    if norm == cv2.NORM_HAMMING:
+        return np.unpackbits(desc, axis=1).astype(np.float32)
+    if norm != cv2.NORM_L2:
+        msg = f'descriptor norm must be cv2.NORM_L2 or cv2.NORM_HAMMING, got {norm}'
+        raise ValueError(msg)
+    return desc.astype(np.float32)
+
+
+def ratio_cross_matches(desc0: np.ndarray, desc1: np.ndarray, norm: int, ratio: float, cross_check: bool) -> np.ndarray:
+    """Brute-force matches passing Lowe's ratio test (and mutual nearest neighbours).
+
+    ``desc0`` (N0, D), ``desc1`` (N1, D), OpenCV descriptors for ``norm`` (NORM_L2 or
+    NORM_HAMMING). Match i0 -> i1 when dist(i0, i1) < ratio * dist to the second nearest
+    (L2: Euclidean distance; Hamming: bit count), and with ``cross_check`` i0 is also the
+    unique nearest row of desc0 to i1 (a tie there is as ambiguous as a failed ratio test).
+    Returns (M, 2) int64 index pairs [i0, i1], i0 ascending.
+    """
+    if len(desc0) < 1 or len(desc1) < 2:
+        return np.zeros((0, 2), dtype=np.int64)
+    a, b = descriptor_vectors(desc0, norm), descriptor_vectors(desc1, norm)
+    # One squared-distance matrix serves both directions: |a|^2 + |b|^2 - 2 a.b (a BLAS product,
+    # several times faster here than OpenCV's brute-force kNN matcher run both ways).
+    b_sq = np.einsum('ij,ij->i', b, b)
+    best = np.empty(len(a), dtype=np.int64)
+    d_best = np.empty(len(a), dtype=np.float32)
+    d_second = np.empty(len(a), dtype=np.float32)
+    col_min = np.full(len(b), np.inf, dtype=np.float32)
+    col_ties = np.zeros(len(b), dtype=np.int64)
+    for start in range(0, len(a), CHUNK):
+        block = a[start : start + CHUNK]
+        rows = np.arange(len(block))
+        dist = np.einsum('ij,ij->i', block, block)[:, None] + b_sq[None, :] - 2.0 * (block @ b.T)
+        np.maximum(dist, 0.0, out=dist)
+        # Column minima and how many rows reach them (reductions along axis 0 stay vectorised).
+        low = dist.min(axis=0)
+        count = (dist == low[None, :]).sum(axis=0)
+        col_ties = np.where(low < col_min, count, np.where(low == col_min, col_ties + count, col_ties))
+        col_min = np.minimum(col_min, low)
+        first = np.argmin(dist, axis=1)
+        sl = slice(start, start + len(block))
+        best[sl] = first
+        d_best[sl] = dist[rows, first]
+        dist[rows, first] = np.inf
+        d_second[sl] = dist.min(axis=1)
+    if norm == cv2.NORM_L2:
+        d_best, d_second = np.sqrt(d_best), np.sqrt(d_second)
+        col_min = np.sqrt(col_min)
+    keep = d_best < ratio * d_second
+    if cross_check:
+        # d_best[i0] and col_min come from the same matrix entries, so equality is exact.
+        keep &= (d_best == col_min[best]) & (col_ties[best] == 1)
+    i0 = np.flatnonzero(keep)
+    return np.stack([i0, best[i0]], axis=1).astype(np.int64)
+
+
+def _empty() -> np.ndarray:
+    return np.zeros((0, 4), dtype=np.float32)
+
+
+class _FeatureMatches:
+    name = ''
+
+    def __init__(self, detector: cv2.Feature2D, norm: int, ratio: float, cross_check: bool) -> None:
+        if not 0 < ratio <= 1:
+            msg = f'ratio must be in (0, 1], got {ratio}'
+            raise ValueError(msg)
+        self.ratio = float(ratio)
+        self.cross_check = cross_check
+        self._detector = detector
+        self._norm = norm
+        # Features of the last two images by content digest: in a stream, this pair's t1 image
+        # is the next pair's t0 image, so each image is detected once.
+        self._cache: dict[bytes, tuple[np.ndarray, np.ndarray | None]] = {}
+
+    @staticmethod
+    def _key(grey: np.ndarray) -> bytes:
+        digest = hashlib.blake2b(np.ascontiguousarray(grey).data, digest_size=16)
+        digest.update(repr(grey.shape).encode())
+        return digest.digest()
+
+    def _detect(self, grey: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """(H, W) uint8 -> keypoint positions (N, 2) float32 [u, v] and descriptors (N, D) or None."""
+        try:
+            keypoints, desc = self._detector.detectAndCompute(grey, None)
+        except cv2.error as err:
+            msg = f'{self.name} feature detection failed on a {grey.shape[1]}x{grey.shape[0]} image: {err}'
+            raise CueError(msg) from err
+        points = np.array([k.pt for k in keypoints], dtype=np.float32).reshape(-1, 2)
+        return points, desc
+
+    def _features(
+        self, grey0: np.ndarray, grey1: np.ndarray
+    ) -> tuple[tuple[np.ndarray, np.ndarray | None], tuple[np.ndarray, np.ndarray | None]]:
+        """Features of both images, each detected only if it is not one of the last call's two."""
+        keys = [self._key(grey0), self._key(grey1)]
+        found = [self._cache[k] if k in self._cache else self._detect(g) for k, g in zip(keys, (grey0, grey1))]
+        self._cache = dict(zip(keys, found))
+        return found[0], found[1]
+
+    def matches(self, left0: np.ndarray, left1: np.ndarray) -> np.ndarray:
+        """Left t0, left t1 -> (N, 4) float32 rows [u0, v0, u1, v1] (N may be 0)."""
+        (p0, d0), (p1, d1) = self._features(grey_uint8(left0), grey_uint8(left1))
+        if d0 is None or d1 is None:
+            return _empty()
+        idx = ratio_cross_matches(d0, d1, self._norm, self.ratio, self.cross_check)
+        if len(idx) == 0:
+            return _empty()
+        return np.concatenate([p0[idx[:, 0]], p1[idx[:, 1]]], axis=1).astype(np.float32)
+
+
+class SiftMatches(_FeatureMatches):
+    """SIFT keypoints, exhaustive L2 nearest neighbours, Lowe ratio test, optional mutual check."""
+
+    name = 'sift'
+
+    def __init__(self, *, max_features: int = 4000, ratio: float = 0.75, cross_check: bool = True) -> None:
+        if max_features < 1:
+            msg = f'max_features must be >= 1, got {max_features}'
+            raise ValueError(msg)
+        super().__init__(cv2.SIFT_create(nfeatures=max_features), cv2.NORM_L2, ratio, cross_check)
+
+
+class OrbMatches(_FeatureMatches):
+    """ORB keypoints, exhaustive Hamming nearest neighbours, ratio test, optional mutual check.
+
+    Faster than SIFT, less distinctive: the default ratio is looser (0.8), as usual for binary
+    descriptors.
+    """
+
+    name = 'orb'
+
+    def __init__(self, *, max_features: int = 4000, ratio: float = 0.8, cross_check: bool = True) -> None:
+        if max_features < 1:
+            msg = f'max_features must be >= 1, got {max_features}'
+            raise ValueError(msg)
+        super().__init__(cv2.ORB_create(nfeatures=max_features), cv2.NORM_HAMMING, ratio, cross_check)

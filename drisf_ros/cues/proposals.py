@@ -1,0 +1,236 @@
+"""Geometric + motion instance proposals: the built-in instance cue (no Mask R-CNN weights here).
+
+Steps, all from D0, D1 and the flow of one pair:
+1. ground plane: RANSAC plane through the 3D points of the lower image half;
+2. ego motion: the dominant rigid motion of all 3D-3D correspondences (core RANSAC, one
+   instance covering the whole image) — the static world;
+3. motion evidence: the residual between the measured flow / t1 disparity and what the ego
+   motion predicts for each pixel; pixels above ground with a large residual move on their own;
+4. candidates: connected components of moving, non-ground pixels, cut at depth discontinuities,
+   then grown over neighbouring non-ground pixels of similar disparity (a car's weakly textured
+   panels carry little flow evidence but share the car's depth);
+5. each candidate gets its own RANSAC motion; a candidate whose motion predicts the same flow
+   as the ego motion is static after all and merges back into the background.
+
+External masks (``InstanceContext.external``) are kept as they are; motion proposals are added
+only where no external instance lies, so a moving car the detector missed is still found
+(the paper's stated failure: a missed car is given the ego motion).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import torch
+
+from drisf_ros.core.geometry import backproject, from_rotation_translation, pixel_grid
+from drisf_ros.core.problem import build_problem
+from drisf_ros.core.ransac import RansacConfig, ransac
+from drisf_ros.cues.base import InstanceContext, InstanceMap
+
+
+@dataclass(frozen=True)
+class ProposalConfig:
+    ground_tolerance_m: float = 0.25
+    max_object_height_m: float = 3.0
+    flow_residual_px: float = 3.0
+    disparity_residual_px: float = 2.0
+    min_area_fraction: float = 0.002
+    depth_edge_px: float = 2.0
+    grow_iterations: int = 8
+    grow_disparity_px: float = 1.5
+    static_flow_px: float = 1.5
+    seed: int = 0
+
+
+class MotionProposals:
+    """Instance provider 'proposals': external masks (if any) plus moving-object proposals."""
+
+    name = 'proposals'
+
+    def __init__(self, **options) -> None:
+        self.config = ProposalConfig(**options)
+
+    def instances(self, context: InstanceContext) -> InstanceMap:
+        cfg = self.config
+        cam = context.camera
+        h, w = context.disparity0.shape
+        dt = torch.float64
+        d0 = torch.as_tensor(context.disparity0, dtype=dt)
+        v0 = torch.as_tensor(context.valid0) & torch.isfinite(d0) & (d0 > 0)
+        d1 = torch.as_tensor(context.disparity1, dtype=dt)
+        v1 = torch.as_tensor(context.valid1)
+        flow = torch.as_tensor(context.flow, dtype=dt)
+        fv = torch.as_tensor(context.flow_valid)
+        u, v = pixel_grid(h, w, dt)
+        x0, ok0 = backproject(cam, u, v, d0)
+        ok0 = ok0 & v0
+
+        ids = np.zeros((h, w), np.int32)
+        classes: dict[int, str] = {}
+        taken = np.zeros((h, w), bool)
+        if context.external is not None:
+            ext = np.asarray(context.external).astype(np.int64)
+            ids = np.where(ext > 0, ext, 0).astype(np.int32)
+            taken = ids > 0
+            for i in np.unique(ids[taken]):
+                classes[int(i)] = 'external'
+
+        ground = self._ground(x0, ok0, cfg)
+        bg_problem = build_problem(
+            camera=cam,
+            instance_map=torch.as_tensor(np.where(taken, -1, 0)),
+            instance_ids=[0],
+            disparity0=d0,
+            valid0=v0,
+            disparity1=d1,
+            valid1=v1,
+            flow=flow,
+            flow_valid=fv,
+            grey0=torch.zeros(h, w, dtype=dt),
+            grey1=torch.zeros(h, w, dtype=dt),
+        )
+        rs = ransac(bg_problem, bg_problem.rigid_valid, RansacConfig(seed=cfg.seed))
+        if not bool(rs.ok[0]):
+            return InstanceMap(ids, classes)
+        ego_inv = from_rotation_translation(rs.rotation[0], rs.translation[0])
+
+        flow_res, disp_res = self._ego_residuals(cam, ego_inv, x0, u, v, flow, d1, v1)
+        above = ok0 & ~ground & (self._height_above(x0, ground, ok0) < cfg.max_object_height_m)
+        moving = above & fv & ((flow_res > cfg.flow_residual_px) | (disp_res > cfg.disparity_residual_px))
+        moving_np = moving.numpy() & ~taken
+
+        # Cut the moving mask at depth discontinuities so touching objects separate.
+        d0_np = np.where(ok0.numpy(), context.disparity0, 0).astype(np.float32)
+        gx = np.abs(cv2.Sobel(d0_np, cv2.CV_32F, 1, 0, ksize=3)) / 4
+        gy = np.abs(cv2.Sobel(d0_np, cv2.CV_32F, 0, 1, ksize=3)) / 4
+        edge = np.maximum(gx, gy) > cfg.depth_edge_px
+        mask = (moving_np & ~edge).astype(np.uint8)
+        mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=4)
+        min_area = max(20, int(cfg.min_area_fraction * h * w))
+        grow_ok = above.numpy() & ~taken
+        next_id = int(ids.max()) + 1
+        candidates = []
+        for label in range(1, n):
+            if stats[label, cv2.CC_STAT_AREA] < min_area:
+                continue
+            region = self._grow(labels == label, d0_np, grow_ok, cfg)
+            candidates.append(region)
+        if not candidates:
+            return InstanceMap(ids, classes)
+
+        cand_map = np.zeros((h, w), np.int64)
+        for k, region in enumerate(candidates, start=1):
+            cand_map[region & (cand_map == 0)] = k
+        cand_problem = build_problem(
+            camera=cam,
+            instance_map=torch.as_tensor(cand_map),
+            instance_ids=list(range(1, len(candidates) + 1)),
+            disparity0=d0,
+            valid0=v0,
+            disparity1=d1,
+            valid1=v1,
+            flow=flow,
+            flow_valid=fv,
+            grey0=torch.zeros(h, w, dtype=dt),
+            grey1=torch.zeros(h, w, dtype=dt),
+        )
+        crs = ransac(cand_problem, cand_problem.rigid_valid, RansacConfig(seed=cfg.seed + 1))
+        for k in range(len(candidates)):
+            if not bool(crs.ok[k]):
+                continue
+            motion = from_rotation_translation(crs.rotation[k], crs.translation[k])
+            region = cand_map == k + 1
+            if self._same_as_ego(cam, motion, ego_inv, x0[torch.as_tensor(region) & ok0], cfg):
+                continue
+            ids[region] = next_id
+            classes[next_id] = 'moving'
+            next_id += 1
+        return InstanceMap(ids, classes)
+
+    @staticmethod
+    def _ground(x0: torch.Tensor, ok: torch.Tensor, cfg: ProposalConfig) -> torch.Tensor:
+        """Pixels within ``ground_tolerance_m`` of a RANSAC plane fitted to the lower half."""
+        h = x0.shape[0]
+        lower = ok.clone()
+        lower[: h // 2] = False
+        pts = x0[lower]
+        if pts.shape[0] < 50:
+            return torch.zeros_like(ok)
+        gen = torch.Generator().manual_seed(cfg.seed)
+        idx = torch.randint(0, pts.shape[0], (200, 3), generator=gen)
+        tri = pts[idx]
+        normal = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], dim=-1)
+        norm = normal.norm(dim=-1, keepdim=True)
+        good = norm[:, 0] > 1e-6
+        normal = normal / norm.clamp_min(1e-12)
+        offset = (normal * tri[:, 0]).sum(-1)
+        sub = pts[torch.randint(0, pts.shape[0], (min(4000, pts.shape[0]),), generator=gen)]
+        dist = (sub @ normal.T - offset).abs()
+        counts = (dist < cfg.ground_tolerance_m).sum(0)
+        # The road is roughly horizontal in the camera frame: normal close to the y axis.
+        upright = normal[:, 1].abs() > 0.8
+        counts = torch.where(good & upright, counts, torch.full_like(counts, -1))
+        best = int(counts.argmax())
+        best_count = int(counts[best])
+        if best_count <= 0:
+            return torch.zeros_like(ok)
+        n_vec, off = normal[best], offset[best]
+        return ok & ((x0 @ n_vec - off).abs() < cfg.ground_tolerance_m)
+
+    @staticmethod
+    def _height_above(x0: torch.Tensor, ground: torch.Tensor, ok: torch.Tensor) -> torch.Tensor:
+        """Approximate height (m) above the ground: camera y of the median ground point minus y."""
+        if bool(ground.any()):
+            ground_y = x0[..., 1][ground].median()
+        else:
+            ground_y = torch.tensor(1.65, dtype=x0.dtype)
+        return ground_y - x0[..., 1]
+
+    @staticmethod
+    def _ego_residuals(cam, ego_inv, x0, u, v, flow, d1, v1):
+        """Flow (px) and t1-disparity (px) disagreement with the ego-motion prediction."""
+        xp = x0 @ ego_inv[:3, :3].T + ego_inv[:3, 3]
+        z = xp[..., 2].clamp_min(0.1)
+        pu = cam.fx * xp[..., 0] / z + cam.cx
+        pv = cam.fy * xp[..., 1] / z + cam.cy
+        flow_res = torch.hypot(pu - u - flow[..., 0], pv - v - flow[..., 1])
+        h, w = u.shape
+        qu = (u + flow[..., 0]).round().clamp(0, w - 1).long()
+        qv = (v + flow[..., 1]).round().clamp(0, h - 1).long()
+        d1q = d1[qv, qu]
+        disp_res = torch.where(v1[qv, qu], (cam.fxb / z - d1q).abs(), torch.zeros_like(z))
+        return flow_res.nan_to_num(0.0), disp_res.nan_to_num(0.0)
+
+    @staticmethod
+    def _grow(seed: np.ndarray, disparity: np.ndarray, allowed: np.ndarray, cfg: ProposalConfig) -> np.ndarray:
+        """Geodesic growth of ``seed`` into allowed pixels whose disparity is close to the seed's."""
+        region = seed.copy()
+        ref = float(np.median(disparity[seed]))
+        similar = allowed & (np.abs(disparity - ref) < cfg.grow_disparity_px + 0.1 * ref)
+        kernel = np.ones((3, 3), np.uint8)
+        for _ in range(cfg.grow_iterations):
+            grown = cv2.dilate(region.astype(np.uint8), kernel).astype(bool) & similar
+            grown |= region
+            if grown.sum() == region.sum():
+                break
+            region = grown
+        return region
+
+    @staticmethod
+    def _same_as_ego(cam, motion, ego_inv, points: torch.Tensor, cfg: ProposalConfig) -> bool:
+        """True when the candidate's motion moves its points like the static world does (in px)."""
+        if points.shape[0] == 0:
+            return True
+
+        def proj(t):
+            xp = points @ t[:3, :3].T + t[:3, 3]
+            z = xp[:, 2].clamp_min(0.1)
+            return torch.stack([cam.fx * xp[:, 0] / z, cam.fy * xp[:, 1] / z, cam.fxb / z], dim=-1)
+
+        diff = (proj(motion) - proj(ego_inv)).norm(dim=-1)
+        return float(diff.median()) < cfg.static_flow_px
+

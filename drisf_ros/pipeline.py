@@ -1,0 +1,268 @@
+"""The single entry point: configuration + two stereo sets -> scene flow, motions, ego motion.
+
+The node, the replay, the evaluation and the benchmarks all call ``SceneFlowPipeline.step``.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+import zlib
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+
+from drisf_ros.core.compose import DenseSceneFlow, EgoMotion, ObjectMotion, dense_scene_flow, motion_outputs
+from drisf_ros.core.solver import FrameSolution, InstanceStatus, SolverConfig, solve_frame
+from drisf_ros.cues.base import InstanceContext, InstanceMap
+from drisf_ros.frames import Cues, StereoFrame, to_grey
+
+LOG = logging.getLogger('drisf_ros.pipeline')
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Which cue providers run and how the solver is set up.
+
+    Provider names are those of ``drisf_ros.cues.registry``; ``'auto'`` picks PSM-Net on CUDA
+    and SGBM on CPU for stereo (``prefer_accuracy`` picks PSM-Net everywhere, as drisf-eval does).
+    ``processing_scale`` resizes the images (and the camera) before anything runs; outputs are
+    on the resized grid.
+    """
+
+    stereo: str = 'auto'
+    flow: str = 'dis'
+    matches: str = 'none'
+    instances: str = 'proposals'
+    stereo_options: dict[str, Any] = field(default_factory=dict)
+    flow_options: dict[str, Any] = field(default_factory=dict)
+    matches_options: dict[str, Any] = field(default_factory=dict)
+    instances_options: dict[str, Any] = field(default_factory=dict)
+    fallback_stereo: str | None = None
+    prefer_accuracy: bool = False
+    device: str = 'auto'
+    dtype: str = 'float32'
+    processing_scale: float = 1.0
+    solver: SolverConfig = field(default_factory=SolverConfig)
+
+
+@dataclass
+class SceneFlowResult:
+    """Everything one pair produces, as numpy arrays (see drisf_ros.core.compose for meanings).
+
+    Dense maps are on the (processed) t0 left grid; ``camera`` is the processed camera.
+    """
+
+    stamp0: float
+    stamp1: float
+    camera: Any
+    disparity0: np.ndarray
+    disparity_warp: np.ndarray
+    flow_rigid: np.ndarray
+    scene_flow: np.ndarray
+    valid: np.ndarray
+    instances: np.ndarray
+    motion_source: np.ndarray
+    ego: EgoMotion
+    objects: list[ObjectMotion]
+    statuses: list[InstanceStatus]
+    cues: Cues
+    timings_ms: dict[str, float]
+    providers: dict[str, str]
+
+    @property
+    def dt(self) -> float:
+        return self.stamp1 - self.stamp0
+
+
+def resolve_device(device: str) -> str:
+    if device == 'auto':
+        return 'cuda' if torch.cuda.is_available() else 'cpu'
+    if device.startswith('cuda') and not torch.cuda.is_available():
+        msg = f"device '{device}' was asked for but torch sees no CUDA device; use device 'cpu' or 'auto'"
+        raise RuntimeError(msg)
+    return device
+
+
+def resize_frame(frame: StereoFrame, scale: float) -> StereoFrame:
+    if scale == 1.0:
+        return frame
+    cam = frame.camera.scaled(scale)
+    size = (cam.width, cam.height)
+    left = cv2.resize(frame.left, size, interpolation=cv2.INTER_AREA)
+    right = cv2.resize(frame.right, size, interpolation=cv2.INTER_AREA)
+    inst = None
+    if frame.instances is not None:
+        inst = cv2.resize(frame.instances.astype(np.int32), size, interpolation=cv2.INTER_NEAREST)
+    return replace(frame, left=left, right=right, camera=cam, instances=inst)
+
+
+class SceneFlowPipeline:
+    """Cue providers + solver + composition, with a one-frame stereo cache.
+
+    Consecutive calls ``step(a, b)``, ``step(b, c)`` reuse the disparity of ``b``.
+    """
+
+    def __init__(self, config: PipelineConfig | None = None) -> None:
+        from drisf_ros.cues import registry
+
+        self.config = config or PipelineConfig()
+        self.device = resolve_device(self.config.device)
+        self.dtype = {'float32': torch.float32, 'float64': torch.float64}[self.config.dtype]
+        stereo_name = self.config.stereo
+        if stereo_name == 'auto':
+            stereo_name = registry.best_stereo(self.device, self.config.prefer_accuracy)
+        stereo_opts = dict(self.config.stereo_options)
+        if stereo_name == 'psmnet':
+            stereo_opts.setdefault('device', self.device)
+        self.stereo = registry.make_stereo(stereo_name, fallback=self.config.fallback_stereo, **stereo_opts)
+        self.flow = registry.make_flow(self.config.flow, **self.config.flow_options)
+        self.matches = registry.make_matches(self.config.matches, **self.config.matches_options)
+        self.instance_provider = registry.make_instances(self.config.instances, **self.config.instances_options)
+        self.providers = {
+            'stereo': self.stereo.name,
+            'flow': self.flow.name,
+            'matches': self.matches.name if self.matches is not None else 'none',
+            'instances': self.instance_provider.name,
+            'device': self.device,
+        }
+        LOG.info('cue providers: %s', ', '.join(f'{k}={v}' for k, v in self.providers.items()))
+        self._stereo_cache: tuple[tuple, tuple[np.ndarray, np.ndarray]] | None = None
+
+    def _disparity(self, frame: StereoFrame) -> tuple[np.ndarray, np.ndarray]:
+        # Stamp, size and a checksum of a pixel subsample identify the set cheaply.
+        key = (
+            frame.stamp,
+            frame.left.shape,
+            zlib.crc32(np.ascontiguousarray(frame.left[::7, ::5]).tobytes()),
+            zlib.crc32(np.ascontiguousarray(frame.right[::7, ::5]).tobytes()),
+        )
+        if self._stereo_cache is not None and self._stereo_cache[0] == key:
+            return self._stereo_cache[1]
+        out = self.stereo.disparity(frame.left, frame.right, frame.camera)
+        self._stereo_cache = (key, out)
+        return out
+
+    def compute_cues(self, frame0: StereoFrame, frame1: StereoFrame) -> Cues:
+        timings: dict[str, float] = {}
+        t = time.perf_counter()
+        d0, v0 = self._disparity(frame0)
+        d1, v1 = self._disparity(frame1)
+        timings['stereo'] = (time.perf_counter() - t) * 1e3
+        t = time.perf_counter()
+        flow, flow_valid = self.flow.flow(frame0.left, frame1.left)
+        timings['flow'] = (time.perf_counter() - t) * 1e3
+        matches = None
+        if self.matches is not None:
+            t = time.perf_counter()
+            matches = self.matches.matches(frame0.left, frame1.left)
+            timings['matches'] = (time.perf_counter() - t) * 1e3
+        t = time.perf_counter()
+        context = InstanceContext(
+            left0=frame0.left,
+            left1=frame1.left,
+            camera=frame0.camera,
+            disparity0=d0,
+            valid0=v0,
+            disparity1=d1,
+            valid1=v1,
+            flow=flow,
+            flow_valid=flow_valid,
+            external=frame0.instances,
+        )
+        inst: InstanceMap = self.instance_provider.instances(context)
+        timings['instances'] = (time.perf_counter() - t) * 1e3
+        return Cues(
+            disparity0=d0,
+            valid0=v0,
+            disparity1=d1,
+            valid1=v1,
+            flow=flow,
+            flow_valid=flow_valid,
+            instances=inst.ids.astype(np.int64),
+            grey0=to_grey(frame0.left),
+            grey1=to_grey(frame1.left),
+            matches=matches,
+            instance_classes=inst.classes,
+            instance_scores=inst.scores,
+            providers=dict(self.providers),
+            timings_ms=timings,
+        )
+
+    def solve(self, camera, cues: Cues) -> tuple[FrameSolution, DenseSceneFlow]:
+        def tens(a: np.ndarray, dtype=None) -> torch.Tensor:
+            return torch.as_tensor(np.ascontiguousarray(a), device=self.device, dtype=dtype)
+
+        d0 = tens(cues.disparity0, self.dtype)
+        v0 = tens(cues.valid0)
+        inst = tens(cues.instances, torch.long)
+        solution = solve_frame(
+            camera=camera,
+            instance_map=inst,
+            disparity0=d0,
+            valid0=v0,
+            disparity1=tens(cues.disparity1, self.dtype),
+            valid1=tens(cues.valid1),
+            flow=tens(cues.flow, self.dtype),
+            flow_valid=tens(cues.flow_valid),
+            grey0=tens(cues.grey0, self.dtype),
+            grey1=tens(cues.grey1, self.dtype),
+            config=self.config.solver,
+        )
+        return solution, dense_scene_flow(camera, solution, inst, d0, v0)
+
+    @torch.inference_mode()
+    def step(self, frame0: StereoFrame, frame1: StereoFrame) -> SceneFlowResult:
+        """Two stereo sets (t0, t1) -> the result; the stamps give dt."""
+        if frame0.left.shape != frame1.left.shape:
+            msg = f'the two stereo sets differ in size: {frame0.left.shape} vs {frame1.left.shape}'
+            raise ValueError(msg)
+        if not frame1.stamp > frame0.stamp:
+            msg = f't1 stamp {frame1.stamp:.9f} s is not after t0 stamp {frame0.stamp:.9f} s'
+            raise ValueError(msg)
+        start = time.perf_counter()
+        f0 = resize_frame(frame0, self.config.processing_scale)
+        f1 = resize_frame(frame1, self.config.processing_scale)
+        cues = self.compute_cues(f0, f1)
+        t = time.perf_counter()
+        solution, dense = self.solve(f0.camera, cues)
+        timings = dict(cues.timings_ms)
+        timings['solver'] = (time.perf_counter() - t) * 1e3
+        ego, objects = motion_outputs(solution, frame1.stamp - frame0.stamp)
+        timings['total'] = (time.perf_counter() - start) * 1e3
+
+        def arr(x: torch.Tensor) -> np.ndarray:
+            return x.detach().cpu().numpy()
+
+        return SceneFlowResult(
+            stamp0=frame0.stamp,
+            stamp1=frame1.stamp,
+            camera=f0.camera,
+            disparity0=arr(dense.disparity0).astype(np.float32),
+            disparity_warp=arr(dense.disparity_warp).astype(np.float32),
+            flow_rigid=arr(dense.flow_rigid).astype(np.float32),
+            scene_flow=arr(dense.scene_flow).astype(np.float32),
+            valid=arr(dense.valid),
+            instances=arr(dense.instances).astype(np.int32),
+            motion_source=arr(dense.motion_source).astype(np.int32),
+            ego=_to_cpu64(ego),
+            objects=[_to_cpu64(o) for o in objects],
+            statuses=solution.statuses,
+            cues=cues,
+            timings_ms=timings,
+            providers=dict(self.providers),
+        )
+
+    def reset(self) -> None:
+        self._stereo_cache = None
+
+
+def _to_cpu64(obj):
+    """Motion dataclasses with their tensors as float64 numpy arrays."""
+    fields = {}
+    for name, value in vars(obj).items():
+        fields[name] = value.detach().cpu().to(torch.float64).numpy() if isinstance(value, torch.Tensor) else value
+    return type(obj)(**fields)

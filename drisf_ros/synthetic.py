@@ -1,0 +1,794 @@
+"""Stereo image sequences with exact ground truth, rendered by analytic ray casting.
+
+Frames (REP-103 optical everywhere: x right, y down, z forward):
+- world: the left optical frame of frame 0 ("cam0" of the first pair). Poses are (4, 4) float64.
+- ``poses[k]``: pose of the left camera of frame k in the world (``poses[0]`` = identity).
+- car body frame: origin at the centre of the box's bottom face, z forward (length), x right
+  (width), y down (the box spans y in [-height, 0]).
+
+Scene: a flat road ``y = camera_height`` (world), facades ``x = +-street_half_width``, a far wall
+``z = z_far``, and box cars driving on the road at constant speed and yaw rate (parked cars do
+not move). Every ray hits a surface, so ground truth is dense and finite at t0.
+
+Textures are functions of surface coordinates (metres), so they move rigidly with their surface:
+band-limited periodic noise, sampled bilinearly from a pre-blurred stack chosen by the pixel's
+footprint on the surface (mip-mapping without resolution change) so distant surfaces do not alias.
+Shading is constant per face, so brightness constancy holds up to that footprint filtering and
+image interpolation.
+
+Ground truth is evaluated at pixel centres (u = column, v = row) in float64:
+``X_cam1 = T_i X_cam0`` with ``T_i = P1^-1 C_i(t1) C_i(t0)^-1 P0`` for car i and ``T_0 = E^-1`` for
+the background, ``E = P0^-1 P1`` (DESIGN.md conventions).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from drisf_ros.core.geometry import MIN_DEPTH, StereoCamera
+from drisf_ros.frames import StereoFrame
+
+# KITTI Scene Flow 2015 colour rig: P_rect_02 / P_rect_03, baseline (44.85728 + 339.5242) / fx = 0.5327 m
+# (0.5372 m is the grey odometry pair's).
+KITTI_CAMERA = StereoCamera(
+    fx=721.5377, fy=721.5377, cx=609.5593, cy=172.854, baseline=(44.85728 + 339.5242) / 721.5377, width=1242, height=375
+)
+DT = 0.1  # s between frames (KITTI's 10 Hz)
+CAMERA_HEIGHT = 1.65  # m, camera above the road
+CAR_SIZE = (4.2, 1.6, 1.5)  # length, width, height (m)
+
+DEFAULT_WIDTH, DEFAULT_HEIGHT = 320, 96
+
+# Rays hitting a surface nearer than this (m along the optical axis) ignore it.
+_T_EPS = 1e-9
+# A t0 point counts as visible at t1 when the t1 ray through its projection hits within this relative depth.
+_VISIBLE_RTOL = 1e-6
+# Texture stack: texture side (texels, a power of two), texel size scale, blur levels.
+_TEX_SIZE = 256
+_TEX_LEVELS = 7
+# Clearance (m) kept between cars, between a car and the ego vehicle, and from the facades.
+_CLEARANCE = 0.5
+# Ego vehicle footprint in the camera's heading frame: x half-width and z range (m).
+_EGO_HALF_WIDTH, _EGO_Z = 1.0, (-4.0, 1.5)
+
+
+class SyntheticError(ValueError):
+    """The requested synthetic scene cannot be built (bad option, or cars do not fit)."""
+
+
+def kitti_camera(width: int = KITTI_CAMERA.width, height: int = KITTI_CAMERA.height) -> StereoCamera:
+    """The KITTI rig resampled to ``width`` x ``height`` (per-axis scale, pixel centres consistent)."""
+    if width <= 0 or height <= 0:
+        msg = f'image size must be positive, got {width}x{height}'
+        raise SyntheticError(msg)
+    k = KITTI_CAMERA
+    sx, sy = width / k.width, height / k.height
+    return StereoCamera(
+        fx=k.fx * sx, fy=k.fy * sy, cx=(k.cx + 0.5) * sx - 0.5, cy=(k.cy + 0.5) * sy - 0.5,
+        baseline=k.baseline, width=width, height=height, doffs=k.doffs * sx,
+    )
+
+
+def _rot_y(angle: float) -> np.ndarray:
+    """Rotation about +y (down): maps +z towards +x for a positive angle."""
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def _rot_x(angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def _rigid(rot: np.ndarray, t: np.ndarray | tuple[float, float, float]) -> np.ndarray:
+    out = np.eye(4)
+    out[:3, :3] = rot
+    out[:3, 3] = t
+    return out
+
+
+def _rotate(rot: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation applied to (N, 3) points; written as R @ P^T because numpy's (N, 3) @ (3, 3) is ~10x slower."""
+    return (rot @ points.T).T
+
+
+def _inv(transform: np.ndarray) -> np.ndarray:
+    """Closed-form inverse of (..., 4, 4) rigid transforms."""
+    rot_t = np.swapaxes(transform[..., :3, :3], -1, -2)
+    out = np.zeros_like(transform)
+    out[..., :3, :3] = rot_t
+    out[..., :3, 3] = -(rot_t @ transform[..., :3, 3, None])[..., 0]
+    out[..., 3, 3] = 1.0
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class CarSpec:
+    """One box car. ``pose0``: (4, 4) world pose of its body frame at t = 0 (see module doc).
+
+    Motion: constant body-frame twist, ``speed`` (m/s) along body z and ``yaw_rate`` (rad/s)
+    about body y (vertical), i.e. a circular arc on the road.
+    """
+
+    id: int
+    length: float
+    width: float
+    height: float
+    pose0: np.ndarray
+    speed: float = 0.0
+    yaw_rate: float = 0.0
+
+    @property
+    def parked(self) -> bool:
+        return self.speed == 0.0 and self.yaw_rate == 0.0
+
+    def pose(self, t: float) -> np.ndarray:
+        """(4, 4) world pose of the body frame at time ``t`` (s): pose0 @ exp(t [0, 0, v, 0, w, 0])."""
+        theta = self.yaw_rate * t
+        if abs(theta) < 1e-9:
+            local = (0.0, 0.0, self.speed * t)
+        else:
+            r = self.speed / self.yaw_rate
+            local = (r * (1.0 - math.cos(theta)), 0.0, r * math.sin(theta))
+        return self.pose0 @ _rigid(_rot_y(theta), local)
+
+    def lower(self) -> np.ndarray:
+        return np.array([-self.width / 2, -self.height, -self.length / 2])
+
+    def upper(self) -> np.ndarray:
+        return np.array([self.width / 2, 0.0, self.length / 2])
+
+
+@dataclass(frozen=True)
+class _Texture:
+    """Periodic luminance texture stack: levels (L, N, N) float32, level 0 sharp, level k >= 1 blurred by sigma1 2^(k-1)."""
+
+    levels: np.ndarray
+    texel: float  # m per texel
+
+    def sample(self, a: np.ndarray, b: np.ndarray, blur: np.ndarray) -> np.ndarray:
+        """Luminance at surface coordinates (a, b) (m), prefiltered by a Gaussian of std ``blur`` (m): (N,) in (0, 1)."""
+        n = self.levels.shape[1]
+        mask = n - 1
+        sigma1 = self.texel
+        want = blur
+        lv = np.where(want <= sigma1, want / sigma1, 1.0 + np.log2(np.maximum(want, sigma1) / sigma1))
+        lv = np.clip(lv, 0.0, self.levels.shape[0] - 1.0)
+        l0 = np.minimum(np.floor(lv).astype(np.intp), self.levels.shape[0] - 2)
+        wl = lv - l0
+        x, y = a / self.texel, b / self.texel
+        x0f, y0f = np.floor(x), np.floor(y)
+        fx, fy = x - x0f, y - y0f
+        # Integer wrap with a power-of-two side: the texture tiles the plane.
+        x0 = x0f.astype(np.int64) & mask
+        y0 = y0f.astype(np.int64) & mask
+        x1, y1 = (x0 + 1) & mask, (y0 + 1) & mask
+        # Flat indexing into the stack: one gather per corner and level.
+        flat = self.levels.reshape(-1)
+        out = np.zeros_like(a)
+        for dl, wgt in ((0, 1.0 - wl), (1, wl)):
+            lvl = (l0 + dl) * n * n
+            v00 = flat[lvl + y0 * n + x0]
+            v01 = flat[lvl + y0 * n + x1]
+            v10 = flat[lvl + y1 * n + x0]
+            v11 = flat[lvl + y1 * n + x1]
+            val = (v00 * (1 - fx) + v01 * fx) * (1 - fy) + (v10 * (1 - fx) + v11 * fx) * fy
+            out += wgt * val
+        return out
+
+
+def _make_texture(rng: np.random.Generator, texel: float, wavelengths: tuple[float, float], contrast: float) -> _Texture:
+    """Band-limited periodic noise with a 1/f amplitude spectrum between the two wavelengths (m)."""
+    n = _TEX_SIZE
+    freq = np.fft.fftfreq(n, d=texel)  # cycles per metre
+    f = np.hypot(freq[:, None], np.fft.rfftfreq(n, d=texel)[None, :])
+    f_hi, f_lo = 1.0 / wavelengths[0], 1.0 / wavelengths[1]
+    amp = np.exp(-((f / f_hi) ** 2)) * (1.0 - np.exp(-((f / f_lo) ** 2))) / np.maximum(f, 1e-12)
+    amp[0, 0] = 0.0
+    noise = np.fft.irfft2(np.fft.rfft2(rng.standard_normal((n, n))) * amp, s=(n, n))
+    noise = (noise - noise.mean()) / noise.std()
+    # tanh keeps the luminance in (0.15, 0.85) smoothly (no clipping kinks).
+    lum = 0.5 + 0.35 * np.tanh(contrast * noise)
+    spec = np.fft.rfft2(lum)
+    levels = [lum]
+    for k in range(1, _TEX_LEVELS):
+        sigma = texel * 2.0 ** (k - 1)
+        levels.append(np.fft.irfft2(spec * np.exp(-2.0 * (math.pi * sigma * f) ** 2), s=(n, n)))
+    return _Texture(levels=np.stack(levels).astype(np.float32), texel=texel)
+
+
+@dataclass(frozen=True)
+class _Plane:
+    """World plane X[axis] = offset, textured in world coordinates (coord_axes) plus an offset."""
+
+    axis: int
+    offset: float
+    coord_axes: tuple[int, int]
+    tex_offset: tuple[float, float]
+    texture: _Texture
+    tint: np.ndarray  # (3,) RGB
+    shade: float
+
+
+@dataclass(frozen=True)
+class _Box:
+    car: CarSpec
+    texture: _Texture
+    tint: np.ndarray  # (3,)
+    # Per face (index axis * 2 + (0 lower, 1 upper)): brightness and texture offsets (m).
+    shades: np.ndarray  # (6,)
+    tex_offsets: np.ndarray  # (6, 2)
+
+
+# Texture coordinates on a box face with normal along axis k: the other two body axes.
+_FACE_A = np.array([2, 0, 0])
+_FACE_B = np.array([1, 2, 1])
+
+
+@dataclass
+class _Scene:
+    camera: StereoCamera
+    planes: list[_Plane]
+    boxes: list[_Box]
+    poses: np.ndarray  # (N, 4, 4) camera in world
+    car_poses: np.ndarray  # (N, K, 4, 4) body frames in world
+    z_far: float
+    texture_blur: float  # prefilter std per pixel footprint
+
+
+@dataclass
+class _Hit:
+    """Result of casting rays: depth along the camera z (N,), surface index (N,), box face (N,) or -1."""
+
+    t: np.ndarray
+    surface: np.ndarray
+    face: np.ndarray
+
+
+def _camera_rays(camera: StereoCamera, u: np.ndarray, v: np.ndarray, right: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Rays of the left (or right) camera through pixels (u, v): origin (3,) and directions (N, 3) with z = 1, in the left frame."""
+    cx = camera.cx - camera.doffs if right else camera.cx
+    dirs = np.stack([(u - cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones_like(u)], axis=-1)
+    origin = np.array([camera.baseline if right else 0.0, 0.0, 0.0])
+    return origin, dirs
+
+
+def _cast(scene: _Scene, k: int, origin_c: np.ndarray, dirs_c: np.ndarray) -> _Hit:
+    """Nearest hit of rays given in the left camera frame of frame k. t is the camera-frame depth (dirs have z = 1)."""
+    pose = scene.poses[k]
+    rot, pos = pose[:3, :3], pose[:3, 3]
+    o_w = rot @ origin_c + pos
+    n = dirs_c.shape[0]
+    best = np.full(n, np.inf)
+    surface = np.full(n, -1, dtype=np.int64)
+    face = np.full(n, -1, dtype=np.int64)
+    dx, dy = np.ascontiguousarray(dirs_c[:, 0]), np.ascontiguousarray(dirs_c[:, 1])
+    with np.errstate(divide='ignore', invalid='ignore'):
+        for i, plane in enumerate(scene.planes):
+            d_axis = dirs_c @ rot[plane.axis]
+            t = (plane.offset - o_w[plane.axis]) / d_axis
+            hit = (t > _T_EPS) & (t < best)
+            best = np.where(hit, t, best)
+            surface[hit] = i
+        for j, box in enumerate(scene.boxes):
+            cand = _box_candidates(box, scene.car_poses[k, j], pose, origin_c, dx, dy)
+            if cand is not None and cand.size == 0:
+                continue
+            d_c = dirs_c if cand is None else dirs_c[cand]
+            # Body frame from camera frame.
+            body = _inv(scene.car_poses[k, j]) @ pose
+            o_l = body[:3, :3] @ origin_c + body[:3, 3]
+            d_l = _rotate(body[:3, :3], d_c)
+            lo, hi = box.car.lower(), box.car.upper()
+            t_near = np.full(d_c.shape[0], -np.inf)
+            t_far = np.full(d_c.shape[0], np.inf)
+            axis = np.zeros(d_c.shape[0], dtype=np.int64)
+            upper = np.zeros(d_c.shape[0], dtype=bool)
+            for ax in range(3):
+                inv = 1.0 / d_l[:, ax]
+                ta = (lo[ax] - o_l[ax]) * inv
+                tb = (hi[ax] - o_l[ax]) * inv
+                tmin = np.minimum(ta, tb)
+                later = tmin > t_near
+                t_near = np.where(later, tmin, t_near)
+                axis[later] = ax
+                # The ray enters through the upper face when it travels -axis.
+                upper[later] = d_l[later, ax] < 0
+                t_far = np.minimum(t_far, np.maximum(ta, tb))
+            idx = np.arange(n) if cand is None else cand
+            hit = (t_near <= t_far) & (t_near > _T_EPS) & (t_near < best[idx])
+            sel = idx[hit]
+            best[sel] = t_near[hit]
+            surface[sel] = len(scene.planes) + j
+            face[sel] = (axis * 2 + upper)[hit]
+    assert np.all(surface >= 0), 'every ray must hit the enclosing planes'
+    return _Hit(t=best, surface=surface, face=face)
+
+
+def _box_candidates(box: _Box, car_pose: np.ndarray, pose: np.ndarray, origin_c: np.ndarray,
+                    dx: np.ndarray, dy: np.ndarray) -> np.ndarray | None:
+    """Indices of rays inside the box's bounding slopes (a cheap cull); None when all rays must be tested."""
+    lo, hi = box.car.lower(), box.car.upper()
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    cam = _inv(pose) @ car_pose
+    rel = corners @ cam[:3, :3].T + cam[:3, 3] - origin_c
+    if np.any(rel[:, 2] <= 1e-3):
+        return None
+    sx, sy = rel[:, 0] / rel[:, 2], rel[:, 1] / rel[:, 2]
+    pad = 1e-9
+    inside = (dx >= sx.min() - pad) & (dx <= sx.max() + pad) & (dy >= sy.min() - pad) & (dy <= sy.max() + pad)
+    return np.nonzero(inside)[0]
+
+
+def _shade(scene: _Scene, k: int, origin_c: np.ndarray, dirs_c: np.ndarray, hit: _Hit, focal: float) -> np.ndarray:
+    """RGB radiance (N, 3) in [0, 1] of the hit points; ``focal``: px per unit image-plane length (footprint)."""
+    pose = scene.poses[k]
+    rot, pos = pose[:3, :3], pose[:3, 3]
+    n = dirs_c.shape[0]
+    out = np.empty((n, 3))
+    dnorm = np.sqrt(np.einsum('ij,ij->i', dirs_c, dirs_c))
+    n_planes = len(scene.planes)
+    # Group rays by surface once (stable sort) instead of one full-size mask per surface.
+    order = np.argsort(hit.surface, kind='stable')
+    bounds = np.searchsorted(hit.surface[order], np.arange(n_planes + len(scene.boxes) + 1))
+    for s in range(n_planes + len(scene.boxes)):
+        m = order[bounds[s]:bounds[s + 1]]
+        if m.size == 0:
+            continue
+        t = hit.t[m]
+        d_c = dirs_c[m]
+        p_c = origin_c + t[:, None] * d_c
+        rows = np.arange(m.size)
+        if s < n_planes:
+            plane = scene.planes[s]
+            ia, ib = plane.coord_axes
+            cos_i = np.abs(d_c @ rot[plane.axis]) / dnorm[m]
+            a = p_c @ rot[ia] + (pos[ia] + plane.tex_offset[0])
+            b = p_c @ rot[ib] + (pos[ib] + plane.tex_offset[1])
+            texture, tint = plane.texture, plane.tint
+            shade: np.ndarray | float = plane.shade
+        else:
+            box = scene.boxes[s - n_planes]
+            body = _inv(scene.car_poses[k, s - n_planes]) @ pose
+            p_l = _rotate(body[:3, :3], p_c) + body[:3, 3]
+            d_l = _rotate(body[:3, :3], d_c)
+            f = hit.face[m]
+            ax = f // 2
+            cos_i = np.abs(d_l[rows, ax]) / dnorm[m]
+            a = p_l[rows, _FACE_A[ax]] + box.tex_offsets[f, 0]
+            b = p_l[rows, _FACE_B[ax]] + box.tex_offsets[f, 1]
+            texture, tint = box.texture, box.tint
+            shade = box.shades[f]
+        # Pixel footprint on the surface: sqrt of the pixel's area there, z / (f sqrt(|d| cos i)).
+        footprint = t / (focal * np.sqrt(dnorm[m] * np.maximum(cos_i, 1e-3)))
+        lum = texture.sample(a, b, scene.texture_blur * footprint) * shade
+        out[m] = lum[:, None] * tint[None, :]
+    return out
+
+
+def _render(scene: _Scene, k: int, right: bool, supersample: int) -> tuple[np.ndarray, _Hit | None]:
+    """(H, W, 3) float64 image of camera left/right at frame k; also the pixel-centre hits when supersample == 1."""
+    cam = scene.camera
+    h, w = cam.height, cam.width
+    offs = (np.arange(supersample) + 0.5) / supersample - 0.5
+    vv, uu = np.meshgrid(np.arange(h, dtype=np.float64), np.arange(w, dtype=np.float64), indexing='ij')
+    # Sub-samples last so that the mean over them is a reshape.
+    u = (uu[:, :, None, None] + offs[None, None, None, :]).repeat(supersample, axis=2)
+    v = (vv[:, :, None, None] + offs[None, None, :, None]).repeat(supersample, axis=3)
+    origin, dirs = _camera_rays(cam, u.reshape(-1), v.reshape(-1), right)
+    hit = _cast(scene, k, origin, dirs)
+    rgb = _shade(scene, k, origin, dirs, hit, math.sqrt(cam.fx * cam.fy) * supersample)
+    img = rgb.reshape(h, w, supersample * supersample, 3).mean(axis=2)
+    return img, (hit if supersample == 1 else None)
+
+
+def _footprint_rect(pose2d: np.ndarray, half_w: float, z_lo: float, z_hi: float) -> np.ndarray:
+    """(4, 2) corners (x, z) of a rectangle given in a frame with (x, z, heading) pose2d."""
+    x, z, psi = pose2d
+    c, s = math.cos(psi), math.sin(psi)
+    loc = np.array([[-half_w, z_lo], [half_w, z_lo], [half_w, z_hi], [-half_w, z_hi]])
+    # Heading psi maps body z to (sin psi, cos psi) in world (x, z): same as _rot_y.
+    wx = x + c * loc[:, 0] + s * loc[:, 1]
+    wz = z - s * loc[:, 0] + c * loc[:, 1]
+    return np.stack([wx, wz], axis=1)
+
+
+def _rects_overlap(a: np.ndarray, b: np.ndarray, margin: float) -> bool:
+    """Separating-axis test of two convex (4, 2) rectangles, each grown by margin/2."""
+    for poly in (a, b):
+        for i in range(4):
+            edge = poly[(i + 1) % 4] - poly[i]
+            axis = np.array([-edge[1], edge[0]]) / np.linalg.norm(edge)
+            pa, pb = a @ axis, b @ axis
+            if pa.max() + margin < pb.min() or pb.max() + margin < pa.min():
+                return False
+    return True
+
+
+def _pose2d(transform: np.ndarray) -> np.ndarray:
+    """(x, z, heading) of a world pose whose rotation is about y."""
+    return np.array([transform[0, 3], transform[2, 3], math.atan2(transform[0, 2], transform[2, 2])])
+
+
+def _ego_poses(n: int, dt: float, speed: float, yaw_amp: float, yaw_period: float, pitch_amp: float,
+               pitch_period: float, rng: np.random.Generator) -> np.ndarray:
+    """(n, 4, 4) camera poses: heading yaw_amp (sin(w t + phase) - sin phase) integrated at ``speed``; pose 0 = I."""
+    phase_y, phase_p = rng.uniform(0, 2 * math.pi, size=2)
+    wy, wp = 2 * math.pi / yaw_period, 2 * math.pi / pitch_period
+
+    def yaw(t: np.ndarray) -> np.ndarray:
+        return yaw_amp * (np.sin(wy * t + phase_y) - math.sin(phase_y))
+
+    poses = np.empty((n, 4, 4))
+    steps = 64  # trapezoid steps per frame for the path integral (the poses define the truth)
+    x = z = 0.0
+    for k in range(n):
+        t = k * dt
+        if k > 0:
+            ts = np.linspace(t - dt, t, steps + 1)
+            th = yaw(ts)
+            x += speed * np.trapezoid(np.sin(th), ts)
+            z += speed * np.trapezoid(np.cos(th), ts)
+        pitch = pitch_amp * (math.sin(wp * t + phase_p) - math.sin(phase_p))
+        poses[k] = _rigid(_rot_y(float(yaw(np.array(t)))) @ _rot_x(pitch), (x, 0.0, z))
+    poses[0] = np.eye(4)
+    return poses
+
+
+@dataclass(eq=False)
+class SyntheticPair:
+    """Two stereo sets and their exact ground truth, all dense maps on the **t0 left grid** unless said.
+
+    ``disparity0``: (H, W) float64 disparity at t0. ``disparity1``: (H, W) disparity at t1 on the
+    **t1** grid. ``disparity_warp``: (H, W) disparity at t1 of each t0 pixel's point (KITTI disp_1).
+    ``flow``: (H, W, 2) (du, dv) px, left t0 -> left t1. ``scene_flow``: (H, W, 3) X_cam1 - X_cam0 (m).
+    ``occluded``: (H, W) bool, the t0 point is not visible in left t1 (outside [0, W-1] x [0, H-1],
+    behind the camera, or hidden); ``flow``/``disparity_warp`` are NaN where the point is behind cam1.
+    ``instances``: (H, W) int32 car ids on t0 (0 = road, facades, far wall); ids are the cars'
+    stable sequence ids (``CarSpec.id``), not necessarily contiguous. ``instances1``: same on t1.
+    ``object_motions``: id -> (4, 4) T_i, X_cam1 = T_i X_cam0, for the ids visible in ``instances``.
+    ``ego_motion``: (4, 4) E, pose of cam1 in cam0 (background motion is E^-1).
+    ``object_world_motions``: id -> E @ T_i (identity for parked cars).
+    """
+
+    frame0: StereoFrame
+    frame1: StereoFrame
+    camera: StereoCamera
+    disparity0: np.ndarray
+    disparity1: np.ndarray
+    disparity_warp: np.ndarray
+    flow: np.ndarray
+    scene_flow: np.ndarray
+    occluded: np.ndarray
+    instances: np.ndarray
+    instances1: np.ndarray
+    object_motions: dict[int, np.ndarray]
+    ego_motion: np.ndarray
+    object_world_motions: dict[int, np.ndarray]
+    parked_ids: frozenset[int] = frozenset()
+
+    @property
+    def instance_motions(self) -> dict[int, np.ndarray]:
+        """id -> T_i including the background 0 -> E^-1."""
+        return {0: _inv(self.ego_motion), **self.object_motions}
+
+
+@dataclass(eq=False)
+class SyntheticSequence:
+    """A rendered sequence. ``poses``: (N, 4, 4) left camera in world (``poses[0]`` = I).
+
+    ``car_poses``: (N, K, 4, 4) body frames in world, index j for ``cars[j]`` (id j + 1).
+    ``disparities``: (N, H, W) float64 GT disparity of each frame on its own left grid;
+    ``instances``: (N, H, W) int32. ``ego_motions``: (N-1, 4, 4), ``E_k = poses[k]^-1 poses[k+1]``.
+    ``object_motions[k]`` / ``object_world_motions[k]``: id -> (4, 4) for every car, pair k -> k+1.
+    ``pair(k)`` gives the dense ground truth of frames k, k+1. Scene planes (world): road
+    ``y = camera_height``, facades ``x = +-street_half_width``, far wall ``z = z_far``.
+    """
+
+    frames: list[StereoFrame]
+    camera: StereoCamera
+    stamps: np.ndarray
+    poses: np.ndarray
+    cars: tuple[CarSpec, ...]
+    car_poses: np.ndarray
+    disparities: np.ndarray
+    instances: np.ndarray
+    ego_motions: np.ndarray
+    object_motions: list[dict[int, np.ndarray]]
+    object_world_motions: list[dict[int, np.ndarray]]
+    camera_height: float
+    street_half_width: float
+    z_far: float
+    _scene: _Scene = field(repr=False)
+    _depths: np.ndarray = field(repr=False)
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def pair(self, k: int) -> SyntheticPair:
+        """Frames k and k + 1 with dense ground truth (see SyntheticPair)."""
+        if not 0 <= k < len(self.frames) - 1:
+            msg = f'pair index {k} out of range for a sequence of {len(self.frames)} frames'
+            raise IndexError(msg)
+        cam = self.camera
+        h, w = cam.height, cam.width
+        vv, uu = np.meshgrid(np.arange(h, dtype=np.float64), np.arange(w, dtype=np.float64), indexing='ij')
+        z0 = self._depths[k]
+        ids0 = self.instances[k]
+        x0 = np.stack([(uu - cam.cx) / cam.fx * z0, (vv - cam.cy) / cam.fy * z0, z0], axis=-1)
+        ego = self.ego_motions[k]
+        motions = self.object_motions[k]
+        x0 = x0.reshape(-1, 3)
+        ids_flat = ids0.reshape(-1)
+        x1 = _rotate(_inv(ego)[:3, :3], x0) + _inv(ego)[:3, 3]
+        for cid in np.unique(ids0):
+            if cid == 0:
+                continue
+            m = ids_flat == cid
+            tr = motions[int(cid)]
+            x1[m] = _rotate(tr[:3, :3], x0[m]) + tr[:3, 3]
+        x0, x1 = x0.reshape(h, w, 3), x1.reshape(h, w, 3)
+        z1 = x1[..., 2]
+        front = z1 > MIN_DEPTH
+        zs = np.where(front, z1, 1.0)
+        u1 = cam.fx * x1[..., 0] / zs + cam.cx
+        v1 = cam.fy * x1[..., 1] / zs + cam.cy
+        flow = np.stack([u1 - uu, v1 - vv], axis=-1)
+        disp_warp = cam.fxb / zs
+        flow[~front] = np.nan
+        disp_warp[~front] = np.nan
+        inside = front & (u1 >= 0) & (u1 <= w - 1) & (v1 >= 0) & (v1 <= h - 1)
+        # Visibility at t1: cast the cam1 ray through the exact projection and compare depths.
+        visible = np.zeros((h, w), dtype=bool)
+        if inside.any():
+            origin, dirs = _camera_rays(cam, u1[inside], v1[inside], right=False)
+            hit = _cast(self._scene, k + 1, origin, dirs)
+            visible[inside] = np.abs(hit.t - z1[inside]) <= _VISIBLE_RTOL * z1[inside]
+        visible_ids = sorted(int(i) for i in np.unique(ids0) if i != 0)
+        parked = frozenset(c.id for c in self.cars if c.parked and c.id in visible_ids)
+        return SyntheticPair(
+            frame0=self.frames[k],
+            frame1=self.frames[k + 1],
+            camera=cam,
+            disparity0=self.disparities[k].copy(),
+            disparity1=self.disparities[k + 1].copy(),
+            disparity_warp=disp_warp,
+            flow=flow,
+            scene_flow=x1 - x0,
+            occluded=~visible,
+            instances=ids0.copy(),
+            instances1=self.instances[k + 1].copy(),
+            object_motions={i: motions[i].copy() for i in visible_ids},
+            ego_motion=ego.copy(),
+            object_world_motions={i: self.object_world_motions[k][i].copy() for i in visible_ids},
+            parked_ids=parked,
+        )
+
+
+def _place_cars(rng: np.random.Generator, *, n_cars: int, n_parked: int, poses: np.ndarray, camera: StereoCamera,
+                dt: float, car_distance: tuple[float, float], car_speed: tuple[float, float], car_yaw_rate: float,
+                car_size: tuple[float, float, float], size_jitter: float, camera_height: float,
+                street_half_width: float, z_far: float) -> list[CarSpec]:
+    """Rejection-sample cars that stay on the street, clear of each other and of the ego vehicle, visible at frame 0."""
+    n = poses.shape[0]
+    times = np.arange(n) * dt
+    ego_rects = [_footprint_rect(_pose2d(p), _EGO_HALF_WIDTH, *_EGO_Z) for p in poses]
+    cars: list[CarSpec] = []
+    rects: list[list[np.ndarray]] = []
+    lanes = (-3.5, 0.0, 3.5)  # oncoming on the left (right-hand traffic), ego lane, right lane
+    for idx in range(n_cars):
+        parked = idx < n_parked
+        for _ in range(500):
+            scale = 1.0 + rng.uniform(-size_jitter, size_jitter, size=3)
+            length, width, height = (float(s * c) for s, c in zip(scale, car_size))
+            z = rng.uniform(*car_distance)
+            if parked:
+                side = rng.choice((-1.0, 1.0))
+                x = side * (street_half_width - width / 2 - _CLEARANCE - rng.uniform(0.0, 0.6))
+                heading = rng.choice((0.0, math.pi)) + rng.normal(0.0, 0.05)
+                speed = yaw_rate = 0.0
+            else:
+                lane = lanes[int(rng.integers(len(lanes)))]
+                x = lane + rng.uniform(-0.4, 0.4)
+                heading = (math.pi if lane < 0 else 0.0) + rng.uniform(-0.1, 0.1)
+                speed = rng.uniform(*car_speed)
+                yaw_rate = rng.uniform(-car_yaw_rate, car_yaw_rate)
+            car = CarSpec(id=idx + 1, length=length, width=width, height=height,
+                          pose0=_rigid(_rot_y(heading), (x, camera_height, z)), speed=speed, yaw_rate=yaw_rate)
+            if _car_fits(car, times, ego_rects, rects, camera, poses[0], street_half_width, z_far):
+                cars.append(car)
+                rects.append([_footprint_rect(_pose2d(car.pose(t)), width / 2, -length / 2, length / 2) for t in times])
+                break
+        else:
+            msg = (f'could not place car {idx + 1} of {n_cars} clear of the others over {n} frames; '
+                   'use fewer cars, a wider car_distance range or a shorter sequence')
+            raise SyntheticError(msg)
+    return cars
+
+
+def _car_fits(car: CarSpec, times: np.ndarray, ego_rects: list[np.ndarray], others: list[list[np.ndarray]],
+              camera: StereoCamera, pose0: np.ndarray, street_half_width: float, z_far: float) -> bool:
+    # Visible at frame 0: the box centre projects inside the image, in front of the camera.
+    centre = (_inv(pose0) @ car.pose0 @ np.array([0.0, -car.height / 2, 0.0, 1.0]))[:3]
+    if centre[2] <= MIN_DEPTH:
+        return False
+    u = camera.fx * centre[0] / centre[2] + camera.cx
+    v = camera.fy * centre[1] / centre[2] + camera.cy
+    if not (0 <= u <= camera.width - 1 and 0 <= v <= camera.height - 1):
+        return False
+    for k, t in enumerate(times):
+        rect = _footprint_rect(_pose2d(car.pose(t)), car.width / 2, -car.length / 2, car.length / 2)
+        if np.abs(rect[:, 0]).max() > street_half_width - 0.2 or rect[:, 1].max() > z_far - 1.0:
+            return False
+        if _rects_overlap(rect, ego_rects[k], _CLEARANCE):
+            return False
+        if any(_rects_overlap(rect, other[k], _CLEARANCE) for other in others):
+            return False
+    return True
+
+
+def _finish_image(rgb: np.ndarray, rng: np.random.Generator, *, colour: bool, float_images: bool, noise_std: float) -> np.ndarray:
+    img = rgb if colour else rgb @ np.array([0.299, 0.587, 0.114])
+    if noise_std > 0:
+        img = img + rng.normal(0.0, noise_std, size=img.shape)
+    img = np.clip(img, 0.0, 1.0)
+    if float_images:
+        return img.astype(np.float32)
+    return np.rint(img * 255.0).astype(np.uint8)
+
+
+def make_sequence(
+    n_frames: int = 2,
+    *,
+    width: int | None = None,
+    height: int | None = None,
+    camera: StereoCamera | None = None,
+    seed: int = 0,
+    n_cars: int = 4,
+    n_parked: int | None = None,
+    dt: float = DT,
+    car_distance: tuple[float, float] = (10.0, 30.0),
+    car_speed: tuple[float, float] = (4.0, 14.0),
+    car_yaw_rate: float = 0.15,
+    car_size: tuple[float, float, float] = CAR_SIZE,
+    size_jitter: float = 0.1,
+    ego_speed: float = 10.0,
+    ego_yaw_amplitude: float = 0.05,
+    ego_yaw_period: float = 4.0,
+    ego_pitch_amplitude: float = 0.003,
+    ego_pitch_period: float = 1.5,
+    camera_height: float = CAMERA_HEIGHT,
+    street_half_width: float = 9.0,
+    far_wall_distance: float = 80.0,
+    supersample: int = 1,
+    texture_blur: float = 0.5,
+    colour: bool = True,
+    float_images: bool = False,
+    noise_std: float = 0.0,
+    frame_instances: bool = False,
+    start_stamp: float = 0.0,
+) -> SyntheticSequence:
+    """Render ``n_frames`` stereo sets of a street scene with exact ground truth; deterministic per ``seed``.
+
+    Camera: ``camera`` if given, else the KITTI rig resampled to ``width`` x ``height``
+    (default 320 x 96). Ego: ``ego_speed`` m/s forward, heading
+    ``ego_yaw_amplitude (sin(2 pi t / ego_yaw_period + phase) - sin(phase))`` (and a small pitch
+    the same way), at ``camera_height`` above the road. Cars: ``n_cars`` boxes of ``car_size``
+    (length, width, height, each jittered by +-``size_jitter``), starting ``car_distance`` m ahead;
+    the first ``n_parked`` (default ``n_cars // 2``) are parked along the facades (world motion
+    identity), the others drive in the lanes x = -3.5 (oncoming), 0, +3.5 m at a speed drawn from
+    ``car_speed`` (m/s) and a yaw rate from +-``car_yaw_rate`` (rad/s). Images: uint8 RGB (H, W, 3) by
+    default, grey (H, W) when ``colour`` is False, float32 in [0, 1] when ``float_images``;
+    ``supersample`` s renders s x s rays per pixel (ground truth stays at pixel centres);
+    ``texture_blur``: std of the texture prefilter in pixel footprints (0 = point sampling, which
+    aliases on distant surfaces; 0.5 keeps bilinear warping of the images accurate);
+    ``noise_std`` adds Gaussian noise (intensity units). Stamps: ``start_stamp + k dt``.
+    ``frame_instances`` puts the GT instance maps into the StereoFrames.
+    """
+    if n_frames < 1:
+        msg = f'n_frames must be at least 1, got {n_frames}'
+        raise SyntheticError(msg)
+    if camera is None:
+        camera = kitti_camera(width or DEFAULT_WIDTH, height or DEFAULT_HEIGHT)
+    elif (width is not None and width != camera.width) or (height is not None and height != camera.height):
+        msg = f'width/height {width}x{height} disagree with the camera model {camera.width}x{camera.height}'
+        raise SyntheticError(msg)
+    n_parked = n_cars // 2 if n_parked is None else n_parked
+    if n_cars < 0 or not 0 <= n_parked <= n_cars:
+        msg = f'need 0 <= n_parked <= n_cars, got n_parked={n_parked}, n_cars={n_cars}'
+        raise SyntheticError(msg)
+    if not 0 < car_distance[0] <= car_distance[1]:
+        msg = f'car_distance must be an increasing positive range (m), got {car_distance}'
+        raise SyntheticError(msg)
+    if not 0 <= car_speed[0] <= car_speed[1]:
+        msg = f'car_speed must be an increasing non-negative range (m/s), got {car_speed}'
+        raise SyntheticError(msg)
+    if supersample < 1 or texture_blur < 0:
+        msg = f'need supersample >= 1 and texture_blur >= 0, got {supersample} and {texture_blur}'
+        raise SyntheticError(msg)
+    if dt <= 0 or camera_height <= 0 or street_half_width <= 2.0 or far_wall_distance <= car_distance[1]:
+        msg = (f'bad scene size: dt={dt}, camera_height={camera_height}, street_half_width={street_half_width}, '
+               f'far_wall_distance={far_wall_distance} (must exceed car_distance {car_distance[1]})')
+        raise SyntheticError(msg)
+
+    rng = np.random.default_rng(seed)
+    poses = _ego_poses(n_frames, dt, ego_speed, ego_yaw_amplitude, ego_yaw_period, ego_pitch_amplitude,
+                       ego_pitch_period, rng)
+    z_far = float(poses[:, 2, 3].max()) + far_wall_distance
+    cars = _place_cars(rng, n_cars=n_cars, n_parked=n_parked, poses=poses, camera=camera, dt=dt,
+                       car_distance=car_distance, car_speed=car_speed, car_yaw_rate=car_yaw_rate, car_size=car_size,
+                       size_jitter=size_jitter, camera_height=camera_height, street_half_width=street_half_width,
+                       z_far=z_far)
+    times = np.arange(n_frames) * dt
+    car_poses = np.stack([np.stack([c.pose(t) for c in cars]) if cars else np.zeros((0, 4, 4)) for t in times])
+
+    def tex(wavelengths: tuple[float, float], texel: float = 0.04, contrast: float = 1.0) -> _Texture:
+        return _make_texture(rng, texel, wavelengths, contrast)
+
+    def tint(grey: float, saturation: float) -> np.ndarray:
+        # A grey level with a random hue of the given strength, kept inside [0, 1].
+        return np.clip(grey * (1.0 + saturation * (rng.uniform(size=3) - 0.5)), 0.0, 1.0)
+
+    w_half = street_half_width
+    planes = [
+        _Plane(1, camera_height, (0, 2), tuple(rng.uniform(0, 10, 2)), tex((0.25, 3.0), contrast=0.8), tint(0.9, 0.1), 1.0),
+        _Plane(0, -w_half, (2, 1), tuple(rng.uniform(0, 10, 2)), tex((0.3, 4.0)), tint(0.95, 0.4), 0.9),
+        _Plane(0, w_half, (2, 1), tuple(rng.uniform(0, 10, 2)), tex((0.3, 4.0)), tint(0.95, 0.4), 0.8),
+        _Plane(2, z_far, (0, 1), tuple(rng.uniform(0, 10, 2)), tex((1.0, 12.0), texel=0.16), tint(0.9, 0.3), 0.75),
+    ]
+    # Face brightness: top (y lower face) brightest, sides darker, a fixed "sun" in the body frame.
+    boxes = [
+        _Box(car=c, texture=tex((0.3, 2.0), contrast=1.2), tint=tint(0.9, 1.2),
+             shades=np.array([0.7, 0.8, 1.0, 0.5, 0.9, 0.85]), tex_offsets=rng.uniform(0, 10, (6, 2)))
+        for c in cars
+    ]
+    scene = _Scene(camera=camera, planes=planes, boxes=boxes, poses=poses, car_poses=car_poses, z_far=z_far,
+                   texture_blur=texture_blur)
+
+    h, w = camera.height, camera.width
+    frames: list[StereoFrame] = []
+    depths = np.empty((n_frames, h, w))
+    instances = np.empty((n_frames, h, w), dtype=np.int32)
+    ids_of_surface = np.array([0] * len(planes) + [c.id for c in cars], dtype=np.int32)
+    for k in range(n_frames):
+        left, hit = _render(scene, k, right=False, supersample=supersample)
+        right, _ = _render(scene, k, right=True, supersample=supersample)
+        if hit is None:
+            vv, uu = np.meshgrid(np.arange(h, dtype=np.float64), np.arange(w, dtype=np.float64), indexing='ij')
+            origin, dirs = _camera_rays(camera, uu.reshape(-1), vv.reshape(-1), right=False)
+            hit = _cast(scene, k, origin, dirs)
+        depths[k] = hit.t.reshape(h, w)
+        instances[k] = ids_of_surface[hit.surface].reshape(h, w)
+        opts = dict(colour=colour, float_images=float_images, noise_std=noise_std)
+        frames.append(StereoFrame(
+            left=_finish_image(left, rng, **opts), right=_finish_image(right, rng, **opts), camera=camera,
+            stamp=start_stamp + float(times[k]), instances=instances[k].copy() if frame_instances else None,
+        ))
+
+    ego = np.stack([_inv(poses[k]) @ poses[k + 1] for k in range(n_frames - 1)]) if n_frames > 1 else np.zeros((0, 4, 4))
+    obj: list[dict[int, np.ndarray]] = []
+    obj_world: list[dict[int, np.ndarray]] = []
+    for k in range(n_frames - 1):
+        o: dict[int, np.ndarray] = {}
+        ow: dict[int, np.ndarray] = {}
+        for j, c in enumerate(cars):
+            world_step = car_poses[k + 1, j] @ _inv(car_poses[k, j])  # world frame motion of the car
+            o[c.id] = _inv(poses[k + 1]) @ world_step @ poses[k]
+            ow[c.id] = ego[k] @ o[c.id]
+        obj.append(o)
+        obj_world.append(ow)
+    return SyntheticSequence(
+        frames=frames, camera=camera, stamps=start_stamp + times, poses=poses, cars=tuple(cars), car_poses=car_poses,
+        disparities=camera.fxb / depths, instances=instances, ego_motions=ego, object_motions=obj,
+        object_world_motions=obj_world, camera_height=camera_height, street_half_width=street_half_width,
+        z_far=z_far, _scene=scene, _depths=depths,
+    )
+
+
+def make_pair(**kwargs: Any) -> SyntheticPair:
+    """Two-frame case: ``make_sequence(2, **kwargs).pair(0)`` (same keyword options)."""
+    return make_sequence(2, **kwargs).pair(0)

@@ -1,0 +1,43 @@
+"""Errors raised by the message adapters.
+
+Every error message states what was received and what was expected, so a log line alone
+tells which publisher to fix.
+"""
+
+from __future__ import annotations
+
+
+class AdapterError(Exception):
+    """Base of every error raised by ``msg_adapters``."""
+
+
+class MessageTypeError(AdapterError):
+    """A message class could not be found in the given type source."""
+
+
+class StampError(AdapterError):
+    """A time stamp is out of range (``nanosec`` not in [0, 1e9), a non-finite time)."""
+
+
+class ImageFormatError(AdapterError):
+    """An Image is malformed: encoding, size, ``step``, data length or non-finite values."""
+
+
+class CompressedImageError(ImageFormatError):
+    """A CompressedImage has an unsupported format or could not be decoded."""
+
+
+class CameraInfoError(AdapterError):
+    """A CameraInfo pair does not describe a usable rectified stereo rig."""
+
+
+class DisparityImageError(AdapterError):
+    """A stereo_msgs/DisparityImage is malformed or its inputs are inconsistent."""
+
+
+class PointCloudError(AdapterError):
+    """A PointCloud2 is malformed, or points cannot be packed into one."""
+
+
+class MotionError(AdapterError):
+    """A transform, twist or covariance has the wrong shape or non-finite values."""

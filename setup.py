@@ -1,0 +1,32 @@
+from setuptools import find_packages, setup
+
+PACKAGE = 'drisf_ros'
+
+setup(
+    name=PACKAGE,
+    version='0.1.0',
+    packages=find_packages(include=['drisf_ros', 'drisf_ros.*', 'msg_adapters', 'msg_adapters.*', 'bags']),
+    package_data={'drisf_ros': ['config/*']},
+    data_files=[
+        ('share/ament_index/resource_index/packages', [f'resource/{PACKAGE}']),
+        (f'share/{PACKAGE}', ['package.xml']),
+        (f'share/{PACKAGE}/config', ['drisf_ros/config/large_images_fastdds.xml']),
+    ],
+    install_requires=['setuptools'],
+    zip_safe=True,
+    maintainer='drisf_ros developers',
+    maintainer_email='drisf-ros@example.invalid',
+    description='Deep Rigid Instance Scene Flow (Ma et al., CVPR 2019) as a ROS 2 perception package.',
+    license='Apache-2.0',
+    python_requires='>=3.11',
+    entry_points={
+        'console_scripts': [
+            'drisf_node = drisf_ros.node:main',
+            'drisf-replay = drisf_ros.replay:main',
+            'drisf-eval = drisf_ros.eval.cli:main',
+            'drisf-bench = drisf_ros.bench:main',
+            'drisf-demo = drisf_ros.demo:main',
+            'drisf-bags = bags.tools:main',
+        ],
+    },
+)

@@ -1,0 +1,102 @@
+"""The analytic Jacobians of the three energies against autograd of independent residual code."""
+
+import torch
+
+from drisf_ros.core.energies import normal_equations
+from drisf_ros.core.geometry import StereoCamera, backproject, pixel_grid, se3_exp, transform_points
+from drisf_ros.core.problem import build_problem, sample_image
+from drisf_ros.core.robust import Charbonnier
+
+DT = torch.float64
+
+
+def small_problem(seed: int = 0):
+    gen = torch.Generator().manual_seed(seed)
+    cam = StereoCamera(fx=200.0, fy=200.0, cx=40.0, cy=20.0, baseline=0.5, width=80, height=40)
+    u, v = pixel_grid(40, 80, DT)
+    d0 = 8.0 + 2.0 * torch.sin(u / 9.0) + torch.cos(v / 7.0)
+    flow = torch.stack([1.5 + 0.3 * torch.sin(v / 5.0), -0.7 + 0.2 * torch.cos(u / 6.0)], dim=-1)
+    d1 = 8.5 + 2.0 * torch.sin(u / 8.0) + 0.5 * torch.cos(v / 6.0)
+    # A smooth image so its central-difference gradient matches the bilinear derivative well.
+    grey = 0.5 + 0.2 * torch.sin(u / 4.0 + 0.3 * v) * torch.cos(v / 5.0)
+    inst = torch.zeros(40, 80, dtype=torch.long)
+    inst[10:30, 20:50] = 3
+    ones = torch.ones(40, 80, dtype=torch.bool)
+    prob = build_problem(
+        camera=cam, instance_map=inst, instance_ids=[0, 3], disparity0=d0, valid0=ones, disparity1=d1, valid1=ones,
+        flow=flow, flow_valid=ones, grey0=grey * 0.9, grey1=grey, chunk=256,
+    )
+    return prob, cam, gen
+
+
+def reference_energy(prob, cam, motion, lam, robust, delta):
+    """Energy of every chunk at exp(delta) T, written directly from the paper's definitions."""
+    t = se3_exp(delta) @ motion
+    xp = transform_points(t, prob.points0)
+    z = xp[..., 2]
+    uv = torch.stack([cam.fx * xp[..., 0] / z + cam.cx, cam.fy * xp[..., 1] / z + cam.cy], dim=-1)
+    inside = (uv[..., 0] >= 0) & (uv[..., 0] <= cam.width - 1) & (uv[..., 1] >= 0) & (uv[..., 1] <= cam.height - 1)
+    photo = prob.intensity0 - sample_image(prob.image1[:, :1], uv)[..., 0]
+    e_photo = torch.where(prob.valid & inside, robust.rho(photo**2), torch.zeros_like(photo)).sum(1)
+    r_rigid = xp - prob.points1
+    e_rigid = torch.where(prob.rigid_valid, robust.rho((r_rigid**2).sum(-1)), torch.zeros_like(z)).sum(1)
+    r_flow = uv - prob.pixels - prob.flow
+    e_flow = torch.where(prob.flow_valid, robust.rho((r_flow**2).sum(-1)), torch.zeros_like(z)).sum(1)
+    return lam[:, 0] * e_photo + lam[:, 1] * e_rigid + lam[:, 2] * e_flow
+
+
+def test_gradient_matches_autograd_for_each_term():
+    prob, cam, _ = small_problem()
+    robust = Charbonnier()
+    k = prob.points0.shape[0]
+    motion = se3_exp(torch.tensor([0.05, -0.02, 0.3, 0.01, -0.02, 0.005], dtype=DT)).expand(k, 4, 4)
+    alpha = torch.ones_like(prob.intensity0)
+    for lam_row in ([1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 1.0, 1.0]):
+        lam = torch.tensor(lam_row, dtype=DT).expand(k, 3)
+        ne = normal_equations(prob, motion[:, :3, :3], motion[:, :3, 3], alpha, lam, robust)
+        ref = reference_energy(prob, cam, motion, lam, robust, torch.zeros(6, dtype=DT))
+        assert torch.allclose(ne.energy, ref, rtol=1e-10)
+        grad = torch.autograd.functional.jacobian(
+            lambda d: reference_energy(prob, cam, motion, lam, robust, d).sum(), torch.zeros(6, dtype=DT)
+        )
+        got = ne.gradient.sum(0)
+        # The photometric term uses central-difference image gradients instead of the bilinear
+        # derivative, so it agrees to a few per cent; the geometric terms agree exactly.
+        tol = 0.05 if lam_row[0] > 0 else 1e-8
+        assert torch.allclose(got, grad, rtol=tol, atol=tol * grad.abs().max()), (lam_row, got, grad)
+
+
+def test_hessian_is_weighted_jtj_of_the_residuals():
+    """With a quadratic penalty (alpha = 1) the GN Hessian is sum w J^T J with w = 2."""
+    prob, cam, _ = small_problem(1)
+    robust = Charbonnier(alpha=1.0, eps=0.0)
+    k = prob.points0.shape[0]
+    motion = se3_exp(torch.tensor([0.02, 0.01, 0.2, -0.01, 0.02, 0.0], dtype=DT)).expand(k, 4, 4)
+    alpha = torch.ones_like(prob.intensity0)
+
+    def residuals(delta):
+        t = se3_exp(delta) @ motion
+        xp = transform_points(t, prob.points0)
+        z = xp[..., 2]
+        uv = torch.stack([cam.fx * xp[..., 0] / z + cam.cx, cam.fy * xp[..., 1] / z + cam.cy], dim=-1)
+        r_rigid = torch.where(prob.rigid_valid[..., None], xp - prob.points1, torch.zeros_like(xp))
+        r_flow = torch.where(prob.flow_valid[..., None], uv - prob.pixels - prob.flow, torch.zeros_like(uv))
+        return torch.cat([r_rigid.reshape(-1), r_flow.reshape(-1)])
+
+    jac = torch.autograd.functional.jacobian(residuals, torch.zeros(6, dtype=DT), vectorize=True, strategy='forward-mode')
+    expected = 2.0 * jac.T @ jac
+    lam = torch.tensor([0.0, 1.0, 1.0], dtype=DT).expand(k, 3)
+    ne = normal_equations(prob, motion[:, :3, :3], motion[:, :3, 3], alpha, lam, robust)
+    assert torch.allclose(ne.hessian.sum(0), expected, rtol=1e-9, atol=1e-9 * expected.abs().max())
+
+
+def test_alpha_removes_photometric_and_rigid_but_not_flow():
+    prob, cam, _ = small_problem(2)
+    robust = Charbonnier()
+    k = prob.points0.shape[0]
+    motion = torch.eye(4, dtype=DT).expand(k, 4, 4)
+    zeros = torch.zeros_like(prob.intensity0)
+    for lam_row, expect_zero in (([1.0, 0.0, 0.0], True), ([0.0, 1.0, 0.0], True), ([0.0, 0.0, 1.0], False)):
+        lam = torch.tensor(lam_row, dtype=DT).expand(k, 3)
+        ne = normal_equations(prob, motion[:, :3, :3], motion[:, :3, 3], zeros, lam, robust)
+        assert (float(ne.energy.sum()) == 0.0) == expect_zero

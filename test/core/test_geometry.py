@@ -1,0 +1,123 @@
+"""SE(3) identities and the stereo camera, in float64 unless a test says otherwise."""
+
+import math
+
+import pytest
+import torch
+
+from drisf_ros.core import geometry as g
+
+torch.set_default_dtype(torch.float64)
+
+
+def random_tangents(n: int, seed: int, rot_scale: float = 1.0) -> torch.Tensor:
+    gen = torch.Generator().manual_seed(seed)
+    xi = torch.randn(n, 6, generator=gen, dtype=torch.float64)
+    xi[:, 3:] *= rot_scale
+    # Keep rotation angles below pi, where log is the inverse of exp.
+    norm = xi[:, 3:].norm(dim=-1, keepdim=True)
+    xi[:, 3:] = xi[:, 3:] / torch.clamp(norm / 3.0, min=1.0)
+    return xi
+
+
+@pytest.mark.parametrize('rot_scale', [1e-9, 1e-6, 1e-3, 0.3, 1.0])
+def test_exp_log_round_trip(rot_scale):
+    xi = random_tangents(64, 1, rot_scale)
+    back = g.se3_log(g.se3_exp(xi))
+    assert torch.allclose(back, xi, atol=1e-10, rtol=1e-9)
+
+
+def test_log_near_pi():
+    axis = torch.nn.functional.normalize(torch.randn(32, 3, generator=torch.Generator().manual_seed(2)), dim=-1)
+    for angle in (math.pi - 1e-3, math.pi - 1e-7, math.pi):
+        phi = axis * angle
+        rot = g.so3_exp(phi)
+        back = g.so3_log(rot)
+        # At exactly pi, phi and -phi are the same rotation.
+        same = torch.minimum((back - phi).norm(dim=-1), (back + phi).norm(dim=-1))
+        assert same.max() < 1e-6
+        assert torch.allclose(g.so3_exp(back), rot, atol=1e-9)
+        t = torch.randn(32, 3, generator=torch.Generator().manual_seed(3))
+        transform = g.from_rotation_translation(rot, t)
+        assert torch.allclose(g.se3_exp(g.se3_log(transform)), transform, atol=1e-7)
+
+
+def test_inverse_compose_and_point_action():
+    t1 = g.se3_exp(random_tangents(16, 4))
+    t2 = g.se3_exp(random_tangents(16, 5))
+    eye = torch.eye(4).expand(16, 4, 4)
+    assert torch.allclose(t1 @ g.se3_inverse(t1), eye, atol=1e-12)
+    pts = torch.randn(16, 10, 3, generator=torch.Generator().manual_seed(6))
+    homog = torch.cat([pts, torch.ones(16, 10, 1)], dim=-1)
+    expected = (t1 @ homog.transpose(1, 2)).transpose(1, 2)[..., :3]
+    assert torch.allclose(g.transform_points(t1, pts), expected, atol=1e-12)
+    composed = g.transform_points(t1 @ t2, pts)
+    assert torch.allclose(composed, g.transform_points(t1, g.transform_points(t2, pts)), atol=1e-12)
+
+
+def test_batch_shapes_and_float32():
+    xi = random_tangents(24, 7).reshape(2, 3, 4, 6).float()
+    transform = g.se3_exp(xi)
+    assert transform.shape == (2, 3, 4, 4, 4) and transform.dtype == torch.float32
+    assert torch.allclose(g.se3_log(transform), xi, atol=1e-4)
+    pose = g.matrix_to_pose(transform)
+    assert pose.shape == (2, 3, 4, 7)
+    assert torch.allclose(g.pose_to_matrix(pose), transform, atol=1e-5)
+
+
+def test_pose_layout_is_xyz_then_xyzw():
+    rot = g.so3_exp(torch.tensor([0.0, 0.0, math.pi / 2]))
+    pose = g.matrix_to_pose(g.from_rotation_translation(rot, torch.tensor([1.0, 2.0, 3.0])))
+    half = math.sqrt(0.5)
+    assert torch.allclose(pose, torch.tensor([1.0, 2.0, 3.0, 0.0, 0.0, half, half]), atol=1e-12)
+
+
+def test_left_perturbation_and_adjoint():
+    t = g.se3_exp(random_tangents(8, 8))
+    xi = random_tangents(8, 9) * 0.1
+    lhs = g.se3_exp(xi) @ t
+    # exp(xi) T = T exp(Ad_{T^-1} xi)
+    rhs = t @ g.se3_exp((g.adjoint(g.se3_inverse(t)) @ xi[..., None])[..., 0])
+    assert torch.allclose(lhs, rhs, atol=1e-10)
+
+
+def test_exp_jacobian_matches_finite_differences():
+    """d(exp(delta) X)/d delta at 0 is [I, -hat(X)] (the Jacobian the energies use)."""
+    x = torch.tensor([1.5, -0.3, 12.0])
+    jac = torch.autograd.functional.jacobian(lambda d: g.transform_points(g.se3_exp(d), x[None])[0], torch.zeros(6))
+    expected = torch.cat([torch.eye(3), -g.hat(x)], dim=1)
+    assert torch.allclose(jac, expected, atol=1e-10)
+
+
+def test_exp_is_differentiable_at_zero():
+    xi = torch.zeros(6, requires_grad=True)
+    g.se3_exp(xi).sum().backward()
+    assert torch.isfinite(xi.grad).all()
+
+
+def test_camera_round_trip_and_validity():
+    cam = g.StereoCamera(fx=721.5, fy=721.5, cx=609.6, cy=172.9, baseline=0.54, width=1242, height=375)
+    u, v = g.pixel_grid(375, 1242, torch.float64)
+    d = torch.full_like(u, 20.0)
+    pts, valid = g.backproject(cam, u, v, d)
+    assert valid.all()
+    assert torch.allclose(pts[..., 2], torch.full_like(u, cam.fxb / 20.0))
+    uv, disp, ok = g.project(cam, pts)
+    assert ok.all()
+    assert torch.allclose(uv[..., 0], u, atol=1e-9) and torch.allclose(uv[..., 1], v, atol=1e-9)
+    assert torch.allclose(disp, d)
+    behind = g.project(cam, torch.tensor([[0.0, 0.0, -5.0], [100.0, 0.0, 5.0]]))[2]
+    assert not behind.any()
+    _, bad = g.backproject(cam, torch.tensor([1.0, 2.0]), torch.tensor([1.0, 2.0]), torch.tensor([0.0, float('nan')]))
+    assert not bad.any()
+
+
+def test_camera_rejects_bad_parameters_and_scales():
+    with pytest.raises(ValueError, match='baseline must be positive'):
+        g.StereoCamera(fx=700, fy=700, cx=1, cy=1, baseline=-0.5, width=10, height=10)
+    with pytest.raises(ValueError, match='focal lengths'):
+        g.StereoCamera(fx=0, fy=700, cx=1, cy=1, baseline=0.5, width=10, height=10)
+    cam = g.StereoCamera(fx=700, fy=700, cx=619.5, cy=187.5, baseline=0.5, width=1240, height=376)
+    half = cam.scaled(0.5)
+    assert (half.width, half.height) == (620, 188)
+    assert half.fx == pytest.approx(350) and half.cx == pytest.approx(309.5)

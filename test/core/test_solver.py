@@ -1,0 +1,58 @@
+"""The rigid-instance solver on synthetic scenes with exact ground truth (paper §3.3)."""
+
+import math
+from dataclasses import replace
+
+import pytest
+import torch
+
+from drisf_ros.core.solver import SolverConfig
+from drisf_ros.synthetic import make_pair
+
+from solver_scenes import motion_errors, pixel_counts, solve_pair
+
+RIGID_FLOW = (0.0, 1.0, 1.0)
+
+
+@pytest.fixture(scope='module')
+def scene():
+    return make_pair(width=416, height=128, seed=2, n_cars=4, car_distance=(10.0, 22.0))
+
+
+def test_noise_free_rigid_and_flow_energies_recover_every_motion(scene):
+    config = SolverConfig(foreground_weights=RIGID_FLOW, background_weights=RIGID_FLOW)
+    sol = solve_pair(scene, config)
+    counts = pixel_counts(scene)
+    errors = motion_errors(sol, scene)
+    checked = [i for i in sol.instance_ids if counts[i] >= 500]
+    assert 0 in checked and len(checked) >= 3
+    for inst in checked:
+        status = sol.statuses[sol.index_of(inst)]
+        assert status.ok, status
+        t_err, r_err = errors[inst]
+        assert t_err < 1e-4 and r_err < 1e-4, (inst, errors[inst], status)
+
+
+def test_paper_default_energies_on_rendered_images(scene):
+    sol = solve_pair(scene, SolverConfig())
+    counts = pixel_counts(scene)
+    errors = motion_errors(sol, scene)
+    for inst in [i for i in sol.instance_ids if counts[i] >= 500]:
+        t_err, r_err = errors[inst]
+        assert t_err < 0.01 and r_err < 1e-3, (inst, errors[inst], sol.statuses[sol.index_of(inst)])
+
+
+def test_noise_and_gross_outliers():
+    """1 px flow noise, 0.5 px disparity noise, 30 % gross outliers; cars >= 2000 px at 10-30 m."""
+    pair = make_pair(width=1242, height=375, seed=1, n_cars=4, car_distance=(10.0, 30.0))
+    sol = solve_pair(pair, SolverConfig(), dtype=torch.float32, seed=3, flow_sigma=1.0, disparity_sigma=0.5,
+                     outlier_fraction=0.3)
+    counts = pixel_counts(pair)
+    errors = motion_errors(sol, pair)
+    cars = [i for i in sol.instance_ids if i != 0 and counts[i] >= 2000]
+    assert len(cars) >= 2
+    for inst in cars:
+        t_err, r_err = errors[inst]
+        assert t_err < 0.05 and math.degrees(r_err) < 0.5, (inst, errors[inst])
+    t_err, r_err = errors[0]
+    assert t_err < 0.02 and math.degrees(r_err) < 0.1, errors[0]

@@ -1,0 +1,119 @@
+"""DISFlow: a known translation, the forward-backward mask, KITTI sanity."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from drisf_ros.cues.base import CueError
+from drisf_ros.cues.flow import DISFlow, forward_backward_valid
+
+H, W = 128, 192
+
+
+def translated_pair(du: float, dv: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """img1(p + (du, dv)) = img0(p): a smooth random texture moved by a known sub-pixel flow."""
+    rng = np.random.default_rng(seed)
+    margin = 32
+    tex = cv2.GaussianBlur(rng.random((H + 2 * margin, W + 2 * margin), dtype=np.float32), (0, 0), 2.0)
+    tex = (tex - tex.min()) * (255.0 / (tex.max() - tex.min()))
+    ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
+    img0 = cv2.remap(tex, xs + margin, ys + margin, cv2.INTER_LINEAR)
+    img1 = cv2.remap(tex, xs + margin - du, ys + margin - dv, cv2.INTER_LINEAR)
+    return np.rint(img0).astype(np.uint8), np.rint(img1).astype(np.uint8)
+
+
+@pytest.mark.parametrize('preset', ['fast', 'medium'])
+def test_translation_recovered(preset: str) -> None:
+    true = np.array([3.0, -2.0], dtype=np.float32)
+    img0, img1 = translated_pair(*true)
+    flow, valid = DISFlow(preset=preset).flow(img0, img1)
+    assert flow.shape == (H, W, 2) and flow.dtype == np.float32 and valid.dtype == np.bool_
+    err = np.linalg.norm(flow - true, axis=-1)
+    assert np.median(err[valid]) < 0.2
+    assert valid.mean() > 0.8
+
+
+def test_pixels_leaving_the_image_are_invalid() -> None:
+    img0, img1 = translated_pair(3.0, -2.0, seed=1)
+    for fb_check in (True, False):
+        _, valid = DISFlow(fb_check=fb_check).flow(img0, img1)
+        # u + 3 > W - 1 for the last three columns, v - 2 < 0 for the first two rows.
+        assert not valid[:, -3:].any()
+        assert not valid[:2, :].any()
+        assert valid[10:-10, 10:-10].mean() > 0.9
+
+
+def test_forward_backward_valid_known_answer() -> None:
+    forward = np.zeros((6, 8, 2), dtype=np.float32)
+    forward[...] = (2.0, 1.0)
+    backward = -forward.copy()
+    # The backward flow is wrong around t1 pixel (5, 3): t0 pixels landing near it fail the round trip.
+    backward[3, 5] = (0.0, 0.0)
+    valid = forward_backward_valid(forward, backward, tolerance=1.0)
+    expected = np.ones((6, 8), dtype=bool)
+    expected[:, 6:] = False  # u + 2 > 7
+    expected[5:, :] = False  # v + 1 > 5
+    expected[2, 3] = False  # lands exactly on (5, 3): round trip misses by |(2, 1)| > 1
+    np.testing.assert_array_equal(valid, expected)
+    # Without a tolerance only the image bounds count.
+    bounds_only = forward_backward_valid(forward, backward, tolerance=None)
+    expected[2, 3] = True
+    np.testing.assert_array_equal(bounds_only, expected)
+
+
+def test_rgb_and_float_inputs_match_grey() -> None:
+    img0, img1 = translated_pair(1.5, 0.5, seed=2)
+    ref, ref_valid = DISFlow().flow(img0, img1)
+    rgb, rgb_valid = DISFlow().flow(np.repeat(img0[..., None], 3, 2), np.repeat(img1[..., None], 3, 2))
+    np.testing.assert_array_equal(rgb, ref)
+    np.testing.assert_array_equal(rgb_valid, ref_valid)
+    flt, _ = DISFlow().flow(img0 / 255.0, img1 / 255.0)
+    np.testing.assert_array_equal(flt, ref)
+
+
+def test_bad_inputs_and_options_raise() -> None:
+    img0, img1 = translated_pair(1.0, 1.0)
+    with pytest.raises(CueError, match='left t0 is 192x128 but left t1 is 100x128'):
+        DISFlow().flow(img0, img1[:, :100])
+    with pytest.raises(ValueError, match='unknown DIS preset'):
+        DISFlow(preset='slow')
+    with pytest.raises(ValueError, match='fb_tolerance'):
+        DISFlow(fb_tolerance=0.0)
+
+
+# ---- real KITTI frames ------------------------------------------------------------------------
+
+def shared_data() -> Path:
+    override = os.environ.get('DRISF_SHARED_DATA')
+    return Path(override) if override else Path(__file__).resolve().parents[2] / '..' / 'shared' / 'data'
+
+
+def read_kitti_flow(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Devkit flow PNG -> ((H, W, 2) float32 (u, v) px, (H, W) bool valid). OpenCV reads B, G, R = valid, v, u."""
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED).astype(np.float32)
+    flow = np.stack([(raw[..., 2] - 2.0**15) / 64.0, (raw[..., 1] - 2.0**15) / 64.0], axis=-1)
+    return flow, raw[..., 0] > 0
+
+
+@pytest.mark.parametrize('frame', ['000002', '000003'])
+def test_kitti_flow_sanity(frame: str) -> None:
+    root = shared_data() / 'kitti_sf15' / 'training'
+    if not (root / 'image_2' / f'{frame}_10.png').is_file():
+        pytest.skip(f'KITTI frame {frame} not found under {root} (set DRISF_SHARED_DATA)')
+    img0 = cv2.cvtColor(cv2.imread(str(root / 'image_2' / f'{frame}_10.png')), cv2.COLOR_BGR2RGB)
+    img1 = cv2.cvtColor(cv2.imread(str(root / 'image_2' / f'{frame}_11.png')), cv2.COLOR_BGR2RGB)
+    gt, gt_valid = read_kitti_flow(root / 'flow_occ' / f'{frame}_10.png')
+    flow, valid = DISFlow().flow(img0, img1)
+    both = gt_valid & valid
+    err = np.linalg.norm(flow - gt, axis=-1)
+    fl = ((err > 3.0) & (err > 0.05 * np.linalg.norm(gt, axis=-1)))[both].mean()
+    epe = err[both].mean()
+    density = both.sum() / gt_valid.sum()
+    assert fl < 0.2, f'Fl (valid only) {fl:.3f}'
+    assert epe < 3.0, f'EPE (valid only) {epe:.2f} px'
+    assert density > 0.5, f'density {density:.3f}'

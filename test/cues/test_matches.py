@@ -1,0 +1,134 @@
+"""SIFT / ORB correspondences on a texture moved by a known shift."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from drisf_ros.cues import matches as matches_module
+from drisf_ros.cues.matches import OrbMatches, SiftMatches, ratio_cross_matches
+
+H, W = 240, 320
+SHIFT = np.array([20.0, 5.0], dtype=np.float32)
+
+
+def shifted_pair(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """img1(p + SHIFT) = img0(p): a blob texture moved by a known whole-pixel shift."""
+    rng = np.random.default_rng(seed)
+    tex = cv2.GaussianBlur(rng.random((H + 40, W + 40), dtype=np.float32), (0, 0), 2.0)
+    tex = np.rint((tex - tex.min()) * (255.0 / (tex.max() - tex.min()))).astype(np.uint8)
+    du, dv = int(SHIFT[0]), int(SHIFT[1])
+    img0 = tex[20 : 20 + H, 20 : 20 + W]
+    img1 = tex[20 - dv : 20 - dv + H, 20 - du : 20 - du + W]
+    return np.ascontiguousarray(img0), np.ascontiguousarray(img1)
+
+
+@pytest.mark.parametrize(('provider', 'median_tol'), [(SiftMatches(), 0.5), (OrbMatches(), 1.0)], ids=['sift', 'orb'])
+def test_shift_recovered(provider: SiftMatches | OrbMatches, median_tol: float) -> None:
+    img0, img1 = shifted_pair()
+    m = provider.matches(img0, img1)
+    assert m.dtype == np.float32 and m.ndim == 2 and m.shape[1] == 4
+    assert len(m) > 50
+    err = np.linalg.norm(m[:, 2:] - m[:, :2] - SHIFT, axis=1)
+    assert np.median(err) < median_tol
+    assert (err < 2.0).mean() > 0.9
+
+
+def test_cross_check_keeps_only_mutual_matches() -> None:
+    img0, img1 = shifted_pair(seed=1)
+    both = SiftMatches(cross_check=True).matches(img0, img1)
+    one_way = SiftMatches(cross_check=False).matches(img0, img1)
+    assert 0 < len(both) <= len(one_way)
+    assert {tuple(r) for r in both.tolist()} <= {tuple(r) for r in one_way.tolist()}
+
+
+def test_ratio_cross_matches_known_answer() -> None:
+    desc0 = np.array([[0, 0], [10, 0], [5, 5]], dtype=np.float32)
+    # 0 -> 0 (distinct), 1 -> 1 (distinct), 2 is halfway between 2 and 3 (fails the ratio test).
+    desc1 = np.array([[0, 1], [10, 1], [4, 5], [6, 5]], dtype=np.float32)
+    idx = ratio_cross_matches(desc0, desc1, cv2.NORM_L2, ratio=0.75, cross_check=True)
+    np.testing.assert_array_equal(idx, [[0, 0], [1, 1]])
+    # Fewer than two candidates: no ratio test is possible, so no matches.
+    assert ratio_cross_matches(desc0, desc1[:1], cv2.NORM_L2, 0.75, True).shape == (0, 2)
+
+
+def test_mutual_check_known_answer() -> None:
+    # Both rows of desc0 pass the ratio test towards desc1 row 0, whose own nearest is desc0 row 1.
+    desc0 = np.array([[0, 0], [0, 3]], dtype=np.float32)
+    desc1 = np.array([[0, 2], [100, 100]], dtype=np.float32)
+    np.testing.assert_array_equal(ratio_cross_matches(desc0, desc1, cv2.NORM_L2, 0.75, False), [[0, 0], [1, 0]])
+    np.testing.assert_array_equal(ratio_cross_matches(desc0, desc1, cv2.NORM_L2, 0.75, True), [[1, 0]])
+
+
+def reference_matches(desc0: np.ndarray, desc1: np.ndarray, norm: int, ratio: float, cross_check: bool) -> np.ndarray:
+    """Direct definition on the full distance matrix (float64, no expansion trick, no chunks)."""
+    if norm == cv2.NORM_HAMMING:
+        dist = np.unpackbits(desc0[:, None, :] ^ desc1[None, :, :], axis=2).sum(axis=2).astype(np.float64)
+    else:
+        dist = np.linalg.norm(desc0[:, None, :].astype(np.float64) - desc1[None, :, :], axis=2)
+    out = []
+    for i0, row in enumerate(dist):
+        order = np.argsort(row, kind='stable')
+        i1 = order[0]
+        if not row[i1] < ratio * row[order[1]]:
+            continue
+        col = dist[:, i1]
+        if cross_check and not (col[i0] == col.min() and (col == col.min()).sum() == 1):
+            continue
+        out.append((i0, i1))
+    return np.array(out, dtype=np.int64).reshape(-1, 2)
+
+
+@pytest.mark.parametrize('cross_check', [False, True])
+@pytest.mark.parametrize('norm', [cv2.NORM_L2, cv2.NORM_HAMMING], ids=['l2', 'hamming'])
+def test_ratio_cross_matches_equals_the_definition(monkeypatch: pytest.MonkeyPatch, norm: int, cross_check: bool) -> None:
+    rng = np.random.default_rng(5)
+    if norm == cv2.NORM_L2:
+        desc1 = rng.integers(0, 64, (150, 128)).astype(np.float32)
+        desc0 = desc1[rng.permutation(150)[:120]] + rng.normal(0, 4, (120, 128)).astype(np.float32)
+    else:
+        desc1 = rng.integers(0, 256, (150, 32), dtype=np.uint8)
+        desc0 = desc1[rng.permutation(150)[:120]] ^ (rng.random((120, 32)) < 0.05).astype(np.uint8)
+        desc0 = np.concatenate([desc0, desc0[:5]])  # duplicates: ties the mutual check must reject
+    monkeypatch.setattr(matches_module, 'CHUNK', 7)  # exercise the running column minima
+    got = ratio_cross_matches(desc0, desc1, norm, 0.8, cross_check)
+    expected = reference_matches(desc0, desc1, norm, 0.8, cross_check)
+    assert len(expected) > 50
+    np.testing.assert_array_equal(got, expected)
+
+
+def test_stream_detects_each_image_once(monkeypatch: pytest.MonkeyPatch) -> None:
+    img0, img1 = shifted_pair(seed=2)
+    img2 = np.ascontiguousarray(np.roll(img1, 3, axis=1))
+    provider = SiftMatches(max_features=500)
+    calls: list[int] = []
+    detect = provider._detect
+
+    def counting(grey: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        calls.append(1)
+        return detect(grey)
+
+    monkeypatch.setattr(provider, '_detect', counting)
+    first = provider.matches(img0, img1)
+    second = provider.matches(img1, img2)
+    assert len(calls) == 3  # img1 detected once for both pairs
+    np.testing.assert_array_equal(first, SiftMatches(max_features=500).matches(img0, img1))
+    np.testing.assert_array_equal(second, SiftMatches(max_features=500).matches(img1, img2))
+    # A changed image with the same shape is detected afresh.
+    provider.matches(img1, img2[::-1].copy())
+    assert len(calls) == 4
+
+
+def test_textureless_images_give_no_matches() -> None:
+    flat = np.full((H, W), 128, dtype=np.uint8)
+    for provider in (SiftMatches(), OrbMatches()):
+        m = provider.matches(flat, flat)
+        assert m.shape == (0, 4) and m.dtype == np.float32
+
+
+def test_bad_options_raise() -> None:
+    with pytest.raises(ValueError, match='ratio'):
+        SiftMatches(ratio=1.5)
+    with pytest.raises(ValueError, match='max_features'):
+        OrbMatches(max_features=0)
