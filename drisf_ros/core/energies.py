@@ -104,8 +104,14 @@ def normal_equations(
         ab = a * b
         fx, fy = cam.fx, cam.fy
         zero = torch.zeros_like(a)
-        ju = torch.stack([fx * inv_z, zero, -fx * a * inv_z, -fx * ab, fx * (1 + a * a), -fx * b], dim=-1)
-        jv = torch.stack([zero, fy * inv_z, -fy * b * inv_z, -fy * (1 + b * b), fy * ab, fy * a], dim=-1)
+        fx_c, fy_c = fx * inv_z, fy * inv_z
+        # (K, C, 2, 6): the rows J_u, J_v written once.
+        jp = torch.stack(
+            [fx_c, zero, -fx_c * a, -fx * ab, fx * (1 + a * a), -fx * b,
+             zero, fy_c, -fy_c * b, -fy * (1 + b * b), fy * ab, fy * a],
+            dim=-1,
+        ).view(k, c_len, 2, 6)
+        proj = torch.stack([u_proj, v_proj], dim=-1)
 
     curv_coef = torch.zeros_like(a)
 
@@ -115,6 +121,13 @@ def normal_equations(
         lam_t = lam[:, term][:, None]
         m = mask.to(dtype) * lam_t
         s = norm_sq + robust.eps**2
+        if curvature is not None:
+            # For the covariance only: with alpha < 1/2 a point whose residual happens to be ~0
+            # gets a weight ~|r|^-1.1 that would make one lucky pixel look like certainty.
+            # Floor s at 1 % of the term's mean squared residual in the chunk.
+            n_masked = mask.sum(dim=1, keepdim=True).clamp_min(1).to(dtype)
+            floor = 0.01 * (norm_sq * mask.to(dtype)).sum(dim=1, keepdim=True) / n_masked
+            s = torch.maximum(s, floor)
         s_pow = s ** (robust.alpha - 1)  # one transcendental pass serves rho and the weight
         energy = energy + (m * s * s_pow).sum(dim=1)
         count = count + (mask & (lam_t > 0)).sum(dim=1).to(dtype)
@@ -133,7 +146,8 @@ def normal_equations(
         """rows (K, C, m, 6), res (K, C, m), w (K, C): add sum w J^T J and sum w J^T r."""
         nonlocal hessian, gradient, point_grad
         m = rows.shape[2]
-        weighted = rows * torch.sqrt(w)[..., None, None]
+        # clamp: sqrt has an infinite derivative at 0, which would turn masked points into NaN gradients
+        weighted = rows * torch.sqrt(w.clamp_min(1e-30))[..., None, None]
         flat = weighted.reshape(k, c_len * m, 6)
         hessian = hessian + torch.bmm(flat.transpose(1, 2), flat)
         wres = (w[..., None] * res).reshape(k, c_len * m, 1)
@@ -143,22 +157,21 @@ def normal_equations(
             add_curvature((rows * res[..., None]).sum(dim=2))
 
     if bool(use[:, PHOTO].any()):
-        proj = torch.stack([u_proj, v_proj], dim=-1)
         mask = problem.valid & front & inside_image(proj, cam.width, cam.height) & (alpha > 0)
         samples = sample_image(problem.image1, proj)
         res = problem.intensity0 - samples[..., 0]
         w = robust_terms(res * res, mask, PHOTO)
         # r = L0 - L1(pi(X')) so J = -(Ix J_u + Iy J_v).
-        row = -(samples[..., 1:2] * ju + samples[..., 2:3] * jv)
+        row = -(samples[..., 1:3, None] * jp).sum(dim=2)
         add_rows(row[..., None, :], res[..., None], w)
 
     if bool(use[:, FLOW].any()):
         mask = problem.flow_valid & front
         if alpha_on_flow:
             mask = mask & (alpha > 0)
-        res = torch.stack([u_proj, v_proj], dim=-1) - (problem.pixels + problem.flow)
+        res = proj - (problem.pixels + problem.flow)
         w = robust_terms((res * res).sum(-1), mask, FLOW)
-        add_rows(torch.stack([ju, jv], dim=2), res, w)
+        add_rows(jp, res, w)
 
     if bool(use[:, RIGID].any()):
         mask = problem.rigid_valid & (alpha > 0)

@@ -28,6 +28,7 @@ from drisf_ros.core.robust import Charbonnier
 # Failure reasons, in the order they are checked.
 OK = 'ok'
 TOO_FEW_POINTS = 'too_few_points'
+ALL_OCCLUDED = 'occluded'
 RANSAC_FAILED = 'ransac_failed'
 DEGENERATE = 'degenerate'
 SOLVE_FAILED = 'cholesky_failed'
@@ -157,10 +158,11 @@ def solve(
     for i in range(b):
         if not bool(active[i]):
             reasons.append('inactive')
+        elif bool(degenerate[i]):
+            # Checked first: a rank-deficient system is also what makes Cholesky fail.
+            reasons.append(DEGENERATE)
         elif bool(solve_failed[i]):
             reasons.append(SOLVE_FAILED)
-        elif bool(degenerate[i]):
-            reasons.append(DEGENERATE)
         elif not bool(torch.isfinite(motion[i]).all()):
             reasons.append(NONFINITE)
         else:

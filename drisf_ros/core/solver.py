@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 import torch
 
 from drisf_ros.core.gauss_newton import (
+    ALL_OCCLUDED,
     RANSAC_FAILED,
     TOO_FEW_POINTS,
     GaussNewtonConfig,
@@ -92,6 +93,7 @@ def solve_frame(
         present = sorted(int(i) for i in torch.unique(instance_map).tolist() if int(i) >= 0)
         instance_ids = [0] + [i for i in present if i != 0]
     occluded = occlusion_mask(disparity0.detach(), disparity1.detach(), flow.detach(), config.occlusion_threshold)
+    visible_before = {i: int(((instance_map == i) & valid0).sum()) for i in instance_ids}
     d0 = smooth_disparity(disparity0, valid0, config.smooth_radius, config.smooth_tolerance_px, instance_map)
     d1 = smooth_disparity(disparity1, valid1, config.smooth_radius, config.smooth_tolerance_px)
     problem = build_problem(
@@ -109,10 +111,12 @@ def solve_frame(
         keep=~occluded,
         chunk=config.chunk,
     )
-    return solve_problem(problem, config)
+    return solve_problem(problem, config, pixels_before_occlusion=visible_before)
 
 
-def solve_problem(problem: InstanceProblem, config: SolverConfig) -> FrameSolution:
+def solve_problem(
+    problem: InstanceProblem, config: SolverConfig, pixels_before_occlusion: dict[int, int] | None = None
+) -> FrameSolution:
     dtype, device = problem.points0.dtype, problem.points0.device
     b = problem.n_instances
     points = problem.counts(problem.valid).round().long()
@@ -137,7 +141,11 @@ def solve_problem(problem: InstanceProblem, config: SolverConfig) -> FrameSoluti
     inlier_counts = rs.inlier_count.round().long()
     statuses = []
     for i in range(b):
-        if not bool(enough[i]):
+        inst_id = int(problem.instance_ids[i])
+        before = (pixels_before_occlusion or {}).get(inst_id, 0)
+        if not bool(enough[i]) and before >= config.min_points and int(points[i]) < config.min_points:
+            reason = ALL_OCCLUDED
+        elif not bool(enough[i]):
             reason = TOO_FEW_POINTS
         elif not bool(rs.ok[i]):
             reason = RANSAC_FAILED

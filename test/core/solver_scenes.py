@@ -60,6 +60,8 @@ def motion_errors(solution: FrameSolution, pair: SyntheticPair) -> dict[int, tup
     out = {}
     truth = pair.instance_motions
     for inst, motion in zip(solution.instance_ids, solution.motions):
+        if inst not in truth:
+            continue
         gt = torch.as_tensor(truth[inst], dtype=motion.dtype)
         err = se3_inverse(gt) @ motion
         rot_err = float(rotation_angle(err))

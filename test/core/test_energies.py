@@ -90,13 +90,16 @@ def test_hessian_is_weighted_jtj_of_the_residuals():
     assert torch.allclose(ne.hessian.sum(0), expected, rtol=1e-9, atol=1e-9 * expected.abs().max())
 
 
-def test_alpha_removes_photometric_and_rigid_but_not_flow():
+def test_alpha_prunes_every_term_unless_flow_is_exempted():
+    """RANSAC outliers (alpha = 0) leave every energy; with alpha_on_flow=False the flow term keeps them."""
     prob, cam, _ = small_problem(2)
     robust = Charbonnier()
     k = prob.points0.shape[0]
     motion = torch.eye(4, dtype=DT).expand(k, 4, 4)
     zeros = torch.zeros_like(prob.intensity0)
-    for lam_row, expect_zero in (([1.0, 0.0, 0.0], True), ([0.0, 1.0, 0.0], True), ([0.0, 0.0, 1.0], False)):
+    for lam_row in ([1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]):
         lam = torch.tensor(lam_row, dtype=DT).expand(k, 3)
         ne = normal_equations(prob, motion[:, :3, :3], motion[:, :3, 3], zeros, lam, robust)
-        assert (float(ne.energy.sum()) == 0.0) == expect_zero
+        assert float(ne.energy.sum()) == 0.0
+        kept = normal_equations(prob, motion[:, :3, :3], motion[:, :3, 3], zeros, lam, robust, alpha_on_flow=False)
+        assert (float(kept.energy.sum()) > 0.0) == (lam_row[2] > 0)
