@@ -2,6 +2,8 @@
 
     drisf-bench solver [--instances 1 4 16 64] [--points 1000 10000 20000 100000]
                        [--iterations 10] [--device cpu] [--json FILE]
+    drisf-bench cues --kitti ROOT [--json FILE]      (per-provider accuracy and time)
+    drisf-bench node [--sets N] [--scales 1.0 0.5]   (end-to-end latency and throughput)
 """
 
 from __future__ import annotations
@@ -135,7 +137,9 @@ def main(argv: list[str] | None = None) -> int:
     sp.add_argument('--iterations', type=int, default=10)
     sp.add_argument('--device', nargs='+', default=None, help='cpu and/or cuda (default: cpu, plus cuda when present)')
     sp.add_argument('--json', type=str, default=None)
-    _add_cue_parsers(sub)
+    extensions = _extensions()
+    for module in extensions.values():
+        module.add_parsers(sub)
     args = parser.parse_args(argv)
     if args.command == 'solver':
         devices = args.device or (['cpu', 'cuda'] if torch.cuda.is_available() else ['cpu'])
@@ -149,22 +153,14 @@ def main(argv: list[str] | None = None) -> int:
             with open(args.json, 'w') as fh:
                 json.dump(records, fh, indent=2)
         return 0
-    return _run_cue_command(args)
+    return extensions[args.command].run(args)
 
 
-def _add_cue_parsers(sub) -> None:
-    """Subcommands defined by other modules (cues, end-to-end) register here."""
-    try:
-        from drisf_ros import bench_cues
-    except ImportError:
-        return
-    bench_cues.add_parsers(sub)
+def _extensions() -> dict:
+    """Benchmark subcommands kept beside the code they measure, by command name."""
+    from drisf_ros import bench_cues, bench_node
 
-
-def _run_cue_command(args) -> int:
-    from drisf_ros import bench_cues
-
-    return bench_cues.run(args)
+    return {'cues': bench_cues, 'node': bench_node}
 
 
 if __name__ == '__main__':

@@ -6,6 +6,7 @@ The node, the replay, the evaluation and the benchmarks all call ``SceneFlowPipe
 from __future__ import annotations
 
 import logging
+import os
 import time
 import zlib
 from dataclasses import dataclass, field, replace
@@ -46,6 +47,10 @@ class PipelineConfig:
     device: str = 'auto'
     dtype: str = 'float32'
     processing_scale: float = 1.0
+    # Torch intra-op threads; None: one fewer than the CPU cores (at least 1). On this 2-core
+    # machine two threads made the solver 5-20x slower whenever anything else ran (OpenCV, DDS,
+    # a second process): the many mid-sized ops are dominated by thread hand-offs.
+    torch_threads: int | None = None
     solver: SolverConfig = field(default_factory=SolverConfig)
 
 
@@ -110,6 +115,8 @@ class SceneFlowPipeline:
         from drisf_ros.cues import registry
 
         self.config = config or PipelineConfig()
+        threads = self.config.torch_threads or max(1, (os.cpu_count() or 2) - 1)
+        torch.set_num_threads(threads)
         self.device = resolve_device(self.config.device)
         self.dtype = {'float32': torch.float32, 'float64': torch.float64}[self.config.dtype]
         stereo_name = self.config.stereo
@@ -211,6 +218,7 @@ class SceneFlowPipeline:
             grey0=tens(cues.grey0, self.dtype),
             grey1=tens(cues.grey1, self.dtype),
             config=self.config.solver,
+            matches=tens(cues.matches, self.dtype) if cues.matches is not None else None,
         )
         return solution, dense_scene_flow(camera, solution, inst, d0, v0)
 

@@ -126,10 +126,15 @@ def build_problem(
     keep: torch.Tensor | None = None,
     chunk: int = DEFAULT_CHUNK,
     d1_edge_px: float = D1_EDGE_PX,
+    matches: torch.Tensor | None = None,
 ) -> InstanceProblem:
     """Gather each instance's pixels from dense (H, W) cues into the chunked layout.
 
     ``keep`` (H, W) bool optionally removes pixels (e.g. the occlusion test) before layout.
+    ``matches`` (N, 4) [u0, v0, u1, v1] optional sparse correspondences (left t0 -> left t1,
+    e.g. SIFT): each joins the instance under (u0, v0) as one more point whose flow is
+    (u1 - u0, v1 - v0) and whose D0 and L0 are sampled bilinearly at (u0, v0). They give RANSAC
+    and the solver correct correspondences where large motions defeat the dense flow.
     Gradients flow from the returned points back to ``disparity0``, ``disparity1`` and ``flow``.
     """
     h, w = instance_map.shape
@@ -137,8 +142,34 @@ def build_problem(
     usable = valid0 & torch.isfinite(disparity0) & (disparity0 > 0)
     if keep is not None:
         usable = usable & keep
+    # Source arrays: every dense pixel, then every match; the layout gathers from them.
+    n_dense = h * w
+    flat = torch.arange(n_dense, device=device)
+    src_u = (flat % w).to(dtype)
+    src_v = torch.div(flat, w, rounding_mode='floor').to(dtype)
+    src_d0 = disparity0.reshape(-1)
+    src_flow = flow.reshape(-1, 2)
+    src_flow_ok = flow_valid.reshape(-1)
+    src_i0 = grey0.reshape(-1)
     flat_ids = instance_map.reshape(-1)
     flat_usable = usable.reshape(-1)
+    if matches is not None and matches.numel():
+        m = matches.to(dtype=dtype, device=device).reshape(-1, 4)
+        m0 = m[:, :2]
+        inside0 = inside_image(m0, w, h) & torch.isfinite(m).all(-1)
+        m0 = torch.where(inside0[:, None], m0, torch.zeros_like(m0))
+        pix = m0.round().long()
+        at = pix[:, 1].clamp(0, h - 1) * w + pix[:, 0].clamp(0, w - 1)
+        sampled = sample_image(torch.stack([disparity0.nan_to_num(0.0), grey0, usable.to(dtype)])[None], m0)
+        m_ok = inside0 & (sampled[:, 2] > 1 - 1e-6) & (sampled[:, 0] > 0)
+        src_u = torch.cat([src_u, m0[:, 0]])
+        src_v = torch.cat([src_v, m0[:, 1]])
+        src_d0 = torch.cat([src_d0, sampled[:, 0]])
+        src_flow = torch.cat([src_flow, torch.where(inside0[:, None], m[:, 2:] - m[:, :2], torch.zeros_like(m0))])
+        src_flow_ok = torch.cat([src_flow_ok, m_ok])
+        src_i0 = torch.cat([src_i0, sampled[:, 1]])
+        flat_ids = torch.cat([flat_ids, flat_ids[at]])
+        flat_usable = torch.cat([flat_usable, m_ok])
     index_lists = []
     for inst in instance_ids:
         idx = torch.nonzero((flat_ids == inst) & flat_usable, as_tuple=False)[:, 0]
@@ -158,14 +189,14 @@ def build_problem(
         start += n * chunk
     k = sum(n_chunks)
 
-    u = (gather % w).to(dtype)
-    v = torch.div(gather, w, rounding_mode='floor').to(dtype)
+    u = src_u[gather]
+    v = src_v[gather]
     pixels = torch.stack([u, v], dim=-1)
-    d0 = disparity0.reshape(-1)[gather]
+    d0 = src_d0[gather]
     d0 = torch.where(real, d0, torch.ones_like(d0))
     points0, ok0 = backproject(camera, u, v, d0)
-    fl = flow.reshape(-1, 2)[gather]
-    fl_ok = flow_valid.reshape(-1)[gather] & torch.isfinite(fl).all(-1)
+    fl = src_flow[gather]
+    fl_ok = src_flow_ok[gather] & torch.isfinite(fl).all(-1)
     fl = torch.where(fl_ok[:, None], fl, torch.zeros_like(fl))
     q = pixels + fl
     q_inside = inside_image(q, w, h)
@@ -179,7 +210,7 @@ def build_problem(
     qi = (q[:, 1].detach().floor().clamp(0, h - 1).long() * w + q[:, 0].detach().floor().clamp(0, w - 1).long())
     d1_ok = (d1_sampled[..., 1] > 1 - 1e-6) & q_inside & (d1 > 0) & (spread.reshape(-1)[qi] <= d1_edge_px)
     points1, ok1 = backproject(camera, q[:, 0], q[:, 1], torch.where(d1_ok, d1, torch.ones_like(d1)))
-    i0 = grey0.reshape(-1)[gather]
+    i0 = src_i0[gather]
 
     gx, gy = image_gradients(grey1)
     image1 = torch.stack([grey1, gx, gy], dim=0)[None]

@@ -83,11 +83,13 @@ def solve_frame(
     grey1: torch.Tensor,
     config: SolverConfig,
     instance_ids: list[int] | None = None,
+    matches: torch.Tensor | None = None,
 ) -> FrameSolution:
     """Dense (H, W) cues of one pair -> a motion, covariance and status per instance.
 
     All float tensors share dtype and device; gradients flow back to the disparities and
     flow. ``instance_ids`` defaults to the ids present in ``instance_map`` (0 always first).
+    ``matches`` (N, 4) [u0, v0, u1, v1] are optional sparse correspondences (see build_problem).
     """
     if instance_ids is None:
         present = sorted(int(i) for i in torch.unique(instance_map).tolist() if int(i) >= 0)
@@ -110,6 +112,7 @@ def solve_frame(
         grey1=grey1,
         keep=~occluded,
         chunk=config.chunk,
+        matches=matches,
     )
     return solve_problem(problem, config, pixels_before_occlusion=visible_before)
 

@@ -8,7 +8,9 @@ Steps, all from D0, D1 and the flow of one pair:
    motion predicts for each pixel; pixels above ground with a large residual move on their own;
 4. candidates: connected components of moving, non-ground pixels, cut at depth discontinuities,
    then grown over neighbouring non-ground pixels of similar disparity (a car's weakly textured
-   panels carry little flow evidence but share the car's depth);
+   panels carry little flow evidence but share the car's depth); and whole above-ground
+   segments (cut at depth edges) whose *median* residual is above a lower threshold, which finds
+   cars moving slowly relative to the camera;
 5. each candidate gets its own RANSAC motion; a candidate whose motion predicts the same flow
    as the ego motion is static after all and merges back into the background.
 
@@ -42,6 +44,10 @@ class ProposalConfig:
     grow_iterations: int = 8
     grow_disparity_px: float = 1.5
     static_flow_px: float = 1.5
+    segment_flow_residual_px: float = 1.0
+    segment_disparity_residual_px: float = 0.5
+    max_segment_fraction: float = 0.1
+    ego_stride: int = 2
     seed: int = 0
 
 
@@ -79,9 +85,12 @@ class MotionProposals:
                 classes[int(i)] = 'external'
 
         ground = self._ground(x0, ok0, cfg)
+        # The ego motion only seeds the motion test: every other pixel in each direction is plenty.
+        sparse = np.full((h, w), -1, np.int64)
+        sparse[:: cfg.ego_stride, :: cfg.ego_stride] = 0
         bg_problem = build_problem(
             camera=cam,
-            instance_map=torch.as_tensor(np.where(taken, -1, 0)),
+            instance_map=torch.as_tensor(np.where(taken, -1, sparse)),
             instance_ids=[0],
             disparity0=d0,
             valid0=v0,
@@ -119,6 +128,27 @@ class MotionProposals:
                 continue
             region = self._grow(labels == label, d0_np, grow_ok, cfg)
             candidates.append(region)
+        # Objects moving slowly relative to the camera (a car ahead at the ego's speed) leave
+        # per-pixel residuals under the thresholds; their median over a whole above-ground
+        # segment still stands out from the static world's.
+        covered = np.zeros((h, w), bool)
+        for region in candidates:
+            covered |= region
+        seg_mask = (grow_ok & ~edge & ~covered).astype(np.uint8)
+        n_seg, seg_labels, seg_stats, _ = cv2.connectedComponentsWithStats(seg_mask, connectivity=4)
+        flow_res_np, disp_res_np, fv_np = flow_res.numpy(), disp_res.numpy(), fv.numpy()
+        max_area = cfg.max_segment_fraction * h * w
+        for label in range(1, n_seg):
+            area = seg_stats[label, cv2.CC_STAT_AREA]
+            if area < min_area or area > max_area:
+                continue
+            region = seg_labels == label
+            sel = region & fv_np
+            if sel.sum() < min_area // 2:
+                continue
+            if (np.median(flow_res_np[sel]) > cfg.segment_flow_residual_px
+                    or np.median(disp_res_np[sel]) > cfg.segment_disparity_residual_px):
+                candidates.append(region)
         if not candidates:
             return InstanceMap(ids, classes)
 

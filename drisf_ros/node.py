@@ -1,0 +1,747 @@
+"""The ROS 2 node: stereo images in, scene flow, object motions and ego odometry out.
+
+    ros2 run drisf_ros drisf_node --ros-args -p stereo:=sgbm -r left/image_rect:=/cam/left/image_rect
+    .venv/bin/drisf_node --ros-args ...          (same entry point, without ROS tooling)
+
+The node wires; the work is in ``drisf_ros.stream`` (shared with the replay). Input callbacks
+only synchronise and convert (zero-copy where the encoding allows) and hand the newest
+synchronised set to ONE worker thread through a queue that keeps the newest set and counts
+what it drops; the worker pairs the last processed set (t0) with that newest set (t1), runs
+the pipeline and publishes. Topics, types, frames, parameters and QoS: docs/node.md.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import threading
+import time
+from collections import OrderedDict, deque
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+import rclpy
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rclpy.event_handler import SubscriptionEventCallbacks
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+
+from drisf_ros import qos as qos_profiles
+from drisf_ros.frames import StereoFrame
+from drisf_ros.stream import (
+    MAX_INPUT_PIXELS,
+    OUTPUTS,
+    InputError,
+    StreamConfig,
+    StreamProcessor,
+    Topics,
+    diagnostic_array,
+    diagnostic_status,
+    frame_from_messages,
+)
+from drisf_ros.sync import ApproximateTimeSynchronizer, ExactTimeSynchronizer
+from msg_adapters.errors import AdapterError
+from msg_adapters.factory import RCLPY_TYPES
+from msg_adapters.stamps import header_stamp_ns, make_header, ns_to_sec, sec_to_ns
+
+__all__ = ['DrisfNode', 'LatestQueue', 'main']
+
+NODE_NAME = 'drisf_node'
+STEREO_CHOICES = ('auto', 'psmnet', 'sgbm')
+FLOW_CHOICES = ('dis',)
+MATCH_CHOICES = ('none', 'sift', 'orb')
+INSTANCE_CHOICES = ('proposals', 'external', 'none')
+DEVICE_PREFIXES = ('auto', 'cpu', 'cuda')
+# Inputs of the synchroniser, in order.
+LEFT, RIGHT, LEFT_INFO, RIGHT_INFO = range(4)
+INPUT_NAMES = ('left image', 'right image', 'left camera_info', 'right camera_info')
+# The default camera optical frame in base_link, as a quaternion [qx, qy, qz, qw].
+OPTICAL_IN_BODY_QUATERNION = [-0.5, 0.5, -0.5, 0.5]
+
+
+class LatestQueue:
+    """A bounded queue that keeps the newest items: a put beyond ``capacity`` drops the oldest
+    (counted in ``dropped``). Thread-safe; ``get`` waits up to ``timeout`` seconds."""
+
+    def __init__(self, capacity: int = 1) -> None:
+        if capacity < 1:
+            msg = f'queue capacity must be >= 1; got {capacity}'
+            raise ValueError(msg)
+        self._items: deque = deque()
+        self.capacity = capacity
+        self.dropped = 0
+        self.put_count = 0
+        self.max_length = 0
+        self._cond = threading.Condition()
+
+    def put(self, item: Any) -> None:
+        with self._cond:
+            self._items.append(item)
+            self.put_count += 1
+            while len(self._items) > self.capacity:
+                self._items.popleft()
+                self.dropped += 1
+            self.max_length = max(self.max_length, len(self._items))
+            self._cond.notify()
+
+    def get(self, timeout: float) -> Any | None:
+        with self._cond:
+            if not self._items:
+                self._cond.wait(timeout)
+            return self._items.popleft() if self._items else None
+
+    def clear(self) -> int:
+        with self._cond:
+            n = len(self._items)
+            self._items.clear()
+            self.dropped += n
+            return n
+
+    def __len__(self) -> int:
+        with self._cond:
+            return len(self._items)
+
+
+@dataclass
+class _Job:
+    frame: StereoFrame
+    stamp_ns: int
+    received: float  # time.monotonic() when the message completing the set arrived
+
+
+class _Throttle:
+    """At most one log line per key every ``period`` seconds; counts what it held back."""
+
+    def __init__(self, period: float) -> None:
+        self.period = period
+        self._last: dict[str, float] = {}
+        self._held: dict[str, int] = {}
+        self._lock = threading.Lock()
+
+    def __call__(self, key: str) -> int | None:
+        """None to stay quiet, else the number of lines held back since the last one."""
+        now = time.monotonic()
+        with self._lock:
+            last = self._last.get(key)
+            if last is not None and now - last < self.period:
+                self._held[key] = self._held.get(key, 0) + 1
+                return None
+            self._last[key] = now
+            return self._held.pop(key, 0)
+
+
+class _LogAdapter:
+    """The stream core's logger calls, routed to the node's rclpy logger (throttled)."""
+
+    def __init__(self, node: DrisfNode) -> None:
+        self._node = node
+
+    def warning(self, text: str, *args: Any) -> None:
+        self._node._warn('stream', text % args if args else text)
+
+    def info(self, text: str, *args: Any) -> None:
+        self._node.get_logger().info(text % args if args else text)
+
+
+def _descriptor(description: str, *, read_only: bool = False, fmin: float | None = None, fmax: float | None = None,
+                imin: int | None = None, imax: int | None = None, choices: tuple[str, ...] | None = None) -> ParameterDescriptor:
+    d = ParameterDescriptor(description=description, read_only=read_only)
+    if choices:
+        d.additional_constraints = 'one of: ' + ', '.join(choices)
+    if fmin is not None:
+        d.floating_point_range = [FloatingPointRange(from_value=float(fmin), to_value=float(fmax), step=0.0)]
+    if imin is not None:
+        d.integer_range = [IntegerRange(from_value=int(imin), to_value=int(imax), step=1)]
+    return d
+
+
+# name -> (default, descriptor kwargs, restart needed). Read-only ones are set at start only.
+_RESTART = ' (read-only: set at start, e.g. -p name:=value)'
+PARAMETERS: dict[str, tuple[Any, dict[str, Any]]] = {
+    'stereo': ('auto', dict(description='stereo cue provider; auto = psmnet on CUDA, sgbm on CPU' + _RESTART, read_only=True, choices=STEREO_CHOICES)),
+    'flow': ('dis', dict(description='optical-flow provider' + _RESTART, read_only=True, choices=FLOW_CHOICES)),
+    'matches': ('none', dict(description='sparse match provider' + _RESTART, read_only=True, choices=MATCH_CHOICES)),
+    'instances': ('proposals', dict(description='instance provider; external subscribes to the instances topic' + _RESTART, read_only=True, choices=INSTANCE_CHOICES)),
+    'prefer_accuracy': (False, dict(description='auto stereo picks psmnet even on CPU (slow)' + _RESTART, read_only=True)),
+    'device': ('auto', dict(description='torch device: auto, cpu, cuda or cuda:N' + _RESTART, read_only=True)),
+    'dtype': ('float32', dict(description='solver precision: float32 or float64' + _RESTART, read_only=True, choices=('float32', 'float64'))),
+    'processing_scale': (1.0, dict(description='resize the images by this factor before processing (CPU-only vehicles: 0.5)' + _RESTART, read_only=True, fmin=0.1, fmax=1.0)),
+    'rate_cap': (0.0, dict(description='process at most this many sets per second of stamp time (0 = no cap)', fmin=0.0, fmax=1000.0)),
+    'solver.max_iterations': (50, dict(description='Gauss-Newton steps per instance' + _RESTART, read_only=True, imin=1, imax=1000)),
+    'solver.foreground_weights': ([1.0, 1.0, 1.0], dict(description='energy weights [photometric, rigid, flow] of objects' + _RESTART, read_only=True)),
+    'solver.background_weights': ([1.0, 0.0, 0.0], dict(description='energy weights [photometric, rigid, flow] of the background' + _RESTART, read_only=True)),
+    'solver.occlusion_threshold': (30.0, dict(description='occlusion test threshold (px)' + _RESTART, read_only=True, fmin=0.0, fmax=10000.0)),
+    'solver.min_points': (50, dict(description='fewest usable points to solve an instance' + _RESTART, read_only=True, imin=3, imax=10_000_000)),
+    'solver.ransac_restarts': (5, dict(description='RANSAC restarts per instance' + _RESTART, read_only=True, imin=1, imax=100)),
+    'solver.ransac_hypotheses': (128, dict(description='RANSAC hypotheses per restart' + _RESTART, read_only=True, imin=1, imax=100_000)),
+    'sync.mode': ('exact', dict(description='input synchronisation: exact (ExactTime) or approximate' + _RESTART, read_only=True, choices=('exact', 'approximate'))),
+    'sync.queue_size': (10, dict(description='synchroniser queue per input' + _RESTART, read_only=True, imin=1, imax=1000)),
+    'sync.slop': (0.01, dict(description='approximate sync: a set fires when max - min stamp < slop (s)' + _RESTART, read_only=True, fmin=0.0, fmax=10.0)),
+    'compressed': (False, dict(description='subscribe to left/image_rect/compressed and right/image_rect/compressed (CompressedImage)' + _RESTART, read_only=True)),
+    'instances_timeout': (0.2, dict(description='external instances: wait this long (s) for the mask of a set before processing it without', fmin=0.0, fmax=10.0)),
+    'max_pixels': (MAX_INPUT_PIXELS, dict(description='largest accepted input (width x height), checked before allocation' + _RESTART, read_only=True, imin=1, imax=1 << 28)),
+    'max_gap': (1.0, dict(description='largest t1 - t0 (s) that still forms a pair; beyond it the pair resets', fmin=1e-3, fmax=3600.0)),
+    'keep_t0_on_ego_failure': (True, dict(description='after a failed ego solve pair the next set with the same t0')),
+    'frames.camera': ('', dict(description="frame_id of the dense outputs and object motions; '' = the left image header's")),
+    'frames.odom': ('odom', dict(description='odometry frame (REP-105)')),
+    'frames.base': ('base_link', dict(description='vehicle body frame (REP-105)')),
+    'extrinsic.translation': ([0.0, 0.0, 0.0], dict(description='position [x, y, z] (m) of the left camera optical frame in frames.base; a change restarts odometry')),
+    'extrinsic.rotation': (list(OPTICAL_IN_BODY_QUATERNION), dict(description='orientation [qx, qy, qz, qw] of the left camera optical frame in frames.base (default: optical -> body axes); a change restarts odometry')),
+    'points_stride': (1, dict(description='~/points keeps every n-th row and column', imin=1, imax=64)),
+    'torch_threads': (0, dict(description='torch intra-op threads of the worker; 0 = one less than the CPU count (at least 1), '
+                              'so the executor keeps a core' + _RESTART, read_only=True, imin=0, imax=1024)),
+    'queue_size': (1, dict(description='sets waiting for the worker (the newest are kept)' + _RESTART, read_only=True, imin=1, imax=100)),
+    'log_throttle': (5.0, dict(description='at most one warning per kind every this many seconds', fmin=0.0, fmax=3600.0)),
+}
+
+
+def _check_value(name: str, value: Any) -> str | None:
+    """Reason a parameter value is refused, or None."""
+    choices = {'stereo': STEREO_CHOICES, 'flow': FLOW_CHOICES, 'matches': MATCH_CHOICES, 'instances': INSTANCE_CHOICES,
+               'dtype': ('float32', 'float64'), 'sync.mode': ('exact', 'approximate')}
+    if name in choices and value not in choices[name]:
+        return f"{name} must be one of {', '.join(choices[name])}; got '{value}'"
+    if name == 'device' and not (value == 'auto' or value == 'cpu' or value == 'cuda' or (str(value).startswith('cuda:') and str(value)[5:].isdigit())):
+        return f"device must be auto, cpu, cuda or cuda:N; got '{value}'"
+    if name in ('solver.foreground_weights', 'solver.background_weights'):
+        w = list(value)
+        if len(w) != 3 or not all(math.isfinite(x) and x >= 0 for x in w) or not any(x > 0 for x in w):
+            return f'{name} must be 3 finite non-negative weights [photometric, rigid, flow], not all zero; got {w}'
+    if name == 'extrinsic.translation':
+        t = list(value)
+        if len(t) != 3 or not all(math.isfinite(x) for x in t):
+            return f'extrinsic.translation must be 3 finite values [x, y, z] (m); got {t}'
+    if name == 'extrinsic.rotation':
+        q = list(value)
+        if len(q) != 4 or not all(math.isfinite(x) for x in q) or math.sqrt(sum(x * x for x in q)) < 1e-6:
+            return f'extrinsic.rotation must be a quaternion [qx, qy, qz, qw] with a non-zero norm; got {q}'
+    if name in ('frames.odom', 'frames.base') and not str(value):
+        return f'{name} must not be empty'
+    return None
+
+
+def _set_torch_threads(n: int) -> None:
+    # Measured on 2 cores: a solve took 0.4 s with 1 intra-op thread beside a spinning executor and
+    # 3-20 s with 2, the OpenMP team fighting the executor thread for the cores.
+    import torch
+
+    if torch.get_num_threads() != n:
+        torch.set_num_threads(n)
+
+
+def _extrinsic(translation: list[float], quaternion: list[float]) -> np.ndarray:
+    q = np.asarray(quaternion, dtype=np.float64)
+    x, y, z, w = q / np.linalg.norm(q)
+    rot = np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+    out = np.eye(4)
+    out[:3, :3] = rot
+    out[:3, 3] = translation
+    return out
+
+
+class DrisfNode(Node):
+    """Scene flow node (see the module docstring and docs/node.md).
+
+    ``pipeline``: an already built SceneFlowPipeline (or a compatible object) to use instead of
+    building one from the parameters (dependency injection for tests and benchmarks).
+    ``**kwargs`` go to ``rclpy.node.Node`` (``context=``, ``parameter_overrides=``, ...).
+    """
+
+    def __init__(self, node_name: str = NODE_NAME, *, pipeline: Any = None, **kwargs: Any) -> None:
+        super().__init__(node_name, **kwargs)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.add_post_set_parameters_callback(self._after_set_parameters)
+        for name, (default, opts) in PARAMETERS.items():
+            opts = dict(opts)
+            self.declare_parameter(name, default, _descriptor(**opts))
+        p = self._param
+        self._throttle = _Throttle(p('log_throttle'))
+        self.counters: dict[str, int] = {}
+        self._counter_lock = threading.Lock()
+        self.last_warning: dict[str, str] = {}
+        self.warnings_logged: dict[str, int] = {}
+
+        self.torch_threads = self._param('torch_threads') or max(1, (os.cpu_count() or 2) - 1)
+        _set_torch_threads(self.torch_threads)
+        if pipeline is None:
+            pipeline = self._build_pipeline()
+        self.pipeline = pipeline
+        self.processor = StreamProcessor(pipeline, self._stream_config(), topics=Topics('~'), types=RCLPY_TYPES,
+                                         logger=_LogAdapter(self))
+        self.get_logger().info('cue providers: ' + ', '.join(f'{k}={v}' for k, v in pipeline.providers.items()))
+
+        # Synchronisation of the four inputs (and the optional instance masks beside it).
+        queue_size = p('sync.queue_size')
+        if p('sync.mode') == 'exact':
+            self.sync = ExactTimeSynchronizer(4, queue_size, monotonic=True)
+        else:
+            self.sync = ApproximateTimeSynchronizer(4, queue_size, p('sync.slop'), monotonic=True)
+        self._sync_lock = threading.Lock()
+        self._last_fired_ns: list[int | None] = [None] * 4
+        self._last_dispatched_ns: int | None = None
+        self.use_instances = getattr(getattr(pipeline, 'instance_provider', None), 'name', '') == 'external'
+        self._masks: OrderedDict[int, Any] = OrderedDict()
+        self._pending: OrderedDict[int, tuple[tuple, float]] = OrderedDict()
+
+        self.queue = LatestQueue(p('queue_size'))
+        self._input_times: deque[float] = deque(maxlen=30)
+        self._latencies_ms: deque[float] = deque(maxlen=30)
+        self._processed_times: deque[float] = deque(maxlen=30)
+        # One record per processed pair (stamp_ns, latency_ms, wait_ms, publish_ms, pipeline
+        # timings), for benchmarks.
+        self.latency_log: deque[dict[str, Any]] = deque(maxlen=10000)
+        self._reset_requested = threading.Event()
+        self._stop = threading.Event()
+        self._busy = threading.Event()
+
+        self._make_subscriptions()
+        self._make_publishers()
+        from std_srvs.srv import Trigger
+
+        self.reset_service = self.create_service(Trigger, '~/reset', self._on_reset)
+        self.diagnostics_timer = self.create_timer(1.0, self._publish_node_diagnostics)
+        if self.use_instances:
+            self.instances_timer = self.create_timer(0.05, self._expire_pending)
+        self._worker = threading.Thread(target=self._work, name='drisf_worker', daemon=True)
+        self._worker.start()
+
+    # --- parameters ------------------------------------------------------------------------
+
+    def _param(self, name: str) -> Any:
+        value = self.get_parameter(name).value
+        return list(value) if isinstance(value, (tuple, np.ndarray)) or type(value).__name__ == 'array' else value
+
+    def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
+        for param in params:
+            if param.name not in PARAMETERS:
+                continue
+            default = PARAMETERS[param.name][0]
+            value = param.value
+            if isinstance(default, list) and value is not None:
+                value = list(value)
+            reason = _check_value(param.name, value)
+            if reason is not None:
+                return SetParametersResult(successful=False, reason=reason)
+        return SetParametersResult(successful=True)
+
+    def _after_set_parameters(self, params: list[Parameter]) -> None:
+        # The values are stored now; the worker applies them before its next set.
+        if hasattr(self, 'processor') and any(p.name in PARAMETERS for p in params):
+            self._params_changed = True
+
+    def _stream_config(self) -> StreamConfig:
+        p = self._param
+        return StreamConfig(
+            camera_frame=p('frames.camera'),
+            odom_frame=p('frames.odom'),
+            base_frame=p('frames.base'),
+            camera_to_base=_extrinsic(p('extrinsic.translation'), p('extrinsic.rotation')),
+            max_gap=p('max_gap'),
+            keep_t0_on_ego_failure=p('keep_t0_on_ego_failure'),
+            max_pixels=p('max_pixels'),
+            points_stride=p('points_stride'),
+            require_equal_stamps=p('sync.mode') == 'exact',
+        )
+
+    def _build_pipeline(self) -> Any:
+        from drisf_ros.core.solver import SolverConfig
+        from drisf_ros.pipeline import PipelineConfig, SceneFlowPipeline
+
+        p = self._param
+        base = SolverConfig()
+        solver = replace(
+            base,
+            foreground_weights=tuple(p('solver.foreground_weights')),
+            background_weights=tuple(p('solver.background_weights')),
+            occlusion_threshold=p('solver.occlusion_threshold'),
+            min_points=p('solver.min_points'),
+            ransac=replace(base.ransac, restarts=p('solver.ransac_restarts'), hypotheses=p('solver.ransac_hypotheses')),
+            gauss_newton=replace(base.gauss_newton, max_iterations=p('solver.max_iterations')),
+        )
+        config = PipelineConfig(
+            stereo=p('stereo'),
+            flow=p('flow'),
+            matches=p('matches'),
+            instances=p('instances'),
+            prefer_accuracy=p('prefer_accuracy'),
+            device=p('device'),
+            dtype=p('dtype'),
+            processing_scale=p('processing_scale'),
+            torch_threads=self.torch_threads,
+            solver=solver,
+        )
+        return SceneFlowPipeline(config)
+
+    # --- wiring ----------------------------------------------------------------------------
+
+    def _make_subscriptions(self) -> None:
+        from sensor_msgs.msg import CameraInfo, CompressedImage, Image
+
+        compressed = self._param('compressed')
+        image_type = CompressedImage if compressed else Image
+        suffix = '/compressed' if compressed else ''
+        specs = [
+            (LEFT, image_type, 'left/image_rect' + suffix, qos_profiles.IMAGE_QOS),
+            (RIGHT, image_type, 'right/image_rect' + suffix, qos_profiles.IMAGE_QOS),
+            (LEFT_INFO, CameraInfo, 'left/camera_info', qos_profiles.INFO_QOS),
+            (RIGHT_INFO, CameraInfo, 'right/camera_info', qos_profiles.INFO_QOS),
+        ]
+        self.subscriptions_by_input = {}
+        for index, msg_type, topic, profile in specs:
+            self.subscriptions_by_input[index] = self._subscribe(msg_type, topic, profile, lambda m, i=index: self._on_input(i, m))
+        if self.use_instances:
+            self.instances_subscription = self._subscribe(Image, 'instances', qos_profiles.IMAGE_QOS, self._on_instances)
+
+    def _subscribe(self, msg_type: type, topic: str, profile: Any, callback: Any) -> Any:
+        holder: dict[str, Any] = {}
+
+        def incompatible(event: Any) -> None:
+            sub = holder.get('sub')
+            name = sub.topic_name if sub is not None else topic
+            text = qos_profiles.incompatible_qos_message(name, event.last_policy_kind, event.total_count)
+            self._count('incompatible_qos')
+            self.last_warning['incompatible_qos'] = text
+            self.get_logger().error(text)
+
+        sub = self.create_subscription(
+            msg_type,
+            topic,
+            callback,
+            profile,
+            event_callbacks=SubscriptionEventCallbacks(incompatible_qos=incompatible),
+            qos_overriding_options=qos_profiles.overriding_options(),
+        )
+        holder['sub'] = sub
+        return sub
+
+    def _make_publishers(self) -> None:
+        self.topics = Topics('~')
+        self.publishers_by_topic: dict[str, Any] = {}
+        for key, (_, type_name) in OUTPUTS.items():
+            if key == 'diagnostics':
+                continue
+            topic = self.topics.name(key)
+            self.publishers_by_topic[topic] = self.create_publisher(
+                RCLPY_TYPES[type_name], topic, qos_profiles.OUTPUT_QOS, qos_overriding_options=qos_profiles.overriding_options()
+            )
+        self.diagnostics_publisher = self.create_publisher(RCLPY_TYPES['diagnostic_msgs/msg/DiagnosticArray'], '/diagnostics', 10)
+
+    # --- counters and logging --------------------------------------------------------------
+
+    def _count(self, key: str, n: int = 1) -> None:
+        with self._counter_lock:
+            self.counters[key] = self.counters.get(key, 0) + n
+
+    def counter(self, key: str) -> int:
+        """A node counter (bad_input/<kind>, stale_stamps, unmatched, ...) or a processor counter."""
+        with self._counter_lock:
+            if key in self.counters:
+                return self.counters[key]
+        return int(self.processor.counters.get(key, 0))
+
+    def _warn(self, key: str, text: str) -> None:
+        self.last_warning[key] = text
+        held = self._throttle(key)
+        if held is None:
+            return
+        more = f' ({held} similar message(s) held back)' if held else ''
+        self.warnings_logged[key] = self.warnings_logged.get(key, 0) + 1
+        self.get_logger().warning(text + more)
+
+    def _bad_input(self, err: InputError | AdapterError, what: str = 'stereo set') -> None:
+        kind = getattr(err, 'kind', 'input')
+        self._count('bad_input')
+        self._count(f'bad_input/{kind}')
+        self._warn(f'bad_input/{kind}', f'dropped a {what}: {err}')
+
+    # --- input side (executor thread; never blocks on processing) --------------------------
+
+    def _on_input(self, index: int, msg: Any) -> None:
+        now = time.monotonic()
+        try:
+            stamp = header_stamp_ns(msg)
+        except AdapterError as err:
+            self._bad_input(err, INPUT_NAMES[index])
+            return
+        fired: list[tuple] = []
+        with self._sync_lock:
+            last = self._last_fired_ns[index]
+            if last is not None and stamp <= last:
+                if last - stamp > sec_to_ns(self._param('max_gap')):
+                    # Time jumped back (bag loop, simulator restart): start synchronising anew.
+                    self._warn('time_jump', f'{INPUT_NAMES[index]} stamp {ns_to_sec(stamp):.6f} s is '
+                               f'{ns_to_sec(last - stamp):.3f} s before the last set; time jumped back, restarting the synchroniser')
+                    self._count('time_jumps')
+                    self._restart_sync()
+                else:
+                    kind = 'stamp_repeated' if stamp == last else 'stamp_backwards'
+                    self._count('stale_stamps')
+                    self._count(f'bad_input/{kind}')
+                    self._warn(f'bad_input/{kind}', f'dropped a {INPUT_NAMES[index]} stamped {ns_to_sec(stamp):.6f} s: '
+                               f'not after the last synchronised one ({ns_to_sec(last):.6f} s)')
+                    return
+            before = self.sync.dropped
+            fired = self.sync.add(index, stamp, msg)
+            unmatched = self.sync.dropped - before
+            for msgs in fired:
+                self._last_fired_ns = [header_stamp_ns(m) for m in msgs]
+        if unmatched:
+            self._count('unmatched', unmatched)
+            self._warn('unmatched', f'{unmatched} input message(s) never joined a complete set (e.g. a right image with no '
+                       'left, or a missing camera_info) and were dropped')
+        for msgs in fired:
+            self._input_times.append(now)
+            self._on_set(msgs, now)
+
+    def _on_instances(self, msg: Any) -> None:
+        try:
+            stamp = header_stamp_ns(msg)
+        except AdapterError as err:
+            self._bad_input(err, 'instances image')
+            return
+        with self._sync_lock:
+            ready = []
+            if stamp in self._pending:
+                for s in list(self._pending):
+                    if s > stamp:
+                        break
+                    msgs, received = self._pending.pop(s)
+                    ready.append((msgs, received, msg if s == stamp else None))
+            elif self._last_dispatched_ns is None or stamp > self._last_dispatched_ns:
+                self._masks[stamp] = msg
+                while len(self._masks) > 16:
+                    self._masks.popitem(last=False)
+        for msgs, received, mask in ready:
+            if mask is None:
+                self._without_mask(msgs, received)
+            else:
+                self._dispatch(msgs, received, mask)
+
+    def _on_set(self, msgs: tuple, received: float) -> None:
+        if not self.use_instances:
+            self._dispatch(msgs, received, None)
+            return
+        stamp = header_stamp_ns(msgs[LEFT])
+        with self._sync_lock:
+            mask = self._masks.pop(stamp, None)
+            for s in [s for s in self._masks if s < stamp]:
+                del self._masks[s]
+            if mask is None:
+                self._pending[stamp] = (msgs, received)
+                older = []
+            else:
+                # Sets go out in stamp order: older ones still waiting go first, without a mask.
+                older = [self._pending.pop(s) for s in list(self._pending) if s < stamp]
+        for old_msgs, old_received in older:
+            self._without_mask(old_msgs, old_received)
+        if mask is not None:
+            self._dispatch(msgs, received, mask)
+        self._expire_pending()
+
+    def _expire_pending(self) -> None:
+        timeout = self._param('instances_timeout')
+        now = time.monotonic()
+        with self._sync_lock:
+            # Oldest first, so an expired set never waits behind a newer one.
+            expired = [self._pending.pop(s) for s in list(self._pending) if now - self._pending[s][1] >= timeout]
+        for msgs, received in expired:
+            self._without_mask(msgs, received)
+
+    def _without_mask(self, msgs: tuple, received: float) -> None:
+        self._count('instances_missing')
+        self._warn('instances_missing', 'no instances mask arrived for a stereo set in time; processing it without one')
+        self._dispatch(msgs, received, None)
+
+    def _dispatch(self, msgs: tuple, received: float, mask: Any) -> None:
+        stamp = header_stamp_ns(msgs[LEFT])
+        rate_cap = self._param('rate_cap')
+        with self._sync_lock:
+            last = self._last_dispatched_ns
+            if last is not None and stamp <= last:
+                self._count('out_of_order')
+                return
+            if rate_cap > 0 and last is not None and stamp - last < sec_to_ns(1.0 / rate_cap):
+                self._count('rate_capped')
+                return
+            self._last_dispatched_ns = stamp
+        try:
+            frame = frame_from_messages(
+                *msgs,
+                mask,
+                max_pixels=self._param('max_pixels'),
+                require_equal_stamps=self._param('sync.mode') == 'exact',
+            )
+        except InputError as err:
+            with self._sync_lock:
+                if self._last_dispatched_ns == stamp:
+                    self._last_dispatched_ns = last
+            self._bad_input(err)
+            return
+        self._count('dispatched')
+        self.queue.put(_Job(frame, stamp, received))
+
+    # --- worker ----------------------------------------------------------------------------
+
+    def _work(self) -> None:
+        _set_torch_threads(self.torch_threads)
+        while not self._stop.is_set():
+            if self._reset_requested.is_set():
+                self._reset_requested.clear()
+                self.processor.reset()
+                self.get_logger().info('reset: t0 forgotten, odometry restarted')
+            if getattr(self, '_params_changed', False):
+                self._params_changed = False
+                self._apply_parameters()
+            job = self.queue.get(timeout=0.1)
+            if job is None:
+                continue
+            self._busy.set()
+            try:
+                self._process(job)
+            except Exception as err:  # noqa: BLE001 - the worker must outlive any one set
+                self._count('worker_errors')
+                self.get_logger().error(f'processing the set at {ns_to_sec(job.stamp_ns):.6f} s raised {type(err).__name__}: {err}')
+            finally:
+                self._busy.clear()
+
+    def _apply_parameters(self) -> None:
+        config = self._stream_config()
+        self._throttle.period = self._param('log_throttle')
+        if not np.array_equal(config.camera_to_base, self.processor.config.camera_to_base):
+            self.get_logger().info('camera-to-base extrinsic changed: odometry restarts')
+        self.processor.configure(config)
+
+    def _process(self, job: _Job) -> None:
+        started = time.monotonic()
+        points = self.publishers_by_topic[self.topics.name('points')]
+        colour = self.publishers_by_topic[self.topics.name('scene_flow_colour')]
+        out = self.processor.process(
+            job.frame,
+            stamp_ns=job.stamp_ns,
+            with_points=points.get_subscription_count() > 0,
+            with_colour=colour.get_subscription_count() > 0,
+        )
+        publishing = time.monotonic()
+        for topic, msg in out.messages.items():
+            pub = self.publishers_by_topic.get(topic)
+            if pub is not None:
+                pub.publish(msg)
+        done = time.monotonic()
+        if out.kind == 'processed':
+            latency = (done - job.received) * 1e3
+            self._latencies_ms.append(latency)
+            self._processed_times.append(done)
+            self.latency_log.append({
+                'stamp_ns': job.stamp_ns,
+                'latency_ms': latency,
+                'wait_ms': (started - job.received) * 1e3,
+                'publish_ms': (done - publishing) * 1e3,
+                'ego_ok': bool(out.result.ego.ok),
+                **{f'{k}_ms': v for k, v in out.timings_ms.items()},
+                **{f'pipeline.{k}_ms': float(v) for k, v in out.result.timings_ms.items()},
+            })
+        self._count(f'sets/{out.kind}')
+        self._publish_diagnostics(out.status)
+
+    # --- diagnostics and services ----------------------------------------------------------
+
+    @staticmethod
+    def _rate(times: deque) -> float:
+        t = list(times)
+        return (len(t) - 1) / (t[-1] - t[0]) if len(t) >= 2 and t[-1] > t[0] else 0.0
+
+    def node_status(self) -> Any:
+        """DiagnosticStatus of the node: rates, latency, drops, resets, failures, providers."""
+        pc = self.processor.counters
+        lat = list(self._latencies_ms)
+        with self._counter_lock:
+            counters = dict(self.counters)
+        values: dict[str, Any] = {
+            'input_rate_hz': self._rate(self._input_times),
+            'processed_rate_hz': self._rate(self._processed_times),
+            'latency_ms_last': lat[-1] if lat else float('nan'),
+            'latency_ms_mean': float(np.mean(lat)) if lat else float('nan'),
+            'latency_ms_max': max(lat) if lat else float('nan'),
+            'queue_dropped': self.queue.dropped,
+            'queue_length': len(self.queue),
+            'sync_unmatched': counters.get('unmatched', 0),
+            'stale_stamps': counters.get('stale_stamps', 0),
+            'bad_input': counters.get('bad_input', 0),
+            'rate_capped': counters.get('rate_capped', 0),
+            'pairs': pc.get('pairs', 0),
+            'resets': pc.get('resets', 0),
+            'solver_failures.ego': pc.get('ego_failed', 0),
+            'solver_failures.objects': pc.get('objects_failed', 0),
+            'pipeline_errors': pc.get('failed', 0),
+            **{f'provider.{k}': v for k, v in self.pipeline.providers.items()},
+            **{k: v for k, v in counters.items() if k.startswith('bad_input/')},
+        }
+        problems = [k for k in ('bad_input', 'sync_unmatched', 'stale_stamps') if values[k]]
+        level = 1 if problems or pc.get('ego_failed', 0) else 0
+        message = 'running' if not problems else 'running; dropped input: ' + ', '.join(problems)
+        return diagnostic_status(f'{self.get_name()}: node', level, message, values, hardware_id=self.get_fully_qualified_name())
+
+    def _publish_diagnostics(self, pair_status: Any = None) -> None:
+        header = make_header(self.get_clock().now().nanoseconds, '')
+        statuses = [self.node_status()] + ([pair_status] if pair_status is not None else [])
+        self.diagnostics_publisher.publish(diagnostic_array(header, statuses))
+
+    def _publish_node_diagnostics(self) -> None:
+        self._publish_diagnostics(None)
+
+    def _on_reset(self, request: Any, response: Any) -> Any:
+        dropped = self.queue.clear()
+        with self._sync_lock:
+            self._restart_sync()
+        self._reset_requested.set()
+        response.success = True
+        response.message = (
+            f't0 and odometry are forgotten before the next set (queued sets dropped: {dropped}); '
+            'odometry restarts at the identity'
+        )
+        return response
+
+    def _restart_sync(self) -> None:
+        """Forget every queued input and the stamp history (caller holds the sync lock)."""
+        self.sync.clear()
+        self._pending.clear()
+        self._masks.clear()
+        self._last_fired_ns = [None] * 4
+        self._last_dispatched_ns = None
+
+    def idle(self) -> bool:
+        """True when no set is queued or being processed (tests and benchmarks wait on it)."""
+        return len(self.queue) == 0 and not self._busy.is_set() and not self._reset_requested.is_set()
+
+    def destroy_node(self) -> None:
+        self._stop.set()
+        if self._worker.is_alive():
+            self._worker.join(timeout=30.0)
+        super().destroy_node()
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Console script ``drisf_node``: takes the usual ``--ros-args`` (remaps, ``-p name:=value``)."""
+    rclpy.init(args=argv)
+    node = None
+    try:
+        node = DrisfNode()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,69 @@
+"""Geometric + motion instance proposals on synthetic scenes with exact instance maps."""
+
+import numpy as np
+import pytest
+
+from drisf_ros.cues.base import InstanceContext
+from drisf_ros.cues.proposals import MotionProposals
+from drisf_ros.synthetic import make_pair
+
+
+def context_from_pair(pair, external=None) -> InstanceContext:
+    """Ground-truth cues: what a perfect stereo and flow network would give."""
+    flow = np.nan_to_num(pair.flow).astype(np.float32)
+    return InstanceContext(
+        left0=pair.frame0.left, left1=pair.frame1.left, camera=pair.camera,
+        disparity0=pair.disparity0.astype(np.float32), valid0=np.ones(pair.instances.shape, bool),
+        disparity1=pair.disparity1.astype(np.float32), valid1=np.ones(pair.instances.shape, bool),
+        flow=flow, flow_valid=np.isfinite(pair.flow).all(-1), external=external,
+    )
+
+
+def best_iou(ids: np.ndarray, truth: np.ndarray) -> tuple[float, int]:
+    best, best_id = 0.0, 0
+    for i in np.unique(ids):
+        if i == 0:
+            continue
+        iou = ((ids == i) & truth).sum() / ((ids == i) | truth).sum()
+        if iou > best:
+            best, best_id = float(iou), int(i)
+    return best, best_id
+
+
+@pytest.fixture(scope='module', params=[2, 3])
+def pair(request):
+    return make_pair(width=640, height=192, seed=request.param, n_cars=4, car_distance=(10.0, 25.0))
+
+
+def moving_cars(pair, min_pixels=500):
+    ids, counts = np.unique(pair.instances, return_counts=True)
+    return [int(i) for i, n in zip(ids, counts) if i and i not in pair.parked_ids and n >= min_pixels]
+
+
+def test_proposals_find_the_moving_cars_and_leave_parked_ones_in_the_background(pair):
+    result = MotionProposals().instances(context_from_pair(pair))
+    moving = moving_cars(pair)
+    assert moving
+    for car in moving:
+        iou, _ = best_iou(result.ids, pair.instances == car)
+        assert iou > 0.5, (car, iou)
+    for parked in pair.parked_ids:
+        mask = pair.instances == parked
+        if mask.sum() >= 500:
+            # A parked car moves with the static world: it must not become an object.
+            assert (result.ids[mask] > 0).mean() < 0.2, parked
+    assert all(result.classes[i] == 'moving' for i in np.unique(result.ids) if i)
+
+
+def test_a_moving_car_missing_from_the_external_masks_is_still_found(pair):
+    moving = moving_cars(pair)
+    kept, missed = moving[0], moving[-1]
+    if kept == missed:
+        pytest.fail('the scene needs two moving cars for this test')
+    external = np.where(pair.instances == kept, 40, 0).astype(np.int32)
+    result = MotionProposals().instances(context_from_pair(pair, external=external))
+    assert (result.ids[pair.instances == kept] == 40).all()
+    assert result.classes[40] == 'external'
+    iou, found_id = best_iou(result.ids, pair.instances == missed)
+    assert iou > 0.5 and found_id not in (0, 40)
+    assert result.classes[found_id] == 'moving'

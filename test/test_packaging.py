@@ -1,0 +1,53 @@
+"""The package builds with colcon as an ament_python package and exposes the console scripts."""
+
+import shutil
+import subprocess
+import sys
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+PACKAGE_FILES = ['package.xml', 'setup.py', 'setup.cfg', 'resource', 'drisf_ros', 'msg_adapters', 'bags']
+
+
+def test_package_xml_declares_every_ros_message_package_the_code_imports():
+    tree = ET.parse(REPO / 'package.xml')
+    assert tree.getroot().get('format') == '3'
+    assert tree.find('export/build_type').text == 'ament_python'
+    declared = {e.text for e in tree.getroot() if e.tag.endswith('depend')}
+    imported = set()
+    for path in list((REPO / 'drisf_ros').rglob('*.py')) + list((REPO / 'msg_adapters').rglob('*.py')) + list((REPO / 'bags').rglob('*.py')):
+        for line in path.read_text().splitlines():
+            words = line.split()
+            if len(words) >= 2 and words[0] in ('from', 'import') and words[1].split('.')[0].endswith(('_msgs', '_srvs')):
+                imported.add(words[1].split('.')[0])
+            if len(words) >= 2 and words[0] in ('from', 'import') and words[1].split('.')[0] == 'rclpy':
+                imported.add('rclpy')
+    assert imported, 'expected ROS imports in the node'
+    assert imported <= declared, f'imported but not declared in package.xml: {sorted(imported - declared)}'
+
+
+def test_colcon_build_installs_the_ros2_run_entry_points(tmp_path):
+    colcon = Path(sys.executable).parent / 'colcon'
+    if not colcon.exists():
+        pytest.fail(f'colcon is not installed beside {sys.executable}; run `make setup`')
+    src = tmp_path / 'ws' / 'src' / 'drisf_ros'
+    src.mkdir(parents=True)
+    for name in PACKAGE_FILES:
+        item = REPO / name
+        if item.is_dir():
+            shutil.copytree(item, src / name, ignore=shutil.ignore_patterns('__pycache__', '*.mcap', 'sample', 'sample_gt'))
+        else:
+            shutil.copy2(item, src / name)
+    run = subprocess.run(
+        [str(colcon), 'build', '--base-paths', 'src'], cwd=tmp_path / 'ws', capture_output=True, text=True, timeout=300
+    )
+    assert run.returncode == 0, run.stdout + run.stderr
+    lib = tmp_path / 'ws' / 'install' / 'drisf_ros' / 'lib' / 'drisf_ros'
+    for script in ('drisf_node', 'drisf-replay', 'drisf-eval', 'drisf-bench'):
+        assert (lib / script).is_file(), f'{script} missing from {lib}: {sorted(p.name for p in lib.iterdir())}'
+    share = tmp_path / 'ws' / 'install' / 'drisf_ros' / 'share'
+    assert (share / 'drisf_ros' / 'package.xml').is_file()
+    assert (share / 'ament_index' / 'resource_index' / 'packages' / 'drisf_ros').is_file()
