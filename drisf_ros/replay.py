@@ -1,0 +1,786 @@
+"""``drisf-replay``: run the scene-flow pipeline over a bag, bag in, bag out.
+
+    drisf-replay INPUT --out OUTPUT [--force] [--topic-map role=/topic[,role=/topic]] [pipeline options]
+
+INPUT: a rosbag2 bag (mcap or sqlite3 directory, or a bare .mcap/.db3 file) or a ROS 1 ``.bag``,
+with raw ``sensor_msgs/Image`` or ``sensor_msgs/CompressedImage`` (png, jpeg). The stereo topics
+are found by suffix: by default the topics ending in ``left/image_rect``, ``right/image_rect``
+(or those plus ``/compressed``), ``left/camera_info`` and ``right/camera_info``; ``--topic-map``
+names them instead (roles ``left_image``, ``right_image``, ``left_info``, ``right_info``, and the
+optional ``instances`` and ``gt_pose``).
+
+It runs the same code as the node: the four inputs go through the node's synchroniser
+(``drisf_ros.sync``, ExactTime by default, ``--sync approximate --slop S`` as the node's
+parameter), each set is converted by ``drisf_ros.stream.frame_from_messages`` and handed to a
+``drisf_ros.stream.StreamProcessor`` (pairing, odometry, output messages), so every consecutive
+set pair is processed (replay never drops a set: the queue is large and nothing is rate-capped).
+
+OUTPUT: a new rosbag2 mcap holding every output topic of the node under ``/drisf``
+(``/drisf/scene_flow``, ``/drisf/disparity``, ``/drisf/disparity_warped``, ``/drisf/flow``,
+``/drisf/instances``, ``/drisf/points``, ``/drisf/scene_flow_colour``, ``/drisf/objects``,
+``/drisf/objects/motions``, ``/drisf/objects/markers``, ``/drisf/odom``) and ``/diagnostics``,
+each logged at the t1 stamp of its pair. Differences from the live node, for reproducibility:
+the wall-clock ``time_ms.*`` values are left out of the diagnostics (they are in the summary).
+
+Nothing is lost: every set that does not yield outputs gets an error record, a
+``diagnostic_msgs/DiagnosticStatus`` on **``/drisf/errors``** (level WARN or ERROR; ``name`` says
+what: ``drisf_ros replay: <kind>``; values ``kind``, ``stamp_ns``, ``detail``), logged at the
+set's stamp, and a line in the summary. Kinds: ``decode`` (a message does not deserialize),
+``input/<case>`` (frame_from_messages rejected the set: encoding, size_mismatch, camera_info,
+...), ``incomplete`` (a set whose four messages never all arrived, or came too late for the
+monotonic synchroniser), ``reset/<reason>`` (the pair could not be formed: gap,
+stamp_backwards, size_change), ``failed`` (the pipeline raised), ``internal`` (an unexpected
+exception: a bug, with its type and message), ``truncated`` (the input ends early: the record
+says at which byte), ``unreadable`` (the input fails to read further for another reason, e.g.
+corrupt bytes: the record names the last message read), ``interrupted`` (Ctrl-C).
+
+An existing OUTPUT is never replaced without ``--force``. On a damaged input, or on Ctrl-C, the
+output bag is still closed properly, so everything processed before stays readable.
+Same input and settings give byte-identical message data (seeded RANSAC, no wall-clock values).
+
+When the input holds ground-truth camera poses (``/ground_truth/camera_pose``, written by
+``drisf-bags``), the summary also gives the ego-odometry drift per 10 m
+(``drisf_ros.eval.odometry.trajectory_drift``) and per-pair ego motion errors.
+
+Exit status: 0 every set processed; 1 some sets produced error records, or the input was
+truncated; 2 nothing could be done (bad arguments, existing output, unreadable input).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import math
+import sys
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+
+from drisf_ros.stream import (
+    ERROR,
+    WARN,
+    InputError,
+    StreamConfig,
+    StreamProcessor,
+    Topics,
+    diagnostic_status,
+    frame_from_messages,
+)
+from drisf_ros.cues.base import CueError
+from drisf_ros.sync import ApproximateTimeSynchronizer, ExactTimeSynchronizer
+from msg_adapters.bag import BagError, BagReader, BagReadError, BagTruncatedError, BagWriter, looks_like_bag
+from msg_adapters.motion import matrix_from_pose
+from msg_adapters.stamps import header_stamp_ns, ns_to_sec
+
+__all__ = [
+    'OUTPUT_PREFIX',
+    'ERROR_TOPIC',
+    'GT_POSE_TOPIC',
+    'DEFAULT_SUFFIXES',
+    'ROLES',
+    'ReplayError',
+    'ReplayOptions',
+    'TopicRoles',
+    'find_topics',
+    'SetRecord',
+    'ReplaySummary',
+    'Progress',
+    'replay',
+    'camera_trajectory',
+    'main',
+]
+
+LOG = logging.getLogger('drisf_ros.replay')
+
+OUTPUT_PREFIX = '/drisf'
+ERROR_TOPIC = '/drisf/errors'
+GT_POSE_TOPIC = '/ground_truth/camera_pose'
+ERROR_STATUS_NAME = 'drisf_ros replay'
+
+# Role -> default topic suffix (images also match '<suffix>/compressed').
+DEFAULT_SUFFIXES: dict[str, str] = {
+    'left_image': 'left/image_rect',
+    'right_image': 'right/image_rect',
+    'left_info': 'left/camera_info',
+    'right_info': 'right/camera_info',
+}
+ROLES = ('left_image', 'right_image', 'left_info', 'right_info')
+OPTIONAL_ROLES = ('instances', 'gt_pose')
+_IMAGE_TYPES = ('sensor_msgs/msg/Image', 'sensor_msgs/msg/CompressedImage')
+_ROLE_TYPES = {
+    'left_image': _IMAGE_TYPES,
+    'right_image': _IMAGE_TYPES,
+    'left_info': ('sensor_msgs/msg/CameraInfo',),
+    'right_info': ('sensor_msgs/msg/CameraInfo',),
+    'instances': ('sensor_msgs/msg/Image',),
+    'gt_pose': ('geometry_msgs/msg/PoseStamped',),
+}
+
+
+class ReplayError(Exception):
+    """The replay cannot start: bad arguments, topics not found, output exists, input unreadable."""
+
+
+# ---------------------------------------------------------------- topics
+
+
+@dataclass(frozen=True)
+class TopicRoles:
+    left_image: str
+    right_image: str
+    left_info: str
+    right_info: str
+    instances: str | None = None
+    gt_pose: str | None = None
+
+    def inputs(self) -> list[str]:
+        """The four synchronised topics, in sync input order."""
+        return [self.left_image, self.right_image, self.left_info, self.right_info]
+
+
+def _matches(topic: str, suffix: str) -> bool:
+    suffix = suffix.strip('/')
+    return topic.strip('/') == suffix or topic.endswith('/' + suffix)
+
+
+def find_topics(topics: dict[str, str], topic_map: dict[str, str] | None = None, *,
+                suffixes: dict[str, str] | None = None) -> TopicRoles:
+    """Pick the topic of every role from a bag's ``{topic: type}``.
+
+    ``topic_map`` gives a role's topic explicitly; otherwise a role takes the one topic of the
+    right type whose name ends in its suffix (for images also suffix + '/compressed'; raw Image
+    is preferred when both exist in one namespace). ``gt_pose`` defaults to
+    ``/ground_truth/camera_pose`` when present; ``instances`` is only used when mapped.
+    """
+    topic_map = dict(topic_map or {})
+    suffixes = {**DEFAULT_SUFFIXES, **(suffixes or {})}
+    unknown = sorted(set(topic_map) - set(ROLES) - set(OPTIONAL_ROLES))
+    if unknown:
+        msg = f'unknown --topic-map role(s) {unknown}; roles are {", ".join(ROLES + OPTIONAL_ROLES)}'
+        raise ReplayError(msg)
+    listing = ', '.join(f'{t} ({ty})' for t, ty in sorted(topics.items())) or 'none'
+    chosen: dict[str, str | None] = {}
+    for role in ROLES + OPTIONAL_ROLES:
+        if role in topic_map:
+            name = topic_map[role]
+            if name not in topics:
+                msg = f'--topic-map {role}={name}: the bag has no such topic; its topics: {listing}'
+                raise ReplayError(msg)
+            if topics[name] not in _ROLE_TYPES[role]:
+                msg = f'--topic-map {role}={name}: topic has type {topics[name]}; expected {" or ".join(_ROLE_TYPES[role])}'
+                raise ReplayError(msg)
+            chosen[role] = name
+            continue
+        if role == 'instances':
+            chosen[role] = None
+            continue
+        if role == 'gt_pose':
+            chosen[role] = GT_POSE_TOPIC if topics.get(GT_POSE_TOPIC) in _ROLE_TYPES[role] else None
+            continue
+        suffix = suffixes[role]
+        raw = [t for t, ty in topics.items() if ty in _ROLE_TYPES[role] and _matches(t, suffix)]
+        comp = [t for t, ty in topics.items()
+                if ty in _ROLE_TYPES[role] and role.endswith('image') and _matches(t, suffix + '/compressed')]
+        # Raw preferred over the compressed twin of the same namespace.
+        cands = sorted(raw) + [c for c in sorted(comp) if c[: -len('/compressed')] not in raw]
+        if len(cands) != 1:
+            what = 'no topic' if not cands else f'{len(cands)} topics ({", ".join(cands)})'
+            msg = (f'{role}: {what} of type {" or ".join(_ROLE_TYPES[role])} ending in {suffix!r}; '
+                   f'name it with --topic-map {role}=/topic. The bag holds: {listing}')
+            raise ReplayError(msg)
+        chosen[role] = cands[0]
+    return TopicRoles(**chosen)  # type: ignore[arg-type]
+
+
+def _parse_topic_map(items: Iterable[str]) -> dict[str, str]:
+    out: dict[str, str] = {}
+    for item in items:
+        for part in item.split(','):
+            if not part.strip():
+                continue
+            role, sep, topic = part.partition('=')
+            if not sep or not topic.strip():
+                msg = f"--topic-map entries look like role=/topic (e.g. left_image=/cam/left/image_rect); got {part!r}"
+                raise ReplayError(msg)
+            out[role.strip()] = topic.strip()
+    return out
+
+
+# ---------------------------------------------------------------- progress
+
+
+class Progress:
+    """A one-line progress bar on a terminal stream (``\\r`` updates): count, rate, ETA."""
+
+    def __init__(self, total: int | None, *, stream: TextIO | None = None, enabled: bool | None = None,
+                 label: str = 'pairs', min_interval: float = 0.2) -> None:
+        self.total = total
+        self.stream = stream or sys.stderr
+        self.enabled = self.stream.isatty() if enabled is None else enabled
+        self.label = label
+        self.count = 0
+        self.start = time.perf_counter()
+        self._last = 0.0
+        self.min_interval = min_interval
+
+    def line(self) -> str:
+        elapsed = time.perf_counter() - self.start
+        rate = self.count / elapsed if elapsed > 0 else 0.0
+        if self.total:
+            frac = min(1.0, self.count / self.total)
+            bar = '#' * int(round(24 * frac)) + '-' * (24 - int(round(24 * frac)))
+            eta = (self.total - self.count) / rate if rate > 0 else math.inf
+            eta_s = f'{eta:5.0f}s' if math.isfinite(eta) else '    ?s'
+            return f'[{bar}] {self.count}/{self.total} {self.label} {rate:5.2f}/s ETA {eta_s}'
+        return f'{self.count} {self.label} {rate:5.2f}/s {elapsed:6.0f}s'
+
+    def update(self, n: int = 1) -> None:
+        self.count += n
+        now = time.perf_counter()
+        if self.enabled and (now - self._last >= self.min_interval or (self.total and self.count >= self.total)):
+            self._last = now
+            self.stream.write('\r' + self.line())
+            self.stream.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            self.stream.write('\r' + self.line() + '\n')
+            self.stream.flush()
+
+
+# ---------------------------------------------------------------- summary
+
+
+@dataclass
+class SetRecord:
+    """What one stereo set (or one problem) came to. ``kind``: 'primed', 'processed', or an error kind."""
+
+    stamp_ns: int | None
+    kind: str
+    detail: str = ''
+    stamp0_ns: int | None = None
+    ego_ok: bool | None = None
+    objects: list[int] = field(default_factory=list)
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def is_error(self) -> bool:
+        return self.kind not in ('primed', 'processed')
+
+
+@dataclass
+class ReplaySummary:
+    input: str
+    output: str
+    topics: TopicRoles | None = None
+    records: list[SetRecord] = field(default_factory=list)
+    sets: int = 0  # complete stereo sets out of the synchroniser
+    messages_read: int = 0
+    written: dict[str, int] = field(default_factory=dict)
+    largest_message: int = 0
+    wall_s: float = 0.0
+    process_s: float = 0.0
+    providers: dict[str, str] = field(default_factory=dict)
+    counters: dict[str, int] = field(default_factory=dict)
+    truncated: str | None = None
+    interrupted: bool = False
+    trajectory: list[tuple[int, np.ndarray]] = field(default_factory=list)  # (stamp_ns, camera pose in cam of set 0)
+    gt_poses: dict[int, np.ndarray] = field(default_factory=dict)
+    drift: dict[str, float] | None = None
+    ego_errors: list[dict[str, float]] = field(default_factory=list)
+
+    @property
+    def pairs(self) -> int:
+        return sum(r.kind == 'processed' for r in self.records)
+
+    @property
+    def errors(self) -> list[SetRecord]:
+        return [r for r in self.records if r.is_error]
+
+    @property
+    def pairs_per_s(self) -> float:
+        return self.pairs / self.process_s if self.process_s > 0 else 0.0
+
+    def to_json(self) -> dict[str, Any]:
+        def rec(r: SetRecord) -> dict[str, Any]:
+            return {k: v for k, v in dataclasses.asdict(r).items() if v not in (None, '', [], {})}
+
+        return {
+            'input': self.input,
+            'output': self.output,
+            'topics': dataclasses.asdict(self.topics) if self.topics else None,
+            'sets': self.sets,
+            'pairs': self.pairs,
+            'errors': len(self.errors),
+            'error_kinds': _count(r.kind for r in self.errors),
+            'ego_failed': sum(r.kind == 'processed' and r.ego_ok is False for r in self.records),
+            'messages_read': self.messages_read,
+            'written': self.written,
+            'largest_message_bytes': self.largest_message,
+            'wall_s': self.wall_s,
+            'process_s': self.process_s,
+            'pairs_per_s': self.pairs_per_s,
+            'mean_timings_ms': _mean_timings(self.records),
+            'providers': self.providers,
+            'counters': self.counters,
+            'truncated': self.truncated,
+            'interrupted': self.interrupted,
+            'drift': self.drift,
+            'ego_errors': self.ego_errors,
+            'trajectory': [{'stamp_ns': s, 'pose': p.reshape(-1).tolist()} for s, p in self.trajectory],
+            'records': [rec(r) for r in self.records],
+        }
+
+    def report(self) -> str:
+        lines = [f'replayed {self.input} -> {self.output}']
+        if self.topics:
+            t = self.topics
+            lines.append(f'  inputs: {t.left_image}, {t.right_image}, {t.left_info}, {t.right_info}'
+                         + (f'; instances {t.instances}' if t.instances else '')
+                         + (f'; ground truth {t.gt_pose}' if t.gt_pose else ''))
+        if self.providers:
+            lines.append('  providers: ' + ', '.join(f'{k}={v}' for k, v in self.providers.items()))
+        ego_failed = sum(r.kind == 'processed' and r.ego_ok is False for r in self.records)
+        lines.append(f'  {self.sets} stereo sets, {self.pairs} pairs processed ({ego_failed} with a failed ego solve), '
+                     f'{len(self.errors)} error records on {ERROR_TOPIC}')
+        for kind, n in _count(r.kind for r in self.errors).items():
+            first = next(r for r in self.errors if r.kind == kind)
+            lines.append(f'    {kind}: {n} (first: {first.detail[:160]})')
+        lines.append(f'  {sum(self.written.values())} messages written on {len(self.written)} topics; '
+                     f'largest {self.largest_message / 1e6:.2f} MB')
+        timing = _mean_timings(self.records)
+        if self.pairs:
+            lines.append(f'  speed: {self.pairs_per_s:.2f} pairs/s ({self.process_s:.1f} s processing, {self.wall_s:.1f} s in all); '
+                         'mean ms: ' + ', '.join(f'{k} {v:.0f}' for k, v in timing.items()))
+        if self.drift is not None:
+            d = self.drift
+            if d.get('segments', 0) > 0:
+                lines.append(f'  ego odometry drift per {d["length_m"]:.0f} m: {d["t_err_m"]:.3f} m ({d["t_err_pct"]:.2f} %), '
+                             f'{d["r_err_deg"]:.3f} deg over {int(d["segments"])} segments of a {d["path_m"]:.1f} m path')
+            else:
+                lines.append(f'  ego odometry: path {d["path_m"]:.1f} m is shorter than {d["length_m"]:.0f} m: no drift '
+                             f'segment; final position error {d["final_t_err_m"]:.3f} m')
+            if self.ego_errors:
+                t_err = np.array([e['t_err_m'] for e in self.ego_errors])
+                r_err = np.array([e['r_err_deg'] for e in self.ego_errors])
+                lines.append(f'  per-pair ego motion error: mean {t_err.mean():.4f} m, {r_err.mean():.4f} deg; '
+                             f'max {t_err.max():.4f} m, {r_err.max():.4f} deg ({len(t_err)} pairs)')
+        if self.truncated:
+            lines.append(f'  INPUT TRUNCATED: {self.truncated}')
+        if self.interrupted:
+            lines.append('  INTERRUPTED: the output holds what was processed before')
+        return '\n'.join(lines)
+
+
+def _count(items: Iterable[str]) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for k in items:
+        out[k] = out.get(k, 0) + 1
+    return out
+
+
+def _mean_timings(records: list[SetRecord]) -> dict[str, float]:
+    keys: dict[str, list[float]] = {}
+    for r in records:
+        for k, v in r.timings_ms.items():
+            keys.setdefault(k, []).append(v)
+    return {k: float(np.mean(v)) for k, v in keys.items()}
+
+
+def camera_trajectory(odom_poses: list[tuple[int, np.ndarray]], camera_to_base: np.ndarray) -> list[tuple[int, np.ndarray]]:
+    """odom -> base_link poses (odom = base_link of the first set) -> left camera poses in the first camera.
+
+    C_k = X^-1 O_k X with X the pose of the camera in base_link (O_0 = I gives C_0 = I).
+    """
+    x = np.asarray(camera_to_base, dtype=np.float64)
+    x_inv = np.linalg.inv(x)
+    return [(s, x_inv @ p @ x) for s, p in odom_poses]
+
+
+def _evaluate_ground_truth(summary: ReplaySummary, first_stamp: int | None,
+                           ego_motions: list[tuple[SetRecord, np.ndarray]]) -> None:
+    """Drift per 10 m over the frames that have both an estimate and a GT pose; per-pair ego errors."""
+    from drisf_ros.eval.metrics import rigid_motion_errors
+    from drisf_ros.eval.odometry import trajectory_drift
+
+    gt = summary.gt_poses
+    if not gt or first_stamp is None or first_stamp not in gt:
+        return
+    est = [(s, p) for s, p in summary.trajectory if s in gt]
+    if len(est) < 2:
+        return
+    # GT re-based on the first replayed set, where the estimate starts at the identity.
+    base = np.linalg.inv(gt[first_stamp])
+    est_poses = np.stack([p for _, p in est])
+    gt_poses = np.stack([base @ gt[s] for s, _ in est])
+    summary.drift = trajectory_drift(est_poses, gt_poses, length=10.0)
+    summary.drift['frames'] = float(len(est))
+    # Per pair: the estimate E against the GT relative pose between the pair's stamps.
+    for rec, motion in ego_motions:
+        if rec.stamp0_ns in gt and rec.stamp_ns in gt:
+            e_gt = np.linalg.inv(gt[rec.stamp0_ns]) @ gt[rec.stamp_ns]
+            t_err, r_err = rigid_motion_errors(motion, e_gt)
+            summary.ego_errors.append({'stamp0_ns': rec.stamp0_ns, 'stamp1_ns': rec.stamp_ns, 't_err_m': float(t_err),
+                                       'r_err_deg': float(r_err), 'gt_step_m': float(np.linalg.norm(e_gt[:3, 3]))})
+
+
+# ---------------------------------------------------------------- replay
+
+
+@dataclass
+class ReplayOptions:
+    """How the replay reads and writes (the pipeline and stream have their own configs)."""
+
+    topic_map: dict[str, str] = field(default_factory=dict)
+    sync: str = 'exact'  # or 'approximate'
+    slop: float = 0.01  # s, approximate sync
+    queue_size: int = 100  # sets per input the synchroniser holds
+    with_points: bool = True
+    with_colour: bool = True
+    force: bool = False
+    progress: bool | None = None  # None: when stderr is a terminal
+    max_sets: int | None = None  # stop after this many sets (None: all)
+    prefix: str = OUTPUT_PREFIX  # output topic namespace (the node's is its name, /drisf_node)
+
+
+def _strip_timings(msg: Any) -> Any:
+    """A DiagnosticArray without its wall-clock ``time_ms.*`` values (they would break determinism)."""
+    statuses = [dataclasses.replace(s, values=[kv for kv in s.values if not str(kv.key).startswith('time_ms.')])
+                for s in msg.status]
+    return dataclasses.replace(msg, status=statuses)
+
+
+class _Bookkeeper:
+    """Which messages of which stamps arrived, to report every set that never fired (nothing lost)."""
+
+    def __init__(self, n_inputs: int, names: list[str]) -> None:
+        self.names = names
+        self.pending: list[dict[int, int]] = [{} for _ in range(n_inputs)]  # stamp -> log time
+
+    def seen(self, index: int, stamp: int, log_time: int) -> None:
+        self.pending[index][stamp] = log_time
+
+    def fired(self, stamps: list[int]) -> list[tuple[int, str]]:
+        """Remove the fired stamps; return (stamp, detail) of sets now dead (older than the fired ones)."""
+        for q, s in zip(self.pending, stamps):
+            q.pop(s, None)
+        dead: dict[int, list[str]] = {}
+        for i, (q, s) in enumerate(zip(self.pending, stamps)):
+            for old in [t for t in q if t <= s]:
+                del q[old]
+                dead.setdefault(old, []).append(self.names[i])
+        return [(s, self._detail(s, have)) for s, have in sorted(dead.items())]
+
+    def rest(self) -> list[tuple[int, str]]:
+        left: dict[int, list[str]] = {}
+        for i, q in enumerate(self.pending):
+            for s in q:
+                left.setdefault(s, []).append(self.names[i])
+            q.clear()
+        return [(s, self._detail(s, have)) for s, have in sorted(left.items())]
+
+    def _detail(self, stamp: int, have: list[str]) -> str:
+        lacks = [n for n in self.names if n not in have]
+        return (f'stereo set at stamp {ns_to_sec(stamp):.9f} s never completed: it has {", ".join(have)} '
+                f'but lacks {", ".join(lacks) or "nothing (it arrived after a newer set fired)"}')
+
+
+def replay(input_path: str | Path, output_path: str | Path, *, pipeline_config: Any = None,
+           stream_config: StreamConfig | None = None, options: ReplayOptions | None = None,
+           pipeline: Any = None, log: Callable[[str], None] | None = None) -> ReplaySummary:
+    """Replay ``input_path`` into a new mcap bag ``output_path`` (see the module doc).
+
+    ``pipeline``: an existing SceneFlowPipeline (else one is built from ``pipeline_config``).
+    Raises ReplayError when it cannot start; per-set problems become error records.
+    """
+    from drisf_ros.pipeline import PipelineConfig, SceneFlowPipeline
+
+    options = options or ReplayOptions()
+    stream_config = stream_config or StreamConfig()
+    log = log or (lambda text: print(text, file=sys.stderr))
+    input_path, output_path = Path(input_path), Path(output_path)
+    wall0 = time.perf_counter()
+    if not input_path.exists():
+        msg = f'input {input_path} does not exist'
+        raise ReplayError(msg)
+    if output_path.resolve() == input_path.resolve():
+        msg = f'output {output_path} is the input bag'
+        raise ReplayError(msg)
+    if output_path.exists() and not options.force:
+        msg = f'output {output_path} exists already; not overwriting it (use --force to replace it)'
+        raise ReplayError(msg)
+    if output_path.exists() and not looks_like_bag(output_path):
+        msg = f'output {output_path} exists and is not a bag; refusing to replace it even with --force'
+        raise ReplayError(msg)
+    if options.sync not in ('exact', 'approximate'):
+        msg = f"sync must be 'exact' or 'approximate'; got {options.sync!r}"
+        raise ReplayError(msg)
+
+    try:
+        reader = BagReader(input_path).open()
+    except BagError as err:
+        raise ReplayError(str(err)) from err
+    summary = ReplaySummary(str(input_path), str(output_path))
+    try:
+        roles = find_topics(reader.topics, options.topic_map)
+        summary.topics = roles
+        if reader.recovered:
+            log(f'drisf-replay: {input_path}: {reader.recovered}')
+        if pipeline is None:
+            cfg = pipeline_config or PipelineConfig()
+            if roles.instances and cfg.instances == 'proposals':
+                cfg = dataclasses.replace(cfg, instances='external')
+            try:
+                pipeline = SceneFlowPipeline(cfg)
+            except (CueError, ValueError, RuntimeError, KeyError) as err:
+                msg = f'cannot build the pipeline ({cfg.stereo}/{cfg.flow}/{cfg.instances} on {cfg.device}): {err}'
+                raise ReplayError(msg) from err
+        summary.providers = dict(pipeline.providers)
+        writer = BagWriter(output_path, storage='mcap', overwrite=options.force)
+        try:
+            writer.open()
+        except BagError as err:
+            raise ReplayError(str(err)) from err
+        try:
+            _run(reader, writer, roles, pipeline, stream_config, options, summary, log)
+        finally:
+            writer.close()
+            summary.written = dict(writer.counts)
+            summary.largest_message = writer.largest_message
+    finally:
+        reader.close()
+    summary.wall_s = time.perf_counter() - wall0
+    return summary
+
+
+def _run(reader: BagReader, writer: BagWriter, roles: TopicRoles, pipeline: Any, stream_config: StreamConfig,
+         options: ReplayOptions, summary: ReplaySummary, log: Callable[[str], None]) -> None:
+    types = writer.typestore.types
+    topics = Topics(prefix=options.prefix)
+    error_topic = options.prefix.rstrip('/') + '/errors'  # ERROR_TOPIC with the default prefix
+    processor = StreamProcessor(pipeline, stream_config, topics=topics, types=types, logger=LOG)
+    inputs = roles.inputs()
+    index_of = {t: i for i, t in enumerate(inputs)}
+    if options.sync == 'exact':
+        sync: Any = ExactTimeSynchronizer(4, options.queue_size, monotonic=True)
+    else:
+        sync = ApproximateTimeSynchronizer(4, options.queue_size, options.slop, monotonic=True)
+    book = _Bookkeeper(4, ['left image', 'right image', 'left camera_info', 'right camera_info'])
+    instances: dict[int, Any] = {}
+    wanted = inputs + [t for t in (roles.instances, roles.gt_pose) if t]
+    total = reader.counts.get(roles.left_image)
+    if options.max_sets is not None and total is not None:
+        total = min(total, options.max_sets)
+    progress = Progress(max(0, total - 1) if total else None, enabled=options.progress)
+    odom_poses: list[tuple[int, np.ndarray]] = []
+    ego_motions: list[tuple[SetRecord, np.ndarray]] = []
+    first_stamp: list[int] = []
+    sets_done = 0
+
+    def error(kind: str, stamp: int | None, detail: str, log_time: int | None = None, level: int = ERROR) -> None:
+        rec = SetRecord(stamp, kind, detail)
+        summary.records.append(rec)
+        values = {'kind': kind, 'stamp_ns': '' if stamp is None else stamp, 'detail': detail}
+        status = diagnostic_status(f'{ERROR_STATUS_NAME}: {kind}', level, detail, values, types=types)
+        when = log_time if log_time is not None else (stamp if stamp is not None else 0)
+        writer.write(error_topic, status, when)
+
+    def handle_set(msgs: tuple[Any, ...], stamp: int) -> None:
+        nonlocal sets_done
+        sets_done += 1
+        try:
+            frame = frame_from_messages(*msgs, instances.pop(stamp, None) if roles.instances else None,
+                                        require_equal_stamps=stream_config.require_equal_stamps
+                                        and options.sync == 'exact')
+        except InputError as err:
+            error(f'input/{err.kind}', stamp, str(err))
+            return
+        t = time.perf_counter()
+        out = processor.process(frame, stamp_ns=stamp, with_points=options.with_points,
+                                with_colour=options.with_colour)
+        summary.process_s += time.perf_counter() - t
+        if out.kind == 'primed':
+            summary.records.append(SetRecord(stamp, 'primed'))
+            first_stamp.append(stamp)
+            odom_poses.append((stamp, np.eye(4)))
+            return
+        if out.kind in ('reset', 'failed'):
+            kind = f'reset/{out.reason}' if out.kind == 'reset' else 'failed'
+            error(kind, stamp, out.reason if out.kind == 'failed' else str(out.status.message),
+                  level=WARN if out.kind == 'reset' else ERROR)
+            summary.records[-1].stamp0_ns = out.stamp0_ns
+            progress.update()
+            return
+        result = out.result
+        rec = SetRecord(stamp, 'processed', stamp0_ns=out.stamp0_ns, ego_ok=bool(result.ego.ok),
+                        objects=[int(o.instance_id) for o in result.objects if o.ok],
+                        timings_ms={k: float(v) for k, v in result.timings_ms.items()})
+        summary.records.append(rec)
+        if result.ego.ok:
+            ego_motions.append((rec, np.asarray(result.ego.motion, dtype=np.float64)))
+        if out.odometry is not None:
+            odom_poses.append((stamp, np.asarray(out.odometry.pose, dtype=np.float64)))
+        for topic, msg in out.messages.items():
+            if topic == topics.diagnostics:
+                msg = _strip_timings(msg)
+            writer.write(topic, msg, stamp)
+        progress.update()
+
+    try:
+        for m in reader.messages(wanted):
+            summary.messages_read += 1
+            try:
+                msg = reader.deserialize(m)
+            except BagReadError as err:
+                error('decode', None, str(err), log_time=m.timestamp)
+                continue
+            if m.topic == roles.gt_pose:
+                try:
+                    summary.gt_poses[header_stamp_ns(msg)] = matrix_from_pose(msg.pose)
+                except Exception as err:  # noqa: BLE001 - a bad GT message is reported, not fatal
+                    error('decode', None, f'ground-truth pose on {m.topic}: {err}', log_time=m.timestamp)
+                continue
+            try:
+                stamp = header_stamp_ns(msg)
+            except Exception as err:  # noqa: BLE001
+                error('decode', None, f'{m.topic}: message {m.index} has no usable header stamp: {err}',
+                      log_time=m.timestamp)
+                continue
+            if m.topic == roles.instances:
+                instances[stamp] = msg
+                continue
+            idx = index_of[m.topic]
+            book.seen(idx, stamp, m.timestamp)
+            for fired in sync.add(idx, stamp, msg):
+                stamps = [header_stamp_ns(x) for x in fired]
+                for dead_stamp, detail in book.fired(stamps):
+                    error('incomplete', dead_stamp, detail)
+                try:
+                    handle_set(fired, stamps[0])
+                except BagError:
+                    raise
+                except Exception as err:  # noqa: BLE001 - recorded in the bag and the summary, replay goes on
+                    LOG.exception('internal error on the set at %s', stamps[0])
+                    error('internal', stamps[0], f'{type(err).__name__}: {err}')
+            if options.max_sets is not None and sets_done >= options.max_sets:
+                break
+    except BagTruncatedError as err:
+        summary.truncated = str(err)
+        error('truncated', None, str(err), log_time=max((s for s, _ in odom_poses), default=0))
+    except BagReadError as err:
+        summary.truncated = str(err)
+        error('unreadable', None, str(err), log_time=max((s for s, _ in odom_poses), default=0))
+    except KeyboardInterrupt:
+        summary.interrupted = True
+        error('interrupted', None, 'the replay was interrupted (Ctrl-C)', log_time=max((s for s, _ in odom_poses), default=0))
+    finally:
+        progress.close()
+    if options.max_sets is None or sets_done < options.max_sets:
+        for stamp, detail in book.rest():
+            error('incomplete', stamp, detail)
+    summary.counters = dict(processor.counters)
+    summary.sets = sets_done
+    summary.trajectory = camera_trajectory(odom_poses, stream_config.camera_to_base)
+    _evaluate_ground_truth(summary, first_stamp[0] if first_stamp else None, ego_motions)
+
+
+# ---------------------------------------------------------------- CLI
+
+
+def add_pipeline_arguments(ap: argparse.ArgumentParser) -> None:
+    """The pipeline options shared by drisf-replay and drisf-demo."""
+    g = ap.add_argument_group('pipeline')
+    g.add_argument('--stereo', default='auto', help="stereo provider: auto (PSM-Net on CUDA, SGBM on CPU), sgbm, psmnet")
+    g.add_argument('--flow', default='dis', help='flow provider (dis)')
+    g.add_argument('--matches', default='none', help='sparse matches: none, sift, orb')
+    g.add_argument('--instances', default='proposals', help='instances: proposals, external, none')
+    g.add_argument('--device', default='auto', help='torch device: auto, cpu, cuda')
+    g.add_argument('--processing-scale', type=float, default=1.0, help='resize images before processing (e.g. 0.5)')
+    g.add_argument('--gn-iterations', type=int, default=None, help='Gauss-Newton iteration cap (default: the solver default, 50)')
+    g.add_argument('--prefer-accuracy', action='store_true', help='PSM-Net stereo even on CPU (slow)')
+
+
+def pipeline_config_from_args(args: argparse.Namespace) -> Any:
+    from drisf_ros.core.solver import SolverConfig
+    from drisf_ros.pipeline import PipelineConfig
+
+    solver = SolverConfig()
+    if args.gn_iterations is not None:
+        if args.gn_iterations < 1:
+            msg = f'--gn-iterations must be >= 1; got {args.gn_iterations}'
+            raise ReplayError(msg)
+        solver = dataclasses.replace(solver, gauss_newton=dataclasses.replace(solver.gauss_newton,
+                                                                            max_iterations=args.gn_iterations))
+    if not 0.05 <= args.processing_scale <= 4.0:
+        msg = f'--processing-scale must be in [0.05, 4]; got {args.processing_scale}'
+        raise ReplayError(msg)
+    return PipelineConfig(stereo=args.stereo, flow=args.flow, matches=args.matches, instances=args.instances,
+                          device=args.device, processing_scale=args.processing_scale,
+                          prefer_accuracy=args.prefer_accuracy, solver=solver)
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog='drisf-replay', description=__doc__.split('\n\n')[0].replace('``', ''),
+                                 formatter_class=argparse.RawDescriptionHelpFormatter,
+                                 epilog=f'Error records: diagnostic_msgs/DiagnosticStatus on {ERROR_TOPIC}. '
+                                        'Exit status 0 all processed, 1 error records or truncated input, 2 could not run.')
+    ap.add_argument('input', type=Path, help='input bag: rosbag2 folder, .mcap, .db3 or ROS 1 .bag')
+    ap.add_argument('--out', '-o', type=Path, required=True, help='output rosbag2 mcap folder (must not exist)')
+    ap.add_argument('--force', action='store_true', help='replace an existing output bag')
+    ap.add_argument('--topic-map', action='append', default=[], metavar='ROLE=TOPIC[,ROLE=TOPIC...]',
+                    help=('name input topics (repeatable, or comma-separated); roles: left_image, right_image, '
+                          'left_info, right_info, instances, gt_pose'))
+    ap.add_argument('--sync', choices=('exact', 'approximate'), default='exact', help='synchroniser policy (as the node)')
+    ap.add_argument('--slop', type=float, default=0.01, help='approximate sync slop (s)')
+    ap.add_argument('--queue-size', type=int, default=100, help='synchroniser queue per input (sets)')
+    ap.add_argument('--max-gap', type=float, default=1.0, help='largest t1 - t0 (s) forming a pair')
+    ap.add_argument('--no-points', action='store_true', help='do not write /drisf/points (the largest output)')
+    ap.add_argument('--points-stride', type=int, default=1, help='keep every n-th row/column in /drisf/points')
+    ap.add_argument('--no-colour', action='store_true', help='do not write /drisf/scene_flow_colour')
+    ap.add_argument('--max-sets', type=int, default=None, help='stop after this many stereo sets')
+    ap.add_argument('--prefix', default=OUTPUT_PREFIX, help=f'output topic namespace (default {OUTPUT_PREFIX}; the node publishes under /drisf_node)')
+    ap.add_argument('--summary-json', type=Path, default=None, help='also write the summary as JSON here')
+    ap.add_argument('--progress', dest='progress', action='store_true', default=None, help='progress bar even without a terminal')
+    ap.add_argument('--no-progress', dest='progress', action='store_false', help='no progress bar')
+    ap.add_argument('--quiet', '-q', action='store_true', help='print only errors')
+    add_pipeline_arguments(ap)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    logging.basicConfig(level=logging.ERROR if args.quiet else logging.WARNING, format='%(levelname)s %(name)s: %(message)s')
+    try:
+        options = ReplayOptions(topic_map=_parse_topic_map(args.topic_map), sync=args.sync, slop=args.slop,
+                                queue_size=args.queue_size, with_points=not args.no_points,
+                                with_colour=not args.no_colour, force=args.force, progress=args.progress,
+                                max_sets=args.max_sets, prefix=args.prefix)
+        try:
+            stream_config = StreamConfig(max_gap=args.max_gap, points_stride=args.points_stride)
+        except ValueError as err:
+            raise ReplayError(str(err)) from err
+        summary = replay(args.input, args.out, pipeline_config=pipeline_config_from_args(args),
+                         stream_config=stream_config, options=options)
+    except ReplayError as err:
+        print(f'drisf-replay: error: {err}', file=sys.stderr)
+        return 2
+    if not args.quiet:
+        print(summary.report())
+    if args.summary_json:
+        args.summary_json.parent.mkdir(parents=True, exist_ok=True)
+        args.summary_json.write_text(json.dumps(summary.to_json(), indent=1) + '\n')
+    if summary.truncated or summary.interrupted or summary.errors:
+        if args.quiet:
+            print(f'drisf-replay: {len(summary.errors)} error records (see {ERROR_TOPIC})', file=sys.stderr)
+        return 130 if summary.interrupted else 1
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,89 @@
+"""drisf-demo: instance matching, the end-to-end demo on a small bag, and the committed sample."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from bags.tools import SAMPLE_BAG, SAMPLE_GT, SAMPLE_OPTIONS, load_ground_truth, write_synthetic
+from drisf_ros.demo import match_instances
+from drisf_ros.demo import main as demo_main
+from msg_adapters.bag import open_bag
+
+
+def test_match_instances_is_greedy_one_to_one_by_iou():
+    gt = np.zeros((10, 20), np.int64)
+    gt[2:6, 2:6] = 7  # 16 px
+    gt[2:6, 10:18] = 9  # 32 px
+    est = np.zeros_like(gt)
+    est[2:6, 3:6] = 1  # inside 7: IoU 12/16
+    est[2:6, 10:14] = 2  # half of 9: IoU 16/32
+    est[2:6, 14:18] = 3  # other half of 9: IoU 16/32, loses the tie to id 2
+    est[8:10, 0:2] = 4  # matches nothing
+    assert match_instances(est, gt) == [(1, 7, 0.75), (2, 9, 0.5)]
+    assert match_instances(est, gt, iou_min=0.6) == [(1, 7, 0.75)]
+    with pytest.raises(ValueError, match='differ in size'):
+        match_instances(est[:5], gt)
+
+
+def test_demo_replays_scores_and_draws(tmp_path, capsys):
+    write_synthetic(tmp_path / 'bag', n_frames=3, width=256, height=80, seed=7, n_cars=4, n_parked=1,
+                    dense='instances')
+    out = tmp_path / 'demo'
+    rc = demo_main(['--bag', str(tmp_path / 'bag'), '--out', str(out), '--stereo', 'sgbm', '--device', 'cpu',
+                    '--gn-iterations', '5', '--pictures', '0,1,5', '--no-progress'])
+    text = capsys.readouterr().out
+    assert rc == 0
+    for name in ('summary.json', 'trajectory.png', 'pair_00.png', 'pair_01.png'):
+        assert (out / name).is_file(), name
+    assert not (out / 'pair_05.png').exists()  # no such pair
+    assert cv2.imread(str(out / 'trajectory.png')).shape == (800, 800, 3)
+    doc = json.loads((out / 'summary.json').read_text())
+    assert doc['replay']['pairs'] == 2 and doc['frames_with_odometry'] == 3
+    assert len(doc['ego_pairs']) == 2 and all(e['t_err_m'] < 0.05 for e in doc['ego_pairs'])
+    # The nearest moving car is matched in both pairs and its motion scored.
+    car = [o for o in doc['objects'] if o['gt_id'] == 2]
+    assert [o['matched'] for o in car] == [True, True] and all(o['t_err_m'] < 0.6 for o in car)
+    assert 'world-motion error at the object centroid' in text and str(out / 'summary.json') in text
+    with open_bag(out / 'replay') as bag:
+        assert bag.counts['/drisf/odom'] == 2
+    # Run again (cheaply): the demo replaces its own replay bag.
+    assert demo_main(['--bag', str(tmp_path / 'bag'), '--out', str(out), '--stereo', 'sgbm', '--device', 'cpu',
+                      '--instances', 'none', '--gn-iterations', '2', '--pictures', '', '--no-progress',
+                      '--max-sets', '2']) == 0
+    assert json.loads((out / 'summary.json').read_text())['replay']['pairs'] == 1
+
+
+def test_demo_reports_a_missing_sample(tmp_path, capsys):
+    assert demo_main(['--bag', str(tmp_path / 'nothing'), '--out', str(tmp_path / 'o')]) == 2
+    assert 'drisf-bags sample' in capsys.readouterr().err
+
+
+def _size(path):
+    return sum(f.stat().st_size for f in path.rglob('*') if f.is_file())
+
+
+def test_committed_sample_is_small_long_enough_and_regenerates_exactly(tmp_path):
+    assert SAMPLE_BAG.is_dir() and (SAMPLE_GT / 'gt.json').is_file()
+    assert _size(SAMPLE_BAG) + _size(SAMPLE_GT) <= 10_000_000
+    with open_bag(SAMPLE_BAG) as bag:
+        counts = bag.counts
+        assert bag.storage == 'mcap'
+    assert counts['/stereo/left/image_rect/compressed'] == SAMPLE_OPTIONS['n_frames'] >= 20
+    assert set(counts.values()) == {SAMPLE_OPTIONS['n_frames']}
+    gt = load_ground_truth(SAMPLE_GT)
+    assert len(gt['pairs']) == SAMPLE_OPTIONS['n_frames'] - 1
+    assert any(not o['parked'] for p in gt['pairs'] for o in p['objects'])
+    # `drisf-bags sample` reproduces the committed files (the renderer is deterministic).
+    write_synthetic(tmp_path / 'sample', tmp_path / 'sample_gt', **SAMPLE_OPTIONS)
+    assert json.loads((tmp_path / 'sample_gt' / 'gt.json').read_text()) == json.loads((SAMPLE_GT / 'gt.json').read_text())
+    with open_bag(SAMPLE_BAG) as a, open_bag(tmp_path / 'sample') as b:
+        assert [(m.topic, m.timestamp, bytes(m.data)) for m in a.messages()] == \
+            [(m.topic, m.timestamp, bytes(m.data)) for m in b.messages()]
+    for k in (0, 20):
+        name = f'{k:06d}.png'
+        np.testing.assert_array_equal(cv2.imread(str(SAMPLE_GT / 'instances' / name), cv2.IMREAD_UNCHANGED),
+                                      cv2.imread(str(tmp_path / 'sample_gt' / 'instances' / name), cv2.IMREAD_UNCHANGED))

@@ -1,0 +1,379 @@
+"""drisf-replay: topics, every output type through the mcap, input formats, damage, --force, determinism."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bags.tools import StereoBagWriter, convert_kitti_odometry, write_synthetic
+from drisf_ros.core.gauss_newton import GaussNewtonConfig
+from drisf_ros.core.solver import SolverConfig
+from drisf_ros.pipeline import PipelineConfig
+from drisf_ros.replay import ERROR_TOPIC, ReplayError, ReplayOptions, find_topics, main, replay
+from drisf_ros.stream import Topics
+from msg_adapters.bag import open_bag
+
+FAST = SolverConfig(gauss_newton=GaussNewtonConfig(max_iterations=5))
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _config(**kw) -> PipelineConfig:
+    return PipelineConfig(stereo='sgbm', device='cpu', solver=FAST, **kw)
+
+
+def _quiet(_: str) -> None:
+    pass
+
+
+def _read(path: Path) -> dict[str, list[tuple[int, bytes]]]:
+    out: dict[str, list[tuple[int, bytes]]] = {}
+    with open_bag(path) as bag:
+        for m in bag.messages():
+            out.setdefault(m.topic, []).append((m.timestamp, bytes(m.data)))
+    return out
+
+
+def _decoded(path: Path, topic: str) -> list:
+    with open_bag(path) as bag:
+        return [bag.deserialize(m) for m in bag.messages([topic])]
+
+
+# ---------------------------------------------------------------- topics
+
+
+def test_find_topics_by_suffix_prefers_raw_and_reports_ambiguity():
+    img, cmp, info = 'sensor_msgs/msg/Image', 'sensor_msgs/msg/CompressedImage', 'sensor_msgs/msg/CameraInfo'
+    topics = {'/s/left/image_rect': img, '/s/left/image_rect/compressed': cmp, '/s/right/image_rect/compressed': cmp,
+              '/s/left/camera_info': info, '/s/right/camera_info': info,
+              '/ground_truth/camera_pose': 'geometry_msgs/msg/PoseStamped'}
+    roles = find_topics(topics)
+    assert roles.left_image == '/s/left/image_rect'  # raw preferred over its compressed twin
+    assert roles.right_image == '/s/right/image_rect/compressed'
+    assert (roles.left_info, roles.right_info, roles.gt_pose) == ('/s/left/camera_info', '/s/right/camera_info',
+                                                                  '/ground_truth/camera_pose')
+    two = {**topics, '/t/left/camera_info': info}
+    with pytest.raises(ReplayError, match='left_info: 2 topics'):
+        find_topics(two)
+    assert find_topics(two, {'left_info': '/t/left/camera_info'}).left_info == '/t/left/camera_info'
+    with pytest.raises(ReplayError, match='no such topic'):
+        find_topics(topics, {'left_image': '/nope'})
+    with pytest.raises(ReplayError, match='has type sensor_msgs/msg/CameraInfo'):
+        find_topics(topics, {'left_image': '/s/left/camera_info'})
+    with pytest.raises(ReplayError, match='unknown --topic-map role'):
+        find_topics(topics, {'middle_image': '/x'})
+    with pytest.raises(ReplayError, match="right_info: no topic"):
+        find_topics({k: v for k, v in topics.items() if k != '/s/right/camera_info'})
+
+
+# ---------------------------------------------------------------- a synthetic replay, read back
+
+
+@pytest.fixture(scope='module')
+def synthetic(tmp_path_factory):
+    root = tmp_path_factory.mktemp('syn')
+    write_synthetic(root / 'in', n_frames=3, width=320, height=96, seed=7, n_cars=4, n_parked=1, dense='instances')
+    summary = replay(root / 'in', root / 'out', pipeline_config=_config(), options=ReplayOptions(progress=False),
+                     log=_quiet)
+    return root, summary
+
+
+def test_replay_recovers_the_ground_truth_motions(synthetic):
+    from drisf_ros.demo import evaluate
+
+    root, summary = synthetic
+    assert summary.sets == 3 and summary.pairs == 2 and not summary.errors
+    ev = evaluate(root / 'out', root / 'in_gt')
+    # Ego: every pair solved, within 4 cm and 0.1 deg of the truth (1 m steps; 5 GN steps only), as the summary says.
+    assert len(ev['ego_pairs']) == 2
+    assert max(e['t_err_m'] for e in ev['ego_pairs']) < 0.04
+    assert max(e['r_err_deg'] for e in ev['ego_pairs']) < 0.1
+    assert [round(e['t_err_m'], 9) for e in summary.ego_errors] == [round(e['t_err_m'], 9) for e in ev['ego_pairs']]
+    # The nearest moving car (id 2, 14 m/s, ~600 px) is found in every pair and its world motion
+    # (1.4 m per pair) is recovered to within 0.5 m at its centroid and 3 deg.
+    car = [o for o in ev['objects'] if o['gt_id'] == 2]
+    assert len(car) == 2 and all(o['matched'] and o['iou'] > 0.5 for o in car)
+    assert all(o['t_err_m'] < 0.5 and o['r_err_deg'] < 3.0 for o in car)
+    assert all(not o['matched'] for o in ev['objects'] if o['parked'])  # static: background
+
+
+def test_every_output_type_round_trips_through_the_mcap(synthetic):
+    """Decode each output topic and compare it with the pipeline's own result for the first pair."""
+    from drisf_ros.eval.colour import scene_flow_to_colour
+    from drisf_ros.pipeline import SceneFlowPipeline
+    from drisf_ros.stream import frame_from_messages
+    from msg_adapters.disparity import disparity_from_msg
+    from msg_adapters.image import image_to_array
+    from msg_adapters.motion import read_multi_dof_trajectory, read_odometry, read_pose_array
+    from msg_adapters.pointcloud2 import read_points
+
+    root, summary = synthetic
+    topics = Topics(prefix='/drisf')
+    with open_bag(root / 'out') as bag:
+        types = bag.topics
+        counts = bag.counts
+    assert types == topics.types()  # every output of the node, nothing on ERROR_TOPIC
+    assert all(counts[topic] == 2 for topic in types), counts
+    # The mcap package reads the same messages, byte for byte.
+    from mcap.reader import make_reader
+
+    ours = _read(root / 'out')
+    with (root / 'out' / 'out.mcap').open('rb') as f:
+        theirs: dict[str, list[tuple[int, bytes]]] = {}
+        for _, channel, message in make_reader(f).iter_messages(log_time_order=True):
+            theirs.setdefault(channel.topic, []).append((message.log_time, bytes(message.data)))
+    assert theirs == ours
+    # The same pair, computed directly from the input messages.
+    roles = summary.topics
+    msgs = {}
+    with open_bag(root / 'in') as bag:
+        for m in bag.messages(roles.inputs()):
+            msgs.setdefault(m.timestamp, {})[m.topic] = bag.deserialize(m)
+    stamps = sorted(msgs)
+    frames = [frame_from_messages(*(msgs[s][t] for t in roles.inputs())) for s in stamps[:2]]
+    result = SceneFlowPipeline(_config()).step(frames[0], frames[1])
+
+    def first(key):
+        return _decoded(root / 'out', topics.name(key))[0]
+
+    np.testing.assert_array_equal(image_to_array(first('scene_flow')), result.scene_flow)
+    np.testing.assert_array_equal(image_to_array(first('disparity_warped')), result.disparity_warp)
+    np.testing.assert_array_equal(image_to_array(first('flow')), result.flow_rigid)
+    np.testing.assert_array_equal(image_to_array(first('instances')), result.instances)
+    disp = disparity_from_msg(first('disparity'))
+    ok = np.isfinite(result.disparity0)
+    assert ok.mean() > 0.5
+    np.testing.assert_array_equal(disp.valid, ok)
+    np.testing.assert_array_equal(disp.image[ok], result.disparity0[ok])
+    assert disp.f == pytest.approx(result.camera.fx) and disp.t == pytest.approx(result.camera.baseline)
+    np.testing.assert_array_equal(image_to_array(first('scene_flow_colour')), scene_flow_to_colour(result.scene_flow))
+    pts = read_points(first('points'))
+    assert len(pts) == int((np.isfinite(result.scene_flow).all(-1) & (result.disparity0 > 0)).sum())
+    good = [o for o in result.objects if o.ok]
+    motions = read_multi_dof_trajectory(first('object_motions'))
+    assert motions.ids == [o.instance_id for o in good] and motions.ids
+    np.testing.assert_allclose(motions.transforms, np.stack([o.world_motion for o in good]), atol=1e-6)
+    np.testing.assert_allclose(read_pose_array(first('objects'))[:, :3, 3], np.stack([o.centroid for o in good]),
+                               atol=1e-6)
+    assert len(first('object_markers').markers) >= len(good)
+    odom = read_odometry(first('odom'))
+    assert (odom.frame_id, odom.child_frame_id, odom.stamp_ns) == ('odom', 'base_link', stamps[1])
+    # Camera forward (optical z) is base_link x: the ego drove ~1 m forward.
+    assert odom.pose[0, 3] == pytest.approx(result.ego.motion[2, 3], abs=1e-9) and odom.pose[0, 3] > 0.8
+    diag = first('diagnostics')
+    keys = {kv.key for kv in diag.status[0].values}
+    assert {'stamp0', 'stamp1', 'ego_ok'} <= keys and not any(k.startswith('time_ms.') for k in keys)
+
+
+# ---------------------------------------------------------------- inputs
+
+
+@pytest.fixture(scope='module')
+def tiny_sequence():
+    from drisf_ros.synthetic import make_sequence
+
+    return make_sequence(3, width=128, height=48, seed=3, n_cars=1, n_parked=0)
+
+
+def _write_bag(path: Path, seq, *, storage='mcap', compressed=None, skip=None, corrupt=None) -> Path:
+    with StereoBagWriter(path, storage=storage, compressed=compressed) as w:
+        for k, f in enumerate(seq.frames):
+            stamp = int(round(f.stamp * 1e9))
+            if k == skip:  # everything but the right image
+                from msg_adapters.image import array_to_image
+                from msg_adapters.stamps import make_header
+
+                hl = make_header(stamp, 'camera', types=w.types)
+                info_l, info_r = w._infos(seq.camera, hl, make_header(stamp, 'camera_right', types=w.types))
+                w.bag.write(w.topics.left_info, info_l, stamp)
+                w.bag.write(w.topics.right_info, info_r, stamp)
+                w.bag.write(w.topics.left_image, array_to_image(f.left, 'rgb8', hl, types=w.types), stamp)
+                continue
+            if k == corrupt:  # a left image whose step is shorter than a row
+                real = w._image
+                w._image = lambda img, h, real=real: dataclasses.replace(real(img, h), step=3)
+                w.write_set(stamp, f.left, f.right, seq.camera)
+                w._image = real
+                continue
+            w.write_set(stamp, f.left, f.right, seq.camera, gt_pose=seq.poses[k])
+    return path
+
+
+@pytest.fixture(scope='module')
+def reference(tmp_path_factory, tiny_sequence):
+    root = tmp_path_factory.mktemp('ref')
+    _write_bag(root / 'in', tiny_sequence)
+    replay(root / 'in', root / 'out', pipeline_config=_config(instances='none'), options=ReplayOptions(progress=False),
+           log=_quiet)
+    return _read(root / 'out')
+
+
+@pytest.mark.parametrize('storage,compressed', [('sqlite3', None), ('ros1', None), ('mcap', 'png'), ('mcap', 'jpeg')])
+def test_input_formats_replay_alike(tmp_path, tiny_sequence, reference, storage, compressed):
+    src = _write_bag(tmp_path / ('in.bag' if storage == 'ros1' else 'in'), tiny_sequence, storage=storage,
+                     compressed=compressed)
+    summary = replay(src, tmp_path / 'out', pipeline_config=_config(instances='none'),
+                     options=ReplayOptions(progress=False), log=_quiet)
+    assert summary.pairs == 2 and not summary.errors
+    got = _read(tmp_path / 'out')
+    assert sorted(got) == sorted(reference)
+    if compressed == 'jpeg':  # lossy: same topics and stamps, other pixels
+        assert {t: [s for s, _ in v] for t, v in got.items()} == {t: [s for s, _ in v] for t, v in reference.items()}
+    else:  # same pixels in: the same bytes out, whatever the container
+        assert got == reference
+
+
+def test_incomplete_and_bad_sets_become_error_records(tmp_path):
+    from drisf_ros.synthetic import make_sequence
+
+    seq = make_sequence(4, width=128, height=48, seed=3, n_cars=1, n_parked=0)
+    _write_bag(tmp_path / 'in', seq, skip=1, corrupt=2)
+    rc = main([str(tmp_path / 'in'), '--out', str(tmp_path / 'out'), '--stereo', 'sgbm', '--device', 'cpu',
+               '--instances', 'none', '--gn-iterations', '5', '--no-progress', '--quiet'])
+    assert rc == 1
+    records = _decoded(tmp_path / 'out', ERROR_TOPIC)
+    kinds = [r.name.split(': ', 1)[1] for r in records]
+    assert kinds == ['incomplete', 'input/layout']
+    values = [{kv.key: kv.value for kv in r.values} for r in records]
+    assert [v['stamp_ns'] for v in values] == ['100000000', '200000000']
+    assert 'lacks right image' in records[0].message
+    # Set 3 pairs with set 0 (the last processed one): nothing else is lost.
+    odom = _decoded(tmp_path / 'out', '/drisf/odom')
+    assert [o.header.stamp.nanosec for o in odom] == [300_000_000]
+
+
+def test_truncated_input_keeps_what_came_before_and_says_where(tmp_path, tiny_sequence):
+    from drisf_ros.synthetic import make_sequence
+
+    # 480x144 raw rgb8: ~0.4 MB per set, so the 1 MiB chunks close every 2-3 sets.
+    seq = make_sequence(7, width=480, height=144, seed=3, n_cars=1, n_parked=0)
+    _write_bag(tmp_path / 'in', seq)
+    mcap = tmp_path / 'in' / 'in.mcap'
+    with mcap.open('r+b') as f:
+        f.truncate(mcap.stat().st_size * 7 // 10)
+    rc = main([str(tmp_path / 'in'), '--out', str(tmp_path / 'out'), '--stereo', 'sgbm', '--device', 'cpu',
+               '--instances', 'none', '--gn-iterations', '5', '--processing-scale', '0.3', '--no-progress', '--quiet'])
+    assert rc == 1
+    with open_bag(tmp_path / 'out') as bag:  # closed properly: indexed, no recovery needed
+        assert bag.recovered is None
+        n_odom = bag.counts['/drisf/odom']
+    records = _decoded(tmp_path / 'out', ERROR_TOPIC)
+    truncated = [r for r in records if r.name.endswith(': truncated')]
+    assert len(truncated) == 1 and 'ends at byte' in truncated[0].message and 'in.mcap' in truncated[0].message
+    # What survived the cut, read directly: complete sets and sets cut in half.
+    from msg_adapters.bag import BagTruncatedError
+
+    per_stamp: dict[int, int] = {}
+    with open_bag(tmp_path / 'in') as bag:
+        with pytest.raises(BagTruncatedError):
+            for m in bag.messages():
+                if m.topic != '/ground_truth/camera_pose':
+                    per_stamp[m.timestamp] = per_stamp.get(m.timestamp, 0) + 1
+    complete = sum(n == 4 for n in per_stamp.values())
+    assert 3 <= complete < 7
+    assert n_odom == complete - 1  # every pair before the cut was processed
+    # A set cut in half is reported as incomplete, not silently dropped.
+    assert sum(r.name.endswith(': incomplete') for r in records) == sum(n < 4 for n in per_stamp.values())
+
+
+def test_existing_output_needs_force(tmp_path, tiny_sequence):
+    _write_bag(tmp_path / 'in', tiny_sequence)
+    args = [str(tmp_path / 'in'), '--out', str(tmp_path / 'out'), '--stereo', 'sgbm', '--device', 'cpu',
+            '--instances', 'none', '--gn-iterations', '5', '--no-progress', '--quiet', '--max-sets', '2']
+    assert main(args) == 0
+    before = _read(tmp_path / 'out')
+    assert len(before['/drisf/odom']) == 1
+    stamp = (tmp_path / 'out' / 'metadata.yaml').stat().st_mtime_ns
+    assert main(args[:-2]) == 2  # exists: refused, untouched
+    assert (tmp_path / 'out' / 'metadata.yaml').stat().st_mtime_ns == stamp
+    assert main(args[:-2] + ['--force']) == 0  # all 3 sets this time
+    assert len(_read(tmp_path / 'out')['/drisf/odom']) == 2
+    keep = tmp_path / 'notes'
+    keep.mkdir()
+    (keep / 'a.txt').write_text('mine')
+    assert main([str(tmp_path / 'in'), '--out', str(keep), '--force', '--no-progress', '--quiet']) == 2
+    assert (keep / 'a.txt').read_text() == 'mine'
+    assert main([str(tmp_path / 'missing'), '--out', str(tmp_path / 'o2')]) == 2
+
+
+def test_same_input_gives_byte_identical_messages_in_two_processes(tmp_path, tiny_sequence):
+    _write_bag(tmp_path / 'in', tiny_sequence)
+    env = {**os.environ, 'PYTHONHASHSEED': 'random'}
+    for name in ('a', 'b'):
+        cmd = [sys.executable, '-m', 'drisf_ros.replay', str(tmp_path / 'in'), '--out', str(tmp_path / name),
+               '--stereo', 'sgbm', '--device', 'cpu', '--gn-iterations', '5', '--no-progress', '--quiet']
+        done = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr
+    a, b = _read(tmp_path / 'a'), _read(tmp_path / 'b')
+    assert set(a) == set(b) and len(a['/drisf/scene_flow']) == 2
+    for topic in a:
+        assert a[topic] == b[topic], topic
+
+
+def _shared_data() -> Path:
+    env = os.environ.get('DRISF_SHARED_DATA')
+    return Path(env) if env else REPO / '..' / 'shared' / 'data'
+
+
+def test_shared_kitti_sequence_replay_reports_plausible_drift(tmp_path):
+    seq = _shared_data() / 'kitti_odometry' / 'sequences' / 's1'
+    if not seq.is_dir():
+        pytest.skip(f'shared KITTI odometry data not found at {seq} (set DRISF_SHARED_DATA)')
+    # Frames 0-9 (10.7 m) at 0.4 scale, background only, 2 GN steps: a bounded test (~25 s CPU),
+    # not the benchmark (bags/README.md; there the drift is several times smaller).
+    convert_kitti_odometry(seq, tmp_path / 'in', frames='0:10')
+    cfg = PipelineConfig(stereo='sgbm', device='cpu', instances='none', processing_scale=0.4,
+                         solver=SolverConfig(gauss_newton=GaussNewtonConfig(max_iterations=2)))
+    summary = replay(tmp_path / 'in', tmp_path / 'out', pipeline_config=cfg,
+                     options=ReplayOptions(progress=False, with_points=False, with_colour=False), log=_quiet)
+    assert summary.pairs == 9 and not summary.errors
+    d = summary.drift
+    assert d is not None and d['segments'] >= 1 and d['path_m'] > 10.0
+    assert d['t_err_m'] < 0.05 * d['length_m']  # under 5 % of the distance (measured 2.9 %)
+    assert d['r_err_deg'] < 3.0  # measured 1.5 deg
+    assert 'drift per 10 m' in summary.report()
+
+
+def test_topic_map_picks_between_two_cameras(tmp_path, tiny_sequence, capsys):
+    from msg_adapters.bag import BagWriter
+
+    _write_bag(tmp_path / 'one', tiny_sequence)
+    with open_bag(tmp_path / 'one') as src, BagWriter(tmp_path / 'two') as dst:
+        for m in src.messages():
+            for ns in ('/front', '/rear'):
+                dst.write_raw(ns + m.topic, m.msgtype, m.timestamp, m.data)
+    base = [str(tmp_path / 'two'), '--stereo', 'sgbm', '--device', 'cpu', '--instances', 'none',
+            '--gn-iterations', '2', '--no-progress', '--quiet', '--max-sets', '2']
+    assert main(base + ['--out', str(tmp_path / 'o1')]) == 2
+    assert 'left_image: 2 topics' in capsys.readouterr().err
+    mapping = ['--topic-map', 'left_image=/rear/stereo/left/image_rect,right_image=/rear/stereo/right/image_rect',
+               '--topic-map', 'left_info=/rear/stereo/left/camera_info',
+               '--topic-map', 'right_info=/rear/stereo/right/camera_info,gt_pose=/rear/ground_truth/camera_pose']
+    assert main(base + ['--out', str(tmp_path / 'o2')] + mapping) == 0
+    assert len(_read(tmp_path / 'o2')['/drisf/odom']) == 1
+    assert main(base + ['--out', str(tmp_path / 'o3'), '--topic-map', 'left_image']) == 2
+    assert 'role=/topic' in capsys.readouterr().err
+
+
+def test_progress_bar_draws_count_rate_and_eta_on_its_stream():
+    import io
+
+    from drisf_ros.replay import Progress
+
+    out = io.StringIO()
+    bar = Progress(4, stream=out, enabled=True, min_interval=0.0)
+    bar.update()
+    bar.update()
+    bar.close()
+    lines = out.getvalue().split('\r')[1:]
+    assert len(lines) == 3 and lines[-1].endswith('\n')
+    assert lines[1].startswith('[' + '#' * 12 + '-' * 12 + '] 2/4 pairs') and '/s ETA' in lines[1]
+    quiet = io.StringIO()
+    Progress(None, stream=quiet, enabled=False).update()
+    assert quiet.getvalue() == ''
+    assert Progress(None, stream=quiet, enabled=True).line().startswith('0 pairs')
