@@ -300,23 +300,14 @@ def load_ground_truth(gt_dir: str | Path) -> dict[str, Any]:
 
 
 def _parse_calib(path: Path) -> dict[str, np.ndarray]:
+    """The 3x4 projection matrices of a calibration file, by key."""
+    from drisf_ros.eval.kitti import KittiError, read_key_values
+
     try:
-        text = path.read_text()
-    except OSError as err:
-        msg = f'cannot read calibration {path}: {err}'
-        raise ConvertError(msg) from err
-    mats: dict[str, np.ndarray] = {}
-    for line in text.splitlines():
-        key, sep, rest = line.partition(':')
-        if not sep:
-            continue
-        try:
-            vals = np.array([float(x) for x in rest.split()], dtype=np.float64)
-        except ValueError:
-            continue
-        if vals.size == 12:
-            mats[key.strip()] = vals.reshape(3, 4)
-    return mats
+        values = read_key_values(path)
+    except KittiError as err:
+        raise ConvertError(str(err)) from err
+    return {key: vals.reshape(3, 4) for key, vals in values.items() if vals.size == 12}
 
 
 def _parse_range(text: str | None, n: int) -> range:

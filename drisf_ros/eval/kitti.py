@@ -141,7 +141,7 @@ def load_frame(root: str | Path, frame_id: str, split: str = 'training') -> Kitt
 # ---------------------------------------------------------------- calibration
 
 
-def _parse_key_values(path: Path) -> dict[str, np.ndarray]:
+def read_key_values(path: Path) -> dict[str, np.ndarray]:
     """``KEY: v v v ...`` lines -> {KEY: float64 array}; lines that are not numeric are skipped."""
     try:
         text = path.read_text()
@@ -201,7 +201,7 @@ def read_calib(path: str | Path, image_size: tuple[int, int] | None = None) -> S
     ``image_size`` = (width, height) of the images; when None, ``S_rect_02`` gives it.
     """
     path = Path(path)
-    values = _parse_key_values(path)
+    values = read_key_values(path)
     p2 = _projection(values, 'P_rect_02', path)
     p3 = _projection(values, 'P_rect_03', path)
     if image_size is None:

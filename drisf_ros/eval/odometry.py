@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from drisf_ros.core.geometry import StereoCamera
-from drisf_ros.eval.kitti import KittiError, stereo_camera_from_projections
+from drisf_ros.eval.kitti import KittiError, read_key_values, stereo_camera_from_projections
 from drisf_ros.eval.metrics import rigid_motion_errors
 
 DEFAULT_SEGMENT_M = 10.0
@@ -95,18 +95,9 @@ def read_odometry_calib(path: str | Path, width: int, height: int) -> StereoCame
     """``calib.txt`` (P0 left grey, P1 right grey) -> StereoCamera; baseline = (P0[0,3] - P1[0,3]) / fx."""
     path = Path(path)
     try:
-        text = path.read_text()
-    except OSError as err:
-        msg = f'cannot read calibration file {path}: {err}'
-        raise OdometryError(msg) from err
-    mats: dict[str, np.ndarray] = {}
-    for line in text.splitlines():
-        key, sep, rest = line.partition(':')
-        if sep:
-            try:
-                mats[key.strip()] = np.array([float(x) for x in rest.split()], dtype=np.float64)
-            except ValueError:
-                continue
+        mats = read_key_values(path)
+    except KittiError as err:
+        raise OdometryError(str(err)) from err
     for key in ('P0', 'P1'):
         if key not in mats or mats[key].size != 12:
             msg = f'{path}: missing or malformed {key}: line (expected 12 numbers)'
