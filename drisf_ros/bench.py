@@ -17,7 +17,7 @@ from dataclasses import replace
 import torch
 
 from drisf_ros.core.gauss_newton import GaussNewtonConfig, solve
-from drisf_ros.core.geometry import StereoCamera, from_rotation_translation, se3_exp, transform_points
+from drisf_ros.core.geometry import StereoCamera, se3_exp, transform_points
 from drisf_ros.core.problem import InstanceProblem, image_gradients
 from drisf_ros.core.ransac import RansacConfig, ransac
 
