@@ -6,7 +6,10 @@ setup(
     name=PACKAGE,
     version='0.1.0',
     packages=find_packages(include=['drisf_ros', 'drisf_ros.*', 'msg_adapters', 'msg_adapters.*', 'bags']),
-    package_data={'drisf_ros': ['config/*']},
+    package_data={
+        'drisf_ros': ['config/*'],
+        'bags': ['README.md', 'sample/*', 'sample_gt/*.json', 'sample_gt/*.txt', 'sample_gt/*/*.png'],
+    },
     data_files=[
         ('share/ament_index/resource_index/packages', [f'resource/{PACKAGE}']),
         (f'share/{PACKAGE}', ['package.xml']),

@@ -51,9 +51,6 @@ _ROOT = Path(__file__).resolve().parents[1]
 SAMPLE_BAG = _ROOT / 'bags' / 'sample'
 SAMPLE_GT = _ROOT / 'bags' / 'sample_gt'
 IOU_MIN = 0.3  # smallest IoU that counts as a match
-# Demo default for the solver's Gauss-Newton cap: on 6 pairs of the sample scene the paper's 50 took
-# 1.8x as long for 3.5 mm less ego error per pair and the same object errors.
-DEMO_GN_ITERATIONS = 20
 # GT objects covering at least this fraction of the image are counted separately (tiny far cars
 # are hard for any segmentation).
 LARGE_FRACTION = 0.01
@@ -322,7 +319,6 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument('--pictures', default='0,10,19', help='pair indices to draw (comma-separated)')
     ap.add_argument('--no-progress', dest='progress', action='store_false', default=None)
     add_pipeline_arguments(ap)
-    ap.set_defaults(gn_iterations=DEMO_GN_ITERATIONS)
     return ap
 
 

@@ -324,18 +324,16 @@ def test_shared_kitti_sequence_replay_reports_plausible_drift(tmp_path):
     seq = _shared_data() / 'kitti_odometry' / 'sequences' / 's1'
     if not seq.is_dir():
         pytest.skip(f'shared KITTI odometry data not found at {seq} (set DRISF_SHARED_DATA)')
-    # Frames 0-9 (10.7 m) at 0.4 scale, background only, 2 GN steps: a bounded test (~25 s CPU),
-    # not the benchmark (bags/README.md; there the drift is several times smaller).
+    # Frames 0-9 (10.7 m, one 10 m segment) at half resolution, 5 GN steps: a bounded test, not the
+    # benchmark (bags/README.md: full resolution, 51 frames, 1.0 % and 0.2 deg per 10 m).
     convert_kitti_odometry(seq, tmp_path / 'in', frames='0:10')
-    cfg = PipelineConfig(stereo='sgbm', device='cpu', instances='none', processing_scale=0.4,
-                         solver=SolverConfig(gauss_newton=GaussNewtonConfig(max_iterations=2)))
-    summary = replay(tmp_path / 'in', tmp_path / 'out', pipeline_config=cfg,
+    summary = replay(tmp_path / 'in', tmp_path / 'out', pipeline_config=_config(processing_scale=0.5),
                      options=ReplayOptions(progress=False, with_points=False, with_colour=False), log=_quiet)
     assert summary.pairs == 9 and not summary.errors
     d = summary.drift
     assert d is not None and d['segments'] >= 1 and d['path_m'] > 10.0
-    assert d['t_err_m'] < 0.05 * d['length_m']  # under 5 % of the distance (measured 2.9 %)
-    assert d['r_err_deg'] < 3.0  # measured 1.5 deg
+    assert d['t_err_m'] < 0.05 * d['length_m']  # under 5 % of the distance (measured 2.1 %)
+    assert d['r_err_deg'] < 2.0  # measured 0.85 deg
     assert 'drift per 10 m' in summary.report()
 
 
