@@ -350,7 +350,7 @@ def convert_kitti_odometry(seq_dir: str | Path, out: str | Path, *, cameras: str
     'START:END' picks a range. Returns a summary (frames, size, camera, stamps).
     """
     from drisf_ros.eval.kitti import KittiError, read_image as read_colour, stereo_camera_from_projections
-    from drisf_ros.eval.odometry import OdometryError, read_image as read_grey, read_poses
+    from drisf_ros.eval.odometry import OdometryError, paired_images, read_image as read_grey, read_poses
 
     seq = Path(seq_dir)
     if not seq.is_dir():
@@ -362,14 +362,10 @@ def convert_kitti_odometry(seq_dir: str | Path, out: str | Path, *, cameras: str
         msg = f"cameras must be 'auto', 'grey' or 'colour'; got {cameras!r}"
         raise ConvertError(msg)
     left_dir, right_dir, pl, pr = ('image_0', 'image_1', 'P0', 'P1') if cameras == 'grey' else ('image_2', 'image_3', 'P2', 'P3')
-    left = sorted((seq / left_dir).glob('*.png'))
-    right = sorted((seq / right_dir).glob('*.png'))
-    if not left:
-        msg = f'{seq / left_dir} holds no PNG images'
-        raise ConvertError(msg)
-    if [p.name for p in left] != [p.name for p in right]:
-        msg = f'{seq}: {left_dir} has {len(left)} images and {right_dir} {len(right)}, or their names differ'
-        raise ConvertError(msg)
+    try:
+        left, right = paired_images(seq, left_dir, right_dir)
+    except OdometryError as err:
+        raise ConvertError(str(err)) from err
     calib = _parse_calib(seq / 'calib.txt')
     for key in (pl, pr):
         if key not in calib:

@@ -108,6 +108,19 @@ def read_odometry_calib(path: str | Path, width: int, height: int) -> StereoCame
         raise OdometryError(str(err)) from err
 
 
+def paired_images(path: Path, left_dir: str, right_dir: str) -> tuple[list[Path], list[Path]]:
+    """The PNGs of ``path/left_dir`` and ``path/right_dir``, sorted; they must pair up by name."""
+    left = sorted((path / left_dir).glob('*.png'))
+    right = sorted((path / right_dir).glob('*.png'))
+    if not left:
+        msg = f'{path / left_dir} holds no PNG images'
+        raise OdometryError(msg)
+    if [p.name for p in left] != [p.name for p in right]:
+        msg = f'{path}: {left_dir} has {len(left)} images and {right_dir} {len(right)}, or their names differ'
+        raise OdometryError(msg)
+    return left, right
+
+
 def list_sequences(root: str | Path) -> list[str]:
     """Names of the sequences under ``root/sequences`` (or ``root`` itself when it is that folder)."""
     root = Path(root)
@@ -122,14 +135,7 @@ def load_sequence(root: str | Path, name: str | None = None) -> OdometrySequence
         path = root
     else:
         path = root / 'sequences' / name if (root / 'sequences').is_dir() else root / name
-    left = sorted((path / 'image_0').glob('*.png'))
-    right = sorted((path / 'image_1').glob('*.png'))
-    if not left:
-        msg = f'{path / "image_0"} holds no PNG images'
-        raise OdometryError(msg)
-    if [p.name for p in left] != [p.name for p in right]:
-        msg = f'{path}: image_0 has {len(left)} images and image_1 {len(right)}, or their names differ'
-        raise OdometryError(msg)
+    left, right = paired_images(path, 'image_0', 'image_1')
     h, w = read_image(left[0]).shape[:2]
     camera = read_odometry_calib(path / 'calib.txt', w, h)
     poses = read_poses(path / 'poses.txt') if (path / 'poses.txt').is_file() else None
