@@ -28,30 +28,32 @@ def random_problem(instances: int, points: int, *, chunk: int = 2048, device: st
                    dtype: torch.dtype = torch.float32) -> tuple[InstanceProblem, torch.Tensor]:
     """A solver problem with ``instances`` x ``points`` synthetic correspondences and its true motions.
 
-    Points lie 10-30 m ahead inside the image; each instance has its own motion; flow and t1
-    points follow that motion exactly, and the t1 image is a smooth random texture.
+    Laid out the way ``build_problem`` lays out a real frame: each instance is a run of pixels in
+    raster order (instance i starts ``i * points`` pixels into the image, wrapping), at a depth
+    of 10-30 m that varies smoothly across it, so neighbouring points sample neighbouring t1
+    pixels. Each instance has its own motion; flow and t1 points follow it exactly; the t1 image
+    is a smooth random texture.
     """
     gen = torch.Generator().manual_seed(seed)
     cam = KITTI
     per = -(-points // chunk)
     k = instances * per
     c = chunk
-    z = 10 + 20 * torch.rand(k, c, generator=gen, dtype=torch.float64)
-    u = torch.rand(k, c, generator=gen, dtype=torch.float64) * (cam.width - 1)
-    v = torch.rand(k, c, generator=gen, dtype=torch.float64) * (cam.height - 1)
+    ci = torch.arange(instances).repeat_interleave(per)
+    slot = torch.arange(per * c, dtype=torch.long).repeat(instances).reshape(k, c)
+    valid = slot < points
+    n_pixels = cam.width * cam.height
+    flat = (ci[:, None] * points + slot) % n_pixels
+    u = (flat % cam.width).to(torch.float64)
+    v = torch.div(flat, cam.width, rounding_mode='floor').to(torch.float64)
+    base = 10 + 20 * torch.rand(instances, generator=gen, dtype=torch.float64)
+    z = base[ci][:, None] * (1 + 0.05 * torch.sin(u / 40.0) * torch.cos(v / 25.0))
     x0 = torch.stack([(u - cam.cx) * z / cam.fx, (v - cam.cy) * z / cam.fy, z], dim=-1)
     xi = torch.randn(instances, 6, generator=gen, dtype=torch.float64) * torch.tensor([0.3, 0.05, 0.5, 0.01, 0.02, 0.01], dtype=torch.float64)
     motions = se3_exp(xi)
-    ci = torch.arange(instances).repeat_interleave(per)
     x1 = transform_points(motions[ci], x0)
     uv1 = torch.stack([cam.fx * x1[..., 0] / x1[..., 2] + cam.cx, cam.fy * x1[..., 1] / x1[..., 2] + cam.cy], dim=-1)
     pixels = torch.stack([u, v], dim=-1)
-    valid = torch.zeros(k, c, dtype=torch.bool)
-    for i in range(instances):
-        rows = torch.nonzero(ci == i)[:, 0]
-        flat = torch.zeros(per * c, dtype=torch.bool)
-        flat[:points] = True
-        valid[rows] = flat.reshape(per, c)
     small = torch.rand(1, 1, cam.height // 8, cam.width // 8, generator=gen)
     grey1 = torch.nn.functional.interpolate(small, size=(cam.height, cam.width), mode='bicubic', align_corners=True)[0, 0]
     gx, gy = image_gradients(grey1)

@@ -1,19 +1,34 @@
-"""The three DRISF energies (paper §3.2) with analytic Jacobians, on the chunked layout.
+"""The three DRISF energies (paper §3.2) and their Gauss-Newton sums, on the chunked layout.
 
 For instance motion T (X_cam1 = T X_cam0) and a left perturbation T <- exp(delta^) T with
 delta = [tau, phi], a transformed point X' = T X0 moves by d X' = tau + phi x X', so
-d X'/d delta = [I, -hat(X')]. With the projection Jacobian rows
-a_u = (fx/z, 0, -fx x/z^2), a_v = (0, fy/z, -fy y/z^2), a row a^T dX'/ddelta = [a, X' x a].
+d X'/d delta = [I, -hat(X')]. With a = x/z, b = y/z, c = 1/z the projection Jacobian rows are
+    J_u = fx [c, 0, -a c, -a b, 1 + a^2, -b],   J_v = fy [0, c, -b c, -(1 + b^2), a b, a].
 
 Residuals (units per DESIGN.md):
-- photometric  r = L0(p) - L1(pi(X'))            grey in [0, 1]   J = -[g, X' x g], g = Ix a_u + Iy a_v
+- photometric  r = L1(pi(X')) - L0(p)            grey in [0, 1]   J = Ix J_u + Iy J_v
 - rigid        r = X' - X1                        metres           J = [I, -hat(X')]
-- flow         r = pi(X') - (p + F_L(p))          pixels           J = [a_u, X' x a_u; a_v, X' x a_v]
+- flow         r = pi(X') - (p + F_L(p))          pixels           J = [J_u; J_v]
+(the photometric sign is flipped from Eq. 2; r^2, J^T J and J^T r are unchanged.)
 
 Each point contributes lambda * alpha_p * rho(|r|) to its instance's energy; IRLS weights
 w = lambda * alpha_p * rho'(|r|)/|r| give the Gauss-Newton system H delta = -b with
-H = sum w J^T J and b = sum w J^T r. The rigid term's H is formed from moments
-(sum w, sum w X', sum w X' X'^T) instead of per-point Jacobians.
+H = sum w J^T J and b = sum w J^T r.
+
+How it is computed, and why (speed is a requirement, see ``drisf-bench solver``):
+- Each term writes a few *feature rows* per point, sqrt(w) times monomials of (a, b, c) or of
+  X', such that every weighted Jacobian row and residual is a fixed linear combination of them:
+  sqrt(w) J_m = F^T P_m and sqrt(w) r_m = F[e_m] for each residual component m. One ``bmm``
+  gives the per-chunk Gram matrix G = sum F F^T, and then H = sum_m P_m^T G P_m,
+  b = sum_m P_m^T G[:, e_m] and sum w r^2 = sum_m G[e_m, e_m] (so the energy too) follow from G
+  with small constant matrices per instance. No per-point 6-vector is ever materialised.
+- Every term is evaluated only on the chunks whose instance gives it a positive weight (the
+  background's photometric-only default then costs one term, not three).
+- Points are stored coordinate-major, (K, 3, C), so every per-point quantity is a contiguous
+  (K, C) row; the rows are written in place and, when no gradient is being recorded, straight
+  into reused feature buffers.
+- rho and w share one power s^((alpha-1)/2), computed as exp(h log s) (several times faster
+  than ``pow`` here).
 """
 
 from __future__ import annotations
@@ -21,9 +36,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 
-from drisf_ros.core.geometry import MIN_DEPTH, hat
-from drisf_ros.core.problem import InstanceProblem, inside_image, sample_image
+from drisf_ros.core.geometry import MIN_DEPTH
+from drisf_ros.core.problem import InstanceProblem, segment_sum
 from drisf_ros.core.robust import Charbonnier
 
 PHOTO, RIGID, FLOW = 0, 1, 2
@@ -31,182 +47,427 @@ TERM_NAMES = ('photometric', 'rigid', 'flow')
 
 
 @dataclass
-class NormalEquations:
-    """Per-chunk sums; reduce over chunks with ``segment_sum``.
+class InstanceSums:
+    """Per-instance sums at one set of motions.
 
-    energy (K,), hessian (K, 6, 6), gradient (K, 6), residual_count (K,),
-    weighted_sq (K,) = sum w |r|^2, and optionally point_gradient (K, C, 6) = per-pixel
-    sum over terms of w J^T r and curvature (K, 6, 6) = sum rho''-correction
-    c (J^T r)(J^T r)^T, c = 4 alpha (alpha - 1) s^(alpha - 2), which turns the IRLS matrix H into
-    the true Hessian of the robust energy (both only for the sandwich covariance).
+    energy (B,), hessian (B, 6, 6) = sum w J^T J, gradient (B, 6) = sum w J^T r.
+    With ``covariance=True`` also: residual_count (B,) points that enter a term,
+    weighted_sq (B,) = sum w |r|^2, score_outer (B, 6, 6) = sum over pixels of g_p g_p^T with
+    g_p = sum_terms w J^T r of that pixel, and curvature (B, 6, 6) = sum over terms and pixels of
+    the rho'' correction c (J^T r)(J^T r)^T, c = 4 alpha (alpha - 1) s^(alpha - 2), which turns H
+    into the Gauss-Newton approximation of the robust energy's true Hessian.
     """
 
     energy: torch.Tensor
     hessian: torch.Tensor
     gradient: torch.Tensor
-    residual_count: torch.Tensor
-    weighted_sq: torch.Tensor
-    point_gradient: torch.Tensor | None = None
+    residual_count: torch.Tensor | None = None
+    weighted_sq: torch.Tensor | None = None
+    score_outer: torch.Tensor | None = None
     curvature: torch.Tensor | None = None
 
 
-def transformed_points(problem: InstanceProblem, rot: torch.Tensor, trans: torch.Tensor) -> torch.Tensor:
-    """X' = R X0 + t with per-chunk (K, 3, 3) and (K, 3) -> (K, C, 3)."""
-    return torch.baddbmm(trans[:, None, :], problem.points0, rot.transpose(1, 2))
+class _Layout:
+    """How a term's feature rows map to its weighted Jacobian rows and residuals.
 
-
-def normal_equations(
-    problem: InstanceProblem,
-    rot: torch.Tensor,
-    trans: torch.Tensor,
-    alpha: torch.Tensor,
-    lam: torch.Tensor,
-    robust: Charbonnier,
-    *,
-    point_gradients: bool = False,
-    alpha_on_flow: bool = True,
-) -> NormalEquations:
-    """Energies and Gauss-Newton sums per chunk.
-
-    rot (K, 3, 3), trans (K, 3): each chunk's current motion; alpha (K, C) float in {0, 1}
-    (inlier indicator alpha_p; on the photometric and rigid terms as in Eq. 2-3, and on the
-    flow term too when ``alpha_on_flow``: §3.3 prunes RANSAC outliers, "we only keep the inlier
-    points and prune out the rest");
-    lam (K, 3): term weights [photometric, rigid, flow] of each chunk's instance.
-
-    Written for few memory passes: with a = x/z, b = y/z, c = 1/z the projection rows are
-    J_u = fx [c, 0, -a c, -a b, 1 + a^2, -b] and J_v = fy [0, c, -b c, -(1 + b^2), a b, a].
-    Masked points keep finite values and get weight 0 instead of being selected out.
+    ``components``: one (column coefficients, residual row) per residual component m, with
+    column coefficients a list of (feature row, Jacobian column, factor): sqrt(w) J_m[col] =
+    sum factor * F[row]. ``weight_row`` is the feature row holding sqrt(w) itself.
     """
-    cam = problem.camera
-    k, c_len = alpha.shape
-    dtype = problem.points0.dtype
-    device = problem.points0.device
-    xp = transformed_points(problem, rot, trans)
-    x, y, z = xp.unbind(-1)
-    front = z > MIN_DEPTH
-    inv_z = 1.0 / torch.where(front, z, torch.ones_like(z))
-    a = x * inv_z
-    b = y * inv_z
-    u_proj = cam.fx * a + cam.cx
-    v_proj = cam.fy * b + cam.cy
 
-    energy = torch.zeros(k, dtype=dtype, device=device)
-    hessian = torch.zeros(k, 6, 6, dtype=dtype, device=device)
-    gradient = torch.zeros(k, 6, dtype=dtype, device=device)
-    count = torch.zeros(k, dtype=dtype, device=device)
-    wsq = torch.zeros(k, dtype=dtype, device=device)
-    point_grad = torch.zeros(k, c_len, 6, dtype=dtype, device=device) if point_gradients else None
-    curvature = torch.zeros(k, 6, 6, dtype=dtype, device=device) if point_gradients else None
-    use = lam > 0
-    need_proj = bool(use[:, PHOTO].any()) or bool(use[:, FLOW].any())
-    if need_proj:
-        ab = a * b
-        fx, fy = cam.fx, cam.fy
-        zero = torch.zeros_like(a)
-        fx_c, fy_c = fx * inv_z, fy * inv_z
-        # (K, C, 2, 6): the rows J_u, J_v written once.
-        jp = torch.stack(
-            [fx_c, zero, -fx_c * a, -fx * ab, fx * (1 + a * a), -fx * b,
-             zero, fy_c, -fy_c * b, -fy * (1 + b * b), fy * ab, fy * a],
-            dim=-1,
-        ).view(k, c_len, 2, 6)
-        proj = torch.stack([u_proj, v_proj], dim=-1)
+    def __init__(self, n_features: int, components, weight_row: int, dtype, device):
+        m = len(components)
+        self.n = n_features
+        self.weight_row = weight_row
+        self.proj = torch.zeros(m, n_features, 6, dtype=dtype, device=device)
+        self.residual_rows = [res for _, res in components]
+        self.coefficients = [coeffs for coeffs, _ in components]
+        for i, (coeffs, _) in enumerate(components):
+            for row, col, factor in coeffs:
+                self.proj[i, row, col] += factor
+        eye = torch.eye(n_features, dtype=dtype, device=device)
+        self.res_select = eye[self.residual_rows]  # (m, n)
 
-    curv_coef = torch.zeros_like(a)
+    def hessian(self, gram: torch.Tensor) -> torch.Tensor:
+        return torch.einsum('bfg,mfi,mgj->bij', gram, self.proj, self.proj)
 
-    def robust_terms(norm_sq: torch.Tensor, mask: torch.Tensor, term: int) -> torch.Tensor:
-        """Adds lambda alpha rho to the energy and returns the IRLS weights (0 where masked)."""
-        nonlocal energy, count, wsq, curv_coef
-        lam_t = lam[:, term][:, None]
-        m = mask.to(dtype) * lam_t
-        s = norm_sq + robust.eps**2
-        if curvature is not None:
-            # For the covariance only: with alpha < 1/2 a point whose residual happens to be ~0
-            # gets a weight ~|r|^-1.1 that would make one lucky pixel look like certainty.
-            # Floor s at 1 % of the term's mean squared residual in the chunk.
-            n_masked = mask.sum(dim=1, keepdim=True).clamp_min(1).to(dtype)
-            floor = 0.01 * (norm_sq * mask.to(dtype)).sum(dim=1, keepdim=True) / n_masked
+    def gradient(self, gram: torch.Tensor) -> torch.Tensor:
+        return torch.einsum('bfg,mfi,mg->bi', gram, self.proj, self.res_select)
+
+    def weighted_sq(self, gram: torch.Tensor) -> torch.Tensor:
+        return gram.diagonal(dim1=-2, dim2=-1)[:, self.residual_rows].sum(-1)
+
+    def point_score(self, feats: torch.Tensor) -> torch.Tensor:
+        """(K, n, C) features -> (K, 6, C) w J^T r of every pixel."""
+        columns: list[torch.Tensor | None] = [None] * 6
+        for coeffs, row in zip(self.coefficients, self.residual_rows):
+            res = feats[:, row]
+            for feature, col, factor in coeffs:
+                prev = columns[col]
+                if prev is None:
+                    columns[col] = feats[:, feature] * res * factor
+                else:
+                    columns[col] = torch.addcmul(prev, feats[:, feature], res, value=factor)
+        zero = None
+        for col in range(6):
+            if columns[col] is None:
+                zero = torch.zeros_like(feats[:, 0]) if zero is None else zero
+                columns[col] = zero
+        return torch.stack(columns, dim=1)
+
+
+@dataclass
+class _Term:
+    """One energy term on the chunks that use it, with its static inputs gathered once."""
+
+    name: str
+    chunks: torch.Tensor  # (K_t,) global chunk indices
+    take: slice | torch.Tensor  # how to select those chunks from a (K, ...) tensor
+    instance: torch.Tensor  # (K_t,) instance index of each chunk
+    lam: torch.Tensor  # (K_t, 1) term weight of each chunk
+    sqrt_scale: torch.Tensor  # (K_t, C) sqrt(2 alpha lambda) on usable points, 0 elsewhere
+    data: dict  # term-specific static rows
+    layout: _Layout
+
+    def select(self, tensor: torch.Tensor) -> torch.Tensor:
+        if isinstance(self.take, slice):
+            return tensor[self.take]
+        return tensor.index_select(0, self.take)
+
+
+class _Rows:
+    """The (K, n, C) feature matrix of a term, written row by row.
+
+    Without gradients the rows go straight into a buffer reused across evaluations (no copy,
+    no fresh memory); with gradients each row is its own tensor and they are stacked.
+    """
+
+    def __init__(self, buffer: torch.Tensor | None):
+        self.buffer = buffer
+        self.rows: dict[int, torch.Tensor] = {}
+
+    def _out(self, i: int) -> dict:
+        return {} if self.buffer is None else {'out': self.buffer[:, i]}
+
+    def _keep(self, i: int, value: torch.Tensor) -> torch.Tensor:
+        if self.buffer is None:
+            self.rows[i] = value
+        return value
+
+    def mul(self, i: int, a, b) -> torch.Tensor:
+        return self._keep(i, torch.mul(a, b, **self._out(i)))
+
+    def addcmul(self, i: int, base, a, b) -> torch.Tensor:
+        return self._keep(i, torch.addcmul(base, a, b, **self._out(i)))
+
+    def put(self, i: int, value: torch.Tensor) -> None:
+        if self.buffer is None:
+            self.rows[i] = value
+        else:
+            self.buffer[:, i].copy_(value)
+
+    def matrix(self) -> torch.Tensor:
+        if self.buffer is not None:
+            return self.buffer
+        return torch.stack([self.rows[i] for i in range(len(self.rows))], dim=1)
+
+
+def _photo_layout(dtype, device) -> _Layout:
+    # Rows: j0 = gx c, j1 = gy c, j2 = gx a c + gy b c, j3 = gx ab + gy (1 + b^2),
+    # j4 = gx (1 + a^2) + gy ab, j5 = gy a - gx b (g = sqrt(w) * fx Ix, fy Iy), r, sqrt(w).
+    cols = [(0, 0, 1.0), (1, 1, 1.0), (2, 2, -1.0), (3, 3, -1.0), (4, 4, 1.0), (5, 5, 1.0)]
+    return _Layout(8, [(cols, 6)], 7, dtype, device)
+
+
+# Flow rows (all times sqrt(w)): c, a c, b c, ab, 1 + a^2, 1 + b^2, a, b, r_u, r_v, 1.
+_SC, _SCA, _SCB, _SAB, _S1A2, _S1B2, _SA, _SB, _SRU, _SRV, _SW = range(11)
+
+
+def _flow_layout(fx: float, fy: float, dtype, device) -> _Layout:
+    u = [(_SC, 0, fx), (_SCA, 2, -fx), (_SAB, 3, -fx), (_S1A2, 4, fx), (_SB, 5, -fx)]
+    v = [(_SC, 1, fy), (_SCB, 2, -fy), (_S1B2, 3, -fy), (_SAB, 4, fy), (_SA, 5, fy)]
+    return _Layout(11, [(u, _SRU), (v, _SRV)], _SW, dtype, device)
+
+
+def _rigid_layout(dtype, device) -> _Layout:
+    # Rows: sqrt(w) * [1, x', y', z', r_x, r_y, r_z]; J_m = e_m^T [I, -hat(X')].
+    one, x, y, z = 0, 1, 2, 3
+    comps = [
+        ([(one, 0, 1.0), (z, 4, 1.0), (y, 5, -1.0)], 4),
+        ([(one, 1, 1.0), (z, 3, -1.0), (x, 5, 1.0)], 5),
+        ([(one, 2, 1.0), (y, 3, 1.0), (x, 4, -1.0)], 6),
+    ]
+    return _Layout(7, comps, one, dtype, device)
+
+
+class EnergyEvaluator:
+    """Evaluates every instance's energy and Gauss-Newton sums at given motions.
+
+    Built once per solve from the problem, the inlier indicator alpha (K, C) (on the photometric
+    and rigid terms as in Eq. 2-3, and on the flow term too when ``alpha_on_flow``: §3.3 prunes
+    RANSAC outliers, "we only keep the inlier points and prune out the rest") and the term
+    weights (B, 3) [photometric, rigid, flow]. Differentiable with respect to the problem's
+    points, flow and intensities.
+    """
+
+    def __init__(
+        self,
+        problem: InstanceProblem,
+        alpha: torch.Tensor,
+        weights: torch.Tensor,
+        robust: Charbonnier,
+        *,
+        alpha_on_flow: bool = True,
+    ):
+        self.problem = problem
+        self.robust = robust
+        cam = problem.camera
+        dtype = problem.points0.dtype
+        device = problem.points0.device
+        self.n_instances = problem.n_instances
+        self.chunk_instance = problem.chunk_instance
+        lam = weights.to(dtype)[problem.chunk_instance]  # (K, 3)
+        inlier = alpha > 0
+        self.points0 = problem.points0.transpose(1, 2).contiguous()  # (K, 3, C)
+        flow_mask = problem.flow_valid & inlier if alpha_on_flow else problem.flow_valid
+        self.terms: list[_Term] = []
+        inputs = [problem.points0]
+
+        photo = self._term('photo', lam[:, PHOTO], problem.valid & inlier, _photo_layout(dtype, device))
+        if photo is not None:
+            photo.data['intensity0'] = photo.select(problem.intensity0)
+            w, h = cam.width, cam.height
+            # L1 with its gradients scaled by fx, fy (so J = Ix' [c, 0, ..] + Iy' [0, c, ..]).
+            img = problem.image1
+            photo.data['image1'] = torch.cat([img[:, :1], img[:, 1:2] * cam.fx, img[:, 2:3] * cam.fy], dim=1)
+            # grid_sample's [-1, 1] coordinates straight from a = x/z, b = y/z: g = a * scale + offset.
+            sx, sy = 2.0 / max(w - 1, 1), 2.0 / max(h - 1, 1)
+            photo.data['grid'] = (cam.fx * sx, cam.cx * sx - 1, cam.fy * sy, cam.cy * sy - 1)
+            inputs += [problem.intensity0, problem.image1]
+            self.terms.append(photo)
+        flow = self._term('flow', lam[:, FLOW], flow_mask, _flow_layout(cam.fx, cam.fy, dtype, device))
+        if flow is not None:
+            target = flow.select(problem.pixels + problem.flow)
+            # Stored as -(target - principal point): the residual is then one fused add.
+            flow.data['neg_target_u'] = cam.cx - target[..., 0]
+            flow.data['neg_target_v'] = cam.cy - target[..., 1]
+            inputs += [problem.pixels, problem.flow]
+            self.terms.append(flow)
+        rigid = self._term('rigid', lam[:, RIGID], problem.rigid_valid & inlier, _rigid_layout(dtype, device))
+        if rigid is not None:
+            rigid.data['points1'] = rigid.select(problem.points1).transpose(1, 2).contiguous()
+            inputs.append(problem.points1)
+            self.terms.append(rigid)
+        self._inputs_need_grad = any(t.requires_grad for t in inputs)
+        self._buffers: dict[str, torch.Tensor] = {}
+
+    def _term(self, name, lam, usable, layout) -> _Term | None:
+        uses = lam > 0
+        if not bool(uses.any()):
+            return None
+        chunks = torch.nonzero(uses, as_tuple=False)[:, 0]
+        k = int(chunks.numel())
+        # A view when the chunks are one contiguous run (all of them, or the objects after the background).
+        take = slice(int(chunks[0]), int(chunks[0]) + k) if int(chunks[-1] - chunks[0]) + 1 == k else chunks
+        lam_t = lam[chunks][:, None]
+        scale = torch.sqrt(2 * self.robust.alpha * lam_t)
+        sqrt_scale = torch.where(usable[chunks], scale, torch.zeros_like(scale))
+        return _Term(name, chunks, take, self.chunk_instance[chunks], lam_t, sqrt_scale, {}, layout)
+
+    def _rows(self, term: _Term, n_chunks: int, recording: bool) -> _Rows:
+        if recording:
+            return _Rows(None)
+        c = term.sqrt_scale.shape[1]
+        buf = self._buffers.get(term.name)
+        if buf is None or buf.shape[0] < n_chunks:
+            buf = torch.empty(n_chunks, term.layout.n, c, dtype=term.sqrt_scale.dtype, device=term.sqrt_scale.device)
+            self._buffers[term.name] = buf
+        return _Rows(buf[:n_chunks])
+
+    # -- the robust penalty ---------------------------------------------------------------------
+
+    def _sqrt_weight(self, norm_sq, sqrt_scale, mask, covariance: bool):
+        """-> (sqrt(w), s) with s = |r|^2 + eps^2 (floored for the covariance, see below)."""
+        rb = self.robust
+        s = norm_sq + rb.eps**2
+        if covariance:
+            # With alpha < 1/2 a point whose residual happens to be ~0 gets a weight ~|r|^-1.1
+            # that would make one lucky pixel look like certainty. Floor s at 1 % of the term's
+            # mean squared residual in the chunk (for the covariance only).
+            used = sqrt_scale > 0
+            if mask is not None:
+                used = used & mask
+            used = used.to(s.dtype)
+            floor = 0.01 * (norm_sq * used).sum(1, keepdim=True) / used.sum(1, keepdim=True).clamp_min(1)
             s = torch.maximum(s, floor)
-        s_pow = s ** (robust.alpha - 1)  # one transcendental pass serves rho and the weight
-        energy = energy + (m * s * s_pow).sum(dim=1)
-        count = count + (mask & (lam_t > 0)).sum(dim=1).to(dtype)
-        w = m * (2 * robust.alpha) * s_pow
-        wsq = wsq + (w * norm_sq).sum(dim=1)
-        if curvature is not None:
-            curv_coef = m * (4 * robust.alpha * (robust.alpha - 1)) * s_pow / s
-        return w
+        h = 0.5 * (rb.alpha - 1)
+        root = torch.log(s).mul_(h).exp_() if h != 0 else torch.ones_like(s)
+        sqrt_w = root * sqrt_scale
+        if mask is not None:
+            sqrt_w = torch.where(mask, sqrt_w, 0.0)
+        return sqrt_w, s
 
-    def add_curvature(jtr: torch.Tensor) -> None:
-        """jtr (K, C, 6) = J^T r per point of the current term."""
-        nonlocal curvature
-        curvature = curvature + torch.bmm((curv_coef[..., None] * jtr).transpose(1, 2), jtr)
+    # -- evaluation ---------------------------------------------------------------------------
 
-    def add_rows(rows: torch.Tensor, res: torch.Tensor, w: torch.Tensor) -> None:
-        """rows (K, C, m, 6), res (K, C, m), w (K, C): add sum w J^T J and sum w J^T r."""
-        nonlocal hessian, gradient, point_grad
-        m = rows.shape[2]
-        # clamp: sqrt has an infinite derivative at 0, which would turn masked points into NaN gradients
-        weighted = rows * torch.sqrt(w.clamp_min(1e-30))[..., None, None]
-        flat = weighted.reshape(k, c_len * m, 6)
-        hessian = hessian + torch.bmm(flat.transpose(1, 2), flat)
-        wres = (w[..., None] * res).reshape(k, c_len * m, 1)
-        gradient = gradient + torch.bmm(rows.reshape(k, c_len * m, 6).transpose(1, 2), wres)[..., 0]
-        if point_grad is not None:
-            point_grad = point_grad + (rows * (w[..., None] * res)[..., None]).sum(dim=2)
-            add_curvature((rows * res[..., None]).sum(dim=2))
+    def evaluate(self, motion: torch.Tensor, *, covariance: bool = False) -> InstanceSums:
+        """motion (B, 4, 4) -> per-instance sums. ``covariance`` adds the quantities the
+        sandwich covariance needs (and floors s, see ``_sqrt_weight``)."""
+        b = self.n_instances
+        dtype = self.problem.points0.dtype
+        device = self.problem.points0.device
+        recording = torch.is_grad_enabled() and (self._inputs_need_grad or motion.requires_grad)
+        mc = motion.to(dtype)[self.chunk_instance]
+        xp = torch.bmm(mc[:, :3, :3], self.points0).add_(mc[:, :3, 3:4])  # (K, 3, C)
+        projection = None
+        if any(t.name != 'rigid' for t in self.terms):
+            z = xp[:, 2]
+            c = z.clamp_min(MIN_DEPTH).reciprocal()
+            projection = (z > MIN_DEPTH, c, xp[:, 0] * c, xp[:, 1] * c)  # front, 1/z, x/z, y/z
+        energy = torch.zeros(b, dtype=dtype, device=device)
+        hessian = torch.zeros(b, 6, 6, dtype=dtype, device=device)
+        gradient = torch.zeros(b, 6, dtype=dtype, device=device)
+        extra = _CovarianceSums(self, b) if covariance else None
+        eps2 = self.robust.eps**2
+        for term in self.terms:
+            lay = term.layout
+            if term.name == 'rigid':
+                feats, s, nsq, mask = self._rigid_rows(term, term.select(xp), covariance, recording)
+            else:
+                rows_fn = self._photo_rows if term.name == 'photo' else self._flow_rows
+                feats, s, nsq, mask = rows_fn(term, [term.select(t) for t in projection], covariance, recording)
+            gram = segment_sum(torch.bmm(feats, feats.transpose(1, 2)), term.instance, b)
+            hessian = hessian + lay.hessian(gram)
+            gradient = gradient + lay.gradient(gram)
+            if extra is None:
+                # sum w s = sum w |r|^2 + eps^2 sum w, and sum lambda alpha rho = sum w s / (2 alpha).
+                wr = lay.weighted_sq(gram)
+                energy = energy + (wr + eps2 * gram[:, lay.weight_row, lay.weight_row]) / (2 * self.robust.alpha)
+            else:
+                sqrt_w = feats[:, lay.weight_row]
+                # s is floored here, so sum w s is computed directly (the energy of the floored penalty).
+                energy = energy + segment_sum((sqrt_w * sqrt_w * s).sum(1), term.instance, b) / (2 * self.robust.alpha)
+                extra.add(term, feats, s, nsq, mask)
+        out = InstanceSums(energy, hessian, gradient)
+        if extra is not None:
+            extra.finish(out)
+        return out
 
-    if bool(use[:, PHOTO].any()):
-        mask = problem.valid & front & inside_image(proj, cam.width, cam.height) & (alpha > 0)
-        samples = sample_image(problem.image1, proj)
-        res = problem.intensity0 - samples[..., 0]
-        w = robust_terms(res * res, mask, PHOTO)
-        # r = L0 - L1(pi(X')) so J = -(Ix J_u + Iy J_v).
-        row = -(samples[..., 1:3, None] * jp).sum(dim=2)
-        add_rows(row[..., None, :], res[..., None], w)
+    def _photo_rows(self, term: _Term, projection, covariance: bool, recording: bool):
+        front, c, a, bb = projection
+        su, ou, sv, ov = term.data['grid']
+        if recording:
+            grid = torch.stack([a * su + ou, bb * sv + ov], dim=-1)
+        else:
+            grid = torch.empty(*a.shape, 2, dtype=a.dtype, device=a.device)
+            torch.mul(a, su, out=grid[..., 0]).add_(ou)
+            torch.mul(bb, sv, out=grid[..., 1]).add_(ov)
+        sampled = F.grid_sample(
+            term.data['image1'], grid.view(1, 1, -1, 2), mode='bilinear', padding_mode='border', align_corners=True
+        )[0, :, 0].view(3, *a.shape)
+        mask = front & (grid.abs().amax(-1) <= 1)
+        r = sampled[0] - term.data['intensity0']
+        nsq = r * r
+        scale = term.sqrt_scale
+        sqrt_w, s = self._sqrt_weight(nsq, scale, mask, covariance)
+        gx = sqrt_w * sampled[1]
+        gy = sqrt_w * sampled[2]
+        ab = a * bb
+        rows = self._rows(term, a.shape[0], recording)
+        j0 = rows.mul(0, gx, c)
+        j1 = rows.mul(1, gy, c)
+        rows.mul(2, j0, a).addcmul_(j1, bb)
+        rows.mul(3, gx, ab).add_(gy).addcmul_(gy, bb * bb)
+        rows.mul(4, gx, a * a).add_(gx).addcmul_(gy, ab)
+        rows.mul(5, gy, a).addcmul_(gx, bb, value=-1)
+        rows.mul(6, sqrt_w, r)
+        rows.put(7, sqrt_w)
+        return rows.matrix(), s, nsq, mask
 
-    if bool(use[:, FLOW].any()):
-        mask = problem.flow_valid & front
-        if alpha_on_flow:
-            mask = mask & (alpha > 0)
-        res = proj - (problem.pixels + problem.flow)
-        w = robust_terms((res * res).sum(-1), mask, FLOW)
-        add_rows(jp, res, w)
+    def _flow_rows(self, term: _Term, projection, covariance: bool, recording: bool):
+        front, c, a, bb = projection
+        cam = self.problem.camera
+        ru = torch.add(term.data['neg_target_u'], a, alpha=cam.fx)
+        rv = torch.add(term.data['neg_target_v'], bb, alpha=cam.fy)
+        nsq = (ru * ru).addcmul_(rv, rv)
+        scale = term.sqrt_scale
+        sqrt_w, s = self._sqrt_weight(nsq, scale, front, covariance)
+        rows = self._rows(term, a.shape[0], recording)
+        sc = rows.mul(_SC, sqrt_w, c)
+        rows.mul(_SCA, sc, a)
+        rows.mul(_SCB, sc, bb)
+        sa = rows.mul(_SA, sqrt_w, a)
+        sb = rows.mul(_SB, sqrt_w, bb)
+        rows.mul(_SAB, sa, bb)
+        rows.addcmul(_S1A2, sqrt_w, sa, a)
+        rows.addcmul(_S1B2, sqrt_w, sb, bb)
+        rows.mul(_SRU, sqrt_w, ru)
+        rows.mul(_SRV, sqrt_w, rv)
+        rows.put(_SW, sqrt_w)
+        return rows.matrix(), s, nsq, front
 
-    if bool(use[:, RIGID].any()):
-        mask = problem.rigid_valid & (alpha > 0)
-        res = xp - problem.points1
-        w = robust_terms((res * res).sum(-1), mask, RIGID)
-        # Moments give sum w J^T J without per-point Jacobians: with J = [I, -hat(X')],
-        # J^T J = [[I, -hat X'], [hat X', |X'|^2 I - X' X'^T]].
-        wx = w[..., None] * xp
-        sw = w.sum(dim=1)
-        swx = wx.sum(dim=1)
-        mom = torch.bmm(wx.transpose(1, 2), xp)
-        eye = torch.eye(3, dtype=dtype, device=device).expand(k, 3, 3)
-        h_tp = -hat(swx)
-        h_pp = mom.diagonal(dim1=-2, dim2=-1).sum(-1)[:, None, None] * eye - mom
-        top = torch.cat([sw[:, None, None] * eye, h_tp], dim=2)
-        hessian = hessian + torch.cat([top, torch.cat([h_tp.transpose(1, 2), h_pp], dim=2)], dim=1)
-        # J^T r = [r, X' x r], so sum w J^T r = [sum w r, sum X' x (w r)] = [sum w r, sum (w X') x r].
-        wr = w[..., None] * res
-        torque = torch.bmm(wx.transpose(1, 2), res)  # sum (w X') r^T
-        cross = torch.stack([torque[:, 1, 2] - torque[:, 2, 1], torque[:, 2, 0] - torque[:, 0, 2], torque[:, 0, 1] - torque[:, 1, 0]], dim=-1)
-        gradient = gradient + torch.cat([wr.sum(dim=1), cross], dim=-1)
-        if point_grad is not None:
-            point_grad = point_grad + torch.cat([wr, torch.linalg.cross(xp, wr, dim=-1)], dim=-1)
-            add_curvature(torch.cat([res, torch.linalg.cross(xp, res, dim=-1)], dim=-1))
-
-    return NormalEquations(energy, hessian, gradient, count, wsq, point_grad, curvature)
+    def _rigid_rows(self, term: _Term, xp, covariance: bool, recording: bool):
+        res = xp - term.data['points1']
+        nsq = (res[:, 0] * res[:, 0]).addcmul_(res[:, 1], res[:, 1]).addcmul_(res[:, 2], res[:, 2])
+        scale = term.sqrt_scale
+        sqrt_w, s = self._sqrt_weight(nsq, scale, None, covariance)
+        if recording:
+            feats = torch.cat([sqrt_w[:, None], sqrt_w[:, None] * xp, sqrt_w[:, None] * res], dim=1)
+        else:
+            feats = self._rows(term, xp.shape[0], recording).buffer
+            feats[:, 0].copy_(sqrt_w)
+            torch.mul(sqrt_w[:, None], xp, out=feats[:, 1:4])
+            torch.mul(sqrt_w[:, None], res, out=feats[:, 4:7])
+        return feats, s, nsq, None
 
 
-def total_energy(
-    problem: InstanceProblem,
-    rot: torch.Tensor,
-    trans: torch.Tensor,
-    alpha: torch.Tensor,
-    lam: torch.Tensor,
-    robust: Charbonnier,
-) -> torch.Tensor:
-    """Per-chunk energy only (K,), for tests and line searches."""
-    return normal_equations(problem, rot, trans, alpha, lam, robust).energy
+class _CovarianceSums:
+    """Accumulates counts, sum w r^2, the per-pixel score g_p and the rho'' curvature."""
+
+    def __init__(self, ev: EnergyEvaluator, b: int):
+        p = ev.problem
+        k, c = p.valid.shape
+        dtype, device = p.points0.dtype, p.points0.device
+        self.ev = ev
+        self.b = b
+        self.count = torch.zeros(b, dtype=dtype, device=device)
+        self.wsq = torch.zeros(b, dtype=dtype, device=device)
+        self.curvature = torch.zeros(b, 6, 6, dtype=dtype, device=device)
+        self.score: torch.Tensor | None = None  # (K, 6, C) g_p per pixel, all terms
+        self.shape = (k, 6, c)
+
+    def add(self, term: _Term, feats, s, nsq, mask) -> None:
+        """mask: the term's per-evaluation validity (in front, inside the image) or None."""
+        ev, b = self.ev, self.b
+        alpha = ev.robust.alpha
+        instance, lam = term.instance, term.lam
+        live = term.sqrt_scale > 0
+        if mask is not None:
+            live = live & mask
+        sqrt_w = feats[:, term.layout.weight_row]
+        w = sqrt_w * sqrt_w
+        self.count = self.count + segment_sum(live.sum(1).to(w.dtype), instance, b)
+        self.wsq = self.wsq + segment_sum((w * nsq).sum(1), instance, b)
+        jtr = term.layout.point_score(feats)  # (k, 6, C) w J^T r per pixel
+        # c (J^T r)(J^T r)^T = kappa (w J^T r)(w J^T r)^T with kappa = c / w^2 = (alpha - 1) / (alpha lambda s^alpha).
+        s_alpha = s * w / (2 * alpha * lam)
+        kappa = torch.where(w > 0, (alpha - 1) / (alpha * lam * s_alpha.clamp_min(1e-30)), torch.zeros_like(w))
+        self.curvature = self.curvature + segment_sum(torch.bmm(jtr * kappa[:, None], jtr.transpose(1, 2)), instance, b)
+        if self.score is None and isinstance(term.take, slice) and jtr.shape == self.shape:
+            self.score = jtr
+            return
+        if self.score is None:
+            self.score = torch.zeros(self.shape, dtype=jtr.dtype, device=jtr.device)
+        if isinstance(term.take, slice) and jtr.shape == self.shape:
+            self.score = self.score + jtr
+        else:
+            self.score = self.score.index_add(0, term.chunks, jtr)
+
+    def finish(self, out: InstanceSums) -> None:
+        ev = self.ev
+        out.residual_count = self.count
+        out.weighted_sq = self.wsq
+        out.curvature = self.curvature
+        if self.score is None:
+            out.score_outer = torch.zeros_like(self.curvature)
+        else:
+            out.score_outer = segment_sum(torch.bmm(self.score, self.score.transpose(1, 2)), ev.chunk_instance, ev.n_instances)

@@ -20,9 +20,9 @@ from dataclasses import dataclass, field
 
 import torch
 
-from drisf_ros.core.energies import NormalEquations, normal_equations
+from drisf_ros.core.energies import EnergyEvaluator, InstanceSums
 from drisf_ros.core.geometry import from_rotation_translation, se3_exp
-from drisf_ros.core.problem import InstanceProblem, segment_sum
+from drisf_ros.core.problem import InstanceProblem
 from drisf_ros.core.robust import Charbonnier
 
 # Failure reasons, in the order they are checked.
@@ -67,27 +67,6 @@ class GaussNewtonResult:
     residual_count: torch.Tensor
 
 
-def _reduce(problem: InstanceProblem, ne: NormalEquations) -> tuple[torch.Tensor, ...]:
-    b = problem.n_instances
-    ci = problem.chunk_instance
-    return (
-        segment_sum(ne.energy, ci, b),
-        segment_sum(ne.hessian, ci, b),
-        segment_sum(ne.gradient, ci, b),
-        segment_sum(ne.residual_count, ci, b),
-        segment_sum(ne.weighted_sq, ci, b),
-    )
-
-
-def _evaluate(problem, motion, alpha_c, lam_c, config, point_gradients=False):
-    mc = motion[problem.chunk_instance]
-    ne = normal_equations(
-        problem, mc[:, :3, :3], mc[:, :3, 3], alpha_c, lam_c, config.robust,
-        point_gradients=point_gradients, alpha_on_flow=config.alpha_on_flow,
-    )
-    return ne, _reduce(problem, ne)
-
-
 def solve(
     problem: InstanceProblem,
     init: torch.Tensor,
@@ -105,8 +84,7 @@ def solve(
     dtype = problem.points0.dtype
     device = problem.points0.device
     b = problem.n_instances
-    alpha_c = alpha.to(dtype)
-    lam_c = weights.to(dtype)[problem.chunk_instance]
+    evaluator = EnergyEvaluator(problem, alpha, weights, config.robust, alpha_on_flow=config.alpha_on_flow)
     eye6 = torch.eye(6, dtype=dtype, device=device)
 
     motion = init
@@ -114,7 +92,8 @@ def solve(
     running = active.clone()
     iterations = torch.zeros(b, dtype=torch.long, device=device)
     solve_failed = torch.zeros(b, dtype=torch.bool, device=device)
-    _, (energy, hess, grad, _, _) = _evaluate(problem, motion, alpha_c, lam_c, config)
+    sums = evaluator.evaluate(motion)
+    energy, hess, grad = sums.energy, sums.hessian, sums.gradient
 
     for _ in range(config.max_iterations):
         if not config.fixed_iterations and not bool(running.any()):
@@ -127,7 +106,8 @@ def solve(
         delta = torch.where((good & running)[:, None], delta, torch.zeros_like(delta))
         solve_failed = solve_failed | (running & ~good)
         candidate = se3_exp(delta) @ motion
-        _, (e_new, h_new, g_new, _, _) = _evaluate(problem, candidate, alpha_c, lam_c, config)
+        sums = evaluator.evaluate(candidate)
+        e_new, h_new, g_new = sums.energy, sums.hessian, sums.gradient
         finite = torch.isfinite(e_new) & torch.isfinite(candidate).all(-1).all(-1)
         accept = running & good & finite & (e_new <= energy)
         if config.fixed_iterations:
@@ -149,10 +129,9 @@ def solve(
     if config.fixed_iterations:
         converged = active & ~solve_failed
 
-    ne, (energy, hess, grad, count, wsq) = _evaluate(
-        problem, motion, alpha_c, lam_c, config, point_gradients=config.covariance == 'sandwich'
-    )
-    cov, degenerate = _covariance(problem, ne, hess, count, wsq, config)
+    at_solution = evaluator.evaluate(motion, covariance=True)
+    count = at_solution.residual_count
+    cov, degenerate = _covariance(at_solution, config)
     ok = active & ~solve_failed & ~degenerate & torch.isfinite(motion).all(-1).all(-1)
     reasons = []
     for i in range(b):
@@ -174,14 +153,7 @@ def solve(
     return GaussNewtonResult(motion, cov, energy, iterations, converged & ok, ok, reasons, count)
 
 
-def _covariance(
-    problem: InstanceProblem,
-    ne: NormalEquations,
-    hess: torch.Tensor,
-    count: torch.Tensor,
-    wsq: torch.Tensor,
-    config: GaussNewtonConfig,
-) -> tuple[torch.Tensor, torch.Tensor]:
+def _covariance(sums: InstanceSums, config: GaussNewtonConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """Covariance of the left-tangent error of each motion, and a rank-deficiency flag.
 
     'gauss_newton': sigma^2 (J^T W J)^-1 with sigma^2 = sum w r^2 / (n - 6).
@@ -191,6 +163,7 @@ def _covariance(
     covariance, consistent where the IRLS weights are not inverse variances (they are not:
     they depend on the residuals) and where depth noise makes the residuals heteroscedastic.
     """
+    hess, count = sums.hessian, sums.residual_count
     b = hess.shape[0]
     dtype = hess.dtype
     h64 = hess.detach().to(torch.float64)
@@ -205,18 +178,13 @@ def _covariance(
     h_safe = torch.where(degenerate[:, None, None], eye6.expand(b, 6, 6), hess)
     h_inv = torch.linalg.inv(h_safe)
     if config.covariance == 'sandwich':
-        g = ne.point_gradient
-        assert g is not None and ne.curvature is not None
-        s_chunk = torch.bmm(g.transpose(1, 2), g)
-        s = segment_sum(s_chunk, problem.chunk_instance, b)
-        true_h = h_safe + torch.where(
-            degenerate[:, None, None], torch.zeros_like(h_safe), segment_sum(ne.curvature, problem.chunk_instance, b)
-        )
+        s = sums.score_outer
+        true_h = h_safe + torch.where(degenerate[:, None, None], torch.zeros_like(h_safe), sums.curvature)
         _, not_pd = torch.linalg.cholesky_ex(true_h)
         a_inv = torch.where((not_pd == 0)[:, None, None], torch.linalg.inv(torch.where((not_pd == 0)[:, None, None], true_h, h_safe)), h_inv)
         cov = a_inv @ s @ a_inv
     else:
-        sigma2 = wsq / (count - 6).clamp_min(1)
+        sigma2 = sums.weighted_sq / (count - 6).clamp_min(1)
         cov = sigma2[:, None, None] * h_inv
     cov = 0.5 * (cov + cov.transpose(1, 2))
     return cov, degenerate

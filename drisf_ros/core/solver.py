@@ -161,7 +161,7 @@ def solve_problem(
                 ok=ok,
                 converged=bool(gn.converged[i]) and ok,
                 iterations=int(gn.iterations[i]),
-                energy=float(gn.energy[i]) if bool(torch.isfinite(gn.energy[i])) else 0.0,
+                energy=float(gn.energy[i].detach()) if bool(torch.isfinite(gn.energy[i])) else 0.0,
                 reason=reason,
                 points=int(points[i]),
                 inliers=int(inlier_counts[i]),

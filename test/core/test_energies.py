@@ -2,9 +2,9 @@
 
 import torch
 
-from drisf_ros.core.energies import normal_equations
+from drisf_ros.core.energies import EnergyEvaluator
 from drisf_ros.core.geometry import StereoCamera, backproject, pixel_grid, se3_exp, transform_points
-from drisf_ros.core.problem import build_problem, sample_image
+from drisf_ros.core.problem import build_problem, sample_image, segment_sum
 from drisf_ros.core.robust import Charbonnier
 
 DT = torch.float64
@@ -29,8 +29,17 @@ def small_problem(seed: int = 0):
     return prob, cam, gen
 
 
-def reference_energy(prob, cam, motion, lam, robust, delta):
-    """Energy of every chunk at exp(delta) T, written directly from the paper's definitions."""
+def evaluate(prob, motion, alpha, lam_row, robust, **kwargs):
+    """Sums of every instance, all at the same ``motion`` (4, 4) and term weights."""
+    b = prob.n_instances
+    weights = torch.tensor(lam_row, dtype=DT).expand(b, 3)
+    return EnergyEvaluator(prob, alpha, weights, robust, **kwargs).evaluate(motion.expand(b, 4, 4))
+
+
+def reference_energy(prob, cam, motion, lam_row, robust, delta):
+    """Energy of every instance at exp(delta) T, written directly from the paper's definitions."""
+    k = prob.points0.shape[0]
+    lam = torch.tensor(lam_row, dtype=DT).expand(k, 3)
     t = se3_exp(delta) @ motion
     xp = transform_points(t, prob.points0)
     z = xp[..., 2]
@@ -42,22 +51,21 @@ def reference_energy(prob, cam, motion, lam, robust, delta):
     e_rigid = torch.where(prob.rigid_valid, robust.rho((r_rigid**2).sum(-1)), torch.zeros_like(z)).sum(1)
     r_flow = uv - prob.pixels - prob.flow
     e_flow = torch.where(prob.flow_valid, robust.rho((r_flow**2).sum(-1)), torch.zeros_like(z)).sum(1)
-    return lam[:, 0] * e_photo + lam[:, 1] * e_rigid + lam[:, 2] * e_flow
+    per_chunk = lam[:, 0] * e_photo + lam[:, 1] * e_rigid + lam[:, 2] * e_flow
+    return segment_sum(per_chunk, prob.chunk_instance, prob.n_instances)
 
 
 def test_gradient_matches_autograd_for_each_term():
     prob, cam, _ = small_problem()
     robust = Charbonnier()
-    k = prob.points0.shape[0]
-    motion = se3_exp(torch.tensor([0.05, -0.02, 0.3, 0.01, -0.02, 0.005], dtype=DT)).expand(k, 4, 4)
+    motion = se3_exp(torch.tensor([0.05, -0.02, 0.3, 0.01, -0.02, 0.005], dtype=DT))
     alpha = torch.ones_like(prob.intensity0)
     for lam_row in ([1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 1.0, 1.0]):
-        lam = torch.tensor(lam_row, dtype=DT).expand(k, 3)
-        ne = normal_equations(prob, motion[:, :3, :3], motion[:, :3, 3], alpha, lam, robust)
-        ref = reference_energy(prob, cam, motion, lam, robust, torch.zeros(6, dtype=DT))
+        ne = evaluate(prob, motion, alpha, lam_row, robust)
+        ref = reference_energy(prob, cam, motion, lam_row, robust, torch.zeros(6, dtype=DT))
         assert torch.allclose(ne.energy, ref, rtol=1e-10)
         grad = torch.autograd.functional.jacobian(
-            lambda d: reference_energy(prob, cam, motion, lam, robust, d).sum(), torch.zeros(6, dtype=DT)
+            lambda d: reference_energy(prob, cam, motion, lam_row, robust, d).sum(), torch.zeros(6, dtype=DT)
         )
         got = ne.gradient.sum(0)
         # The photometric term uses central-difference image gradients instead of the bilinear
@@ -70,8 +78,7 @@ def test_hessian_is_weighted_jtj_of_the_residuals():
     """With a quadratic penalty (alpha = 1) the GN Hessian is sum w J^T J with w = 2."""
     prob, cam, _ = small_problem(1)
     robust = Charbonnier(alpha=1.0, eps=0.0)
-    k = prob.points0.shape[0]
-    motion = se3_exp(torch.tensor([0.02, 0.01, 0.2, -0.01, 0.02, 0.0], dtype=DT)).expand(k, 4, 4)
+    motion = se3_exp(torch.tensor([0.02, 0.01, 0.2, -0.01, 0.02, 0.0], dtype=DT))
     alpha = torch.ones_like(prob.intensity0)
 
     def residuals(delta):
@@ -85,8 +92,7 @@ def test_hessian_is_weighted_jtj_of_the_residuals():
 
     jac = torch.autograd.functional.jacobian(residuals, torch.zeros(6, dtype=DT), vectorize=True, strategy='forward-mode')
     expected = 2.0 * jac.T @ jac
-    lam = torch.tensor([0.0, 1.0, 1.0], dtype=DT).expand(k, 3)
-    ne = normal_equations(prob, motion[:, :3, :3], motion[:, :3, 3], alpha, lam, robust)
+    ne = evaluate(prob, motion, alpha, [0.0, 1.0, 1.0], robust)
     assert torch.allclose(ne.hessian.sum(0), expected, rtol=1e-9, atol=1e-9 * expected.abs().max())
 
 
@@ -94,12 +100,43 @@ def test_alpha_prunes_every_term_unless_flow_is_exempted():
     """RANSAC outliers (alpha = 0) leave every energy; with alpha_on_flow=False the flow term keeps them."""
     prob, cam, _ = small_problem(2)
     robust = Charbonnier()
-    k = prob.points0.shape[0]
-    motion = torch.eye(4, dtype=DT).expand(k, 4, 4)
+    motion = torch.eye(4, dtype=DT)
     zeros = torch.zeros_like(prob.intensity0)
     for lam_row in ([1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]):
-        lam = torch.tensor(lam_row, dtype=DT).expand(k, 3)
-        ne = normal_equations(prob, motion[:, :3, :3], motion[:, :3, 3], zeros, lam, robust)
+        ne = evaluate(prob, motion, zeros, lam_row, robust)
         assert float(ne.energy.sum()) == 0.0
-        kept = normal_equations(prob, motion[:, :3, :3], motion[:, :3, 3], zeros, lam, robust, alpha_on_flow=False)
+        kept = evaluate(prob, motion, zeros, lam_row, robust, alpha_on_flow=False)
         assert (float(kept.energy.sum()) > 0.0) == (lam_row[2] > 0)
+
+
+def test_photometric_hessian_is_weighted_jtj_on_a_linear_image():
+    """On an image that is linear in (u, v) the central-difference gradient is exact, so the
+    photometric Gauss-Newton sums equal 2 J^T J and 2 J^T r (alpha = 1) of autograd's Jacobian."""
+    prob, cam, _ = small_problem(3)
+    u, v = pixel_grid(40, 80, DT)
+    grey1 = 0.3 + 0.004 * u - 0.003 * v
+    gx = torch.full_like(grey1, 0.004)
+    gy = torch.full_like(grey1, -0.003)
+    prob.image1 = torch.stack([grey1, gx, gy])[None]
+    robust = Charbonnier(alpha=1.0, eps=0.0)
+    motion = se3_exp(torch.tensor([0.01, -0.01, 0.1, 0.005, -0.01, 0.002], dtype=DT))
+    alpha = torch.ones_like(prob.intensity0)
+    object_chunks = prob.chunk_instance == 1  # instance id 3, well inside the image
+
+    def residuals(delta):
+        xp = transform_points(se3_exp(delta) @ motion, prob.points0)
+        uv = torch.stack([cam.fx * xp[..., 0] / xp[..., 2] + cam.cx, cam.fy * xp[..., 1] / xp[..., 2] + cam.cy], dim=-1)
+        r = sample_image(prob.image1[:, :1], uv)[..., 0] - prob.intensity0
+        return torch.where(prob.valid & object_chunks[:, None], r, torch.zeros_like(r)).reshape(-1)
+
+    jac = torch.autograd.functional.jacobian(residuals, torch.zeros(6, dtype=DT), vectorize=True)
+    res = residuals(torch.zeros(6, dtype=DT))
+    b = prob.n_instances
+    weights = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]], dtype=DT)
+    assert b == 2
+    ne = EnergyEvaluator(prob, alpha, weights, robust).evaluate(motion.expand(b, 4, 4))
+    expected_h = 2.0 * jac.T @ jac
+    assert torch.allclose(ne.hessian[1], expected_h, rtol=1e-9, atol=1e-9 * expected_h.abs().max())
+    assert torch.allclose(ne.gradient[1], 2.0 * jac.T @ res, rtol=1e-9, atol=1e-12)
+    assert torch.allclose(ne.energy[1], (res * res).sum(), rtol=1e-12)
+    assert float(ne.hessian[0].abs().max()) == 0.0
