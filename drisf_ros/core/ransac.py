@@ -98,26 +98,59 @@ def _rotation_from_covariance(cov: torch.Tensor, cs: torch.Tensor, cd: torch.Ten
 
 def normalised_error(camera, pred: torch.Tensor, dst: torch.Tensor, config: RansacConfig) -> torch.Tensor:
     """(..., 3) predicted T X0 and observed X1 -> (...) normalised squared error e (inlier: e < 1)."""
+    a, b, ray = _error_weights(camera, dst, config)
     r = pred - dst
-    ray = dst / dst.norm(dim=-1, keepdim=True).clamp_min(1e-9)
     along = (r * ray).sum(-1)
-    lateral_sq = ((r * r).sum(-1) - along * along).clamp_min(0.0)
+    return a * (r * r).sum(-1) + b * along * along
+
+
+def _error_weights(camera, dst: torch.Tensor, config: RansacConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per point (a, b, ray) with e = a |r|^2 + b (r . ray)^2, from X1 (..., 3).
+
+    e = (r.ray / tau_d)^2 + (|r|^2 - (r.ray)^2) / tau_l^2, so a = 1/tau_l^2, b = 1/tau_d^2 - 1/tau_l^2.
+    """
+    ray = dst / dst.norm(dim=-1, keepdim=True).clamp_min(1e-9)
     z = dst[..., 2].clamp_min(1e-3)
     tau_d = config.threshold_m + z * z * (config.threshold_disparity_px / camera.fxb)
     tau_l = config.threshold_m + z * (config.threshold_pixel_px / camera.fx)
-    return (along / tau_d) ** 2 + lateral_sq / (tau_l * tau_l)
+    a = 1.0 / (tau_l * tau_l)
+    return a, 1.0 / (tau_d * tau_d) - a, ray
+
+
+def _residuals(motion: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """motion (..., M, 3, 4): M motions [R | t] in centred coordinates; points (..., 7, n)
+    [X0c; 1; X1c] -> r = R X0c + t - X1c as (..., M, 3, n), in one matmul whose rows are all
+    M motions (so the points are read once, not copied M times)."""
+    eye = torch.eye(3, dtype=motion.dtype, device=motion.device).expand(*motion.shape[:-2], 3, 3)
+    rows = torch.cat([motion, -eye], dim=-1)  # (..., M, 3, 7)
+    lead, n_motions = rows.shape[:-3], rows.shape[-3]
+    out = torch.matmul(rows.reshape(*lead, n_motions * 3, 7), points)
+    return out.view(*lead, n_motions, 3, points.shape[-1])
+
+
+def _error(r: torch.Tensor, a: torch.Tensor, b: torch.Tensor, ray: torch.Tensor) -> torch.Tensor:
+    """r (..., 3, n), a and b (..., n), ray (..., 3, n) -> e (..., n)."""
+    rx, ry, rz = r.unbind(-2)
+    along = (rx * ray[..., 0, :]).addcmul_(ry, ray[..., 1, :]).addcmul_(rz, ray[..., 2, :])
+    norm_sq = (rx * rx).addcmul_(ry, ry).addcmul_(rz, rz)
+    return norm_sq.mul_(a).addcmul_(along.square_(), b)
 
 
 def ransac(problem: InstanceProblem, usable: torch.Tensor, config: RansacConfig) -> RansacResult:
     """Batched RANSAC over all instances of ``problem`` on points where ``usable`` (K, C).
 
-    Works in float64 internally (moments of 20 m points lose precision in float32).
+    The per-point work runs in float32 on coordinates centred on each instance's mean (so no
+    precision is lost to 20-80 m offsets); minimal fits, moments and the returned motions are
+    float64 and in camera coordinates.
     """
     b = problem.n_instances
     device = problem.points0.device
-    src_all = problem.points0.detach().to(torch.float64)
-    dst_all = problem.points1.detach().to(torch.float64)
+    f32, f64 = torch.float32, torch.float64
+    src_all = problem.points0.detach().to(f64)
+    dst_all = problem.points1.detach().to(f64)
     k, c = usable.shape
+    ci = problem.chunk_instance
+    mask = usable.to(f64)
 
     flat_usable = usable.reshape(-1)
     cand = torch.nonzero(flat_usable, as_tuple=False)[:, 0]
@@ -129,66 +162,87 @@ def ransac(problem: InstanceProblem, usable: torch.Tensor, config: RansacConfig)
     r, hh, m = config.restarts, config.hypotheses, config.subset
 
     def sample(shape: tuple[int, ...]) -> torch.Tensor:
-        draw = torch.rand((r, b, *shape), generator=gen, dtype=torch.float64).to(device)
-        n = counts.clamp_min(1).to(torch.float64).view(1, b, *([1] * len(shape)))
+        draw = torch.rand((r, b, *shape), generator=gen, dtype=f64).to(device)
+        n = counts.clamp_min(1).to(f64).view(1, b, *([1] * len(shape)))
         local = (draw * n).long()
         local = torch.minimum(local, (counts.clamp_min(1) - 1).view(1, b, *([1] * len(shape))))
         pos = (offsets.view(1, b, *([1] * len(shape))) + local).clamp(0, max(cand.numel() - 1, 0))
         return cand[pos] if cand.numel() else torch.zeros_like(pos)
 
-    flat_src = src_all.reshape(-1, 3)
-    flat_dst = dst_all.reshape(-1, 3)
+    # Centre each instance on the mean of its usable points (float64), then go to float32.
+    n_use = counts.clamp_min(1).to(f64)[:, None]
+    ref0 = segment_sum((mask[..., None] * src_all).sum(1), ci, b) / n_use
+    ref1 = segment_sum((mask[..., None] * dst_all).sum(1), ci, b) / n_use
+    src_c = (src_all - ref0[ci][:, None]).to(f32)
+    dst_c = (dst_all - ref1[ci][:, None]).to(f32)
+    ea, eb, ray = _error_weights(problem.camera, dst_all, config)
+    ea, eb, ray = ea.to(f32), eb.to(f32), ray.to(f32)
+    # Per chunk: (K, 7, C) point matrix [X0c; 1; X1c], error weights (K, C) and rays (K, 3, C).
+    points = torch.cat([src_c, torch.ones_like(src_c[..., :1]), dst_c], dim=-1).transpose(1, 2).contiguous()
+    ray_t = ray.transpose(1, 2).contiguous()
 
-    # Minimal samples -> hypotheses (R, B, H).
+    flat_points = points.transpose(1, 2).reshape(-1, 7)
+    flat_src_c = src_c.reshape(-1, 3).to(f64)
+    flat_dst_c = dst_c.reshape(-1, 3).to(f64)
+
+    # Minimal samples -> hypotheses (R, B, H), fitted in centred float64 coordinates.
     idx = sample((hh, 3))
-    s3, d3 = flat_src[idx], flat_dst[idx]
+    s3, d3 = flat_src_c[idx], flat_dst_c[idx]
     area = torch.linalg.cross(s3[..., 1, :] - s3[..., 0, :], s3[..., 2, :] - s3[..., 0, :], dim=-1).norm(dim=-1)
     rot_h, t_h = kabsch(s3, d3)
-    # Score on a random subset of each instance's points (preemptive scoring).
-    sub = sample((m,))
-    ss, ds = flat_src[sub], flat_dst[sub]
-    pred = ss[:, :, None] @ rot_h.transpose(-1, -2) + t_h[..., None, :]
-    err = normalised_error(problem.camera, pred, ds[:, :, None], config)
-    score = err.clamp(max=1.0).mean(-1)
+    # Score on a random subset of each instance's points (preemptive scoring), shared by the
+    # hypotheses of a restart: one (3H x 7) @ (7 x m) matmul per restart and instance.
+    sub = sample((m,))  # (R, B, m)
+    sub_points = flat_points[sub].transpose(-1, -2)  # (R, B, 7, m)
+    sub_a, sub_b = ea.reshape(-1)[sub], eb.reshape(-1)[sub]
+    sub_ray = ray.reshape(-1, 3)[sub].transpose(-1, -2)  # (R, B, 3, m)
+    hyp = torch.cat([rot_h, t_h[..., None]], dim=-1).to(f32)  # (R, B, H, 3, 4)
+    res = _residuals(hyp, sub_points)  # (R, B, H, 3, m)
+    err = _error(res, sub_a[:, :, None], sub_b[:, :, None], sub_ray[:, :, None])
+    score = err.clamp(max=1.0).mean(-1).to(f64)
     score = torch.where(area > 1e-4, score, torch.full_like(score, 2.0))
     best = score.argmin(-1)
     rot = torch.gather(rot_h, 2, best[..., None, None, None].expand(r, b, 1, 3, 3))[:, :, 0]
     trans = torch.gather(t_h, 2, best[..., None, None].expand(r, b, 1, 3))[:, :, 0]
 
-    # Refine each restart's winner on all points: weighted Kabsch over inliers, from segment sums.
-    ci = problem.chunk_instance
-    mask = usable.to(torch.float64)
+    # Refine each restart's winner on all points: weighted Kabsch over inliers, from moments.
+    mask32 = usable.to(f32)
     # Refits weight inliers by the inverse square of their depth tolerance: a point 80 m away
     # has metres of depth noise and must not outvote the near ones.
     z1 = dst_all[..., 2].clamp_min(1e-3)
-    precision = 1.0 / (config.threshold_m + z1 * z1 * (config.threshold_disparity_px / problem.camera.fxb)) ** 2
-    for _ in range(config.refinements + 1):
-        rc, tc = rot[:, ci], trans[:, ci]  # (R, K, 3, 3), (R, K, 3)
-        pred = src_all[None] @ rc.transpose(-1, -2) + tc[:, :, None, :]
-        rel = normalised_error(problem.camera, pred, dst_all[None], config)
-        is_in = (rel < 1.0).to(torch.float64) * mask[None]
-        inl = is_in * precision[None]
-        cost = segment_sum((rel.clamp(max=1.0) * mask[None]).sum(-1).transpose(0, 1), ci, b).transpose(0, 1)
-        n_inl = segment_sum(is_in.sum(-1).transpose(0, 1), ci, b).transpose(0, 1)
-        sw = segment_sum(inl.sum(-1).transpose(0, 1), ci, b).transpose(0, 1).clamp_min(1e-300)[..., None]
-        cs = segment_sum((inl[..., None] * src_all[None]).sum(-2).transpose(0, 1), ci, b).transpose(0, 1) / sw
-        cd = segment_sum((inl[..., None] * dst_all[None]).sum(-2).transpose(0, 1), ci, b).transpose(0, 1) / sw
+    precision = (1.0 / (config.threshold_m + z1 * z1 * (config.threshold_disparity_px / problem.camera.fxb)) ** 2).to(f32)
+    left = points[:, :4]  # [X0c; 1]
+    right = points[:, 3:]  # [1; X1c]
+    for step in range(config.refinements + 1):
+        motion_c = torch.cat([rot, trans[..., None]], dim=-1)[:, ci].transpose(0, 1).to(f32)  # (K, R, 3, 4)
+        rel = _error(_residuals(motion_c, points), ea[:, None], eb[:, None], ray_t[:, None]).transpose(0, 1)  # (R, K, C)
+        is_in = (rel < 1.0).to(f32) * mask32[None]
+        cost = segment_sum((rel.clamp(max=1.0) * mask32[None]).sum(-1).transpose(0, 1).to(f64), ci, b).transpose(0, 1)
+        n_inl = segment_sum(is_in.sum(-1).transpose(0, 1).to(f64), ci, b).transpose(0, 1)
+        if step == config.refinements:
+            break
+        inl = (is_in * precision[None]).transpose(0, 1)  # (K, R, C)
+        # Per restart sum w [X0c; 1][1; X1c]^T (4 x 4): [0:3, 0] = sum w X0c, [3, 1:] = sum w X1c,
+        # [3, 0] = sum w, [0:3, 1:] = sum w X0c X1c^T; the restarts are stacked as rows of one bmm.
+        weighted = (left[:, None] * inl[:, :, None]).view(k, r * 4, c)
+        mom = torch.bmm(weighted, right.transpose(1, 2)).view(k, r, 4, 4)
+        mom = segment_sum(mom.to(f64), ci, b).transpose(0, 1)  # (R, B, 4, 4)
+        sw = mom[..., 3, 0].clamp_min(1e-300)[..., None]
+        cs = mom[..., 0:3, 0] / sw
+        cd = mom[..., 3, 1:] / sw
         # Cross-covariance about the centroids: sum w (s - cs)(d - cd)^T.
-        s_c = src_all[None] - cs[:, ci][:, :, None, :]
-        d_c = dst_all[None] - cd[:, ci][:, :, None, :]
-        cov_chunk = (inl[..., None] * s_c).transpose(-1, -2) @ d_c  # (R, K, 3, 3)
-        cov = segment_sum(cov_chunk.transpose(0, 1), ci, b).transpose(0, 1)
+        cov = mom[..., 0:3, 1:] - sw[..., None] * cs[..., :, None] * cd[..., None, :]
         refit_ok = n_inl >= 3
         rot_new, trans_new = _rotation_from_covariance(cov, cs, cd)
-        last = _ == config.refinements
-        if not last:
-            rot = torch.where(refit_ok[..., None, None], rot_new, rot)
-            trans = torch.where(refit_ok[..., None], trans_new, trans)
+        rot = torch.where(refit_ok[..., None, None], rot_new, rot)
+        trans = torch.where(refit_ok[..., None], trans_new, trans)
 
-    mean_cost = cost / counts.clamp_min(1).to(torch.float64)[None]
+    mean_cost = cost / counts.clamp_min(1).to(f64)[None]
     winner = mean_cost.argmin(0)  # (B,)
     ar = torch.arange(b, device=device)
-    rot_b, trans_b = rot[winner, ar], trans[winner, ar]
+    rot_b, trans_c = rot[winner, ar], trans[winner, ar]
+    # Back to camera coordinates: X1 - ref1 = R (X0 - ref0) + t_c.
+    trans_b = trans_c + ref1 - (rot_b @ ref0[..., None])[..., 0]
     inliers = (rel[winner[ci], torch.arange(k, device=device)] < 1.0) & usable
     n_in = n_inl[winner, ar]
     ok = has & (n_in >= config.min_inliers) & torch.isfinite(rot_b).all(-1).all(-1) & torch.isfinite(trans_b).all(-1)
