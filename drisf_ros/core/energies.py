@@ -286,19 +286,23 @@ class EnergyEvaluator:
 
     # -- the robust penalty ---------------------------------------------------------------------
 
-    def _sqrt_weight(self, norm_sq, sqrt_scale, mask, covariance: bool):
+    def _sqrt_weight(self, norm_sq, term: _Term, mask, covariance: bool):
         """-> (sqrt(w), s) with s = |r|^2 + eps^2 (floored for the covariance, see below)."""
         rb = self.robust
+        sqrt_scale = term.sqrt_scale
         s = norm_sq + rb.eps**2
         if covariance:
             # With alpha < 1/2 a point whose residual happens to be ~0 gets a weight ~|r|^-1.1
             # that would make one lucky pixel look like certainty. Floor s at 1 % of the term's
-            # mean squared residual in the chunk (for the covariance only).
+            # mean squared residual over the instance (for the covariance only).
             used = sqrt_scale > 0
             if mask is not None:
                 used = used & mask
             used = used.to(s.dtype)
-            floor = 0.01 * (norm_sq * used).sum(1, keepdim=True) / used.sum(1, keepdim=True).clamp_min(1)
+            b = self.n_instances
+            total = segment_sum((norm_sq * used).sum(1), term.instance, b)
+            n_used = segment_sum(used.sum(1), term.instance, b).clamp_min(1)
+            floor = (0.01 * total / n_used)[term.instance][:, None]
             s = torch.maximum(s, floor)
         h = 0.5 * (rb.alpha - 1)
         root = torch.log(s).mul_(h).exp_() if h != 0 else torch.ones_like(s)
@@ -367,8 +371,7 @@ class EnergyEvaluator:
         mask = front & (grid.abs().amax(-1) <= 1)
         r = sampled[0] - term.data['intensity0']
         nsq = r * r
-        scale = term.sqrt_scale
-        sqrt_w, s = self._sqrt_weight(nsq, scale, mask, covariance)
+        sqrt_w, s = self._sqrt_weight(nsq, term, mask, covariance)
         gx = sqrt_w * sampled[1]
         gy = sqrt_w * sampled[2]
         ab = a * bb
@@ -389,8 +392,7 @@ class EnergyEvaluator:
         ru = torch.add(term.data['neg_target_u'], a, alpha=cam.fx)
         rv = torch.add(term.data['neg_target_v'], bb, alpha=cam.fy)
         nsq = (ru * ru).addcmul_(rv, rv)
-        scale = term.sqrt_scale
-        sqrt_w, s = self._sqrt_weight(nsq, scale, front, covariance)
+        sqrt_w, s = self._sqrt_weight(nsq, term, front, covariance)
         rows = self._rows(term, a.shape[0], recording)
         sc = rows.mul(_SC, sqrt_w, c)
         rows.mul(_SCA, sc, a)
@@ -408,8 +410,7 @@ class EnergyEvaluator:
     def _rigid_rows(self, term: _Term, xp, covariance: bool, recording: bool):
         res = xp - term.data['points1']
         nsq = (res[:, 0] * res[:, 0]).addcmul_(res[:, 1], res[:, 1]).addcmul_(res[:, 2], res[:, 2])
-        scale = term.sqrt_scale
-        sqrt_w, s = self._sqrt_weight(nsq, scale, None, covariance)
+        sqrt_w, s = self._sqrt_weight(nsq, term, None, covariance)
         if recording:
             feats = torch.cat([sqrt_w[:, None], sqrt_w[:, None] * xp, sqrt_w[:, None] * res], dim=1)
         else:

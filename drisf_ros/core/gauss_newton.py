@@ -22,8 +22,11 @@ import torch
 
 from drisf_ros.core.energies import EnergyEvaluator, InstanceSums
 from drisf_ros.core.geometry import from_rotation_translation, se3_exp
-from drisf_ros.core.problem import InstanceProblem
+from drisf_ros.core.problem import InstanceProblem, compact_problem
 from drisf_ros.core.robust import Charbonnier
+
+# The solve re-lays out its points densely when at most this share of the chunk slots is usable.
+COMPACT_BELOW = 0.85
 
 # Failure reasons, in the order they are checked.
 OK = 'ok'
@@ -84,7 +87,18 @@ def solve(
     dtype = problem.points0.dtype
     device = problem.points0.device
     b = problem.n_instances
+    # Only points some term can use, of active instances, take part: re-lay them out densely
+    # when that drops a good share of the slots (padding, invalid pixels, RANSAC outliers).
+    usable = problem.valid & ((alpha > 0) | (problem.flow_valid & (not config.alpha_on_flow)))
+    usable = usable & active[problem.chunk_instance][:, None]
+    if int(usable.sum()) <= COMPACT_BELOW * usable.numel():
+        compacted = compact_problem(problem, usable, problem.points0.shape[1], [alpha])
+        if compacted is not None:
+            problem, (alpha,) = compacted
     evaluator = EnergyEvaluator(problem, alpha, weights, config.robust, alpha_on_flow=config.alpha_on_flow)
+    # Steps evaluate only the chunks of instances still running: once some have stopped, a
+    # smaller evaluator over the rest is built (the stopped ones' sums are never read again).
+    stepper, stepper_chunks = evaluator, problem.points0.shape[0]
     eye6 = torch.eye(6, dtype=dtype, device=device)
 
     motion = init
@@ -106,7 +120,7 @@ def solve(
         delta = torch.where((good & running)[:, None], delta, torch.zeros_like(delta))
         solve_failed = solve_failed | (running & ~good)
         candidate = se3_exp(delta) @ motion
-        sums = evaluator.evaluate(candidate)
+        sums = stepper.evaluate(candidate)
         e_new, h_new, g_new = sums.energy, sums.hessian, sums.gradient
         finite = torch.isfinite(e_new) & torch.isfinite(candidate).all(-1).all(-1)
         accept = running & good & finite & (e_new <= energy)
@@ -124,6 +138,13 @@ def solve(
             plateau = accept & (rel < config.plateau)
             stuck = ~accept & (damping > config.max_damping)
             running = running & good & ~plateau & ~stuck
+            keep = running[problem.chunk_instance]
+            n_keep = int(keep.sum())
+            if 0 < n_keep <= 0.75 * stepper_chunks:
+                stepper = EnergyEvaluator(
+                    problem.select_chunks(keep), alpha[keep], weights, config.robust, alpha_on_flow=config.alpha_on_flow
+                )
+                stepper_chunks = n_keep
 
     converged = active & ~running & ~solve_failed
     if config.fixed_iterations:

@@ -10,7 +10,7 @@ without padding every instance to the largest.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 import torch.nn.functional as F
@@ -67,6 +67,70 @@ class InstanceProblem:
     def per_chunk(self, per_instance: torch.Tensor) -> torch.Tensor:
         """(B, ...) -> (K, ...) by each chunk's instance."""
         return per_instance[self.chunk_instance]
+
+    def select_chunks(self, keep: torch.Tensor) -> InstanceProblem:
+        """The problem restricted to the chunks where ``keep`` (K,) bool; instance indices and
+        B are unchanged (instances without chunks simply sum to zero)."""
+        index = torch.nonzero(keep, as_tuple=False)[:, 0]
+        pick = lambda t: t.index_select(0, index)  # noqa: E731
+        return replace(
+            self,
+            chunk_instance=pick(self.chunk_instance),
+            pixels=pick(self.pixels),
+            points0=pick(self.points0),
+            points1=pick(self.points1),
+            flow=pick(self.flow),
+            intensity0=pick(self.intensity0),
+            valid=pick(self.valid),
+            flow_valid=pick(self.flow_valid),
+            rigid_valid=pick(self.rigid_valid),
+        )
+
+
+def compact_problem(
+    problem: InstanceProblem, keep: torch.Tensor, chunk: int, carried: list[torch.Tensor] = ()
+) -> tuple[InstanceProblem, list[torch.Tensor]] | None:
+    """Re-lay out only the points where ``keep`` (K, C) into fresh chunks of ``chunk`` points.
+
+    Points the solve can never use (padding, invalid, RANSAC outliers) then cost nothing. Each
+    tensor of ``carried`` (K, C, ...) is laid out the same way. Instance indices and B are
+    unchanged; every instance keeps at least one (possibly empty) chunk. Returns None when the
+    chunks are not grouped by instance (the layout ``build_problem`` makes always is).
+    Differentiable in the point tensors.
+    """
+    ci = problem.chunk_instance
+    if ci.numel() > 1 and not bool((ci[1:] >= ci[:-1]).all()):
+        return None
+    k, c = keep.shape
+    b = problem.n_instances
+    device = ci.device
+    src = torch.nonzero(keep.reshape(-1), as_tuple=False)[:, 0]
+    counts = torch.zeros(b, dtype=torch.long, device=device).index_add(0, ci, keep.sum(1))
+    n_chunks = torch.clamp_min(-(-counts // chunk), 1)
+    starts = (torch.cumsum(n_chunks, 0) - n_chunks) * chunk
+    first = torch.cumsum(counts, 0) - counts
+    inst = ci[torch.div(src, c, rounding_mode='floor')]
+    dst = starts[inst] + torch.arange(src.numel(), device=device) - first[inst]
+    total = int(n_chunks.sum())
+
+    def lay(t: torch.Tensor) -> torch.Tensor:
+        flat = t.reshape(k * c, *t.shape[2:])
+        out = torch.zeros((total * chunk, *t.shape[2:]), dtype=t.dtype, device=t.device)
+        return out.index_put((dst,), flat[src]).reshape(total, chunk, *t.shape[2:])
+
+    compact = replace(
+        problem,
+        chunk_instance=torch.repeat_interleave(torch.arange(b, device=device), n_chunks),
+        pixels=lay(problem.pixels),
+        points0=lay(problem.points0),
+        points1=lay(problem.points1),
+        flow=lay(problem.flow),
+        intensity0=lay(problem.intensity0),
+        valid=lay(problem.valid),
+        flow_valid=lay(problem.flow_valid),
+        rigid_valid=lay(problem.rigid_valid),
+    )
+    return compact, [lay(t) for t in carried]
 
 
 def segment_sum(values: torch.Tensor, chunk_instance: torch.Tensor, n_instances: int) -> torch.Tensor:

@@ -1,0 +1,45 @@
+"""Re-laying out the usable points densely changes nothing the solver reports."""
+
+import torch
+
+from drisf_ros.bench import random_problem
+from drisf_ros.core.energies import EnergyEvaluator
+from drisf_ros.core.geometry import se3_exp
+from drisf_ros.core.problem import compact_problem
+from drisf_ros.core.robust import Charbonnier
+
+DT = torch.float64
+
+
+def test_compacted_problem_gives_the_same_sums_and_covariance():
+    prob, truth = random_problem(3, 1500, chunk=512, dtype=DT, seed=4)
+    gen = torch.Generator().manual_seed(1)
+    alpha = (torch.rand(prob.valid.shape, generator=gen, dtype=DT) > 0.3).to(DT) * prob.valid
+    weights = torch.tensor([[1.0, 0.0, 0.0], [1.0, 1.0, 1.0], [0.0, 1.0, 1.0]], dtype=DT)
+    motion = se3_exp(torch.randn(3, 6, generator=gen, dtype=DT) * 0.01) @ truth
+    keep = prob.valid & (alpha > 0)
+    compact, (alpha_c,) = compact_problem(prob, keep, 256, [alpha])
+    assert compact.points0.shape[1] == 256
+    assert int(compact.valid.sum()) == int(keep.sum())
+    # Every point stays with its instance.
+    assert torch.equal(compact.counts(compact.valid), prob.counts(keep))
+    robust = Charbonnier()
+    for covariance in (False, True):
+        full = EnergyEvaluator(prob, alpha, weights, robust).evaluate(motion, covariance=covariance)
+        dense = EnergyEvaluator(compact, alpha_c, weights, robust).evaluate(motion, covariance=covariance)
+        for name in ('energy', 'hessian', 'gradient', 'residual_count', 'score_outer', 'curvature'):
+            a, b = getattr(full, name), getattr(dense, name)
+            if a is None:
+                assert b is None
+                continue
+            assert torch.allclose(a, b, rtol=1e-9, atol=1e-9 * float(a.abs().max())), name
+
+
+def test_compaction_keeps_an_empty_chunk_for_an_instance_with_no_usable_points():
+    prob, _ = random_problem(2, 700, chunk=256, dtype=DT)
+    keep = prob.valid.clone()
+    keep[prob.chunk_instance == 0] = False
+    compact, _ = compact_problem(prob, keep, 256)
+    assert int((compact.chunk_instance == 0).sum()) == 1
+    assert not bool(compact.valid[compact.chunk_instance == 0].any())
+    assert int(compact.valid.sum()) == 700
