@@ -23,6 +23,10 @@ DEFAULT_CHUNK = 2048
 D1_EDGE_PX = 2.0
 
 
+# The per-point (K, C, ...) fields of InstanceProblem.
+POINT_FIELDS = ('pixels', 'points0', 'points1', 'flow', 'intensity0', 'valid', 'flow_valid', 'rigid_valid')
+
+
 @dataclass
 class InstanceProblem:
     """All inputs of one frame's solve (paper §3.2), on one device and dtype.
@@ -72,19 +76,11 @@ class InstanceProblem:
         """The problem restricted to the chunks where ``keep`` (K,) bool; instance indices and
         B are unchanged (instances without chunks simply sum to zero)."""
         index = torch.nonzero(keep, as_tuple=False)[:, 0]
-        pick = lambda t: t.index_select(0, index)  # noqa: E731
-        return replace(
-            self,
-            chunk_instance=pick(self.chunk_instance),
-            pixels=pick(self.pixels),
-            points0=pick(self.points0),
-            points1=pick(self.points1),
-            flow=pick(self.flow),
-            intensity0=pick(self.intensity0),
-            valid=pick(self.valid),
-            flow_valid=pick(self.flow_valid),
-            rigid_valid=pick(self.rigid_valid),
-        )
+        return self.relaid(self.chunk_instance.index_select(0, index), lambda t: t.index_select(0, index))
+
+    def relaid(self, chunk_instance: torch.Tensor, layout) -> InstanceProblem:
+        """A copy with new chunks: ``layout`` maps every per-point (K, C, ...) tensor."""
+        return replace(self, chunk_instance=chunk_instance, **{name: layout(getattr(self, name)) for name in POINT_FIELDS})
 
 
 def compact_problem(
@@ -118,18 +114,7 @@ def compact_problem(
         out = torch.zeros((total * chunk, *t.shape[2:]), dtype=t.dtype, device=t.device)
         return out.index_put((dst,), flat[src]).reshape(total, chunk, *t.shape[2:])
 
-    compact = replace(
-        problem,
-        chunk_instance=torch.repeat_interleave(torch.arange(b, device=device), n_chunks),
-        pixels=lay(problem.pixels),
-        points0=lay(problem.points0),
-        points1=lay(problem.points1),
-        flow=lay(problem.flow),
-        intensity0=lay(problem.intensity0),
-        valid=lay(problem.valid),
-        flow_valid=lay(problem.flow_valid),
-        rigid_valid=lay(problem.rigid_valid),
-    )
+    compact = problem.relaid(torch.repeat_interleave(torch.arange(b, device=device), n_chunks), lay)
     return compact, [lay(t) for t in carried]
 
 
