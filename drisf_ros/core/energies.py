@@ -86,16 +86,22 @@ class _Layout:
             for row, col, factor in coeffs:
                 self.proj[i, row, col] += factor
         eye = torch.eye(n_features, dtype=dtype, device=device)
-        self.res_select = eye[self.residual_rows]  # (m, n)
+        select = eye[self.residual_rows]  # (m, n)
+        # One linear map from the flattened Gram matrix G (n * n) to what the solver needs:
+        # H = sum_m P_m^T G P_m (36), b = sum_m P_m^T G e_m (6), sum w r^2 = sum_m G[e_m, e_m]
+        # and sum w = G[w, w].
+        n2 = n_features * n_features
+        to_h = torch.einsum('mfi,mgj->fgij', self.proj, self.proj).reshape(n2, 36)
+        to_b = torch.einsum('mfi,mg->fgi', self.proj, select).reshape(n2, 6)
+        to_wsq = torch.einsum('mf,mg->fg', select, select).reshape(n2, 1)
+        to_w = torch.zeros(n2, 1, dtype=dtype, device=device)
+        to_w[weight_row * n_features + weight_row] = 1.0
+        self.reduce_map = torch.cat([to_h, to_b, to_wsq, to_w], dim=1)  # (n * n, 44)
 
-    def hessian(self, gram: torch.Tensor) -> torch.Tensor:
-        return torch.einsum('bfg,mfi,mgj->bij', gram, self.proj, self.proj)
-
-    def gradient(self, gram: torch.Tensor) -> torch.Tensor:
-        return torch.einsum('bfg,mfi,mg->bi', gram, self.proj, self.res_select)
-
-    def weighted_sq(self, gram: torch.Tensor) -> torch.Tensor:
-        return gram.diagonal(dim1=-2, dim2=-1)[:, self.residual_rows].sum(-1)
+    def reduce(self, gram: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(B, n, n) Gram matrices -> H (B, 6, 6), b (B, 6), sum w r^2 (B,), sum w (B,)."""
+        out = gram.reshape(gram.shape[0], -1) @ self.reduce_map
+        return out[:, :36].reshape(-1, 6, 6), out[:, 36:42], out[:, 42], out[:, 43]
 
     def point_score(self, feats: torch.Tensor) -> torch.Tensor:
         """(K, n, C) features -> (K, 6, C) w J^T r of every pixel."""
@@ -340,12 +346,12 @@ class EnergyEvaluator:
                 rows_fn = self._photo_rows if term.name == 'photo' else self._flow_rows
                 feats, s, nsq, mask = rows_fn(term, [term.select(t) for t in projection], covariance, recording)
             gram = segment_sum(torch.bmm(feats, feats.transpose(1, 2)), term.instance, b)
-            hessian = hessian + lay.hessian(gram)
-            gradient = gradient + lay.gradient(gram)
+            h_t, g_t, wsq_t, w_t = lay.reduce(gram)
+            hessian = hessian + h_t
+            gradient = gradient + g_t
             if extra is None:
                 # sum w s = sum w |r|^2 + eps^2 sum w, and sum lambda alpha rho = sum w s / (2 alpha).
-                wr = lay.weighted_sq(gram)
-                energy = energy + (wr + eps2 * gram[:, lay.weight_row, lay.weight_row]) / (2 * self.robust.alpha)
+                energy = energy + (wsq_t + eps2 * w_t) / (2 * self.robust.alpha)
             else:
                 sqrt_w = feats[:, lay.weight_row]
                 # s is floored here, so sum w s is computed directly (the energy of the floored penalty).
