@@ -132,6 +132,7 @@ class _Term:
     instance: torch.Tensor  # (K_t,) instance index of each chunk
     lam: torch.Tensor  # (K_t, 1) term weight of each chunk
     sqrt_scale: torch.Tensor  # (K_t, C) sqrt(2 alpha lambda) on usable points, 0 elsewhere
+    log_scale: torch.Tensor  # its log (-inf where unusable)
     data: dict  # term-specific static rows
     layout: _Layout
 
@@ -179,8 +180,9 @@ class _Rows:
 
 
 def _photo_layout(dtype, device) -> _Layout:
-    # Rows: j0 = gx c, j1 = gy c, j2 = gx a c + gy b c, j3 = gx ab + gy (1 + b^2),
-    # j4 = gx (1 + a^2) + gy ab, j5 = gy a - gx b (g = sqrt(w) * fx Ix, fy Iy), r, sqrt(w).
+    # With g = sqrt(w) * (fx Ix, fy Iy), the image-space row is n = (gx c, gy c, -(gx a + gy b) c)
+    # and J = n^T [I, -hat(X')] = [n, X' x n]. Rows: j0 = gx c, j1 = gy c, j2 = gx a c + gy b c
+    # (= -n_z), j3 = y j2 + z j1 (= -(X' x n)_x), j4 = z j0 + x j2, j5 = x j1 - y j0, r, sqrt(w).
     cols = [(0, 0, 1.0), (1, 1, 1.0), (2, 2, -1.0), (3, 3, -1.0), (4, 4, 1.0), (5, 5, 1.0)]
     return _Layout(8, [(cols, 6)], 7, dtype, device)
 
@@ -278,7 +280,7 @@ class EnergyEvaluator:
         lam_t = lam[chunks][:, None]
         scale = torch.sqrt(2 * self.robust.alpha * lam_t)
         sqrt_scale = torch.where(usable[chunks], scale, torch.zeros_like(scale))
-        return _Term(name, chunks, take, self.chunk_instance[chunks], lam_t, sqrt_scale, {}, layout)
+        return _Term(name, chunks, take, self.chunk_instance[chunks], lam_t, sqrt_scale, torch.log(sqrt_scale), {}, layout)
 
     def _rows(self, term: _Term, n_chunks: int, recording: bool) -> _Rows:
         if recording:
@@ -311,8 +313,8 @@ class EnergyEvaluator:
             floor = (0.01 * total / n_used)[term.instance][:, None]
             s = torch.maximum(s, floor)
         h = 0.5 * (rb.alpha - 1)
-        root = torch.log(s).mul_(h).exp_() if h != 0 else torch.ones_like(s)
-        sqrt_w = root * sqrt_scale
+        # sqrt(w) = sqrt(2 alpha lambda) s^h = exp(log sqrt(2 alpha lambda) + h log s), 0 where unusable.
+        sqrt_w = torch.add(term.log_scale, torch.log(s), alpha=h).exp_() if h != 0 else sqrt_scale
         if mask is not None:
             sqrt_w = torch.where(mask, sqrt_w, 0.0)
         return sqrt_w, s
@@ -332,7 +334,8 @@ class EnergyEvaluator:
         if any(t.name != 'rigid' for t in self.terms):
             z = xp[:, 2]
             c = z.clamp_min(MIN_DEPTH).reciprocal()
-            projection = (z > MIN_DEPTH, c, xp[:, 0] * c, xp[:, 1] * c)  # front, 1/z, x/z, y/z
+            projection = (z > MIN_DEPTH, c, xp[:, 0] * c, xp[:, 1] * c, xp)  # front, 1/z, x/z, y/z, X'
+
         energy = torch.zeros(b, dtype=dtype, device=device)
         hessian = torch.zeros(b, 6, 6, dtype=dtype, device=device)
         gradient = torch.zeros(b, 6, dtype=dtype, device=device)
@@ -363,7 +366,8 @@ class EnergyEvaluator:
         return out
 
     def _photo_rows(self, term: _Term, projection, covariance: bool, recording: bool):
-        front, c, a, bb = projection
+        front, c, a, bb, xp = projection
+        x, y, z = xp[:, 0], xp[:, 1], xp[:, 2]
         su, ou, sv, ov = term.data['grid']
         if recording:
             grid = torch.stack([a * su + ou, bb * sv + ov], dim=-1)
@@ -378,22 +382,19 @@ class EnergyEvaluator:
         r = sampled[0] - term.data['intensity0']
         nsq = r * r
         sqrt_w, s = self._sqrt_weight(nsq, term, mask, covariance)
-        gx = sqrt_w * sampled[1]
-        gy = sqrt_w * sampled[2]
-        ab = a * bb
         rows = self._rows(term, a.shape[0], recording)
-        j0 = rows.mul(0, gx, c)
-        j1 = rows.mul(1, gy, c)
-        rows.mul(2, j0, a).addcmul_(j1, bb)
-        rows.mul(3, gx, ab).add_(gy).addcmul_(gy, bb * bb)
-        rows.mul(4, gx, a * a).add_(gx).addcmul_(gy, ab)
-        rows.mul(5, gy, a).addcmul_(gx, bb, value=-1)
+        j0 = rows.mul(0, sqrt_w * sampled[1], c)
+        j1 = rows.mul(1, sqrt_w * sampled[2], c)
+        j2 = rows.mul(2, j0, a).addcmul_(j1, bb)
+        rows.mul(3, y, j2).addcmul_(z, j1)
+        rows.mul(4, z, j0).addcmul_(x, j2)
+        rows.mul(5, x, j1).addcmul_(y, j0, value=-1)
         rows.mul(6, sqrt_w, r)
         rows.put(7, sqrt_w)
         return rows.matrix(), s, nsq, mask
 
     def _flow_rows(self, term: _Term, projection, covariance: bool, recording: bool):
-        front, c, a, bb = projection
+        front, c, a, bb, _ = projection
         cam = self.problem.camera
         ru = torch.add(term.data['neg_target_u'], a, alpha=cam.fx)
         rv = torch.add(term.data['neg_target_v'], bb, alpha=cam.fy)
