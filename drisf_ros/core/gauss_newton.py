@@ -36,6 +36,8 @@ RANSAC_FAILED = 'ransac_failed'
 DEGENERATE = 'degenerate'
 SOLVE_FAILED = 'cholesky_failed'
 NONFINITE = 'nonfinite'
+# Not a failure: the object is solved, but the background motion explains it at least as well.
+STATIC = 'static'
 
 
 @dataclass(frozen=True)

@@ -10,9 +10,11 @@ from dataclasses import dataclass, field
 
 import torch
 
+from drisf_ros.core.energies import EnergyEvaluator
 from drisf_ros.core.gauss_newton import (
     ALL_OCCLUDED,
     RANSAC_FAILED,
+    STATIC,
     TOO_FEW_POINTS,
     GaussNewtonConfig,
     solve,
@@ -37,6 +39,32 @@ class SolverConfig:
     chunk: int = DEFAULT_CHUNK
     ransac: RansacConfig = field(default_factory=RansacConfig)
     gauss_newton: GaussNewtonConfig = field(default_factory=GaussNewtonConfig)
+
+
+def _explained_by_background(problem, gn, weights, is_bg, active, config: SolverConfig) -> torch.Tensor:
+    """(B,) bool: solved objects whose pixels the background motion explains at least as well.
+
+    Each object's energy (its own term weights, over all its usable pixels, not only its RANSAC
+    inliers) is compared at its solved motion and at the background's. From a poor RANSAC start
+    Gauss-Newton can settle in a local minimum that is worse than "not moving"; such an object,
+    and any truly static one, is then reported as moving with the background (reason 'static').
+    """
+    b = problem.n_instances
+    none = torch.zeros(b, dtype=torch.bool, device=is_bg.device)
+    if not bool(is_bg.any()):
+        return none
+    bg = int(torch.nonzero(is_bg)[0, 0])
+    candidates = active & gn.ok & ~is_bg
+    if not bool(gn.ok[bg]) or not bool(candidates.any()):
+        return none
+    objects = problem.select_chunks(candidates[problem.chunk_instance])
+    gcfg = config.gauss_newton
+    evaluator = EnergyEvaluator(
+        objects, objects.valid.to(objects.points0.dtype), weights, gcfg.robust, alpha_on_flow=gcfg.alpha_on_flow
+    )
+    own = evaluator.evaluate(gn.motion).energy
+    still = evaluator.evaluate(gn.motion[bg].expand(b, 4, 4)).energy
+    return candidates & (still <= own)
 
 
 @dataclass
@@ -141,6 +169,7 @@ def solve_problem(
     untested = problem.valid & ~problem.rigid_valid & problem.per_chunk(photo_only)[:, None]
     alpha = (rs.inliers | untested).to(dtype)
     gn = solve(problem, init, alpha, weights, active, config.gauss_newton)
+    static = _explained_by_background(problem, gn, weights, is_bg, active, config)
     inlier_counts = rs.inlier_count.round().long()
     statuses = []
     for i in range(b):
@@ -152,6 +181,8 @@ def solve_problem(
             reason = TOO_FEW_POINTS
         elif not bool(rs.ok[i]):
             reason = RANSAC_FAILED
+        elif bool(static[i]):
+            reason = STATIC
         else:
             reason = gn.reasons[i]
         ok = bool(active[i]) and bool(gn.ok[i])
@@ -171,6 +202,10 @@ def solve_problem(
     eye4 = torch.eye(4, dtype=dtype, device=device).expand(b, 4, 4)
     motions = torch.where(ok_mask[:, None, None], gn.motion, eye4)
     cov = torch.where(ok_mask[:, None, None], gn.covariance, torch.eye(6, dtype=dtype, device=device) * 1e6)
+    if bool(static.any()):
+        bg = int(torch.nonzero(is_bg)[0, 0])
+        motions = torch.where(static[:, None, None], motions[bg], motions)
+        cov = torch.where(static[:, None, None], cov[bg], cov)
     return FrameSolution(
         instance_ids=[int(i) for i in problem.instance_ids.tolist()],
         motions=motions,
