@@ -42,12 +42,14 @@ class SolverConfig:
 
 
 def _explained_by_background(problem, gn, weights, is_bg, active, config: SolverConfig) -> torch.Tensor:
-    """(B,) bool: solved objects whose pixels the background motion explains at least as well.
+    """(B,) bool: solved objects whose pixels the background motion explains as well.
 
-    Each object's energy (its own term weights, over all its usable pixels, not only its RANSAC
-    inliers) is compared at its solved motion and at the background's. From a poor RANSAC start
-    Gauss-Newton can settle in a local minimum that is worse than "not moving"; such an object,
-    and any truly static one, is then reported as moving with the background (reason 'static').
+    Each object's energy (its own term weights, over all its N usable pixels, not only its RANSAC
+    inliers) is compared at its solved motion and at the background's. The object is static when
+    its own motion does not beat the background's by more than the 12 / N share that six free
+    parameters gain by fitting noise alone (AIC). This catches parked cars (whose own fit only
+    absorbs noise) and local minima worse than "not moving" that Gauss-Newton can settle in from
+    a poor RANSAC start; they are reported as moving with the background (reason 'static').
     """
     b = problem.n_instances
     none = torch.zeros(b, dtype=torch.bool, device=is_bg.device)
@@ -64,7 +66,10 @@ def _explained_by_background(problem, gn, weights, is_bg, active, config: Solver
     )
     own = evaluator.evaluate(gn.motion).energy
     still = evaluator.evaluate(gn.motion[bg].expand(b, 4, 4)).energy
-    return candidates & (still <= own)
+    # Fitting 6 free parameters lowers an energy by about 2 * 6 / N of itself even when they
+    # only fit noise (Akaike's penalty), so the object's own motion must beat that margin.
+    n_points = objects.counts(objects.valid).clamp_min(1)
+    return candidates & (still <= own * (1 + 12 / n_points))
 
 
 @dataclass

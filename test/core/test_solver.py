@@ -56,3 +56,21 @@ def test_noise_and_gross_outliers():
         assert t_err < 0.05 and math.degrees(r_err) < 0.5, (inst, errors[inst])
     t_err, r_err = errors[0]
     assert t_err < 0.02 and math.degrees(r_err) < 0.1, errors[0]
+
+
+def test_parked_cars_move_with_the_background_and_moving_cars_keep_their_own_motion(scene):
+    sol = solve_pair(scene, SolverConfig(), flow_sigma=0.3, disparity_sigma=0.2, seed=5)
+    counts = pixel_counts(scene)
+    bg = sol.motions[sol.index_of(0)]
+    parked = [i for i in scene.parked_ids if counts.get(i, 0) >= 500]
+    moving = [i for i in sol.instance_ids if i != 0 and i not in scene.parked_ids and counts[i] >= 500]
+    assert parked and moving
+    for inst in parked:
+        status = sol.statuses[sol.index_of(inst)]
+        assert status.ok and status.reason == 'static', status
+        assert torch.equal(sol.motions[sol.index_of(inst)], bg)
+    errors = motion_errors(sol, scene)
+    for inst in moving:
+        status = sol.statuses[sol.index_of(inst)]
+        assert status.ok and status.reason == 'ok', status
+        assert errors[inst][0] < 0.05, (inst, errors[inst])
