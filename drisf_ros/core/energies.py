@@ -282,15 +282,15 @@ class EnergyEvaluator:
         sqrt_scale = torch.where(usable[chunks], scale, torch.zeros_like(scale))
         return _Term(name, chunks, take, self.chunk_instance[chunks], lam_t, sqrt_scale, torch.log(sqrt_scale), {}, layout)
 
-    def _rows(self, term: _Term, n_chunks: int, recording: bool) -> _Rows:
+    def _rows(self, term: _Term, recording: bool) -> _Rows:
         if recording:
             return _Rows(None)
-        c = term.sqrt_scale.shape[1]
         buf = self._buffers.get(term.name)
-        if buf is None or buf.shape[0] < n_chunks:
-            buf = torch.empty(n_chunks, term.layout.n, c, dtype=term.sqrt_scale.dtype, device=term.sqrt_scale.device)
+        if buf is None:
+            k, c = term.sqrt_scale.shape
+            buf = torch.empty(k, term.layout.n, c, dtype=term.sqrt_scale.dtype, device=term.sqrt_scale.device)
             self._buffers[term.name] = buf
-        return _Rows(buf[:n_chunks])
+        return _Rows(buf)
 
     # -- the robust penalty ---------------------------------------------------------------------
 
@@ -382,7 +382,7 @@ class EnergyEvaluator:
         r = sampled[0] - term.data['intensity0']
         nsq = r * r
         sqrt_w, s = self._sqrt_weight(nsq, term, mask, covariance)
-        rows = self._rows(term, a.shape[0], recording)
+        rows = self._rows(term, recording)
         j0 = rows.mul(0, sqrt_w * sampled[1], c)
         j1 = rows.mul(1, sqrt_w * sampled[2], c)
         j2 = rows.mul(2, j0, a).addcmul_(j1, bb)
@@ -400,7 +400,7 @@ class EnergyEvaluator:
         rv = torch.add(term.data['neg_target_v'], bb, alpha=cam.fy)
         nsq = (ru * ru).addcmul_(rv, rv)
         sqrt_w, s = self._sqrt_weight(nsq, term, front, covariance)
-        rows = self._rows(term, a.shape[0], recording)
+        rows = self._rows(term, recording)
         sc = rows.mul(_SC, sqrt_w, c)
         rows.mul(_SCA, sc, a)
         rows.mul(_SCB, sc, bb)
@@ -421,7 +421,7 @@ class EnergyEvaluator:
         if recording:
             feats = torch.cat([sqrt_w[:, None], sqrt_w[:, None] * xp, sqrt_w[:, None] * res], dim=1)
         else:
-            feats = self._rows(term, xp.shape[0], recording).buffer
+            feats = self._rows(term, recording).buffer
             feats[:, 0].copy_(sqrt_w)
             torch.mul(sqrt_w[:, None], xp, out=feats[:, 1:4])
             torch.mul(sqrt_w[:, None], res, out=feats[:, 4:7])
@@ -460,15 +460,11 @@ class _CovarianceSums:
         s_alpha = s * w / (2 * alpha * lam)
         kappa = torch.where(w > 0, (alpha - 1) / (alpha * lam * s_alpha.clamp_min(1e-30)), torch.zeros_like(w))
         self.curvature = self.curvature + segment_sum(torch.bmm(jtr * kappa[:, None], jtr.transpose(1, 2)), instance, b)
-        if self.score is None and isinstance(term.take, slice) and jtr.shape == self.shape:
-            self.score = jtr
-            return
-        if self.score is None:
-            self.score = torch.zeros(self.shape, dtype=jtr.dtype, device=jtr.device)
-        if isinstance(term.take, slice) and jtr.shape == self.shape:
-            self.score = self.score + jtr
+        if jtr.shape == self.shape:  # the term covers every chunk
+            self.score = jtr if self.score is None else self.score + jtr
         else:
-            self.score = self.score.index_add(0, term.chunks, jtr)
+            base = torch.zeros(self.shape, dtype=jtr.dtype, device=jtr.device) if self.score is None else self.score
+            self.score = base.index_add(0, term.chunks, jtr)
 
     def finish(self, out: InstanceSums) -> None:
         ev = self.ev

@@ -97,7 +97,11 @@ def solve(
         compacted = compact_problem(problem, usable, problem.points0.shape[1], [alpha])
         if compacted is not None:
             problem, (alpha,) = compacted
-    evaluator = EnergyEvaluator(problem, alpha, weights, config.robust, alpha_on_flow=config.alpha_on_flow)
+
+    def evaluator_of(p: InstanceProblem, a: torch.Tensor) -> EnergyEvaluator:
+        return EnergyEvaluator(p, a, weights, config.robust, alpha_on_flow=config.alpha_on_flow)
+
+    evaluator = evaluator_of(problem, alpha)
     # Steps evaluate only the chunks of instances still running: once some have stopped, a
     # smaller evaluator over the rest is built (the stopped ones' sums are never read again).
     stepper, stepper_chunks = evaluator, problem.points0.shape[0]
@@ -143,9 +147,7 @@ def solve(
             keep = running[problem.chunk_instance]
             n_keep = int(keep.sum())
             if 0 < n_keep <= 0.75 * stepper_chunks:
-                stepper = EnergyEvaluator(
-                    problem.select_chunks(keep), alpha[keep], weights, config.robust, alpha_on_flow=config.alpha_on_flow
-                )
+                stepper = evaluator_of(problem.select_chunks(keep), alpha[keep])
                 stepper_chunks = n_keep
 
     converged = active & ~running & ~solve_failed

@@ -101,7 +101,7 @@ def compact_problem(
     b = problem.n_instances
     device = ci.device
     src = torch.nonzero(keep.reshape(-1), as_tuple=False)[:, 0]
-    counts = torch.zeros(b, dtype=torch.long, device=device).index_add(0, ci, keep.sum(1))
+    counts = problem.counts(keep).round().long()
     n_chunks = torch.clamp_min(-(-counts // chunk), 1)
     starts = (torch.cumsum(n_chunks, 0) - n_chunks) * chunk
     first = torch.cumsum(counts, 0) - counts

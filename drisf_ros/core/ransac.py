@@ -96,14 +96,6 @@ def _rotation_from_covariance(cov: torch.Tensor, cs: torch.Tensor, cd: torch.Ten
     return rot, t
 
 
-def normalised_error(camera, pred: torch.Tensor, dst: torch.Tensor, config: RansacConfig) -> torch.Tensor:
-    """(..., 3) predicted T X0 and observed X1 -> (...) normalised squared error e (inlier: e < 1)."""
-    a, b, ray = _error_weights(camera, dst, config)
-    r = pred - dst
-    along = (r * ray).sum(-1)
-    return a * (r * r).sum(-1) + b * along * along
-
-
 def _error_weights(camera, dst: torch.Tensor, config: RansacConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Per point (a, b, ray) with e = a |r|^2 + b (r . ray)^2, from X1 (..., 3).
 
@@ -176,18 +168,19 @@ def ransac(problem: InstanceProblem, usable: torch.Tensor, config: RansacConfig)
     src_c = (src_all - ref0[ci][:, None]).to(f32)
     dst_c = (dst_all - ref1[ci][:, None]).to(f32)
     ea, eb, ray = _error_weights(problem.camera, dst_all, config)
+    # Refits weight inliers by the inverse square of their depth tolerance, 1 / tau_d^2 = a + b:
+    # a point 80 m away has metres of depth noise and must not outvote the near ones.
+    precision = (ea + eb).to(f32)
     ea, eb, ray = ea.to(f32), eb.to(f32), ray.to(f32)
     # Per chunk: (K, 7, C) point matrix [X0c; 1; X1c], error weights (K, C) and rays (K, 3, C).
     points = torch.cat([src_c, torch.ones_like(src_c[..., :1]), dst_c], dim=-1).transpose(1, 2).contiguous()
     ray_t = ray.transpose(1, 2).contiguous()
 
     flat_points = points.transpose(1, 2).reshape(-1, 7)
-    flat_src_c = src_c.reshape(-1, 3).to(f64)
-    flat_dst_c = dst_c.reshape(-1, 3).to(f64)
 
     # Minimal samples -> hypotheses (R, B, H), fitted in centred float64 coordinates.
     idx = sample((hh, 3))
-    s3, d3 = flat_src_c[idx], flat_dst_c[idx]
+    s3, d3 = src_c.reshape(-1, 3)[idx].to(f64), dst_c.reshape(-1, 3)[idx].to(f64)
     area = torch.linalg.cross(s3[..., 1, :] - s3[..., 0, :], s3[..., 2, :] - s3[..., 0, :], dim=-1).norm(dim=-1)
     rot_h, t_h = kabsch(s3, d3)
     # Score on a random subset of each instance's points (preemptive scoring), shared by the
@@ -207,10 +200,6 @@ def ransac(problem: InstanceProblem, usable: torch.Tensor, config: RansacConfig)
 
     # Refine each restart's winner on all points: weighted Kabsch over inliers, from moments.
     mask32 = usable.to(f32)
-    # Refits weight inliers by the inverse square of their depth tolerance: a point 80 m away
-    # has metres of depth noise and must not outvote the near ones.
-    z1 = dst_all[..., 2].clamp_min(1e-3)
-    precision = (1.0 / (config.threshold_m + z1 * z1 * (config.threshold_disparity_px / problem.camera.fxb)) ** 2).to(f32)
     left = points[:, :4]  # [X0c; 1]
     right = points[:, 3:]  # [1; X1c]
     for step in range(config.refinements + 1):

@@ -41,7 +41,7 @@ class SolverConfig:
     gauss_newton: GaussNewtonConfig = field(default_factory=GaussNewtonConfig)
 
 
-def _explained_by_background(problem, gn, weights, is_bg, active, config: SolverConfig) -> torch.Tensor:
+def _explained_by_background(problem, gn, weights, bg: int | None, active, config: SolverConfig) -> torch.Tensor:
     """(B,) bool: solved objects whose pixels the background motion explains as well.
 
     Each object's energy (its own term weights, over all its N usable pixels, not only its RANSAC
@@ -52,12 +52,12 @@ def _explained_by_background(problem, gn, weights, is_bg, active, config: Solver
     a poor RANSAC start; they are reported as moving with the background (reason 'static').
     """
     b = problem.n_instances
-    none = torch.zeros(b, dtype=torch.bool, device=is_bg.device)
-    if not bool(is_bg.any()):
+    none = torch.zeros(b, dtype=torch.bool, device=active.device)
+    if bg is None or not bool(gn.ok[bg]):
         return none
-    bg = int(torch.nonzero(is_bg)[0, 0])
-    candidates = active & gn.ok & ~is_bg
-    if not bool(gn.ok[bg]) or not bool(candidates.any()):
+    candidates = active & gn.ok
+    candidates[bg] = False
+    if not bool(candidates.any()):
         return none
     objects = problem.select_chunks(candidates[problem.chunk_instance])
     gcfg = config.gauss_newton
@@ -174,7 +174,8 @@ def solve_problem(
     untested = problem.valid & ~problem.rigid_valid & problem.per_chunk(photo_only)[:, None]
     alpha = (rs.inliers | untested).to(dtype)
     gn = solve(problem, init, alpha, weights, active, config.gauss_newton)
-    static = _explained_by_background(problem, gn, weights, is_bg, active, config)
+    bg = int(torch.nonzero(is_bg)[0, 0]) if bool(is_bg.any()) else None
+    static = _explained_by_background(problem, gn, weights, bg, active, config)
     inlier_counts = rs.inlier_count.round().long()
     statuses = []
     for i in range(b):
@@ -208,7 +209,6 @@ def solve_problem(
     motions = torch.where(ok_mask[:, None, None], gn.motion, eye4)
     cov = torch.where(ok_mask[:, None, None], gn.covariance, torch.eye(6, dtype=dtype, device=device) * 1e6)
     if bool(static.any()):
-        bg = int(torch.nonzero(is_bg)[0, 0])
         motions = torch.where(static[:, None, None], motions[bg], motions)
         cov = torch.where(static[:, None, None], cov[bg], cov)
     return FrameSolution(
