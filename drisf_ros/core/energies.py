@@ -21,9 +21,14 @@ How it is computed, and why (speed is a requirement, see ``drisf-bench solver``)
   sqrt(w) J_m = F^T P_m and sqrt(w) r_m = F[e_m] for each residual component m. One ``bmm``
   gives the per-chunk Gram matrix G = sum F F^T, and then H = sum_m P_m^T G P_m,
   b = sum_m P_m^T G[:, e_m] and sum w r^2 = sum_m G[e_m, e_m] (so the energy too) follow from G
-  with small constant matrices per instance. No per-point 6-vector is ever materialised.
+  with small constant matrices per instance. No per-point 6-vector is materialised (outside
+  the covariance, which needs each pixel's score).
+  Only products that some component pairs are formed: the flow rows are ordered so that u's
+  rows and v's rows are two overlapping slices, each with its own (smaller) Gram.
 - Every term is evaluated only on the chunks whose instance gives it a positive weight (the
   background's photometric-only default then costs one term, not three).
+- L1 is sampled with one ``grid_sample`` batch item per chunk: its CPU kernel parallelises over
+  batch items only, so a single long grid would run on one core.
 - Points are stored coordinate-major, (K, 3, C), so every per-point quantity is a contiguous
   (K, C) row; the rows are written in place and, when no gradient is being recorded, straight
   into reused feature buffers.
@@ -51,7 +56,8 @@ class InstanceSums:
     """Per-instance sums at one set of motions.
 
     energy (B,), hessian (B, 6, 6) = sum w J^T J, gradient (B, 6) = sum w J^T r.
-    With ``covariance=True`` also: residual_count (B,) points that enter a term,
+    With ``covariance=True`` (where H, b and the rest use floored weights, the energy does not)
+    also: residual_count (B,) points that enter a term,
     weighted_sq (B,) = sum w |r|^2, score_outer (B, 6, 6) = sum over pixels of g_p g_p^T with
     g_p = sum_terms w J^T r of that pixel, and curvature (B, 6, 6) = sum over terms and pixels of
     the rho'' correction c (J^T r)(J^T r)^T, c = 4 alpha (alpha - 1) s^(alpha - 2), which turns H
@@ -66,6 +72,16 @@ class InstanceSums:
     score_outer: torch.Tensor | None = None
     curvature: torch.Tensor | None = None
 
+    def where(self, take: torch.Tensor, other: InstanceSums) -> InstanceSums:
+        """Per instance: these sums where ``take`` (B,) bool, ``other``'s elsewhere."""
+
+        def pick(a, b):
+            if a is None or b is None:
+                return None
+            return torch.where(take.view(-1, *([1] * (a.dim() - 1))), a, b)
+
+        return InstanceSums(*(pick(getattr(self, f), getattr(other, f)) for f in self.__dataclass_fields__))
+
 
 class _Layout:
     """How a term's feature rows map to its weighted Jacobian rows and residuals.
@@ -73,53 +89,85 @@ class _Layout:
     ``components``: one (column coefficients, residual row) per residual component m, with
     column coefficients a list of (feature row, Jacobian column, factor): sqrt(w) J_m[col] =
     sum factor * F[row]. ``weight_row`` is the feature row holding sqrt(w) itself.
+    ``blocks``: row ranges [lo, hi) whose Gram matrices are formed separately; every component
+    must lie inside one of them. Products of rows that no component pairs are never needed, so
+    a term whose components use different rows (flow: u and v) pays for two small Grams instead
+    of one large one.
     """
 
-    def __init__(self, n_features: int, components, weight_row: int, dtype, device):
-        m = len(components)
+    def __init__(self, n_features: int, components, weight_row: int, dtype, device, blocks=None):
         self.n = n_features
         self.weight_row = weight_row
-        self.proj = torch.zeros(m, n_features, 6, dtype=dtype, device=device)
         self.residual_rows = [res for _, res in components]
         self.coefficients = [coeffs for coeffs, _ in components]
-        for i, (coeffs, _) in enumerate(components):
-            for row, col, factor in coeffs:
-                self.proj[i, row, col] += factor
-        eye = torch.eye(n_features, dtype=dtype, device=device)
-        select = eye[self.residual_rows]  # (m, n)
-        # One linear map from the flattened Gram matrix G (n * n) to what the solver needs:
-        # H = sum_m P_m^T G P_m (36), b = sum_m P_m^T G e_m (6), sum w r^2 = sum_m G[e_m, e_m]
-        # and sum w = G[w, w].
-        n2 = n_features * n_features
-        to_h = torch.einsum('mfi,mgj->fgij', self.proj, self.proj).reshape(n2, 36)
-        to_b = torch.einsum('mfi,mg->fgi', self.proj, select).reshape(n2, 6)
-        to_wsq = torch.einsum('mf,mg->fg', select, select).reshape(n2, 1)
-        to_w = torch.zeros(n2, 1, dtype=dtype, device=device)
-        to_w[weight_row * n_features + weight_row] = 1.0
-        self.reduce_map = torch.cat([to_h, to_b, to_wsq, to_w], dim=1)  # (n * n, 44)
+        self.blocks = []  # (lo, hi, reduce map (n_b * n_b, 44))
+        placed = [False] * len(components)
+        weight_placed = False
+        for lo, hi in blocks or [(0, n_features)]:
+            nb = hi - lo
+            proj = torch.zeros(len(components), nb, 6, dtype=dtype, device=device)
+            select = torch.zeros(len(components), nb, dtype=dtype, device=device)
+            for i, (coeffs, res) in enumerate(components):
+                rows = [row for row, _, _ in coeffs] + [res]
+                if placed[i] or not all(lo <= row < hi for row in rows):
+                    continue
+                placed[i] = True
+                select[i, res - lo] = 1.0
+                for row, col, factor in coeffs:
+                    proj[i, row - lo, col] += factor
+            # One linear map from the flattened Gram matrix G (n_b * n_b) to what the solver
+            # needs: H = sum_m P_m^T G P_m (36), b = sum_m P_m^T G e_m (6),
+            # sum w r^2 = sum_m G[e_m, e_m] and sum w = G[w, w].
+            n2 = nb * nb
+            to_h = torch.einsum('mfi,mgj->fgij', proj, proj).reshape(n2, 36)
+            to_b = torch.einsum('mfi,mg->fgi', proj, select).reshape(n2, 6)
+            to_wsq = torch.einsum('mf,mg->fg', select, select).reshape(n2, 1)
+            to_w = torch.zeros(n2, 1, dtype=dtype, device=device)
+            if not weight_placed and lo <= weight_row < hi:
+                weight_placed = True
+                to_w[(weight_row - lo) * nb + (weight_row - lo)] = 1.0
+            self.blocks.append((lo, hi, torch.cat([to_h, to_b, to_wsq, to_w], dim=1)))
+        if not (all(placed) and weight_placed):
+            raise ValueError('every component and the weight row must lie inside one block')
 
-    def reduce(self, gram: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(B, n, n) Gram matrices -> H (B, 6, 6), b (B, 6), sum w r^2 (B,), sum w (B,)."""
-        out = gram.reshape(gram.shape[0], -1) @ self.reduce_map
+    def sums(self, feats: torch.Tensor, instance: torch.Tensor, b: int):
+        """(K, n, C) features -> per instance H (B, 6, 6), b (B, 6), sum w r^2 (B,), sum w (B,)."""
+        out = None
+        for lo, hi, reduce_map in self.blocks:
+            f = feats if (lo, hi) == (0, self.n) else feats[:, lo:hi]
+            gram = segment_sum(torch.bmm(f, f.transpose(1, 2)), instance, b)
+            part = gram.reshape(b, -1) @ reduce_map
+            out = part if out is None else out + part
         return out[:, :36].reshape(-1, 6, 6), out[:, 36:42], out[:, 42], out[:, 43]
 
-    def point_score(self, feats: torch.Tensor) -> torch.Tensor:
-        """(K, n, C) features -> (K, 6, C) w J^T r of every pixel."""
+    def point_score(self, feats: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+        """(K, n, C) features -> (K, 6, C) w J^T r of every pixel, written into ``out`` if given.
+
+        Column col is sum over components m and their coefficients of factor * F[row] * F[r_m];
+        each residual row is scaled once per distinct factor, so a column costs one product.
+        """
+        scaled: dict[tuple[int, float], torch.Tensor] = {}
         columns: list[torch.Tensor | None] = [None] * 6
-        for coeffs, row in zip(self.coefficients, self.residual_rows):
-            res = feats[:, row]
+        for coeffs, res_row in zip(self.coefficients, self.residual_rows):
             for feature, col, factor in coeffs:
+                key = (res_row, factor)
+                if key not in scaled:
+                    scaled[key] = feats[:, res_row] if factor == 1.0 else feats[:, res_row] * factor
                 prev = columns[col]
                 if prev is None:
-                    columns[col] = feats[:, feature] * res * factor
+                    kw = {} if out is None else {'out': out[:, col]}
+                    columns[col] = torch.mul(feats[:, feature], scaled[key], **kw)
+                elif out is None:
+                    columns[col] = torch.addcmul(prev, feats[:, feature], scaled[key])
                 else:
-                    columns[col] = torch.addcmul(prev, feats[:, feature], res, value=factor)
-        zero = None
+                    prev.addcmul_(feats[:, feature], scaled[key])
         for col in range(6):
             if columns[col] is None:
-                zero = torch.zeros_like(feats[:, 0]) if zero is None else zero
-                columns[col] = zero
-        return torch.stack(columns, dim=1)
+                if out is None:
+                    columns[col] = torch.zeros_like(feats[:, 0])
+                else:
+                    out[:, col].zero_()
+        return out if out is not None else torch.stack(columns, dim=1)
 
 
 @dataclass
@@ -187,14 +235,15 @@ def _photo_layout(dtype, device) -> _Layout:
     return _Layout(8, [(cols, 6)], 7, dtype, device)
 
 
-# Flow rows (all times sqrt(w)): c, a c, b c, ab, 1 + a^2, 1 + b^2, a, b, r_u, r_v, 1.
-_SC, _SCA, _SCB, _SAB, _S1A2, _S1B2, _SA, _SB, _SRU, _SRV, _SW = range(11)
+# Flow rows (all times sqrt(w)), ordered so that the rows J_u and r_u use (with the weight) are
+# rows 0-6 and those of J_v and r_v rows 5-10: two Grams of 7 and 6 rows instead of one of 11.
+_SCA, _S1A2, _SB, _SRU, _SW, _SC, _SAB, _SCB, _S1B2, _SA, _SRV = range(11)
 
 
 def _flow_layout(fx: float, fy: float, dtype, device) -> _Layout:
     u = [(_SC, 0, fx), (_SCA, 2, -fx), (_SAB, 3, -fx), (_S1A2, 4, fx), (_SB, 5, -fx)]
     v = [(_SC, 1, fy), (_SCB, 2, -fy), (_S1B2, 3, -fy), (_SAB, 4, fy), (_SA, 5, fy)]
-    return _Layout(11, [(u, _SRU), (v, _SRV)], _SW, dtype, device)
+    return _Layout(11, [(u, _SRU), (v, _SRV)], _SW, dtype, device, blocks=[(0, 7), (5, 11)])
 
 
 def _rigid_layout(dtype, device) -> _Layout:
@@ -250,7 +299,10 @@ class EnergyEvaluator:
             photo.data['image1'] = torch.cat([img[:, :1], img[:, 1:2] * cam.fx, img[:, 2:3] * cam.fy], dim=1)
             # grid_sample's [-1, 1] coordinates straight from a = x/z, b = y/z: g = a * scale + offset.
             sx, sy = 2.0 / max(w - 1, 1), 2.0 / max(h - 1, 1)
-            photo.data['grid'] = (cam.fx * sx, cam.cx * sx - 1, cam.fy * sy, cam.cy * sy - 1)
+            photo.data['grid'] = (
+                torch.tensor([cam.fx * sx, cam.fy * sy], dtype=dtype, device=device).view(1, 2, 1),
+                torch.tensor([cam.cx * sx - 1, cam.cy * sy - 1], dtype=dtype, device=device).view(1, 2, 1),
+            )
             inputs += [problem.intensity0, problem.image1]
             self.terms.append(photo)
         flow = self._term('flow', lam[:, FLOW], flow_mask, _flow_layout(cam.fx, cam.fy, dtype, device))
@@ -282,15 +334,19 @@ class EnergyEvaluator:
         sqrt_scale = torch.where(usable[chunks], scale, torch.zeros_like(scale))
         return _Term(name, chunks, take, self.chunk_instance[chunks], lam_t, sqrt_scale, torch.log(sqrt_scale), {}, layout)
 
+    def _buffer(self, name: str, shape: tuple, like: torch.Tensor) -> torch.Tensor:
+        """A scratch tensor reused across evaluations (only when no gradient is recorded)."""
+        buf = self._buffers.get(name)
+        if buf is None or buf.shape != shape:
+            buf = torch.empty(shape, dtype=like.dtype, device=like.device)
+            self._buffers[name] = buf
+        return buf
+
     def _rows(self, term: _Term, recording: bool) -> _Rows:
         if recording:
             return _Rows(None)
-        buf = self._buffers.get(term.name)
-        if buf is None:
-            k, c = term.sqrt_scale.shape
-            buf = torch.empty(k, term.layout.n, c, dtype=term.sqrt_scale.dtype, device=term.sqrt_scale.device)
-            self._buffers[term.name] = buf
-        return _Rows(buf)
+        k, c = term.sqrt_scale.shape
+        return _Rows(self._buffer(term.name, (k, term.layout.n, c), term.sqrt_scale))
 
     # -- the robust penalty ---------------------------------------------------------------------
 
@@ -323,18 +379,20 @@ class EnergyEvaluator:
 
     def evaluate(self, motion: torch.Tensor, *, covariance: bool = False) -> InstanceSums:
         """motion (B, 4, 4) -> per-instance sums. ``covariance`` adds the quantities the
-        sandwich covariance needs (and floors s, see ``_sqrt_weight``)."""
+        sandwich covariance needs (their weights floor s, see ``_sqrt_weight``; the energy is
+        the same either way)."""
         b = self.n_instances
         dtype = self.problem.points0.dtype
         device = self.problem.points0.device
         recording = torch.is_grad_enabled() and (self._inputs_need_grad or motion.requires_grad)
         mc = motion.to(dtype)[self.chunk_instance]
-        xp = torch.bmm(mc[:, :3, :3], self.points0).add_(mc[:, :3, 3:4])  # (K, 3, C)
+        xp = torch.baddbmm(mc[:, :3, 3:4], mc[:, :3, :3], self.points0)  # (K, 3, C)
         projection = None
         if any(t.name != 'rigid' for t in self.terms):
             z = xp[:, 2]
             c = z.clamp_min(MIN_DEPTH).reciprocal()
-            projection = (z > MIN_DEPTH, c, xp[:, 0] * c, xp[:, 1] * c, xp)  # front, 1/z, x/z, y/z, X'
+            ab = xp[:, :2] * c[:, None]  # (K, 2, C): x/z, y/z
+            projection = (z > MIN_DEPTH, c, ab[:, 0], ab[:, 1], xp, ab)  # front, 1/z, x/z, y/z, X', both
 
         energy = torch.zeros(b, dtype=dtype, device=device)
         hessian = torch.zeros(b, 6, 6, dtype=dtype, device=device)
@@ -348,8 +406,7 @@ class EnergyEvaluator:
             else:
                 rows_fn = self._photo_rows if term.name == 'photo' else self._flow_rows
                 feats, s, nsq, mask = rows_fn(term, [term.select(t) for t in projection], covariance, recording)
-            gram = segment_sum(torch.bmm(feats, feats.transpose(1, 2)), term.instance, b)
-            h_t, g_t, wsq_t, w_t = lay.reduce(gram)
+            h_t, g_t, wsq_t, w_t = lay.sums(feats, term.instance, b)
             hessian = hessian + h_t
             gradient = gradient + g_t
             if extra is None:
@@ -357,28 +414,38 @@ class EnergyEvaluator:
                 energy = energy + (wsq_t + eps2 * w_t) / (2 * self.robust.alpha)
             else:
                 sqrt_w = feats[:, lay.weight_row]
-                # s is floored here, so sum w s is computed directly (the energy of the floored penalty).
-                energy = energy + segment_sum((sqrt_w * sqrt_w * s).sum(1), term.instance, b) / (2 * self.robust.alpha)
-                extra.add(term, feats, s, nsq, mask)
+                w = sqrt_w * sqrt_w
+                # The weights use the floored s here, the energy does not: it stays the energy the
+                # steps minimise, sum lambda alpha_p (|r|^2 + eps^2)^alpha = sum e^2 / (2 alpha)
+                # with e = sqrt(2 alpha lambda) (|r|^2 + eps^2)^(alpha / 2).
+                alpha = self.robust.alpha
+                e = torch.add(term.log_scale, torch.log(nsq + eps2), alpha=alpha / 2).exp_()
+                if mask is not None:
+                    e = torch.where(mask, e, 0.0)
+                energy = energy + segment_sum((e * e).sum(1), term.instance, b) / (2 * alpha)
+                extra.add(term, feats, w, w * s, nsq, mask, recording)
         out = InstanceSums(energy, hessian, gradient)
         if extra is not None:
             extra.finish(out)
         return out
 
     def _photo_rows(self, term: _Term, projection, covariance: bool, recording: bool):
-        front, c, a, bb, xp = projection
+        front, c, a, bb, xp, ab = projection
         x, y, z = xp[:, 0], xp[:, 1], xp[:, 2]
-        su, ou, sv, ov = term.data['grid']
+        grid_scale, grid_offset = term.data['grid']
         if recording:
-            grid = torch.stack([a * su + ou, bb * sv + ov], dim=-1)
+            grid = torch.addcmul(grid_offset, ab, grid_scale).transpose(1, 2).contiguous()
         else:
-            grid = torch.empty(*a.shape, 2, dtype=a.dtype, device=a.device)
-            torch.mul(a, su, out=grid[..., 0]).add_(ou)
-            torch.mul(bb, sv, out=grid[..., 1]).add_(ov)
+            grid = torch.empty(ab.shape[0], ab.shape[2], 2, dtype=ab.dtype, device=ab.device)
+            torch.addcmul(grid_offset, ab, grid_scale, out=grid.transpose(1, 2))
+        # One grid per chunk: grid_sample's CPU kernel runs batch items in parallel, not pixels.
+        k = grid.shape[0]
+        image1 = term.data['image1']
         sampled = F.grid_sample(
-            term.data['image1'], grid.view(1, 1, -1, 2), mode='bilinear', padding_mode='border', align_corners=True
-        )[0, :, 0].view(3, *a.shape)
-        mask = front & (grid.abs().amax(-1) <= 1)
+            image1.expand(k, *image1.shape[1:]), grid[:, None], mode='bilinear', padding_mode='border', align_corners=True
+        )[:, :, 0].transpose(0, 1)  # (3, K, C)
+        inside = grid.abs() <= 1
+        mask = front & inside[..., 0] & inside[..., 1]
         r = sampled[0] - term.data['intensity0']
         nsq = r * r
         sqrt_w, s = self._sqrt_weight(nsq, term, mask, covariance)
@@ -394,7 +461,7 @@ class EnergyEvaluator:
         return rows.matrix(), s, nsq, mask
 
     def _flow_rows(self, term: _Term, projection, covariance: bool, recording: bool):
-        front, c, a, bb, _ = projection
+        front, c, a, bb, _, _ = projection
         cam = self.problem.camera
         ru = torch.add(term.data['neg_target_u'], a, alpha=cam.fx)
         rv = torch.add(term.data['neg_target_v'], bb, alpha=cam.fy)
@@ -443,28 +510,41 @@ class _CovarianceSums:
         self.score: torch.Tensor | None = None  # (K, 6, C) g_p per pixel, all terms
         self.shape = (k, 6, c)
 
-    def add(self, term: _Term, feats, s, nsq, mask) -> None:
-        """mask: the term's per-evaluation validity (in front, inside the image) or None."""
+    def add(self, term: _Term, feats, w, ws, nsq, mask, recording: bool) -> None:
+        """w, ws: the term's IRLS weights and w * s; mask: the term's per-evaluation validity
+        (in front, inside the image) or None."""
         ev, b = self.ev, self.b
         alpha = ev.robust.alpha
-        instance, lam = term.instance, term.lam
+        instance = term.instance
         live = term.sqrt_scale > 0
         if mask is not None:
             live = live & mask
-        sqrt_w = feats[:, term.layout.weight_row]
-        w = sqrt_w * sqrt_w
         self.count = self.count + segment_sum(live.sum(1).to(w.dtype), instance, b)
         self.wsq = self.wsq + segment_sum((w * nsq).sum(1), instance, b)
-        jtr = term.layout.point_score(feats)  # (k, 6, C) w J^T r per pixel
-        # c (J^T r)(J^T r)^T = kappa (w J^T r)(w J^T r)^T with kappa = c / w^2 = (alpha - 1) / (alpha lambda s^alpha).
-        s_alpha = s * w / (2 * alpha * lam)
-        kappa = torch.where(w > 0, (alpha - 1) / (alpha * lam * s_alpha.clamp_min(1e-30)), torch.zeros_like(w))
+        buffer = None
+        if not recording:
+            buffer = ev._buffer(term.name + '_score', (w.shape[0], 6, w.shape[1]), w)
+        jtr = term.layout.point_score(feats, buffer)  # (k, 6, C) w J^T r per pixel
+        # c (J^T r)(J^T r)^T = kappa (w J^T r)(w J^T r)^T with kappa = c / w^2 = (alpha - 1) / (alpha lambda s^alpha)
+        # = 2 (alpha - 1) / (w s), since w s = 2 alpha lambda s^alpha.
+        kappa = torch.where(w > 0, (2 * (alpha - 1)) / ws.clamp_min(1e-30), 0.0)
         self.curvature = self.curvature + segment_sum(torch.bmm(jtr * kappa[:, None], jtr.transpose(1, 2)), instance, b)
-        if jtr.shape == self.shape:  # the term covers every chunk
-            self.score = jtr if self.score is None else self.score + jtr
+        covers_all = jtr.shape == self.shape
+        if recording:
+            if covers_all:
+                self.score = jtr if self.score is None else self.score + jtr
+            else:
+                base = torch.zeros(self.shape, dtype=jtr.dtype, device=jtr.device) if self.score is None else self.score
+                self.score = base.index_add(0, term.chunks, jtr)
+        elif covers_all and self.score is None:
+            self.score = jtr  # the term's own buffer: later terms add into it
         else:
-            base = torch.zeros(self.shape, dtype=jtr.dtype, device=jtr.device) if self.score is None else self.score
-            self.score = base.index_add(0, term.chunks, jtr)
+            if self.score is None:
+                self.score = torch.zeros(self.shape, dtype=jtr.dtype, device=jtr.device)
+            if covers_all:
+                self.score.add_(jtr)
+            else:
+                self.score.index_add_(0, term.chunks, jtr)
 
     def finish(self, out: InstanceSums) -> None:
         ev = self.ev

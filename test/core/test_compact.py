@@ -43,3 +43,13 @@ def test_compaction_keeps_an_empty_chunk_for_an_instance_with_no_usable_points()
     assert int((compact.chunk_instance == 0).sum()) == 1
     assert not bool(compact.valid[compact.chunk_instance == 0].any())
     assert int(compact.valid.sum()) == 700
+
+
+def test_covariance_mode_reports_the_same_energy():
+    prob, truth = random_problem(2, 900, chunk=256, dtype=DT, seed=3)
+    alpha = prob.valid.to(DT)
+    weights = torch.tensor([[1.0, 0.0, 0.0], [1.0, 1.0, 1.0]], dtype=DT)
+    motion = se3_exp(torch.full((2, 6), 0.01, dtype=DT)) @ truth
+    ev = EnergyEvaluator(prob, alpha, weights, Charbonnier())
+    plain, with_cov = ev.evaluate(motion), ev.evaluate(motion, covariance=True)
+    assert torch.allclose(plain.energy, with_cov.energy, rtol=1e-12)
