@@ -115,9 +115,14 @@ def solve(
     sums = evaluator.evaluate(motion)
     energy, hess, grad = sums.energy, sums.hessian, sums.gradient
 
-    for _ in range(config.max_iterations):
+    # The last possible step is evaluated with the covariance sums, so instances whose final
+    # motion is that step's candidate need no separate evaluation at the solution.
+    final_sums: InstanceSums | None = None
+    final_from_loop = torch.zeros(b, dtype=torch.bool, device=device)
+    for it in range(config.max_iterations):
         if not config.fixed_iterations and not bool(running.any()):
             break
+        last = it == config.max_iterations - 1
         a = hess + damping[:, None, None] * torch.diag_embed(hess.diagonal(dim1=-2, dim2=-1)) + config.epsilon * eye6
         chol, info = torch.linalg.cholesky_ex(a)
         good = info == 0
@@ -126,7 +131,7 @@ def solve(
         delta = torch.where((good & running)[:, None], delta, torch.zeros_like(delta))
         solve_failed = solve_failed | (running & ~good)
         candidate = se3_exp(delta) @ motion
-        sums = stepper.evaluate(candidate)
+        sums = stepper.evaluate(candidate, covariance=last)
         e_new, h_new, g_new = sums.energy, sums.hessian, sums.gradient
         finite = torch.isfinite(e_new) & torch.isfinite(candidate).all(-1).all(-1)
         accept = running & good & finite & (e_new <= energy)
@@ -138,6 +143,8 @@ def solve(
         energy = torch.where(accept, e_new, energy)
         hess = torch.where(accept[:, None, None], h_new, hess)
         grad = torch.where(accept[:, None], g_new, grad)
+        if last:
+            final_sums, final_from_loop = sums, accept
         shrunk = torch.where(damping / 10 < config.rejected_damping, torch.full_like(damping, config.damping), damping / 10)
         damping = torch.where(accept, shrunk, torch.clamp_min(damping * 10, config.rejected_damping))
         if not config.fixed_iterations:
@@ -154,7 +161,7 @@ def solve(
     if config.fixed_iterations:
         converged = active & ~solve_failed
 
-    at_solution = evaluator.evaluate(motion, covariance=True)
+    at_solution = _sums_at_solution(problem, alpha, motion, evaluator, evaluator_of, final_sums, final_from_loop)
     count = at_solution.residual_count
     cov, degenerate = _covariance(at_solution, config)
     ok = active & ~solve_failed & ~degenerate & torch.isfinite(motion).all(-1).all(-1)
@@ -176,6 +183,19 @@ def solve(
     motion = torch.where(torch.isfinite(motion), motion, torch.eye(4, dtype=dtype, device=device).expand_as(motion))
     cov = torch.where(ok[:, None, None], cov, eye6 * 1e6)
     return GaussNewtonResult(motion, cov, energy, iterations, converged & ok, ok, reasons, count)
+
+
+def _sums_at_solution(problem, alpha, motion, evaluator, evaluator_of, final_sums, final_from_loop) -> InstanceSums:
+    """Covariance sums at every instance's final motion: from the last step's evaluation where
+    that step was accepted, from a fresh evaluation of the other instances' chunks elsewhere."""
+    if final_sums is None or not bool(final_from_loop.any()):
+        return evaluator.evaluate(motion, covariance=True)
+    rest = ~final_from_loop
+    if not bool(rest.any()):
+        return final_sums
+    keep = rest[problem.chunk_instance]
+    others = evaluator_of(problem.select_chunks(keep), alpha[keep]).evaluate(motion, covariance=True)
+    return final_sums.where(final_from_loop, others)
 
 
 def _covariance(sums: InstanceSums, config: GaussNewtonConfig) -> tuple[torch.Tensor, torch.Tensor]:

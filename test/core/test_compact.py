@@ -1,9 +1,11 @@
-"""Re-laying out the usable points densely changes nothing the solver reports."""
+"""Re-laying out the usable points densely, or taking the covariance sums from the last step,
+changes nothing the solver reports."""
 
 import torch
 
 from drisf_ros.bench import random_problem
 from drisf_ros.core.energies import EnergyEvaluator
+from drisf_ros.core.gauss_newton import GaussNewtonConfig, _covariance, solve
 from drisf_ros.core.geometry import se3_exp
 from drisf_ros.core.problem import compact_problem
 from drisf_ros.core.robust import Charbonnier
@@ -43,6 +45,25 @@ def test_compaction_keeps_an_empty_chunk_for_an_instance_with_no_usable_points()
     assert int((compact.chunk_instance == 0).sum()) == 1
     assert not bool(compact.valid[compact.chunk_instance == 0].any())
     assert int(compact.valid.sum()) == 700
+
+
+def test_covariance_from_the_last_step_equals_a_fresh_evaluation_at_the_solution():
+    # Instance 0 starts at its true motion and stops after one step; 1 and 2 start far off and
+    # still run at the last step, whose evaluation then supplies their covariance sums.
+    prob, truth = random_problem(3, 1500, chunk=512, dtype=DT, seed=2)
+    alpha = prob.valid.to(DT)
+    weights = torch.ones(3, 3, dtype=DT)
+    active = torch.ones(3, dtype=torch.bool)
+    offset = torch.tensor([[0.0] * 6, [0.05, -0.04, 0.1, 0.01, -0.02, 0.01], [-0.08, 0.03, 0.2, -0.01, 0.015, 0.02]], dtype=DT)
+    init = se3_exp(offset) @ truth
+    config = GaussNewtonConfig(max_iterations=3)
+    result = solve(prob, init, alpha, weights, active, config)
+    assert int(result.iterations[0]) < 3 and result.iterations[1:].tolist() == [3, 3]
+    at_solution = EnergyEvaluator(prob, alpha, weights, config.robust).evaluate(result.motion, covariance=True)
+    expected, _ = _covariance(at_solution, config)
+    assert torch.allclose(result.covariance, expected, rtol=1e-8, atol=0.0)
+    assert torch.allclose(result.energy, at_solution.energy, rtol=1e-10)
+    assert torch.equal(result.residual_count, at_solution.residual_count)
 
 
 def test_covariance_mode_reports_the_same_energy():
