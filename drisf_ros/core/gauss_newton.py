@@ -12,6 +12,15 @@ max(10 x damping, ``rejected_damping``) (Levenberg-Marquardt); an accepted step 
 ten, down to the configured value. An instance stops when its
 relative energy decrease falls below ``plateau`` (the paper's early stop) or its damping
 exceeds ``max_damping``. The loop is plain tensor code, so it is differentiable end to end.
+
+IRLS is a majorise-minimise iteration and converges linearly: on real frames the photometric
+background crawls along an almost straight line with steps that shrink by only ~5 % each
+(KITTI: 50 steps did not reach the plateau). With ``extrapolate`` (default; off for
+``fixed_iterations``), after two accepted plain steps that point the same way and shrink slowly
+the next candidate is the SQUAREM extrapolation of the sequence (Varadhan & Roland, Scand. J.
+Stat. 2008): the same acceptance test applies (a jump that raises the energy is dropped, at the
+cost of one evaluation, and the plain step follows), and only plain steps can end the solve.
+``extrapolate=False`` is the paper's plain IRLS Gauss-Newton.
 """
 
 from __future__ import annotations
@@ -49,6 +58,10 @@ class GaussNewtonConfig:
     max_damping: float = 1e4
     plateau: float = 1e-6
     fixed_iterations: bool = False
+    # SQUAREM extrapolation of IRLS's slow straight-line crawl (module docstring); the largest
+    # SqS3 step length |a| (10: a sequence shrinking by q = 0.9 per step is jumped to its limit).
+    extrapolate: bool = True
+    max_extrapolation: float = 10.0
     # Jacobi-normalised H with an eigenvalue below this is rank deficient (e.g. collinear points).
     degenerate_eigenvalue: float = 1e-6
     covariance: str = 'sandwich'  # or 'gauss_newton': sigma^2 (J^T W J)^-1
@@ -119,6 +132,11 @@ def solve(
     # motion is that step's candidate need no separate evaluation at the solution.
     final_sums: InstanceSums | None = None
     final_from_loop = torch.zeros(b, dtype=torch.bool, device=device)
+    extrapolate = config.extrapolate and not config.fixed_iterations
+    # The last two accepted plain steps (older, newer) and how many of them there are in a row.
+    older = torch.zeros(b, 6, dtype=dtype, device=device)
+    newer = torch.zeros(b, 6, dtype=dtype, device=device)
+    in_a_row = torch.zeros(b, dtype=torch.long, device=device)
     for it in range(config.max_iterations):
         if not config.fixed_iterations and not bool(running.any()):
             break
@@ -129,6 +147,11 @@ def solve(
         chol = torch.where(good[:, None, None], chol, eye6.expand_as(chol))
         delta = -torch.cholesky_solve(grad[..., None], chol)[..., 0]
         delta = torch.where((good & running)[:, None], delta, torch.zeros_like(delta))
+        jump = torch.zeros(b, dtype=torch.bool, device=device)
+        if extrapolate:
+            step, worth = _squarem_jump(older, newer, config.max_extrapolation)
+            jump = running & good & (in_a_row >= 2) & worth
+            delta = torch.where(jump[:, None], step, delta)
         solve_failed = solve_failed | (running & ~good)
         candidate = se3_exp(delta) @ motion
         sums = stepper.evaluate(candidate, covariance=last)
@@ -145,10 +168,17 @@ def solve(
         grad = torch.where(accept[:, None], g_new, grad)
         if last:
             final_sums, final_from_loop = sums, accept
+        if extrapolate:
+            plain_ok = accept & ~jump
+            older = torch.where(plain_ok[:, None], newer, older)
+            newer = torch.where(plain_ok[:, None], delta, newer)
+            in_a_row = torch.where(plain_ok, in_a_row + 1, torch.zeros_like(in_a_row))
+        # A rejected jump leaves the damping alone: the next step is the plain one.
         shrunk = torch.where(damping / 10 < config.rejected_damping, torch.full_like(damping, config.damping), damping / 10)
-        damping = torch.where(accept, shrunk, torch.clamp_min(damping * 10, config.rejected_damping))
+        damping = torch.where(jump, damping, torch.where(accept, shrunk, torch.clamp_min(damping * 10, config.rejected_damping)))
         if not config.fixed_iterations:
-            plateau = accept & (rel < config.plateau)
+            # Only a plain step can show the plateau (a jump that gains little says nothing).
+            plateau = accept & ~jump & (rel < config.plateau)
             stuck = ~accept & (damping > config.max_damping)
             running = running & good & ~plateau & ~stuck
             keep = running[problem.chunk_instance]
@@ -183,6 +213,28 @@ def solve(
     motion = torch.where(torch.isfinite(motion), motion, torch.eye(4, dtype=dtype, device=device).expand_as(motion))
     cov = torch.where(ok[:, None, None], cov, eye6 * 1e6)
     return GaussNewtonResult(motion, cov, energy, iterations, converged & ok, ok, reasons, count)
+
+
+def _squarem_jump(older: torch.Tensor, newer: torch.Tensor, max_scale: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """The step from the current motion to the SQUAREM extrapolation of the last two accepted
+    steps r = older, then newer (B, 6), treated as vectors of one tangent space (they are small),
+    and whether it is worth taking (B,) bool.
+
+    With v = newer - r and a = -|r| / |v| (the SqS3 step length, clamped to [-max_scale, -1])
+    the extrapolated point is x0 - 2 a r + a^2 v from the motion before r; for steps that shrink
+    geometrically by q that is the sequence's limit (a = -1 / (1 - q)). Steps that at least
+    halve each time (|a| <= 2) converge fast enough without it; steps that turn (cosine below
+    0.9) or grow are not the straight-line crawl the extrapolation models, and a jump there can
+    leave the basin (the photometric energy has many).
+    """
+    v = newer - older
+    tiny = torch.finfo(v.dtype).tiny  # norms with a finite gradient at zero (rows that do not jump)
+    norm = lambda x: ((x * x).sum(-1) + tiny).sqrt()  # noqa: E731
+    n_old, n_new = norm(older), norm(newer)
+    ratio = n_old / norm(v)
+    a = -ratio.clamp(1.0, max_scale)[:, None]
+    straight = (older * newer).sum(-1) > 0.9 * n_old * n_new
+    return (-2 * a - 2) * older + (a * a - 1) * v, (ratio > 2.0) & (n_new < n_old) & straight
 
 
 def _sums_at_solution(problem, alpha, motion, evaluator, evaluator_of, final_sums, final_from_loop) -> InstanceSums:
