@@ -51,3 +51,15 @@ def test_colcon_build_installs_the_ros2_run_entry_points(tmp_path):
     share = tmp_path / 'ws' / 'install' / 'drisf_ros' / 'share'
     assert (share / 'drisf_ros' / 'package.xml').is_file()
     assert (share / 'ament_index' / 'resource_index' / 'packages' / 'drisf_ros').is_file()
+
+
+def test_make_setup_puts_every_console_script_in_the_venv_bin():
+    # README's commands call .venv/bin/<script>. A legacy `setup.py develop` install would honour
+    # setup.cfg's [develop] script_dir (meant for colcon) and put them in .venv/lib/drisf_ros.
+    from importlib.metadata import distribution
+
+    scripts = [ep.name for ep in distribution('drisf_ros').entry_points if ep.group == 'console_scripts']
+    assert {'drisf-demo', 'drisf-replay', 'drisf-bench', 'drisf_node'} <= set(scripts), scripts
+    bin_dir = Path(sys.executable).parent
+    missing = [name for name in scripts if not (bin_dir / name).is_file()]
+    assert not missing, f'{missing} not in {bin_dir}: run `make setup` (pip install --use-pep517 -e .)'
