@@ -21,11 +21,20 @@ the next candidate is the SQUAREM extrapolation of the sequence (Varadhan & Rola
 Stat. 2008): the same acceptance test applies (a jump that raises the energy is dropped, at the
 cost of one evaluation, and the plain step follows), and only plain steps can end the solve.
 ``extrapolate=False`` is the paper's plain IRLS Gauss-Newton.
+
+With alpha < 1/2 the penalty is concave in |r| and IRLS weights grow without bound as a residual
+goes to zero (w ~ (|r|^2 + eps^2)^(alpha - 1), eps = 1e-5): a few pixels that happen to fit
+almost exactly pin the Gauss-Newton model, and the iterates slide along with sub-millimetre
+steps (KITTI odometry: 50 steps and still sliding, 18 cm from the true motion over three
+frames). ``continuation`` (default 0.01) is the standard cure for IRLS with such penalties
+(Chartrand & Yin, ICASSP 2008): solve first with a large epsilon, then reuse the result as the
+start for epsilon / 10, and so on down to ``robust.eps``. Only the path changes: the last stage
+minimises the paper's energy, and its covariance is the reported one.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import torch
 
@@ -62,6 +71,9 @@ class GaussNewtonConfig:
     # SqS3 step length |a| (10: a sequence shrinking by q = 0.9 per step is jumped to its limit).
     extrapolate: bool = True
     max_extrapolation: float = 10.0
+    # Continuation in the Charbonnier epsilon (module docstring): the solve first runs with this
+    # epsilon, then ten times smaller, down to robust.eps. None: straight at robust.eps.
+    continuation: float | None = 0.01
     # Jacobi-normalised H with an eigenvalue below this is rank deficient (e.g. collinear points).
     degenerate_eigenvalue: float = 1e-6
     covariance: str = 'sandwich'  # or 'gauss_newton': sigma^2 (J^T W J)^-1
@@ -97,8 +109,51 @@ def solve(
 
     init (B, 4, 4) initial motions (RANSAC); alpha (K, C) inlier indicator; weights (B, 3)
     term weights [photometric, rigid, flow]; active (B,) bool, instances to solve (inactive
-    ones keep ``init`` and are reported failed by the caller).
+    ones keep ``init`` and are reported failed by the caller). With ``continuation`` the stages
+    share the ``max_iterations`` budget and the reported iterations are their sum.
     """
+    schedule = continuation_schedule(config)
+    if not schedule:
+        return _solve_stage(problem, init, alpha, weights, active, config)
+    motion = init
+    used = torch.zeros(problem.n_instances, dtype=torch.long, device=init.device)
+    for eps in schedule:
+        budget = max(1, config.max_iterations - int(used.max()))
+        stage = replace(config, robust=replace(config.robust, eps=eps), max_iterations=budget)
+        out = _solve_stage(problem, motion, alpha, weights, active, stage, final=False)
+        motion = torch.where(out.ok[:, None, None], out.motion, motion)
+        used = used + out.iterations
+    budget = max(1, config.max_iterations - int(used.max()))
+    out = _solve_stage(problem, motion, alpha, weights, active, replace(config, max_iterations=budget))
+    out.iterations = out.iterations + used
+    # A failed instance keeps the motion it came in with (RANSAC's), as without continuation.
+    out.motion = torch.where(out.ok[:, None, None], out.motion, init)
+    return out
+
+
+def continuation_schedule(config: GaussNewtonConfig) -> list[float]:
+    """The epsilons of the stages before the final one (at robust.eps): continuation, /10, ..."""
+    if config.continuation is None or config.fixed_iterations:
+        return []
+    out, eps = [], float(config.continuation)
+    while eps > config.robust.eps * 1.001:
+        out.append(eps)
+        eps /= 10
+    return out
+
+
+def _solve_stage(
+    problem: InstanceProblem,
+    init: torch.Tensor,
+    alpha: torch.Tensor,
+    weights: torch.Tensor,
+    active: torch.Tensor,
+    config: GaussNewtonConfig,
+    *,
+    final: bool = True,
+) -> GaussNewtonResult:
+    """One IRLS Gauss-Newton run at config.robust; ``final=False`` skips the covariance (a
+    continuation stage: only the motions, ok and iterations are used)."""
     dtype = problem.points0.dtype
     device = problem.points0.device
     b = problem.n_instances
@@ -140,7 +195,7 @@ def solve(
     for it in range(config.max_iterations):
         if not config.fixed_iterations and not bool(running.any()):
             break
-        last = it == config.max_iterations - 1
+        last = final and it == config.max_iterations - 1
         a = hess + damping[:, None, None] * torch.diag_embed(hess.diagonal(dim1=-2, dim2=-1)) + config.epsilon * eye6
         chol, info = torch.linalg.cholesky_ex(a)
         good = info == 0
@@ -191,6 +246,10 @@ def solve(
     if config.fixed_iterations:
         converged = active & ~solve_failed
 
+    if not final:
+        ok = active & ~solve_failed & torch.isfinite(motion).all(-1).all(-1)
+        unknown = (eye6 * 1e6).expand(b, 6, 6)
+        return GaussNewtonResult(motion, unknown, energy, iterations, converged & ok, ok, [], torch.zeros_like(energy))
     at_solution = _sums_at_solution(problem, alpha, motion, evaluator, evaluator_of, final_sums, final_from_loop)
     count = at_solution.residual_count
     cov, degenerate = _covariance(at_solution, config)

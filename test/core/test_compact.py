@@ -56,7 +56,7 @@ def test_covariance_from_the_last_step_equals_a_fresh_evaluation_at_the_solution
     active = torch.ones(3, dtype=torch.bool)
     offset = torch.tensor([[0.0] * 6, [0.05, -0.04, 0.1, 0.01, -0.02, 0.01], [-0.08, 0.03, 0.2, -0.01, 0.015, 0.02]], dtype=DT)
     init = se3_exp(offset) @ truth
-    config = GaussNewtonConfig(max_iterations=3)
+    config = GaussNewtonConfig(max_iterations=3, continuation=None)
     result = solve(prob, init, alpha, weights, active, config)
     assert int(result.iterations[0]) < 3 and result.iterations[1:].tolist() == [3, 3]
     at_solution = EnergyEvaluator(prob, alpha, weights, config.robust).evaluate(result.motion, covariance=True)

@@ -44,6 +44,7 @@ def test_extrapolation_ends_the_background_lower_in_fewer_steps():
     # The photometric-only background converges linearly under IRLS; with noisy cues it crawls.
     pair = make_pair(width=416, height=128, seed=2, n_cars=4, car_distance=(10.0, 22.0))
     base = SolverConfig()
+    base = replace(base, gauss_newton=replace(base.gauss_newton, continuation=None))
     plain_config = replace(base, gauss_newton=replace(base.gauss_newton, extrapolate=False))
     noise = dict(flow_sigma=1.0, disparity_sigma=0.5, seed=3)
     plain = solve_pair(pair, plain_config, **noise)
