@@ -703,6 +703,8 @@ def add_pipeline_arguments(ap: argparse.ArgumentParser) -> None:
     g.add_argument('--device', default='auto', help='torch device: auto, cpu, cuda')
     g.add_argument('--processing-scale', type=float, default=1.0, help='resize images before processing (e.g. 0.5)')
     g.add_argument('--gn-iterations', type=int, default=None, help='Gauss-Newton iteration cap (default: the solver default, 50)')
+    g.add_argument('--continuation', type=float, default=None, metavar='EPS',
+                   help='start the IRLS at this Charbonnier epsilon, /10 per stage down to 1e-5 (e.g. 0.01; default off)')
     g.add_argument('--prefer-accuracy', action='store_true', help='PSM-Net stereo even on CPU (slow)')
 
 
@@ -717,6 +719,12 @@ def pipeline_config_from_args(args: argparse.Namespace) -> Any:
             raise ReplayError(msg)
         solver = dataclasses.replace(solver, gauss_newton=dataclasses.replace(solver.gauss_newton,
                                                                             max_iterations=args.gn_iterations))
+    if args.continuation is not None:
+        if not 0.0 < args.continuation <= 1.0:
+            msg = f'--continuation must be in (0, 1]; got {args.continuation}'
+            raise ReplayError(msg)
+        solver = dataclasses.replace(solver, gauss_newton=dataclasses.replace(solver.gauss_newton,
+                                                                            continuation=args.continuation))
     if not 0.05 <= args.processing_scale <= 4.0:
         msg = f'--processing-scale must be in [0.05, 4]; got {args.processing_scale}'
         raise ReplayError(msg)

@@ -26,10 +26,13 @@ With alpha < 1/2 the penalty is concave in |r| and IRLS weights grow without bou
 goes to zero (w ~ (|r|^2 + eps^2)^(alpha - 1), eps = 1e-5): a few pixels that happen to fit
 almost exactly pin the Gauss-Newton model, and the iterates slide along with sub-millimetre
 steps (KITTI odometry: 50 steps and still sliding, 18 cm from the true motion over three
-frames). ``continuation`` (default 0.01) is the standard cure for IRLS with such penalties
-(Chartrand & Yin, ICASSP 2008): solve first with a large epsilon, then reuse the result as the
-start for epsilon / 10, and so on down to ``robust.eps``. Only the path changes: the last stage
-minimises the paper's energy, and its covariance is the reported one.
+frames). ``continuation`` (e.g. 0.01; off by default) is the standard cure for IRLS with such
+penalties (Chartrand & Yin, ICASSP 2008): solve first with a large epsilon, then reuse the
+result as the start for epsilon / 10, and so on down to ``robust.eps``. Only the path changes:
+the last stage minimises the paper's energy, and its covariance is the reported one. It is off
+by default because on the two KITTI scene-flow frames it did not help (PSM-Net SF-all 3.01 ->
+3.21 %, one small object solved where it had failed before); on odometry pairs with a large
+motion it helps a lot (see docs/results.md).
 """
 
 from __future__ import annotations
@@ -72,8 +75,9 @@ class GaussNewtonConfig:
     extrapolate: bool = True
     max_extrapolation: float = 10.0
     # Continuation in the Charbonnier epsilon (module docstring): the solve first runs with this
-    # epsilon, then ten times smaller, down to robust.eps. None: straight at robust.eps.
-    continuation: float | None = 0.01
+    # epsilon (e.g. 0.01), then ten times smaller, down to robust.eps. None (default): straight
+    # at robust.eps.
+    continuation: float | None = None
     # Jacobi-normalised H with an eigenvalue below this is rank deficient (e.g. collinear points).
     degenerate_eigenvalue: float = 1e-6
     covariance: str = 'sandwich'  # or 'gauss_newton': sigma^2 (J^T W J)^-1

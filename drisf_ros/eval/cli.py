@@ -53,6 +53,8 @@ def _common(p: argparse.ArgumentParser, *, pictures: bool) -> None:
     p.add_argument('--scale', type=_positive, default=1.0, help='processing scale (outputs are resampled back for scoring)')
     p.add_argument('--device', default='auto', help='auto, cpu, cuda, cuda:N')
     p.add_argument('--solver-iterations', type=int, default=None, help='Gauss-Newton steps at most (default: the paper\'s 50)')
+    p.add_argument('--continuation', type=float, default=None, metavar='EPS',
+                   help='start the IRLS at this Charbonnier epsilon, /10 per stage down to 1e-5 (e.g. 0.01; default off)')
     p.add_argument('--ransac-restarts', type=int, default=None, help='RANSAC restarts (default: the paper\'s 5)')
     p.add_argument('--quiet', action='store_true', help='no progress bar')
     if pictures:
@@ -89,6 +91,10 @@ def pipeline_config(args: argparse.Namespace):
         solver = replace(solver, gauss_newton=replace(solver.gauss_newton, max_iterations=args.solver_iterations))
     if args.ransac_restarts is not None:
         solver = replace(solver, ransac=replace(solver.ransac, restarts=args.ransac_restarts))
+    if args.continuation is not None:
+        if not 0.0 < args.continuation <= 1.0:
+            raise SystemExit(f'drisf-eval: --continuation must be in (0, 1]; got {args.continuation}')
+        solver = replace(solver, gauss_newton=replace(solver.gauss_newton, continuation=args.continuation))
     return PipelineConfig(stereo=args.stereo, flow=args.flow, matches=args.matches, instances=args.instances,
                           prefer_accuracy=True, device=args.device, processing_scale=args.scale, solver=solver)
 

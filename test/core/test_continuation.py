@@ -26,9 +26,9 @@ S1 = shared_data() / 'kitti_odometry' / 'sequences' / 's1'
 
 
 def test_schedule_runs_down_to_the_paper_epsilon_and_is_off_for_timing_runs():
-    assert continuation_schedule(GaussNewtonConfig()) == pytest.approx([1e-2, 1e-3, 1e-4])
-    assert continuation_schedule(GaussNewtonConfig(continuation=None)) == []
-    assert continuation_schedule(GaussNewtonConfig(fixed_iterations=True)) == []
+    assert continuation_schedule(GaussNewtonConfig(continuation=0.01)) == pytest.approx([1e-2, 1e-3, 1e-4])
+    assert continuation_schedule(GaussNewtonConfig()) == []  # off by default
+    assert continuation_schedule(GaussNewtonConfig(continuation=0.01, fixed_iterations=True)) == []
     assert continuation_schedule(GaussNewtonConfig(continuation=1e-5)) == []
 
 
@@ -46,7 +46,7 @@ def test_continuation_reaches_a_lower_energy_and_the_true_ego_motion_on_kitti():
     base = SolverConfig()
     results = {}
     cues = None
-    for name, continuation in (('plain', None), ('continued', base.gauss_newton.continuation)):
+    for name, continuation in (('plain', None), ('continued', 0.01)):
         solver = replace(base, gauss_newton=replace(base.gauss_newton, continuation=continuation))
         pipeline = SceneFlowPipeline(PipelineConfig(solver=solver))
         cues = pipeline.compute_cues(f0, f1) if cues is None else cues
