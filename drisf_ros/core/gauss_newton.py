@@ -116,6 +116,15 @@ def solve(
     ones keep ``init`` and are reported failed by the caller). With ``continuation`` the stages
     share the ``max_iterations`` budget and the reported iterations are their sum.
     """
+    # Only points some term can use, of active instances, take part: re-lay them out densely
+    # when that drops a good share of the slots (padding, invalid pixels, RANSAC outliers).
+    # Once, before any stage.
+    usable = problem.valid & ((alpha > 0) | (problem.flow_valid & (not config.alpha_on_flow)))
+    usable = usable & active[problem.chunk_instance][:, None]
+    if int(usable.sum()) <= COMPACT_BELOW * usable.numel():
+        compacted = compact_problem(problem, usable, problem.points0.shape[1], [alpha])
+        if compacted is not None:
+            problem, (alpha,) = compacted
     schedule = continuation_schedule(config)
     if not schedule:
         return _solve_stage(problem, init, alpha, weights, active, config)
@@ -156,19 +165,12 @@ def _solve_stage(
     *,
     final: bool = True,
 ) -> GaussNewtonResult:
-    """One IRLS Gauss-Newton run at config.robust; ``final=False`` skips the covariance (a
-    continuation stage: only the motions, ok and iterations are used)."""
+    """One IRLS Gauss-Newton run at config.robust on the (already compacted) problem;
+    ``final=False`` skips the covariance (a continuation stage: only the motions, ok and
+    iterations are used)."""
     dtype = problem.points0.dtype
     device = problem.points0.device
     b = problem.n_instances
-    # Only points some term can use, of active instances, take part: re-lay them out densely
-    # when that drops a good share of the slots (padding, invalid pixels, RANSAC outliers).
-    usable = problem.valid & ((alpha > 0) | (problem.flow_valid & (not config.alpha_on_flow)))
-    usable = usable & active[problem.chunk_instance][:, None]
-    if int(usable.sum()) <= COMPACT_BELOW * usable.numel():
-        compacted = compact_problem(problem, usable, problem.points0.shape[1], [alpha])
-        if compacted is not None:
-            problem, (alpha,) = compacted
 
     def evaluator_of(p: InstanceProblem, a: torch.Tensor) -> EnergyEvaluator:
         return EnergyEvaluator(p, a, weights, config.robust, alpha_on_flow=config.alpha_on_flow)
