@@ -12,6 +12,8 @@ $(STAMP): Makefile requirements.txt setup.py setup.cfg package.xml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --disable-pip-version-check -q -r requirements.txt
 	$(PY) -m pip install --disable-pip-version-check -q --no-deps --no-build-isolation --use-pep517 -e .
+	# Build the solver's compiled energy kernel now (a missing compiler only warns: eager torch then).
+	$(PY) -c "import torch; from drisf_ros.core import fused; fused.available('auto', torch.float32, torch.device('cpu')); fused.available('auto', torch.float64, torch.device('cpu'))"
 	touch $(STAMP)
 
 demo: setup

@@ -7,7 +7,7 @@ setup(
     version='0.1.0',
     packages=find_packages(include=['drisf_ros', 'drisf_ros.*', 'msg_adapters', 'msg_adapters.*', 'bags']),
     package_data={
-        'drisf_ros': ['config/*'],
+        'drisf_ros': ['config/*', 'core/*.c'],
         'bags': ['README.md', 'sample/*', 'sample_gt/*.json', 'sample_gt/*.txt', 'sample_gt/*/*.png'],
     },
     data_files=[
@@ -16,7 +16,7 @@ setup(
         (f'share/{PACKAGE}/config', ['drisf_ros/config/large_images_fastdds.xml']),
     ],
     install_requires=['setuptools'],
-    zip_safe=True,
+    zip_safe=False,  # core/fused_energies.c is read (and compiled) from the installed package
     maintainer='drisf_ros developers',
     maintainer_email='drisf-ros@example.invalid',
     description='Deep Rigid Instance Scene Flow (Ma et al., CVPR 2019) as a ROS 2 perception package.',

@@ -1,7 +1,7 @@
 """`drisf-bench`: solver, cue and end-to-end timing commands (benchmarks, not tests).
 
     drisf-bench solver [--instances 1 4 16 64] [--points 1000 10000 20000 100000]
-                       [--iterations 10] [--device cpu] [--json FILE]
+                       [--iterations 10] [--device cpu] [--kernel eager fused] [--json FILE]
     drisf-bench cues --kitti ROOT [--json FILE]      (per-provider accuracy and time)
     drisf-bench node [--sets N] [--scales 1.0 0.5]   (end-to-end latency and throughput)
 """
@@ -16,6 +16,8 @@ from dataclasses import replace
 
 import torch
 
+from drisf_ros.core import fused
+from drisf_ros.core.fused import KERNELS
 from drisf_ros.core.gauss_newton import GaussNewtonConfig, solve
 from drisf_ros.core.geometry import StereoCamera, se3_exp, transform_points
 from drisf_ros.core.problem import InstanceProblem, image_gradients
@@ -79,9 +81,10 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def bench_solver(instances: list[int], points: list[int], iterations: int, device: str, repeats: int = 3) -> list[dict]:
+def bench_solver(instances: list[int], points: list[int], iterations: int, device: str, repeats: int = 3,
+                 kernel: str = 'auto') -> list[dict]:
     records = []
-    config = GaussNewtonConfig(max_iterations=iterations, fixed_iterations=True)
+    config = GaussNewtonConfig(max_iterations=iterations, fixed_iterations=True, kernel=kernel)
     for n_inst in instances:
         for n_pts in points:
             prob, truth = random_problem(n_inst, n_pts, device=device)
@@ -105,15 +108,25 @@ def bench_solver(instances: list[int], points: list[int], iterations: int, devic
                 gn_ms.append((time.perf_counter() - t) * 1e3)
             records.append({
                 'device': device,
+                'kernel': kernel,
                 'instances': n_inst,
                 'points': n_pts,
                 'iterations': int(result.iterations.max()),
                 'ms': min(gn_ms),
                 'ransac_ms': min(rs_ms),
             })
-            print(f"{device:>5} {n_inst:>4} inst x {n_pts:>7} pts  GN {records[-1]['iterations']:>2} it "
+            print(f"{device:>5} {kernel:>5} {n_inst:>4} inst x {n_pts:>7} pts  GN {records[-1]['iterations']:>2} it "
                   f"{records[-1]['ms']:9.1f} ms   RANSAC {records[-1]['ransac_ms']:9.1f} ms", flush=True)
     return records
+
+
+def default_kernels(device: str) -> list[str]:
+    """Eager torch, and the fused kernel where it serves this device (float32 problems)."""
+    try:
+        return ['eager', 'fused'] if fused.available('fused', torch.float32, torch.device(device)) else ['eager']
+    except fused.KernelUnavailable as err:
+        print(f'drisf-bench: the fused kernel is not timed on {device}: {err}', file=sys.stderr)
+        return ['eager']
 
 
 def streaming_floor_ms(device: str, repeats: int = 5) -> float:
@@ -138,6 +151,8 @@ def main(argv: list[str] | None = None) -> int:
     sp.add_argument('--points', type=int, nargs='+', default=[1000, 10000, 20000, 100000])
     sp.add_argument('--iterations', type=int, default=10)
     sp.add_argument('--device', nargs='+', default=None, help='cpu and/or cuda (default: cpu, plus cuda when present)')
+    sp.add_argument('--kernel', nargs='+', choices=KERNELS, default=None,
+                    help='energy evaluation (default: eager, and fused where the compiled kernel serves the device)')
     sp.add_argument('--json', type=str, default=None)
     extensions = _extensions()
     for module in extensions.values():
@@ -149,7 +164,8 @@ def main(argv: list[str] | None = None) -> int:
         for device in devices:
             floor = streaming_floor_ms(device)
             print(f'{device}: streaming floor (10 x sum of 16x20000x16 float32): {floor:.2f} ms  threads={torch.get_num_threads()}')
-            records += bench_solver(args.instances, args.points, args.iterations, device)
+            for kernel in args.kernel or default_kernels(device):
+                records += bench_solver(args.instances, args.points, args.iterations, device, kernel=kernel)
             records.append({'device': device, 'floor_ms': floor})
         if args.json:
             with open(args.json, 'w') as fh:

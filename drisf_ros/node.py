@@ -53,6 +53,8 @@ STEREO_CHOICES = ('auto', 'psmnet', 'sgbm')
 FLOW_CHOICES = ('dis',)
 MATCH_CHOICES = ('none', 'sift', 'orb')
 INSTANCE_CHOICES = ('proposals', 'external', 'none')
+# drisf_ros.core.fused.KERNELS (spelled out: the node imports torch only when it builds the pipeline).
+KERNEL_CHOICES = ('auto', 'fused', 'eager')
 DEVICE_PREFIXES = ('auto', 'cpu', 'cuda')
 # Inputs of the synchroniser, in order.
 LEFT, RIGHT, LEFT_INFO, RIGHT_INFO = range(4)
@@ -172,6 +174,7 @@ PARAMETERS: dict[str, tuple[Any, dict[str, Any]]] = {
     'solver.max_iterations': (50, dict(description='Gauss-Newton steps per instance' + _RESTART, read_only=True, imin=1, imax=1000)),
     'solver.extrapolate': (True, dict(description='extrapolate the slow IRLS crawl (SQUAREM); false = plain IRLS Gauss-Newton as in the paper' + _RESTART, read_only=True)),
     'solver.continuation': (0.0, dict(description='start the IRLS at this Charbonnier epsilon and divide it by 10 down to 1e-5 (e.g. 0.01; 0 = off); helps large inter-frame motion' + _RESTART, read_only=True, fmin=0.0, fmax=1.0)),
+    'solver.kernel': ('auto', dict(description='energy evaluation: auto (compiled CPU kernel where it serves, else eager torch), fused or eager' + _RESTART, read_only=True, choices=KERNEL_CHOICES)),
     'solver.foreground_weights': ([1.0, 1.0, 1.0], dict(description='energy weights [photometric, rigid, flow] of objects' + _RESTART, read_only=True)),
     'solver.background_weights': ([1.0, 0.0, 0.0], dict(description='energy weights [photometric, rigid, flow] of the background' + _RESTART, read_only=True)),
     'solver.occlusion_threshold': (30.0, dict(description='occlusion test threshold (px)' + _RESTART, read_only=True, fmin=0.0, fmax=10000.0)),
@@ -202,7 +205,7 @@ PARAMETERS: dict[str, tuple[Any, dict[str, Any]]] = {
 def _check_value(name: str, value: Any) -> str | None:
     """Reason a parameter value is refused, or None."""
     choices = {'stereo': STEREO_CHOICES, 'flow': FLOW_CHOICES, 'matches': MATCH_CHOICES, 'instances': INSTANCE_CHOICES,
-               'dtype': ('float32', 'float64'), 'sync.mode': ('exact', 'approximate')}
+               'dtype': ('float32', 'float64'), 'sync.mode': ('exact', 'approximate'), 'solver.kernel': KERNEL_CHOICES}
     if name in choices and value not in choices[name]:
         return f"{name} must be one of {', '.join(choices[name])}; got '{value}'"
     if name == 'device' and not (value == 'auto' or value == 'cpu' or value == 'cuda' or (str(value).startswith('cuda:') and str(value)[5:].isdigit())):
@@ -365,7 +368,7 @@ class DrisfNode(Node):
             min_points=p('solver.min_points'),
             ransac=replace(base.ransac, restarts=p('solver.ransac_restarts'), hypotheses=p('solver.ransac_hypotheses')),
             gauss_newton=replace(base.gauss_newton, max_iterations=p('solver.max_iterations'), extrapolate=p('solver.extrapolate'),
-                                 continuation=p('solver.continuation') or None),
+                                 continuation=p('solver.continuation') or None, kernel=p('solver.kernel')),
         )
         config = PipelineConfig(
             stereo=p('stereo'),

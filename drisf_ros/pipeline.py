@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 import torch
 
+from drisf_ros.core import fused
 from drisf_ros.core.compose import DenseSceneFlow, EgoMotion, ObjectMotion, dense_scene_flow, motion_outputs
 from drisf_ros.core.solver import FrameSolution, InstanceStatus, SolverConfig, solve_frame
 from drisf_ros.cues.base import InstanceContext, InstanceMap
@@ -135,6 +136,9 @@ class SceneFlowPipeline:
             'matches': self.matches.name if self.matches is not None else 'none',
             'instances': self.instance_provider.name,
             'device': self.device,
+            # Built here (a first use compiles it, ~3 s), not on the first frame.
+            'solver_kernel': 'fused' if fused.available(self.config.solver.gauss_newton.kernel, self.dtype,
+                                                        torch.device(self.device)) else 'eager',
         }
         LOG.info('cue providers: %s', ', '.join(f'{k}={v}' for k, v in self.providers.items()))
         self._stereo_cache: tuple[tuple, tuple[np.ndarray, np.ndarray]] | None = None

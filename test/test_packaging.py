@@ -51,6 +51,9 @@ def test_colcon_build_installs_the_ros2_run_entry_points(tmp_path):
     share = tmp_path / 'ws' / 'install' / 'drisf_ros' / 'share'
     assert (share / 'drisf_ros' / 'package.xml').is_file()
     assert (share / 'ament_index' / 'resource_index' / 'packages' / 'drisf_ros').is_file()
+    # The energy kernel's C source travels with the package: it is compiled on first use.
+    kernels = list((tmp_path / 'ws' / 'install' / 'drisf_ros').glob('lib/python*/site-packages/drisf_ros/core/fused_energies.c'))
+    assert len(kernels) == 1, sorted(str(p) for p in (tmp_path / 'ws' / 'install').rglob('*.c'))
 
 
 def test_make_setup_puts_every_console_script_in_the_venv_bin():

@@ -34,15 +34,23 @@ How it is computed, and why (speed is a requirement, see ``drisf-bench solver``)
   into reused feature buffers.
 - rho and w share one power s^((alpha-1)/2), computed as exp(h log s) (several times faster
   than ``pow`` here).
+
+That is the eager torch evaluation: differentiable, on any device, and the reference. Where no
+gradient is recorded and the problem is on the CPU, ``EnergyEvaluator`` hands the same sums to
+the compiled kernel of ``fused.py`` (``kernel='auto'``), which forms every per-point quantity in
+registers and is ~3x faster (``drisf-bench solver``); ``test/core/test_fused.py`` holds the two
+to each other.
 """
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 
+from drisf_ros.core import fused
 from drisf_ros.core.geometry import MIN_DEPTH
 from drisf_ros.core.problem import InstanceProblem, segment_sum
 from drisf_ros.core.robust import Charbonnier
@@ -180,9 +188,16 @@ class _Term:
     instance: torch.Tensor  # (K_t,) instance index of each chunk
     lam: torch.Tensor  # (K_t, 1) term weight of each chunk
     sqrt_scale: torch.Tensor  # (K_t, C) sqrt(2 alpha lambda) on usable points, 0 elsewhere
-    log_scale: torch.Tensor  # its log (-inf where unusable)
     data: dict  # term-specific static rows
     layout: _Layout
+    _log_scale: torch.Tensor | None = None
+
+    @property
+    def log_scale(self) -> torch.Tensor:
+        """log sqrt_scale (-inf where unusable), formed on first use (only eager evaluation needs it)."""
+        if self._log_scale is None:
+            self._log_scale = torch.log(self.sqrt_scale)
+        return self._log_scale
 
     def select(self, tensor: torch.Tensor) -> torch.Tensor:
         if isinstance(self.take, slice):
@@ -225,6 +240,32 @@ class _Rows:
         if self.buffer is not None:
             return self.buffer
         return torch.stack([self.rows[i] for i in range(len(self.rows))], dim=1)
+
+
+_image_cache: list[tuple] = []  # (weakref to image1, its version, fx, fy, interleaved, result)
+
+
+def scaled_image(image1: torch.Tensor, fx: float, fy: float, *, interleaved: bool = False) -> torch.Tensor:
+    """L1 with its gradients scaled by fx, fy (so J = Ix' [c, 0, ..] + Iy' [0, c, ..]) from the
+    problem's (1, 3, H, W) image: as (1, 3, H, W), or ``interleaved`` as (H, W, 4) rows
+    [L1, fx Ix, fy Iy, 0] per pixel (the compiled kernel's layout). Formed once per image: every
+    evaluator of a solve (steppers, continuation stages) shares the problem's image1."""
+    # Inference tensors (the pipeline runs under inference_mode) have no version counter; they
+    # are matched by identity alone.
+    version = None if image1.is_inference() else image1._version
+    _image_cache[:] = [entry for entry in _image_cache if entry[0]() is not None]  # drop dead images
+    for ref, ver, cfx, cfy, inter, result in _image_cache:
+        if ref() is image1 and ver == version and (cfx, cfy, inter) == (fx, fy, interleaved):
+            return result
+    img = image1.detach() if not image1.requires_grad else image1
+    scaled = torch.cat([img[:, :1], img[:, 1:2] * fx, img[:, 2:3] * fy], dim=1)
+    if interleaved:
+        scaled = torch.cat([scaled[0], torch.zeros_like(scaled[0, :1])]).permute(1, 2, 0).contiguous()
+    if image1.requires_grad and torch.is_grad_enabled():
+        return scaled  # part of a recorded graph: not shared
+    _image_cache.insert(0, (weakref.ref(image1), version, fx, fy, interleaved, scaled))
+    del _image_cache[4:]
+    return scaled
 
 
 def _photo_layout(dtype, device) -> _Layout:
@@ -275,6 +316,7 @@ class EnergyEvaluator:
         robust: Charbonnier,
         *,
         alpha_on_flow: bool = True,
+        kernel: str = 'auto',
     ):
         self.problem = problem
         self.robust = robust
@@ -294,9 +336,6 @@ class EnergyEvaluator:
         if photo is not None:
             photo.data['intensity0'] = photo.select(problem.intensity0)
             w, h = cam.width, cam.height
-            # L1 with its gradients scaled by fx, fy (so J = Ix' [c, 0, ..] + Iy' [0, c, ..]).
-            img = problem.image1
-            photo.data['image1'] = torch.cat([img[:, :1], img[:, 1:2] * cam.fx, img[:, 2:3] * cam.fy], dim=1)
             # grid_sample's [-1, 1] coordinates straight from a = x/z, b = y/z: g = a * scale + offset.
             sx, sy = 2.0 / max(w - 1, 1), 2.0 / max(h - 1, 1)
             photo.data['grid'] = (
@@ -320,6 +359,9 @@ class EnergyEvaluator:
             self.terms.append(rigid)
         self._inputs_need_grad = any(t.requires_grad for t in inputs)
         self._buffers: dict[str, torch.Tensor] = {}
+        # The compiled kernel (fused.py) serves evaluations that record no gradient.
+        self._use_fused = fused.available(kernel, dtype, torch.device(device))
+        self._fused: fused.FusedSums | None = None
 
     def _term(self, name, lam, usable, layout) -> _Term | None:
         uses = lam > 0
@@ -332,7 +374,7 @@ class EnergyEvaluator:
         lam_t = lam[chunks][:, None]
         scale = torch.sqrt(2 * self.robust.alpha * lam_t)
         sqrt_scale = torch.where(usable[chunks], scale, torch.zeros_like(scale))
-        return _Term(name, chunks, take, self.chunk_instance[chunks], lam_t, sqrt_scale, torch.log(sqrt_scale), {}, layout)
+        return _Term(name, chunks, take, self.chunk_instance[chunks], lam_t, sqrt_scale, {}, layout)
 
     def _buffer(self, name: str, shape: tuple, like: torch.Tensor) -> torch.Tensor:
         """A scratch tensor reused across evaluations (only when no gradient is recorded)."""
@@ -385,6 +427,10 @@ class EnergyEvaluator:
         dtype = self.problem.points0.dtype
         device = self.problem.points0.device
         recording = torch.is_grad_enabled() and (self._inputs_need_grad or motion.requires_grad)
+        if self._use_fused and not recording:
+            if self._fused is None:
+                self._fused = fused.FusedSums(self)
+            return self._fused.evaluate(motion, covariance)
         mc = motion.to(dtype)[self.chunk_instance]
         xp = torch.baddbmm(mc[:, :3, 3:4], mc[:, :3, :3], self.points0)  # (K, 3, C)
         projection = None
@@ -431,6 +477,7 @@ class EnergyEvaluator:
 
     def _photo_rows(self, term: _Term, projection, covariance: bool, recording: bool):
         front, c, a, bb, xp, ab = projection
+        cam = self.problem.camera
         x, y, z = xp[:, 0], xp[:, 1], xp[:, 2]
         grid_scale, grid_offset = term.data['grid']
         if recording:
@@ -440,7 +487,7 @@ class EnergyEvaluator:
             torch.addcmul(grid_offset, ab, grid_scale, out=grid.transpose(1, 2))
         # One grid per chunk: grid_sample's CPU kernel runs batch items in parallel, not pixels.
         k = grid.shape[0]
-        image1 = term.data['image1']
+        image1 = scaled_image(self.problem.image1, cam.fx, cam.fy)
         sampled = F.grid_sample(
             image1.expand(k, *image1.shape[1:]), grid[:, None], mode='bilinear', padding_mode='border', align_corners=True
         )[:, :, 0].transpose(0, 1)  # (3, K, C)

@@ -82,6 +82,9 @@ class GaussNewtonConfig:
     degenerate_eigenvalue: float = 1e-6
     covariance: str = 'sandwich'  # or 'gauss_newton': sigma^2 (J^T W J)^-1
     alpha_on_flow: bool = True
+    # How the energies are evaluated (core/fused.py): 'auto' (the compiled CPU kernel where it
+    # serves, eager torch elsewhere), 'fused' (the kernel or an error) or 'eager'.
+    kernel: str = 'auto'
     robust: Charbonnier = field(default_factory=Charbonnier)
 
 
@@ -173,7 +176,7 @@ def _solve_stage(
     b = problem.n_instances
 
     def evaluator_of(p: InstanceProblem, a: torch.Tensor) -> EnergyEvaluator:
-        return EnergyEvaluator(p, a, weights, config.robust, alpha_on_flow=config.alpha_on_flow)
+        return EnergyEvaluator(p, a, weights, config.robust, alpha_on_flow=config.alpha_on_flow, kernel=config.kernel)
 
     evaluator = evaluator_of(problem, alpha)
     # Steps evaluate only the chunks of instances still running: once some have stopped, a

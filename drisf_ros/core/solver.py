@@ -62,7 +62,8 @@ def _explained_by_background(problem, gn, weights, bg: int | None, active, confi
     objects = problem.select_chunks(candidates[problem.chunk_instance])
     gcfg = config.gauss_newton
     evaluator = EnergyEvaluator(
-        objects, objects.valid.to(objects.points0.dtype), weights, gcfg.robust, alpha_on_flow=gcfg.alpha_on_flow
+        objects, objects.valid.to(objects.points0.dtype), weights, gcfg.robust, alpha_on_flow=gcfg.alpha_on_flow,
+        kernel=gcfg.kernel,
     )
     own = evaluator.evaluate(gn.motion).energy
     still = evaluator.evaluate(gn.motion[bg].expand(b, 4, 4)).energy

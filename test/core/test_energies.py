@@ -1,5 +1,7 @@
-"""The analytic Jacobians of the three energies against autograd of independent residual code."""
+"""The analytic Jacobians of the three energies against autograd of independent residual code,
+for both evaluators: eager torch and the compiled kernel (core/fused.py)."""
 
+import pytest
 import torch
 
 from drisf_ros.core.energies import EnergyEvaluator
@@ -8,6 +10,11 @@ from drisf_ros.core.problem import build_problem, sample_image, segment_sum
 from drisf_ros.core.robust import Charbonnier
 
 DT = torch.float64
+
+
+@pytest.fixture(params=['eager', 'fused'])
+def kernel(request):
+    return request.param
 
 
 def small_problem(seed: int = 0):
@@ -55,13 +62,13 @@ def reference_energy(prob, cam, motion, lam_row, robust, delta):
     return segment_sum(per_chunk, prob.chunk_instance, prob.n_instances)
 
 
-def test_gradient_matches_autograd_for_each_term():
+def test_gradient_matches_autograd_for_each_term(kernel):
     prob, cam, _ = small_problem()
     robust = Charbonnier()
     motion = se3_exp(torch.tensor([0.05, -0.02, 0.3, 0.01, -0.02, 0.005], dtype=DT))
     alpha = torch.ones_like(prob.intensity0)
     for lam_row in ([1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 1.0, 1.0]):
-        ne = evaluate(prob, motion, alpha, lam_row, robust)
+        ne = evaluate(prob, motion, alpha, lam_row, robust, kernel=kernel)
         ref = reference_energy(prob, cam, motion, lam_row, robust, torch.zeros(6, dtype=DT))
         assert torch.allclose(ne.energy, ref, rtol=1e-10)
         grad = torch.autograd.functional.jacobian(
@@ -74,7 +81,7 @@ def test_gradient_matches_autograd_for_each_term():
         assert torch.allclose(got, grad, rtol=tol, atol=tol * grad.abs().max()), (lam_row, got, grad)
 
 
-def test_hessian_is_weighted_jtj_of_the_residuals():
+def test_hessian_is_weighted_jtj_of_the_residuals(kernel):
     """With a quadratic penalty (alpha = 1) the GN Hessian is sum w J^T J with w = 2."""
     prob, cam, _ = small_problem(1)
     robust = Charbonnier(alpha=1.0, eps=0.0)
@@ -92,24 +99,24 @@ def test_hessian_is_weighted_jtj_of_the_residuals():
 
     jac = torch.autograd.functional.jacobian(residuals, torch.zeros(6, dtype=DT), vectorize=True, strategy='forward-mode')
     expected = 2.0 * jac.T @ jac
-    ne = evaluate(prob, motion, alpha, [0.0, 1.0, 1.0], robust)
+    ne = evaluate(prob, motion, alpha, [0.0, 1.0, 1.0], robust, kernel=kernel)
     assert torch.allclose(ne.hessian.sum(0), expected, rtol=1e-9, atol=1e-9 * expected.abs().max())
 
 
-def test_alpha_prunes_every_term_unless_flow_is_exempted():
+def test_alpha_prunes_every_term_unless_flow_is_exempted(kernel):
     """RANSAC outliers (alpha = 0) leave every energy; with alpha_on_flow=False the flow term keeps them."""
     prob, cam, _ = small_problem(2)
     robust = Charbonnier()
     motion = torch.eye(4, dtype=DT)
     zeros = torch.zeros_like(prob.intensity0)
     for lam_row in ([1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]):
-        ne = evaluate(prob, motion, zeros, lam_row, robust)
+        ne = evaluate(prob, motion, zeros, lam_row, robust, kernel=kernel)
         assert float(ne.energy.sum()) == 0.0
-        kept = evaluate(prob, motion, zeros, lam_row, robust, alpha_on_flow=False)
+        kept = evaluate(prob, motion, zeros, lam_row, robust, alpha_on_flow=False, kernel=kernel)
         assert (float(kept.energy.sum()) > 0.0) == (lam_row[2] > 0)
 
 
-def test_photometric_hessian_is_weighted_jtj_on_a_linear_image():
+def test_photometric_hessian_is_weighted_jtj_on_a_linear_image(kernel):
     """On an image that is linear in (u, v) the central-difference gradient is exact, so the
     photometric Gauss-Newton sums equal 2 J^T J and 2 J^T r (alpha = 1) of autograd's Jacobian."""
     prob, cam, _ = small_problem(3)
@@ -134,7 +141,7 @@ def test_photometric_hessian_is_weighted_jtj_on_a_linear_image():
     b = prob.n_instances
     weights = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]], dtype=DT)
     assert b == 2
-    ne = EnergyEvaluator(prob, alpha, weights, robust).evaluate(motion.expand(b, 4, 4))
+    ne = EnergyEvaluator(prob, alpha, weights, robust, kernel=kernel).evaluate(motion.expand(b, 4, 4))
     expected_h = 2.0 * jac.T @ jac
     assert torch.allclose(ne.hessian[1], expected_h, rtol=1e-9, atol=1e-9 * expected_h.abs().max())
     assert torch.allclose(ne.gradient[1], 2.0 * jac.T @ res, rtol=1e-9, atol=1e-12)

@@ -33,8 +33,10 @@ def test_noise_free_rigid_and_flow_energies_recover_every_motion(scene):
         assert t_err < 1e-4 and r_err < 1e-4, (inst, errors[inst], status)
 
 
-def test_paper_default_energies_on_rendered_images(scene):
-    sol = solve_pair(scene, SolverConfig())
+@pytest.mark.parametrize('kernel', ['eager', 'fused'])
+def test_paper_default_energies_on_rendered_images(scene, kernel):
+    config = SolverConfig()
+    sol = solve_pair(scene, replace(config, gauss_newton=replace(config.gauss_newton, kernel=kernel)))
     counts = pixel_counts(scene)
     errors = motion_errors(sol, scene)
     for inst in [i for i in sol.instance_ids if counts[i] >= 500]:
@@ -42,10 +44,12 @@ def test_paper_default_energies_on_rendered_images(scene):
         assert t_err < 0.01 and r_err < 1e-3, (inst, errors[inst], sol.statuses[sol.index_of(inst)])
 
 
-def test_noise_and_gross_outliers():
+@pytest.mark.parametrize('kernel', ['eager', 'fused'])
+def test_noise_and_gross_outliers(kernel):
     """1 px flow noise, 0.5 px disparity noise, 30 % gross outliers; cars >= 2000 px at 10-30 m."""
     pair = make_pair(width=1242, height=375, seed=1, n_cars=4, car_distance=(10.0, 30.0))
-    sol = solve_pair(pair, SolverConfig(), dtype=torch.float32, seed=3, flow_sigma=1.0, disparity_sigma=0.5,
+    config = SolverConfig()
+    sol = solve_pair(pair, replace(config, gauss_newton=replace(config.gauss_newton, kernel=kernel)), dtype=torch.float32, seed=3, flow_sigma=1.0, disparity_sigma=0.5,
                      outlier_fraction=0.3)
     counts = pixel_counts(pair)
     errors = motion_errors(sol, pair)

@@ -1,0 +1,277 @@
+"""The compiled CPU kernel behind ``EnergyEvaluator`` when no gradient is recorded.
+
+``fused_energies.c`` computes the same sums as the eager torch code in ``energies.py``, but in
+one pass per chunk with every per-point quantity in registers (the eager version streams ~60
+full-size intermediate tensors through memory per evaluation; on a 2-core CPU that, not
+arithmetic, is its cost). It is plain C99 with no Python or torch headers, compiled on first use
+with the system C compiler (``$CC``, default ``cc``; a ROS 2 machine has one) into a per-user
+cache and called through ctypes. Chunks are split, by work, among the threads of torch's own
+OpenMP pool (the kernel links libgomp, which resolves to the copy torch has loaded).
+
+Kernels: ``'auto'`` (default) uses it when it is available, the problem is on the CPU in
+float32/float64 and no gradient is recorded, and falls back to eager torch otherwise (with one
+warning saying why, when the compiler is missing or fails); ``'fused'`` raises instead of falling
+back; ``'eager'`` never uses it. The environment variable ``DRISF_KERNEL`` overrides ``'auto'``
+(e.g. ``DRISF_KERNEL=eager``); ``DRISF_KERNEL_CACHE`` moves the cache (default
+``$XDG_CACHE_HOME/drisf_ros`` or ``~/.cache/drisf_ros``).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import threading
+import warnings
+from pathlib import Path
+
+import torch
+
+from drisf_ros.core.geometry import MIN_DEPTH
+from drisf_ros.core.problem import segment_sum
+
+KERNELS = ('auto', 'fused', 'eager')
+SOURCE = Path(__file__).with_name('fused_energies.c')
+ABI_VERSION = 4
+FLAGS = ['-O3', '-march=native', '-mprefer-vector-width=256', '-ffast-math', '-fopenmp', '-fPIC', '-shared', '-std=c99']
+# Row layout of the kernel's per-chunk output (fused_energies.c).
+OUT_PLAIN, OUT_COV = 28, 72
+_TRIU = torch.triu_indices(6, 6)
+
+
+class KernelUnavailable(RuntimeError):
+    """The compiled kernel cannot be built or loaded here (the message says why)."""
+
+
+class _Problem(ctypes.Structure):
+    _fields_ = [
+        ('n_chunks', ctypes.c_int64), ('chunk', ctypes.c_int64),
+        ('width', ctypes.c_int64), ('height', ctypes.c_int64),
+        ('fx', ctypes.c_double), ('fy', ctypes.c_double), ('cx', ctypes.c_double), ('cy', ctypes.c_double),
+        ('alpha', ctypes.c_double), ('eps2', ctypes.c_double), ('min_depth', ctypes.c_double),
+        ('motion', ctypes.c_void_p), ('points0', ctypes.c_void_p), ('term_row', ctypes.c_void_p),
+        ('photo_scale', ctypes.c_void_p), ('intensity0', ctypes.c_void_p), ('image1', ctypes.c_void_p),
+        ('rigid_scale', ctypes.c_void_p), ('points1', ctypes.c_void_p),
+        ('flow_scale', ctypes.c_void_p), ('neg_target_u', ctypes.c_void_p), ('neg_target_v', ctypes.c_void_p),
+        ('floor', ctypes.c_void_p),
+    ]
+
+
+def resolve_kernel(kernel: str) -> str:
+    """The kernel setting in effect: ``DRISF_KERNEL`` replaces 'auto'."""
+    if kernel not in KERNELS:
+        raise ValueError(f"kernel must be one of {', '.join(KERNELS)}, not {kernel!r}")
+    if kernel == 'auto':
+        env = os.environ.get('DRISF_KERNEL', '').strip() or 'auto'
+        if env not in KERNELS:
+            raise ValueError(f"DRISF_KERNEL must be one of {', '.join(KERNELS)}, not {env!r}")
+        return env
+    return kernel
+
+
+def cache_dir() -> Path:
+    if os.environ.get('DRISF_KERNEL_CACHE'):
+        return Path(os.environ['DRISF_KERNEL_CACHE'])
+    base = os.environ.get('XDG_CACHE_HOME') or os.path.join(os.path.expanduser('~'), '.cache')
+    return Path(base) / 'drisf_ros'
+
+
+def _machine_identity() -> str:
+    """What -march=native depends on: a cached build is only reused on the same kind of CPU."""
+    ident = [platform.machine()]
+    try:
+        with open('/proc/cpuinfo') as fh:
+            for line in fh:
+                if line.startswith(('model name', 'flags')):
+                    ident.append(line.strip())
+                if len(ident) >= 3:
+                    break
+    except OSError:
+        pass
+    return '\n'.join(ident)
+
+
+def _compile(compiler: str, double: bool) -> Path:
+    source = SOURCE.read_bytes()
+    flags = FLAGS + (['-DDRISF_DOUBLE'] if double else [])
+    version = subprocess.run([compiler, '--version'], capture_output=True, text=True, timeout=30).stdout
+    key = hashlib.sha256(b'\0'.join([source, ' '.join(flags).encode(), version.encode(), _machine_identity().encode()]))
+    name = f"fused_energies_{'f64' if double else 'f32'}_{key.hexdigest()[:16]}.so"
+    target = cache_dir() / name
+    if target.exists():
+        return target
+    target.parent.mkdir(parents=True, exist_ok=True)
+    # Build next to the target and rename: concurrent first uses never load a half-written file.
+    fd, tmp = tempfile.mkstemp(suffix='.so', dir=target.parent)
+    os.close(fd)
+    try:
+        cmd = [compiler, *flags, '-o', tmp, str(SOURCE), '-lm']
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+        if done.returncode != 0:
+            raise KernelUnavailable(f"compiling {SOURCE.name} failed ({' '.join(cmd)}):\n{done.stderr.strip()}")
+        os.replace(tmp, target)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return target
+
+
+_libraries: dict[bool, ctypes.CDLL | KernelUnavailable] = {}
+_lock = threading.Lock()
+
+
+def library(double: bool = False) -> ctypes.CDLL:
+    """The loaded kernel for float64 (``double``) or float32, built on first use.
+
+    Raises KernelUnavailable with the reason (no compiler, compile error, unwritable cache).
+    """
+    with _lock:
+        got = _libraries.get(double)
+        if got is None:
+            try:
+                got = _load(double)
+            except KernelUnavailable as err:
+                got = err
+            except (OSError, subprocess.SubprocessError) as err:
+                got = KernelUnavailable(f'building the fused energy kernel failed: {err}')
+            _libraries[double] = got
+    if isinstance(got, KernelUnavailable):
+        raise got
+    return got
+
+
+def _load(double: bool) -> ctypes.CDLL:
+    compiler = os.environ.get('CC', 'cc')
+    if shutil.which(compiler) is None:
+        raise KernelUnavailable(f'no C compiler {compiler!r} on PATH (set CC, or install gcc)')
+    lib = ctypes.CDLL(str(_compile(compiler, double)))
+    if lib.drisf_abi_version() != ABI_VERSION:
+        raise KernelUnavailable('the cached kernel is from another version; clear ' + str(cache_dir()))
+    for fn in (lib.drisf_sums, lib.drisf_statistics, lib.drisf_covariance_sums):
+        fn.argtypes = [ctypes.POINTER(_Problem), ctypes.c_void_p, ctypes.c_int, ctypes.c_void_p]
+        fn.restype = ctypes.c_int
+    return lib
+
+
+_warned: set[str] = set()
+
+
+def available(kernel: str, dtype: torch.dtype, device: torch.device) -> bool:
+    """Whether the fused kernel serves a problem of this dtype and device under ``kernel``."""
+    kernel = resolve_kernel(kernel)
+    if kernel == 'eager':
+        return False
+    usable_here = device.type == 'cpu' and dtype in (torch.float32, torch.float64)
+    if not usable_here:
+        if kernel == 'fused':
+            raise KernelUnavailable(f'the fused kernel runs on the CPU in float32/float64, not {device} {dtype}')
+        return False
+    try:
+        library(dtype == torch.float64)
+    except KernelUnavailable as err:
+        if kernel == 'fused':
+            raise
+        if str(err) not in _warned:
+            _warned.add(str(err))
+            warnings.warn(f'using the eager torch energies (several times slower): {err}', RuntimeWarning, stacklevel=3)
+        return False
+    return True
+
+
+def _run(fn, problem: ctypes.Structure, bounds: torch.Tensor, out: torch.Tensor) -> None:
+    if fn(ctypes.byref(problem), bounds.data_ptr(), bounds.numel() - 1, out.data_ptr()) != 0:
+        raise MemoryError('the fused energy kernel could not allocate its scratch memory')
+
+
+class FusedSums:
+    """The kernel's view of one EnergyEvaluator: pointers into the evaluator's own term arrays
+    (each term keeps the rows of the chunks that use it), so building it copies nothing large."""
+
+    def __init__(self, evaluator) -> None:
+        from drisf_ros.core.energies import FLOW, PHOTO, RIGID, scaled_image
+
+        problem = evaluator.problem
+        # Not the evaluator itself: it owns this object, and a cycle would outlive its last use.
+        self.chunk_instance = evaluator.chunk_instance
+        self.n_instances = evaluator.n_instances
+        dtype = problem.points0.dtype
+        self.lib = library(dtype == torch.float64)
+        k, c = problem.valid.shape
+        cam = problem.camera
+        self.n_chunks = k
+        self.dtype = dtype
+        slots = {'photo': PHOTO, 'rigid': RIGID, 'flow': FLOW}
+        term_row = torch.full((k, 3), -1, dtype=torch.int64)
+        arrays: dict[str, torch.Tensor] = {}
+        cont = lambda t: t.detach().contiguous()  # noqa: E731
+        for term in evaluator.terms:
+            term_row[term.chunks, slots[term.name]] = torch.arange(term.chunks.numel())
+            arrays[f'{term.name}_scale'] = cont(term.sqrt_scale)
+            for name, value in term.data.items():
+                if isinstance(value, torch.Tensor):
+                    arrays[name] = cont(value)
+            if term.name == 'photo':
+                arrays['image1'] = scaled_image(problem.image1, cam.fx, cam.fy, interleaved=True).to(dtype)
+        arrays['points0'] = cont(evaluator.points0)
+        arrays['term_row'] = term_row
+        self._keep = arrays  # the struct holds raw pointers into these
+        ptr = lambda name: arrays[name].data_ptr() if name in arrays else None  # noqa: E731
+        rb = evaluator.robust
+        self.problem = _Problem(
+            n_chunks=k, chunk=c, width=cam.width, height=cam.height,
+            fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy,
+            alpha=rb.alpha, eps2=rb.eps**2, min_depth=MIN_DEPTH,
+            points0=ptr('points0'), term_row=ptr('term_row'),
+            photo_scale=ptr('photo_scale'), intensity0=ptr('intensity0'), image1=ptr('image1'),
+            rigid_scale=ptr('rigid_scale'), points1=ptr('points1'),
+            flow_scale=ptr('flow_scale'), neg_target_u=ptr('neg_target_u'), neg_target_v=ptr('neg_target_v'),
+        )
+        # Split chunks between threads by work (terms per chunk), not by count.
+        work = torch.cumsum((term_row >= 0).sum(1).to(torch.float64), 0)
+        parts = max(1, min(torch.get_num_threads(), k))
+        total = float(work[-1]) if k else 0.0
+        cuts = [int(torch.searchsorted(work, total * i / parts)) for i in range(1, parts)]
+        self.bounds = torch.tensor([0, *sorted(min(max(cut, 0), k) for cut in cuts), k], dtype=torch.int64)
+
+    def _motion(self, motion: torch.Tensor) -> torch.Tensor:
+        mc = motion.detach().to(self.dtype)[self.chunk_instance]
+        return torch.cat([mc[:, :3, :3].reshape(-1, 9), mc[:, :3, 3]], dim=1).contiguous()
+
+    def evaluate(self, motion: torch.Tensor, covariance: bool):
+        from drisf_ros.core.energies import InstanceSums
+
+        b = self.n_instances
+        motion_rows = self._motion(motion)
+        self.problem.motion = motion_rows.data_ptr()
+        floor = None
+        if covariance:
+            stats = torch.zeros(self.n_chunks, 3, 2, dtype=self.dtype)
+            _run(self.lib.drisf_statistics, self.problem, self.bounds, stats)
+            per_instance = segment_sum(stats, self.chunk_instance, b)
+            floor = (0.01 * per_instance[..., 0] / per_instance[..., 1].clamp_min(1))[self.chunk_instance].contiguous()
+            self.problem.floor = floor.data_ptr()
+        out = torch.zeros(self.n_chunks, OUT_COV if covariance else OUT_PLAIN, dtype=self.dtype)
+        _run(self.lib.drisf_covariance_sums if covariance else self.lib.drisf_sums, self.problem, self.bounds, out)
+        self.problem.motion = None
+        self.problem.floor = None
+        del motion_rows, floor
+        sums = segment_sum(out, self.chunk_instance, b)
+        result = InstanceSums(sums[:, 27], _symmetric(sums[:, :21]), sums[:, 21:27].contiguous())
+        if covariance:
+            result.residual_count = sums[:, 28]
+            result.weighted_sq = sums[:, 29]
+            result.curvature = _symmetric(sums[:, 30:51])
+            result.score_outer = _symmetric(sums[:, 51:72])
+        return result
+
+
+def _symmetric(upper: torch.Tensor) -> torch.Tensor:
+    """(B, 21) row-major upper triangles -> (B, 6, 6) symmetric matrices."""
+    full = torch.zeros(upper.shape[0], 6, 6, dtype=upper.dtype)
+    full[:, _TRIU[0], _TRIU[1]] = upper
+    full[:, _TRIU[1], _TRIU[0]] = upper
+    return full

@@ -1,0 +1,272 @@
+"""The compiled energy kernel (core/fused.py) against the eager torch evaluator it replaces."""
+
+import warnings
+from dataclasses import replace
+
+import pytest
+import torch
+
+from drisf_ros.bench import random_problem
+from drisf_ros.core import fused
+from drisf_ros.core.energies import EnergyEvaluator, InstanceSums
+from drisf_ros.core.gauss_newton import GaussNewtonConfig, solve
+from drisf_ros.core.geometry import se3_exp
+from drisf_ros.core.problem import build_problem
+from drisf_ros.core.robust import Charbonnier
+from drisf_ros.core.solver import SolverConfig
+from drisf_ros.synthetic import make_pair
+
+from solver_scenes import cues_from_pair
+
+DT = torch.float64
+FIELDS = tuple(InstanceSums.__dataclass_fields__)
+
+
+def scene_problem(dtype=DT):
+    """A rendered scene (background + cars) as a solver problem, with 20 % of the points pruned."""
+    pair = make_pair(width=320, height=96, seed=4, n_cars=3, car_distance=(8.0, 20.0))
+    cues = cues_from_pair(pair, dtype=dtype, seed=1, flow_sigma=0.5, disparity_sigma=0.3, outlier_fraction=0.1)
+    ids = sorted(int(i) for i in torch.unique(cues['instance_map']))
+    prob = build_problem(instance_ids=ids, chunk=512, **cues)
+    gen = torch.Generator().manual_seed(0)
+    alpha = (torch.rand(prob.valid.shape, generator=gen, dtype=torch.float64) > 0.2).to(dtype)
+    truth = torch.stack([torch.as_tensor(pair.instance_motions[i], dtype=dtype) for i in ids])
+    return prob, alpha, truth
+
+
+def both(prob, alpha, weights, motion, *, covariance, **kwargs):
+    out = {}
+    for kernel in ('eager', 'fused'):
+        ev = EnergyEvaluator(prob, alpha, weights, Charbonnier(), kernel=kernel, **kwargs)
+        out[kernel] = ev.evaluate(motion, covariance=covariance)
+        assert (ev._fused is not None) == (kernel == 'fused')
+    return out['eager'], out['fused']
+
+
+def assert_sums_close(eager, got, rtol, fields=FIELDS):
+    for name in fields:
+        a, b = getattr(eager, name), getattr(got, name)
+        if a is None:
+            assert b is None, name
+            continue
+        scale = a.abs().reshape(a.shape[0], -1).amax(1).clamp_min(1e-30).view(-1, *([1] * (a.dim() - 1)))
+        err = float(((a - b).abs() / scale).max())
+        assert err < rtol, (name, err)
+
+
+@pytest.mark.parametrize('covariance', [False, True])
+@pytest.mark.parametrize('weights_kind', ['paper', 'photometric', 'rigid', 'flow', 'all'])
+def test_kernel_matches_eager_in_float64(weights_kind, covariance):
+    prob, alpha, truth = scene_problem()
+    b = prob.n_instances
+    rows = {'photometric': [1.0, 0.0, 0.0], 'rigid': [0.0, 1.0, 0.0], 'flow': [0.0, 0.0, 1.0], 'all': [0.7, 1.3, 0.4]}
+    if weights_kind == 'paper':
+        weights = torch.tensor([[1.0, 0.0, 0.0]] + [[1.0, 1.0, 1.0]] * (b - 1), dtype=DT)
+    else:
+        weights = torch.tensor(rows[weights_kind], dtype=DT).expand(b, 3)
+    gen = torch.Generator().manual_seed(2)
+    near = se3_exp(0.02 * torch.randn(b, 6, generator=gen, dtype=DT)) @ truth
+    eager, got = both(prob, alpha, weights, near, covariance=covariance)
+    assert_sums_close(eager, got, 1e-9)
+    assert float(eager.energy.min()) > 0
+
+
+def test_kernel_matches_eager_off_the_image_and_behind_the_camera():
+    """Motions that push points past the image border (bilinear border padding, masked out of
+    the photometric term) and behind the camera (masked out of both image-space terms)."""
+    prob, alpha, truth = scene_problem()
+    b = prob.n_instances
+    weights = torch.tensor([0.5, 1.0, 2.0], dtype=DT).expand(b, 3)
+    sideways = se3_exp(torch.tensor([3.0, 0.5, 0.0, 0.0, 0.2, 0.0], dtype=DT)).expand(b, 4, 4) @ truth
+    backwards = se3_exp(torch.tensor([0.0, 0.0, -12.0, 0.0, 0.0, 0.0], dtype=DT)).expand(b, 4, 4) @ truth
+    for motion in (sideways, backwards):
+        for covariance in (False, True):
+            eager, got = both(prob, alpha, weights, motion, covariance=covariance)
+            assert_sums_close(eager, got, 1e-9)
+    # Behind the camera: the photometric and flow terms lose points, the rigid term keeps all.
+    counts = {}
+    for name, lam in (('photo', [1.0, 0.0, 0.0]), ('rigid', [0.0, 1.0, 0.0])):
+        w = torch.tensor(lam, dtype=DT).expand(b, 3)
+        counts[name] = both(prob, alpha, w, backwards, covariance=True)[1].residual_count.sum()
+    assert counts['photo'] < counts['rigid']
+
+
+def test_kernel_matches_eager_with_flow_outliers_kept():
+    prob, alpha, truth = scene_problem()
+    b = prob.n_instances
+    weights = torch.ones(b, 3, dtype=DT)
+    eager, got = both(prob, alpha, weights, truth, covariance=True, alpha_on_flow=False)
+    assert_sums_close(eager, got, 1e-9)
+
+
+def relative_errors(ref, got) -> dict[str, float]:
+    out = {}
+    for name in FIELDS:
+        a, b = getattr(ref, name), getattr(got, name)
+        if a is not None:
+            a, b = a.reshape(a.shape[0], -1), b.to(a.dtype).reshape(a.shape[0], -1)
+            out[name] = float(((a - b).abs() / a.abs().amax(1, keepdim=True).clamp_min(1e-30)).max())
+    return out
+
+
+def test_kernel_is_as_accurate_as_eager_in_float32():
+    """Against the float64 evaluation of the same points, the float32 kernel's sums are no less
+    accurate than eager float32's. (Both lose ~1e-3 of H outside the covariance: float32 puts
+    some residuals at exactly zero, where the IRLS weight peaks at eps^(2 (alpha - 1)).)"""
+    prob, truth = random_problem(4, 3000, chunk=1024, dtype=torch.float32)
+    b = prob.n_instances
+    gen = torch.Generator().manual_seed(0)
+    prob.points1 = prob.points1 + 0.05 * torch.randn(prob.points1.shape, generator=gen, dtype=torch.float32)
+    prob.flow = prob.flow + torch.randn(prob.flow.shape, generator=gen, dtype=torch.float32)
+    wide = replace(prob, **{f: getattr(prob, f).double() for f in ('pixels', 'points0', 'points1', 'flow', 'intensity0', 'image1')})
+    motion = se3_exp(torch.full((b, 6), 0.01, dtype=torch.float32)) @ truth
+    for covariance in (False, True):
+        ref = EnergyEvaluator(wide, wide.valid.double(), torch.ones(b, 3, dtype=DT), Charbonnier(), kernel='eager')
+        ref = ref.evaluate(motion.double(), covariance=covariance)
+        eager, got = both(prob, prob.valid.float(), torch.ones(b, 3, dtype=torch.float32), motion, covariance=covariance)
+        err_eager, err_fused = relative_errors(ref, eager), relative_errors(ref, got)
+        for name, err in err_fused.items():
+            assert err <= 1.5 * err_eager[name] + 1e-5 and err < 1e-2, (covariance, name, err, err_eager[name])
+
+
+def test_solve_with_the_kernel_takes_the_same_steps_as_eager():
+    """The first steps agree to rounding. (Later ones do not: IRLS with alpha < 1/2 amplifies
+    rounding ~100x per step here, near-zero residuals carrying huge weights, and the background's
+    photometric energy has many basins; test_solver.py checks both kernels' accuracy instead.)"""
+    prob, alpha, truth = scene_problem()
+    b = prob.n_instances
+    gen = torch.Generator().manual_seed(5)
+    init = se3_exp(0.03 * torch.randn(b, 6, generator=gen, dtype=DT)) @ truth
+    weights = torch.tensor([[1.0, 0.0, 0.0]] + [[1.0, 1.0, 1.0]] * (b - 1), dtype=DT)
+    active = torch.ones(b, dtype=torch.bool)
+
+    def run(kernel, steps):
+        return solve(prob, init, alpha, weights, active, GaussNewtonConfig(max_iterations=steps, kernel=kernel))
+
+    eager, got = run('eager', 2), run('fused', 2)
+    assert torch.allclose(eager.motion, got.motion, atol=1e-8)
+    assert torch.allclose(eager.covariance, got.covariance, rtol=1e-5, atol=1e-14)
+
+
+def test_recorded_gradients_use_eager_torch():
+    """The kernel is not differentiable: with a gradient being recorded, evaluation is eager
+    (the unrolled solve stays differentiable); without, the kernel serves the same evaluator."""
+    prob, alpha, truth = scene_problem()
+    b = prob.n_instances
+    prob.flow = prob.flow.clone().requires_grad_(True)
+    ev = EnergyEvaluator(prob, alpha, torch.ones(b, 3, dtype=DT), Charbonnier(), kernel='auto')
+    sums = ev.evaluate(truth)
+    assert sums.energy.requires_grad and ev._fused is None
+    sums.energy.sum().backward()
+    assert prob.flow.grad is not None and float(prob.flow.grad.abs().sum()) > 0
+    with torch.no_grad():
+        fast = ev.evaluate(truth)
+    assert ev._fused is not None and not fast.energy.requires_grad
+    assert torch.allclose(fast.energy, sums.energy.detach(), rtol=1e-10)
+
+
+def test_kernel_serves_inference_mode_solves():
+    """The pipeline solves under torch.inference_mode (tensors without version counters)."""
+    with torch.inference_mode():
+        prob, alpha, truth = scene_problem()
+        b = prob.n_instances
+        weights = torch.ones(b, 3, dtype=DT)
+        eager, got = both(prob, alpha, weights, truth, covariance=True)
+        assert_sums_close(eager, got, 1e-9)
+        out = solve(prob, truth, alpha, weights, torch.ones(b, dtype=torch.bool), GaussNewtonConfig(max_iterations=3))
+        assert bool(out.ok.all())
+
+
+def test_kernel_setting_is_checked(monkeypatch):
+    with pytest.raises(ValueError, match="kernel must be one of auto, fused, eager, not 'gpu'"):
+        fused.resolve_kernel('gpu')
+    monkeypatch.setenv('DRISF_KERNEL', 'eager')
+    assert fused.resolve_kernel('auto') == 'eager' and fused.resolve_kernel('fused') == 'fused'
+    prob, alpha, truth = scene_problem()
+    ev = EnergyEvaluator(prob, alpha, torch.ones(prob.n_instances, 3, dtype=DT), Charbonnier())
+    ev.evaluate(truth)
+    assert ev._fused is None
+    monkeypatch.setenv('DRISF_KERNEL', 'fast')
+    with pytest.raises(ValueError, match="DRISF_KERNEL must be one of auto, fused, eager, not 'fast'"):
+        fused.resolve_kernel('auto')
+    with pytest.raises(fused.KernelUnavailable, match='on the CPU in float32/float64'):
+        fused.available('fused', torch.float32, torch.device('meta'))
+    assert not fused.available('eager', torch.float32, torch.device('cpu'))
+
+
+def test_without_a_compiler_auto_falls_back_with_one_warning_and_fused_says_why(monkeypatch, tmp_path):
+    monkeypatch.setattr(fused, '_libraries', {})
+    monkeypatch.setattr(fused, '_warned', set())
+    monkeypatch.setenv('DRISF_KERNEL_CACHE', str(tmp_path))
+    monkeypatch.setenv('CC', 'no-such-cc')
+    with pytest.warns(RuntimeWarning, match="eager torch energies.*no C compiler 'no-such-cc'"):
+        assert not fused.available('auto', torch.float32, torch.device('cpu'))
+    with warnings.catch_warnings():
+        warnings.simplefilter('error')
+        assert not fused.available('auto', torch.float32, torch.device('cpu'))  # warned once
+    with pytest.raises(fused.KernelUnavailable, match="no C compiler 'no-such-cc' on PATH"):
+        fused.available('fused', torch.float32, torch.device('cpu'))
+    # The solve still works, eagerly.
+    prob, alpha, truth = scene_problem()
+    b = prob.n_instances
+    out = solve(prob, truth, alpha, torch.ones(b, 3, dtype=DT), torch.ones(b, dtype=torch.bool),
+                GaussNewtonConfig(max_iterations=2))
+    assert bool(out.ok.all())
+
+
+def test_a_compile_error_is_reported_with_the_compiler_output(monkeypatch, tmp_path):
+    broken = tmp_path / 'fused_energies.c'
+    broken.write_text('int drisf_abi_version(void) { return }\n')
+    monkeypatch.setattr(fused, '_libraries', {})
+    monkeypatch.setattr(fused, 'SOURCE', broken)
+    monkeypatch.setenv('DRISF_KERNEL_CACHE', str(tmp_path / 'cache'))
+    with pytest.raises(fused.KernelUnavailable, match=r'compiling fused_energies.c failed(.|\n)*error'):
+        fused.library()
+    assert not list((tmp_path / 'cache').glob('*.so')), 'no half-built library is left in the cache'
+
+
+def test_the_build_is_cached_per_source_and_machine(monkeypatch, tmp_path):
+    monkeypatch.setattr(fused, '_libraries', {})
+    monkeypatch.setenv('DRISF_KERNEL_CACHE', str(tmp_path))
+    fused.library()
+    built = list(tmp_path.glob('fused_energies_f32_*.so'))
+    assert len(built) == 1
+    stamp = built[0].stat().st_mtime_ns
+    monkeypatch.setattr(fused, '_libraries', {})
+    fused.library()
+    assert [p.stat().st_mtime_ns for p in tmp_path.glob('*.so')] == [stamp]
+
+
+def test_the_solver_config_carries_the_kernel_to_every_evaluation(monkeypatch):
+    """SolverConfig.gauss_newton.kernel reaches the GN evaluators and the static-object check."""
+    seen = []
+    original = EnergyEvaluator.__init__
+
+    def spy(self, *args, **kwargs):
+        seen.append(kwargs.get('kernel'))
+        original(self, *args, **kwargs)
+
+    monkeypatch.setattr(EnergyEvaluator, '__init__', spy)
+    from solver_scenes import solve_pair
+
+    pair = make_pair(width=256, height=80, seed=2, n_cars=2, car_distance=(8.0, 14.0))
+    config = SolverConfig()
+    solve_pair(pair, replace(config, gauss_newton=replace(config.gauss_newton, kernel='eager', max_iterations=3)))
+    assert seen and set(seen) == {'eager'}
+
+
+def test_the_pipeline_builds_the_kernel_at_start_and_reports_which_one_runs(monkeypatch, tmp_path):
+    from drisf_ros.pipeline import PipelineConfig, SceneFlowPipeline
+
+    base = SolverConfig()
+    for kernel, expected in (('auto', 'fused'), ('eager', 'eager')):
+        solver = replace(base, gauss_newton=replace(base.gauss_newton, kernel=kernel))
+        pipeline = SceneFlowPipeline(PipelineConfig(solver=solver, instances='none'))
+        assert pipeline.providers['solver_kernel'] == expected
+    # kernel='fused' where it cannot be built fails at start, saying why.
+    monkeypatch.setattr(fused, '_libraries', {})
+    monkeypatch.setenv('DRISF_KERNEL_CACHE', str(tmp_path))
+    monkeypatch.setenv('CC', 'no-such-cc')
+    only_fused = replace(base, gauss_newton=replace(base.gauss_newton, kernel='fused'))
+    with pytest.raises(fused.KernelUnavailable, match="no C compiler 'no-such-cc'"):
+        SceneFlowPipeline(PipelineConfig(solver=only_fused, instances='none'))
