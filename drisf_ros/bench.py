@@ -92,7 +92,7 @@ def bench_solver(instances: list[int], points: list[int], iterations: int, devic
             alpha = prob.valid.to(prob.points0.dtype)
             active = torch.ones(n_inst, dtype=torch.bool, device=device)
             init = se3_exp(torch.full((n_inst, 6), 0.01, device=device)) @ truth
-            rs_cfg = RansacConfig()
+            rs_cfg = RansacConfig(kernel=kernel)
             ransac(prob, prob.rigid_valid, rs_cfg)  # warm-up
             solve(prob, init, alpha, weights, active, replace(config, max_iterations=1))
             gn_ms, rs_ms = [], []

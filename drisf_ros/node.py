@@ -174,7 +174,7 @@ PARAMETERS: dict[str, tuple[Any, dict[str, Any]]] = {
     'solver.max_iterations': (50, dict(description='Gauss-Newton steps per instance' + _RESTART, read_only=True, imin=1, imax=1000)),
     'solver.extrapolate': (True, dict(description='extrapolate the slow IRLS crawl (SQUAREM); false = plain IRLS Gauss-Newton as in the paper' + _RESTART, read_only=True)),
     'solver.continuation': (0.0, dict(description='start the IRLS at this Charbonnier epsilon and divide it by 10 down to 1e-5 (e.g. 0.01; 0 = off); helps large inter-frame motion' + _RESTART, read_only=True, fmin=0.0, fmax=1.0)),
-    'solver.kernel': ('auto', dict(description='energy evaluation: auto (compiled CPU kernel where it serves, else eager torch), fused or eager' + _RESTART, read_only=True, choices=KERNEL_CHOICES)),
+    'solver.kernel': ('auto', dict(description='Gauss-Newton energies and RANSAC passes: auto (compiled CPU kernel where it serves, else eager torch), fused or eager' + _RESTART, read_only=True, choices=KERNEL_CHOICES)),
     'solver.foreground_weights': ([1.0, 1.0, 1.0], dict(description='energy weights [photometric, rigid, flow] of objects' + _RESTART, read_only=True)),
     'solver.background_weights': ([1.0, 0.0, 0.0], dict(description='energy weights [photometric, rigid, flow] of the background' + _RESTART, read_only=True)),
     'solver.occlusion_threshold': (30.0, dict(description='occlusion test threshold (px)' + _RESTART, read_only=True, fmin=0.0, fmax=10000.0)),
@@ -366,7 +366,8 @@ class DrisfNode(Node):
             background_weights=tuple(p('solver.background_weights')),
             occlusion_threshold=p('solver.occlusion_threshold'),
             min_points=p('solver.min_points'),
-            ransac=replace(base.ransac, restarts=p('solver.ransac_restarts'), hypotheses=p('solver.ransac_hypotheses')),
+            ransac=replace(base.ransac, restarts=p('solver.ransac_restarts'), hypotheses=p('solver.ransac_hypotheses'),
+                           kernel=p('solver.kernel')),
             gauss_newton=replace(base.gauss_newton, max_iterations=p('solver.max_iterations'), extrapolate=p('solver.extrapolate'),
                                  continuation=p('solver.continuation') or None, kernel=p('solver.kernel')),
         )

@@ -1,4 +1,4 @@
-"""The compiled CPU kernel behind ``EnergyEvaluator`` when no gradient is recorded.
+"""The compiled CPU kernels behind ``EnergyEvaluator`` (when no gradient is recorded) and RANSAC.
 
 ``fused_energies.c`` computes the same sums as the eager torch code in ``energies.py``, but in
 one pass per chunk with every per-point quantity in registers (the eager version streams ~60
@@ -7,6 +7,8 @@ arithmetic, is its cost). It is plain C99 with no Python or torch headers, compi
 with the system C compiler (``$CC``, default ``cc``; a ROS 2 machine has one) into a per-user
 cache and called through ctypes. Chunks are split, by work, among the threads of torch's own
 OpenMP pool (the kernel links libgomp, which resolves to the copy torch has loaded).
+``fused_ransac.c`` does the same for RANSAC's hypothesis scoring and refinement passes
+(``ransac.py``), which are not differentiated and use it whenever it serves.
 
 Kernels: ``'auto'`` (default) uses it when it is available, the problem is on the CPU in
 float32/float64 and no gradient is recorded, and falls back to eager torch otherwise (with one
@@ -35,7 +37,7 @@ from drisf_ros.core.geometry import MIN_DEPTH
 from drisf_ros.core.problem import segment_sum
 
 KERNELS = ('auto', 'fused', 'eager')
-SOURCE = Path(__file__).with_name('fused_energies.c')
+SOURCES = [Path(__file__).with_name('fused_energies.c'), Path(__file__).with_name('fused_ransac.c')]
 ABI_VERSION = 4
 FLAGS = ['-O3', '-march=native', '-mprefer-vector-width=256', '-ffast-math', '-fopenmp', '-fPIC', '-shared', '-std=c99']
 # Row layout of the kernel's per-chunk output (fused_energies.c).
@@ -96,7 +98,7 @@ def _machine_identity() -> str:
 
 
 def _compile(compiler: str, double: bool) -> Path:
-    source = SOURCE.read_bytes()
+    source = b'\0'.join(path.read_bytes() for path in SOURCES)
     flags = FLAGS + (['-DDRISF_DOUBLE'] if double else [])
     version = subprocess.run([compiler, '--version'], capture_output=True, text=True, timeout=30).stdout
     key = hashlib.sha256(b'\0'.join([source, ' '.join(flags).encode(), version.encode(), _machine_identity().encode()]))
@@ -109,10 +111,11 @@ def _compile(compiler: str, double: bool) -> Path:
     fd, tmp = tempfile.mkstemp(suffix='.so', dir=target.parent)
     os.close(fd)
     try:
-        cmd = [compiler, *flags, '-o', tmp, str(SOURCE), '-lm']
+        cmd = [compiler, *flags, '-o', tmp, *(str(path) for path in SOURCES), '-lm']
         done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
         if done.returncode != 0:
-            raise KernelUnavailable(f"compiling {SOURCE.name} failed ({' '.join(cmd)}):\n{done.stderr.strip()}")
+            names = ' + '.join(path.name for path in SOURCES)
+            raise KernelUnavailable(f"compiling {names} failed ({' '.join(cmd)}):\n{done.stderr.strip()}")
         os.replace(tmp, target)
     finally:
         if os.path.exists(tmp):
@@ -154,6 +157,11 @@ def _load(double: bool) -> ctypes.CDLL:
     for fn in (lib.drisf_sums, lib.drisf_statistics, lib.drisf_covariance_sums):
         fn.argtypes = [ctypes.POINTER(_Problem), ctypes.c_void_p, ctypes.c_int, ctypes.c_void_p]
         fn.restype = ctypes.c_int
+    i64, ptr, cint = ctypes.c_int64, ctypes.c_void_p, ctypes.c_int
+    lib.drisf_ransac_score.argtypes = [i64, i64, i64, ptr, ptr, ptr, ptr, ptr, ptr, cint]
+    lib.drisf_ransac_refine.argtypes = [i64, i64, i64, ptr, ptr, ptr, ptr, ptr, ptr, ptr, ptr, ptr, cint]
+    lib.drisf_rigid_fit3.argtypes = [i64, ptr, ptr, ptr, ptr, cint]
+    lib.drisf_ransac_score.restype = lib.drisf_ransac_refine.restype = lib.drisf_rigid_fit3.restype = cint
     return lib
 
 
@@ -275,3 +283,60 @@ def _symmetric(upper: torch.Tensor) -> torch.Tensor:
     full[:, _TRIU[0], _TRIU[1]] = upper
     full[:, _TRIU[1], _TRIU[0]] = upper
     return full
+
+
+def _f32(t: torch.Tensor) -> torch.Tensor:
+    if t.dtype != torch.float32 or not t.is_contiguous() or t.device.type != 'cpu':
+        raise ValueError(f'the RANSAC kernel takes contiguous float32 CPU tensors, not {t.dtype} on {t.device}')
+    return t
+
+
+def ransac_score(hypotheses: torch.Tensor, points: torch.Tensor, a: torch.Tensor, b: torch.Tensor,
+                 ray: torch.Tensor) -> torch.Tensor:
+    """Mean MSAC cost of every hypothesis on its group's point subset (ransac.py, float32).
+
+    hypotheses (G, H, 3, 4) [R | t]; points (G, 7, m) rows [X0c; 1; X1c]; a, b (G, m) error
+    weights; ray (G, 3, m) -> (G, H).
+    """
+    g, h = hypotheses.shape[:2]
+    m = points.shape[-1]
+    hyp = _f32(hypotheses.reshape(g, h, 12).contiguous())
+    args = [_f32(points), _f32(a), _f32(b), _f32(ray)]
+    score = torch.empty(g, h, dtype=torch.float32)
+    library().drisf_ransac_score(g, h, m, hyp.data_ptr(), *(t.data_ptr() for t in args), score.data_ptr(),
+                                 torch.get_num_threads())
+    return score
+
+
+def ransac_refine(motion: torch.Tensor, points: torch.Tensor, a: torch.Tensor, b: torch.Tensor, ray: torch.Tensor,
+                  mask: torch.Tensor, precision: torch.Tensor, *, inliers: bool = False):
+    """One refinement pass of every restart's motion over all points (ransac.py, float32).
+
+    motion (K, R, 3, 4) per chunk and restart; points (K, 7, C); a, b, mask (0/1), precision
+    (K, C); ray (K, 3, C) -> (K, R, 18) rows [sum mask min(e, 1), inlier count, the 16 moments
+    sum w [X0c; 1][1; X1c]^T row-major, w = inlier * precision], and with ``inliers`` (R = 1)
+    also the (K, C) bool inlier flags.
+    """
+    k, r = motion.shape[:2]
+    c = points.shape[-1]
+    if inliers and r != 1:
+        raise ValueError('inlier flags are for one motion per chunk')
+    mo = _f32(motion.reshape(k, r, 12).contiguous())
+    args = [_f32(points), _f32(a), _f32(b), _f32(ray), _f32(mask), _f32(precision)]
+    out = torch.empty(k, r, 18, dtype=torch.float32)
+    flags = torch.empty(k, c, dtype=torch.uint8) if inliers else None
+    library().drisf_ransac_refine(k, r, c, mo.data_ptr(), *(t.data_ptr() for t in args), out.data_ptr(),
+                                  flags.data_ptr() if flags is not None else None, torch.get_num_threads())
+    return out, (flags.bool() if flags is not None else None)
+
+
+def rigid_fit3(src: torch.Tensor, dst: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Least-squares rigid fits dst ~ R src + t of point triples: (..., 3, 3) float64 point-major
+    -> R (..., 3, 3), t (..., 3); the result of ransac.kabsch, by Horn's closed form."""
+    lead = src.shape[:-2]
+    n = int(torch.tensor(lead).prod()) if lead else 1
+    s, d = (x.detach().to(torch.float64).reshape(n, 3, 3).contiguous() for x in (src, dst))
+    rot = torch.empty(n, 3, 3, dtype=torch.float64)
+    trans = torch.empty(n, 3, dtype=torch.float64)
+    library().drisf_rigid_fit3(n, s.data_ptr(), d.data_ptr(), rot.data_ptr(), trans.data_ptr(), torch.get_num_threads())
+    return rot.view(*lead, 3, 3), trans.view(*lead, 3)

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import torch
 
+from drisf_ros.core import fused
 from drisf_ros.core.problem import InstanceProblem, segment_sum
 
 
@@ -37,6 +38,9 @@ class RansacConfig:
     threshold_pixel_px: float = 3.0
     min_inliers: int = 10
     seed: int = 0
+    # The scoring and refinement passes: 'auto' (the compiled CPU kernel of fused.py where it
+    # serves, eager torch elsewhere), 'fused' or 'eager'. Same results either way.
+    kernel: str = 'auto'
 
 
 @dataclass
@@ -138,6 +142,7 @@ def ransac(problem: InstanceProblem, usable: torch.Tensor, config: RansacConfig)
     b = problem.n_instances
     device = problem.points0.device
     f32, f64 = torch.float32, torch.float64
+    compiled = fused.available(config.kernel, f32, torch.device(device))
     src_all = problem.points0.detach().to(f64)
     dst_all = problem.points1.detach().to(f64)
     k, c = usable.shape
@@ -182,7 +187,7 @@ def ransac(problem: InstanceProblem, usable: torch.Tensor, config: RansacConfig)
     idx = sample((hh, 3))
     s3, d3 = src_c.reshape(-1, 3)[idx].to(f64), dst_c.reshape(-1, 3)[idx].to(f64)
     area = torch.linalg.cross(s3[..., 1, :] - s3[..., 0, :], s3[..., 2, :] - s3[..., 0, :], dim=-1).norm(dim=-1)
-    rot_h, t_h = kabsch(s3, d3)
+    rot_h, t_h = fused.rigid_fit3(s3, d3) if compiled else kabsch(s3, d3)
     # Score on a random subset of each instance's points (preemptive scoring), shared by the
     # hypotheses of a restart: one (3H x 7) @ (7 x m) matmul per restart and instance.
     sub = sample((m,))  # (R, B, m)
@@ -190,9 +195,14 @@ def ransac(problem: InstanceProblem, usable: torch.Tensor, config: RansacConfig)
     sub_a, sub_b = ea.reshape(-1)[sub], eb.reshape(-1)[sub]
     sub_ray = ray.reshape(-1, 3)[sub].transpose(-1, -2)  # (R, B, 3, m)
     hyp = torch.cat([rot_h, t_h[..., None]], dim=-1).to(f32)  # (R, B, H, 3, 4)
-    res = _residuals(hyp, sub_points)  # (R, B, H, 3, m)
-    err = _error(res, sub_a[:, :, None], sub_b[:, :, None], sub_ray[:, :, None])
-    score = err.clamp(max=1.0).mean(-1).to(f64)
+    if compiled:
+        flat = lambda t: t.reshape(r * b, *t.shape[2:]).contiguous()  # noqa: E731
+        score = fused.ransac_score(flat(hyp), flat(sub_points), flat(sub_a), flat(sub_b), flat(sub_ray))
+        score = score.view(r, b, hh).to(f64)
+    else:
+        res = _residuals(hyp, sub_points)  # (R, B, H, 3, m)
+        err = _error(res, sub_a[:, :, None], sub_b[:, :, None], sub_ray[:, :, None])
+        score = err.clamp(max=1.0).mean(-1).to(f64)
     score = torch.where(area > 1e-4, score, torch.full_like(score, 2.0))
     best = score.argmin(-1)
     rot = torch.gather(rot_h, 2, best[..., None, None, None].expand(r, b, 1, 3, 3))[:, :, 0]
@@ -204,18 +214,24 @@ def ransac(problem: InstanceProblem, usable: torch.Tensor, config: RansacConfig)
     right = points[:, 3:]  # [1; X1c]
     for step in range(config.refinements + 1):
         motion_c = torch.cat([rot, trans[..., None]], dim=-1)[:, ci].transpose(0, 1).to(f32)  # (K, R, 3, 4)
-        rel = _error(_residuals(motion_c, points), ea[:, None], eb[:, None], ray_t[:, None]).transpose(0, 1)  # (R, K, C)
-        is_in = (rel < 1.0).to(f32) * mask32[None]
-        cost = segment_sum((rel.clamp(max=1.0) * mask32[None]).sum(-1).transpose(0, 1).to(f64), ci, b).transpose(0, 1)
-        n_inl = segment_sum(is_in.sum(-1).transpose(0, 1).to(f64), ci, b).transpose(0, 1)
+        # Per chunk and restart: sum of MSAC costs, inlier count and sum w [X0c; 1][1; X1c]^T
+        # (4 x 4): [0:3, 0] = sum w X0c, [3, 1:] = sum w X1c, [3, 0] = sum w, [0:3, 1:] = sum w X0c X1c^T.
+        if compiled:
+            sums, _ = fused.ransac_refine(motion_c, points, ea, eb, ray_t, mask32, precision)
+            cost_k, n_k, mom_k = sums[..., 0], sums[..., 1], sums[..., 2:].view(k, r, 4, 4)
+        else:
+            rel = _error(_residuals(motion_c, points), ea[:, None], eb[:, None], ray_t[:, None])  # (K, R, C)
+            is_in = (rel < 1.0).to(f32) * mask32[:, None]
+            cost_k = (rel.clamp(max=1.0) * mask32[:, None]).sum(-1)
+            n_k = is_in.sum(-1)
+            # The restarts are stacked as rows of one bmm.
+            weighted = (left[:, None] * (is_in * precision[:, None])[:, :, None]).view(k, r * 4, c)
+            mom_k = torch.bmm(weighted, right.transpose(1, 2)).view(k, r, 4, 4)
+        cost = segment_sum(cost_k.to(f64), ci, b).transpose(0, 1)  # (R, B)
+        n_inl = segment_sum(n_k.to(f64), ci, b).transpose(0, 1)
         if step == config.refinements:
             break
-        inl = (is_in * precision[None]).transpose(0, 1)  # (K, R, C)
-        # Per restart sum w [X0c; 1][1; X1c]^T (4 x 4): [0:3, 0] = sum w X0c, [3, 1:] = sum w X1c,
-        # [3, 0] = sum w, [0:3, 1:] = sum w X0c X1c^T; the restarts are stacked as rows of one bmm.
-        weighted = (left[:, None] * inl[:, :, None]).view(k, r * 4, c)
-        mom = torch.bmm(weighted, right.transpose(1, 2)).view(k, r, 4, 4)
-        mom = segment_sum(mom.to(f64), ci, b).transpose(0, 1)  # (R, B, 4, 4)
+        mom = segment_sum(mom_k.to(f64), ci, b).transpose(0, 1)  # (R, B, 4, 4)
         sw = mom[..., 3, 0].clamp_min(1e-300)[..., None]
         cs = mom[..., 0:3, 0] / sw
         cd = mom[..., 3, 1:] / sw
@@ -232,7 +248,11 @@ def ransac(problem: InstanceProblem, usable: torch.Tensor, config: RansacConfig)
     rot_b, trans_c = rot[winner, ar], trans[winner, ar]
     # Back to camera coordinates: X1 - ref1 = R (X0 - ref0) + t_c.
     trans_b = trans_c + ref1 - (rot_b @ ref0[..., None])[..., 0]
-    inliers = (rel[winner[ci], torch.arange(k, device=device)] < 1.0) & usable
+    if compiled:
+        _, inliers = fused.ransac_refine(motion_c[torch.arange(k, device=device), winner[ci]][:, None], points, ea, eb,
+                                         ray_t, mask32, precision, inliers=True)
+    else:
+        inliers = (rel[torch.arange(k, device=device), winner[ci]] < 1.0) & usable
     n_in = n_inl[winner, ar]
     ok = has & (n_in >= config.min_inliers) & torch.isfinite(rot_b).all(-1).all(-1) & torch.isfinite(trans_b).all(-1)
     return RansacResult(

@@ -58,4 +58,7 @@ def test_continuation_reaches_a_lower_energy_and_the_true_ego_motion_on_kitti():
     assert cont.ok and cont.converged, cont
     assert cont.energy < plain.energy, (cont.energy, plain.energy)
     assert cont.iterations <= plain.iterations, (cont, plain)
-    assert t_cont < 0.6 * t_plain and t_cont < 0.09, (t_cont, t_plain)
+    # The plain solve has not converged after 50 steps (it slides), so where it stops moves with
+    # rounding: 10.6-13.4 cm across the eager/compiled energy and RANSAC kernels; continuation
+    # converges to 6.35 cm with every combination.
+    assert t_cont < 0.7 * t_plain and t_cont < 0.09, (t_cont, t_plain)

@@ -218,7 +218,7 @@ def test_a_compile_error_is_reported_with_the_compiler_output(monkeypatch, tmp_p
     broken = tmp_path / 'fused_energies.c'
     broken.write_text('int drisf_abi_version(void) { return }\n')
     monkeypatch.setattr(fused, '_libraries', {})
-    monkeypatch.setattr(fused, 'SOURCE', broken)
+    monkeypatch.setattr(fused, 'SOURCES', [broken])
     monkeypatch.setenv('DRISF_KERNEL_CACHE', str(tmp_path / 'cache'))
     with pytest.raises(fused.KernelUnavailable, match=r'compiling fused_energies.c failed(.|\n)*error'):
         fused.library()
@@ -270,3 +270,67 @@ def test_the_pipeline_builds_the_kernel_at_start_and_reports_which_one_runs(monk
     only_fused = replace(base, gauss_newton=replace(base.gauss_newton, kernel='fused'))
     with pytest.raises(fused.KernelUnavailable, match="no C compiler 'no-such-cc'"):
         SceneFlowPipeline(PipelineConfig(solver=only_fused, instances='none'))
+
+
+def test_ransac_kernel_scores_and_refines_like_eager_torch():
+    """The RANSAC passes: hypothesis scores and per-chunk refinement sums equal eager torch's
+    formulas, and a whole RANSAC run finds the same motions and inliers with either."""
+    from drisf_ros.core.ransac import RansacConfig, _error, _residuals, ransac
+
+    gen = torch.Generator().manual_seed(3)
+    F32 = torch.float32
+    g, h, m = 6, 40, 300
+    points = torch.randn(g, 7, m, generator=gen, dtype=F32)
+    points[:, 3] = 1.0
+    a, b = torch.rand(g, m, generator=gen, dtype=F32) * 4, torch.rand(g, m, generator=gen, dtype=F32) - 0.5
+    ray = torch.nn.functional.normalize(torch.randn(g, 3, m, generator=gen, dtype=F32), dim=1)
+    hyp = torch.cat([se3_exp(0.2 * torch.randn(g, h, 6, generator=gen, dtype=F32))[..., :3, :3],
+                     0.3 * torch.randn(g, h, 3, 1, generator=gen, dtype=F32)], dim=-1)
+    want = _error(_residuals(hyp, points), a[:, None], b[:, None], ray[:, None]).clamp(max=1.0).mean(-1)
+    assert torch.allclose(fused.ransac_score(hyp, points, a, b, ray), want, atol=1e-6)
+
+    k, r, c = 5, 3, 256
+    points = torch.randn(k, 7, c, generator=gen, dtype=F32)
+    points[:, 3] = 1.0
+    a, b = torch.rand(k, c, generator=gen, dtype=F32) * 4, torch.rand(k, c, generator=gen, dtype=F32) - 0.5
+    ray = torch.nn.functional.normalize(torch.randn(k, 3, c, generator=gen, dtype=F32), dim=1)
+    mask = (torch.rand(k, c, generator=gen, dtype=F32) > 0.3).float()
+    precision = torch.rand(k, c, generator=gen, dtype=F32)
+    motion = hyp[:k, :r]
+    sums, _ = fused.ransac_refine(motion, points, a, b, ray, mask, precision)
+    rel = _error(_residuals(motion, points), a[:, None], b[:, None], ray[:, None])
+    is_in = (rel < 1).float() * mask[:, None]
+    assert torch.allclose(sums[..., 0], (rel.clamp(max=1) * mask[:, None]).sum(-1), rtol=1e-5)
+    assert torch.equal(sums[..., 1], is_in.sum(-1))
+    left, right = points[:, :4], points[:, 3:]
+    mom = torch.einsum('kic,krc,kjc->krij', left, is_in * precision[:, None], right)
+    assert torch.allclose(sums[..., 2:].view(k, r, 4, 4), mom, rtol=1e-4, atol=1e-4)
+    _, flags = fused.ransac_refine(motion[:, :1], points, a, b, ray, mask, precision, inliers=True)
+    assert torch.equal(flags, is_in[:, 0] > 0)
+
+    # Minimal fits: Horn's closed form gives Kabsch's rotation, mirrored triples included.
+    from drisf_ros.core.ransac import kabsch
+
+    src = 5 * torch.randn(200, 3, 3, generator=gen, dtype=DT)
+    moved = se3_exp(torch.randn(200, 6, generator=gen, dtype=DT))
+    dst = (moved[:, None, :3, :3] @ src[..., None])[..., 0] + moved[:, None, :3, 3]
+    noisy = dst + 0.05 * torch.randn(dst.shape, generator=gen, dtype=DT)
+    mirrored = src * torch.tensor([1.0, 1.0, -1.0], dtype=DT)
+    for target in (dst, noisy, mirrored):
+        want_r, want_t = kabsch(src, target)
+        got_r, got_t = fused.rigid_fit3(src, target)
+        assert torch.allclose(got_r, want_r, atol=1e-9) and torch.allclose(got_t, want_t, atol=1e-8)
+    assert torch.allclose(fused.rigid_fit3(src, dst)[0], moved[:, :3, :3], atol=1e-9)
+
+    prob, truth = random_problem(5, 3000, chunk=1024)
+    prob.points1 = prob.points1 + 0.02 * torch.randn(prob.points1.shape, generator=gen, dtype=F32)
+    bad = torch.rand(prob.valid.shape, generator=gen, dtype=F32) < 0.3
+    prob.points1[bad] += 3.0  # gross outliers
+    results = {kern: ransac(prob, prob.rigid_valid, RansacConfig(kernel=kern)) for kern in ('eager', 'fused')}
+    eager, got = results['eager'], results['fused']
+    assert bool(eager.ok.all()) and bool(got.ok.all())
+    assert torch.allclose(eager.rotation, got.rotation, atol=1e-4)
+    assert torch.allclose(eager.translation, got.translation, atol=1e-3)
+    agree = (eager.inliers == got.inliers).float().mean()
+    assert float(agree) > 0.999
+    assert float((got.inliers & bad).float().sum()) < 0.01 * float(bad.sum())

@@ -7,7 +7,15 @@ import torch
 
 from drisf_ros.core import geometry as g
 
-torch.set_default_dtype(torch.float64)
+
+
+@pytest.fixture(autouse=True)
+def float64_by_default():
+    # Per test, restored after: a module-level switch leaked into every test collected later.
+    previous = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    yield
+    torch.set_default_dtype(previous)
 
 
 def random_tangents(n: int, seed: int, rot_scale: float = 1.0) -> torch.Tensor:
