@@ -8,7 +8,8 @@ with the system C compiler (``$CC``, default ``cc``; a ROS 2 machine has one) in
 cache and called through ctypes. Chunks are split, by work, among the threads of torch's own
 OpenMP pool (the kernel links libgomp, which resolves to the copy torch has loaded).
 ``fused_ransac.c`` does the same for RANSAC's hypothesis scoring and refinement passes
-(``ransac.py``), which are not differentiated and use it whenever it serves.
+(``ransac.py``), which are not differentiated and use it whenever it serves, and
+``fused_problem.c`` for ``problem.smooth_disparity`` (when no gradient is recorded).
 
 Kernels: ``'auto'`` (default) uses it when it is available, the problem is on the CPU in
 float32/float64 and no gradient is recorded, and falls back to eager torch otherwise (with one
@@ -34,10 +35,10 @@ from pathlib import Path
 import torch
 
 from drisf_ros.core.geometry import MIN_DEPTH
-from drisf_ros.core.problem import segment_sum
+from drisf_ros.core import problem as _problem  # a module import: problem.py imports this one
 
 KERNELS = ('auto', 'fused', 'eager')
-SOURCES = [Path(__file__).with_name('fused_energies.c'), Path(__file__).with_name('fused_ransac.c')]
+SOURCES = [Path(__file__).with_name(name) for name in ('fused_energies.c', 'fused_ransac.c', 'fused_problem.c')]
 ABI_VERSION = 4
 FLAGS = ['-O3', '-march=native', '-mprefer-vector-width=256', '-ffast-math', '-fopenmp', '-fPIC', '-shared', '-std=c99']
 # Row layout of the kernel's per-chunk output (fused_energies.c).
@@ -161,6 +162,8 @@ def _load(double: bool) -> ctypes.CDLL:
     lib.drisf_ransac_score.argtypes = [i64, i64, i64, ptr, ptr, ptr, ptr, ptr, ptr, cint]
     lib.drisf_ransac_refine.argtypes = [i64, i64, i64, ptr, ptr, ptr, ptr, ptr, ptr, ptr, ptr, ptr, cint]
     lib.drisf_rigid_fit3.argtypes = [i64, ptr, ptr, ptr, ptr, cint]
+    lib.drisf_smooth_disparity.argtypes = [i64, i64, ptr, ptr, ptr, i64, ctypes.c_double, ptr, ptr, cint]
+    lib.drisf_smooth_disparity.restype = cint
     lib.drisf_ransac_score.restype = lib.drisf_ransac_refine.restype = lib.drisf_rigid_fit3.restype = cint
     return lib
 
@@ -259,7 +262,7 @@ class FusedSums:
         if covariance:
             stats = torch.zeros(self.n_chunks, 3, 2, dtype=self.dtype)
             _run(self.lib.drisf_statistics, self.problem, self.bounds, stats)
-            per_instance = segment_sum(stats, self.chunk_instance, b)
+            per_instance = _problem.segment_sum(stats, self.chunk_instance, b)
             floor = (0.01 * per_instance[..., 0] / per_instance[..., 1].clamp_min(1))[self.chunk_instance].contiguous()
             self.problem.floor = floor.data_ptr()
         out = torch.zeros(self.n_chunks, OUT_COV if covariance else OUT_PLAIN, dtype=self.dtype)
@@ -267,7 +270,7 @@ class FusedSums:
         self.problem.motion = None
         self.problem.floor = None
         del motion_rows, floor
-        sums = segment_sum(out, self.chunk_instance, b)
+        sums = _problem.segment_sum(out, self.chunk_instance, b)
         result = InstanceSums(sums[:, 27], _symmetric(sums[:, :21]), sums[:, 21:27].contiguous())
         if covariance:
             result.residual_count = sums[:, 28]
@@ -340,3 +343,21 @@ def rigid_fit3(src: torch.Tensor, dst: torch.Tensor) -> tuple[torch.Tensor, torc
     trans = torch.empty(n, 3, dtype=torch.float64)
     library().drisf_rigid_fit3(n, s.data_ptr(), d.data_ptr(), rot.data_ptr(), trans.data_ptr(), torch.get_num_threads())
     return rot.view(*lead, 3, 3), trans.view(*lead, 3)
+
+
+def smooth_disparity(disparity: torch.Tensor, valid: torch.Tensor, radius: int, tolerance: float,
+                     segments: torch.Tensor | None = None) -> torch.Tensor:
+    """problem.smooth_disparity, compiled (float32/float64 CPU tensors, no gradient)."""
+    h, w = disparity.shape
+    dtype = disparity.dtype
+    d = torch.where(valid, disparity, torch.zeros_like(disparity)).contiguous()
+    flags = valid.to(torch.uint8).contiguous()
+    seg = segments.to(torch.int64).contiguous() if segments is not None else None
+    mean = torch.empty(h, w, dtype=dtype)
+    count = torch.empty(h, w, dtype=dtype)
+    code = library(dtype == torch.float64).drisf_smooth_disparity(
+        h, w, d.data_ptr(), flags.data_ptr(), seg.data_ptr() if seg is not None else None, radius, float(tolerance),
+        mean.data_ptr(), count.data_ptr(), torch.get_num_threads())
+    if code != 0:
+        raise MemoryError('the disparity smoothing kernel could not allocate its row buffers')
+    return torch.where(valid & (count > 0), mean, disparity)

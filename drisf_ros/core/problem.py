@@ -15,6 +15,7 @@ from dataclasses import dataclass, replace
 import torch
 import torch.nn.functional as F
 
+from drisf_ros.core import fused
 from drisf_ros.core.geometry import StereoCamera, backproject
 
 # Points per chunk: large enough for efficient bmm, small enough that padding waste stays low.
@@ -289,6 +290,8 @@ def smooth_disparity(
     radius: int,
     tolerance: float,
     segments: torch.Tensor | None = None,
+    *,
+    kernel: str = 'auto',
 ) -> torch.Tensor:
     """Edge-preserving mean of D over a (2r+1)^2 window: neighbours count only when valid, within
     ``tolerance`` px of the centre and (if given) in the same segment.
@@ -296,10 +299,15 @@ def smooth_disparity(
     Why: D0 enters the photometric and flow terms as an exact regressor (the depth of X0); per-pixel
     disparity noise then biases the motion (regression dilution: the parallax t/z is shrunk and
     the rotation absorbs the rest, consistently across noise draws). Averaging within a surface
-    cuts that noise without mixing objects. Differentiable in ``disparity``.
+    cuts that noise without mixing objects. Differentiable in ``disparity`` (where a gradient
+    is recorded this is eager torch; elsewhere on the CPU the compiled kernel of fused.py, by
+    ``kernel`` as there).
     """
     if radius <= 0:
         return disparity
+    recording = torch.is_grad_enabled() and disparity.requires_grad
+    if not recording and fused.available(kernel, disparity.dtype, disparity.device):
+        return fused.smooth_disparity(disparity, valid, radius, tolerance, segments)
     h, w = disparity.shape
     d = torch.where(valid, disparity, torch.zeros_like(disparity))
     pad = radius

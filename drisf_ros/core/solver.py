@@ -130,8 +130,9 @@ def solve_frame(
         instance_ids = [0] + [i for i in present if i != 0]
     occluded = occlusion_mask(disparity0.detach(), disparity1.detach(), flow.detach(), config.occlusion_threshold)
     visible_before = {i: int(((instance_map == i) & valid0).sum()) for i in instance_ids}
-    d0 = smooth_disparity(disparity0, valid0, config.smooth_radius, config.smooth_tolerance_px, instance_map)
-    d1 = smooth_disparity(disparity1, valid1, config.smooth_radius, config.smooth_tolerance_px)
+    kernel = config.gauss_newton.kernel
+    d0 = smooth_disparity(disparity0, valid0, config.smooth_radius, config.smooth_tolerance_px, instance_map, kernel=kernel)
+    d1 = smooth_disparity(disparity1, valid1, config.smooth_radius, config.smooth_tolerance_px, kernel=kernel)
     problem = build_problem(
         camera=camera,
         instance_map=instance_map,

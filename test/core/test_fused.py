@@ -334,3 +334,28 @@ def test_ransac_kernel_scores_and_refines_like_eager_torch():
     agree = (eager.inliers == got.inliers).float().mean()
     assert float(agree) > 0.999
     assert float((got.inliers & bad).float().sum()) < 0.01 * float(bad.sum())
+
+
+@pytest.mark.parametrize('dtype', [torch.float32, torch.float64])
+def test_disparity_smoothing_kernel_matches_eager(dtype):
+    """problem.smooth_disparity: the compiled pass equals the eager one (same sums, same order),
+    with invalid pixels holding NaN, segments, the image border and the tolerance test."""
+    from drisf_ros.core.problem import smooth_disparity
+
+    gen = torch.Generator().manual_seed(7)
+    h, w = 37, 53
+    disparity = (20 + 3 * torch.rand(h, w, generator=gen, dtype=torch.float64)).to(dtype)
+    disparity[:, 30:] += 5.0  # a depth edge: across it the tolerance keeps the sides apart
+    valid = torch.rand(h, w, generator=gen, dtype=torch.float64) > 0.2
+    disparity[~valid] = float('nan')
+    segments = (torch.arange(w)[None, :] // 17).expand(h, w).contiguous()
+    for radius, seg in ((2, segments), (1, None), (3, segments)):
+        want = smooth_disparity(disparity, valid, radius, 2.0, seg, kernel='eager')
+        got = smooth_disparity(disparity, valid, radius, 2.0, seg, kernel='fused')
+        assert torch.equal(torch.isnan(want), torch.isnan(got)) and bool(torch.isnan(got[~valid]).all())
+        rtol = 1e-6 if dtype == torch.float32 else 1e-13
+        assert torch.allclose(got[valid], want[valid], rtol=rtol), (radius, float((got - want)[valid].abs().max()))
+    # Recording a gradient keeps it differentiable (eager).
+    d = disparity.nan_to_num(1.0).requires_grad_(True)
+    smooth_disparity(d, valid, 2, 2.0, segments).sum().backward()
+    assert d.grad is not None
