@@ -44,6 +44,7 @@ to each other.
 
 from __future__ import annotations
 
+import functools
 import weakref
 from dataclasses import dataclass
 
@@ -268,6 +269,21 @@ def scaled_image(image1: torch.Tensor, fx: float, fy: float, *, interleaved: boo
     return scaled
 
 
+def _shared_layout(factory):
+    """Build each layout once per process and argument set (its small constant matrices took
+    ~100 tiny tensor writes per evaluator). Built outside inference mode, so a layout made under
+    the pipeline's inference_mode can still serve a differentiated solve."""
+    cached = functools.lru_cache(maxsize=64)(factory)
+
+    @functools.wraps(factory)
+    def build(*args):
+        with torch.inference_mode(False), torch.no_grad():
+            return cached(*args)
+
+    return build
+
+
+@_shared_layout
 def _photo_layout(dtype, device) -> _Layout:
     # With g = sqrt(w) * (fx Ix, fy Iy), the image-space row is n = (gx c, gy c, -(gx a + gy b) c)
     # and J = n^T [I, -hat(X')] = [n, X' x n]. Rows: j0 = gx c, j1 = gy c, j2 = gx a c + gy b c
@@ -281,12 +297,14 @@ def _photo_layout(dtype, device) -> _Layout:
 _SCA, _S1A2, _SB, _SRU, _SW, _SC, _SAB, _SCB, _S1B2, _SA, _SRV = range(11)
 
 
+@_shared_layout
 def _flow_layout(fx: float, fy: float, dtype, device) -> _Layout:
     u = [(_SC, 0, fx), (_SCA, 2, -fx), (_SAB, 3, -fx), (_S1A2, 4, fx), (_SB, 5, -fx)]
     v = [(_SC, 1, fy), (_SCB, 2, -fy), (_S1B2, 3, -fy), (_SAB, 4, fy), (_SA, 5, fy)]
     return _Layout(11, [(u, _SRU), (v, _SRV)], _SW, dtype, device, blocks=[(0, 7), (5, 11)])
 
 
+@_shared_layout
 def _rigid_layout(dtype, device) -> _Layout:
     # Rows: sqrt(w) * [1, x', y', z', r_x, r_y, r_z]; J_m = e_m^T [I, -hat(X')].
     one, x, y, z = 0, 1, 2, 3
@@ -332,7 +350,7 @@ class EnergyEvaluator:
         self.terms: list[_Term] = []
         inputs = [problem.points0]
 
-        photo = self._term('photo', lam[:, PHOTO], problem.valid & inlier, _photo_layout(dtype, device))
+        photo = self._term('photo', lam[:, PHOTO], problem.valid & inlier, _photo_layout(dtype, torch.device(device)))
         if photo is not None:
             photo.data['intensity0'] = photo.select(problem.intensity0)
             w, h = cam.width, cam.height
@@ -344,7 +362,7 @@ class EnergyEvaluator:
             )
             inputs += [problem.intensity0, problem.image1]
             self.terms.append(photo)
-        flow = self._term('flow', lam[:, FLOW], flow_mask, _flow_layout(cam.fx, cam.fy, dtype, device))
+        flow = self._term('flow', lam[:, FLOW], flow_mask, _flow_layout(float(cam.fx), float(cam.fy), dtype, torch.device(device)))
         if flow is not None:
             target = flow.select(problem.pixels + problem.flow)
             # Stored as -(target - principal point): the residual is then one fused add.
@@ -352,7 +370,7 @@ class EnergyEvaluator:
             flow.data['neg_target_v'] = cam.cy - target[..., 1]
             inputs += [problem.pixels, problem.flow]
             self.terms.append(flow)
-        rigid = self._term('rigid', lam[:, RIGID], problem.rigid_valid & inlier, _rigid_layout(dtype, device))
+        rigid = self._term('rigid', lam[:, RIGID], problem.rigid_valid & inlier, _rigid_layout(dtype, torch.device(device)))
         if rigid is not None:
             rigid.data['points1'] = rigid.select(problem.points1).transpose(1, 2).contiguous()
             inputs.append(problem.points1)

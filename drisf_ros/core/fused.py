@@ -39,7 +39,7 @@ from drisf_ros.core import problem as _problem  # a module import: problem.py im
 
 KERNELS = ('auto', 'fused', 'eager')
 SOURCES = [Path(__file__).with_name(name) for name in ('fused_energies.c', 'fused_ransac.c', 'fused_problem.c')]
-ABI_VERSION = 4
+ABI_VERSION = 5
 FLAGS = ['-O3', '-march=native', '-mprefer-vector-width=256', '-ffast-math', '-fopenmp', '-fPIC', '-shared', '-std=c99']
 # Row layout of the kernel's per-chunk output (fused_energies.c).
 OUT_PLAIN, OUT_COV = 28, 72
@@ -256,6 +256,11 @@ class FusedSums:
         from drisf_ros.core.energies import InstanceSums
 
         b = self.n_instances
+        # A non-finite motion gets non-finite sums, as in eager torch (the solve then rejects the
+        # step); the kernel itself only ever sees finite motions.
+        bad = ~torch.isfinite(motion.detach()).all(-1).all(-1)
+        if bool(bad.any()):
+            motion = torch.where(bad[:, None, None], torch.eye(4, dtype=motion.dtype, device=motion.device), motion)
         motion_rows = self._motion(motion)
         self.problem.motion = motion_rows.data_ptr()
         floor = None
@@ -271,6 +276,7 @@ class FusedSums:
         self.problem.floor = None
         del motion_rows, floor
         sums = _problem.segment_sum(out, self.chunk_instance, b)
+        sums[bad] = float('nan')
         result = InstanceSums(sums[:, 27], _symmetric(sums[:, :21]), sums[:, 21:27].contiguous())
         if covariance:
             result.residual_count = sums[:, 28]

@@ -175,7 +175,11 @@ INLINE void photo_chunk(const Problem *p, int64_t kk, int mode, real *out, real 
             PROJECT;
             (void)front;
             const real uc = FMIN(FMAX(fx * a + cx, (real)0), wmax), vc = FMIN(FMAX(fy * b + cy, (real)0), hmax);
-            const int32_t xa = (int32_t)uc, ya = (int32_t)vc;
+            /* Clamped again as integers: a NaN coordinate (its conversion is undefined, INT_MIN on
+             * x86) must not index outside the image; its weights are NaN and so is its term. */
+            int32_t xa = (int32_t)uc, ya = (int32_t)vc;
+            xa = xa < 0 ? 0 : (xa > wlast ? wlast : xa);
+            ya = ya < 0 ? 0 : (ya > hlast ? hlast : ya);
             at[j] = ya * w32 + xa;
             dx[j] = xa < wlast ? 1 : 0;
             dy[j] = ya < hlast ? w32 : 0;
@@ -335,4 +339,4 @@ int drisf_covariance_sums(const Problem *p, const int64_t *bounds, int n_parts, 
     RUN_PARTS(COVARIANCE, out, NULL);
 }
 
-int drisf_abi_version(void) { return 4; }
+int drisf_abi_version(void) { return 5; }

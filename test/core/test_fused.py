@@ -359,3 +359,24 @@ def test_disparity_smoothing_kernel_matches_eager(dtype):
     d = disparity.nan_to_num(1.0).requires_grad_(True)
     smooth_disparity(d, valid, 2, 2.0, segments).sum().backward()
     assert d.grad is not None
+
+
+def test_non_finite_and_huge_motions_cannot_crash_the_kernel():
+    """A NaN motion (a failed step) gets NaN sums for its instance only, as in eager torch; motions
+    that throw every point far outside the image or to infinity are evaluated without reading
+    outside the image."""
+    prob, alpha, truth = scene_problem()
+    b = prob.n_instances
+    weights = torch.ones(b, 3, dtype=DT)
+    motion = truth.clone()
+    motion[1] = float('nan')
+    motion[2, :3, 3] = torch.tensor([1e30, -1e30, 1e30], dtype=DT)
+    motion[3, :3, 3] = torch.tensor([float('inf'), 0.0, 0.0], dtype=DT)
+    for covariance in (False, True):
+        eager, got = both(prob, alpha, weights, motion, covariance=covariance)
+        assert bool(torch.isnan(got.energy[1])) and bool(torch.isnan(got.hessian[1]).all())
+        assert torch.isfinite(eager.energy[1]).item() is False
+        assert torch.allclose(got.energy[0], eager.energy[0], rtol=1e-9)
+        assert torch.allclose(got.hessian[0], eager.hessian[0], rtol=1e-9, atol=1e-9 * float(eager.hessian[0].abs().max()))
+        # Thrown 1e30 m away: outside the image (no photometric term), finite flow and rigid terms.
+        assert bool(torch.isfinite(got.energy[2])) and torch.allclose(got.energy[2], eager.energy[2], rtol=1e-6)
