@@ -34,17 +34,11 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from drisf_ros.paths import shared_data
 
 __all__ = ['add_parsers', 'run', 'bench_node', 'main']
 
 COMMAND = 'node'
-
-
-def _default_data() -> Path:
-    env = os.environ.get('DRISF_SHARED_DATA')
-    if env:
-        return Path(env)
-    return Path(__file__).resolve().parents[1] / '..' / 'shared' / 'data'
 
 
 def add_parsers(sub: Any) -> None:
@@ -227,7 +221,7 @@ def run(args: argparse.Namespace) -> int:
     if args.command != COMMAND:
         msg = f'drisf_ros.bench_node runs only the {COMMAND!r} subcommand, got {args.command!r}'
         raise SystemExit(msg)
-    frames, source = _frames(args.data or _default_data(), args.sets)
+    frames, source = _frames(args.data or shared_data(), args.sets)
     how = 'each once the last is answered' if args.mode == 'paced' else f'at {args.rate} Hz'
     print(f'input: {len(frames)} sets of {source}, stamps {1 / args.rate:.3f} s apart, {how}; '
           f'load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs', flush=True)

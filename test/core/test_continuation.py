@@ -6,20 +6,14 @@ background; on a real KITTI odometry pair three frames apart, 50 plain steps are
 
 from __future__ import annotations
 
-import os
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from drisf_ros.core.gauss_newton import GaussNewtonConfig, continuation_schedule
 from drisf_ros.core.solver import SolverConfig
-
-
-def shared_data() -> Path:
-    env = os.environ.get('DRISF_SHARED_DATA')
-    return Path(env) if env else Path(__file__).resolve().parents[2] / '..' / 'shared' / 'data'
+from drisf_ros.paths import shared_data
 
 
 S1 = shared_data() / 'kitti_odometry' / 'sequences' / 's1'

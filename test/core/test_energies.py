@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from drisf_ros.core.energies import EnergyEvaluator
-from drisf_ros.core.geometry import StereoCamera, backproject, pixel_grid, se3_exp, transform_points
+from drisf_ros.core.geometry import StereoCamera, pixel_grid, se3_exp, transform_points
 from drisf_ros.core.problem import build_problem, sample_image, segment_sum
 from drisf_ros.core.robust import Charbonnier
 

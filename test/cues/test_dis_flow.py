@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import cv2
@@ -11,6 +10,7 @@ import pytest
 
 from drisf_ros.cues.base import CueError
 from drisf_ros.cues.flow import DISFlow, forward_backward_valid
+from drisf_ros.paths import shared_data
 
 H, W = 128, 192
 
@@ -87,10 +87,6 @@ def test_bad_inputs_and_options_raise() -> None:
 
 
 # ---- real KITTI frames ------------------------------------------------------------------------
-
-def shared_data() -> Path:
-    override = os.environ.get('DRISF_SHARED_DATA')
-    return Path(override) if override else Path(__file__).resolve().parents[2] / '..' / 'shared' / 'data'
 
 
 def read_kitti_flow(path: Path) -> tuple[np.ndarray, np.ndarray]:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -25,16 +24,12 @@ from drisf_ros.cues.psmnet import (
     regress_disparity,
     sum_single_channel_convs,
 )
+from drisf_ros.paths import shared_data
 
 # Elements of every tensor in the checkpoint (parameters and BN running statistics) ...
 CHECKPOINT_ELEMENTS = 5_235_968
 # ... of which learnable parameters (the count the PSM-Net authors' code prints).
 LEARNABLE_PARAMETERS = 5_224_768
-
-
-def _shared_data() -> Path:
-    env = os.environ.get('DRISF_SHARED_DATA')
-    return Path(env) if env else Path(__file__).resolve().parents[2] / '..' / 'shared' / 'data'
 
 
 def _camera(h: int, w: int, doffs: float = 0.0) -> StereoCamera:
@@ -288,7 +283,7 @@ def _read_kitti(root: Path, frame: str) -> tuple[np.ndarray, np.ndarray, np.ndar
 
 
 def test_kitti_2015_frames_full_resolution(stereo: PSMNetStereo) -> None:
-    root = _shared_data() / 'kitti_sf15' / 'training'
+    root = shared_data() / 'kitti_sf15' / 'training'
     if not (root / 'image_2').is_dir():
         pytest.skip(f'shared KITTI frames not found at {root} (set DRISF_SHARED_DATA)')
     outliers, count, abs_err = 0, 0, 0.0

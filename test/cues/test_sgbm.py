@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import cv2
@@ -12,6 +11,7 @@ import pytest
 from drisf_ros.core.geometry import StereoCamera
 from drisf_ros.cues.base import CueError
 from drisf_ros.cues.stereo import SGBMStereo, left_right_consistent
+from drisf_ros.paths import shared_data
 
 H, W = 120, 200
 MAX_DISP = 48
@@ -148,10 +148,6 @@ def test_bad_inputs_and_options_raise() -> None:
 
 
 # ---- real KITTI frames ------------------------------------------------------------------------
-
-def shared_data() -> Path:
-    override = os.environ.get('DRISF_SHARED_DATA')
-    return Path(override) if override else Path(__file__).resolve().parents[2] / '..' / 'shared' / 'data'
 
 
 def kitti_camera(calib: Path, width: int, height: int) -> StereoCamera:

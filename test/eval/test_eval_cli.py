@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import time
 from pathlib import Path
 
@@ -19,15 +18,11 @@ from drisf_ros.core.ransac import RansacConfig
 from drisf_ros.eval import cli, kitti, odometry, run
 from drisf_ros.eval.metrics import SceneFlowEstimate, SceneFlowScores
 from drisf_ros.frames import Cues
+from drisf_ros.paths import shared_data
 from drisf_ros.pipeline import PipelineConfig
 
 # A cheap solver for the end-to-end tests (the paper's 5 restarts x 50 steps cost seconds per pair).
 FAST = ['--stereo', 'sgbm', '--solver-iterations', '3', '--ransac-restarts', '1', '--quiet']
-
-
-def shared_data() -> Path:
-    env = os.environ.get('DRISF_SHARED_DATA')
-    return Path(env) if env else Path(__file__).resolve().parents[2] / '..' / 'shared' / 'data'
 
 
 SF15 = shared_data() / 'kitti_sf15'
@@ -308,3 +303,15 @@ def test_real_frames_drisf_beats_its_raw_cues(tmp_path: Path) -> None:
     assert s['raw']['D1-all'] == s['drisf']['D1-all']
     assert s['drisf']['SF-all'] < s['raw']['SF-all'], (s['raw']['SF-all'], s['drisf']['SF-all'], elapsed)
     assert s['drisf']['D2-all'] < s['raw']['D2-all']
+
+
+@pytest.mark.parametrize('value, ok', [(0.01, True), (1.0, True), (0.0, False), (2.0, False)])
+def test_continuation_option_is_range_checked(value, ok):
+    from drisf_ros.eval.cli import build_parser, pipeline_config
+
+    args = build_parser().parse_args(['kitti', 'ROOT', '--out', 'OUT', '--continuation', str(value)])
+    if ok:
+        assert pipeline_config(args).solver.gauss_newton.continuation == value
+    else:
+        with pytest.raises(SystemExit, match=rf'drisf-eval: --continuation must be in \(0, 1\]; got {value}'):
+            pipeline_config(args)

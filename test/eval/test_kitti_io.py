@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import cv2
@@ -11,13 +10,9 @@ import pytest
 
 from drisf_ros.eval import kitti
 from drisf_ros.eval.kitti import KittiError
+from drisf_ros.paths import shared_data
 
 FX = 721.5377
-
-
-def shared_data() -> Path:
-    env = os.environ.get('DRISF_SHARED_DATA')
-    return Path(env) if env else Path(__file__).resolve().parents[2] / '..' / 'shared' / 'data'
 
 
 SF15 = shared_data() / 'kitti_sf15'

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import cv2
@@ -11,11 +10,7 @@ import pytest
 
 from drisf_ros.eval import odometry
 from drisf_ros.eval.odometry import OdometryError, trajectory_drift
-
-
-def shared_data() -> Path:
-    env = os.environ.get('DRISF_SHARED_DATA')
-    return Path(env) if env else Path(__file__).resolve().parents[2] / '..' / 'shared' / 'data'
+from drisf_ros.paths import shared_data
 
 
 ODOM = shared_data() / 'kitti_odometry'

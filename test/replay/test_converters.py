@@ -26,6 +26,8 @@ from msg_adapters.image import compressed_to_array, image_to_array
 from msg_adapters.motion import matrix_from_pose
 from msg_adapters.stamps import header_stamp_ns
 
+from drisf_ros.paths import shared_data
+
 FX, FY, CX, CY = 700.0, 690.0, 30.5, 14.0
 # KITTI style: both colour projections carry a Tx (cam 2 is 6 cm right of cam 0, cam 3 47 cm left... of it).
 P2_TX, P3_TX = 44.857, -339.524
@@ -242,13 +244,8 @@ def test_cli(tmp_path, capsys):
     assert main(['kitti-sf', str(tmp_path / 'nothing'), str(tmp_path / 'x')]) == 2
 
 
-def _shared_data() -> Path:
-    env = os.environ.get('DRISF_SHARED_DATA')
-    return Path(env) if env else Path(__file__).resolve().parents[2] / '..' / 'shared' / 'data'
-
-
 def test_shared_kitti_sequence_converts_with_its_baseline(tmp_path):
-    seq = _shared_data() / 'kitti_odometry' / 'sequences' / 's1'
+    seq = shared_data() / 'kitti_odometry' / 'sequences' / 's1'
     if not seq.is_dir():
         pytest.skip(f'shared KITTI odometry data not found at {seq} (set DRISF_SHARED_DATA)')
     info = convert_kitti_odometry(seq, tmp_path / 'bag', frames='0:2')

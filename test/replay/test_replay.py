@@ -14,6 +14,7 @@ import pytest
 from bags.tools import StereoBagWriter, convert_kitti_odometry, write_synthetic
 from drisf_ros.core.gauss_newton import GaussNewtonConfig
 from drisf_ros.core.solver import SolverConfig
+from drisf_ros.paths import shared_data
 from drisf_ros.pipeline import PipelineConfig
 from drisf_ros.replay import ERROR_TOPIC, ReplayError, ReplayOptions, find_topics, main, replay
 from drisf_ros.stream import Topics
@@ -315,13 +316,8 @@ def test_same_input_gives_byte_identical_messages_in_two_processes(tmp_path, tin
         assert a[topic] == b[topic], topic
 
 
-def _shared_data() -> Path:
-    env = os.environ.get('DRISF_SHARED_DATA')
-    return Path(env) if env else REPO / '..' / 'shared' / 'data'
-
-
 def test_shared_kitti_sequence_replay_reports_plausible_drift(tmp_path):
-    seq = _shared_data() / 'kitti_odometry' / 'sequences' / 's1'
+    seq = shared_data() / 'kitti_odometry' / 'sequences' / 's1'
     if not seq.is_dir():
         pytest.skip(f'shared KITTI odometry data not found at {seq} (set DRISF_SHARED_DATA)')
     # Frames 0-9 (10.7 m, one 10 m segment) at half resolution, 5 GN steps: a bounded test, not the
@@ -375,3 +371,15 @@ def test_progress_bar_draws_count_rate_and_eta_on_its_stream():
     Progress(None, stream=quiet, enabled=False).update()
     assert quiet.getvalue() == ''
     assert Progress(None, stream=quiet, enabled=True).line().startswith('0 pairs')
+
+
+@pytest.mark.parametrize('value, ok', [(0.01, True), (1.0, True), (0.0, False), (-0.01, False), (1.5, False)])
+def test_continuation_option_is_range_checked(value, ok):
+    from drisf_ros.replay import ReplayError, _parser, pipeline_config_from_args
+
+    args = _parser().parse_args(['in.mcap', '--out', 'out', '--continuation', str(value)])
+    if ok:
+        assert pipeline_config_from_args(args).solver.gauss_newton.continuation == value
+    else:
+        with pytest.raises(ReplayError, match=rf'--continuation must be in \(0, 1\]; got {value}'):
+            pipeline_config_from_args(args)
