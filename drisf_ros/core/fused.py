@@ -40,7 +40,10 @@ from drisf_ros.core import problem as _problem  # a module import: problem.py im
 KERNELS = ('auto', 'fused', 'eager')
 SOURCES = [Path(__file__).with_name(name) for name in ('fused_energies.c', 'fused_ransac.c', 'fused_problem.c')]
 ABI_VERSION = 5
-FLAGS = ['-O3', '-march=native', '-mprefer-vector-width=256', '-ffast-math', '-fopenmp', '-fPIC', '-shared', '-std=c99']
+# 256-bit vectors where gcc's tuning would pick 128 (x86 only: other targets reject the flag).
+_X86 = platform.machine().lower() in ('x86_64', 'amd64', 'i686', 'i386')
+FLAGS = ['-O3', '-march=native', *(['-mprefer-vector-width=256'] if _X86 else []), '-ffast-math', '-fopenmp', '-fPIC',
+         '-shared', '-std=c99']
 # Row layout of the kernel's per-chunk output (fused_energies.c).
 OUT_PLAIN, OUT_COV = 28, 72
 _TRIU = torch.triu_indices(6, 6)
