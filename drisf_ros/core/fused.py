@@ -46,7 +46,9 @@ FLAGS = ['-O3', '-march=native', *(['-mprefer-vector-width=256'] if _X86 else []
          '-shared', '-std=c99']
 # Row layout of the kernel's per-chunk output (fused_energies.c).
 OUT_PLAIN, OUT_COV = 28, 72
-_TRIU = torch.triu_indices(6, 6)
+# Entry (i, j) of a 6 x 6 symmetric matrix in its row-major upper triangle of 21.
+_FULL_FROM_UPPER = torch.tensor([[i * 6 - i * (i - 1) // 2 + (j - i) if j >= i else j * 6 - j * (j - 1) // 2 + (i - j)
+                                  for j in range(6)] for i in range(6)]).reshape(36)
 
 
 class KernelUnavailable(RuntimeError):
@@ -261,8 +263,9 @@ class FusedSums:
         b = self.n_instances
         # A non-finite motion gets non-finite sums, as in eager torch (the solve then rejects the
         # step); the kernel itself only ever sees finite motions.
-        bad = ~torch.isfinite(motion.detach()).all(-1).all(-1)
-        if bool(bad.any()):
+        bad = None
+        if not bool(torch.isfinite(motion.detach()).all()):
+            bad = ~torch.isfinite(motion.detach()).all(-1).all(-1)
             motion = torch.where(bad[:, None, None], torch.eye(4, dtype=motion.dtype, device=motion.device), motion)
         motion_rows = self._motion(motion)
         self.problem.motion = motion_rows.data_ptr()
@@ -279,7 +282,8 @@ class FusedSums:
         self.problem.floor = None
         del motion_rows, floor
         sums = _problem.segment_sum(out, self.chunk_instance, b)
-        sums[bad] = float('nan')
+        if bad is not None:
+            sums[bad] = float('nan')
         result = InstanceSums(sums[:, 27], _symmetric(sums[:, :21]), sums[:, 21:27].contiguous())
         if covariance:
             result.residual_count = sums[:, 28]
@@ -290,11 +294,8 @@ class FusedSums:
 
 
 def _symmetric(upper: torch.Tensor) -> torch.Tensor:
-    """(B, 21) row-major upper triangles -> (B, 6, 6) symmetric matrices."""
-    full = torch.zeros(upper.shape[0], 6, 6, dtype=upper.dtype)
-    full[:, _TRIU[0], _TRIU[1]] = upper
-    full[:, _TRIU[1], _TRIU[0]] = upper
-    return full
+    """(B, 21) row-major upper triangles -> (B, 6, 6) symmetric matrices (one gather)."""
+    return upper.index_select(1, _FULL_FROM_UPPER).view(-1, 6, 6)
 
 
 def _f32(t: torch.Tensor) -> torch.Tensor:
