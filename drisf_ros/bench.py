@@ -17,7 +17,6 @@ from dataclasses import replace
 import torch
 
 from drisf_ros.core import fused
-from drisf_ros.core.fused import KERNELS
 from drisf_ros.core.gauss_newton import GaussNewtonConfig, solve
 from drisf_ros.core.geometry import StereoCamera, se3_exp, transform_points
 from drisf_ros.core.problem import InstanceProblem, image_gradients
@@ -151,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
     sp.add_argument('--points', type=int, nargs='+', default=[1000, 10000, 20000, 100000])
     sp.add_argument('--iterations', type=int, default=10)
     sp.add_argument('--device', nargs='+', default=None, help='cpu and/or cuda (default: cpu, plus cuda when present)')
-    sp.add_argument('--kernel', nargs='+', choices=KERNELS, default=None,
+    sp.add_argument('--kernel', nargs='+', choices=fused.KERNELS, default=None,
                     help='energy evaluation (default: eager, and fused where the compiled kernel serves the device)')
     sp.add_argument('--json', type=str, default=None)
     extensions = _extensions()

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
+import math
 import os
 import platform
 import shutil
@@ -347,7 +348,7 @@ def rigid_fit3(src: torch.Tensor, dst: torch.Tensor) -> tuple[torch.Tensor, torc
     """Least-squares rigid fits dst ~ R src + t of point triples: (..., 3, 3) float64 point-major
     -> R (..., 3, 3), t (..., 3); the result of ransac.kabsch, by Horn's closed form."""
     lead = src.shape[:-2]
-    n = int(torch.tensor(lead).prod()) if lead else 1
+    n = math.prod(lead)
     s, d = (x.detach().to(torch.float64).reshape(n, 3, 3).contiguous() for x in (src, dst))
     rot = torch.empty(n, 3, 3, dtype=torch.float64)
     trans = torch.empty(n, 3, dtype=torch.float64)

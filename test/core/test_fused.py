@@ -380,3 +380,12 @@ def test_non_finite_and_huge_motions_cannot_crash_the_kernel():
         assert torch.allclose(got.hessian[0], eager.hessian[0], rtol=1e-9, atol=1e-9 * float(eager.hessian[0].abs().max()))
         # Thrown 1e30 m away: outside the image (no photometric term), finite flow and rigid terms.
         assert bool(torch.isfinite(got.energy[2])) and torch.allclose(got.energy[2], eager.energy[2], rtol=1e-6)
+
+
+def test_the_node_offers_exactly_the_kernel_settings():
+    """node.py spells the choices out (it imports torch only when it builds the pipeline)."""
+    from drisf_ros.node import KERNEL_CHOICES, _check_value
+
+    assert KERNEL_CHOICES == fused.KERNELS
+    assert _check_value('solver.kernel', 'fused') is None
+    assert _check_value('solver.kernel', 'gpu') == "solver.kernel must be one of auto, fused, eager; got 'gpu'"
