@@ -11,6 +11,7 @@ Perturbations are on the left: ``T <- exp(delta^) @ T``.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, replace
 
 import torch
@@ -21,22 +22,43 @@ SMALL_ANGLE = 1e-4
 MIN_DEPTH = 0.1
 
 
+@functools.lru_cache(maxsize=32)
+def _constants(dtype: torch.dtype, device: torch.device) -> dict[str, torch.Tensor]:
+    """Small constant tensors per dtype and device, made once: the Gauss-Newton loop calls
+    se3_exp every step on (B, 6) tangents, where each extra tiny tensor op is most of the cost."""
+    with torch.inference_mode(False), torch.no_grad():
+        hat_basis = torch.zeros(3, 9, dtype=dtype, device=device)  # phi @ hat_basis = hat(phi) row-major
+        for axis, (plus, minus) in enumerate([(7, 5), (2, 6), (3, 1)]):
+            hat_basis[axis, plus], hat_basis[axis, minus] = 1.0, -1.0
+        # Taylor coefficients of A, B, C (columns) in 1, theta^2, theta^4 (rows).
+        series = torch.tensor(
+            [[1.0, 0.5, 1.0 / 6], [-1.0 / 6, -1.0 / 24, -1.0 / 120], [1.0 / 120, 1.0 / 720, 1.0 / 5040]], dtype=dtype, device=device
+        )
+        return {
+            'hat_basis': hat_basis,
+            'series': series,
+            'eye3': torch.eye(3, dtype=dtype, device=device),
+            'bottom': torch.tensor([[0.0, 0.0, 0.0, 1.0]], dtype=dtype, device=device),
+        }
+
+
 def hat(phi: torch.Tensor) -> torch.Tensor:
     """(..., 3) -> (..., 3, 3) skew-symmetric matrix with hat(a) @ b = a x b."""
-    x, y, z = phi.unbind(-1)
-    o = torch.zeros_like(x)
-    return torch.stack([o, -z, y, z, o, -x, -y, x, o], dim=-1).reshape(*phi.shape[:-1], 3, 3)
+    basis = _constants(phi.dtype, phi.device)['hat_basis']
+    return (phi.unsqueeze(-2) @ basis).reshape(*phi.shape[:-1], 3, 3)  # (1-D @ 2-D breaks forward-mode AD)
 
 
-def _exp_coefficients(theta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """A = sin t / t, B = (1 - cos t) / t^2, C = (t - sin t) / t^3 with small-angle series."""
-    small = theta < SMALL_ANGLE
-    t = torch.where(small, torch.ones_like(theta), theta)
-    t2 = theta * theta
-    a = torch.where(small, 1 - t2 / 6 + t2 * t2 / 120, torch.sin(t) / t)
-    b = torch.where(small, 0.5 - t2 / 24 + t2 * t2 / 720, (1 - torch.cos(t)) / (t * t))
-    c = torch.where(small, 1.0 / 6 - t2 / 120 + t2 * t2 / 5040, (t - torch.sin(t)) / (t * t * t))
-    return a, b, c
+def _exp_coefficients(theta_sq: torch.Tensor) -> torch.Tensor:
+    """(...,) squared angle -> (..., 3) [A, B, C] = [sin t / t, (1 - cos t) / t^2, (t - sin t) / t^3],
+    by their Taylor series below SMALL_ANGLE (where the closed forms lose their digits)."""
+    small = theta_sq < SMALL_ANGLE**2
+    t_sq = torch.where(small, 1.0, theta_sq)  # the closed forms only ever see safe angles
+    t = t_sq.sqrt()
+    sin = t.sin()
+    closed = torch.stack([sin / t, (1 - t.cos()) / t_sq, (t - sin) / (t_sq * t)], dim=-1)
+    powers = torch.stack([torch.ones_like(theta_sq), theta_sq, theta_sq * theta_sq], dim=-1)
+    series = (powers.unsqueeze(-2) @ _constants(theta_sq.dtype, theta_sq.device)['series']).squeeze(-2)
+    return torch.where(small[..., None], series, closed)
 
 
 def _safe_norm(v: torch.Tensor) -> torch.Tensor:
@@ -46,13 +68,22 @@ def _safe_norm(v: torch.Tensor) -> torch.Tensor:
     return torch.where(tiny, torch.zeros_like(sq), torch.sqrt(torch.where(tiny, torch.ones_like(sq), sq)))
 
 
+def _rodrigues(phi: torch.Tensor, with_v: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """R = I + A K + B K^2 and (with_v) V = I + B K + C K^2, K = hat(phi)."""
+    abc = _exp_coefficients((phi * phi).sum(-1))[..., None, None]
+    k = hat(phi)
+    k2 = k @ k
+    eye = _constants(phi.dtype, phi.device)['eye3']
+    rot = (eye + abc[..., 0, :, :] * k).addcmul_(abc[..., 1, :, :], k2)
+    if not with_v:
+        return rot, None
+    v = (eye + abc[..., 1, :, :] * k).addcmul_(abc[..., 2, :, :], k2)
+    return rot, v
+
+
 def so3_exp(phi: torch.Tensor) -> torch.Tensor:
     """Rodrigues: (..., 3) rotation vector -> (..., 3, 3) rotation matrix."""
-    theta = _safe_norm(phi)
-    a, b, _ = _exp_coefficients(theta)
-    k = hat(phi)
-    eye = torch.eye(3, dtype=phi.dtype, device=phi.device).expand(k.shape)
-    return eye + a[..., None, None] * k + b[..., None, None] * (k @ k)
+    return _rodrigues(phi, with_v=False)[0]
 
 
 def matrix_to_quaternion(rot: torch.Tensor) -> torch.Tensor:
@@ -105,16 +136,8 @@ def so3_log(rot: torch.Tensor) -> torch.Tensor:
 
 def se3_exp(xi: torch.Tensor) -> torch.Tensor:
     """(..., 6) tangent [tau, phi] -> (..., 4, 4) transform."""
-    tau, phi = xi[..., :3], xi[..., 3:]
-    theta = _safe_norm(phi)
-    a, b, c = _exp_coefficients(theta)
-    k = hat(phi)
-    k2 = k @ k
-    eye = torch.eye(3, dtype=xi.dtype, device=xi.device).expand(k.shape)
-    rot = eye + a[..., None, None] * k + b[..., None, None] * k2
-    v = eye + b[..., None, None] * k + c[..., None, None] * k2
-    t = (v @ tau[..., None])[..., 0]
-    return from_rotation_translation(rot, t)
+    rot, v = _rodrigues(xi[..., 3:], with_v=True)
+    return from_rotation_translation(rot, (v @ xi[..., :3, None])[..., 0])
 
 
 def se3_log(transform: torch.Tensor) -> torch.Tensor:
@@ -140,10 +163,8 @@ def se3_log(transform: torch.Tensor) -> torch.Tensor:
 
 def from_rotation_translation(rot: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     """(..., 3, 3) and (..., 3) -> (..., 4, 4)."""
-    top = torch.cat([rot, t[..., None]], dim=-1)
-    bottom = torch.zeros(*rot.shape[:-2], 1, 4, dtype=rot.dtype, device=rot.device)
-    bottom[..., 0, 3] = 1
-    return torch.cat([top, bottom], dim=-2)
+    bottom = _constants(rot.dtype, rot.device)['bottom'].expand(*rot.shape[:-2], 1, 4)
+    return torch.cat([torch.cat([rot, t[..., None]], dim=-1), bottom], dim=-2)
 
 
 def se3_inverse(transform: torch.Tensor) -> torch.Tensor:
