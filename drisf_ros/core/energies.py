@@ -192,6 +192,14 @@ class _Term:
     data: dict  # term-specific static rows
     layout: _Layout
     _log_scale: torch.Tensor | None = None
+    _usable: torch.Tensor | None = None
+
+    @property
+    def usable(self) -> torch.Tensor:
+        """sqrt_scale > 0: the points the term can use (static; the covariance needs it)."""
+        if self._usable is None:
+            self._usable = self.sqrt_scale > 0
+        return self._usable
 
     @property
     def log_scale(self) -> torch.Tensor:
@@ -419,7 +427,7 @@ class EnergyEvaluator:
             # With alpha < 1/2 a point whose residual happens to be ~0 gets a weight ~|r|^-1.1
             # that would make one lucky pixel look like certainty. Floor s at 1 % of the term's
             # mean squared residual over the instance (for the covariance only).
-            used = sqrt_scale > 0
+            used = term.usable
             if mask is not None:
                 used = used & mask
             used = used.to(s.dtype)
@@ -498,19 +506,17 @@ class EnergyEvaluator:
         cam = self.problem.camera
         x, y, z = xp[:, 0], xp[:, 1], xp[:, 2]
         grid_scale, grid_offset = term.data['grid']
-        if recording:
-            grid = torch.addcmul(grid_offset, ab, grid_scale).transpose(1, 2).contiguous()
-        else:
-            grid = torch.empty(ab.shape[0], ab.shape[2], 2, dtype=ab.dtype, device=ab.device)
-            torch.addcmul(grid_offset, ab, grid_scale, out=grid.transpose(1, 2))
+        # (K, 2, C), passed as a (K, 1, C, 2) view: grid_sample reads coordinate planes as they
+        # are (no interleaving copy).
+        grid = torch.addcmul(grid_offset, ab, grid_scale)
         # One grid per chunk: grid_sample's CPU kernel runs batch items in parallel, not pixels.
         k = grid.shape[0]
         image1 = scaled_image(self.problem.image1, cam.fx, cam.fy)
         sampled = F.grid_sample(
-            image1.expand(k, *image1.shape[1:]), grid[:, None], mode='bilinear', padding_mode='border', align_corners=True
+            image1.expand(k, *image1.shape[1:]), grid.transpose(1, 2)[:, None], mode='bilinear', padding_mode='border',
+            align_corners=True,
         )[:, :, 0].transpose(0, 1)  # (3, K, C)
-        inside = grid.abs() <= 1
-        mask = front & inside[..., 0] & inside[..., 1]
+        mask = front & (grid.abs().amax(dim=1) <= 1)
         r = sampled[0] - term.data['intensity0']
         nsq = r * r
         sqrt_w, s = self._sqrt_weight(nsq, term, mask, covariance)
@@ -581,7 +587,7 @@ class _CovarianceSums:
         ev, b = self.ev, self.b
         alpha = ev.robust.alpha
         instance = term.instance
-        live = term.sqrt_scale > 0
+        live = term.usable
         if mask is not None:
             live = live & mask
         self.count = self.count + segment_sum(live.sum(1).to(w.dtype), instance, b)
@@ -593,7 +599,11 @@ class _CovarianceSums:
         # c (J^T r)(J^T r)^T = kappa (w J^T r)(w J^T r)^T with kappa = c / w^2 = (alpha - 1) / (alpha lambda s^alpha)
         # = 2 (alpha - 1) / (w s), since w s = 2 alpha lambda s^alpha.
         kappa = torch.where(w > 0, (2 * (alpha - 1)) / ws.clamp_min(1e-30), 0.0)
-        self.curvature = self.curvature + segment_sum(torch.bmm(jtr * kappa[:, None], jtr.transpose(1, 2)), instance, b)
+        if recording:
+            scaled = jtr * kappa[:, None]
+        else:  # into a reused buffer: a fresh (K, 6, C) tensor costs three times as much here
+            scaled = torch.mul(jtr, kappa[:, None], out=ev._buffer('kappa_score', jtr.shape, jtr))
+        self.curvature = self.curvature + segment_sum(torch.bmm(scaled, jtr.transpose(1, 2)), instance, b)
         covers_all = jtr.shape == self.shape
         if recording:
             if covers_all:
