@@ -287,12 +287,14 @@ def _print_report(ev: dict[str, Any], replay_summary: Any) -> None:
               f'median {ev["object_r_err_deg_median"]:.2f} deg')
     print(f'    parked cars (static, part of the background unless split off): {ev["parked_split_off"]} of '
           f'{ev["parked_objects"]} object-pairs split off')
-    rows = [o for o in ev['objects'] if 't_err_m' in o]
+    rows = [o for o in ev['objects'] if o['matched']]
     if rows:
         print('    pair  gt id  est id   IoU  GT speed   t err    r err')
         for o in rows:
+            # A matched object without a motion was reported failed (its reason is in the set's status).
+            errors = f'  {o["t_err_m"]:.3f} m  {o["r_err_deg"]:.2f} deg' if 't_err_m' in o else '  no motion (failed)'
             print(f'    {o["pair"]:4d}  {o["gt_id"]:5d}  {o["est_id"]:6d}  {o["iou"]:.2f}  {o["gt_speed_mps"]:5.1f} m/s'
-                  f'  {o["t_err_m"]:.3f} m  {o["r_err_deg"]:.2f} deg' + ('  (parked)' if o['parked'] else ''))
+                  + errors + ('  (parked)' if o['parked'] else ''))
     d = ev['drift']
     if d['segments'] > 0:
         print(f'  ego odometry drift per 10 m: {d["t_err_m"]:.3f} m ({d["t_err_pct"]:.2f} %), {d["r_err_deg"]:.3f} deg '

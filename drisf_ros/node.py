@@ -178,6 +178,7 @@ PARAMETERS: dict[str, tuple[Any, dict[str, Any]]] = {
     'solver.foreground_weights': ([1.0, 1.0, 1.0], dict(description='energy weights [photometric, rigid, flow] of objects' + _RESTART, read_only=True)),
     'solver.background_weights': ([1.0, 0.0, 0.0], dict(description='energy weights [photometric, rigid, flow] of the background' + _RESTART, read_only=True)),
     'solver.occlusion_threshold': (30.0, dict(description='occlusion test threshold (px)' + _RESTART, read_only=True, fmin=0.0, fmax=10000.0)),
+    'solver.max_rotation_sigma_deg': (10.0, dict(description='report an instance degenerate when its rotation standard deviation exceeds this (deg; 0 = no such test)' + _RESTART, read_only=True, fmin=0.0, fmax=180.0)),
     'solver.min_points': (50, dict(description='fewest usable points to solve an instance' + _RESTART, read_only=True, imin=3, imax=10_000_000)),
     'solver.ransac_restarts': (5, dict(description='RANSAC restarts per instance' + _RESTART, read_only=True, imin=1, imax=100)),
     'solver.ransac_hypotheses': (128, dict(description='RANSAC hypotheses per restart' + _RESTART, read_only=True, imin=1, imax=100_000)),
@@ -369,7 +370,8 @@ class DrisfNode(Node):
             ransac=replace(base.ransac, restarts=p('solver.ransac_restarts'), hypotheses=p('solver.ransac_hypotheses'),
                            kernel=p('solver.kernel')),
             gauss_newton=replace(base.gauss_newton, max_iterations=p('solver.max_iterations'), extrapolate=p('solver.extrapolate'),
-                                 continuation=p('solver.continuation') or None, kernel=p('solver.kernel')),
+                                 continuation=p('solver.continuation') or None, kernel=p('solver.kernel'),
+                                 max_rotation_sigma_deg=p('solver.max_rotation_sigma_deg') or None),
         )
         config = PipelineConfig(
             stereo=p('stereo'),

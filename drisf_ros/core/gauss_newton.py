@@ -37,6 +37,7 @@ motion it helps a lot (see docs/results.md).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 
 import torch
@@ -80,6 +81,10 @@ class GaussNewtonConfig:
     continuation: float | None = None
     # Jacobi-normalised H with an eigenvalue below this is rank deficient (e.g. collinear points).
     degenerate_eigenvalue: float = 1e-6
+    # A solution whose rotation standard deviation (any axis, from the covariance) exceeds this is
+    # not determined by its data either: more uncertain than a car turns between two frames
+    # (10 deg in 0.1 s is a 100 deg/s yaw rate). None: no such test.
+    max_rotation_sigma_deg: float | None = 10.0
     covariance: str = 'sandwich'  # or 'gauss_newton': sigma^2 (J^T W J)^-1
     alpha_on_flow: bool = True
     # How the energies are evaluated (core/fused.py): 'auto' (the compiled CPU kernel where it
@@ -319,7 +324,8 @@ def _sums_at_solution(problem, alpha, motion, evaluator, evaluator_of, final_sum
 
 
 def _covariance(sums: InstanceSums, config: GaussNewtonConfig) -> tuple[torch.Tensor, torch.Tensor]:
-    """Covariance of the left-tangent error of each motion, and a rank-deficiency flag.
+    """Covariance of the left-tangent error of each motion, and a flag for motions the data do
+    not determine: rank-deficient H, or a rotation standard deviation above max_rotation_sigma_deg.
 
     'gauss_newton': sigma^2 (J^T W J)^-1 with sigma^2 = sum w r^2 / (n - 6).
     'sandwich': A^-1 S A^-1 with S = sum_p g_p g_p^T, g_p = sum_terms w J^T r of pixel p, and A
@@ -352,6 +358,11 @@ def _covariance(sums: InstanceSums, config: GaussNewtonConfig) -> tuple[torch.Te
         sigma2 = sums.weighted_sq / (count - 6).clamp_min(1)
         cov = sigma2[:, None, None] * h_inv
     cov = 0.5 * (cov + cov.transpose(1, 2))
+    if config.max_rotation_sigma_deg is not None:
+        # Nearly rank-deficient systems pass the eigenvalue test or fail it by rounding (a small,
+        # distant object whose depth the data barely fix); their covariance says so either way.
+        rotation_var = cov.detach().diagonal(dim1=-2, dim2=-1)[:, 3:].amax(-1)
+        degenerate = degenerate | ~(rotation_var <= math.radians(config.max_rotation_sigma_deg) ** 2)
     return cov, degenerate
 
 

@@ -16,12 +16,13 @@ DT = torch.float64
 CAM = StereoCamera(fx=721.5377, fy=721.5377, cx=609.5593, cy=172.854, baseline=0.5327, width=1242, height=375)
 
 
-def noisy_instance(seed: int, n: int = 1500) -> tuple[InstanceProblem, torch.Tensor]:
-    """One car-sized patch 20-22 m ahead with 1 px flow noise and 0.5 px noise on D1."""
+def noisy_instance(seed: int, n: int = 1500, size_px: tuple[float, float] = (120.0, 60.0),
+                   depth: float = 20.0) -> tuple[InstanceProblem, torch.Tensor]:
+    """One patch (default car-sized, 20-22 m ahead) with 1 px flow noise and 0.5 px noise on D1."""
     g = torch.Generator().manual_seed(seed)
-    u = 500 + 120 * torch.rand(n, generator=g, dtype=DT)
-    v = 150 + 60 * torch.rand(n, generator=g, dtype=DT)
-    z = 20 + 2.0 * torch.rand(n, generator=g, dtype=DT)
+    u = 500 + size_px[0] * torch.rand(n, generator=g, dtype=DT)
+    v = 150 + size_px[1] * torch.rand(n, generator=g, dtype=DT)
+    z = depth + 0.1 * depth * torch.rand(n, generator=g, dtype=DT)
     x0, _ = backproject(CAM, u, v, CAM.fxb / z)
     truth = se3_exp(torch.tensor([0.3, -0.02, 0.9, 0.002, 0.03, -0.004], dtype=DT))
     x1 = transform_points(truth, x0[None])[0]
@@ -55,6 +56,23 @@ def test_covariance_is_consistent_over_noisy_trials():
         values.append(float(err @ torch.linalg.solve(res.covariance[0], err)))
     mean = float(np.mean(values))
     assert 6 * 0.7 < mean < 6 * 1.3, mean
+
+
+def test_motion_the_data_barely_fix_is_reported_degenerate():
+    """A 4 x 3 px patch 80 m away passes the eigenvalue test, but its rotation is known only to
+    tens of degrees: reported 'degenerate' (kept at its start), unless the test is switched off."""
+    alpha = torch.ones(1, 30, dtype=DT)
+    weights = torch.tensor([[0.0, 1.0, 1.0]], dtype=DT)
+    for seed in range(3):
+        prob, truth = noisy_instance(seed, n=30, size_px=(4.0, 3.0), depth=80.0)
+        init = se3_exp(torch.tensor([[0.02, 0.0, 0.05, 0.0, 0.001, 0.0]], dtype=DT)) @ truth
+        res = solve(prob, init, alpha, weights, torch.tensor([True]), GaussNewtonConfig())
+        assert res.reasons == ['degenerate'] and not res.ok[0]
+        assert torch.equal(res.motion, init) and res.covariance[0].diagonal().min() >= 1e6
+        untested = solve(prob, init, alpha, weights, torch.tensor([True]), GaussNewtonConfig(max_rotation_sigma_deg=None))
+        assert untested.ok[0]
+        rotation_sigma_deg = untested.covariance[0].diagonal()[3:].sqrt().rad2deg()
+        assert float(rotation_sigma_deg.max()) > 10.0, rotation_sigma_deg
 
 
 def degenerate_scene():

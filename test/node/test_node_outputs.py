@@ -153,12 +153,14 @@ def test_default_cpu_providers_and_reset(sequence):
     seq = sequence
     with ros_context() as ctx:
         node = DrisfNode(context=ctx, parameter_overrides=parameters(**FAST_PARAMETERS, instances='none',
-                                                                     **{'solver.extrapolate': False, 'solver.continuation': 0.01}))
+                                                                     **{'solver.extrapolate': False, 'solver.continuation': 0.01,
+                                                                        'solver.max_rotation_sigma_deg': 0.0}))
         h = Harness(ctx, node, outputs={'odom': 'nav_msgs/msg/Odometry'})
         try:
             assert node.pipeline.providers['stereo'] == 'sgbm' and node.pipeline.providers['flow'] == 'dis'
             gn = node.pipeline.config.solver.gauss_newton
             assert (gn.extrapolate, gn.continuation, gn.max_iterations) == (False, 0.01, FAST_PARAMETERS['solver.max_iterations'])
+            assert gn.max_rotation_sigma_deg is None  # 0 switches the test off
             h.wait_connected()
             for k in range(3):
                 h.publish_frame(seq.frames[k])

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from bags.tools import SAMPLE_BAG, SAMPLE_GT, SAMPLE_OPTIONS, load_ground_truth, write_synthetic
-from drisf_ros.demo import match_instances
+from drisf_ros.demo import _print_report, match_instances
 from drisf_ros.demo import main as demo_main
 from msg_adapters.bag import open_bag
 
@@ -55,6 +55,21 @@ def test_demo_replays_scores_and_draws(tmp_path, capsys):
                       '--instances', 'none', '--gn-iterations', '2', '--pictures', '', '--no-progress',
                       '--max-sets', '2']) == 0
     assert json.loads((out / 'summary.json').read_text())['replay']['pairs'] == 1
+
+
+def test_report_lists_a_matched_object_that_got_no_motion(capsys):
+    scored = {'pair': 3, 'gt_id': 2, 'est_id': 1, 'iou': 0.7, 'gt_speed_mps': 14.0, 'parked': False, 'matched': True,
+              't_err_m': 0.25, 'r_err_deg': 1.5}
+    failed = {'pair': 4, 'gt_id': 3, 'est_id': 2, 'iou': 0.49, 'gt_speed_mps': 6.0, 'parked': False, 'matched': True}
+    unmatched = {'pair': 4, 'gt_id': 5, 'parked': False, 'matched': False}
+    ev = {'frames': 3, 'ego_pairs': [], 'iou_min': 0.3, 'moving_matched': 2, 'moving_objects': 3, 'moving_large_matched': 2,
+          'moving_large': 2, 'moving_with_motion': 1, 'object_t_err_m_mean': 0.25, 'object_t_err_m_median': 0.25,
+          'object_r_err_deg_mean': 1.5, 'object_r_err_deg_median': 1.5, 'parked_split_off': 0, 'parked_objects': 0,
+          'objects': [scored, failed, unmatched], 'drift': {'segments': 0, 'path_m': 2.0, 'final_t_err_m': 0.01}}
+    _print_report(ev, None)
+    rows = [line.split() for line in capsys.readouterr().out.splitlines() if line.strip()[:1].isdigit()]
+    assert rows == [['3', '2', '1', '0.70', '14.0', 'm/s', '0.250', 'm', '1.50', 'deg'],
+                    ['4', '3', '2', '0.49', '6.0', 'm/s', 'no', 'motion', '(failed)']]
 
 
 def test_demo_reports_a_missing_sample(tmp_path, capsys):
