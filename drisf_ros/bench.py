@@ -2,6 +2,7 @@
 
     drisf-bench solver [--instances 1 4 16 64] [--points 1000 10000 20000 100000]
                        [--iterations 10] [--device cpu] [--kernel eager fused] [--json FILE]
+                       [--breakdown INSTANCES POINTS]   (where one solve's time goes, per operator)
     drisf-bench cues --kitti ROOT [--json FILE]      (per-provider accuracy and time)
     drisf-bench node [--sets N] [--scales 1.0 0.5]   (end-to-end latency and throughput)
 """
@@ -80,17 +81,24 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
+def _solver_case(n_inst: int, n_pts: int, device: str) -> tuple:
+    """The timed problem: the paper's default energies (all three on every instance), RANSAC's
+    inliers all points, a start 0.01 (rad, m) off the true motions."""
+    prob, truth = random_problem(n_inst, n_pts, device=device)
+    weights = torch.ones(n_inst, 3, device=device)
+    alpha = prob.valid.to(prob.points0.dtype)
+    active = torch.ones(n_inst, dtype=torch.bool, device=device)
+    init = se3_exp(torch.full((n_inst, 6), 0.01, device=device)) @ truth
+    return prob, init, alpha, weights, active
+
+
 def bench_solver(instances: list[int], points: list[int], iterations: int, device: str, repeats: int = 3,
                  kernel: str = 'auto') -> list[dict]:
     records = []
     config = GaussNewtonConfig(max_iterations=iterations, fixed_iterations=True, kernel=kernel)
     for n_inst in instances:
         for n_pts in points:
-            prob, truth = random_problem(n_inst, n_pts, device=device)
-            weights = torch.ones(n_inst, 3, device=device)
-            alpha = prob.valid.to(prob.points0.dtype)
-            active = torch.ones(n_inst, dtype=torch.bool, device=device)
-            init = se3_exp(torch.full((n_inst, 6), 0.01, device=device)) @ truth
+            prob, init, alpha, weights, active = _solver_case(n_inst, n_pts, device)
             rs_cfg = RansacConfig(kernel=kernel)
             ransac(prob, prob.rigid_valid, rs_cfg)  # warm-up
             solve(prob, init, alpha, weights, active, replace(config, max_iterations=1))
@@ -117,6 +125,36 @@ def bench_solver(instances: list[int], points: list[int], iterations: int, devic
             print(f"{device:>5} {kernel:>5} {n_inst:>4} inst x {n_pts:>7} pts  GN {records[-1]['iterations']:>2} it "
                   f"{records[-1]['ms']:9.1f} ms   RANSAC {records[-1]['ransac_ms']:9.1f} ms", flush=True)
     return records
+
+
+def solver_breakdown(n_inst: int, n_pts: int, iterations: int, device: str, kernel: str, *, top: int = 12,
+                     repeats: int = 3) -> dict:
+    """Self CPU time per solve of the top operators (torch.profiler), the compiled kernel's calls
+    counted as the operator ``drisf_kernel``: where the time of ``bench_solver``'s solve goes."""
+    from torch.profiler import profile
+
+    prob, init, alpha, weights, active = _solver_case(n_inst, n_pts, device)
+    config = GaussNewtonConfig(max_iterations=iterations, fixed_iterations=True, kernel=kernel)
+    with profile():  # warm-up: buffers, the kernel's build, the profiler's own first-use cost
+        solve(prob, init, alpha, weights, active, config)
+    t = time.perf_counter()
+    with profile() as prof:
+        for _ in range(repeats):
+            solve(prob, init, alpha, weights, active, config)
+        _sync(device)
+    wall_ms = (time.perf_counter() - t) * 1e3 / repeats
+    ops = sorted(prof.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)
+    rows = [{'op': e.key, 'calls': e.count / repeats, 'self_ms': e.self_cpu_time_total / 1e3 / repeats} for e in ops]
+    return {'device': device, 'kernel': kernel, 'instances': n_inst, 'points': n_pts, 'iterations': iterations,
+            'profiled_ms': wall_ms, 'ops': rows[:top], 'other_ops_ms': sum(r['self_ms'] for r in rows[top:])}
+
+
+def print_breakdown(record: dict) -> None:
+    print(f"{record['device']} {record['kernel']}: one solve of {record['instances']} inst x {record['points']} pts x "
+          f"{record['iterations']} steps, {record['profiled_ms']:.1f} ms under the profiler; self time per solve:")
+    for row in record['ops']:
+        print(f"  {row['op']:<36} {row['calls']:8.0f} calls {row['self_ms']:9.2f} ms")
+    print(f"  {'(all other operators)':<36} {'':>14} {record['other_ops_ms']:9.2f} ms")
 
 
 def default_kernels(device: str) -> list[str]:
@@ -153,6 +191,8 @@ def main(argv: list[str] | None = None) -> int:
     sp.add_argument('--kernel', nargs='+', choices=fused.KERNELS, default=None,
                     help='energy evaluation (default: eager, and fused where the compiled kernel serves the device)')
     sp.add_argument('--json', type=str, default=None)
+    sp.add_argument('--breakdown', type=int, nargs=2, metavar=('INSTANCES', 'POINTS'), default=None,
+                    help='also profile one solve of this size per kernel: self time of the top operators')
     extensions = _extensions()
     for module in extensions.values():
         module.add_parsers(sub)
@@ -163,9 +203,14 @@ def main(argv: list[str] | None = None) -> int:
         for device in devices:
             floor = streaming_floor_ms(device)
             print(f'{device}: streaming floor (10 x sum of 16x20000x16 float32): {floor:.2f} ms  threads={torch.get_num_threads()}')
-            for kernel in args.kernel or default_kernels(device):
+            kernels = args.kernel or default_kernels(device)
+            for kernel in kernels:
                 records += bench_solver(args.instances, args.points, args.iterations, device, kernel=kernel)
             records.append({'device': device, 'floor_ms': floor})
+            if args.breakdown:
+                for kernel in kernels:
+                    records.append({'breakdown': solver_breakdown(*args.breakdown, args.iterations, device, kernel)})
+                    print_breakdown(records[-1]['breakdown'])
         if args.json:
             with open(args.json, 'w') as fh:
                 json.dump(records, fh, indent=2)

@@ -200,7 +200,9 @@ def available(kernel: str, dtype: torch.dtype, device: torch.device) -> bool:
 
 
 def _run(fn, problem: ctypes.Structure, bounds: torch.Tensor, out: torch.Tensor) -> None:
-    if fn(ctypes.byref(problem), bounds.data_ptr(), bounds.numel() - 1, out.data_ptr()) != 0:
+    with torch.profiler.record_function('drisf_kernel'):  # named in profiles (drisf-bench solver --breakdown)
+        code = fn(ctypes.byref(problem), bounds.data_ptr(), bounds.numel() - 1, out.data_ptr())
+    if code != 0:
         raise MemoryError('the fused energy kernel could not allocate its scratch memory')
 
 
