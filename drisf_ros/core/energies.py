@@ -602,7 +602,7 @@ class _CovarianceSums:
         if recording:
             scaled = jtr * kappa[:, None]
         else:  # into a reused buffer: a fresh (K, 6, C) tensor costs three times as much here
-            scaled = torch.mul(jtr, kappa[:, None], out=ev._buffer('kappa_score', jtr.shape, jtr))
+            scaled = torch.mul(jtr, kappa[:, None], out=ev._buffer(term.name + '_kappa_score', jtr.shape, jtr))
         self.curvature = self.curvature + segment_sum(torch.bmm(scaled, jtr.transpose(1, 2)), instance, b)
         covers_all = jtr.shape == self.shape
         if recording:
