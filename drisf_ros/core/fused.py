@@ -16,7 +16,8 @@ float32/float64 and no gradient is recorded, and falls back to eager torch other
 warning saying why, when the compiler is missing or fails); ``'fused'`` raises instead of falling
 back; ``'eager'`` never uses it. The environment variable ``DRISF_KERNEL`` overrides ``'auto'``
 (e.g. ``DRISF_KERNEL=eager``); ``DRISF_KERNEL_CACHE`` moves the cache (default
-``$XDG_CACHE_HOME/drisf_ros`` or ``~/.cache/drisf_ros``).
+``$XDG_CACHE_HOME/drisf_ros`` or ``~/.cache/drisf_ros``), where each new build deletes the
+builds older than 30 days.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ import shutil
 import subprocess
 import tempfile
 import threading
+import time
 import warnings
 from pathlib import Path
 
@@ -127,7 +129,23 @@ def _compile(compiler: str, double: bool) -> Path:
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+    _prune(target)
     return target
+
+
+# A new build removes the builds made more than this long ago (other source versions, compilers
+# or CPUs); one still in use elsewhere is simply rebuilt there on its next start.
+PRUNE_AFTER_S = 30 * 24 * 3600
+
+
+def _prune(keep: Path) -> None:
+    now = time.time()
+    for old in keep.parent.glob('fused_energies_*.so'):
+        try:
+            if old != keep and now - old.stat().st_mtime > PRUNE_AFTER_S:
+                old.unlink()
+        except OSError:
+            pass  # another process pruned it, or the cache is shared read-only: not our business
 
 
 _libraries: dict[bool, ctypes.CDLL | KernelUnavailable] = {}

@@ -1,5 +1,7 @@
 """The compiled energy kernel (core/fused.py) against the eager torch evaluator it replaces."""
 
+import os
+import time
 import warnings
 from dataclasses import replace
 
@@ -235,6 +237,21 @@ def test_the_build_is_cached_per_source_and_machine(monkeypatch, tmp_path):
     monkeypatch.setattr(fused, '_libraries', {})
     fused.library()
     assert [p.stat().st_mtime_ns for p in tmp_path.glob('*.so')] == [stamp]
+
+
+def test_a_new_build_removes_builds_older_than_thirty_days(monkeypatch, tmp_path):
+    monkeypatch.setattr(fused, '_libraries', {})
+    monkeypatch.setenv('DRISF_KERNEL_CACHE', str(tmp_path))
+    old, recent, other = (tmp_path / name for name in ('fused_energies_f64_0123456789abcdef.so',
+                                                        'fused_energies_f32_fedcba9876543210.so', 'notes.txt'))
+    for path in (old, recent, other):
+        path.write_bytes(b'')
+    month_ago = time.time() - 31 * 24 * 3600
+    for path in (old, other):
+        os.utime(path, (month_ago, month_ago))
+    fused.library()
+    assert not old.exists() and recent.exists() and other.exists()
+    assert len(list(tmp_path.glob('fused_energies_f32_*.so'))) == 2  # the new build and the recent one
 
 
 def test_the_solver_config_carries_the_kernel_to_every_evaluation(monkeypatch):
