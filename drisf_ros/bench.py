@@ -10,7 +10,9 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
 import sys
 import time
 from dataclasses import replace
@@ -127,6 +129,20 @@ def bench_solver(instances: list[int], points: list[int], iterations: int, devic
     return records
 
 
+@contextlib.contextmanager
+def _quiet_stderr():
+    """File descriptor 2 to /dev/null for the duration (C++ logging bypasses sys.stderr)."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, 'w') as null:
+            os.dup2(null.fileno(), 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
 def solver_breakdown(n_inst: int, n_pts: int, iterations: int, device: str, kernel: str, *, top: int = 12,
                      repeats: int = 3) -> dict:
     """Self CPU time per solve of the top operators (torch.profiler), the compiled kernel's calls
@@ -135,14 +151,17 @@ def solver_breakdown(n_inst: int, n_pts: int, iterations: int, device: str, kern
 
     prob, init, alpha, weights, active = _solver_case(n_inst, n_pts, device)
     config = GaussNewtonConfig(max_iterations=iterations, fixed_iterations=True, kernel=kernel)
-    with profile():  # warm-up: buffers, the kernel's build, the profiler's own first-use cost
-        solve(prob, init, alpha, weights, active, config)
-    t = time.perf_counter()
-    with profile() as prof:
-        for _ in range(repeats):
+    for runs in (1, repeats):  # the first: warm-up (buffers, the kernel's build, the profiler's first use)
+        prof = profile()
+        with _quiet_stderr():  # torch's profiler logs its own start and stop there
+            prof.start()
+        t = time.perf_counter()
+        for _ in range(runs):
             solve(prob, init, alpha, weights, active, config)
         _sync(device)
-    wall_ms = (time.perf_counter() - t) * 1e3 / repeats
+        wall_ms = (time.perf_counter() - t) * 1e3 / runs
+        with _quiet_stderr():
+            prof.stop()
     ops = sorted(prof.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)
     rows = [{'op': e.key, 'calls': e.count / repeats, 'self_ms': e.self_cpu_time_total / 1e3 / repeats} for e in ops]
     return {'device': device, 'kernel': kernel, 'instances': n_inst, 'points': n_pts, 'iterations': iterations,
