@@ -112,9 +112,11 @@ def dense_scene_flow(
     motions = solution.motions.to(dtype)
     u, v = pixel_grid(h, w, dtype, device)
     x0, ok0 = backproject(camera, u, v, disparity0)
-    rot = motions[row][..., :3, :3]
-    trans = motions[row][..., :3, 3]
-    x1 = (rot @ x0[..., None])[..., 0] + trans
+    # Each pixel's [R | t] rows gathered once, (H, W, 3, 4), applied by three multiply-adds
+    # (a per-pixel 3x3 matmul over two (H, W, 4, 4) gathers took twice as long).
+    rt = motions[:, :3, :].reshape(-1, 12)[row].view(h, w, 3, 4)
+    x1 = torch.addcmul(rt[..., 3], rt[..., 0], x0[..., 0:1])
+    x1 = x1.addcmul(rt[..., 1], x0[..., 1:2]).addcmul(rt[..., 2], x0[..., 2:3])
     z1 = x1[..., 2]
     front = z1 > MIN_DEPTH
     zs = torch.where(front, z1, torch.ones_like(z1))
