@@ -189,17 +189,10 @@ class _Term:
     instance: torch.Tensor  # (K_t,) instance index of each chunk
     lam: torch.Tensor  # (K_t, 1) term weight of each chunk
     sqrt_scale: torch.Tensor  # (K_t, C) sqrt(2 alpha lambda) on usable points, 0 elsewhere
+    usable: torch.Tensor  # (K_t, C) bool: the points the term can use (sqrt_scale > 0)
     data: dict  # term-specific static rows
     layout: _Layout
     _log_scale: torch.Tensor | None = None
-    _usable: torch.Tensor | None = None
-
-    @property
-    def usable(self) -> torch.Tensor:
-        """sqrt_scale > 0: the points the term can use (static; the covariance needs it)."""
-        if self._usable is None:
-            self._usable = self.sqrt_scale > 0
-        return self._usable
 
     @property
     def log_scale(self) -> torch.Tensor:
@@ -399,8 +392,9 @@ class EnergyEvaluator:
         take = slice(int(chunks[0]), int(chunks[0]) + k) if int(chunks[-1] - chunks[0]) + 1 == k else chunks
         lam_t = lam[chunks][:, None]
         scale = torch.sqrt(2 * self.robust.alpha * lam_t)
-        sqrt_scale = torch.where(usable[chunks], scale, torch.zeros_like(scale))
-        return _Term(name, chunks, take, self.chunk_instance[chunks], lam_t, sqrt_scale, {}, layout)
+        usable_t = usable[chunks]
+        sqrt_scale = torch.where(usable_t, scale, torch.zeros_like(scale))
+        return _Term(name, chunks, take, self.chunk_instance[chunks], lam_t, sqrt_scale, usable_t, {}, layout)
 
     def _buffer(self, name: str, shape: tuple, like: torch.Tensor) -> torch.Tensor:
         """A scratch tensor reused across evaluations (only when no gradient is recorded)."""
