@@ -72,6 +72,7 @@ class SceneFlowResult:
     valid: np.ndarray
     instances: np.ndarray
     motion_source: np.ndarray
+    raw_kept: np.ndarray
     ego: EgoMotion
     objects: list[ObjectMotion]
     statuses: list[InstanceStatus]
@@ -260,6 +261,7 @@ class SceneFlowPipeline:
             valid=arr(dense.valid),
             instances=arr(dense.instances).astype(np.int32),
             motion_source=arr(dense.motion_source).astype(np.int32),
+            raw_kept=arr(dense.raw_kept),
             ego=_to_cpu64(ego),
             objects=[_to_cpu64(o) for o in objects],
             statuses=solution.statuses,

@@ -36,6 +36,8 @@ class DenseSceneFlow:
     axes, ego motion included, KITTI semantics); instances: the instance map used (int).
     ``motion_source`` (H, W) int: the instance whose motion each pixel took (a failed object
     takes the background's, as the paper does for a missed object; -1 where none).
+    ``raw_kept`` (H, W) bool: pixels whose outputs are the raw cues (D0, D1 warped by the flow,
+    the flow) because their instance's single rigid motion does not explain them.
     """
 
     disparity0: torch.Tensor
@@ -45,6 +47,7 @@ class DenseSceneFlow:
     valid: torch.Tensor
     instances: torch.Tensor
     motion_source: torch.Tensor
+    raw_kept: torch.Tensor
 
 
 @dataclass
@@ -132,6 +135,7 @@ def dense_scene_flow(
         valid=valid,
         instances=instance_map,
         motion_source=source_id,
+        raw_kept=torch.zeros_like(valid),
     )
 
 

@@ -315,7 +315,8 @@ class TrajectoryPipeline:
             stamp0=frame0.stamp, stamp1=frame1.stamp, camera=frame0.camera,
             disparity0=np.full((h, w), 8.0, np.float32), disparity_warp=np.full((h, w), 8.5, np.float32),
             flow_rigid=np.zeros((h, w, 2), np.float32), scene_flow=nan3, valid=np.zeros((h, w), bool),
-            instances=np.zeros((h, w), np.int32), motion_source=np.zeros((h, w), np.int32), ego=ego, objects=[],
+            instances=np.zeros((h, w), np.int32), motion_source=np.zeros((h, w), np.int32),
+            raw_kept=np.zeros((h, w), bool), ego=ego, objects=[],
             statuses=[status], cues=None, timings_ms={'total': self.delay * 1e3}, providers=dict(self.providers),
         )
 
