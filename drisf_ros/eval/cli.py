@@ -1,7 +1,9 @@
-"""`drisf-eval`: run the pipeline over KITTI Scene Flow frames, synthetic frames or an odometry sequence.
+"""`drisf-eval`: run the pipeline over KITTI Scene Flow 2015 or Stereo/Flow 2012 frames, synthetic frames
+or an odometry sequence.
 
     drisf-eval kitti ROOT --out DIR [--stereo P] [--flow P] [--instances P] [--frames ID ...]
                                     [--scale S] [--device D]
+    drisf-eval kitti2012 ROOT --out DIR [same options as kitti]     (D1 and Fl only: static scenes)
     drisf-eval synthetic --out DIR [--frames N] [--size WxH] [--seed K] [--stereo P] ...
     drisf-eval odometry SEQ --out DIR [--frames N] [--scale S] [--stereo P]
 
@@ -68,6 +70,10 @@ def build_parser() -> argparse.ArgumentParser:
     pk.add_argument('root', help='KITTI Scene Flow folder (holding training/ or image_2/ directly)')
     pk.add_argument('--frames', nargs='+', default=None, metavar='ID', help='frame ids (default: all)')
     _common(pk, pictures=True)
+    p12 = sub.add_parser('kitti2012', help='KITTI Stereo/Flow 2012 frames (grey, static scenes): D1 and Fl, result PNGs, pictures, report')
+    p12.add_argument('root', help='KITTI 2012 folder (holding training/ or image_0/ directly)')
+    p12.add_argument('--frames', nargs='+', default=None, metavar='ID', help='frame ids (default: all)')
+    _common(p12, pictures=True)
     ps = sub.add_parser('synthetic', help='synthetic sequence with exact GT: KITTI metrics plus instance-level figures')
     ps.add_argument('--frames', type=int, default=4, help='number of consecutive pairs')
     ps.add_argument('--size', type=_size, default=(320, 96), help='image size WxH (default 320x96)')
@@ -103,7 +109,14 @@ def _print_summary(summary: dict, out: str) -> None:
     from drisf_ros.eval import report
 
     raw, drisf = summary.get('raw', {}), summary.get('drisf', {})
-    print(report.before_after_table(raw, drisf))
+    split = any(k.endswith(('-bg', '-fg')) for k in drisf)
+    print(report.before_after_table(raw, drisf, keys=report.SPLIT_KEYS if split else report.BEFORE_AFTER_KEYS))
+    per_frame = report.frame_split_table(summary.get('frames', []))
+    if per_frame:
+        print('per frame (outliers %, occ GT):')
+        print(per_frame)
+    if summary.get('instance_quality'):
+        print(report.instance_quality_line(summary['instance_quality']))
     for note in summary.get('notes', []):
         print(f'note: {note}')
     print(f'wrote {out}/summary.json, {out}/report.md, {out}/frames.csv, {out}/pictures/')
@@ -116,9 +129,10 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         config = pipeline_config(args)
-        if args.command == 'kitti':
-            summary = run.run_kitti(args.root, args.out, config, frames=args.frames,
-                                    pictures=not args.no_pictures, progress=not args.quiet)
+        if args.command in ('kitti', 'kitti2012'):
+            runner = run.run_kitti if args.command == 'kitti' else run.run_kitti2012
+            summary = runner(args.root, args.out, config, frames=args.frames,
+                             pictures=not args.no_pictures, progress=not args.quiet)
             _print_summary(summary, args.out)
         elif args.command == 'synthetic':
             w, h = args.size

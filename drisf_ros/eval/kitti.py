@@ -1,4 +1,4 @@
-"""KITTI Scene Flow 2015 layout, calibration and the devkit's PNG encodings.
+"""KITTI Scene Flow 2015 and Stereo/Flow 2012 layouts, calibration and the devkit's PNG encodings.
 
 Layout (``ROOT/training/`` or ``ROOT`` itself when it holds ``image_2``)::
 
@@ -10,7 +10,16 @@ Layout (``ROOT/training/`` or ``ROOT`` itself when it holds ``image_2``)::
     flow_occ, flow_noc /<id>_10.png              GT optical flow t0 -> t1 (optional)
     obj_map/<id>_10.png                          0 = background, > 0 = object (optional)
 
-Encodings (devkit ``io_disp.h`` / ``io_flow.h``):
+KITTI Stereo/Flow 2012 (``ROOT/training/`` or ``ROOT``; static scenes, so no D2 / SF ground truth
+and no obj_map; ``load_frame_2012`` maps its folders to the 2015 keys of ``KittiFrame.gt``)::
+
+    image_0/<id>_10.png, image_0/<id>_11.png     left grey at t0, t1      (required)
+    image_1/<id>_10.png, image_1/<id>_11.png     right grey at t0, t1     (required)
+    calib/<id>.txt                               P0, P1                   (required)
+    disp_occ, disp_noc /<id>_10.png              GT disparity at t0       (optional; gt 'disp_occ_0', 'disp_noc_0')
+    flow_occ, flow_noc /<id>_10.png              GT optical flow t0 -> t1 (optional)
+
+Encodings (devkit ``io_disp.h`` / ``io_flow.h``, the same in both):
 - disparity: 1 x uint16, d = value / 256, 0 = invalid.
 - flow: 3 x uint16 (PNG order R, G, B = u, v, valid; OpenCV reads B, G, R):
   u = (R - 2^15) / 64, v = (G - 2^15) / 64, valid = B > 0.
@@ -35,6 +44,8 @@ DISP_GT_KEYS = ('disp_occ_0', 'disp_noc_0', 'disp_occ_1', 'disp_noc_1')
 FLOW_GT_KEYS = ('flow_occ', 'flow_noc')
 GT_KEYS = DISP_GT_KEYS + FLOW_GT_KEYS
 OBJ_MAP_KEY = 'obj_map'
+# KITTI 2012 ground-truth folder -> the KittiFrame.gt key it fills (its D1 and Fl GT; no D2).
+GT_FOLDERS_2012 = {'disp_occ_0': 'disp_occ', 'disp_noc_0': 'disp_noc', 'flow_occ': 'flow_occ', 'flow_noc': 'flow_noc'}
 
 # Fixed-point scales of the devkit encodings.
 DISP_SCALE = 256.0
@@ -55,9 +66,9 @@ Valued = tuple[np.ndarray, np.ndarray]  # (values, valid mask)
 
 @dataclass
 class KittiFrame:
-    """One KITTI Scene Flow 2015 frame.
+    """One KITTI Scene Flow 2015 (or Stereo/Flow 2012) frame.
 
-    Images are (H, W, 3) RGB uint8. ``gt`` maps each ground-truth folder that exists
+    Images are (H, W, 3) RGB uint8 (2015) or (H, W) grey uint8 (2012). ``gt`` maps each ground-truth folder that exists
     (``disp_occ_0``, ``disp_noc_0``, ``disp_occ_1``, ``disp_noc_1``, ``flow_occ``, ``flow_noc``)
     to ``(values, valid)``: disparity (H, W) float32 px, flow (H, W, 2) float32 px (u, v);
     valid (H, W) bool. ``obj_map`` is (H, W) int32 (0 = background) or None. ``missing`` names
@@ -84,49 +95,65 @@ class KittiFrame:
 # ---------------------------------------------------------------- layout
 
 
-def resolve_root(root: str | Path, split: str = 'training') -> Path:
-    """``root/<split>`` when it exists, else ``root`` itself when it holds ``image_2``."""
+def resolve_root(root: str | Path, split: str = 'training', *, images: str = 'image_2') -> Path:
+    """``root/<split>`` when it exists, else ``root`` itself when it holds ``images`` (the left image folder)."""
     root = Path(root)
-    if (root / split / 'image_2').is_dir():
+    if (root / split / images).is_dir():
         return root / split
-    if (root / 'image_2').is_dir():
+    if (root / images).is_dir():
         return root
-    msg = f'{root} is not a KITTI Scene Flow folder: neither {root / split / "image_2"} nor {root / "image_2"} exists'
+    what = 'KITTI Scene Flow' if images == 'image_2' else 'KITTI Stereo/Flow 2012'
+    msg = f'{root} is not a {what} folder: neither {root / split / images} nor {root / images} exists'
     raise KittiError(msg)
 
 
-def list_frames(root: str | Path, split: str = 'training') -> list[str]:
-    """Sorted frame ids (e.g. ``'000002'``) that have ``image_2/<id>_10.png``."""
-    base = resolve_root(root, split)
-    return sorted(p.name[: -len('_10.png')] for p in (base / 'image_2').glob('*_10.png'))
+def list_frames(root: str | Path, split: str = 'training', *, images: str = 'image_2') -> list[str]:
+    """Sorted frame ids (e.g. ``'000002'``) that have ``<images>/<id>_10.png`` (2012: ``images='image_0'``)."""
+    base = resolve_root(root, split, images=images)
+    return sorted(p.name[: -len('_10.png')] for p in (base / images).glob('*_10.png'))
 
 
-def load_frame(root: str | Path, frame_id: str, split: str = 'training') -> KittiFrame:
-    """Read the four images, the calibration and whatever ground truth exists for one frame."""
-    base = resolve_root(root, split)
-    left0 = read_image(base / 'image_2' / f'{frame_id}_10.png')
-    right0 = read_image(base / 'image_3' / f'{frame_id}_10.png')
-    left1 = read_image(base / 'image_2' / f'{frame_id}_11.png')
-    right1 = read_image(base / 'image_3' / f'{frame_id}_11.png')
-    h, w = left0.shape[:2]
-    for name, img in (('image_3 t0', right0), ('image_2 t1', left1), ('image_3 t1', right1)):
+def list_frames_2012(root: str | Path, split: str = 'training') -> list[str]:
+    """Sorted frame ids of a KITTI Stereo/Flow 2012 folder (``image_0/<id>_10.png``)."""
+    return list_frames(root, split, images='image_0')
+
+
+def _read_images(base: Path, frame_id: str, left: str, right: str, grey: bool) -> list[np.ndarray]:
+    """[left t0, right t0, left t1, right t1] of one frame, all of one size."""
+    read = read_grey_image if grey else read_image
+    imgs = [read(base / folder / f'{frame_id}_{t}.png') for t in ('10', '11') for folder in (left, right)]
+    h, w = imgs[0].shape[:2]
+    for (folder, t), img in zip(((right, 't0'), (left, 't1'), (right, 't1')), imgs[1:], strict=True):
         if img.shape[:2] != (h, w):
-            msg = f'frame {frame_id}: {name} is {img.shape[1]}x{img.shape[0]} but image_2 t0 is {w}x{h}'
+            msg = f'frame {frame_id}: {folder} {t} is {img.shape[1]}x{img.shape[0]} but {left} t0 is {w}x{h}'
             raise KittiError(msg)
-    camera = read_calib(base / 'calib_cam_to_cam' / f'{frame_id}.txt', image_size=(w, h))
+    return [imgs[0], imgs[1], imgs[2], imgs[3]]
 
+
+def _read_ground_truth(base: Path, frame_id: str, folders: dict[str, str], shape: tuple[int, int]) -> tuple[dict[str, Valued], list[str]]:
+    """{gt key: folder} -> (gt of the folders that exist, the keys whose folder is absent)."""
     gt: dict[str, Valued] = {}
     missing: list[str] = []
-    for key in GT_KEYS:
-        folder = base / key
+    for key, name in folders.items():
+        folder = base / name
         if not folder.is_dir():
             missing.append(key)
             continue
         path = folder / f'{frame_id}_10.png'
         gt[key] = read_disparity_png(path) if key in DISP_GT_KEYS else read_flow_png(path)
-        if gt[key][1].shape != (h, w):
-            msg = f'{path} is {gt[key][1].shape[1]}x{gt[key][1].shape[0]} but the images are {w}x{h}'
+        if gt[key][1].shape != shape:
+            msg = f'{path} is {gt[key][1].shape[1]}x{gt[key][1].shape[0]} but the images are {shape[1]}x{shape[0]}'
             raise KittiError(msg)
+    return gt, missing
+
+
+def load_frame(root: str | Path, frame_id: str, split: str = 'training') -> KittiFrame:
+    """Read the four images, the calibration and whatever ground truth exists for one frame."""
+    base = resolve_root(root, split)
+    left0, right0, left1, right1 = _read_images(base, frame_id, 'image_2', 'image_3', grey=False)
+    h, w = left0.shape[:2]
+    camera = read_calib(base / 'calib_cam_to_cam' / f'{frame_id}.txt', image_size=(w, h))
+    gt, missing = _read_ground_truth(base, frame_id, {k: k for k in GT_KEYS}, (h, w))
     obj_map = None
     if (base / OBJ_MAP_KEY).is_dir():
         obj_map = read_obj_map(base / OBJ_MAP_KEY / f'{frame_id}_10.png')
@@ -136,6 +163,20 @@ def load_frame(root: str | Path, frame_id: str, split: str = 'training') -> Kitt
     else:
         missing.append(OBJ_MAP_KEY)
     return KittiFrame(frame_id, left0, right0, left1, right1, camera, gt, obj_map, missing)
+
+
+def load_frame_2012(root: str | Path, frame_id: str, split: str = 'training') -> KittiFrame:
+    """One KITTI Stereo/Flow 2012 frame: grey images, ``calib/<id>.txt`` (P0, P1), the D1 / Fl ground truth.
+
+    ``gt`` uses the 2015 keys (``disp_occ_0``, ``disp_noc_0``, ``flow_occ``, ``flow_noc``);
+    ``missing`` lists only those of them whose folder is absent (2012 has no D2 GT or obj_map by design).
+    """
+    base = resolve_root(root, split, images='image_0')
+    left0, right0, left1, right1 = _read_images(base, frame_id, 'image_0', 'image_1', grey=True)
+    h, w = left0.shape[:2]
+    camera = read_calib_2012(base / 'calib' / f'{frame_id}.txt', image_size=(w, h))
+    gt, missing = _read_ground_truth(base, frame_id, GT_FOLDERS_2012, (h, w))
+    return KittiFrame(frame_id, left0, right0, left1, right1, camera, gt, None, missing)
 
 
 # ---------------------------------------------------------------- calibration
@@ -195,22 +236,30 @@ def stereo_camera_from_projections(
     )
 
 
-def read_calib(path: str | Path, image_size: tuple[int, int] | None = None) -> StereoCamera:
+def read_calib(path: str | Path, image_size: tuple[int, int] | None = None, *,
+               keys: tuple[str, str] = ('P_rect_02', 'P_rect_03')) -> StereoCamera:
     """``calib_cam_to_cam/<id>.txt`` -> StereoCamera of the rectified pair (image_2, image_3).
 
-    ``image_size`` = (width, height) of the images; when None, ``S_rect_02`` gives it.
+    ``image_size`` = (width, height) of the images; when None, ``S_rect_02`` gives it. ``keys``:
+    the (left, right) projection lines (2012: ``('P0', 'P1')``, see ``read_calib_2012``).
     """
     path = Path(path)
     values = read_key_values(path)
-    p2 = _projection(values, 'P_rect_02', path)
-    p3 = _projection(values, 'P_rect_03', path)
+    p_left = _projection(values, keys[0], path)
+    p_right = _projection(values, keys[1], path)
     if image_size is None:
         size = values.get('S_rect_02')
         if size is None or size.size != 2:
             msg = f'{path} has no S_rect_02 line and no image size was given'
             raise KittiError(msg)
         image_size = (int(round(size[0])), int(round(size[1])))
-    return stereo_camera_from_projections(p2, p3, image_size[0], image_size[1], source=str(path))
+    return stereo_camera_from_projections(p_left, p_right, image_size[0], image_size[1], source=str(path))
+
+
+def read_calib_2012(path: str | Path, image_size: tuple[int, int]) -> StereoCamera:
+    """KITTI 2012 ``calib/<id>.txt`` -> StereoCamera of (image_0, image_1): fx = P0[0,0], cx = P0[0,2],
+    fy = P0[1,1], cy = P0[1,2], baseline = (P0[0,3] - P1[0,3]) / fx (= -P1[0,3] / P1[0,0], P0[0,3] = 0)."""
+    return read_calib(path, image_size, keys=('P0', 'P1'))
 
 
 # ---------------------------------------------------------------- images and PNG codecs
@@ -231,6 +280,11 @@ def read_image(path: str | Path) -> np.ndarray:
     """A KITTI colour image -> (H, W, 3) RGB uint8."""
     bgr = _imread(Path(path), cv2.IMREAD_COLOR)
     return np.ascontiguousarray(bgr[..., ::-1])
+
+
+def read_grey_image(path: str | Path) -> np.ndarray:
+    """A KITTI grey image (2012 ``image_0`` / ``image_1``) -> (H, W) uint8 (colour files are converted)."""
+    return _imread(Path(path), cv2.IMREAD_GRAYSCALE)
 
 
 def encode_disparity(disp: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:

@@ -15,6 +15,8 @@ from drisf_ros.eval.metrics import METRICS, REGIONS
 
 METRIC_NAMES = {'D1': 'Disparity 1', 'D2': 'Disparity 2', 'Fl': 'Optical flow', 'SF': 'Scene flow'}
 BEFORE_AFTER_KEYS = ('D1-all', 'D2-all', 'Fl-all', 'SF-all')
+# The same with the background / foreground splits (obj_map), Table 1 order.
+SPLIT_KEYS = tuple(f'{m}-{r}' for m in METRICS for r in REGIONS)
 
 # Paper Table 1: KITTI Scene Flow 2015 *test set*, official server (D1, D2, Fl, SF x bg, fg, all).
 PAPER_TABLE1_TEST = {
@@ -41,6 +43,10 @@ def fmt(value: Any, digits: int = 2) -> str:
 
 
 def dataset_label(dataset: str) -> str:
+    if dataset.startswith('kitti2012-training'):
+        return 'KITTI Stereo/Flow 2012 training frames'
+    if dataset.startswith('kitti2012'):
+        return 'KITTI Stereo/Flow 2012 frames'
     if dataset.startswith('kitti-training'):
         return 'KITTI Scene Flow 2015 training frames'
     if dataset.startswith('kitti'):
@@ -51,13 +57,16 @@ def dataset_label(dataset: str) -> str:
 
 
 def method_label(method: str, config: Mapping[str, Any]) -> str:
-    """'raw cues (sgbm + dis, D2 = D1 warped by the flow)' / 'DRISF (sgbm + dis + proposals)'."""
+    """'raw cues (sgbm + dis, D2 = D1 warped by the flow)' / 'DRISF (sgbm + dis + proposals)'; with
+    ' [psmnet trained on these frames]' appended when the config's ``trained_on_eval_frames`` says so."""
     stereo, flow, inst = config.get('stereo', '?'), config.get('flow', '?'), config.get('instances', '?')
+    trained = [c.split('=', 1)[-1] for c in config.get('trained_on_eval_frames') or []]
+    mark = f" [{', '.join(trained)} trained on these frames]" if trained else ''
     if method == 'raw':
-        return f'raw cues ({stereo} + {flow}; D2 = t1 disparity warped by the flow)'
+        return f'raw cues ({stereo} + {flow}; D2 = t1 disparity warped by the flow){mark}'
     if method == 'raw_masked':
-        return f'raw cues, {flow} validity mask applied (holes filled by the devkit)'
-    return f'DRISF ({stereo} + {flow} + {inst})'
+        return f'raw cues, {flow} validity mask applied (holes filled by the devkit){mark}'
+    return f'DRISF ({stereo} + {flow} + {inst}){mark}'
 
 
 def available_columns(rows: Sequence[Mapping[str, float]], prefix: str = '') -> list[tuple[str, str]]:
@@ -117,7 +126,11 @@ def notes_for(summary: Mapping[str, Any]) -> list[str]:
     """What could not be measured and why, and the caveats a reader needs."""
     notes = []
     missing = summary.get('missing', {})
-    if summary.get('frames_without_obj_map'):
+    dataset = str(summary.get('dataset', ''))
+    if dataset.startswith('kitti2012'):
+        notes.append('KITTI Stereo/Flow 2012 scenes are static (everything moves with the camera): there is no D2 / SF '
+                     'ground truth and no obj_map, so only D1 and Fl (-all) are scored.')
+    elif summary.get('frames_without_obj_map'):
         n = len(summary['frames_without_obj_map'])
         notes.append(f'No obj_map for {n} frame(s) ({", ".join(summary["frames_without_obj_map"])}): foreground / '
                      'background splits cannot be computed, so only the -all metrics are given.')
@@ -129,13 +142,37 @@ def notes_for(summary: Mapping[str, Any]) -> list[str]:
     if summary.get('frames_without_gt'):
         notes.append(f'No ground truth at all for {len(summary["frames_without_gt"])} frame(s): only result PNGs and timings.')
     cfg = summary.get('config', {})
-    if str(summary.get('dataset', '')).startswith('kitti') and cfg.get('stereo') == 'psmnet':
-        notes.append('PSM-Net\'s KITTI 2015 checkpoint was fine-tuned on the KITTI 2015 training images: its D1 '
-                     'on these frames is optimistic.')
+    line = trained_line(summary)
+    if line:
+        notes.append(line)
     if cfg.get('processing_scale', 1.0) != 1.0:
         notes.append(f'Processed at scale {cfg["processing_scale"]}; outputs were resampled to the full grid '
                      '(disparity and flow rescaled) before scoring.')
     return notes
+
+
+def trained_cues(summary: Mapping[str, Any]) -> list[str]:
+    """'role=provider' of the cues trained on the evaluated frames: the config's ``trained_on_eval_frames``;
+    for an older summary without it, PSM-Net stereo on KITTI 2015 frames."""
+    cfg = summary.get('config', {})
+    if 'trained_on_eval_frames' in cfg:
+        return list(cfg['trained_on_eval_frames'] or [])
+    if str(summary.get('dataset', '')).startswith('kitti-') and cfg.get('stereo') == 'psmnet':
+        return ['stereo=psmnet']
+    return []
+
+
+def trained_line(summary: Mapping[str, Any]) -> str:
+    """The sentence saying which cues were trained on the evaluated frames ('' when none, off KITTI 2015)."""
+    cues = trained_cues(summary)
+    dataset = str(summary.get('dataset', ''))
+    if cues:
+        what = ', '.join(f"{c.split('=', 1)[0]} `{c.split('=', 1)[-1]}`" for c in cues)
+        return (f'Trained on the evaluated frames: {what} (checkpoint fine-tuned on the KITTI 2015 training images); '
+                'figures involving it (its D1 / Fl, and what DRISF builds on them) are optimistic.')
+    if dataset.startswith('kitti-training'):
+        return 'No cue was trained on the evaluated frames (trained_on_eval_frames is empty).'
+    return ''
 
 
 def _frame_table(frames: Sequence[Mapping[str, Any]]) -> str:
@@ -152,6 +189,50 @@ def _frame_table(frames: Sequence[Mapping[str, Any]]) -> str:
         cells += [fmt(None if t is None else t / 1e3, 1), str(f.get('instances', 'n/a')), 'ok' if f.get('ego_ok') else 'FAILED']
         lines.append(f"| {f['frame_id']} | " + ' | '.join(cells) + ' |')
     return '\n'.join(lines) + '\n'
+
+
+def frame_split_table(frames: Sequence[Mapping[str, Any]], *, labels: Mapping[str, str] | None = None) -> str:
+    """Per frame and method (raw cues, DRISF), D1/D2/Fl/SF x bg/fg/all (those the frames have), outliers %.
+    '' when no frame has a -bg / -fg figure."""
+    if not any(k.endswith(('-bg', '-fg')) for f in frames for k in f.get('drisf', {})):
+        return ''
+    labels = labels or {'raw': 'raw cues', 'drisf': 'DRISF'}
+    rows = {f"{f['frame_id']} {labels[m]}": f.get(m, {}) for f in frames for m in ('raw', 'drisf')}
+    return table1(rows)
+
+
+def instance_quality_section(summary: Mapping[str, Any]) -> str:
+    """Instances vs the obj_map's objects (``run.instance_quality``): per object, per frame, pooled. '' when absent."""
+    q = summary.get('instance_quality')
+    if not q:
+        return ''
+    frames = [f for f in summary.get('frames', []) if 'instance_quality' in f]
+    lines = ['## Instance quality (predicted instances vs the obj_map objects)', '',
+             'Per ground-truth object k (obj_map == k): its pixels, the best IoU of any predicted instance with it '
+             '(instances resampled to the input grid by nearest neighbour) and that instance\'s id, and the one-to-one '
+             'match at IoU >= 0.5. Foreground = obj_map > 0: the share of its pixels in the background instance '
+             '(id 0), and the share that kept the raw cues (`raw_kept`).', '',
+             '| Frame | object | pixels | best IoU | best instance | matched |', '|---|---:|---:|---:|---:|---:|']
+    for f in frames:
+        for o in f['instance_quality']['objects']:
+            lines.append(f"| {f['frame_id']} | {o['gt_id']} | {o['pixels']} | {fmt(o['best_iou'], 3)} | "
+                         f"{'none' if o['best_id'] is None else o['best_id']} | {'none' if o['matched_id'] is None else o['matched_id']} |")
+    lines += ['', '| Frame | foreground pixels | in background instance [%] | kept raw cues [%] |', '|---|---:|---:|---:|']
+    for f in frames:
+        fq = f['instance_quality']
+        lines.append(f"| {f['frame_id']} | {fq['fg_pixels']} | {fmt(fq['fg_background_share'], 1)} | {fmt(fq['fg_raw_kept_share'], 1)} |")
+    lines.append(f"| pooled ({q['frames']} frames, pixel-weighted) | {q['fg_pixels']} | {fmt(q['fg_background_share'], 1)} | "
+                 f"{fmt(q['fg_raw_kept_share'], 1)} |")
+    lines += ['', f"Pooled: {q['objects']} object(s), mean best IoU {fmt(q['mean_best_iou'], 3)}, "
+              f"matched at IoU >= 0.5: {fmt(q['matched'], 1)} %.", '']
+    return '\n'.join(lines)
+
+
+def instance_quality_line(q: Mapping[str, Any]) -> str:
+    """One line of the pooled instance quality for the terminal."""
+    return (f"instances vs obj_map: {q['objects']} object(s), mean best IoU {fmt(q['mean_best_iou'], 3)}, "
+            f"matched {fmt(q['matched'], 1)} %; foreground in the background instance {fmt(q['fg_background_share'], 1)} %, "
+            f"keeping raw cues {fmt(q['fg_raw_kept_share'], 1)} %")
 
 
 def paper_reference() -> str:
@@ -217,20 +298,27 @@ def scene_flow_report(summary: Mapping[str, Any]) -> str:
     raw, drisf = summary.get('raw', {}), summary.get('drisf', {})
     title = f'# DRISF evaluation on {label}'
     out = [title, '']
+    kitti2015 = dataset.startswith('kitti-')
     if dataset.startswith('kitti'):
         split = dataset.split('-', 1)[-1]
         what = f'_{split}_ frames' if split in ('training', 'testing') else 'frames (split not known from the folder layout)'
-        out += [f'**These are KITTI Scene Flow 2015 {what}** '
+        name = 'Scene Flow 2015' if kitti2015 else 'Stereo/Flow 2012'
+        leaderboard = ('the KITTI test-set leaderboard (the paper\'s Table 1); the paper\'s numbers are listed separately '
+                       'at the end for reference only.' if kitti2015 else
+                       'the KITTI 2012 leaderboard, nor with the paper\'s KITTI 2015 numbers.')
+        out += [f'**These are KITTI {name} {what}** '
                 f'({len(frames)}: {", ".join(summary.get("frame_ids", []))}) from `{summary.get("source", "")}`. '
-                'Numbers on a handful of training frames are not comparable with the KITTI test-set '
-                'leaderboard (the paper\'s Table 1); the paper\'s numbers are listed separately at the end for reference only.', '']
+                f'Numbers on a handful of training frames are not comparable with {leaderboard}', '']
+        line = trained_line(summary)
+        if line:
+            out += [f'**{line}**', '']
     else:
         out += [f'{len(frames)} synthetic pair(s) from `{summary.get("source", "")}`; exact ground truth '
                 '(occ = every pixel, noc = visible in left t1).', '']
     prov = cfg.get('providers', {})
     out += ['Providers: ' + ', '.join(f'{k} = `{v}`' for k, v in prov.items())
             + f"; processing scale {cfg.get('processing_scale', 1.0)}.", '']
-    notes = summary.get('notes', [])
+    notes = [n for n in summary.get('notes', []) if not (dataset.startswith('kitti') and n == trained_line(summary))]
     if notes:
         out += ['Notes:', ''] + [f'- {n}' for n in notes] + ['']
     rows = {method_label('raw', cfg): raw}
@@ -255,6 +343,12 @@ def scene_flow_report(summary: Mapping[str, Any]) -> str:
     ft = _frame_table(frames)
     if ft:
         out += [f'## Per frame ({label})', '', ft, '']
+    st = frame_split_table(frames)
+    if st:
+        out += [f'Per frame, background / foreground (obj_map) splits, outliers [%], occ GT ({label}):', '', st, '']
+    iq = instance_quality_section(summary)
+    if iq:
+        out += [iq, '']
     if 'instances' in summary:
         out += [instance_section(summary['instances']), '']
     tl = _timing_lines(summary)
@@ -271,7 +365,7 @@ def scene_flow_report(summary: Mapping[str, Any]) -> str:
                         'threshold, orange/red above — and flow; left raw cues, right DRISF):', '',
                         f"![frame {fid}](pictures/{files['overview']})", '']
             out += ['Files: ' + ', '.join(f'[{name}](pictures/{f})' for name, f in files.items() if name != 'overview'), '']
-    if dataset.startswith('kitti'):
+    if kitti2015:
         out += [paper_reference()]
     return '\n'.join(out).rstrip() + '\n'
 

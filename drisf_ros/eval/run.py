@@ -1,9 +1,11 @@
 """The evaluation runners behind ``drisf-eval``: pipeline over frames -> metrics, PNGs, pictures, report.
 
-Three datasets share one loop (``evaluate``):
+Four datasets share one loop (``evaluate``):
 
 - KITTI Scene Flow 2015 frames (``run_kitti``), scored with the devkit rules of
-  ``drisf_ros.eval.metrics`` against whatever ground truth the folder holds;
+  ``drisf_ros.eval.metrics`` against whatever ground truth the folder holds; with an obj_map,
+  also how well the predicted instances cover its vehicles (``instance_quality``);
+- KITTI Stereo/Flow 2012 frames (``run_kitti2012``): static scenes, grey images, D1 and Fl only;
 - synthetic sequences (``run_synthetic``) with exact ground truth, which also have exact instance
   maps and motions, so instance-level figures (proposal recall / IoU, per-object rigid-motion
   error) are measured there;
@@ -212,15 +214,30 @@ class EvalItem:
     obj_map: np.ndarray | None = None
     missing: list[str] = field(default_factory=list)
     pair: Any = None
+    # Per-object GT ids for ``instance_quality`` (0 = background); None: ``obj_map``.
+    instance_map: np.ndarray | None = None
+
+    @property
+    def objects_gt(self) -> np.ndarray | None:
+        return self.instance_map if self.instance_map is not None else self.obj_map
+
+
+def _frame_items(frames: Iterable[kitti.KittiFrame]) -> Iterator[EvalItem]:
+    for frame in frames:
+        f0, f1 = frame.stereo_frames()
+        yield EvalItem(frame.frame_id, f0, f1, dict(frame.gt), frame.obj_map, list(frame.missing))
 
 
 def kitti_items(root: str | Path, frame_ids: Sequence[str] | None = None) -> Iterator[EvalItem]:
     """KITTI Scene Flow frames of ``root`` (all, or ``frame_ids``) as EvalItems, loaded lazily."""
     ids = list(frame_ids) if frame_ids else kitti.list_frames(root)
-    for fid in ids:
-        frame = kitti.load_frame(root, fid)
-        f0, f1 = frame.stereo_frames()
-        yield EvalItem(fid, f0, f1, dict(frame.gt), frame.obj_map, list(frame.missing))
+    return _frame_items(kitti.load_frame(root, fid) for fid in ids)
+
+
+def kitti2012_items(root: str | Path, frame_ids: Sequence[str] | None = None) -> Iterator[EvalItem]:
+    """KITTI Stereo/Flow 2012 frames of ``root`` (grey images; D1 / Fl GT only) as EvalItems, loaded lazily."""
+    ids = list(frame_ids) if frame_ids else kitti.list_frames_2012(root)
+    return _frame_items(kitti.load_frame_2012(root, fid) for fid in ids)
 
 
 def synthetic_ground_truth(pair: Any) -> tuple[dict[str, Valued], np.ndarray]:
@@ -261,7 +278,7 @@ def synthetic_items(n_frames: int, *, width: int = 320, height: int = 96, seed: 
     for k in range(n_frames):
         pair = seq.pair(k)
         gt, obj = synthetic_ground_truth(pair)
-        yield EvalItem(f'{k:06d}', pair.frame0, pair.frame1, gt, obj, [], pair)
+        yield EvalItem(f'{k:06d}', pair.frame0, pair.frame1, gt, obj, [], pair, np.asarray(pair.instances))
 
 
 # ---------------------------------------------------------------- instance-level figures
@@ -405,6 +422,58 @@ def summarise_instances(per_frame: Sequence[Mapping[str, Any]]) -> dict[str, flo
         'ego_t_err_m': mean(f['ego_t_err_m'] for f in per_frame),
         'ego_r_err_deg': mean(f['ego_r_err_deg'] for f in per_frame),
         'ego_failed': float(sum(not f['ego_ok'] for f in per_frame)),
+    }
+
+
+def instance_quality(objects: np.ndarray, instances: np.ndarray, raw_kept: np.ndarray | None = None) -> dict[str, Any]:
+    """How the predicted instances cover the ground-truth objects of one frame (KITTI obj_map).
+
+    ``objects`` (H, W) GT ids (0 = background, k = k-th vehicle); ``instances`` (H, W) predicted
+    ids (0 = background instance) and ``raw_kept`` (H, W) bool (pixels whose outputs are the raw
+    cues), both already on the ``objects`` grid. Per object k: its pixel count (objects == k), the
+    best IoU of any predicted instance with it and that instance's id (None, IoU 0 when none
+    overlaps), and the one-to-one match at IoU >= MATCH_IOU (``match_instances``). For the
+    foreground (objects > 0): its pixel count, and how many of them (and %) ended in the
+    background instance and kept the raw cues (None when ``raw_kept`` is None).
+    """
+    objects = np.asarray(objects, np.int64)
+    pred = np.asarray(instances, np.int64)
+    ious = instance_ious(pred, objects)
+    matched = {g: p for p, g, _ in match_instances(pred, objects)}
+    ids, areas = np.unique(objects[objects > 0], return_counts=True)
+    rows = []
+    for gid, area in zip(ids.tolist(), areas.tolist(), strict=True):
+        best = max(((iou, p) for (p, g), iou in ious.items() if g == gid), default=(0.0, None))
+        rows.append({'gt_id': gid, 'pixels': area, 'best_iou': float(best[0]), 'best_id': best[1],
+                     'matched_id': matched.get(gid)})
+    fg = objects > 0
+    n_fg = int(fg.sum())
+    in_bg = int(np.count_nonzero(fg & (pred == 0)))
+    kept = None if raw_kept is None else int(np.count_nonzero(fg & np.asarray(raw_kept, bool)))
+
+    def share(n: int | None) -> float | None:
+        return None if n is None else (100.0 * n / n_fg if n_fg else float('nan'))
+
+    return {'objects': rows, 'fg_pixels': n_fg, 'fg_in_background': in_bg, 'fg_raw_kept': kept,
+            'fg_background_share': share(in_bg), 'fg_raw_kept_share': share(kept)}
+
+
+def summarise_instance_quality(per_frame: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Pool ``instance_quality`` over frames: mean best IoU over objects, matched share, and the
+    pixel-weighted foreground shares (%) in the background instance and keeping the raw cues."""
+    objects = [o for f in per_frame for o in f['objects']]
+    n_fg = sum(f['fg_pixels'] for f in per_frame)
+    kept = [f['fg_raw_kept'] for f in per_frame]
+    kept_known = all(k is not None for k in kept)
+    return {
+        'frames': len(per_frame),
+        'objects': len(objects),
+        'object_pixels': int(sum(o['pixels'] for o in objects)),
+        'mean_best_iou': float(np.mean([o['best_iou'] for o in objects])) if objects else float('nan'),
+        'matched': 100.0 * sum(o['matched_id'] is not None for o in objects) / len(objects) if objects else float('nan'),
+        'fg_pixels': int(n_fg),
+        'fg_background_share': 100.0 * sum(f['fg_in_background'] for f in per_frame) / n_fg if n_fg else float('nan'),
+        'fg_raw_kept_share': (100.0 * sum(kept) / n_fg if n_fg else float('nan')) if kept_known else None,
     }
 
 
@@ -555,8 +624,36 @@ def _with_density(scores: dict[str, float]) -> dict[str, float]:
     return out
 
 
-def config_record(config: Any, pipeline: Any) -> dict[str, Any]:
-    """The configuration and the providers that actually ran, for summary.json."""
+# Datasets whose frames some cue checkpoints were trained on: dataset -> the provider attribute saying so.
+TRAINED_ON_ATTR = {'kitti-training': 'trained_on_kitti2015'}
+
+
+def cue_training(pipeline: Any) -> dict[str, dict[str, Any]]:
+    """{'stereo' | 'flow': {'provider': name, 'trained_on_kitti2015': bool}} of the cues that ran.
+
+    The providers say so themselves (``trained_on_kitti2015``); a stereo provider that does not is
+    taken as trained on KITTI 2015 when it is PSM-Net (its KITTI 2015 checkpoint was fine-tuned
+    on the training images), a flow provider as not trained on it.
+    """
+    out = {}
+    for role in ('stereo', 'flow'):
+        obj = getattr(pipeline, role, None)
+        name = str(getattr(obj, 'name', None) or pipeline.providers.get(role))
+        default = role == 'stereo' and name == 'psmnet'
+        out[role] = {'provider': name, 'trained_on_kitti2015': bool(getattr(obj, 'trained_on_kitti2015', default))}
+    return out
+
+
+def trained_on_eval_frames(training: Mapping[str, Mapping[str, Any]], dataset: str) -> list[str]:
+    """'role=provider' of every cue (``cue_training``) trained on the frames of ``dataset``."""
+    attr = TRAINED_ON_ATTR.get(dataset)
+    return [f"{role}={c['provider']}" for role, c in training.items() if attr and c.get(attr)]
+
+
+def config_record(config: Any, pipeline: Any, dataset: str = '') -> dict[str, Any]:
+    """The configuration and the providers that actually ran, for summary.json; ``trained_on_eval_frames``
+    lists the cues whose checkpoints were trained on ``dataset``'s frames (their figures are optimistic)."""
+    training = cue_training(pipeline)
     rec = {
         'providers': dict(pipeline.providers),
         'stereo': pipeline.providers.get('stereo'),
@@ -569,6 +666,8 @@ def config_record(config: Any, pipeline: Any) -> dict[str, Any]:
         'processing_scale': config.processing_scale,
         'dtype': config.dtype,
         'solver': _json_default(config.solver),
+        'cue_training': training,
+        'trained_on_eval_frames': trained_on_eval_frames(training, dataset),
     }
     return rec
 
@@ -643,7 +742,7 @@ def evaluate(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     pipe = pipeline if pipeline is not None else SceneFlowPipeline(config)
-    cfg = config_record(config, pipe)
+    cfg = config_record(config, pipe, dataset)
     print(f'drisf-eval {dataset}: providers ' + ', '.join(f'{k}={v}' for k, v in pipe.providers.items()), file=sys.stderr, flush=True)
     items = list(items) if total is None else items
     n = len(items) if total is None else total  # type: ignore[arg-type]
@@ -653,6 +752,7 @@ def evaluate(
     missing: dict[str, list[str]] = {}
     frames_without_gt: list[str] = []
     frames_without_obj: list[str] = []
+    quality: list[dict[str, Any]] = []
     pic_dir = out / 'pictures'
     pic_files: dict[str, dict[str, str]] = {}
     for item in items:
@@ -683,17 +783,25 @@ def evaluate(
                            'speed_m_s': float(np.linalg.norm(o.linear)) if o.ok else None,
                            'reason': o.status.reason} for o in result.objects]
         rec['instances'] = int(len([i for i in np.unique(result.instances) if i > 0]))
+        instances = resample_labels(result.instances, shape)
+        if item.objects_gt is not None:
+            kept = getattr(result, 'raw_kept', None)
+            kept = None if kept is None else resample_labels(np.asarray(kept, np.uint8), shape) > 0
+            rec['instance_quality'] = instance_quality(item.objects_gt, instances, kept)
+            quality.append(rec['instance_quality'])
         if on_result is not None:
             extra = on_result(item, result)
             if extra is not None:
                 rec['extra'] = extra
         if pictures:
-            pic_files[item.frame_id] = frame_pictures(pic_dir, item, {m: est[m] for m in PICTURE_METHODS},
-                                                      resample_labels(result.instances, shape))
+            pic_files[item.frame_id] = frame_pictures(pic_dir, item, {m: est[m] for m in PICTURE_METHODS}, instances)
         frames.append(rec)
         info = f"frame {item.frame_id} {rec['timings_ms'].get('total', 0.0) / 1e3:.1f} s"
         if 'drisf' in rec and 'SF-all' in rec['drisf']:
             info += f" SF-all raw {rec['raw']['SF-all']:.2f}% -> DRISF {rec['drisf']['SF-all']:.2f}%"
+        elif 'drisf' in rec:
+            info += ''.join(f" {k} raw {rec['raw'][k]:.2f}% -> DRISF {rec['drisf'][k]:.2f}%"
+                            for k in ('D1-all', 'Fl-all') if k in rec['drisf'] and k in rec['raw'])
         bar.update(info)
 
     summary: dict[str, Any] = {
@@ -705,6 +813,7 @@ def evaluate(
         'missing': missing,
         'frames_without_gt': frames_without_gt,
         'frames_without_obj_map': frames_without_obj,
+        **({'instance_quality': summarise_instance_quality(quality)} if quality else {}),
         'timings_ms': _timing_summary(frames),
         'timings_ms_median': _timing_median(frames),
         'frames': frames,
@@ -723,16 +832,30 @@ def evaluate(
     return summary
 
 
+def _run_kitti_folder(root: str | Path, out_dir: str | Path, config: Any, frames: Sequence[str] | None, *, year: int,
+                      pictures: bool, progress: bool) -> dict[str, Any]:
+    list_ids, items, images, prefix = ((kitti.list_frames, kitti_items, 'image_2', 'kitti') if year == 2015 else
+                                       (kitti.list_frames_2012, kitti2012_items, 'image_0', 'kitti2012'))
+    ids = list(frames) if frames else list_ids(root)
+    if not ids:
+        msg = f'{root} holds no frames ({images}/*_10.png)'
+        raise EvalError(msg)
+    split = 'training' if (Path(root) / 'training').is_dir() or Path(root).name == 'training' else 'unknown'
+    return evaluate(items(root, ids), out_dir, config, dataset=f'{prefix}-{split}', total=len(ids),
+                    pictures=pictures, progress=progress, source=str(root))
+
+
 def run_kitti(root: str | Path, out_dir: str | Path, config: Any, *, frames: Sequence[str] | None = None,
               pictures: bool = True, progress: bool = True) -> dict[str, Any]:
     """``drisf-eval kitti``: every (or the listed) frame of a KITTI Scene Flow folder."""
-    ids = list(frames) if frames else kitti.list_frames(root)
-    if not ids:
-        msg = f'{root} holds no frames (image_2/*_10.png)'
-        raise EvalError(msg)
-    split = 'training' if (Path(root) / 'training').is_dir() or Path(root).name == 'training' else 'unknown'
-    return evaluate(kitti_items(root, ids), out_dir, config, dataset=f'kitti-{split}', total=len(ids),
-                    pictures=pictures, progress=progress, source=str(root))
+    return _run_kitti_folder(root, out_dir, config, frames, year=2015, pictures=pictures, progress=progress)
+
+
+def run_kitti2012(root: str | Path, out_dir: str | Path, config: Any, *, frames: Sequence[str] | None = None,
+                  pictures: bool = True, progress: bool = True) -> dict[str, Any]:
+    """``drisf-eval kitti2012``: every (or the listed) frame of a KITTI Stereo/Flow 2012 folder (D1 and Fl;
+    dataset 'kitti2012-training')."""
+    return _run_kitti_folder(root, out_dir, config, frames, year=2012, pictures=pictures, progress=progress)
 
 
 def run_synthetic(out_dir: str | Path, config: Any, *, n_frames: int = 2, width: int = 320, height: int = 96,

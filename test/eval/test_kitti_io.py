@@ -235,7 +235,10 @@ def test_real_frames_load_with_plausible_ground_truth() -> None:
     frame = kitti.load_frame(SF15, '000002')
     assert frame.left0.shape == (375, 1242, 3)
     assert frame.camera.width == 1242 and frame.camera.height == 375
-    assert frame.missing == ['obj_map']
+    assert frame.missing == []
+    # The shared obj_map: one vehicle, 11 125 pixels (the data README).
+    ids, counts = np.unique(frame.obj_map, return_counts=True)
+    assert ids.tolist() == [0, 1] and counts[1] == 11125
     for key in ('disp_occ_0', 'disp_occ_1'):
         d, v = frame.gt[key]
         assert 0.1 < v.mean() < 0.6
