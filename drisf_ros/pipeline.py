@@ -128,7 +128,9 @@ class SceneFlowPipeline:
         if stereo_name == 'psmnet':
             stereo_opts.setdefault('device', self.device)
         self.stereo = registry.make_stereo(stereo_name, fallback=self.config.fallback_stereo, **stereo_opts)
-        self.flow = registry.make_flow(self.config.flow, **self.config.flow_options)
+        flow_name = registry.best_flow(self.device, self.config.prefer_accuracy) if self.config.flow == 'auto' else self.config.flow
+        # 'device' binds to make_flow's own argument: passed only to providers that take one (RAFT).
+        self.flow = registry.make_flow(flow_name, **{'device': self.device, **self.config.flow_options})
         self.matches = registry.make_matches(self.config.matches, **self.config.matches_options)
         self.instance_provider = registry.make_instances(self.config.instances, **self.config.instances_options)
         self.providers = {

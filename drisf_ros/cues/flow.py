@@ -25,11 +25,12 @@ def sample_flow(flow: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     return cv2.remap(flow, u.astype(np.float32), v.astype(np.float32), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
-def forward_backward_valid(forward: np.ndarray, backward: np.ndarray, tolerance: float | None) -> np.ndarray:
+def forward_backward_valid(forward: np.ndarray, backward: np.ndarray, tolerance: float | np.ndarray | None) -> np.ndarray:
     """Validity of a forward flow F given the backward flow B (both (H, W, 2), px).
 
     True where p + F(p) lies inside the image ([0, W-1] x [0, H-1]) and, unless ``tolerance``
-    is None, ``|F(p) + B(p + F(p))| <= tolerance`` with B sampled bilinearly.
+    is None, ``|F(p) + B(p + F(p))| <= tolerance`` with B sampled bilinearly. ``tolerance``: px,
+    one value or an (H, W) map (e.g. growing with |F|).
     """
     h, w = forward.shape[:2]
     u = np.arange(w, dtype=np.float32)[None, :] + forward[..., 0]

@@ -31,6 +31,7 @@ from torch.nn import functional as F
 
 from drisf_ros.core.geometry import StereoCamera
 from drisf_ros.cues.base import CueError, CueUnavailableError
+from drisf_ros.cues.checkpoints import read_state_dict
 
 # ImageNet statistics the authors normalised RGB in [0, 1] with.
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -439,20 +440,7 @@ def default_checkpoint() -> Path:
 
 
 def _read_state_dict(path: Path) -> dict[str, torch.Tensor]:
-    if not path.is_file():
-        msg = f'PSM-Net checkpoint {path} does not exist; {INSTALL_HINT}'
-        raise CueUnavailableError(msg)
-    try:
-        blob = torch.load(path, map_location='cpu', weights_only=True)
-    except Exception as err:  # torch raises several types for corrupt or foreign files
-        msg = f'PSM-Net checkpoint {path} is unreadable ({type(err).__name__}: {err}); {INSTALL_HINT}'
-        raise CueUnavailableError(msg) from err
-    state = blob.get('state_dict', blob) if isinstance(blob, dict) else None
-    if not isinstance(state, dict):
-        msg = f'PSM-Net checkpoint {path} holds no state_dict; {INSTALL_HINT}'
-        raise CueUnavailableError(msg)
-    # Saved from nn.DataParallel: every name starts with 'module.'.
-    return {k.removeprefix('module.'): v for k, v in state.items()}
+    return read_state_dict(path, 'PSM-Net', INSTALL_HINT)
 
 
 def load_psmnet(

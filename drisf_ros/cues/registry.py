@@ -6,8 +6,9 @@ not written yet) costs nothing until it is asked for. A provider that cannot be 
 ``fallback``, and then it logs the swap and the reason on the ``drisf_ros.cues`` logger.
 
 Defaults policy (``best_stereo`` / ``best_flow``): drisf-eval (``prefer_accuracy=True``) uses the
-most accurate provider installed (PSM-Net); the node and replay use PSM-Net on CUDA and the fast
-CPU path (SGBM + DIS) without a GPU.
+most accurate stereo provider installed (PSM-Net); the node and replay use PSM-Net and RAFT on
+CUDA and the fast CPU path (SGBM + DIS) without a GPU. Flow stays DIS on the CPU even when
+accuracy is preferred (see ``best_flow``).
 """
 
 from __future__ import annotations
@@ -39,7 +40,10 @@ STEREO: dict[str, _Spec] = {
     'psmnet': _Spec('drisf_ros.cues.psmnet', 'PSMNetStereo'),
     'sgbm': _Spec('drisf_ros.cues.stereo', 'SGBMStereo'),
 }
+# Ordered most accurate first, like STEREO.
 FLOW: dict[str, _Spec] = {
+    'raft': _Spec('drisf_ros.cues.raft', 'RAFTFlow'),
+    'raft_small': _Spec('drisf_ros.cues.raft', 'RAFTSmallFlow'),
     'dis': _Spec('drisf_ros.cues.flow', 'DISFlow'),
 }
 # 'none' builds no provider: make_matches returns None.
@@ -153,7 +157,7 @@ def make_flow(
     fallback_options: Mapping[str, Any] | None = None,
     **options: Any,
 ) -> FlowProvider:
-    """Build the flow provider ``name`` ('dis'); ``device`` and ``fallback`` as in ``make_stereo``."""
+    """Build the flow provider ``name`` ('raft', 'raft_small', 'dis'); ``device`` and ``fallback`` as in ``make_stereo``."""
     return _make('flow', FLOW, name, device, options, fallback, fallback_options)
 
 
@@ -233,6 +237,19 @@ def best_stereo(device: str, prefer_accuracy: bool) -> str:
 
 
 def best_flow(device: str, prefer_accuracy: bool) -> str:
-    """The default flow provider: DIS, the only one (no learned-flow weights are installable)."""
-    _is_cuda(device)
+    """The default flow provider for ``device``: RAFT (KITTI weights) on CUDA, DIS on the CPU.
+
+    On CUDA, when RAFT cannot be built, a warning gives the reason and DIS is chosen. On the CPU
+    DIS is chosen even with ``prefer_accuracy``: RAFT takes tens of seconds per KITTI pair there,
+    and drisf-eval keeps DIS as its explicit default anyway, because the RAFT 'kitti' weights
+    were fine-tuned on the KITTI 2015 training frames it scores.
+    """
+    if not _is_cuda(device):
+        logger.info("flow: 'dis' (CPU path on %s; 'raft' is the CUDA default)", device)
+        return 'dis'
+    reason = _unavailable_reason('flow', FLOW, 'raft', device)
+    if reason is None:
+        logger.info("flow: 'raft' on %s", device)
+        return 'raft'
+    logger.warning("flow: using 'dis' on %s; 'raft' is unavailable: %s", device, reason)
     return 'dis'

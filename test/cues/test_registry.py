@@ -21,6 +21,7 @@ from drisf_ros.cues.registry import (
 
 LOGGER = 'drisf_ros.cues'
 PSMNET = 'drisf_ros.cues.psmnet'
+RAFT = 'drisf_ros.cues.raft'
 
 
 def block_import(monkeypatch: pytest.MonkeyPatch, module: str) -> None:
@@ -51,7 +52,7 @@ def fake_psmnet(monkeypatch: pytest.MonkeyPatch, *, cuda_ok: bool = True, name: 
     ('make', 'kind', 'names'),
     [
         (make_stereo, 'stereo', 'psmnet, sgbm'),
-        (make_flow, 'flow', 'dis'),
+        (make_flow, 'flow', 'dis, raft, raft_small'),
         (make_matches, 'matches', 'none, orb, sift'),
         (make_instances, 'instances', 'external, none, proposals'),
     ],
@@ -158,8 +159,40 @@ def test_best_stereo_policy_with_psmnet_installed(monkeypatch: pytest.MonkeyPatc
     n_built = len(built)
     assert best_stereo('cpu', prefer_accuracy=False) == 'sgbm'  # node / replay without a GPU
     assert len(built) == n_built  # the fast path does not load PSM-Net weights
+
+
+def fake_raft(monkeypatch: pytest.MonkeyPatch, *, cuda_ok: bool) -> list[str]:
+    """Install a stand-in RAFT module; returns the devices RAFTFlow was built on."""
+    built: list[str] = []
+
+    class RAFTFlow:
+        name = 'raft'
+
+        def __init__(self, *, device: str = 'cpu') -> None:
+            built.append(device)
+            if device.startswith('cuda') and not cuda_ok:
+                msg = 'CUDA is not available to torch'
+                raise CueUnavailableError(msg)
+
+    module = types.ModuleType(RAFT)
+    module.RAFTFlow = RAFTFlow  # type: ignore[attr-defined]
+    monkeypatch.setitem(sys.modules, RAFT, module)
+    return built
+
+
+def test_best_flow_policy(monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture) -> None:
+    built = fake_raft(monkeypatch, cuda_ok=True)
     assert best_flow('cpu', prefer_accuracy=False) == 'dis'
-    assert best_flow('cuda', prefer_accuracy=True) == 'dis'
+    assert best_flow('cpu', prefer_accuracy=True) == 'dis'  # RAFT's KITTI weights saw the KITTI training frames
+    assert built == []  # the CPU path does not load RAFT weights
+    assert best_flow('cuda', prefer_accuracy=False) == 'raft'
+    assert best_flow('cuda:1', prefer_accuracy=True) == 'raft'
+    assert built == ['cuda', 'cuda:1']
+    fake_raft(monkeypatch, cuda_ok=False)
+    caplog.set_level(logging.DEBUG, logger=LOGGER)
+    assert best_flow('cuda', prefer_accuracy=False) == 'dis'
+    warnings = [r for r in caplog.records if r.name == LOGGER and r.levelno == logging.WARNING]
+    assert len(warnings) == 1 and 'CUDA is not available to torch' in warnings[0].getMessage()
 
 
 def test_best_stereo_warns_when_psmnet_is_missing(monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture) -> None:
