@@ -17,8 +17,11 @@ import numpy as np
 import torch
 
 from drisf_ros.core import fused
-from drisf_ros.core.compose import DenseSceneFlow, EgoMotion, ObjectMotion, dense_scene_flow, motion_outputs
-from drisf_ros.core.solver import FrameSolution, InstanceStatus, SolverConfig, solve_frame
+from drisf_ros.core.assign import AssignConfig
+from drisf_ros.core.assign import DenseCues
+from drisf_ros.core.compose import DenseSceneFlow, EgoMotion, ObjectMotion, motion_outputs
+from drisf_ros.core.scene import SceneSolution, solve_scene
+from drisf_ros.core.solver import FrameSolution, InstanceStatus, SolverConfig
 from drisf_ros.cues.base import InstanceContext, InstanceMap
 from drisf_ros.frames import Cues, StereoFrame, to_grey
 
@@ -53,6 +56,8 @@ class PipelineConfig:
     # a second process): the many mid-sized ops are dominated by thread hand-offs.
     torch_threads: int | None = None
     solver: SolverConfig = field(default_factory=SolverConfig)
+    # Masks that follow the solved motions, and the raw-cue fallback (core.assign).
+    assign: AssignConfig = field(default_factory=AssignConfig)
 
 
 @dataclass
@@ -207,27 +212,28 @@ class SceneFlowPipeline:
         )
 
     def solve(self, camera, cues: Cues) -> tuple[FrameSolution, DenseSceneFlow]:
+        """The solve stage (core.scene.solve_scene): motions, refined masks, dense outputs."""
+        scene = self.solve_scene(camera, cues)
+        return scene.solution, scene.dense
+
+    def solve_scene(self, camera, cues: Cues) -> SceneSolution:
         def tens(a: np.ndarray, dtype=None) -> torch.Tensor:
             return torch.as_tensor(np.ascontiguousarray(a), device=self.device, dtype=dtype)
 
-        d0 = tens(cues.disparity0, self.dtype)
-        v0 = tens(cues.valid0)
-        inst = tens(cues.instances, torch.long)
-        solution = solve_frame(
+        dense_cues = DenseCues(
             camera=camera,
-            instance_map=inst,
-            disparity0=d0,
-            valid0=v0,
+            disparity0=tens(cues.disparity0, self.dtype),
+            valid0=tens(cues.valid0),
             disparity1=tens(cues.disparity1, self.dtype),
             valid1=tens(cues.valid1),
             flow=tens(cues.flow, self.dtype),
             flow_valid=tens(cues.flow_valid),
             grey0=tens(cues.grey0, self.dtype),
             grey1=tens(cues.grey1, self.dtype),
-            config=self.config.solver,
-            matches=tens(cues.matches, self.dtype) if cues.matches is not None else None,
         )
-        return solution, dense_scene_flow(camera, solution, inst, d0, v0)
+        matches = tens(cues.matches, self.dtype) if cues.matches is not None else None
+        return solve_scene(camera, tens(cues.instances, torch.long), dense_cues, self.config.solver,
+                           self.config.assign, matches=matches)
 
     @torch.inference_mode()
     def step(self, frame0: StereoFrame, frame1: StereoFrame) -> SceneFlowResult:

@@ -139,6 +139,62 @@ def dense_scene_flow(
     )
 
 
+def warp_disparity(disparity1: torch.Tensor, valid1: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
+    """The t1 disparity read bilinearly at p + F(p) for every t0 pixel p (NaN where the target
+    leaves the image, the flow is not finite, or any of the four t1 neighbours is invalid)."""
+    h, w = disparity1.shape
+    u, v = pixel_grid(h, w, disparity1.dtype, disparity1.device)
+    x, y = u + flow[..., 0], v + flow[..., 1]
+    ok = torch.isfinite(x) & torch.isfinite(y) & (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
+    xs, ys = torch.where(ok, x, torch.zeros_like(x)), torch.where(ok, y, torch.zeros_like(y))
+    x0 = xs.floor().long().clamp(0, max(w - 2, 0))
+    y0 = ys.floor().long().clamp(0, max(h - 2, 0))
+    x1, y1 = (x0 + 1).clamp(max=w - 1), (y0 + 1).clamp(max=h - 1)
+    fx, fy = xs - x0, ys - y0
+    good = valid1 & torch.isfinite(disparity1)
+    d = torch.where(good, disparity1, torch.zeros_like(disparity1))
+    ok = ok & good[y0, x0] & good[y0, x1] & good[y1, x0] & good[y1, x1]
+    out = (1 - fy) * ((1 - fx) * d[y0, x0] + fx * d[y0, x1]) + fy * ((1 - fx) * d[y1, x0] + fx * d[y1, x1])
+    return torch.where(ok, out, torch.full_like(out, float('nan')))
+
+
+def keep_raw_cues(
+    camera: StereoCamera,
+    dense: DenseSceneFlow,
+    raw: torch.Tensor,
+    disparity1: torch.Tensor,
+    valid1: torch.Tensor,
+    flow: torch.Tensor,
+) -> DenseSceneFlow:
+    """``dense`` with the raw cues at the ``raw`` (H, W) pixels: the measured flow wherever it is
+    finite, D1 warped by it, and the scene flow between the two back-projected points where both
+    disparities exist (each output NaN where its own cues are missing)."""
+    if not bool(raw.any()):
+        return dense
+    h, w = raw.shape
+    dtype = dense.disparity0.dtype
+    flow = flow.to(dtype)
+    d_warp = warp_disparity(disparity1.to(dtype), valid1, flow)
+    u, v = pixel_grid(h, w, dtype, raw.device)
+    x0, ok0 = backproject(camera, u, v, dense.disparity0)
+    x1, ok1 = backproject(camera, u + flow[..., 0], v + flow[..., 1], d_warp)
+    flow_ok = raw & torch.isfinite(flow).all(-1)
+    warp_ok = flow_ok & torch.isfinite(d_warp)
+    sf_ok = warp_ok & torch.isfinite(dense.disparity0) & ok0 & ok1
+    nan = torch.tensor(float('nan'), dtype=dtype, device=raw.device)
+    keep = ~raw
+    return DenseSceneFlow(
+        disparity0=dense.disparity0,
+        disparity_warp=torch.where(keep, dense.disparity_warp, torch.where(warp_ok, d_warp, nan)),
+        flow_rigid=torch.where(keep[..., None], dense.flow_rigid, torch.where(flow_ok[..., None], flow, nan)),
+        scene_flow=torch.where(keep[..., None], dense.scene_flow, torch.where(sf_ok[..., None], x1 - x0, nan)),
+        valid=torch.where(keep, dense.valid, sf_ok),
+        instances=dense.instances,
+        motion_source=torch.where(keep, dense.motion_source, torch.full_like(dense.motion_source, -1)),
+        raw_kept=dense.raw_kept | raw,
+    )
+
+
 def _centroid(solution: FrameSolution, index: int) -> tuple[torch.Tensor, int]:
     """Mean of the instance's usable t0 points (cam0) and their number."""
     prob = solution.problem

@@ -1,0 +1,282 @@
+"""Pixels to rigid motions: instance masks that follow the motions, and the raw-cue fallback.
+
+A proposal or detector mask is only a first guess of which pixels move together: it leaks onto
+the road under a car and a pole beside it, and it misses a car's wheels and boundary. Once each
+instance has a motion, the cues themselves say which motion explains each pixel:
+
+- ``motion_costs``: per pixel and motion, how badly that motion explains the pixel's cues
+  (flow end point, disparity at t1 where the motion sends the point, brightness there), each
+  term truncated so one bad cue cannot dominate, averaged over a small window;
+- ``refine_instances``: every pixel near an object takes the cheapest of the background's
+  motion and the nearby objects' motions; an object must beat the background by a margin (so
+  static structure stays background), and it keeps only the connected parts that touch its
+  first mask;
+- ``rigid_agreement``: the share of an object's pixels whose rigid flow lands within the KITTI
+  outlier tolerance of its own measured flow. An object whose single motion does not explain
+  most of its pixels is mis-segmented or not rigid: the pipeline keeps its raw cues there.
+
+None of this uses ground truth. Torch (and numpy/OpenCV for connected components), no ROS.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from drisf_ros.core.geometry import MIN_DEPTH, StereoCamera, backproject, pixel_grid
+from drisf_ros.core.problem import sample_image
+
+# KITTI's outlier rule for flow: an end point error above 3 px and above 5 % of the flow.
+OUTLIER_PX = 3.0
+OUTLIER_RELATIVE = 0.05
+
+
+@dataclass(frozen=True)
+class AssignConfig:
+    """Pixel assignment settings; lengths in px are for a 1242 px wide image and scale with width.
+
+    flow_px / disparity_px / brightness: truncation of each cost term (cost 1 at and beyond);
+    window_px: side of the averaging window; reach_px: how far beyond its mask an object may
+    claim pixels; margin: how much cheaper (in cost units, 0..1) an object's motion must be
+    than the background's for a pixel to join it; min_explained: the share of an object's
+    pixels its rigid flow must explain for its rigid outputs to be used.
+    """
+
+    enabled: bool = True
+    flow_px: float = 3.0
+    disparity_px: float = 2.0
+    brightness: float = 0.1
+    weights: tuple[float, float, float] = (1.0, 1.0, 0.5)  # flow, disparity, brightness
+    window_px: int = 7
+    reach_px: int = 12
+    margin: float = 0.05
+    min_pixels: int = 50
+    min_explained: float = 0.5
+    fill_without_depth: bool = True
+
+    def scaled(self, width: int) -> tuple[int, int]:
+        """(window, reach) in px for an image ``width`` px wide (window odd, both >= 1)."""
+        s = width / 1242.0
+        window = max(1, int(round(self.window_px * s)) | 1)
+        return window, max(1, int(round(self.reach_px * s)))
+
+
+@dataclass
+class DenseCues:
+    """The dense cues of one pair as tensors on one device (H, W[, 2]); grey in [0, 1]."""
+
+    camera: StereoCamera
+    disparity0: torch.Tensor
+    valid0: torch.Tensor
+    disparity1: torch.Tensor
+    valid1: torch.Tensor
+    flow: torch.Tensor
+    flow_valid: torch.Tensor
+    grey0: torch.Tensor
+    grey1: torch.Tensor
+
+
+def rigid_flow(camera: StereoCamera, motion: torch.Tensor, points: torch.Tensor, u: torch.Tensor, v: torch.Tensor):
+    """(..., 3) t0 points moved by one (4, 4) motion -> (flow (..., 2) px, disparity at t1 (...), in front (...))."""
+    x1 = points @ motion[:3, :3].T + motion[:3, 3]
+    front = x1[..., 2] > MIN_DEPTH
+    z = torch.where(front, x1[..., 2], torch.ones_like(x1[..., 2]))
+    pu = camera.fx * x1[..., 0] / z + camera.cx
+    pv = camera.fy * x1[..., 1] / z + camera.cy
+    return torch.stack([pu - u, pv - v], dim=-1), camera.fxb / z, front
+
+
+def _box_mean(cost: torch.Tensor, window: int) -> torch.Tensor:
+    if window <= 1:
+        return cost
+    return F.avg_pool2d(cost[None, None], window, stride=1, padding=window // 2, count_include_pad=False)[0, 0]
+
+
+def motion_costs(cues: DenseCues, motion: torch.Tensor, rows: slice, cols: slice, config: AssignConfig, window: int) -> torch.Tensor:
+    """Cost in [0, 1] of explaining each pixel of the box ``rows`` x ``cols`` by ``motion``.
+
+    Terms without data (no depth, no flow, target outside the image) cost 0.5, the same for every
+    motion, so they do not decide. The window average makes the choice regionally consistent.
+    """
+    cam = cues.camera
+    h, w = cues.disparity0.shape
+    dtype, device = cues.disparity0.dtype, cues.disparity0.device
+    u, v = pixel_grid(h, w, dtype, device)
+    u, v = u[rows, cols], v[rows, cols]
+    d0 = cues.disparity0[rows, cols]
+    x0, ok0 = backproject(cam, u, v, d0)
+    ok0 = ok0 & cues.valid0[rows, cols]
+    pred, pred_disp, front = rigid_flow(cam, motion, x0, u, v)
+    target = torch.stack([u, v], dim=-1) + pred
+    inside = front & (target[..., 0] >= 0) & (target[..., 0] <= w - 1) & (target[..., 1] >= 0) & (target[..., 1] <= h - 1)
+    usable = ok0 & inside
+    half = torch.full_like(d0, 0.5)
+    wf, wd, wb = config.weights
+
+    meas = cues.flow[rows, cols]
+    flow_ok = usable & cues.flow_valid[rows, cols] & torch.isfinite(meas).all(-1)
+    flow_err = (pred - meas.nan_to_num(0.0)).norm(dim=-1)
+    c_flow = torch.where(flow_ok, (flow_err / config.flow_px).clamp(max=1.0), half)
+
+    # t1 disparity and brightness where the motion sends the point (nearest / bilinear).
+    tu = target[..., 0].nan_to_num(0.0).round().clamp(0, w - 1).long()
+    tv = target[..., 1].nan_to_num(0.0).round().clamp(0, h - 1).long()
+    d1 = cues.disparity1[tv, tu]
+    disp_ok = usable & cues.valid1[tv, tu] & torch.isfinite(d1)
+    c_disp = torch.where(disp_ok, ((pred_disp - d1.nan_to_num(0.0)).abs() / config.disparity_px).clamp(max=1.0), half)
+
+    g1 = sample_image(cues.grey1[None, None], target.nan_to_num(0.0))[..., 0]
+    c_bright = torch.where(usable, ((g1 - cues.grey0[rows, cols]).abs() / config.brightness).clamp(max=1.0), half)
+
+    cost = (wf * c_flow + wd * c_disp + wb * c_bright) / (wf + wd + wb)
+    return _box_mean(cost, window)
+
+
+def _bbox(mask: np.ndarray, pad: int) -> tuple[slice, slice] | None:
+    ys, xs = np.nonzero(mask)
+    if ys.size == 0:
+        return None
+    h, w = mask.shape
+    return (slice(max(0, ys.min() - pad), min(h, ys.max() + pad + 1)),
+            slice(max(0, xs.min() - pad), min(w, xs.max() + pad + 1)))
+
+
+def refine_instances(
+    cues: DenseCues, instance_map: torch.Tensor, motions: dict[int, torch.Tensor], config: AssignConfig
+) -> tuple[torch.Tensor, dict[int, int]]:
+    """Reassign the pixels near each object to the motion that explains their cues best.
+
+    ``motions``: id -> (4, 4) T for the background (id 0, required) and each solved object; ids
+    of ``instance_map`` without a motion keep their pixels. Returns the new map (same dtype and
+    device) and, per object id, how many pixels it holds now (0: dissolved into the background).
+    """
+    if 0 not in motions:
+        msg = 'refine_instances needs the background motion (id 0)'
+        raise ValueError(msg)
+    h, w = instance_map.shape
+    window, reach = config.scaled(w)
+    ids_np = instance_map.detach().cpu().numpy()
+    has_depth = (cues.valid0 & torch.isfinite(cues.disparity0) & (cues.disparity0 > 0)).cpu().numpy()
+    objects = [i for i in motions if i > 0 and (ids_np == i).any()]
+    if not objects:
+        return instance_map, {}
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * reach + 1, 2 * reach + 1))
+    # Pixels an object may claim: its own, and the background's within reach; never another object's mask.
+    claimable = (ids_np == 0) | ~np.isin(ids_np, list(motions))
+    best = np.full((h, w), np.inf, np.float32)
+    label = ids_np.copy()
+    regions: dict[int, tuple[tuple[slice, slice], np.ndarray]] = {}
+    for k in objects:
+        own = ids_np == k
+        zone = cv2.dilate(own.astype(np.uint8), kernel).astype(bool) & (own | claimable)
+        box = _bbox(zone, window)
+        if box is None:
+            continue
+        regions[k] = (box, zone)
+    # The background's cost over the union of the boxes, each object's over its own box.
+    for k, (box, zone) in regions.items():
+        rows, cols = box
+        c_bg = motion_costs(cues, motions[0], rows, cols, config, window).cpu().numpy()
+        c_k = motion_costs(cues, motions[k], rows, cols, config, window).cpu().numpy()
+        sub_zone = zone[rows, cols] & has_depth[rows, cols]
+        sub_best = best[rows, cols]
+        sub_label = label[rows, cols]
+        cur_bg = np.minimum(sub_best, c_bg)  # the background is always a candidate
+        wins = sub_zone & (c_k + config.margin < cur_bg)
+        # Pixels of the zone the object loses go to the background (unless another object won them).
+        lost = sub_zone & ~wins & (sub_label == k)
+        sub_label[lost] = 0
+        sub_best[sub_zone] = np.minimum(sub_best[sub_zone], c_bg[sub_zone])
+        sub_label[wins] = k
+        sub_best[wins] = c_k[wins] + config.margin
+    # Each object keeps the connected parts that touch its first mask, if large enough.
+    counts: dict[int, int] = {}
+    for k in objects:
+        mine = label == k
+        n, comp = cv2.connectedComponents(mine.astype(np.uint8), connectivity=8)
+        seeds = np.unique(comp[mine & (ids_np == k)])
+        keep = np.isin(comp, seeds[seeds > 0]) & mine
+        label[mine & ~keep] = 0
+        if keep.sum() < config.min_pixels:
+            label[keep] = 0
+            keep[:] = False
+        counts[k] = int(keep.sum())
+    if config.fill_without_depth:
+        _claim_holes(label, has_depth, objects, counts)
+    return torch.as_tensor(label, dtype=instance_map.dtype, device=instance_map.device), counts
+
+
+def _claim_holes(label: np.ndarray, has_depth: np.ndarray, objects: list[int], counts: dict[int, int]) -> None:
+    """Regions without depth (stereo holes on a car's panels and windows) that border exactly one
+    object and are smaller than it become that object's (in place): the object's motion serves
+    them better than the background's that hole filling would spread into them."""
+    holes = (~has_depth & (label == 0)).astype(np.uint8)
+    n, comp, stats, _ = cv2.connectedComponentsWithStats(holes, connectivity=8)
+    if n <= 1:
+        return
+    ring = np.ones((3, 3), np.uint8)
+    for k in objects:
+        if counts.get(k, 0) == 0:
+            continue
+        mine = label == k
+        touching = np.unique(comp[cv2.dilate(mine.astype(np.uint8), ring).astype(bool) & (comp > 0)])
+        for c in touching:
+            region = comp == c
+            if stats[c, cv2.CC_STAT_AREA] > counts[k]:
+                continue
+            border = cv2.dilate(region.astype(np.uint8), ring).astype(bool) & ~region
+            around = label[border & has_depth]
+            others = set(np.unique(around).tolist()) - {0, k}
+            if not others and around.size and (around == k).mean() >= 0.5:
+                label[region] = k
+                counts[k] += int(stats[c, cv2.CC_STAT_AREA])
+
+
+def rigid_agreement(flow_rigid: torch.Tensor, flow: torch.Tensor, mask: torch.Tensor) -> tuple[float, int]:
+    """(share, n): of the ``mask`` pixels where both flows are finite, the share whose rigid flow is
+    within KITTI's outlier tolerance of the measured flow, and how many pixels were compared."""
+    ok = mask & torch.isfinite(flow_rigid).all(-1) & torch.isfinite(flow).all(-1)
+    n = int(ok.sum())
+    if n == 0:
+        return 0.0, 0
+    err = (flow_rigid[ok] - flow[ok]).norm(dim=-1)
+    mag = flow[ok].norm(dim=-1)
+    inlier = (err <= OUTLIER_PX) | (err <= OUTLIER_RELATIVE * mag)
+    return float(inlier.to(torch.float64).mean()), n
+
+
+def fill_object_disparity(
+    disparity0: torch.Tensor, valid0: torch.Tensor, instance_map: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Disparity for the object pixels (id > 0) that have none, from the same object's own
+    disparities nearby (normalised box averages of growing size; a car's depth is smooth).
+    Returns (disparity with the holes filled, (H, W) bool: the pixels filled)."""
+    d = disparity0.detach().cpu().numpy().astype(np.float32)
+    ok = valid0.cpu().numpy() & np.isfinite(d) & (d > 0)
+    ids = instance_map.cpu().numpy()
+    out = np.where(ok, d, 0.0).astype(np.float32)
+    filled = np.zeros_like(ok)
+    for k in np.unique(ids[(ids > 0) & ~ok]):
+        mine = ids == k
+        todo = mine & ~ok
+        box = _bbox(mine, 0)
+        rows, cols = box
+        src = (mine & ok)[rows, cols].astype(np.float32)
+        val = (out * (mine & ok))[rows, cols]
+        need = todo[rows, cols].copy()
+        for size in (9, 33, 129):
+            if not need.any():
+                break
+            num = cv2.blur(val, (size, size), borderType=cv2.BORDER_CONSTANT)
+            den = cv2.blur(src, (size, size), borderType=cv2.BORDER_CONSTANT)
+            got = need & (den > 1e-3)
+            sub = out[rows, cols]
+            sub[got] = num[got] / den[got]
+            filled[rows, cols] |= got
+            need &= ~got
+    dt, dev = disparity0.dtype, disparity0.device
+    return torch.as_tensor(out, dtype=dt, device=dev), torch.as_tensor(filled, device=dev)

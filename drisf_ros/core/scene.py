@@ -1,0 +1,123 @@
+"""One pair's whole solve stage: rigid motions, instance masks that follow them, dense outputs.
+
+1. ``solve_frame`` on the instance map the cues gave (RANSAC + IRLS Gauss-Newton per instance);
+2. ``refine_instances``: pixels near each solved object go to whichever motion explains their
+   cues best (the background's or the object's), so a mask that leaked onto the road or missed
+   the wheels is corrected; objects whose masks changed are solved again on the new masks;
+3. dense composition (paper Eq. 10);
+4. never worse than the cues: an object whose motion failed, or whose single rigid motion does
+   not explain most of its own pixels' flow (mis-segmented or not rigid), keeps the raw cues on
+   its pixels, and its status says why ('not_rigid', or the failure's reason).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import torch
+
+from drisf_ros.core.assign import AssignConfig, DenseCues, fill_object_disparity, refine_instances, rigid_agreement
+from drisf_ros.core.compose import DenseSceneFlow, dense_scene_flow, keep_raw_cues
+from drisf_ros.core.gauss_newton import STATIC
+from drisf_ros.core.geometry import StereoCamera
+from drisf_ros.core.solver import FrameSolution, SolverConfig, solve_frame
+
+NOT_RIGID = 'not_rigid'
+
+
+@dataclass
+class SceneSolution:
+    """The final solution, its dense outputs, the map it was solved on and what the stage did.
+
+    ``explained``: per object id, the share of its pixels its rigid flow explains (None where
+    not measured); ``raw_objects``: ids whose pixels kept the raw cues; ``refined``: whether
+    the masks changed and were solved again.
+    """
+
+    solution: FrameSolution
+    dense: DenseSceneFlow
+    instance_map: torch.Tensor
+    explained: dict[int, float | None]
+    raw_objects: list[int]
+    refined: bool
+
+
+def solve_scene(
+    camera: StereoCamera,
+    instance_map: torch.Tensor,
+    cues: DenseCues,
+    solver: SolverConfig,
+    assign: AssignConfig,
+    matches: torch.Tensor | None = None,
+) -> SceneSolution:
+    """Dense cues (tensors in ``cues``) and a first instance map -> the whole solve stage's result."""
+
+    def solve(ids: torch.Tensor) -> FrameSolution:
+        return solve_frame(
+            camera=camera, instance_map=ids, disparity0=cues.disparity0, valid0=cues.valid0,
+            disparity1=cues.disparity1, valid1=cues.valid1, flow=cues.flow, flow_valid=cues.flow_valid,
+            grey0=cues.grey0, grey1=cues.grey1, config=solver, matches=matches,
+        )
+
+    solution = solve(instance_map)
+    refined = False
+    if assign.enabled:
+        motions = _usable_motions(solution)
+        if 0 in motions and len(motions) > 1:
+            new_map, _ = refine_instances(cues, instance_map, motions, assign)
+            if not torch.equal(new_map, instance_map):
+                instance_map, refined = new_map, True
+                solution = solve(instance_map)
+    dense = dense_scene_flow(camera, solution, instance_map, cues.disparity0, cues.valid0)
+
+    explained: dict[int, float | None] = {}
+    raw_objects: list[int] = []
+    raw = torch.zeros_like(instance_map, dtype=torch.bool)
+    statuses = list(solution.statuses)
+    bg_ok = any(s.instance_id == 0 and s.ok for s in statuses)
+    for index, status in enumerate(statuses):
+        inst = status.instance_id
+        if inst <= 0 or status.reason == STATIC:
+            continue
+        mask = (instance_map == inst) & cues.flow_valid
+        # The motion its pixels took (its own, or the background's when its solve failed) must
+        # explain most of its own flow; otherwise the raw cues are the better answer there.
+        share, n = rigid_agreement(dense.flow_rigid, cues.flow, mask)
+        explained[inst] = share if n else None
+        if not n or share >= assign.min_explained or not bg_ok:
+            continue
+        raw |= instance_map == inst
+        raw_objects.append(inst)
+        if status.ok:
+            statuses[index] = replace(status, ok=False, converged=False, reason=NOT_RIGID)
+    if assign.fill_without_depth:
+        dense = _rigid_in_holes(camera, solution, instance_map, cues, dense)
+    if raw_objects:
+        solution = replace(solution, statuses=statuses)
+    dense = keep_raw_cues(camera, dense, raw, cues.disparity1, cues.valid1, cues.flow)
+    return SceneSolution(solution, dense, instance_map, explained, raw_objects, refined)
+
+
+def _usable_motions(solution: FrameSolution) -> dict[int, torch.Tensor]:
+    """id -> motion for the solved background and the solved, moving objects."""
+    out = {}
+    for index, status in enumerate(solution.statuses):
+        if status.ok and (status.instance_id == 0 or status.reason != STATIC):
+            out[status.instance_id] = solution.motions[index]
+    return out
+
+
+def _rigid_in_holes(camera: StereoCamera, solution: FrameSolution, instance_map: torch.Tensor, cues: DenseCues,
+                    dense: DenseSceneFlow) -> DenseSceneFlow:
+    """Flow and D1-warp for object pixels without depth, by their object's motion at a depth
+    filled from the object's own pixels (D0 and the scene flow stay unknown there)."""
+    filled_d, filled = fill_object_disparity(cues.disparity0, cues.valid0, instance_map)
+    if not bool(filled.any()):
+        return dense
+    more = dense_scene_flow(camera, solution, instance_map, filled_d, cues.valid0 | filled)
+    take = filled & more.valid
+    return replace(
+        dense,
+        flow_rigid=torch.where(take[..., None], more.flow_rigid, dense.flow_rigid),
+        disparity_warp=torch.where(take, more.disparity_warp, dense.disparity_warp),
+    )

@@ -1,0 +1,168 @@
+"""Masks that follow the solved motions (core.assign) and the solve stage around them (core.scene)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from drisf_ros.core.assign import AssignConfig, DenseCues, fill_object_disparity, refine_instances, rigid_agreement
+from drisf_ros.core.compose import dense_scene_flow, keep_raw_cues, warp_disparity
+from drisf_ros.core.scene import NOT_RIGID, solve_scene
+from drisf_ros.core.solver import SolverConfig
+from drisf_ros.synthetic import make_pair
+from solver_scenes import cues_from_pair
+
+
+@pytest.fixture(scope='module')
+def pair():
+    return make_pair(width=416, height=128, seed=2, n_cars=4, car_distance=(10.0, 22.0))
+
+
+def _cues(pair) -> tuple[DenseCues, torch.Tensor]:
+    raw = cues_from_pair(pair)
+    ids = raw.pop('instance_map')
+    return DenseCues(**raw), ids
+
+
+def _moving_car(pair) -> int:
+    """The largest car whose motion differs from the background's by > 0.3 m at its pixels."""
+    best, best_n = None, 0
+    for inst, motion in pair.instance_motions.items():
+        if inst == 0:
+            continue
+        n = int((pair.instances == inst).sum())
+        moved = np.linalg.norm((motion - pair.instance_motions[0])[:3, 3])
+        if moved > 0.3 and n > best_n:
+            best, best_n = inst, n
+    assert best is not None, 'the synthetic scene has no moving car'
+    return best
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    return float((a & b).sum() / max((a | b).sum(), 1))
+
+
+def test_leaked_and_shrunk_mask_snaps_back_to_the_car(pair) -> None:
+    cues, truth = _cues(pair)
+    car = _moving_car(pair)
+    exact = truth.numpy() == car
+    # A first mask that misses the car's lowest rows (its wheels: as far as the object may
+    # reach) and leaks as far onto everything to its left.
+    _, reach = AssignConfig().scaled(exact.shape[1])
+    rows, cols = np.nonzero(exact)
+    wrong = exact.copy()
+    wrong[rows.max() - reach + 1:, :] = False
+    left = cols.min()
+    wrong[rows.min():rows.max() + 1, max(0, left - reach):left] = True
+    start = np.where(truth.numpy() == car, 0, truth.numpy())
+    start[wrong] = car
+    motions = {i: torch.as_tensor(m, dtype=torch.float64) for i, m in pair.instance_motions.items() if i in (0, car)}
+    assert _iou(wrong, exact) < 0.85, _iou(wrong, exact)
+    new, counts = refine_instances(cues, torch.as_tensor(start), motions, AssignConfig())
+    got = new.numpy() == car
+    assert _iou(got, exact) > 0.95, _iou(got, exact)
+    assert counts[car] == int(got.sum())
+
+
+def test_static_structure_never_becomes_an_object(pair) -> None:
+    cues, truth = _cues(pair)
+    ids = truth.clone()
+    ids[(truth == 0) & (torch.arange(ids.shape[1]) < 60)] = 99  # a patch of static world
+    ids[ids == 99] = 0
+    patch = torch.zeros_like(ids, dtype=torch.bool)
+    patch[10:40, 5:60] = True
+    patch &= truth == 0
+    ids[patch] = 99
+    motions = {0: torch.as_tensor(pair.instance_motions[0], dtype=torch.float64),
+               99: torch.as_tensor(pair.instance_motions[0], dtype=torch.float64)}
+    new, counts = refine_instances(cues, ids, motions, AssignConfig())
+    assert counts[99] == 0
+    assert not bool((new == 99).any())
+
+
+def test_refine_needs_the_background_motion(pair) -> None:
+    cues, truth = _cues(pair)
+    with pytest.raises(ValueError, match='background motion'):
+        refine_instances(cues, truth, {1: torch.eye(4, dtype=torch.float64)}, AssignConfig())
+
+
+def test_rigid_agreement_counts_kitti_inliers() -> None:
+    flow = torch.zeros(4, 5, 2, dtype=torch.float64)
+    flow[..., 0] = 100.0
+    rigid = flow.clone()
+    rigid[0, :, 0] += 4.0   # 4 px off a 100 px flow: within 5 %, an inlier
+    rigid[1, :, 0] += 10.0  # 10 px off: an outlier
+    mask = torch.ones(4, 5, dtype=torch.bool)
+    mask[3] = False
+    share, n = rigid_agreement(rigid, flow, mask)
+    assert n == 15
+    assert share == pytest.approx(10 / 15)
+    assert rigid_agreement(rigid, flow, torch.zeros_like(mask)) == (0.0, 0)
+
+
+def test_keep_raw_cues_gives_the_measured_flow_and_warped_d1(pair) -> None:
+    cues, truth = _cues(pair)
+    from drisf_ros.core.solver import solve_frame
+    sol = solve_frame(camera=cues.camera, instance_map=truth, disparity0=cues.disparity0, valid0=cues.valid0,
+                      disparity1=cues.disparity1, valid1=cues.valid1, flow=cues.flow, flow_valid=cues.flow_valid,
+                      grey0=cues.grey0, grey1=cues.grey1, config=SolverConfig())
+    dense = dense_scene_flow(cues.camera, sol, truth, cues.disparity0, cues.valid0)
+    fake_flow = cues.flow + 7.0
+    raw = torch.zeros_like(truth, dtype=torch.bool)
+    raw[20:40, 100:200] = True
+    out = keep_raw_cues(cues.camera, dense, raw, cues.disparity1, cues.valid1, fake_flow)
+    assert torch.equal(out.raw_kept, raw)
+    fin = torch.isfinite(out.flow_rigid).all(-1)
+    assert torch.allclose(out.flow_rigid[raw & fin], fake_flow[raw & fin])
+    assert torch.equal(out.flow_rigid[~raw].nan_to_num(-1), dense.flow_rigid[~raw].nan_to_num(-1))
+    warped = warp_disparity(cues.disparity1, cues.valid1, fake_flow)
+    ok = raw & torch.isfinite(warped)
+    assert torch.allclose(out.disparity_warp[ok], warped[ok])
+    assert bool((out.motion_source[raw] == -1).all())
+
+
+def test_object_holes_get_depth_from_the_object_only() -> None:
+    d = torch.full((20, 30), 10.0, dtype=torch.float64)
+    d[:, 15:] = 40.0  # the background next to the object is much nearer
+    valid = torch.ones(20, 30, dtype=torch.bool)
+    ids = torch.zeros(20, 30, dtype=torch.long)
+    ids[5:15, 2:15] = 3
+    valid[8:12, 6:10] = False  # a stereo hole inside the object
+    filled, where = fill_object_disparity(d, valid, ids)
+    assert bool(where[8:12, 6:10].all()) and int(where.sum()) == 16
+    assert torch.allclose(filled[8:12, 6:10], torch.full((4, 4), 10.0, dtype=torch.float64))
+
+
+def test_a_non_rigid_instance_keeps_its_raw_cues(pair) -> None:
+    cues, truth = _cues(pair)
+    car = _moving_car(pair)
+    # Bend the car: each third of its columns moves by a different extra flow (not one rigid motion).
+    mask = truth == car
+    cols = torch.nonzero(mask)[:, 1]
+    lo, hi = int(cols.min()), int(cols.max())
+    bent = cues.flow.clone()
+    third = (hi - lo + 1) / 3
+    for k, shift in enumerate((0.0, 9.0, -9.0)):
+        part = mask.clone()
+        part[:, : lo + int(k * third)] = False
+        part[:, lo + int((k + 1) * third):] = False
+        bent[part, 0] += shift
+    bent_cues = DenseCues(**{**cues.__dict__, 'flow': bent})
+    scene = solve_scene(cues.camera, truth, bent_cues, SolverConfig(), AssignConfig(enabled=False))
+    status = {s.instance_id: s for s in scene.solution.statuses}[car]
+    assert car in scene.raw_objects, scene.explained
+    assert status.reason == NOT_RIGID and not status.ok
+    assert scene.explained[car] < 0.5
+    assert bool(scene.dense.raw_kept[mask].all())
+    fin = mask & torch.isfinite(scene.dense.flow_rigid).all(-1)
+    assert torch.allclose(scene.dense.flow_rigid[fin], bent[fin])
+
+
+def test_a_rigid_scene_keeps_every_motion(pair) -> None:
+    cues, truth = _cues(pair)
+    scene = solve_scene(cues.camera, truth, cues, SolverConfig(), AssignConfig())
+    assert scene.raw_objects == []
+    moving = [s for s in scene.solution.statuses if s.instance_id > 0 and s.reason == 'ok']
+    assert moving, [s.reason for s in scene.solution.statuses]
+    assert all(scene.explained[s.instance_id] > 0.9 for s in moving), scene.explained
