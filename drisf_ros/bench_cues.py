@@ -5,7 +5,7 @@
 
 Per provider and dataset one record (JSON list): ``kind`` ('stereo' | 'flow' | 'matches'),
 ``provider``, ``dataset`` ('kitti' | 'synthetic'), ``device``, ``frames``, ``ms`` (median time per
-pair: one left/right pair for stereo, one t0/t1 pair for flow and matches; PSM-Net runs once per
+pair: one left/right pair for stereo, one t0/t1 pair for flow and matches; PSM-Net and RAFT run once per
 frame, the others ``--repeats`` times), and:
 
 - stereo: ``D1-all`` (% outliers over valid ``disp_occ_0`` GT, devkit rule, the estimate's holes
@@ -16,7 +16,7 @@ frame, the others ``--repeats`` times), and:
 - matches: ``matches`` (mean count per pair), ``with_gt`` (matches whose t0 pixel has valid GT
   flow), ``outliers`` (% of those with an error > 3 px and > 5 %), ``EPE`` (mean px), ``median_EPE``.
 
-KITTI frames here are training frames; PSM-Net's KITTI 2015 weights were fine-tuned on them.
+KITTI frames here are training frames; PSM-Net's and RAFT's KITTI 2015 weights were fine-tuned on them.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ from drisf_ros.core.geometry import StereoCamera
 from drisf_ros.eval.kitti import Valued
 
 CPU_ONLY = ('sgbm', 'dis', 'sift', 'orb')  # classical providers: run once, on the CPU
-SLOW = ('psmnet',)  # timed once per frame
+SLOW = ('psmnet', 'raft', 'raft_small')  # timed once per frame
 
 
 @dataclass

@@ -697,7 +697,7 @@ def add_pipeline_arguments(ap: argparse.ArgumentParser) -> None:
     """The pipeline options shared by drisf-replay and drisf-demo."""
     g = ap.add_argument_group('pipeline')
     g.add_argument('--stereo', default='auto', help="stereo provider: auto (PSM-Net on CUDA, SGBM on CPU), sgbm, psmnet")
-    g.add_argument('--flow', default='dis', help='flow provider (dis)')
+    g.add_argument('--flow', default='dis', help='flow provider: dis, raft, raft_small, auto (RAFT on CUDA, DIS on CPU)')
     g.add_argument('--matches', default='none', help='sparse matches: none, sift, orb')
     g.add_argument('--instances', default='proposals', help='instances: proposals, external, none')
     g.add_argument('--device', default='auto', help='torch device: auto, cpu, cuda')
