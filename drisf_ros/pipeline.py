@@ -249,9 +249,12 @@ class SceneFlowPipeline:
         f1 = resize_frame(frame1, self.config.processing_scale)
         cues = self.compute_cues(f0, f1)
         t = time.perf_counter()
-        solution, dense = self.solve(f0.camera, cues)
+        scene = self.solve_scene(f0.camera, cues)
+        solution, dense = scene.solution, scene.dense
         timings = dict(cues.timings_ms)
         timings['solver'] = (time.perf_counter() - t) * 1e3
+        # Parts of 'solver': the instance work that needs the solved background.
+        timings.update({f'solver_{k}': v for k, v in scene.timings_ms.items()})
         ego, objects = motion_outputs(solution, frame1.stamp - frame0.stamp)
         timings['total'] = (time.perf_counter() - start) * 1e3
 

@@ -12,7 +12,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+import time
+from dataclasses import dataclass, field, replace
 
 import torch
 
@@ -31,7 +32,8 @@ class SceneSolution:
 
     ``explained``: per object id, the share of its pixels its rigid flow explains (None where
     not measured); ``raw_objects``: ids whose pixels kept the raw cues; ``refined``: whether
-    the masks changed and were solved again.
+    the masks changed and were solved again; ``timings_ms``: 'refine' (the pixel assignment)
+    and 'resolve' (the second solve) of the solve stage's time.
     """
 
     solution: FrameSolution
@@ -40,6 +42,7 @@ class SceneSolution:
     explained: dict[int, float | None]
     raw_objects: list[int]
     refined: bool
+    timings_ms: dict[str, float] = field(default_factory=dict)
 
 
 def solve_scene(
@@ -61,13 +64,18 @@ def solve_scene(
 
     solution = solve(instance_map)
     refined = False
+    timings = {'refine': 0.0, 'resolve': 0.0}
     if assign.enabled:
         motions = _usable_motions(solution)
         if 0 in motions and len(motions) > 1:
+            start = time.perf_counter()
             new_map, _ = refine_instances(cues, instance_map, motions, assign)
+            timings['refine'] = (time.perf_counter() - start) * 1e3
             if not torch.equal(new_map, instance_map):
                 instance_map, refined = new_map, True
+                start = time.perf_counter()
                 solution = solve(instance_map)
+                timings['resolve'] = (time.perf_counter() - start) * 1e3
     dense = dense_scene_flow(camera, solution, instance_map, cues.disparity0, cues.valid0)
 
     explained: dict[int, float | None] = {}
@@ -95,7 +103,7 @@ def solve_scene(
     if raw_objects:
         solution = replace(solution, statuses=statuses)
     dense = keep_raw_cues(camera, dense, raw, cues.disparity1, cues.valid1, cues.flow)
-    return SceneSolution(solution, dense, instance_map, explained, raw_objects, refined)
+    return SceneSolution(solution, dense, instance_map, explained, raw_objects, refined, timings)
 
 
 def _usable_motions(solution: FrameSolution) -> dict[int, torch.Tensor]:
