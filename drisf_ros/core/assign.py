@@ -8,9 +8,9 @@ instance has a motion, the cues themselves say which motion explains each pixel:
   (flow end point, disparity at t1 where the motion sends the point, brightness there), each
   term truncated so one bad cue cannot dominate, averaged over a small window;
 - ``refine_instances``: every pixel near an object takes the cheapest of the background's
-  motion and the nearby objects' motions; an object must beat the background by a margin (so
-  static structure stays background), and it keeps only the connected parts that touch its
-  first mask;
+  motion and the nearby objects' motions; a pixel changes hands only when the other motion is
+  better by a margin (static structure is not claimed, a parked car keeps its mask), and an
+  object keeps only the connected parts that touch its first mask;
 - ``rigid_agreement``: the share of an object's pixels whose rigid flow lands within the KITTI
   outlier tolerance of its own measured flow. An object whose single motion does not explain
   most of its pixels is mis-segmented or not rigid: the pipeline keeps its raw cues there.
@@ -33,6 +33,9 @@ from drisf_ros.core.problem import sample_image
 # KITTI's outlier rule for flow: an end point error above 3 px and above 5 % of the flow.
 OUTLIER_PX = 3.0
 OUTLIER_RELATIVE = 0.05
+# A region without depth joins an object only when the object is most of what surrounds it (a
+# window or a textureless panel), not a patch of sky or road that merely touches it.
+HOLE_ENCLOSED = 0.8
 
 
 @dataclass(frozen=True)
@@ -127,10 +130,14 @@ def motion_costs(cues: DenseCues, motion: torch.Tensor, rows: slice, cols: slice
     tv = target[..., 1].nan_to_num(0.0).round().clamp(0, h - 1).long()
     d1 = cues.disparity1[tv, tu]
     disp_ok = usable & cues.valid1[tv, tu] & torch.isfinite(d1)
-    c_disp = torch.where(disp_ok, ((pred_disp - d1.nan_to_num(0.0)).abs() / config.disparity_px).clamp(max=1.0), half)
+    # Something nearer at the target means the point is hidden at t1 under this motion: neither
+    # its disparity nor its brightness can be checked there, so they do not count against it.
+    hidden = disp_ok & (d1.nan_to_num(0.0) - pred_disp > config.disparity_px)
+    seen = usable & ~hidden
+    c_disp = torch.where(disp_ok & seen, ((pred_disp - d1.nan_to_num(0.0)).abs() / config.disparity_px).clamp(max=1.0), half)
 
     g1 = sample_image(cues.grey1[None, None], target.nan_to_num(0.0))[..., 0]
-    c_bright = torch.where(usable, ((g1 - cues.grey0[rows, cols]).abs() / config.brightness).clamp(max=1.0), half)
+    c_bright = torch.where(seen, ((g1 - cues.grey0[rows, cols]).abs() / config.brightness).clamp(max=1.0), half)
 
     cost = (wf * c_flow + wd * c_disp + wb * c_bright) / (wf + wd + wb)
     return _box_mean(cost, window)
@@ -186,7 +193,10 @@ def refine_instances(
         sub_best = best[rows, cols]
         sub_label = label[rows, cols]
         cur_bg = np.minimum(sub_best, c_bg)  # the background is always a candidate
-        wins = sub_zone & (c_k + config.margin < cur_bg)
+        # Hysteresis: a pixel changes hands only when the other motion is clearly better, so an
+        # object the background explains equally well (a parked car) keeps its mask.
+        own = sub_label == k
+        wins = sub_zone & np.where(own, c_k < cur_bg + config.margin, c_k + config.margin < cur_bg)
         # Pixels of the zone the object loses go to the background (unless another object won them).
         lost = sub_zone & ~wins & (sub_label == k)
         sub_label[lost] = 0
@@ -212,7 +222,7 @@ def refine_instances(
 
 def _claim_holes(label: np.ndarray, has_depth: np.ndarray, objects: list[int], counts: dict[int, int]) -> None:
     """Regions without depth (stereo holes on a car's panels and windows) that border exactly one
-    object and are smaller than it become that object's (in place): the object's motion serves
+    object, are mostly enclosed by it and are smaller than it become that object's (in place): the object's motion serves
     them better than the background's that hole filling would spread into them."""
     holes = (~has_depth & (label == 0)).astype(np.uint8)
     n, comp, stats, _ = cv2.connectedComponentsWithStats(holes, connectivity=8)
@@ -231,7 +241,7 @@ def _claim_holes(label: np.ndarray, has_depth: np.ndarray, objects: list[int], c
             border = cv2.dilate(region.astype(np.uint8), ring).astype(bool) & ~region
             around = label[border & has_depth]
             others = set(np.unique(around).tolist()) - {0, k}
-            if not others and around.size and (around == k).mean() >= 0.5:
+            if not others and around.size and (around == k).mean() >= HOLE_ENCLOSED:
                 label[region] = k
                 counts[k] += int(stats[c, cv2.CC_STAT_AREA])
 

@@ -65,20 +65,17 @@ def test_leaked_and_shrunk_mask_snaps_back_to_the_car(pair) -> None:
     assert counts[car] == int(got.sum())
 
 
-def test_static_structure_never_becomes_an_object(pair) -> None:
+def test_static_structure_is_not_claimed_and_a_parked_object_keeps_its_mask(pair) -> None:
     cues, truth = _cues(pair)
-    ids = truth.clone()
-    ids[(truth == 0) & (torch.arange(ids.shape[1]) < 60)] = 99  # a patch of static world
-    ids[ids == 99] = 0
+    ids = torch.where(truth == 0, 0, -1)
     patch = torch.zeros_like(ids, dtype=torch.bool)
     patch[10:40, 5:60] = True
     patch &= truth == 0
-    ids[patch] = 99
-    motions = {0: torch.as_tensor(pair.instance_motions[0], dtype=torch.float64),
-               99: torch.as_tensor(pair.instance_motions[0], dtype=torch.float64)}
-    new, counts = refine_instances(cues, ids, motions, AssignConfig())
-    assert counts[99] == 0
-    assert not bool((new == 99).any())
+    ids[patch] = 99  # a patch of the static world, "moving" exactly as the background does
+    bg = torch.as_tensor(pair.instance_motions[0], dtype=torch.float64)
+    new, counts = refine_instances(cues, ids, {0: bg, 99: bg}, AssignConfig())
+    assert torch.equal(new == 99, patch)  # neither grown into the static world nor dissolved
+    assert counts[99] == int(patch.sum())
 
 
 def test_refine_needs_the_background_motion(pair) -> None:

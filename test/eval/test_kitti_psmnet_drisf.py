@@ -1,28 +1,70 @@
-"""Issue 3's bar on the shared real frames: PSM-Net + DIS + proposals with the DRISF solve beats
-one rigid motion for the whole image (DESIGN.md, devkit on the same frames: Fl-all 13.32 %,
-SF-all 13.58 %). Full resolution, default solver; PSM-Net makes this the slowest test."""
+"""The moving-objects bar on the shared real frames (KITTI Scene Flow 2015 *training* 000002 and
+000003, one vehicle each in obj_map): DRISF's foreground never worse than its own cues, and the
+per-frame bg/fg figures pinned (+-0.3 points) so a regression fails. Full resolution, default
+solver. PSM-Net at full resolution makes its test the slowest of the suite (~3 min)."""
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import pytest
 
 from drisf_ros.eval import run
+from drisf_ros.paths import shared_data
 from drisf_ros.pipeline import PipelineConfig
 
-SHARED = Path(os.environ.get('DRISF_SHARED_DATA', Path(__file__).resolve().parents[2] / '..' / 'shared' / 'data'))
-SF15 = SHARED / 'kitti_sf15'
+SF15 = shared_data() / 'kitti_sf15'
+needs_frames = pytest.mark.skipif(not (SF15 / 'training' / 'obj_map').is_dir(),
+                                  reason=f'shared KITTI frames with obj_map not found at {SF15}')
+# One rigid motion for the whole image (DESIGN.md, devkit on the same frames).
 ONE_MOTION = {'Fl-all': 13.32, 'SF-all': 13.58}
+PIN_TOLERANCE = 0.3
+METRICS = ('Fl-bg', 'Fl-fg', 'SF-bg', 'SF-fg', 'SF-all')
+# Measured at the commit that added the pins (drisf-eval kitti, this machine); see docs/results.md.
+PINS = {
+    'psmnet': {'000002': (0.43, 4.33, 0.78, 4.34, 1.18), '000003': (3.02, 0.09, 3.82, 0.13, 3.49)},
+    'sgbm': {'000002': (4.99, 10.71, 11.04, 40.22, 14.27), '000003': (10.06, 8.20, 14.63, 21.17, 15.22)},
+}
+RAW_PINS = {  # the raw cues' table of the moving-objects issue (DIS flow, D2 = D1 warped by it)
+    'psmnet': {'Fl-bg': 11.30, 'Fl-fg': 5.26, 'SF-bg': 13.29, 'SF-fg': 5.66, 'SF-all': 12.52},
+    'sgbm': {'Fl-bg': 11.30, 'Fl-fg': 5.26, 'SF-bg': 21.86, 'SF-fg': 34.95, 'SF-all': 23.18},
+}
 
 
-@pytest.mark.skipif(not (SF15 / 'training' / 'image_2').is_dir(), reason=f'shared KITTI frames not found at {SF15}')
-def test_psmnet_drisf_with_proposals_beats_one_rigid_motion(tmp_path: Path) -> None:
-    summary = run.run_kitti(SF15, tmp_path, PipelineConfig(stereo='psmnet', instances='proposals', prefer_accuracy=True),
-                            pictures=False, progress=False)
-    drisf = summary['drisf']
+def _run(stereo: str, out: Path) -> dict:
+    return run.run_kitti(SF15, out, PipelineConfig(stereo=stereo, instances='proposals', prefer_accuracy=True),
+                         pictures=False, progress=False)
+
+
+def _check_pins(summary: dict, stereo: str) -> None:
+    for frame in summary['frames']:
+        got = tuple(round(frame['drisf'][m], 2) for m in METRICS)
+        want = PINS[stereo][frame['frame_id']]
+        for metric, g, w in zip(METRICS, got, want):
+            assert abs(g - w) <= PIN_TOLERANCE, f"{stereo} frame {frame['frame_id']} {metric}: {g} (pinned {w})"
+    for metric, want in RAW_PINS[stereo].items():
+        assert summary['raw'][metric] == pytest.approx(want, abs=0.05), metric
+
+
+@needs_frames
+def test_psmnet_drisf_fixes_the_background_and_the_moving_cars(tmp_path: Path) -> None:
+    summary = _run('psmnet', tmp_path)
+    drisf, raw = summary['drisf'], summary['raw']
     assert summary['config']['providers']['stereo'] == 'psmnet'
     assert drisf['Fl-all'] < ONE_MOTION['Fl-all'], drisf
-    assert drisf['SF-all'] < ONE_MOTION['SF-all'], drisf
-    assert drisf['SF-all'] < summary['raw']['SF-all'], (summary['raw']['SF-all'], drisf['SF-all'])
+    assert drisf['SF-all'] <= 3.0, drisf
+    assert drisf['Fl-fg'] <= 0.8 * raw['Fl-fg'], (raw['Fl-fg'], drisf['Fl-fg'])
+    assert drisf['SF-fg'] <= 5.0, drisf
+    for frame in summary['frames']:
+        for metric in ('Fl-fg', 'SF-fg'):
+            assert frame['drisf'][metric] <= frame['raw'][metric] + 0.2, (frame['frame_id'], metric)
+    _check_pins(summary, 'psmnet')
+
+
+@needs_frames
+def test_sgbm_drisf_per_frame_figures_are_pinned(tmp_path: Path) -> None:
+    summary = _run('sgbm', tmp_path)
+    assert summary['drisf']['SF-all'] < summary['raw']['SF-all']
+    for frame in summary['frames']:
+        assert frame['drisf']['SF-fg'] <= frame['raw']['SF-fg'] + 0.2, frame['frame_id']
+    _check_pins(summary, 'sgbm')
