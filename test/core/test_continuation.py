@@ -30,6 +30,7 @@ def test_schedule_runs_down_to_the_paper_epsilon_and_is_off_for_timing_runs():
 def test_continuation_reaches_a_lower_energy_and_the_true_ego_motion_on_kitti():
     from drisf_ros.eval.odometry import load_sequence, read_image
     from drisf_ros.frames import StereoFrame
+    from drisf_ros.core.assign import AssignConfig
     from drisf_ros.pipeline import PipelineConfig, SceneFlowPipeline
 
     seq = load_sequence(S1)
@@ -42,7 +43,8 @@ def test_continuation_reaches_a_lower_energy_and_the_true_ego_motion_on_kitti():
     cues = None
     for name, continuation in (('plain', None), ('continued', 0.01)):
         solver = replace(base, gauss_newton=replace(base.gauss_newton, continuation=continuation))
-        pipeline = SceneFlowPipeline(PipelineConfig(solver=solver))
+        # The solver's own behaviour on the proposals' masks: no mask refinement / re-solve.
+        pipeline = SceneFlowPipeline(PipelineConfig(solver=solver, assign=AssignConfig(enabled=False)))
         cues = pipeline.compute_cues(f0, f1) if cues is None else cues
         sol, _ = pipeline.solve(seq.camera, cues)
         bg = sol.index_of(0)
