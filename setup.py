@@ -24,11 +24,11 @@ setup(
     python_requires='>=3.11',
     entry_points={
         'console_scripts': [
-            'drisf_node = drisf_ros.node:main',
-            'drisf-replay = drisf_ros.replay:main',
+            'drisf_node = drisf_ros.ros.node:main',
+            'drisf-replay = drisf_ros.bag.replay:main',
             'drisf-eval = drisf_ros.eval.cli:main',
-            'drisf-bench = drisf_ros.bench:main',
-            'drisf-demo = drisf_ros.demo:main',
+            'drisf-bench = drisf_ros.bench.cli:main',
+            'drisf-demo = drisf_ros.eval.demo:main',
             'drisf-bags = bags.tools:main',
         ],
     },

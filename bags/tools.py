@@ -35,7 +35,7 @@ import cv2
 import numpy as np
 
 from drisf_ros.core.geometry import StereoCamera
-from msg_adapters.bag import STORAGES, BagError, BagWriter
+from drisf_ros.bag.io import STORAGES, BagError, BagWriter
 from msg_adapters.camera_info import camera_infos_from_stereo
 from msg_adapters.factory import new
 from msg_adapters.image import array_to_compressed_image, array_to_image

@@ -23,7 +23,7 @@ from drisf_ros.core.compose import DenseSceneFlow, EgoMotion, ObjectMotion, moti
 from drisf_ros.core.scene import SceneSolution, solve_scene
 from drisf_ros.core.solver import FrameSolution, InstanceStatus, SolverConfig
 from drisf_ros.cues.base import InstanceContext, InstanceMap
-from drisf_ros.frames import Cues, StereoFrame, to_grey
+from drisf_ros.core.stereo_set import Cues, StereoFrame, to_grey
 
 LOG = logging.getLogger('drisf_ros.pipeline')
 

@@ -1,6 +1,6 @@
 """sensor_msgs/Image and CompressedImage <-> numpy (a small cv_bridge that reads fields only).
 
-Array conventions (those of ``drisf_ros.frames``):
+Array conventions (those of ``drisf_ros.core.stereo_set``):
 - colour encodings (rgb8, bgr8, rgba8, bgra8 and their 16-bit forms) -> (H, W, 3) **RGB**;
   alpha is dropped;
 - mono encodings and any ``<bits><U|S|F>C1`` -> (H, W);

@@ -14,7 +14,7 @@ import numpy as np
 
 from drisf_ros.core.geometry import StereoCamera
 from drisf_ros.cues.base import CueError
-from drisf_ros.frames import to_grey, to_uint8
+from drisf_ros.core.stereo_set import to_grey, to_uint8
 
 # OpenCV SGBM returns fixed-point disparities with 4 fractional bits.
 SGBM_SCALE = 16.0

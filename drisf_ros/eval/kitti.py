@@ -37,7 +37,7 @@ import cv2
 import numpy as np
 
 from drisf_ros.core.geometry import StereoCamera
-from drisf_ros.frames import StereoFrame
+from drisf_ros.core.stereo_set import StereoFrame
 
 # Ground-truth folders the loader looks for, in the devkit's names (also the keys of KittiFrame.gt).
 DISP_GT_KEYS = ('disp_occ_0', 'disp_noc_0', 'disp_occ_1', 'disp_noc_1')

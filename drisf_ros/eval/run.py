@@ -36,7 +36,7 @@ import numpy as np
 from drisf_ros.eval import colour, kitti, odometry
 from drisf_ros.eval.kitti import Valued
 from drisf_ros.eval.metrics import SceneFlowEstimate, SceneFlowScores, frame_scores, rigid_motion_errors
-from drisf_ros.frames import Cues, StereoFrame
+from drisf_ros.core.stereo_set import Cues, StereoFrame
 
 
 # raw: the cues alone (dense flow); raw_masked: the same with the flow's validity mask applied.

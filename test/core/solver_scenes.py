@@ -7,7 +7,7 @@ import torch
 
 from drisf_ros.core.geometry import rotation_angle, se3_inverse, se3_log
 from drisf_ros.core.solver import FrameSolution, SolverConfig, solve_frame
-from drisf_ros.frames import to_grey
+from drisf_ros.core.stereo_set import to_grey
 from drisf_ros.synthetic import SyntheticPair
 
 

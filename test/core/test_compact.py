@@ -3,7 +3,7 @@ changes nothing the solver reports."""
 
 import torch
 
-from drisf_ros.bench import random_problem
+from drisf_ros.bench.solver import random_problem
 from drisf_ros.core.energies import EnergyEvaluator
 from drisf_ros.core.gauss_newton import GaussNewtonConfig, _covariance, solve
 from drisf_ros.core.geometry import se3_exp

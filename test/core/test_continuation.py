@@ -29,7 +29,7 @@ def test_schedule_runs_down_to_the_paper_epsilon_and_is_off_for_timing_runs():
 @pytest.mark.skipif(not S1.is_dir(), reason=f'shared odometry sequence not found at {S1}')
 def test_continuation_reaches_a_lower_energy_and_the_true_ego_motion_on_kitti():
     from drisf_ros.eval.odometry import load_sequence, read_image
-    from drisf_ros.frames import StereoFrame
+    from drisf_ros.core.stereo_set import StereoFrame
     from drisf_ros.core.assign import AssignConfig
     from drisf_ros.pipeline import PipelineConfig, SceneFlowPipeline
 

@@ -8,7 +8,7 @@ from dataclasses import replace
 import pytest
 import torch
 
-from drisf_ros.bench import random_problem
+from drisf_ros.bench.solver import random_problem
 from drisf_ros.core import fused
 from drisf_ros.core.energies import EnergyEvaluator, InstanceSums
 from drisf_ros.core.gauss_newton import GaussNewtonConfig, solve
@@ -401,7 +401,7 @@ def test_non_finite_and_huge_motions_cannot_crash_the_kernel():
 
 def test_the_node_offers_exactly_the_kernel_settings():
     """node.py spells the choices out (it imports torch only when it builds the pipeline)."""
-    from drisf_ros.node import KERNEL_CHOICES, _check_value
+    from drisf_ros.ros.node import KERNEL_CHOICES, _check_value
 
     assert KERNEL_CHOICES == fused.KERNELS
     assert _check_value('solver.kernel', 'fused') is None

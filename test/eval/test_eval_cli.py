@@ -17,7 +17,7 @@ from drisf_ros.core.gauss_newton import GaussNewtonConfig
 from drisf_ros.core.ransac import RansacConfig
 from drisf_ros.eval import cli, kitti, odometry, run
 from drisf_ros.eval.metrics import SceneFlowEstimate, SceneFlowScores
-from drisf_ros.frames import Cues
+from drisf_ros.core.stereo_set import Cues
 from drisf_ros.paths import shared_data
 from drisf_ros.pipeline import PipelineConfig
 

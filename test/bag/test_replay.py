@@ -16,9 +16,9 @@ from drisf_ros.core.gauss_newton import GaussNewtonConfig
 from drisf_ros.core.solver import SolverConfig
 from drisf_ros.paths import shared_data
 from drisf_ros.pipeline import PipelineConfig
-from drisf_ros.replay import ERROR_TOPIC, ReplayError, ReplayOptions, find_topics, main, replay
-from drisf_ros.stream import Topics
-from msg_adapters.bag import open_bag
+from drisf_ros.bag.replay import ERROR_TOPIC, ReplayError, ReplayOptions, find_topics, main, replay
+from drisf_ros.ros.stream import Topics
+from drisf_ros.bag.io import open_bag
 
 FAST = SolverConfig(gauss_newton=GaussNewtonConfig(max_iterations=5))
 REPO = Path(__file__).resolve().parents[2]
@@ -85,7 +85,7 @@ def synthetic(tmp_path_factory):
 
 
 def test_replay_recovers_the_ground_truth_motions(synthetic):
-    from drisf_ros.demo import evaluate
+    from drisf_ros.eval.demo import evaluate
 
     root, summary = synthetic
     assert summary.sets == 3 and summary.pairs == 2 and not summary.errors
@@ -107,7 +107,7 @@ def test_every_output_type_round_trips_through_the_mcap(synthetic):
     """Decode each output topic and compare it with the pipeline's own result for the first pair."""
     from drisf_ros.eval.colour import scene_flow_to_colour
     from drisf_ros.pipeline import SceneFlowPipeline
-    from drisf_ros.stream import frame_from_messages
+    from drisf_ros.ros.stream import frame_from_messages
     from msg_adapters.disparity import disparity_from_msg
     from msg_adapters.image import image_to_array
     from msg_adapters.motion import read_multi_dof_trajectory, read_odometry, read_pose_array
@@ -267,7 +267,7 @@ def test_truncated_input_keeps_what_came_before_and_says_where(tmp_path, tiny_se
     truncated = [r for r in records if r.name.endswith(': truncated')]
     assert len(truncated) == 1 and 'ends at byte' in truncated[0].message and 'in.mcap' in truncated[0].message
     # What survived the cut, read directly: complete sets and sets cut in half.
-    from msg_adapters.bag import BagTruncatedError
+    from drisf_ros.bag.io import BagTruncatedError
 
     per_stamp: dict[int, int] = {}
     with open_bag(tmp_path / 'in') as bag:
@@ -306,7 +306,7 @@ def test_same_input_gives_byte_identical_messages_in_two_processes(tmp_path, tin
     _write_bag(tmp_path / 'in', tiny_sequence)
     env = {**os.environ, 'PYTHONHASHSEED': 'random'}
     for name in ('a', 'b'):
-        cmd = [sys.executable, '-m', 'drisf_ros.replay', str(tmp_path / 'in'), '--out', str(tmp_path / name),
+        cmd = [sys.executable, '-m', 'drisf_ros.bag.replay', str(tmp_path / 'in'), '--out', str(tmp_path / name),
                '--stereo', 'sgbm', '--device', 'cpu', '--gn-iterations', '5', '--no-progress', '--quiet']
         done = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
         assert done.returncode == 0, done.stderr
@@ -334,7 +334,7 @@ def test_shared_kitti_sequence_replay_reports_plausible_drift(tmp_path):
 
 
 def test_topic_map_picks_between_two_cameras(tmp_path, tiny_sequence, capsys):
-    from msg_adapters.bag import BagWriter
+    from drisf_ros.bag.io import BagWriter
 
     _write_bag(tmp_path / 'one', tiny_sequence)
     with open_bag(tmp_path / 'one') as src, BagWriter(tmp_path / 'two') as dst:
@@ -357,7 +357,7 @@ def test_topic_map_picks_between_two_cameras(tmp_path, tiny_sequence, capsys):
 def test_progress_bar_draws_count_rate_and_eta_on_its_stream():
     import io
 
-    from drisf_ros.replay import Progress
+    from drisf_ros.bag.replay import Progress
 
     out = io.StringIO()
     bar = Progress(4, stream=out, enabled=True, min_interval=0.0)
@@ -375,7 +375,7 @@ def test_progress_bar_draws_count_rate_and_eta_on_its_stream():
 
 @pytest.mark.parametrize('value, ok', [(0.01, True), (1.0, True), (0.0, False), (-0.01, False), (1.5, False)])
 def test_continuation_option_is_range_checked(value, ok):
-    from drisf_ros.replay import ReplayError, _parser, pipeline_config_from_args
+    from drisf_ros.bag.replay import ReplayError, _parser, pipeline_config_from_args
 
     args = _parser().parse_args(['in.mcap', '--out', 'out', '--continuation', str(value)])
     if ok:

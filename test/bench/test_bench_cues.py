@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drisf_ros import bench, bench_cues
+from drisf_ros.bench import cli as bench
+from drisf_ros.bench import cues as bench_cues
 
 
 def test_bench_cues_records_on_one_synthetic_frame(tmp_path: Path, capsys) -> None:

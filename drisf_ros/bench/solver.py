@@ -1,10 +1,8 @@
-"""`drisf-bench`: solver, cue and end-to-end timing commands (benchmarks, not tests).
+"""``drisf-bench solver``: Gauss-Newton and RANSAC time vs instances and points.
 
     drisf-bench solver [--instances 1 4 16 64] [--points 1000 10000 20000 100000]
                        [--iterations 10] [--device cpu] [--kernel eager fused] [--json FILE]
                        [--breakdown INSTANCES POINTS]   (where one solve's time goes, per operator)
-    drisf-bench cues --kitti ROOT [--json FILE]      (per-provider accuracy and time)
-    drisf-bench node [--sets N] [--scales 1.0 0.5]   (end-to-end latency and throughput)
 """
 
 from __future__ import annotations
@@ -199,9 +197,11 @@ def streaming_floor_ms(device: str, repeats: int = 5) -> float:
     return best
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog='drisf-bench', description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = parser.add_subparsers(dest='command', required=True)
+COMMAND = 'solver'
+
+
+def add_parsers(sub: argparse._SubParsersAction) -> None:
+    """The ``solver`` subcommand of drisf-bench."""
     sp = sub.add_parser('solver', help='Gauss-Newton and RANSAC time vs instances and points')
     sp.add_argument('--instances', type=int, nargs='+', default=[1, 4, 16, 64])
     sp.add_argument('--points', type=int, nargs='+', default=[1000, 10000, 20000, 100000])
@@ -212,37 +212,23 @@ def main(argv: list[str] | None = None) -> int:
     sp.add_argument('--json', type=str, default=None)
     sp.add_argument('--breakdown', type=int, nargs=2, metavar=('INSTANCES', 'POINTS'), default=None,
                     help='also profile one solve of this size per kernel: self time of the top operators')
-    extensions = _extensions()
-    for module in extensions.values():
-        module.add_parsers(sub)
-    args = parser.parse_args(argv)
-    if args.command == 'solver':
-        devices = args.device or (['cpu', 'cuda'] if torch.cuda.is_available() else ['cpu'])
-        records = []
-        for device in devices:
-            floor = streaming_floor_ms(device)
-            print(f'{device}: streaming floor (10 x sum of 16x20000x16 float32): {floor:.2f} ms  threads={torch.get_num_threads()}')
-            kernels = args.kernel or default_kernels(device)
+
+
+def run(args: argparse.Namespace) -> int:
+    devices = args.device or (['cpu', 'cuda'] if torch.cuda.is_available() else ['cpu'])
+    records = []
+    for device in devices:
+        floor = streaming_floor_ms(device)
+        print(f'{device}: streaming floor (10 x sum of 16x20000x16 float32): {floor:.2f} ms  threads={torch.get_num_threads()}')
+        kernels = args.kernel or default_kernels(device)
+        for kernel in kernels:
+            records += bench_solver(args.instances, args.points, args.iterations, device, kernel=kernel)
+        records.append({'device': device, 'floor_ms': floor})
+        if args.breakdown:
             for kernel in kernels:
-                records += bench_solver(args.instances, args.points, args.iterations, device, kernel=kernel)
-            records.append({'device': device, 'floor_ms': floor})
-            if args.breakdown:
-                for kernel in kernels:
-                    records.append({'breakdown': solver_breakdown(*args.breakdown, args.iterations, device, kernel)})
-                    print_breakdown(records[-1]['breakdown'])
-        if args.json:
-            with open(args.json, 'w') as fh:
-                json.dump(records, fh, indent=2)
-        return 0
-    return extensions[args.command].run(args)
-
-
-def _extensions() -> dict:
-    """Benchmark subcommands kept beside the code they measure, by command name."""
-    from drisf_ros import bench_cues, bench_node
-
-    return {'cues': bench_cues, 'node': bench_node}
-
-
-if __name__ == '__main__':
-    sys.exit(main())
+                records.append({'breakdown': solver_breakdown(*args.breakdown, args.iterations, device, kernel)})
+                print_breakdown(records[-1]['breakdown'])
+    if args.json:
+        with open(args.json, 'w') as fh:
+            json.dump(records, fh, indent=2)
+    return 0

@@ -49,7 +49,7 @@ def node_process(tmp_path):
     # Default parameters, except the fast CPU providers and a short solve.
     # The console script `make setup` installs, or the module when it is not there.
     script = Path(sys.executable).with_name('drisf_node')
-    cmd = [str(script)] if script.is_file() else [sys.executable, '-m', 'drisf_ros.node']
+    cmd = [str(script)] if script.is_file() else [sys.executable, '-m', 'drisf_ros.ros.node']
     cmd += [
         '--ros-args',
         '-p', 'stereo:=sgbm', '-p', 'instances:=none',

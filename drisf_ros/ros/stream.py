@@ -85,7 +85,7 @@ from drisf_ros.core.compose import EgoMotion
 from drisf_ros.core.geometry import StereoCamera, adjoint, se3_inverse, se3_log
 from drisf_ros.cues.base import CueError
 from drisf_ros.cues.instances import validate_instance_ids
-from drisf_ros.frames import StereoFrame
+from drisf_ros.core.stereo_set import StereoFrame
 from msg_adapters.camera_info import stereo_camera_from_infos
 from msg_adapters.disparity import disparity_to_msg
 from msg_adapters.errors import AdapterError, CameraInfoError, ImageFormatError
@@ -125,7 +125,7 @@ __all__ = [
     'StreamProcessor',
 ]
 
-LOG = logging.getLogger('drisf_ros.stream')
+LOG = logging.getLogger('drisf_ros.ros.stream')
 
 # Largest input accepted by default (16.7 Mpx, e.g. 4096x4096), checked before any allocation.
 MAX_INPUT_PIXELS = 1 << 24

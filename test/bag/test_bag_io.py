@@ -1,4 +1,4 @@
-"""msg_adapters.bag: writing and reading rosbag2 mcap/sqlite3 and ROS 1, damaged files, overwrite rules."""
+"""drisf_ros.bag.io: writing and reading rosbag2 mcap/sqlite3 and ROS 1, damaged files, overwrite rules."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from msg_adapters.bag import (
+from drisf_ros.bag.io import (
     STORAGES,
     BagReadError,
     BagTruncatedError,

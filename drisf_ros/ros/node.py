@@ -3,7 +3,7 @@
     ros2 run drisf_ros drisf_node --ros-args -p stereo:=sgbm -r left/image_rect:=/cam/left/image_rect
     .venv/bin/drisf_node --ros-args ...          (same entry point, without ROS tooling)
 
-The node wires; the work is in ``drisf_ros.stream`` (shared with the replay). Input callbacks
+The node wires; the work is in ``drisf_ros.ros.stream`` (shared with the replay). Input callbacks
 only synchronise and convert (zero-copy where the encoding allows) and hand the newest
 synchronised set to ONE worker thread through a queue that keeps the newest set and counts
 what it drops; the worker pairs the last processed set (t0) with that newest set (t1), runs
@@ -28,9 +28,9 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from drisf_ros import qos as qos_profiles
-from drisf_ros.frames import StereoFrame
-from drisf_ros.stream import (
+from drisf_ros.ros import qos as qos_profiles
+from drisf_ros.core.stereo_set import StereoFrame
+from drisf_ros.ros.stream import (
     MAX_INPUT_PIXELS,
     OUTPUTS,
     InputError,
@@ -41,7 +41,7 @@ from drisf_ros.stream import (
     diagnostic_status,
     frame_from_messages,
 )
-from drisf_ros.sync import ApproximateTimeSynchronizer, ExactTimeSynchronizer
+from drisf_ros.ros.sync import ApproximateTimeSynchronizer, ExactTimeSynchronizer
 from msg_adapters.errors import AdapterError
 from msg_adapters.factory import RCLPY_TYPES
 from msg_adapters.stamps import header_stamp_ns, make_header, ns_to_sec, sec_to_ns

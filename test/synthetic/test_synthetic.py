@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from drisf_ros.core.geometry import backproject, project, rotation_angle, transform_points
-from drisf_ros.frames import to_grey
+from drisf_ros.core.stereo_set import to_grey
 from drisf_ros.synthetic import (
     CAMERA_HEIGHT,
     DT,

@@ -7,7 +7,7 @@ import random
 
 import pytest
 
-from drisf_ros.sync import ApproximateTimeSynchronizer, ExactTimeSynchronizer, SyncError
+from drisf_ros.ros.sync import ApproximateTimeSynchronizer, ExactTimeSynchronizer, SyncError
 
 MS = 1_000_000
 

@@ -5,7 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from drisf_ros import bench
+from drisf_ros.bench import cli as bench
+from drisf_ros.bench.solver import solver_breakdown
 
 
 def test_bench_solver_records_and_breakdown(tmp_path: Path, capsys) -> None:
@@ -31,7 +32,7 @@ def test_bench_solver_records_and_breakdown(tmp_path: Path, capsys) -> None:
 def test_breakdown_counts_each_evaluation() -> None:
     """Three evaluations for two steps (the start, each candidate): three bilinear samplings in
     eager torch; in the compiled kernel one call each, plus the covariance's statistics pass."""
-    ops = {kernel: {row['op']: row for row in bench.solver_breakdown(1, 1000, 2, 'cpu', kernel, top=10_000, repeats=1)['ops']}
+    ops = {kernel: {row['op']: row for row in solver_breakdown(1, 1000, 2, 'cpu', kernel, top=10_000, repeats=1)['ops']}
            for kernel in ('eager', 'fused')}
     assert ops['eager']['aten::grid_sampler_2d']['calls'] == 3
     assert 'drisf_kernel' not in ops['eager']

@@ -20,7 +20,7 @@ from bags.tools import (
     stereo_topics,
     write_synthetic,
 )
-from msg_adapters.bag import open_bag
+from drisf_ros.bag.io import open_bag
 from msg_adapters.camera_info import stereo_camera_from_infos
 from msg_adapters.image import compressed_to_array, image_to_array
 from msg_adapters.motion import matrix_from_pose

@@ -36,7 +36,7 @@ from typing import Any
 
 from drisf_ros.paths import shared_data
 
-__all__ = ['add_parsers', 'run', 'bench_node', 'main']
+__all__ = ['add_parsers', 'run', 'bench_node']
 
 COMMAND = 'node'
 
@@ -59,7 +59,7 @@ def add_parsers(sub: Any) -> None:
 
 def _frames(data: Path, n: int) -> tuple[list[Any], str]:
     """n StereoFrames at KITTI resolution and a description of where they came from."""
-    from drisf_ros.frames import StereoFrame
+    from drisf_ros.core.stereo_set import StereoFrame
 
     seq_dir = data / 'kitti_odometry' / 'sequences' / 's1'
     if seq_dir.is_dir():
@@ -100,7 +100,7 @@ def bench_node(frames: list[Any], *, scale: float, rate: float, stereo: str, ins
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.parameter import Parameter
 
-    from drisf_ros.node import DrisfNode
+    from drisf_ros.ros.node import DrisfNode
     from msg_adapters.camera_info import camera_info_msgs_from_stereo
     from msg_adapters.factory import RCLPY_TYPES
     from msg_adapters.image import array_to_image
@@ -219,7 +219,7 @@ def _table(records: list[dict[str, Any]]) -> str:
 def run(args: argparse.Namespace) -> int:
     """Run the ``node`` subcommand; prints a table and the JSON records."""
     if args.command != COMMAND:
-        msg = f'drisf_ros.bench_node runs only the {COMMAND!r} subcommand, got {args.command!r}'
+        msg = f'drisf_ros.bench.node runs only the {COMMAND!r} subcommand, got {args.command!r}'
         raise SystemExit(msg)
     frames, source = _frames(args.data or shared_data(), args.sets)
     how = 'each once the last is answered' if args.mode == 'paced' else f'at {args.rate} Hz'
@@ -239,15 +239,3 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         args.json.write_text(text)
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Standalone entry (``python -m drisf_ros.bench_node ...``) until drisf-bench registers it."""
-    parser = argparse.ArgumentParser(prog='drisf-bench', description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = parser.add_subparsers(dest='command', required=True)
-    add_parsers(sub)
-    return run(parser.parse_args(argv))
-
-
-if __name__ == '__main__':
-    raise SystemExit(main())

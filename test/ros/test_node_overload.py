@@ -7,8 +7,8 @@ import time
 import numpy as np
 from node_harness import Harness, TrajectoryPipeline, camera_pose, image_msgs, parameters, ros_context, tiny_frame
 
-from drisf_ros.node import DrisfNode
-from drisf_ros.stream import OPTICAL_TO_BODY
+from drisf_ros.ros.node import DrisfNode
+from drisf_ros.ros.stream import OPTICAL_TO_BODY
 from msg_adapters.motion import read_odometry
 from msg_adapters.stamps import sec_to_ns
 

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from drisf_ros.core.geometry import MIN_DEPTH, StereoCamera
-from drisf_ros.frames import StereoFrame
+from drisf_ros.core.stereo_set import StereoFrame
 
 # KITTI Scene Flow 2015 colour rig: P_rect_02 / P_rect_03, baseline (44.85728 + 339.5242) / fx = 0.5327 m
 # (0.5372 m is the grey odometry pair's).

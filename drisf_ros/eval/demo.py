@@ -4,7 +4,7 @@
 
 1. Replays ``bags/sample`` (a 21-frame synthetic KITTI-like street sequence, see bags/README.md)
    through the default CPU pipeline (SGBM stereo, DIS flow, motion proposals, the rigid-instance
-   solver) with ``drisf_ros.replay`` into ``<out>/replay`` (a rosbag2 mcap with every node output).
+   solver) with ``drisf_ros.bag.replay`` into ``<out>/replay`` (a rosbag2 mcap with every node output).
 2. Reads the outputs back from that bag and compares them with ``bags/sample_gt``:
 
    - objects: each estimated instance (``/drisf/instances``, t0 grid) is matched to a ground-truth
@@ -34,7 +34,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from drisf_ros.replay import (
+from drisf_ros.bag.replay import (
     OUTPUT_PREFIX,
     ReplayError,
     ReplayOptions,
@@ -43,11 +43,11 @@ from drisf_ros.replay import (
     pipeline_config_from_args,
     replay,
 )
-from drisf_ros.stream import StreamConfig
+from drisf_ros.ros.stream import StreamConfig
 
 __all__ = ['SAMPLE_BAG', 'SAMPLE_GT', 'IOU_MIN', 'match_instances', 'evaluate', 'main']
 
-_ROOT = Path(__file__).resolve().parents[1]
+_ROOT = Path(__file__).resolve().parents[2]
 SAMPLE_BAG = _ROOT / 'bags' / 'sample'
 SAMPLE_GT = _ROOT / 'bags' / 'sample_gt'
 IOU_MIN = 0.3  # smallest IoU that counts as a match
@@ -94,7 +94,7 @@ def _rotation_deg(r: np.ndarray) -> float:
 
 def _read_outputs(bag_path: Path) -> dict[str, dict[int, Any]]:
     """topic -> {header stamp ns: message} for the outputs the evaluation uses."""
-    from msg_adapters.bag import open_bag
+    from drisf_ros.bag.io import open_bag
     from msg_adapters.stamps import header_stamp_ns
 
     wanted = {f'{OUTPUT_PREFIX}/{t}' for t in ('instances', 'objects/motions', 'odom', 'scene_flow_colour')}
@@ -226,7 +226,7 @@ def write_pair_pictures(input_bag: Path, output_bag: Path, gt_dir: Path, out_dir
     """For each pair index: left image | scene-flow colour | instances over GT outlines, stacked."""
     from bags.tools import load_ground_truth
     from drisf_ros.eval.colour import write_png
-    from msg_adapters.bag import open_bag
+    from drisf_ros.bag.io import open_bag
     from msg_adapters.image import compressed_to_array, image_to_array
     from msg_adapters.stamps import header_stamp_ns
 
@@ -326,7 +326,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from drisf_ros.eval.odometry import plot_trajectory
-    from msg_adapters.bag import looks_like_bag
+    from drisf_ros.bag.io import looks_like_bag
 
     args = _parser().parse_args(argv)
     gt_dir = args.gt or args.bag.with_name(args.bag.name + '_gt')

@@ -1,4 +1,4 @@
-"""drisf_ros.stream: input conversion and its typed errors, pairing, odometry, output messages."""
+"""drisf_ros.ros.stream: input conversion and its typed errors, pairing, odometry, output messages."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from node_harness import TrajectoryPipeline, camera_pose, image_msgs, instances_
 from drisf_ros.core.compose import EgoMotion, ObjectMotion
 from drisf_ros.core.geometry import se3_exp
 from drisf_ros.core.solver import InstanceStatus
-from drisf_ros.stream import (
+from drisf_ros.ros.stream import (
     OPTICAL_TO_BODY,
     CameraInfoInputError,
     DimensionError,

@@ -10,9 +10,9 @@ names them instead (roles ``left_image``, ``right_image``, ``left_info``, ``righ
 optional ``instances`` and ``gt_pose``).
 
 It runs the same code as the node: the four inputs go through the node's synchroniser
-(``drisf_ros.sync``, ExactTime by default, ``--sync approximate --slop S`` as the node's
-parameter), each set is converted by ``drisf_ros.stream.frame_from_messages`` and handed to a
-``drisf_ros.stream.StreamProcessor`` (pairing, odometry, output messages), so every consecutive
+(``drisf_ros.ros.sync``, ExactTime by default, ``--sync approximate --slop S`` as the node's
+parameter), each set is converted by ``drisf_ros.ros.stream.frame_from_messages`` and handed to a
+``drisf_ros.ros.stream.StreamProcessor`` (pairing, odometry, output messages), so every consecutive
 set pair is processed (replay never drops a set: the queue is large and nothing is rate-capped).
 
 OUTPUT: a new rosbag2 mcap holding every output topic of the node under ``/drisf``
@@ -62,7 +62,7 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from drisf_ros.stream import (
+from drisf_ros.ros.stream import (
     ERROR,
     WARN,
     InputError,
@@ -73,8 +73,8 @@ from drisf_ros.stream import (
     frame_from_messages,
 )
 from drisf_ros.cues.base import CueError
-from drisf_ros.sync import ApproximateTimeSynchronizer, ExactTimeSynchronizer
-from msg_adapters.bag import BagError, BagReader, BagReadError, BagTruncatedError, BagWriter, looks_like_bag
+from drisf_ros.ros.sync import ApproximateTimeSynchronizer, ExactTimeSynchronizer
+from drisf_ros.bag.io import BagError, BagReader, BagReadError, BagTruncatedError, BagWriter, looks_like_bag
 from msg_adapters.motion import matrix_from_pose
 from msg_adapters.stamps import header_stamp_ns, ns_to_sec
 
@@ -96,7 +96,7 @@ __all__ = [
     'main',
 ]
 
-LOG = logging.getLogger('drisf_ros.replay')
+LOG = logging.getLogger('drisf_ros.bag.replay')
 
 OUTPUT_PREFIX = '/drisf'
 ERROR_TOPIC = '/drisf/errors'

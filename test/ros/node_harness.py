@@ -22,7 +22,7 @@ from rclpy.qos import QoSProfile
 from drisf_ros.core.gauss_newton import GaussNewtonConfig
 from drisf_ros.core.ransac import RansacConfig
 from drisf_ros.core.solver import SolverConfig
-from drisf_ros.frames import StereoFrame
+from drisf_ros.core.stereo_set import StereoFrame
 from msg_adapters.camera_info import camera_info_msgs_from_stereo
 from msg_adapters.image import array_to_image
 from msg_adapters.stamps import make_header, sec_to_ns

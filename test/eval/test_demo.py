@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from bags.tools import SAMPLE_BAG, SAMPLE_GT, SAMPLE_OPTIONS, load_ground_truth, write_synthetic
-from drisf_ros.demo import _print_report, match_instances
-from drisf_ros.demo import main as demo_main
-from msg_adapters.bag import open_bag
+from drisf_ros.eval.demo import _print_report, match_instances
+from drisf_ros.eval.demo import main as demo_main
+from drisf_ros.bag.io import open_bag
 
 
 def test_match_instances_is_greedy_one_to_one_by_iou():

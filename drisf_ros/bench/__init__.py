@@ -1,0 +1,1 @@
+"""Benchmarks (not tests): ``drisf-bench solver | cues | node``, one module per subcommand."""

@@ -1,0 +1,28 @@
+"""``drisf-bench``: solver, cue and end-to-end timing commands (benchmarks, not tests).
+
+    drisf-bench solver [--instances 1 4 16 64] [--points ...] [--breakdown INSTANCES POINTS]
+    drisf-bench cues --kitti ROOT [--json FILE]      (per-provider accuracy and time)
+    drisf-bench node [--sets N] [--scales 1.0 0.5]   (end-to-end latency and throughput)
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from drisf_ros.bench import cues, node, solver
+
+COMMANDS = {'solver': solver, 'cues': cues, 'node': node}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog='drisf-bench', description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest='command', required=True)
+    for module in COMMANDS.values():
+        module.add_parsers(sub)
+    args = parser.parse_args(argv)
+    return COMMANDS[args.command].run(args)
+
+
+if __name__ == '__main__':
+    sys.exit(main())

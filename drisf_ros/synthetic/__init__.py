@@ -1,0 +1,32 @@
+"""Synthetic stereo sequences with exact ground truth (ray-cast road scenes with moving cars).
+
+``make_sequence`` / ``make_pair`` are the entry points; ``render`` holds the ray caster.
+"""
+
+from drisf_ros.synthetic.sequence import (
+    CAMERA_HEIGHT,
+    CAR_SIZE,
+    DT,
+    KITTI_CAMERA,
+    CarSpec,
+    SyntheticError,
+    SyntheticPair,
+    SyntheticSequence,
+    kitti_camera,
+    make_pair,
+    make_sequence,
+)
+
+__all__ = [
+    'CAMERA_HEIGHT',
+    'CAR_SIZE',
+    'DT',
+    'KITTI_CAMERA',
+    'CarSpec',
+    'SyntheticError',
+    'SyntheticPair',
+    'SyntheticSequence',
+    'kitti_camera',
+    'make_pair',
+    'make_sequence',
+]
