@@ -20,7 +20,7 @@ None of this uses ground truth. Torch (and numpy/OpenCV for connected components
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -33,9 +33,6 @@ from drisf_ros.core.problem import sample_image
 # KITTI's outlier rule for flow: an end point error above 3 px and above 5 % of the flow.
 OUTLIER_PX = 3.0
 OUTLIER_RELATIVE = 0.05
-# A region without depth joins an object only when the object is most of what surrounds it (a
-# window or a textureless panel), not a patch of sky or road that merely touches it.
-HOLE_ENCLOSED = 0.8
 
 
 @dataclass(frozen=True)
@@ -46,7 +43,11 @@ class AssignConfig:
     window_px: side of the averaging window; reach_px: how far beyond its mask an object may
     claim pixels; margin: how much cheaper (in cost units, 0..1) an object's motion must be
     than the background's for a pixel to join it; min_explained: the share of an object's
-    pixels its rigid flow must explain for its rigid outputs to be used.
+    pixels its rigid flow must explain for its rigid outputs to be used; hole_reach_px: how
+    far pixels without depth may be claimed; depth_px + depth_relative * d (+ three robust
+    standard deviations of the object's own disparity noise): how far from the object's own
+    disparity d nearby a pixel's disparity may be for it to join; static_flow_px: an object whose motion moves its
+    points (median) less than this from the background's is static (core.scene).
     """
 
     enabled: bool = True
@@ -59,6 +60,10 @@ class AssignConfig:
     margin: float = 0.05
     min_pixels: int = 50
     min_explained: float = 0.5
+    hole_reach_px: int = 24
+    static_flow_px: float = 1.0
+    depth_px: float = 2.0
+    depth_relative: float = 0.25
     fill_without_depth: bool = True
 
     def scaled(self, width: int) -> tuple[int, int]:
@@ -152,54 +157,75 @@ def _bbox(mask: np.ndarray, pad: int) -> tuple[slice, slice] | None:
             slice(max(0, xs.min() - pad), min(w, xs.max() + pad + 1)))
 
 
+@dataclass
+class Assignment:
+    """What ``refine_instances`` decided: the new map (same dtype and device as the old), and per
+    object id how many pixels it holds now (0: dissolved into the background)."""
+
+    instance_map: torch.Tensor
+    counts: dict[int, int]
+
+
 def refine_instances(
     cues: DenseCues, instance_map: torch.Tensor, motions: dict[int, torch.Tensor], config: AssignConfig
-) -> tuple[torch.Tensor, dict[int, int]]:
+) -> Assignment:
     """Reassign the pixels near each object to the motion that explains their cues best.
 
     ``motions``: id -> (4, 4) T for the background (id 0, required) and each solved object; ids
-    of ``instance_map`` without a motion keep their pixels. Returns the new map (same dtype and
-    device) and, per object id, how many pixels it holds now (0: dissolved into the background).
+    of ``instance_map`` without a motion keep their pixels. Pixels without depth (stereo holes on
+    a car's textureless panels and windows) are judged too, further out: under each motion at a
+    depth filled from that motion's own pixels nearby.
     """
     if 0 not in motions:
         msg = 'refine_instances needs the background motion (id 0)'
         raise ValueError(msg)
     h, w = instance_map.shape
     window, reach = config.scaled(w)
+    hole_reach = max(reach, int(round(config.hole_reach_px * w / 1242.0)))
     ids_np = instance_map.detach().cpu().numpy()
-    has_depth = (cues.valid0 & torch.isfinite(cues.disparity0) & (cues.disparity0 > 0)).cpu().numpy()
+    d_np = cues.disparity0.detach().cpu().numpy().astype(np.float32)
+    has_depth = cues.valid0.cpu().numpy() & np.isfinite(d_np) & (d_np > 0)
     objects = [i for i in motions if i > 0 and (ids_np == i).any()]
     if not objects:
-        return instance_map, {}
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * reach + 1, 2 * reach + 1))
+        return Assignment(instance_map, {})
+    disc = lambda r: cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))  # noqa: E731
+    kernel, hole_kernel = disc(reach), disc(hole_reach)
     # Pixels an object may claim: its own, and the background's within reach; never another object's mask.
     claimable = (ids_np == 0) | ~np.isin(ids_np, list(motions))
     best = np.full((h, w), np.inf, np.float32)
     label = ids_np.copy()
-    regions: dict[int, tuple[tuple[slice, slice], np.ndarray]] = {}
     for k in objects:
         own = ids_np == k
-        zone = cv2.dilate(own.astype(np.uint8), kernel).astype(bool) & (own | claimable)
+        grow = own.astype(np.uint8)
+        zone = (cv2.dilate(grow, kernel).astype(bool) & has_depth) | (cv2.dilate(grow, hole_kernel).astype(bool) & ~has_depth)
+        zone &= own | claimable
         box = _bbox(zone, window)
         if box is None:
             continue
-        regions[k] = (box, zone)
-    # The background's cost over the union of the boxes, each object's over its own box.
-    for k, (box, zone) in regions.items():
         rows, cols = box
-        c_bg = motion_costs(cues, motions[0], rows, cols, config, window).cpu().numpy()
-        c_k = motion_costs(cues, motions[k], rows, cols, config, window).cpu().numpy()
-        sub_zone = zone[rows, cols] & has_depth[rows, cols]
+        # A pixel with depth joins only at the object's own depth (filled from its pixels nearby):
+        # the far wall beside a car never does, however its flow smears across the edge.
+        near, _ = _fill_from(d_np, own & has_depth, zone, box)
+        src = (own & has_depth)[rows, cols]
+        near = np.where(src, d_np[rows, cols], near)
+        sub_d = d_np[rows, cols]
+        same_depth = np.abs(sub_d - near) <= _depth_tolerance(sub_d, src, config) + config.depth_relative * near
+        same_depth |= own[rows, cols]
+        zone[rows, cols] &= ~has_depth[rows, cols] | same_depth
+        # Each motion is tried at depths of its own: holes filled from its own pixels.
+        c_bg = motion_costs(_with_filled_holes(cues, d_np, has_depth, label == 0, box), motions[0], rows, cols, config, window)
+        c_k = motion_costs(_with_filled_holes(cues, d_np, has_depth, own, box), motions[k], rows, cols, config, window)
+        c_bg, c_k = c_bg.cpu().numpy(), c_k.cpu().numpy()
+        sub_zone = zone[rows, cols]
         sub_best = best[rows, cols]
         sub_label = label[rows, cols]
         cur_bg = np.minimum(sub_best, c_bg)  # the background is always a candidate
         # Hysteresis: a pixel changes hands only when the other motion is clearly better, so an
         # object the background explains equally well (a parked car) keeps its mask.
-        own = sub_label == k
-        wins = sub_zone & np.where(own, c_k < cur_bg + config.margin, c_k + config.margin < cur_bg)
+        mine = sub_label == k
+        wins = sub_zone & np.where(mine, c_k < cur_bg + config.margin, c_k + config.margin < cur_bg)
         # Pixels of the zone the object loses go to the background (unless another object won them).
-        lost = sub_zone & ~wins & (sub_label == k)
-        sub_label[lost] = 0
+        sub_label[sub_zone & ~wins & mine] = 0
         sub_best[sub_zone] = np.minimum(sub_best[sub_zone], c_bg[sub_zone])
         sub_label[wins] = k
         sub_best[wins] = c_k[wins] + config.margin
@@ -207,43 +233,65 @@ def refine_instances(
     counts: dict[int, int] = {}
     for k in objects:
         mine = label == k
-        n, comp = cv2.connectedComponents(mine.astype(np.uint8), connectivity=8)
+        _, comp = cv2.connectedComponents(mine.astype(np.uint8), connectivity=8)
         seeds = np.unique(comp[mine & (ids_np == k)])
         keep = np.isin(comp, seeds[seeds > 0]) & mine
         label[mine & ~keep] = 0
-        if keep.sum() < config.min_pixels:
+        if (keep & has_depth).sum() < config.min_pixels:
             label[keep] = 0
             keep[:] = False
         counts[k] = int(keep.sum())
-    if config.fill_without_depth:
-        _claim_holes(label, has_depth, objects, counts)
-    return torch.as_tensor(label, dtype=instance_map.dtype, device=instance_map.device), counts
+    return Assignment(torch.as_tensor(label, dtype=instance_map.dtype, device=instance_map.device), counts)
 
 
-def _claim_holes(label: np.ndarray, has_depth: np.ndarray, objects: list[int], counts: dict[int, int]) -> None:
-    """Regions without depth (stereo holes on a car's panels and windows) that border exactly one
-    object, are mostly enclosed by it and are smaller than it become that object's (in place): the object's motion serves
-    them better than the background's that hole filling would spread into them."""
-    holes = (~has_depth & (label == 0)).astype(np.uint8)
-    n, comp, stats, _ = cv2.connectedComponentsWithStats(holes, connectivity=8)
-    if n <= 1:
-        return
-    ring = np.ones((3, 3), np.uint8)
-    for k in objects:
-        if counts.get(k, 0) == 0:
-            continue
-        mine = label == k
-        touching = np.unique(comp[cv2.dilate(mine.astype(np.uint8), ring).astype(bool) & (comp > 0)])
-        for c in touching:
-            region = comp == c
-            if stats[c, cv2.CC_STAT_AREA] > counts[k]:
-                continue
-            border = cv2.dilate(region.astype(np.uint8), ring).astype(bool) & ~region
-            around = label[border & has_depth]
-            others = set(np.unique(around).tolist()) - {0, k}
-            if not others and around.size and (around == k).mean() >= HOLE_ENCLOSED:
-                label[region] = k
-                counts[k] += int(stats[c, cv2.CC_STAT_AREA])
+def _depth_tolerance(disparity: np.ndarray, own: np.ndarray, config: AssignConfig) -> float:
+    """``depth_px`` plus three robust standard deviations of the object's own disparity about
+    its local mean: noisy stereo (SGBM) earns a wider band than a clean network's (PSM-Net)."""
+    if own.sum() < 10:
+        return config.depth_px
+    val = np.where(own, disparity, 0.0).astype(np.float32)
+    weight = own.astype(np.float32)
+    local = cv2.blur(val, (9, 9)) / np.maximum(cv2.blur(weight, (9, 9)), 1e-6)
+    resid = np.abs(disparity[own] - local[own])
+    return config.depth_px + 3.0 * 1.4826 * float(np.median(resid))
+
+
+def _fill_from(disparity: np.ndarray, source: np.ndarray, targets: np.ndarray, box: tuple[slice, slice]) -> tuple[np.ndarray, np.ndarray]:
+    """Disparity at the ``targets`` pixels of ``box`` from the ``source`` pixels' disparities nearby
+    (normalised box averages of growing size: the surfaces here are smooth). Returns the box's
+    (disparity, filled) with the source pixels unchanged."""
+    rows, cols = box
+    src = source[rows, cols]
+    val = np.where(src, disparity[rows, cols], 0.0).astype(np.float32)
+    weight = src.astype(np.float32)
+    out = val.copy()
+    need = targets[rows, cols] & ~src
+    filled = np.zeros_like(need)
+    for size in (9, 33, 129):
+        if not need.any():
+            break
+        num = cv2.blur(val, (size, size), borderType=cv2.BORDER_CONSTANT)
+        den = cv2.blur(weight, (size, size), borderType=cv2.BORDER_CONSTANT)
+        got = need & (den > 1e-3)
+        out[got] = num[got] / den[got]
+        filled |= got
+        need &= ~got
+    return out, filled
+
+
+def _with_filled_holes(cues: DenseCues, disparity: np.ndarray, has_depth: np.ndarray, source: np.ndarray,
+                       box: tuple[slice, slice]) -> DenseCues:
+    """``cues`` whose pixels without depth inside ``box`` get a disparity from ``source``'s."""
+    rows, cols = box
+    sub, filled = _fill_from(disparity, source & has_depth, ~has_depth, box)
+    if not filled.any():
+        return cues
+    d0 = cues.disparity0.clone()
+    v0 = cues.valid0.clone()
+    fill = torch.as_tensor(filled, device=d0.device)
+    d0[rows, cols] = torch.where(fill, torch.as_tensor(sub, dtype=d0.dtype, device=d0.device), d0[rows, cols])
+    v0[rows, cols] |= fill
+    return replace(cues, disparity0=d0, valid0=v0)
 
 
 def rigid_agreement(flow_rigid: torch.Tensor, flow: torch.Tensor, mask: torch.Tensor) -> tuple[float, int]:
@@ -263,8 +311,7 @@ def fill_object_disparity(
     disparity0: torch.Tensor, valid0: torch.Tensor, instance_map: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Disparity for the object pixels (id > 0) that have none, from the same object's own
-    disparities nearby (normalised box averages of growing size; a car's depth is smooth).
-    Returns (disparity with the holes filled, (H, W) bool: the pixels filled)."""
+    disparities nearby. Returns (disparity with those holes filled, (H, W) bool: the pixels filled)."""
     d = disparity0.detach().cpu().numpy().astype(np.float32)
     ok = valid0.cpu().numpy() & np.isfinite(d) & (d > 0)
     ids = instance_map.cpu().numpy()
@@ -272,21 +319,10 @@ def fill_object_disparity(
     filled = np.zeros_like(ok)
     for k in np.unique(ids[(ids > 0) & ~ok]):
         mine = ids == k
-        todo = mine & ~ok
         box = _bbox(mine, 0)
+        sub, got = _fill_from(d, mine & ok, mine & ~ok, box)
         rows, cols = box
-        src = (mine & ok)[rows, cols].astype(np.float32)
-        val = (out * (mine & ok))[rows, cols]
-        need = todo[rows, cols].copy()
-        for size in (9, 33, 129):
-            if not need.any():
-                break
-            num = cv2.blur(val, (size, size), borderType=cv2.BORDER_CONSTANT)
-            den = cv2.blur(src, (size, size), borderType=cv2.BORDER_CONSTANT)
-            got = need & (den > 1e-3)
-            sub = out[rows, cols]
-            sub[got] = num[got] / den[got]
-            filled[rows, cols] |= got
-            need &= ~got
+        out[rows, cols] = np.where(got, sub, out[rows, cols])
+        filled[rows, cols] |= got
     dt, dev = disparity0.dtype, disparity0.device
     return torch.as_tensor(out, dtype=dt, device=dev), torch.as_tensor(filled, device=dev)

@@ -17,10 +17,10 @@ from dataclasses import dataclass, field, replace
 
 import torch
 
-from drisf_ros.core.assign import AssignConfig, DenseCues, fill_object_disparity, refine_instances, rigid_agreement
+from drisf_ros.core.assign import AssignConfig, DenseCues, fill_object_disparity, refine_instances, rigid_agreement, rigid_flow
 from drisf_ros.core.compose import DenseSceneFlow, dense_scene_flow, keep_raw_cues
 from drisf_ros.core.gauss_newton import STATIC
-from drisf_ros.core.geometry import StereoCamera
+from drisf_ros.core.geometry import StereoCamera, backproject, pixel_grid
 from drisf_ros.core.solver import FrameSolution, SolverConfig, solve_frame
 
 NOT_RIGID = 'not_rigid'
@@ -62,19 +62,20 @@ def solve_scene(
             grey0=cues.grey0, grey1=cues.grey1, config=solver, matches=matches,
         )
 
-    solution = solve(instance_map)
+    solution = _merge_static(camera, solve(instance_map), instance_map, cues, assign.static_flow_px)
     refined = False
     timings = {'refine': 0.0, 'resolve': 0.0}
     if assign.enabled:
         motions = _usable_motions(solution)
         if 0 in motions and len(motions) > 1:
             start = time.perf_counter()
-            new_map, _ = refine_instances(cues, instance_map, motions, assign)
+            assignment = refine_instances(cues, instance_map, motions, assign)
+            new_map = assignment.instance_map
             timings['refine'] = (time.perf_counter() - start) * 1e3
             if not torch.equal(new_map, instance_map):
                 instance_map, refined = new_map, True
                 start = time.perf_counter()
-                solution = solve(instance_map)
+                solution = _merge_static(camera, solve(instance_map), instance_map, cues, assign.static_flow_px)
                 timings['resolve'] = (time.perf_counter() - start) * 1e3
     dense = dense_scene_flow(camera, solution, instance_map, cues.disparity0, cues.valid0)
 
@@ -104,6 +105,41 @@ def solve_scene(
         solution = replace(solution, statuses=statuses)
     dense = keep_raw_cues(camera, dense, raw, cues.disparity1, cues.valid1, cues.flow)
     return SceneSolution(solution, dense, instance_map, explained, raw_objects, refined, timings)
+
+
+def _merge_static(camera: StereoCamera, solution: FrameSolution, instance_map: torch.Tensor, cues: DenseCues,
+                  static_flow_px: float) -> FrameSolution:
+    """Objects whose solved motion moves their own points within ``static_flow_px`` (median, in
+    flow and t1 disparity) of where the background's motion moves them are static: they take
+    the background's motion and covariance, reason 'static', as the solver's own test does. A
+    motion no image can tell from the background's is not evidence of a moving object."""
+    if 0 not in solution.instance_ids or not solution.statuses[solution.index_of(0)].ok:
+        return solution
+    bg = solution.index_of(0)
+    h, w = instance_map.shape
+    u, v = pixel_grid(h, w, cues.disparity0.dtype, cues.disparity0.device)
+    x0, ok0 = backproject(camera, u, v, cues.disparity0)
+    ok0 &= cues.valid0
+    statuses = list(solution.statuses)
+    motions, cov = solution.motions.clone(), solution.covariances.clone()
+    changed = False
+    for index, status in enumerate(statuses):
+        if status.instance_id <= 0 or not status.ok or status.reason == STATIC:
+            continue
+        sel = (instance_map == status.instance_id) & ok0
+        if not bool(sel.any()):
+            continue
+        pts, pu, pv = x0[sel], u[sel], v[sel]
+        f_k, d_k, _ = rigid_flow(camera, solution.motions[index], pts, pu, pv)
+        f_0, d_0, _ = rigid_flow(camera, solution.motions[bg], pts, pu, pv)
+        apart = torch.maximum((f_k - f_0).norm(dim=-1), (d_k - d_0).abs())
+        if float(apart.median()) < static_flow_px:
+            statuses[index] = replace(status, reason=STATIC)
+            motions[index], cov[index] = solution.motions[bg], solution.covariances[bg]
+            changed = True
+    if not changed:
+        return solution
+    return replace(solution, statuses=statuses, motions=motions, covariances=cov)
 
 
 def _usable_motions(solution: FrameSolution) -> dict[int, torch.Tensor]:

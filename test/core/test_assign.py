@@ -59,7 +59,8 @@ def test_leaked_and_shrunk_mask_snaps_back_to_the_car(pair) -> None:
     start[wrong] = car
     motions = {i: torch.as_tensor(m, dtype=torch.float64) for i, m in pair.instance_motions.items() if i in (0, car)}
     assert _iou(wrong, exact) < 0.85, _iou(wrong, exact)
-    new, counts = refine_instances(cues, torch.as_tensor(start), motions, AssignConfig())
+    result = refine_instances(cues, torch.as_tensor(start), motions, AssignConfig())
+    new, counts = result.instance_map, result.counts
     got = new.numpy() == car
     assert _iou(got, exact) > 0.95, _iou(got, exact)
     assert counts[car] == int(got.sum())
@@ -73,7 +74,8 @@ def test_static_structure_is_not_claimed_and_a_parked_object_keeps_its_mask(pair
     patch &= truth == 0
     ids[patch] = 99  # a patch of the static world, "moving" exactly as the background does
     bg = torch.as_tensor(pair.instance_motions[0], dtype=torch.float64)
-    new, counts = refine_instances(cues, ids, {0: bg, 99: bg}, AssignConfig())
+    result = refine_instances(cues, ids, {0: bg, 99: bg}, AssignConfig())
+    new, counts = result.instance_map, result.counts
     assert torch.equal(new == 99, patch)  # neither grown into the static world nor dissolved
     assert counts[99] == int(patch.sum())
 
