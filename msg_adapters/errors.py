@@ -23,8 +23,36 @@ class ImageFormatError(AdapterError):
     """An Image is malformed: encoding, size, ``step``, data length or non-finite values."""
 
 
+class ImageEncodingError(ImageFormatError):
+    """The encoding (or CompressedImage format) is not one this package reads."""
+
+
+class ImageSizeError(ImageFormatError):
+    """Width or height zero or absurd, or more pixels than allowed (checked before allocation)."""
+
+
+class ImageEmptyError(ImageFormatError):
+    """The image has no data."""
+
+
+class ImageLayoutError(ImageFormatError):
+    """``step`` shorter than a row, ``len(data) != step * height``, or data not a byte buffer."""
+
+
+class NonFiniteImageError(ImageFormatError):
+    """A float image holds NaN or inf."""
+
+
 class CompressedImageError(ImageFormatError):
     """A CompressedImage has an unsupported format or could not be decoded."""
+
+
+class CompressedImageSizeError(CompressedImageError, ImageSizeError):
+    """A CompressedImage whose PNG/JPEG header gives an absurd or too large size."""
+
+
+class CompressedImageEmptyError(CompressedImageError, ImageEmptyError):
+    """A CompressedImage with no data."""
 
 
 class CameraInfoError(AdapterError):

@@ -27,7 +27,17 @@ from typing import Any, NamedTuple
 import cv2
 import numpy as np
 
-from msg_adapters.errors import CompressedImageError, ImageFormatError
+from msg_adapters.errors import (
+    CompressedImageEmptyError,
+    CompressedImageError,
+    CompressedImageSizeError,
+    ImageEmptyError,
+    ImageEncodingError,
+    ImageFormatError,
+    ImageLayoutError,
+    ImageSizeError,
+    NonFiniteImageError,
+)
 from msg_adapters.factory import RCLPY_TYPES, MsgTypes, new
 
 __all__ = [
@@ -101,7 +111,7 @@ def _parse_encoding(encoding: str) -> _Encoding:
         if base is not None:
             return _Encoding(np.dtype(base), int(found.group(3)), '')
     msg = f'unsupported image encoding {encoding!r}; expected one of {_SUPPORTED_TEXT}'
-    raise ImageFormatError(msg)
+    raise ImageEncodingError(msg)
 
 
 def supported_encoding(encoding: str) -> bool:
@@ -121,16 +131,16 @@ def _byte_buffer(data: Any, what: str) -> np.ndarray:
         return np.frombuffer(data, dtype=np.uint8)
     except (TypeError, ValueError) as err:
         msg = f'{what} data must be a bytes-like buffer (bytes, array.array, numpy uint8); got {type(data).__name__}'
-        raise ImageFormatError(msg) from err
+        raise ImageLayoutError(msg) from err
 
 
-def _check_size(width: int, height: int, max_pixels: int, what: str) -> None:
+def _check_size(width: int, height: int, max_pixels: int, what: str, error: type[ImageSizeError] = ImageSizeError) -> None:
     if not (0 < width <= MAX_SIDE and 0 < height <= MAX_SIDE):
         msg = f'{what} size {width}x{height} is out of range; expected width and height in 1..{MAX_SIDE}'
-        raise ImageFormatError(msg)
+        raise error(msg)
     if width * height > max_pixels:
         msg = f'{what} size {width}x{height} = {width * height} px exceeds max_pixels = {max_pixels}'
-        raise ImageFormatError(msg)
+        raise error(msg)
 
 
 def image_to_array(msg: Any, *, max_pixels: int = MAX_PIXELS, copy: bool = False) -> np.ndarray:
@@ -147,14 +157,14 @@ def image_to_array(msg: Any, *, max_pixels: int = MAX_PIXELS, copy: bool = False
     row_bytes = width * enc.pixel_bytes
     if step < row_bytes:
         msg_ = f'{encoding} image step {step} is shorter than one row; expected step >= width * {enc.pixel_bytes} = {row_bytes}'
-        raise ImageFormatError(msg_)
+        raise ImageLayoutError(msg_)
     buf = _byte_buffer(msg.data, f'{encoding} image')
     if buf.size == 0:
         msg_ = f'{encoding} image {width}x{height} has empty data; expected step * height = {step * height} bytes'
-        raise ImageFormatError(msg_)
+        raise ImageEmptyError(msg_)
     if buf.size != step * height:
         msg_ = f'{encoding} image data has {buf.size} bytes; expected step * height = {step} * {height} = {step * height}'
-        raise ImageFormatError(msg_)
+        raise ImageLayoutError(msg_)
 
     big = bool(msg.is_bigendian)
     dtype = enc.dtype.newbyteorder('>' if big else '<') if enc.dtype.itemsize > 1 else enc.dtype
@@ -186,7 +196,7 @@ def check_finite(array: np.ndarray, name: str) -> None:
     if count:
         first = tuple(int(i) for i in np.argwhere(bad)[0])
         msg = f'{name}: {count} of {array.size} values are NaN or inf (first at index {first}); expected finite values'
-        raise ImageFormatError(msg)
+        raise NonFiniteImageError(msg)
 
 
 class ImageFields(NamedTuple):
@@ -343,14 +353,14 @@ def compressed_to_array(msg: Any, *, max_pixels: int = MAX_PIXELS) -> np.ndarray
         buf = buf[_DEPTH_HEADER_BYTES:]
     if buf.size == 0:
         msg_ = f'CompressedImage ({fmt!r}) has empty data; expected a PNG or JPEG stream'
-        raise CompressedImageError(msg_)
+        raise CompressedImageEmptyError(msg_)
     probed = _probe(buf)
     if probed is None:
         head = buf[:8].tobytes()
         msg_ = f'CompressedImage ({fmt!r}) data starts with {head!r}; expected a PNG or JPEG header'
         raise CompressedImageError(msg_)
     kind, width, height = probed
-    _check_size(width, height, max_pixels, f'CompressedImage ({kind})')
+    _check_size(width, height, max_pixels, f'CompressedImage ({kind})', CompressedImageSizeError)
     image = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
     if image is None:
         msg_ = f'OpenCV could not decode the {kind} CompressedImage ({fmt!r}, {buf.size} bytes, header says {width}x{height})'

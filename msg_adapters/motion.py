@@ -17,7 +17,6 @@ velocity arrow. Inputs may be numpy arrays or CPU torch tensors.
 
 from __future__ import annotations
 
-import colorsys
 from collections.abc import Sequence
 from typing import Any, NamedTuple
 
@@ -252,18 +251,13 @@ def multi_dof_trajectory_msg(
     )
 
 
-def _colour(types: MsgTypes, object_id: int) -> Any:
-    """A stable, distinct colour per id (golden-ratio hue steps)."""
-    r, g, b = colorsys.hsv_to_rgb((object_id * 0.618033988749895) % 1.0, 0.8, 1.0)
-    return new(types, 'std_msgs/msg/ColorRGBA', r=float(r), g=float(g), b=float(b), a=1.0)
-
-
 def marker_array_msg(
     header: Any,
     ids: Sequence[int],
     positions: Any,
     velocities: Any,
     *,
+    colours: Any = None,
     ns: str = 'objects',
     arrow_seconds: float = 1.0,
     text_height: float = 0.8,
@@ -272,8 +266,13 @@ def marker_array_msg(
 ) -> Any:
     """visualization_msgs/MarkerArray: DELETEALL, then per object a text marker (ns ``<ns>/ids``)
     and an arrow from its position (N, 3) along its velocity (N, 3) times ``arrow_seconds``
-    (ns ``<ns>/velocity``); marker id = object id."""
+    (ns ``<ns>/velocity``); marker id = object id. ``colours``: (N, 3) RGB in [0, 1] per object
+    (default white)."""
     n = len(ids)
+    rgb = np.ones((n, 3)) if colours is None else _np(colours).reshape(-1, 3)
+    if rgb.shape != (n, 3):
+        msg = f'markers need colours of shape ({n}, 3); got {np.shape(colours)}'
+        raise MotionError(msg)
     pos = _np(positions).reshape(-1, 3) if n else np.zeros((0, 3))
     vel = _np(velocities).reshape(-1, 3) if n else np.zeros((0, 3))
     if pos.shape != (n, 3) or vel.shape != (n, 3):
@@ -291,8 +290,8 @@ def marker_array_msg(
         return new(types, 'visualization_msgs/msg/Marker', header=header, lifetime=lifetime, **fields)
 
     markers = [marker(ns='', id=0, action=int(marker_cls.DELETEALL), pose=_pose_from7(types, identity))]
-    for object_id, p, v in zip(id_list, pos, vel):
-        colour = _colour(types, object_id)
+    for object_id, p, v, c in zip(id_list, pos, vel, rgb):
+        colour = new(types, 'std_msgs/msg/ColorRGBA', r=float(c[0]), g=float(c[1]), b=float(c[2]), a=1.0)
         # Text slightly above the centroid (optical frames: y points down).
         text_pose = identity.copy()
         text_pose[:3] = p + np.array([0.0, -text_height, 0.0])

@@ -62,16 +62,11 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from drisf_ros.ros.stream import (
-    ERROR,
-    WARN,
-    InputError,
-    StreamConfig,
-    StreamProcessor,
-    Topics,
-    diagnostic_status,
-    frame_from_messages,
-)
+from drisf_ros.ros.config import StreamConfig, Topics
+from drisf_ros.ros.errors import InputError
+from drisf_ros.ros.inputs import frame_from_messages
+from drisf_ros.ros.outputs import ERROR, WARN, diagnostic_status
+from drisf_ros.ros.stream import StreamProcessor
 from drisf_ros.cues.base import CueError
 from drisf_ros.ros.sync import ApproximateTimeSynchronizer, ExactTimeSynchronizer
 from drisf_ros.bag.io import BagError, BagReader, BagReadError, BagTruncatedError, BagWriter, looks_like_bag

@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from drisf_ros.eval.kitti import KittiError, Valued
+from drisf_ros.viz.colour import write_png
 from drisf_ros.eval.metrics import DISP_UNFILLED, FLOW_UNFILLED, interpolate_background
 
 # Devkit log colour scale: normalised error n = min(err / 3 px, 20 err / |true|) in [lo, hi) -> RGB.
@@ -35,25 +36,6 @@ KITTI_LOG_COLOURS = np.array(
         [16.0, 1e9, 165, 0, 38],
     ]
 )
-
-# Devkit disparity false colours: (r, g, b, weight) knots of a piecewise-linear map.
-_DISP_MAP = np.array(
-    [[0, 0, 0, 114], [0, 0, 1, 185], [1, 0, 0, 114], [1, 0, 1, 174],
-     [0, 1, 0, 114], [0, 1, 1, 185], [1, 1, 0, 114], [1, 1, 1, 0]],
-    dtype=np.float64,
-)
-
-
-def write_png(path: str | Path, rgb: np.ndarray) -> Path:
-    """Write an RGB (or grey) uint8 image as PNG (parent folders created)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    img = rgb[..., ::-1] if rgb.ndim == 3 else rgb
-    if not cv2.imwrite(str(path), np.ascontiguousarray(img)):
-        msg = f'could not write {path}'
-        raise KittiError(msg)
-    return path
-
 
 # ---------------------------------------------------------------- error maps
 
@@ -210,135 +192,6 @@ def scene_flow_error_image(
 
 # ---------------------------------------------------------------- value colourings
 
-
-def disparity_to_colour(disp: np.ndarray, valid: np.ndarray | None = None, max_disp: float | None = None) -> np.ndarray:
-    """Devkit false colours of (H, W) disparity: black (0) -> blue -> red -> ... -> white (max_disp).
-
-    ``max_disp`` None (or <= 1): the largest valid value, at least 1. Invalid pixels are black.
-    """
-    d = np.asarray(disp, dtype=np.float64)
-    ok = np.isfinite(d) if valid is None else (np.asarray(valid, dtype=bool) & np.isfinite(d))
-    if max_disp is None or max_disp <= 1.0:
-        max_disp = max(float(d[ok].max()) if ok.any() else 0.0, 1.0)
-    val = np.clip(np.where(ok, d, 0.0) / max_disp, 0.0, 1.0)
-    weights_raw = _DISP_MAP[:-1, 3]
-    total = _DISP_MAP[:, 3].sum()
-    cum = np.concatenate([[0.0], np.cumsum(weights_raw / total)])  # 8 bin edges
-    i = np.clip(np.searchsorted(cum[1:], val, side='right'), 0, 6)
-    w = 1.0 - (val - cum[i]) * (total / weights_raw[i])
-    rgb = w[..., None] * _DISP_MAP[i, :3] + (1.0 - w[..., None]) * _DISP_MAP[i + 1, :3]
-    out = np.clip(rgb * 255.0, 0, 255).astype(np.uint8)
-    out[~ok] = 0
-    return out
-
-
-def _middlebury_wheel() -> np.ndarray:
-    """(55, 3) colour wheel: red, yellow, green, cyan, blue, magenta with 15/6/4/11/13/6 steps."""
-    ry, yg, gc, cb, bm, mr = 15, 6, 4, 11, 13, 6
-    wheel = np.zeros((ry + yg + gc + cb + bm + mr, 3))
-    col = 0
-    for n, rising, channel_full, channel_vary in ((ry, True, 0, 1), (yg, False, 1, 0), (gc, True, 1, 2),
-                                                 (cb, False, 2, 1), (bm, True, 2, 0), (mr, False, 0, 2)):
-        ramp = np.floor(255 * np.arange(n) / n)
-        wheel[col : col + n, channel_full] = 255
-        wheel[col : col + n, channel_vary] = ramp if rising else 255 - ramp
-        col += n
-    return wheel
-
-
-MIDDLEBURY_WHEEL = _middlebury_wheel()
-
-
-def _wheel_colour(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Unit-normalised (u, v) -> (..., 3) uint8 wheel colour; radius > 1 is darkened by 0.75."""
-    ncols = len(MIDDLEBURY_WHEEL)
-    rad = np.sqrt(u * u + v * v)
-    # -(v + 0.0): a signed zero v gives -pi either way, so exact rightward motion is wheel entry 0.
-    a = np.arctan2(-(v + 0.0), -u) / np.pi
-    fk = (a + 1.0) / 2.0 * (ncols - 1)
-    k0 = np.floor(fk).astype(int)
-    k1 = (k0 + 1) % ncols
-    f = (fk - k0)[..., None]
-    col = (1 - f) * MIDDLEBURY_WHEEL[k0] / 255.0 + f * MIDDLEBURY_WHEEL[k1] / 255.0
-    inside = (rad <= 1)[..., None]
-    col = np.where(inside, 1 - rad[..., None] * (1 - col), col * 0.75)
-    return np.floor(255.0 * np.clip(col, 0, 1)).astype(np.uint8)
-
-
-def flow_to_colour(flow: np.ndarray, valid: np.ndarray | None = None, max_flow: float | None = None) -> np.ndarray:
-    """(H, W, 2) flow (u, v) -> Middlebury colours: hue = direction (right red, down yellow,
-    left cyan, up blue-violet), saturation = magnitude / ``max_flow`` (default: largest valid
-    magnitude); zero flow is white, invalid pixels black."""
-    f = np.asarray(flow, dtype=np.float64)
-    ok = np.isfinite(f).all(-1) if valid is None else (np.asarray(valid, dtype=bool) & np.isfinite(f).all(-1))
-    f = np.where(ok[..., None], f, 0.0)
-    mag = np.sqrt((f**2).sum(-1))
-    if max_flow is None or max_flow <= 0:
-        max_flow = float(mag[ok].max()) if ok.any() else 1.0
-    max_flow = max(max_flow, 1e-9)
-    out = _wheel_colour(f[..., 0] / max_flow, f[..., 1] / max_flow)
-    out[~ok] = 0
-    return out
-
-
-def flow_to_colour_kitti(flow: np.ndarray, valid: np.ndarray | None = None, max_flow: float | None = None) -> np.ndarray:
-    """(H, W, 2) flow -> the devkit's HSV false colours (``writeFalseColors``: hue = direction,
-    saturation = min(8 |f| / max_flow, 1), value 1, and, as in the devkit's hsvToRgb, no
-    lightness offset: small motions fade to black, like invalid pixels). ``max_flow`` None (or <= 1):
-    the largest valid magnitude, at least 1."""
-    f = np.asarray(flow, dtype=np.float64)
-    ok = np.isfinite(f).all(-1) if valid is None else (np.asarray(valid, dtype=bool) & np.isfinite(f).all(-1))
-    f = np.where(ok[..., None], f, 0.0)
-    mag = np.sqrt((f**2).sum(-1))
-    if max_flow is None or max_flow <= 1.0:
-        max_flow = max(float(mag[ok].max()) if ok.any() else 0.0, 1.0)
-    n = 8.0
-    hue = np.mod(np.arctan2(f[..., 1], f[..., 0]) / (2 * np.pi) + 1.0, 1.0)
-    s = np.clip(mag * n / max_flow, 0.0, 1.0)
-    val = np.clip(n - s, 0.0, 1.0)
-    c = val * s
-    h2 = 6.0 * hue
-    x = c * (1.0 - np.abs(np.mod(h2, 2.0) - 1.0))
-    sector = np.clip(np.floor(h2).astype(int), 0, 5)
-    z = np.zeros_like(c)
-    table = np.stack([np.stack(t, -1) for t in ((c, x, z), (x, c, z), (z, c, x), (z, x, c), (x, z, c), (c, z, x))], 0)
-    rgb = np.take_along_axis(table, sector[None, ..., None].repeat(3, -1), 0)[0]
-    out = (rgb * 255.0).astype(np.uint8)
-    out[~ok] = 0
-    return out
-
-
-def scene_flow_to_colour(
-    scene_flow: np.ndarray, valid: np.ndarray | None = None, max_magnitude: float | None = None
-) -> np.ndarray:
-    """(H, W, 3) scene flow (dx, dy, dz) in m (cam0 optical frame) -> colours.
-
-    Hue = direction of the ground-plane motion (dx right, dz forward) on the Middlebury wheel
-    (right red, backwards towards the camera yellow, left cyan, forwards blue-violet);
-    saturation = full 3D magnitude / ``max_magnitude`` (default: largest valid), so a still
-    point is white. Invalid (or non-finite) pixels are black.
-    """
-    s = np.asarray(scene_flow, dtype=np.float64)
-    ok = np.isfinite(s).all(-1) if valid is None else (np.asarray(valid, dtype=bool) & np.isfinite(s).all(-1))
-    s = np.where(ok[..., None], s, 0.0)
-    mag = np.sqrt((s**2).sum(-1))
-    if max_magnitude is None or max_magnitude <= 0:
-        max_magnitude = float(mag[ok].max()) if ok.any() else 1.0
-    max_magnitude = max(max_magnitude, 1e-9)
-    ground = np.sqrt(s[..., 0] ** 2 + s[..., 2] ** 2)
-    with np.errstate(divide='ignore', invalid='ignore'):
-        scale = np.where(ground > 0, mag / (ground * max_magnitude), 0.0)
-    # Wheel direction from (dx, -dz): "v" of the wheel points down the picture, i.e. towards the camera.
-    out = _wheel_colour(s[..., 0] * scale, -s[..., 2] * scale)
-    still = ok & (ground == 0) & (mag > 0)
-    if still.any():  # purely vertical motion: grey by magnitude
-        g = (255 * (1 - np.clip(mag[still] / max_magnitude, 0, 1))).astype(np.uint8)
-        out[still] = g[:, None]
-    out[~ok] = 0
-    return out
-
-
-# ---------------------------------------------------------------- bar chart
 
 _PALETTE_BGR = ((180, 119, 31), (14, 127, 255), (44, 160, 44), (40, 39, 214), (189, 103, 148), (75, 86, 140))
 

@@ -43,7 +43,7 @@ from drisf_ros.bag.replay import (
     pipeline_config_from_args,
     replay,
 )
-from drisf_ros.ros.stream import StreamConfig
+from drisf_ros.ros.config import StreamConfig
 
 __all__ = ['SAMPLE_BAG', 'SAMPLE_GT', 'IOU_MIN', 'match_instances', 'evaluate', 'main']
 
@@ -201,19 +201,6 @@ def evaluate(bag_path: str | Path, gt_dir: str | Path, *, camera_to_base: np.nda
     }
 
 
-def _colour_ids(ids: np.ndarray) -> np.ndarray:
-    """(H, W) ids -> RGB, 0 dark grey, each id a fixed hue."""
-    import colorsys
-
-    out = np.full((*ids.shape, 3), 40, np.uint8)
-    for i in np.unique(ids):
-        if i == 0:
-            continue
-        r, g, b = colorsys.hsv_to_rgb((int(i) * 0.618033988749895) % 1.0, 0.75, 1.0)
-        out[ids == i] = (int(r * 255), int(g * 255), int(b * 255))
-    return out
-
-
 def _label(img: np.ndarray, text: str) -> np.ndarray:
     """The panel with a dark caption strip above it."""
     strip = np.full((22, img.shape[1], 3), 30, np.uint8)
@@ -225,7 +212,7 @@ def write_pair_pictures(input_bag: Path, output_bag: Path, gt_dir: Path, out_dir
                         *, upscale: int = 2) -> list[Path]:
     """For each pair index: left image | scene-flow colour | instances over GT outlines, stacked."""
     from bags.tools import load_ground_truth
-    from drisf_ros.eval.colour import write_png
+    from drisf_ros.viz.colour import instance_colours, write_png
     from drisf_ros.bag.io import open_bag
     from msg_adapters.image import compressed_to_array, image_to_array
     from msg_adapters.stamps import header_stamp_ns
@@ -258,7 +245,7 @@ def write_pair_pictures(input_bag: Path, output_bag: Path, gt_dir: Path, out_dir
         if left.ndim == 2:
             left = np.repeat(left[..., None], 3, axis=2)
         gt_map = cv2.imread(str(Path(gt['root']) / 'instances' / f'{k:06d}.png'), cv2.IMREAD_UNCHANGED)
-        panel = _colour_ids(ids)
+        panel = instance_colours(ids)
         if gt_map is not None:
             gt_map = cv2.resize(gt_map, (w, h), interpolation=cv2.INTER_NEAREST)
             edges = cv2.morphologyEx((gt_map > 0).astype(np.uint8), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0

@@ -34,6 +34,7 @@ import cv2
 import numpy as np
 
 from drisf_ros.eval import colour, kitti, odometry
+from drisf_ros.viz.colour import disparity_to_colour, flow_to_colour, instance_colours, write_png
 from drisf_ros.eval.kitti import Valued
 from drisf_ros.eval.metrics import SceneFlowEstimate, SceneFlowScores, frame_scores, rigid_motion_errors
 from drisf_ros.core.stereo_set import Cues, StereoFrame
@@ -482,16 +483,6 @@ def summarise_instance_quality(per_frame: Sequence[Mapping[str, Any]]) -> dict[s
 _PANEL_FONT = cv2.FONT_HERSHEY_SIMPLEX
 
 
-def instance_colours(ids: np.ndarray) -> np.ndarray:
-    """(H, W) instance ids -> RGB: background dark grey, each id a fixed bright colour."""
-    ids = np.asarray(ids, np.int64)
-    rng = np.random.default_rng(12345)
-    palette = rng.integers(60, 256, size=(256, 3), dtype=np.int64).astype(np.uint8)
-    out = palette[np.mod(ids, 256)]
-    out[ids <= 0] = (40, 40, 40)
-    return out
-
-
 def _label(img: np.ndarray, text: str) -> np.ndarray:
     out = np.ascontiguousarray(img.copy())
     cv2.rectangle(out, (0, 0), (min(out.shape[1] - 1, 10 + 9 * len(text)), 20), (0, 0, 0), -1)
@@ -531,7 +522,7 @@ def frame_pictures(
 
     def save(name: str, img: np.ndarray) -> np.ndarray:
         path = out_dir / f'{fid}_{name}.png'
-        colour.write_png(path, img)
+        write_png(path, img)
         written[name] = path.name
         return img
 
@@ -552,9 +543,9 @@ def frame_pictures(
     for method, est in estimates.items():
         prefix = '' if method == 'drisf' else 'raw_'
         label = METHOD_LABELS[method]
-        panels[method]['disp0'] = (save(f'{prefix}disp0', colour.disparity_to_colour(est.disp0, est.disp0_valid, max_disp)), f'{label}: D0')
-        save(f'{prefix}disp1', colour.disparity_to_colour(est.disp1, est.disp1_valid, max_disp))
-        panels[method]['flow'] = (save(f'{prefix}flow', colour.flow_to_colour(est.flow, est.flow_valid, max_flow)), f'{label}: flow')
+        panels[method]['disp0'] = (save(f'{prefix}disp0', disparity_to_colour(est.disp0, est.disp0_valid, max_disp)), f'{label}: D0')
+        save(f'{prefix}disp1', disparity_to_colour(est.disp1, est.disp1_valid, max_disp))
+        panels[method]['flow'] = (save(f'{prefix}flow', flow_to_colour(est.flow, est.flow_valid, max_flow)), f'{label}: flow')
         for metric, key, fn, e, v in (('D1', 'disp_occ_0', colour.disparity_error_image, est.disp0, est.disp0_valid),
                                       ('D2', 'disp_occ_1', colour.disparity_error_image, est.disp1, est.disp1_valid),
                                       ('Fl', 'flow_occ', colour.flow_error_image, est.flow, est.flow_valid)):
@@ -567,9 +558,9 @@ def frame_pictures(
                                                 disp1_valid=est.disp1_valid, flow_valid=est.flow_valid)
             panels[method]['SF'] = (save(f'{prefix}SF_error', img), f'{label}: SF error')
     if 'disp_occ_0' in gt:
-        save('gt_disp0', colour.disparity_to_colour(gt['disp_occ_0'][0], gt['disp_occ_0'][1], max_disp))
+        save('gt_disp0', disparity_to_colour(gt['disp_occ_0'][0], gt['disp_occ_0'][1], max_disp))
     if 'flow_occ' in gt:
-        save('gt_flow', colour.flow_to_colour(gt['flow_occ'][0], gt['flow_occ'][1], max_flow))
+        save('gt_flow', flow_to_colour(gt['flow_occ'][0], gt['flow_occ'][1], max_flow))
     inst_panel = None
     if instances is not None:
         inst_panel = (save('instances', instance_colours(instances)), 'DRISF instances')

@@ -16,7 +16,7 @@ import math
 import os
 import threading
 import time
-from collections import OrderedDict, deque
+from collections import deque
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -30,21 +30,12 @@ from rclpy.parameter import Parameter
 
 from drisf_ros.ros import qos as qos_profiles
 from drisf_ros.core.stereo_set import StereoFrame
-from drisf_ros.ros.stream import (
-    MAX_INPUT_PIXELS,
-    OUTPUTS,
-    InputError,
-    StreamConfig,
-    StreamProcessor,
-    Topics,
-    diagnostic_array,
-    diagnostic_status,
-    frame_from_messages,
-)
-from drisf_ros.ros.sync import ApproximateTimeSynchronizer, ExactTimeSynchronizer
-from msg_adapters.errors import AdapterError
+from drisf_ros.ros.assembler import LEFT, LEFT_INFO, RIGHT, RIGHT_INFO, AssemblerConfig, Assembled, Dropped, InputAssembler
+from drisf_ros.ros.config import MAX_INPUT_PIXELS, OUTPUTS, StreamConfig, Topics
+from drisf_ros.ros.outputs import diagnostic_array, diagnostic_status
+from drisf_ros.ros.stream import StreamProcessor
 from msg_adapters.factory import RCLPY_TYPES
-from msg_adapters.stamps import header_stamp_ns, make_header, ns_to_sec, sec_to_ns
+from msg_adapters.stamps import make_header, ns_to_sec
 
 __all__ = ['DrisfNode', 'LatestQueue', 'main']
 
@@ -56,9 +47,6 @@ INSTANCE_CHOICES = ('proposals', 'external', 'none')
 # drisf_ros.core.fused.KERNELS (spelled out: the node imports torch only when it builds the pipeline).
 KERNEL_CHOICES = ('auto', 'fused', 'eager')
 DEVICE_PREFIXES = ('auto', 'cpu', 'cuda')
-# Inputs of the synchroniser, in order.
-LEFT, RIGHT, LEFT_INFO, RIGHT_INFO = range(4)
-INPUT_NAMES = ('left image', 'right image', 'left camera_info', 'right camera_info')
 # The default camera optical frame in base_link, as a quaternion [qx, qy, qz, qw].
 OPTICAL_IN_BODY_QUATERNION = [-0.5, 0.5, -0.5, 0.5]
 
@@ -282,19 +270,10 @@ class DrisfNode(Node):
                                          logger=_LogAdapter(self))
         self.get_logger().info('cue providers: ' + ', '.join(f'{k}={v}' for k, v in pipeline.providers.items()))
 
-        # Synchronisation of the four inputs (and the optional instance masks beside it).
-        queue_size = p('sync.queue_size')
-        if p('sync.mode') == 'exact':
-            self.sync = ExactTimeSynchronizer(4, queue_size, monotonic=True)
-        else:
-            self.sync = ApproximateTimeSynchronizer(4, queue_size, p('sync.slop'), monotonic=True)
-        self._sync_lock = threading.Lock()
-        self._last_fired_ns: list[int | None] = [None] * 4
-        self._last_dispatched_ns: int | None = None
+        # The input path shared with the replay: stamp order, sync, masks, rate cap, decoding.
         self.use_instances = getattr(getattr(pipeline, 'instance_provider', None), 'name', '') == 'external'
-        self._masks: OrderedDict[int, Any] = OrderedDict()
-        self._pending: OrderedDict[int, tuple[tuple, float]] = OrderedDict()
-
+        self._sync_lock = threading.Lock()
+        self.assembler = InputAssembler(self._assembler_config())
         self.queue = LatestQueue(p('queue_size'))
         self._input_times: deque[float] = deque(maxlen=30)
         self._latencies_ms: deque[float] = deque(maxlen=30)
@@ -340,6 +319,15 @@ class DrisfNode(Node):
         # The values are stored now; the worker applies them before its next set.
         if hasattr(self, 'processor') and any(p.name in PARAMETERS for p in params):
             self._params_changed = True
+            if hasattr(self, 'assembler'):
+                with self._sync_lock:
+                    self.assembler.config = self._assembler_config()
+
+    def _assembler_config(self) -> AssemblerConfig:
+        p = self._param
+        return AssemblerConfig(sync=p('sync.mode'), queue_size=p('sync.queue_size'), slop=p('sync.slop'), max_gap=p('max_gap'),
+                               use_instances=self.use_instances, instances_timeout=p('instances_timeout'),
+                               rate_cap=p('rate_cap'), max_pixels=p('max_pixels'))
 
     def _stream_config(self) -> StreamConfig:
         p = self._param
@@ -463,137 +451,45 @@ class DrisfNode(Node):
         self.warnings_logged[key] = self.warnings_logged.get(key, 0) + 1
         self.get_logger().warning(text + more)
 
-    def _bad_input(self, err: InputError | AdapterError, what: str = 'stereo set') -> None:
-        kind = getattr(err, 'kind', 'input')
-        self._count('bad_input')
-        self._count(f'bad_input/{kind}')
-        self._warn(f'bad_input/{kind}', f'dropped a {what}: {err}')
-
     # --- input side (executor thread; never blocks on processing) --------------------------
 
     def _on_input(self, index: int, msg: Any) -> None:
         now = time.monotonic()
-        try:
-            stamp = header_stamp_ns(msg)
-        except AdapterError as err:
-            self._bad_input(err, INPUT_NAMES[index])
-            return
-        fired: list[tuple] = []
         with self._sync_lock:
-            last = self._last_fired_ns[index]
-            if last is not None and stamp <= last:
-                if last - stamp > sec_to_ns(self._param('max_gap')):
-                    # Time jumped back (bag loop, simulator restart): start synchronising anew.
-                    self._warn('time_jump', f'{INPUT_NAMES[index]} stamp {ns_to_sec(stamp):.6f} s is '
-                               f'{ns_to_sec(last - stamp):.3f} s before the last set; time jumped back, restarting the synchroniser')
-                    self._count('time_jumps')
-                    self._restart_sync()
-                else:
-                    kind = 'stamp_repeated' if stamp == last else 'stamp_backwards'
-                    self._count('stale_stamps')
-                    self._count(f'bad_input/{kind}')
-                    self._warn(f'bad_input/{kind}', f'dropped a {INPUT_NAMES[index]} stamped {ns_to_sec(stamp):.6f} s: '
-                               f'not after the last synchronised one ({ns_to_sec(last):.6f} s)')
-                    return
-            before = self.sync.dropped
-            fired = self.sync.add(index, stamp, msg)
-            unmatched = self.sync.dropped - before
-            for msgs in fired:
-                self._last_fired_ns = [header_stamp_ns(m) for m in msgs]
-        if unmatched:
-            self._count('unmatched', unmatched)
-            self._warn('unmatched', f'{unmatched} input message(s) never joined a complete set (e.g. a right image with no '
-                       'left, or a missing camera_info) and were dropped')
-        for msgs in fired:
-            self._input_times.append(now)
-            self._on_set(msgs, now)
+            events = self.assembler.add(index, msg, now)
+        self._handle(events)
 
     def _on_instances(self, msg: Any) -> None:
-        try:
-            stamp = header_stamp_ns(msg)
-        except AdapterError as err:
-            self._bad_input(err, 'instances image')
-            return
-        with self._sync_lock:
-            ready = []
-            if stamp in self._pending:
-                for s in list(self._pending):
-                    if s > stamp:
-                        break
-                    msgs, received = self._pending.pop(s)
-                    ready.append((msgs, received, msg if s == stamp else None))
-            elif self._last_dispatched_ns is None or stamp > self._last_dispatched_ns:
-                self._masks[stamp] = msg
-                while len(self._masks) > 16:
-                    self._masks.popitem(last=False)
-        for msgs, received, mask in ready:
-            if mask is None:
-                self._without_mask(msgs, received)
-            else:
-                self._dispatch(msgs, received, mask)
-
-    def _on_set(self, msgs: tuple, received: float) -> None:
-        if not self.use_instances:
-            self._dispatch(msgs, received, None)
-            return
-        stamp = header_stamp_ns(msgs[LEFT])
-        with self._sync_lock:
-            mask = self._masks.pop(stamp, None)
-            for s in [s for s in self._masks if s < stamp]:
-                del self._masks[s]
-            if mask is None:
-                self._pending[stamp] = (msgs, received)
-                older = []
-            else:
-                # Sets go out in stamp order: older ones still waiting go first, without a mask.
-                older = [self._pending.pop(s) for s in list(self._pending) if s < stamp]
-        for old_msgs, old_received in older:
-            self._without_mask(old_msgs, old_received)
-        if mask is not None:
-            self._dispatch(msgs, received, mask)
-        self._expire_pending()
-
-    def _expire_pending(self) -> None:
-        timeout = self._param('instances_timeout')
         now = time.monotonic()
         with self._sync_lock:
-            # Oldest first, so an expired set never waits behind a newer one.
-            expired = [self._pending.pop(s) for s in list(self._pending) if now - self._pending[s][1] >= timeout]
-        for msgs, received in expired:
-            self._without_mask(msgs, received)
+            events = self.assembler.add_instances(msg, now)
+        self._handle(events)
 
-    def _without_mask(self, msgs: tuple, received: float) -> None:
-        self._count('instances_missing')
-        self._warn('instances_missing', 'no instances mask arrived for a stereo set in time; processing it without one')
-        self._dispatch(msgs, received, None)
-
-    def _dispatch(self, msgs: tuple, received: float, mask: Any) -> None:
-        stamp = header_stamp_ns(msgs[LEFT])
-        rate_cap = self._param('rate_cap')
+    def _expire_pending(self) -> None:
+        now = time.monotonic()
         with self._sync_lock:
-            last = self._last_dispatched_ns
-            if last is not None and stamp <= last:
-                self._count('out_of_order')
-                return
-            if rate_cap > 0 and last is not None and stamp - last < sec_to_ns(1.0 / rate_cap):
-                self._count('rate_capped')
-                return
-            self._last_dispatched_ns = stamp
-        try:
-            frame = frame_from_messages(
-                *msgs,
-                mask,
-                max_pixels=self._param('max_pixels'),
-                require_equal_stamps=self._param('sync.mode') == 'exact',
-            )
-        except InputError as err:
-            with self._sync_lock:
-                if self._last_dispatched_ns == stamp:
-                    self._last_dispatched_ns = last
-            self._bad_input(err)
-            return
-        self._count('dispatched')
-        self.queue.put(_Job(frame, stamp, received))
+            events = self.assembler.expire(now)
+        self._handle(events)
+
+    def _handle(self, events: list[Assembled | Dropped]) -> None:
+        """Queue the assembled sets for the worker; count and log what was dropped."""
+        for event in events:
+            if isinstance(event, Assembled):
+                self._input_times.append(event.received)
+                self._count('dispatched')
+                self.queue.put(_Job(event.frame, event.stamp_ns, event.received))
+                continue
+            kind = event.kind
+            if kind in ('stamp_repeated', 'stamp_backwards'):
+                self._count('stale_stamps')
+                kind = f'bad_input/{kind}'
+            elif kind == 'time_jump':
+                self._count('time_jumps')
+            elif kind.startswith('bad_input/'):
+                self._count('bad_input')
+            self._count(kind, event.count)
+            if kind not in ('out_of_order', 'rate_capped'):
+                self._warn(kind, event.detail)
 
     # --- worker ----------------------------------------------------------------------------
 
@@ -707,7 +603,7 @@ class DrisfNode(Node):
     def _on_reset(self, request: Any, response: Any) -> Any:
         dropped = self.queue.clear()
         with self._sync_lock:
-            self._restart_sync()
+            self.assembler.restart()
         self._reset_requested.set()
         response.success = True
         response.message = (
@@ -715,14 +611,6 @@ class DrisfNode(Node):
             'odometry restarts at the identity'
         )
         return response
-
-    def _restart_sync(self) -> None:
-        """Forget every queued input and the stamp history (caller holds the sync lock)."""
-        self.sync.clear()
-        self._pending.clear()
-        self._masks.clear()
-        self._last_fired_ns = [None] * 4
-        self._last_dispatched_ns = None
 
     def idle(self) -> bool:
         """True when no set is queued or being processed (tests and benchmarks wait on it)."""

@@ -17,7 +17,7 @@ from drisf_ros.core.solver import SolverConfig
 from drisf_ros.paths import shared_data
 from drisf_ros.pipeline import PipelineConfig
 from drisf_ros.bag.replay import ERROR_TOPIC, ReplayError, ReplayOptions, find_topics, main, replay
-from drisf_ros.ros.stream import Topics
+from drisf_ros.ros.config import Topics
 from drisf_ros.bag.io import open_bag
 
 FAST = SolverConfig(gauss_newton=GaussNewtonConfig(max_iterations=5))
@@ -105,9 +105,9 @@ def test_replay_recovers_the_ground_truth_motions(synthetic):
 
 def test_every_output_type_round_trips_through_the_mcap(synthetic):
     """Decode each output topic and compare it with the pipeline's own result for the first pair."""
-    from drisf_ros.eval.colour import scene_flow_to_colour
+    from drisf_ros.viz.colour import scene_flow_to_colour
     from drisf_ros.pipeline import SceneFlowPipeline
-    from drisf_ros.ros.stream import frame_from_messages
+    from drisf_ros.ros.inputs import frame_from_messages
     from msg_adapters.disparity import disparity_from_msg
     from msg_adapters.image import image_to_array
     from msg_adapters.motion import read_multi_dof_trajectory, read_odometry, read_pose_array

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from drisf_ros.eval import colour
+from drisf_ros.viz import colour as maps
 
 LC0 = (49, 54, 149)     # devkit log scale, n < 0.0625
 LC_OUT = (254, 224, 144)  # first bin at or above the outlier threshold n = 1
@@ -99,20 +100,20 @@ def test_scene_flow_error_image_takes_the_worst_of_three() -> None:
 def test_disparity_colours() -> None:
     d = np.array([[0.0, 114.0, 1000.0, 500.0]], np.float32)
     valid = np.array([[True, True, True, False]])
-    img = colour.disparity_to_colour(d, valid, max_disp=1000.0)
+    img = maps.disparity_to_colour(d, valid, max_disp=1000.0)
     np.testing.assert_array_equal(img[0, 0], (0, 0, 0))      # map knot 0: black
     np.testing.assert_array_equal(img[0, 1], (0, 0, 255))    # knot 1 at 114 / 1000: blue
     np.testing.assert_array_equal(img[0, 2], (255, 255, 255))  # max: white
     np.testing.assert_array_equal(img[0, 3], (0, 0, 0))      # invalid
     # Default scale: the largest valid value.
-    np.testing.assert_array_equal(colour.disparity_to_colour(d, valid)[0, 2], (255, 255, 255))
+    np.testing.assert_array_equal(maps.disparity_to_colour(d, valid)[0, 2], (255, 255, 255))
 
 
 def test_flow_wheel_directions() -> None:
     flow = np.array([[[0, 0], [4, 0], [-4, 0], [0, 4], [0, -4], [2, 0], [9, 9]]], np.float32)
     valid = np.ones((1, 7), bool)
     valid[0, 6] = False
-    img = colour.flow_to_colour(flow, valid).astype(int)
+    img = maps.flow_to_colour(flow, valid).astype(int)
     np.testing.assert_array_equal(img[0, 0], (255, 255, 255))  # no motion: white
     np.testing.assert_array_equal(img[0, 1], (255, 0, 0))      # right: red
     np.testing.assert_array_equal(img[0, 2], (0, 209, 255))    # left: cyan (wheel entry 27)
@@ -120,7 +121,7 @@ def test_flow_wheel_directions() -> None:
     assert np.abs(img[0, 4] - (88, 0, 255)).max() <= 1         # up: blue-violet
     np.testing.assert_array_equal(img[0, 5], (255, 127, 127))  # half the max: halfway to white
     np.testing.assert_array_equal(img[0, 6], (0, 0, 0))        # invalid
-    kitti_img = colour.flow_to_colour_kitti(flow, valid)
+    kitti_img = maps.flow_to_colour_kitti(flow, valid)
     np.testing.assert_array_equal(kitti_img[0, 0], (0, 0, 0))  # the devkit's hsvToRgb: zero saturation is black
     np.testing.assert_array_equal(kitti_img[0, 1], (255, 0, 0))  # hue 0, saturated
     np.testing.assert_array_equal(kitti_img[0, 2], (0, 255, 255))
@@ -128,7 +129,7 @@ def test_flow_wheel_directions() -> None:
 
 def test_scene_flow_colours() -> None:
     sf = np.array([[[0, 0, 0], [0, 0, 2], [2, 0, 0], [0, 0, -1], [0, 1, 0], [np.nan, 0, 0]]], np.float32)
-    img = colour.scene_flow_to_colour(sf).astype(int)
+    img = maps.scene_flow_to_colour(sf).astype(int)
     np.testing.assert_array_equal(img[0, 0], (255, 255, 255))  # still
     assert np.abs(img[0, 1] - (88, 0, 255)).max() <= 1       # forwards: the wheel's "up"
     np.testing.assert_array_equal(img[0, 2], (255, 0, 0))      # right
@@ -140,7 +141,7 @@ def test_scene_flow_colours() -> None:
 def test_write_png_uses_rgb_order(tmp_path: Path) -> None:
     rgb = np.zeros((2, 2, 3), np.uint8)
     rgb[..., 0] = 255
-    colour.write_png(tmp_path / 'sub' / 'red.png', rgb)
+    maps.write_png(tmp_path / 'sub' / 'red.png', rgb)
     np.testing.assert_array_equal(cv2.imread(str(tmp_path / 'sub' / 'red.png'))[0, 0], (0, 0, 255))
 
 

@@ -11,7 +11,7 @@ from node_harness import Harness, TrajectoryPipeline, camera_pose, image_msgs, p
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
 from drisf_ros.ros.node import DrisfNode
-from drisf_ros.ros.stream import OPTICAL_TO_BODY
+from drisf_ros.core.odometry import OPTICAL_TO_BODY
 from msg_adapters.image import array_to_compressed_image, array_to_image
 from msg_adapters.motion import read_odometry
 from msg_adapters.stamps import make_header, sec_to_ns

@@ -24,7 +24,7 @@ from rclpy.exceptions import InvalidParameterValueException
 
 from drisf_ros.core.geometry import rotation_angle
 from drisf_ros.ros.node import DrisfNode
-from drisf_ros.ros.stream import OPTICAL_TO_BODY
+from drisf_ros.core.odometry import OPTICAL_TO_BODY
 from drisf_ros.synthetic import make_sequence
 from msg_adapters.disparity import disparity_from_msg
 from msg_adapters.image import image_to_array

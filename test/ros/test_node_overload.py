@@ -8,7 +8,7 @@ import numpy as np
 from node_harness import Harness, TrajectoryPipeline, camera_pose, image_msgs, parameters, ros_context, tiny_frame
 
 from drisf_ros.ros.node import DrisfNode
-from drisf_ros.ros.stream import OPTICAL_TO_BODY
+from drisf_ros.core.odometry import OPTICAL_TO_BODY
 from msg_adapters.motion import read_odometry
 from msg_adapters.stamps import sec_to_ns
 
@@ -54,7 +54,7 @@ def test_overload_keeps_the_newest_and_odometry_continuous():
             def sample(k: int) -> None:
                 if k in (60, n_sets - 1):
                     rss[k] = _rss_mb()
-                assert len(node.queue) <= 1 and node.sync.pending() <= 4 * 10
+                assert len(node.queue) <= 1 and node.assembler.sync.pending() <= 4 * 10
 
             # 640x480 mono8: keeping every set would grow memory by ~90 MB over the run.
             began = time.monotonic()

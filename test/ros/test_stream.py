@@ -13,8 +13,9 @@ from node_harness import TrajectoryPipeline, camera_pose, image_msgs, instances_
 from drisf_ros.core.compose import EgoMotion, ObjectMotion
 from drisf_ros.core.geometry import se3_exp
 from drisf_ros.core.solver import InstanceStatus
-from drisf_ros.ros.stream import (
-    OPTICAL_TO_BODY,
+from drisf_ros.core.odometry import OPTICAL_TO_BODY, OdometryIntegrator
+from drisf_ros.ros.config import StreamConfig, Topics
+from drisf_ros.ros.errors import (
     CameraInfoInputError,
     DimensionError,
     EmptyImageError,
@@ -23,17 +24,12 @@ from drisf_ros.ros.stream import (
     InputError,
     InstancesInputError,
     NonFiniteError,
-    OdometryIntegrator,
-    PairTracker,
     SizeMismatchError,
     StampMismatchError,
-    StreamConfig,
-    StreamProcessor,
-    Topics,
-    disparity_range,
-    frame_from_messages,
-    result_messages,
 )
+from drisf_ros.ros.inputs import frame_from_messages
+from drisf_ros.ros.outputs import disparity_range, result_messages
+from drisf_ros.ros.stream import PairTracker, StreamProcessor
 from drisf_ros.synthetic import kitti_camera
 from msg_adapters.disparity import disparity_from_msg
 from msg_adapters.image import array_to_compressed_image, array_to_image, image_to_array

@@ -1,0 +1,162 @@
+"""Output messages of one processed pair, and diagnostics (message building only, no rclpy).
+
+Every outgoing message is built with ``msg_adapters`` from a ``types`` source
+(``msg_adapters.factory.RCLPY_TYPES`` for the node, a rosbags typestore for the replay).
+Topics and stamps (docs/conventions.md): dense outputs on the t0 left grid, stamped t0;
+object motions and odometry stamped t1.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from drisf_ros.core.geometry import backproject
+from drisf_ros.core.odometry import OdometryState
+from drisf_ros.ros.config import Topics
+from drisf_ros.viz.colour import id_colours, scene_flow_to_colour
+from msg_adapters.disparity import disparity_to_msg
+from msg_adapters.factory import RCLPY_TYPES, MsgTypes, is_rosbags_class, new, resolve
+from msg_adapters.image import array_to_image
+from msg_adapters.motion import marker_array_msg, multi_dof_trajectory_msg, odometry_msg, pose_array_msg
+from msg_adapters.pointcloud2 import create_cloud, scene_flow_points
+
+__all__ = ['OK', 'WARN', 'ERROR', 'DisparityRange', 'disparity_range', 'diagnostic_status', 'diagnostic_array', 'result_messages']
+
+# diagnostic_msgs/DiagnosticStatus levels.
+OK, WARN, ERROR = 0, 1, 2
+
+
+@dataclass(frozen=True)
+class DisparityRange:
+    """The matcher's search range and resolution (px), for stereo_msgs/DisparityImage."""
+
+    min_disparity: float
+    max_disparity: float
+    delta_d: float
+
+
+def disparity_range(stereo: Any) -> DisparityRange:
+    """Range of a stereo provider: [0, max_disparity) corrected px (SGBM, PSM-Net) and its
+    ``delta_d`` (SGBM 1/16 px; a regressing network's output is continuous, given as 1/16)."""
+    max_d = float(getattr(stereo, 'max_disparity', 192))
+    delta = float(getattr(stereo, 'delta_d', 1.0 / 16.0))
+    return DisparityRange(0.0, max_d, delta)
+
+
+def _level_field(types: MsgTypes, level: int) -> Any:
+    cls = resolve(types, 'diagnostic_msgs/msg/DiagnosticStatus')
+    return int(level) if is_rosbags_class(cls) else bytes([int(level)])
+
+
+def diagnostic_status(
+    name: str, level: int, message: str, values: dict[str, Any], *, hardware_id: str = '', types: MsgTypes = RCLPY_TYPES
+) -> Any:
+    """diagnostic_msgs/DiagnosticStatus with KeyValue pairs (values turned into strings)."""
+    kvs = [new(types, 'diagnostic_msgs/msg/KeyValue', key=str(k), value=_fmt(v)) for k, v in values.items()]
+    return new(
+        types,
+        'diagnostic_msgs/msg/DiagnosticStatus',
+        level=_level_field(types, level),
+        name=name,
+        message=message,
+        hardware_id=hardware_id,
+        values=kvs,
+    )
+
+
+def diagnostic_array(header: Any, statuses: list[Any], *, types: MsgTypes = RCLPY_TYPES) -> Any:
+    return new(types, 'diagnostic_msgs/msg/DiagnosticArray', header=header, status=list(statuses))
+
+
+def _fmt(value: Any) -> str:
+    if isinstance(value, float):
+        return f'{value:.6g}'
+    return str(value)
+
+
+def _points(result: Any, stride: int) -> np.ndarray:
+    """Valid pixels (every ``stride``-th row and column) -> scene_flow_points records (cam0)."""
+    d = result.disparity0[::stride, ::stride]
+    sf = result.scene_flow[::stride, ::stride]
+    v, u = np.nonzero(np.isfinite(sf).all(-1) & np.isfinite(d) & (d > 0))
+    xyz, ok = backproject(result.camera, torch.from_numpy(u * float(stride)), torch.from_numpy(v * float(stride)),
+                          torch.from_numpy(d[v, u].astype(np.float64)))
+    keep = ok.numpy()
+    inst = np.clip(result.instances[::stride, ::stride][v, u], 0, None).astype(np.uint32)
+    return scene_flow_points(xyz.numpy()[keep], sf[v, u][keep].astype(np.float64), inst[keep])
+
+
+def result_messages(
+    result: Any,
+    header0: Any,
+    header1: Any,
+    *,
+    stereo: DisparityRange,
+    odometry: OdometryState | None,
+    odom_header: Any | None = None,
+    base_frame: str = 'base_link',
+    topics: Topics = Topics(),
+    status: Any = None,
+    with_points: bool = False,
+    with_colour: bool = False,
+    points_stride: int = 1,
+    types: MsgTypes = RCLPY_TYPES,
+) -> dict[str, Any]:
+    """Every output message of one SceneFlowResult, keyed by topic name (see the module docstring).
+
+    ``header0``: t0 stamp + camera frame (dense outputs); ``header1``: t1 stamp + camera frame
+    (objects); ``odom_header``: t1 stamp + odom frame (``odometry`` None: no odometry message);
+    ``status``: a DiagnosticStatus to publish on ``topics.diagnostics`` (stamped t1).
+    """
+    out: dict[str, Any] = {}
+    name = topics.name
+    out[name('scene_flow')] = array_to_image(result.scene_flow, '32FC3', header0, types=types)
+    out[name('disparity')] = disparity_to_msg(
+        result.disparity0,
+        header0,
+        result.camera,
+        min_disparity=stereo.min_disparity,
+        max_disparity=stereo.max_disparity,
+        delta_d=stereo.delta_d,
+        types=types,
+    )
+    out[name('disparity_warped')] = array_to_image(result.disparity_warp, '32FC1', header0, types=types)
+    out[name('flow')] = array_to_image(result.flow_rigid, '32FC2', header0, types=types)
+    ids = np.clip(result.instances, 0, None)
+    out[name('instances')] = array_to_image(ids, '16UC1' if ids.max(initial=0) <= 65535 else '32SC1', header0, types=types)
+    if with_points:
+        out[name('points')] = create_cloud(header0, _points(result, points_stride), types=types)
+    if with_colour:
+        out[name('scene_flow_colour')] = array_to_image(scene_flow_to_colour(result.scene_flow), 'rgb8', header0, types=types)
+
+    good = [o for o in result.objects if o.ok]
+    obj_ids = [int(o.instance_id) for o in good]
+    centroids = np.array([o.centroid for o in good]).reshape(-1, 3)
+    poses = np.tile(np.eye(4), (len(good), 1, 1))
+    poses[:, :3, 3] = centroids
+    out[name('objects')] = pose_array_msg(header1, poses, types=types)
+    world = np.array([o.world_motion for o in good]).reshape(-1, 4, 4)
+    twists = np.array([np.concatenate([o.linear, o.angular]) for o in good]).reshape(-1, 6)
+    out[name('object_motions')] = multi_dof_trajectory_msg(header1, obj_ids, world, twists, types=types)
+    out[name('object_markers')] = marker_array_msg(header1, obj_ids, centroids, twists[:, :3], colours=id_colours(np.array(obj_ids)),
+                                                   types=types)
+    if odometry is not None:
+        if odom_header is None:
+            msg = 'odometry given without an odom_header'
+            raise ValueError(msg)
+        out[name('odom')] = odometry_msg(
+            odom_header,
+            odometry.pose,
+            odometry.twist,
+            pose_covariance=odometry.pose_covariance,
+            twist_covariance=odometry.twist_covariance,
+            child_frame_id=base_frame,
+            types=types,
+        )
+    if status is not None:
+        out[name('diagnostics')] = diagnostic_array(header1, [status], types=types)
+    return out

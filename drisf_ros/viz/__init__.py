@@ -1,0 +1,1 @@
+"""Pictures of the outputs (colour maps, the instance palette); no ROS, no evaluation."""
