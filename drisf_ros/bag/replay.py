@@ -9,11 +9,12 @@ are found by suffix: by default the topics ending in ``left/image_rect``, ``righ
 names them instead (roles ``left_image``, ``right_image``, ``left_info``, ``right_info``, and the
 optional ``instances`` and ``gt_pose``).
 
-It runs the same code as the node: the four inputs go through the node's synchroniser
-(``drisf_ros.ros.sync``, ExactTime by default, ``--sync approximate --slop S`` as the node's
-parameter), each set is converted by ``drisf_ros.ros.stream.frame_from_messages`` and handed to a
-``drisf_ros.ros.stream.StreamProcessor`` (pairing, odometry, output messages), so every consecutive
-set pair is processed (replay never drops a set: the queue is large and nothing is rate-capped).
+It runs the same code as the node: every input message goes through the node's input path
+(``drisf_ros.ros.assembler.InputAssembler``: stamp order, jump-back restart, ExactTime sync by
+default or ``--sync approximate --slop S``, instances-mask pairing with ``--instances-timeout``
+of log time, decoding) and every set through a ``drisf_ros.ros.stream.StreamProcessor``
+(pairing, odometry, output messages). Replay never drops a set: the queue is large and nothing
+is rate-capped; after a stamp jump back (a looped log) the synchroniser restarts as the node's.
 
 OUTPUT: a new rosbag2 mcap holding every output topic of the node under ``/drisf``
 (``/drisf/scene_flow``, ``/drisf/disparity``, ``/drisf/disparity_warped``, ``/drisf/flow``,
@@ -27,7 +28,8 @@ Nothing is lost: every set that does not yield outputs gets an error record, a
 what: ``drisf_ros replay: <kind>``; values ``kind``, ``stamp_ns``, ``detail``), logged at the
 set's stamp, and a line in the summary. Kinds: ``decode`` (a message does not deserialize),
 ``input/<case>`` (frame_from_messages rejected the set: encoding, size_mismatch, camera_info,
-...), ``incomplete`` (a set whose four messages never all arrived, or came too late for the
+...; or ``input/stamp_backwards`` / ``input/stamp_repeated``: a message not after the last set
+of its input), ``incomplete`` (a set whose four messages never all arrived, or came too late for the
 monotonic synchroniser), ``reset/<reason>`` (the pair could not be formed: gap,
 stamp_backwards, size_change), ``failed`` (the pipeline raised), ``internal`` (an unexpected
 exception: a bug, with its type and message), ``truncated`` (the input ends early: the record
@@ -55,6 +57,7 @@ import logging
 import math
 import sys
 import time
+from collections import Counter
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -62,13 +65,11 @@ from typing import Any, TextIO
 
 import numpy as np
 
+from drisf_ros.ros.assembler import INPUT_NAMES, AssemblerConfig, Dropped, InputAssembler
 from drisf_ros.ros.config import StreamConfig, Topics
-from drisf_ros.ros.errors import InputError
-from drisf_ros.ros.inputs import frame_from_messages
 from drisf_ros.ros.outputs import ERROR, WARN, diagnostic_status
 from drisf_ros.ros.stream import StreamProcessor
 from drisf_ros.cues.base import CueError
-from drisf_ros.ros.sync import ApproximateTimeSynchronizer, ExactTimeSynchronizer
 from drisf_ros.bag.io import BagError, BagReader, BagReadError, BagTruncatedError, BagWriter, looks_like_bag
 from msg_adapters.motion import matrix_from_pose
 from msg_adapters.stamps import header_stamp_ns, ns_to_sec
@@ -442,6 +443,7 @@ class ReplayOptions:
     progress: bool | None = None  # None: when stderr is a terminal
     max_sets: int | None = None  # stop after this many sets (None: all)
     prefix: str = OUTPUT_PREFIX  # output topic namespace (the node's is its name, /drisf_node)
+    instances_timeout: float = 0.2  # s of log time a set waits for its instances mask (the node's parameter)
 
 
 def _strip_timings(msg: Any) -> Any:
@@ -468,6 +470,19 @@ class _Bookkeeper:
         dead: dict[int, list[str]] = {}
         for i, (q, s) in enumerate(zip(self.pending, stamps)):
             for old in [t for t in q if t <= s]:
+                del q[old]
+                dead.setdefault(old, []).append(self.names[i])
+        return [(s, self._detail(s, have)) for s, have in sorted(dead.items())]
+
+    def forget(self, index: int, stamp: int) -> None:
+        """A message dropped on arrival (already reported)."""
+        self.pending[index].pop(stamp, None)
+
+    def flush_after(self, stamp: int) -> list[tuple[int, str]]:
+        """Time jumped back to ``stamp``: the sets begun after it are dead."""
+        dead: dict[int, list[str]] = {}
+        for i, q in enumerate(self.pending):
+            for old in [t for t in q if t > stamp]:
                 del q[old]
                 dead.setdefault(old, []).append(self.names[i])
         return [(s, self._detail(s, have)) for s, have in sorted(dead.items())]
@@ -562,12 +577,13 @@ def _run(reader: BagReader, writer: BagWriter, roles: TopicRoles, pipeline: Any,
     processor = StreamProcessor(pipeline, stream_config, topics=topics, types=types, logger=LOG)
     inputs = roles.inputs()
     index_of = {t: i for i, t in enumerate(inputs)}
-    if options.sync == 'exact':
-        sync: Any = ExactTimeSynchronizer(4, options.queue_size, monotonic=True)
-    else:
-        sync = ApproximateTimeSynchronizer(4, options.queue_size, options.slop, monotonic=True)
-    book = _Bookkeeper(4, ['left image', 'right image', 'left camera_info', 'right camera_info'])
-    instances: dict[int, Any] = {}
+    # The node's input path; the clock is the bag's log time, so masks logged late are waited for.
+    assembler = InputAssembler(AssemblerConfig(
+        sync=options.sync, queue_size=options.queue_size, slop=options.slop, max_gap=stream_config.max_gap,
+        use_instances=roles.instances is not None, instances_timeout=options.instances_timeout,
+        max_pixels=stream_config.max_pixels))
+    book = _Bookkeeper(4, list(INPUT_NAMES))
+    assembler_counts: Counter[str] = Counter()
     wanted = inputs + [t for t in (roles.instances, roles.gt_pose) if t]
     total = reader.counts.get(roles.left_image)
     if options.max_sets is not None and total is not None:
@@ -586,16 +602,7 @@ def _run(reader: BagReader, writer: BagWriter, roles: TopicRoles, pipeline: Any,
         when = log_time if log_time is not None else (stamp if stamp is not None else 0)
         writer.write(error_topic, status, when)
 
-    def handle_set(msgs: tuple[Any, ...], stamp: int) -> None:
-        nonlocal sets_done
-        sets_done += 1
-        try:
-            frame = frame_from_messages(*msgs, instances.pop(stamp, None) if roles.instances else None,
-                                        require_equal_stamps=stream_config.require_equal_stamps
-                                        and options.sync == 'exact')
-        except InputError as err:
-            error(f'input/{err.kind}', stamp, str(err))
-            return
+    def handle_set(frame: Any, stamp: int) -> None:
         t = time.perf_counter()
         out = processor.process(frame, stamp_ns=stamp, with_points=options.with_points,
                                 with_colour=options.with_colour)
@@ -627,6 +634,36 @@ def _run(reader: BagReader, writer: BagWriter, roles: TopicRoles, pipeline: Any,
             writer.write(topic, msg, stamp)
         progress.update()
 
+    def handle(events: list[Any], idx: int | None = None, stamp: int | None = None) -> None:
+        """Assembled sets are processed; what the assembler dropped becomes error records."""
+        nonlocal sets_done
+        for event in events:
+            if isinstance(event, Dropped) and not event.input_stamps:
+                if event.kind in ('stamp_repeated', 'stamp_backwards') and idx is not None and stamp is not None:
+                    book.forget(idx, stamp)  # reported here, not again as incomplete
+                if event.kind == 'time_jump' and stamp is not None:
+                    for dead_stamp, detail in book.flush_after(stamp):
+                        error('incomplete', dead_stamp, detail)
+                if event.kind in ('time_jump', 'instances_missing', 'unmatched'):
+                    # Informational (nothing lost) or reported per set by the bookkeeper.
+                    assembler_counts[event.kind] += event.count
+                    continue
+            if event.input_stamps:
+                sets_done += 1
+                for dead_stamp, detail in book.fired(list(event.input_stamps)):
+                    error('incomplete', dead_stamp, detail)
+            if isinstance(event, Dropped):
+                kind = event.kind.replace('bad_input/', 'input/') if event.kind.startswith('bad_input/') else f'input/{event.kind}'
+                error(kind, event.stamp_ns, event.detail)
+                continue
+            try:
+                handle_set(event.frame, event.stamp_ns)
+            except BagError:
+                raise
+            except Exception as err:  # noqa: BLE001 - recorded in the bag and the summary, replay goes on
+                LOG.exception('internal error on the set at %s', event.stamp_ns)
+                error('internal', event.stamp_ns, f'{type(err).__name__}: {err}')
+
     try:
         for m in reader.messages(wanted):
             summary.messages_read += 1
@@ -647,22 +684,14 @@ def _run(reader: BagReader, writer: BagWriter, roles: TopicRoles, pipeline: Any,
                 error('decode', None, f'{m.topic}: message {m.index} has no usable header stamp: {err}',
                       log_time=m.timestamp)
                 continue
+            now = ns_to_sec(m.timestamp)
             if m.topic == roles.instances:
-                instances[stamp] = msg
-                continue
-            idx = index_of[m.topic]
-            book.seen(idx, stamp, m.timestamp)
-            for fired in sync.add(idx, stamp, msg):
-                stamps = [header_stamp_ns(x) for x in fired]
-                for dead_stamp, detail in book.fired(stamps):
-                    error('incomplete', dead_stamp, detail)
-                try:
-                    handle_set(fired, stamps[0])
-                except BagError:
-                    raise
-                except Exception as err:  # noqa: BLE001 - recorded in the bag and the summary, replay goes on
-                    LOG.exception('internal error on the set at %s', stamps[0])
-                    error('internal', stamps[0], f'{type(err).__name__}: {err}')
+                handle(assembler.add_instances(msg, now))
+            else:
+                idx = index_of[m.topic]
+                book.seen(idx, stamp, m.timestamp)
+                handle(assembler.add(idx, msg, now), idx, stamp)
+            handle(assembler.expire(now))
             if options.max_sets is not None and sets_done >= options.max_sets:
                 break
     except BagTruncatedError as err:
@@ -677,9 +706,10 @@ def _run(reader: BagReader, writer: BagWriter, roles: TopicRoles, pipeline: Any,
     finally:
         progress.close()
     if options.max_sets is None or sets_done < options.max_sets:
+        handle(assembler.flush())
         for stamp, detail in book.rest():
             error('incomplete', stamp, detail)
-    summary.counters = dict(processor.counters)
+    summary.counters = {**processor.counters, **{f'assembler/{k}': v for k, v in assembler_counts.items()}}
     summary.sets = sets_done
     summary.trajectory = camera_trajectory(odom_poses, stream_config.camera_to_base)
     _evaluate_ground_truth(summary, first_stamp[0] if first_stamp else None, ego_motions)
@@ -743,6 +773,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument('--slop', type=float, default=0.01, help='approximate sync slop (s)')
     ap.add_argument('--queue-size', type=int, default=100, help='synchroniser queue per input (sets)')
     ap.add_argument('--max-gap', type=float, default=1.0, help='largest t1 - t0 (s) forming a pair')
+    ap.add_argument('--instances-timeout', type=float, default=0.2,
+                    help='s of log time a set waits for its instances mask (as the node parameter)')
     ap.add_argument('--no-points', action='store_true', help='do not write /drisf/points (the largest output)')
     ap.add_argument('--points-stride', type=int, default=1, help='keep every n-th row/column in /drisf/points')
     ap.add_argument('--no-colour', action='store_true', help='do not write /drisf/scene_flow_colour')
@@ -763,7 +795,8 @@ def main(argv: list[str] | None = None) -> int:
         options = ReplayOptions(topic_map=_parse_topic_map(args.topic_map), sync=args.sync, slop=args.slop,
                                 queue_size=args.queue_size, with_points=not args.no_points,
                                 with_colour=not args.no_colour, force=args.force, progress=args.progress,
-                                max_sets=args.max_sets, prefix=args.prefix)
+                                max_sets=args.max_sets, prefix=args.prefix,
+                                instances_timeout=args.instances_timeout)
         try:
             stream_config = StreamConfig(max_gap=args.max_gap, points_stride=args.points_stride)
         except ValueError as err:

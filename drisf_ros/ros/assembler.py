@@ -97,6 +97,7 @@ class Assembled:
     stamp_ns: int
     received: float
     masked: bool | None = None
+    input_stamps: tuple[int, ...] = ()  # per input (LEFT..RIGHT_INFO), as synchronised
 
 
 @dataclass(frozen=True)
@@ -107,6 +108,7 @@ class Dropped:
     detail: str
     stamp_ns: int | None = None
     count: int = 1
+    input_stamps: tuple[int, ...] = ()  # of a synchronised set that was dropped whole
 
 
 class InputAssembler:
@@ -229,17 +231,20 @@ class InputAssembler:
         return events
 
     def _assemble(self, msgs: tuple[Any, ...], received: float, mask: Any) -> list[Assembled | Dropped]:
-        stamp = header_stamp_ns(msgs[LEFT])
+        stamps = tuple(header_stamp_ns(m) for m in msgs)
+        stamp = stamps[LEFT]
         last, cap = self._last_ns, self.config.rate_cap
         if last is not None and stamp <= last:
-            return [Dropped('out_of_order', f'a set at {ns_to_sec(stamp):.6f} s is not after the last one', stamp)]
+            return [Dropped('out_of_order', f'a set at {ns_to_sec(stamp):.6f} s is not after the last one', stamp,
+                            input_stamps=stamps)]
         if cap > 0 and last is not None and stamp - last < sec_to_ns(1.0 / cap):
-            return [Dropped('rate_capped', f'the set at {ns_to_sec(stamp):.6f} s is within 1/rate_cap of the last', stamp)]
+            return [Dropped('rate_capped', f'the set at {ns_to_sec(stamp):.6f} s is within 1/rate_cap of the last', stamp,
+                            input_stamps=stamps)]
         try:
             frame = frame_from_messages(*msgs, mask, max_pixels=self.config.max_pixels,
                                         require_equal_stamps=self.config.sync == 'exact')
         except InputError as err:
-            return [Dropped(f'bad_input/{err.kind}', f'dropped a stereo set: {err}', stamp)]
+            return [Dropped(f'bad_input/{err.kind}', f'dropped a stereo set: {err}', stamp, input_stamps=stamps)]
         self._last_ns = stamp
         masked = None if not self.config.use_instances else mask is not None
-        return [Assembled(frame, stamp, received, masked)]
+        return [Assembled(frame, stamp, received, masked, stamps)]
