@@ -23,7 +23,10 @@ demo: setup
 	$(VENV)/bin/drisf-demo --out out/demo
 
 # In CI a skipped test is a failure (the shared data must be there); elsewhere it is reported.
+# Lint (ruff.toml) and type-check (mypy.ini: the core) first; both must exit 0.
 test: setup
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/mypy
 	$(PY) -m pytest test -q -rs $(if $(CI),--no-skips,)
 
 bench: setup

@@ -1,6 +1,6 @@
 """Final scene flow from the instance motions (paper §3.3, Eq. 10) and the motion outputs.
 
-Conventions (DESIGN.md): T_i maps cam0 points of instance i to cam1 (ego motion included);
+Conventions (docs/conventions.md): T_i maps cam0 points of instance i to cam1 (ego motion included);
 the ego motion is E = T_0^-1 (pose of cam1 in cam0); an object's motion in the world is
 T_i^world = E T_i. Dense outputs live on the t0 left grid.
 """
@@ -219,7 +219,7 @@ def _velocity_jacobian(point_t1: torch.Tensor, dt: float) -> torch.Tensor:
 def motion_outputs(solution: FrameSolution, dt: float) -> tuple[EgoMotion, list[ObjectMotion]]:
     """Ego motion from the background (instance 0) and each object's world motion and twist.
 
-    Twist about the centroid c (DESIGN.md): with c0 the centroid at t0 (cam0), the object's
+    Twist about the centroid c (docs/conventions.md): with c0 the centroid at t0 (cam0), the object's
     centroid at t1 is c1 = T_i c0, and where a static point at c0 would appear is T_0 c0, so
     v = (T_i c0 - T_0 c0) / dt in cam1; omega is the rotation of T_i^world = E T_i (a rotation
     vector in cam0 axes) expressed in cam1: omega = R_E^T log(R_E R_i) / dt.

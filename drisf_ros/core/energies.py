@@ -5,7 +5,7 @@ delta = [tau, phi], a transformed point X' = T X0 moves by d X' = tau + phi x X'
 d X'/d delta = [I, -hat(X')]. With a = x/z, b = y/z, c = 1/z the projection Jacobian rows are
     J_u = fx [c, 0, -a c, -a b, 1 + a^2, -b],   J_v = fy [0, c, -b c, -(1 + b^2), a b, a].
 
-Residuals (units per DESIGN.md):
+Residuals (units per docs/conventions.md):
 - photometric  r = L1(pi(X')) - L0(p)            grey in [0, 1]   J = Ix J_u + Iy J_v
 - rigid        r = X' - X1                        metres           J = [I, -hat(X')]
 - flow         r = pi(X') - (p + F_L(p))          pixels           J = [J_u; J_v]

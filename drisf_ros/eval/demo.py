@@ -251,8 +251,8 @@ def write_pair_pictures(input_bag: Path, output_bag: Path, gt_dir: Path, out_dir
             edges = cv2.morphologyEx((gt_map > 0).astype(np.uint8), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
             panel[edges] = (255, 255, 255)
 
-        def big(a: np.ndarray) -> np.ndarray:
-            return cv2.resize(a, (w * upscale, h * upscale), interpolation=cv2.INTER_NEAREST)
+        def big(a: np.ndarray, size: tuple[int, int] = (w * upscale, h * upscale)) -> np.ndarray:
+            return cv2.resize(a, size, interpolation=cv2.INTER_NEAREST)
 
         stack = np.concatenate([_label(big(left), f'pair {k}: left t0'),
                                 _label(big(sf), 'scene flow (hue: ground-plane direction, saturation: speed)'),

@@ -18,7 +18,7 @@ image interpolation.
 
 Ground truth is evaluated at pixel centres (u = column, v = row) in float64:
 ``X_cam1 = T_i X_cam0`` with ``T_i = P1^-1 C_i(t1) C_i(t0)^-1 P0`` for car i and ``T_0 = E^-1`` for
-the background, ``E = P0^-1 P1`` (DESIGN.md conventions).
+the background, ``E = P0^-1 P1`` (docs/conventions.md).
 """
 
 from __future__ import annotations

@@ -51,6 +51,15 @@ def id_colours(ids: np.ndarray) -> np.ndarray:
     return rgb
 
 
+def _finite_vectors(x: np.ndarray, valid: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """(..., C) -> (float64 values with invalid ones zeroed, (...,) bool mask of the valid ones)."""
+    v = np.asarray(x, dtype=np.float64)
+    ok = np.asarray(np.isfinite(v).all(-1), dtype=bool)
+    if valid is not None:
+        ok &= np.asarray(valid, dtype=bool)
+    return np.where(ok[..., None], v, 0.0), ok
+
+
 def instance_colours(ids: np.ndarray) -> np.ndarray:
     """(H, W) instance ids -> (H, W, 3) RGB uint8 picture (:func:`id_colours` per id)."""
     ids = np.asarray(ids, dtype=np.int64)
@@ -136,9 +145,7 @@ def flow_to_colour(flow: np.ndarray, valid: np.ndarray | None = None, max_flow: 
     """(H, W, 2) flow (u, v) -> Middlebury colours: hue = direction (right red, down yellow,
     left cyan, up blue-violet), saturation = magnitude / ``max_flow`` (default: largest valid
     magnitude); zero flow is white, invalid pixels black."""
-    f = np.asarray(flow, dtype=np.float64)
-    ok = np.isfinite(f).all(-1) if valid is None else (np.asarray(valid, dtype=bool) & np.isfinite(f).all(-1))
-    f = np.where(ok[..., None], f, 0.0)
+    f, ok = _finite_vectors(flow, valid)
     mag = np.sqrt((f**2).sum(-1))
     if max_flow is None or max_flow <= 0:
         max_flow = float(mag[ok].max()) if ok.any() else 1.0
@@ -153,9 +160,7 @@ def flow_to_colour_kitti(flow: np.ndarray, valid: np.ndarray | None = None, max_
     saturation = min(8 |f| / max_flow, 1), value 1, and, as in the devkit's hsvToRgb, no
     lightness offset: small motions fade to black, like invalid pixels). ``max_flow`` None (or <= 1):
     the largest valid magnitude, at least 1."""
-    f = np.asarray(flow, dtype=np.float64)
-    ok = np.isfinite(f).all(-1) if valid is None else (np.asarray(valid, dtype=bool) & np.isfinite(f).all(-1))
-    f = np.where(ok[..., None], f, 0.0)
+    f, ok = _finite_vectors(flow, valid)
     mag = np.sqrt((f**2).sum(-1))
     if max_flow is None or max_flow <= 1.0:
         max_flow = max(float(mag[ok].max()) if ok.any() else 0.0, 1.0)
@@ -185,9 +190,7 @@ def scene_flow_to_colour(
     saturation = full 3D magnitude / ``max_magnitude`` (default: largest valid), so a still
     point is white. Invalid (or non-finite) pixels are black.
     """
-    s = np.asarray(scene_flow, dtype=np.float64)
-    ok = np.isfinite(s).all(-1) if valid is None else (np.asarray(valid, dtype=bool) & np.isfinite(s).all(-1))
-    s = np.where(ok[..., None], s, 0.0)
+    s, ok = _finite_vectors(scene_flow, valid)
     mag = np.sqrt((s**2).sum(-1))
     if max_magnitude is None or max_magnitude <= 0:
         max_magnitude = float(mag[ok].max()) if ok.any() else 1.0

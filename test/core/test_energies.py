@@ -72,7 +72,7 @@ def test_gradient_matches_autograd_for_each_term(kernel):
         ref = reference_energy(prob, cam, motion, lam_row, robust, torch.zeros(6, dtype=DT))
         assert torch.allclose(ne.energy, ref, rtol=1e-10)
         grad = torch.autograd.functional.jacobian(
-            lambda d: reference_energy(prob, cam, motion, lam_row, robust, d).sum(), torch.zeros(6, dtype=DT)
+            lambda d, lam_row=lam_row: reference_energy(prob, cam, motion, lam_row, robust, d).sum(), torch.zeros(6, dtype=DT)
         )
         got = ne.gradient.sum(0)
         # The photometric term uses central-difference image gradients instead of the bilinear

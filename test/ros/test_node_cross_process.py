@@ -108,7 +108,7 @@ def test_full_resolution_sets_cross_process(node_process):
             for pub, msg in zip(pubs, msgs):
                 pub.publish(msg)
             stamps.append(stamp)
-            assert spin_until(lambda: len(statuses) == k + 1, 90.0), f'set {k} not answered:\n{log_path.read_text()}'
+            assert spin_until(lambda k=k: len(statuses) == k + 1, 90.0), f'set {k} not answered:\n{log_path.read_text()}'
         assert spin_until(lambda: len(odoms) == N_SETS - 1, 10.0)
         answered = [round(float({kv.key: kv.value for kv in s.values}['stamp1']) * 10) for s in statuses]
         assert answered == [10000 + k for k in range(N_SETS)]  # N of N sets, in order

@@ -78,7 +78,7 @@ def test_overload_keeps_the_newest_and_odometry_continuous():
 
             # t0 is always the last processed set: pairs chain, and odometry is the true motion
             # from the first set to each processed one.
-            for (a0, b0), (a1, _) in zip(pipe.calls, pipe.calls[1:]):
+            for (_, b0), (a1, _) in zip(pipe.calls, pipe.calls[1:]):
                 assert a1 == b0
             start = camera_pose(stamps[0])
             for msg in h.received['odom']:
