@@ -148,7 +148,8 @@ def motion_costs(cues: DenseCues, motion: torch.Tensor, rows: slice, cols: slice
     return _box_mean(cost, window)
 
 
-def _bbox(mask: np.ndarray, pad: int) -> tuple[slice, slice] | None:
+def bounding_box(mask: np.ndarray, pad: int) -> tuple[slice, slice] | None:
+    """(rows, cols) slices of the box around the True pixels of ``mask``, grown by ``pad``; None if none."""
     ys, xs = np.nonzero(mask)
     if ys.size == 0:
         return None
@@ -199,7 +200,7 @@ def refine_instances(
         grow = own.astype(np.uint8)
         zone = (cv2.dilate(grow, kernel).astype(bool) & has_depth) | (cv2.dilate(grow, hole_kernel).astype(bool) & ~has_depth)
         zone &= own | claimable
-        box = _bbox(zone, window)
+        box = bounding_box(zone, window)
         if box is None:
             continue
         rows, cols = box
@@ -319,7 +320,7 @@ def fill_object_disparity(
     filled = np.zeros_like(ok)
     for k in np.unique(ids[(ids > 0) & ~ok]):
         mine = ids == k
-        box = _bbox(mine, 0)
+        box = bounding_box(mine, 0)
         sub, got = _fill_from(d, mine & ok, mine & ~ok, box)
         rows, cols = box
         out[rows, cols] = np.where(got, sub, out[rows, cols])

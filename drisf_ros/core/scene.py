@@ -17,7 +17,8 @@ from dataclasses import dataclass, field, replace
 
 import torch
 
-from drisf_ros.core.assign import AssignConfig, DenseCues, fill_object_disparity, refine_instances, rigid_agreement, rigid_flow
+from drisf_ros.core.assign import (AssignConfig, DenseCues, bounding_box, fill_object_disparity, motion_costs, refine_instances,
+                                   rigid_agreement, rigid_flow)
 from drisf_ros.core.compose import DenseSceneFlow, dense_scene_flow, keep_raw_cues
 from drisf_ros.core.gauss_newton import STATIC
 from drisf_ros.core.geometry import StereoCamera, backproject, pixel_grid
@@ -62,7 +63,7 @@ def solve_scene(
             grey0=cues.grey0, grey1=cues.grey1, config=solver, matches=matches,
         )
 
-    solution = _merge_static(camera, solve(instance_map), instance_map, cues, assign.static_flow_px)
+    solution = _merge_static(camera, solve(instance_map), instance_map, cues, assign)
     refined = False
     timings = {'refine': 0.0, 'resolve': 0.0}
     if assign.enabled:
@@ -75,7 +76,7 @@ def solve_scene(
             if not torch.equal(new_map, instance_map):
                 instance_map, refined = new_map, True
                 start = time.perf_counter()
-                solution = _merge_static(camera, solve(instance_map), instance_map, cues, assign.static_flow_px)
+                solution = _merge_static(camera, solve(instance_map), instance_map, cues, assign)
                 timings['resolve'] = (time.perf_counter() - start) * 1e3
     dense = dense_scene_flow(camera, solution, instance_map, cues.disparity0, cues.valid0)
 
@@ -107,8 +108,24 @@ def solve_scene(
     return SceneSolution(solution, dense, instance_map, explained, raw_objects, refined, timings)
 
 
+def _unsupported(cues: DenseCues, own: torch.Tensor, background: torch.Tensor, mask: torch.Tensor,
+                 assign: AssignConfig) -> bool:
+    """True when the evidence that does not come from the flow (brightness and t1 disparity where
+    each motion sends the object's pixels) favours the background's motion: the object's own
+    motion then only follows a flow that is wrong there (smeared across an occlusion boundary)."""
+    box = bounding_box(mask.cpu().numpy(), 0)
+    if box is None:
+        return False
+    rows, cols = box
+    no_flow = replace(assign, weights=(0.0, assign.weights[1], assign.weights[2]))
+    sub = mask[rows, cols]
+    c_own = motion_costs(cues, own, rows, cols, no_flow, 1)[sub].mean()
+    c_bg = motion_costs(cues, background, rows, cols, no_flow, 1)[sub].mean()
+    return bool(c_bg <= c_own)
+
+
 def _merge_static(camera: StereoCamera, solution: FrameSolution, instance_map: torch.Tensor, cues: DenseCues,
-                  static_flow_px: float) -> FrameSolution:
+                  assign: AssignConfig) -> FrameSolution:
     """Objects whose solved motion moves their own points within ``static_flow_px`` (median, in
     flow and t1 disparity) of where the background's motion moves them are static: they take
     the background's motion and covariance, reason 'static', as the solver's own test does. A
@@ -133,7 +150,8 @@ def _merge_static(camera: StereoCamera, solution: FrameSolution, instance_map: t
         f_k, d_k, _ = rigid_flow(camera, solution.motions[index], pts, pu, pv)
         f_0, d_0, _ = rigid_flow(camera, solution.motions[bg], pts, pu, pv)
         apart = torch.maximum((f_k - f_0).norm(dim=-1), (d_k - d_0).abs())
-        if float(apart.median()) < static_flow_px:
+        if float(apart.median()) < assign.static_flow_px or _unsupported(cues, solution.motions[index], solution.motions[bg],
+                                                                 instance_map == status.instance_id, assign):
             statuses[index] = replace(status, reason=STATIC)
             motions[index], cov[index] = solution.motions[bg], solution.covariances[bg]
             changed = True

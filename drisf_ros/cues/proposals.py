@@ -33,6 +33,10 @@ from drisf_ros.core.ransac import RansacConfig, ransac
 from drisf_ros.cues.base import InstanceContext, InstanceMap
 
 
+# A t1 disparity this much above the one the ego motion predicts means something nearer hides the point.
+HIDDEN_DISPARITY_PX = 2.0
+
+
 @dataclass(frozen=True)
 class ProposalConfig:
     ground_tolerance_m: float = 0.25
@@ -233,6 +237,15 @@ class MotionProposals:
         qv = (v + flow[..., 1]).round().clamp(0, h - 1).long()
         d1q = d1[qv, qu]
         disp_res = torch.where(v1[qv, qu], (cam.fxb / z - d1q).abs(), torch.zeros_like(z))
+        # Where the ego motion sends a static point behind something nearer at t1, the point is
+        # hidden: its measured flow is a guess (often the occluder's), not evidence that it moves.
+        eu = pu.nan_to_num(-1.0).round().long()
+        ev = pv.nan_to_num(-1.0).round().long()
+        inside = (eu >= 0) & (eu < w) & (ev >= 0) & (ev < h)
+        d1e = d1[ev.clamp(0, h - 1), eu.clamp(0, w - 1)]
+        hidden = inside & v1[ev.clamp(0, h - 1), eu.clamp(0, w - 1)] & (d1e - cam.fxb / z > HIDDEN_DISPARITY_PX)
+        flow_res = torch.where(hidden, torch.zeros_like(flow_res), flow_res)
+        disp_res = torch.where(hidden, torch.zeros_like(disp_res), disp_res)
         return flow_res.nan_to_num(0.0), disp_res.nan_to_num(0.0)
 
     @staticmethod

@@ -165,3 +165,21 @@ def test_a_rigid_scene_keeps_every_motion(pair) -> None:
     moving = [s for s in scene.solution.statuses if s.instance_id > 0 and s.reason == 'ok']
     assert moving, [s.reason for s in scene.solution.statuses]
     assert all(scene.explained[s.instance_id] > 0.9 for s in moving), scene.explained
+
+
+def test_an_object_that_only_follows_a_wrong_flow_is_static(pair) -> None:
+    # A patch of the static world whose flow is wrong in the way a smeared flow is (it moves like
+    # a car): its own motion fits that flow, but brightness and t1 disparity side with the background.
+    cues, truth = _cues(pair)
+    patch = torch.zeros_like(truth, dtype=torch.bool)
+    patch[60:100, 20:90] = True
+    patch &= truth == 0
+    ids = truth.clone()
+    ids[patch] = 42
+    wrong = cues.flow.clone()
+    wrong[patch, 0] += 6.0
+    scene = solve_scene(cues.camera, ids, DenseCues(**{**cues.__dict__, 'flow': wrong}), SolverConfig(), AssignConfig())
+    status = {s.instance_id: s for s in scene.solution.statuses}[42]
+    assert status.reason == 'static', status
+    bg = scene.solution.index_of(0)
+    assert torch.equal(scene.solution.motions[scene.solution.index_of(42)], scene.solution.motions[bg])
