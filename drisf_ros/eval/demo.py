@@ -87,11 +87,6 @@ def match_instances(est: np.ndarray, gt: np.ndarray, iou_min: float = IOU_MIN) -
     return out
 
 
-def _rotation_deg(r: np.ndarray) -> float:
-    c = (np.trace(r) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
-
-
 def _read_outputs(bag_path: Path) -> dict[str, dict[int, Any]]:
     """topic -> {header stamp ns: message} for the outputs the evaluation uses."""
     from drisf_ros.bag.io import open_bag
@@ -110,7 +105,7 @@ def evaluate(bag_path: str | Path, gt_dir: str | Path, *, camera_to_base: np.nda
              iou_min: float = IOU_MIN) -> dict[str, Any]:
     """Score a replay output bag against a synthetic ground-truth folder (see the module doc)."""
     from bags.tools import load_ground_truth
-    from drisf_ros.eval.metrics import rigid_motion_errors
+    from drisf_ros.eval.metrics import rigid_motion_errors, rotation_angle_deg
     from drisf_ros.eval.odometry import trajectory_drift
     from msg_adapters.image import image_to_array
     from msg_adapters.motion import read_multi_dof_trajectory, read_odometry
@@ -154,7 +149,7 @@ def evaluate(bag_path: str | Path, gt_dir: str | Path, *, camera_to_base: np.nda
                 if e_id in est_motion:
                     w = est_motion[e_id]
                     rec['t_err_m'] = float(np.linalg.norm((w[:3, :3] - w_gt[:3, :3]) @ c + w[:3, 3] - w_gt[:3, 3]))
-                    rec['r_err_deg'] = _rotation_deg(w[:3, :3].T @ w_gt[:3, :3])
+                    rec['r_err_deg'] = float(rotation_angle_deg(w[:3, :3].T @ w_gt[:3, :3]))
             objects.append(rec)
 
     # Ego: odometry -> camera poses in the first camera; frames without odometry are left out.
