@@ -22,8 +22,8 @@ PIN_TOLERANCE = 0.3
 METRICS = ('Fl-bg', 'Fl-fg', 'SF-bg', 'SF-fg', 'SF-all')
 # Measured at the commit that added the pins (drisf-eval kitti, this machine); see docs/results.md.
 PINS = {
-    'psmnet': {'000002': (0.43, 4.33, 0.78, 4.34, 1.18), '000003': (3.02, 0.09, 3.82, 0.13, 3.49)},
-    'sgbm': {'000002': (4.99, 10.71, 11.04, 40.22, 14.27), '000003': (10.06, 8.20, 14.63, 21.17, 15.22)},
+    'psmnet': {'000002': (0.29, 4.33, 0.64, 4.34, 1.05), '000003': (2.06, 0.09, 2.87, 0.13, 2.63)},
+    'sgbm': {'000002': (5.21, 6.53, 11.26, 40.19, 14.46), '000003': (9.44, 4.50, 14.08, 20.56, 14.67)},
 }
 RAW_PINS = {  # the raw cues' table of the moving-objects issue (DIS flow, D2 = D1 warped by it)
     'psmnet': {'Fl-bg': 11.30, 'Fl-fg': 5.26, 'SF-bg': 13.29, 'SF-fg': 5.66, 'SF-all': 12.52},
@@ -53,6 +53,7 @@ def test_psmnet_drisf_fixes_the_background_and_the_moving_cars(tmp_path: Path) -
     assert summary['config']['providers']['stereo'] == 'psmnet'
     assert drisf['Fl-all'] < ONE_MOTION['Fl-all'], drisf
     assert drisf['SF-all'] <= 3.0, drisf
+    assert drisf['SF-bg'] <= 2.13, drisf  # the figure before the moving-objects rework
     assert drisf['Fl-fg'] <= 0.8 * raw['Fl-fg'], (raw['Fl-fg'], drisf['Fl-fg'])
     assert drisf['SF-fg'] <= 5.0, drisf
     for frame in summary['frames']:
@@ -65,6 +66,7 @@ def test_psmnet_drisf_fixes_the_background_and_the_moving_cars(tmp_path: Path) -
 def test_sgbm_drisf_per_frame_figures_are_pinned(tmp_path: Path) -> None:
     summary = _run('sgbm', tmp_path)
     assert summary['drisf']['SF-all'] < summary['raw']['SF-all']
+    assert summary['drisf']['SF-bg'] < 12.8, summary['drisf']  # 12.64 measured; 12.44 before the rework
     for frame in summary['frames']:
         assert frame['drisf']['SF-fg'] <= frame['raw']['SF-fg'] + 0.2, frame['frame_id']
     _check_pins(summary, 'sgbm')
