@@ -27,7 +27,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from drisf_ros.core.geometry import MIN_DEPTH, StereoCamera, backproject, pixel_grid
+from drisf_ros.core.geometry import StereoCamera, backproject, pixel_grid, project
 from drisf_ros.core.problem import sample_image
 
 # KITTI's outlier rule for flow: an end point error above 3 px and above 5 % of the flow.
@@ -90,12 +90,8 @@ class DenseCues:
 
 def rigid_flow(camera: StereoCamera, motion: torch.Tensor, points: torch.Tensor, u: torch.Tensor, v: torch.Tensor):
     """(..., 3) t0 points moved by one (4, 4) motion -> (flow (..., 2) px, disparity at t1 (...), in front (...))."""
-    x1 = points @ motion[:3, :3].T + motion[:3, 3]
-    front = x1[..., 2] > MIN_DEPTH
-    z = torch.where(front, x1[..., 2], torch.ones_like(x1[..., 2]))
-    pu = camera.fx * x1[..., 0] / z + camera.cx
-    pv = camera.fy * x1[..., 1] / z + camera.cy
-    return torch.stack([pu - u, pv - v], dim=-1), camera.fxb / z, front
+    pixels, disparity, front = project(camera, points @ motion[:3, :3].T + motion[:3, 3], check_bounds=False)
+    return pixels - torch.stack([u, v], dim=-1), disparity, front
 
 
 def _box_mean(cost: torch.Tensor, window: int) -> torch.Tensor:

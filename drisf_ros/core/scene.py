@@ -78,7 +78,14 @@ def solve_scene(
                 start = time.perf_counter()
                 solution = _merge_static(camera, solve(instance_map), instance_map, cues, assign)
                 timings['resolve'] = (time.perf_counter() - start) * 1e3
-    dense = dense_scene_flow(camera, solution, instance_map, cues.disparity0, cues.valid0)
+    # Object pixels without depth get their object's flow and D1-warp at a depth filled from the
+    # object's own pixels (one composition for all pixels); their D0 and scene flow stay unknown.
+    if assign.fill_without_depth:
+        fill, filled = fill_object_disparity(cues.disparity0, cues.valid0, instance_map)
+        disparity0 = torch.where(filled, fill, cues.disparity0)  # measured values (and their gradients) kept
+    else:
+        disparity0, filled = cues.disparity0, torch.zeros_like(cues.valid0)
+    dense = _depth_unknown(dense_scene_flow(camera, solution, instance_map, disparity0, cues.valid0 | filled), filled)
 
     explained: dict[int, float | None] = {}
     raw_objects: list[int] = []
@@ -89,7 +96,7 @@ def solve_scene(
         inst = status.instance_id
         if inst <= 0 or status.reason == STATIC:
             continue
-        mask = (instance_map == inst) & cues.flow_valid
+        mask = (instance_map == inst) & cues.flow_valid & ~filled
         # The motion its pixels took (its own, or the background's when its solve failed) must
         # explain most of its own flow; otherwise the raw cues are the better answer there.
         share, n = rigid_agreement(dense.flow_rigid, cues.flow, mask)
@@ -100,8 +107,6 @@ def solve_scene(
         raw_objects.append(inst)
         if status.ok:
             statuses[index] = replace(status, ok=False, converged=False, reason=NOT_RIGID)
-    if assign.fill_without_depth:
-        dense = _rigid_in_holes(camera, solution, instance_map, cues, dense)
     if raw_objects:
         solution = replace(solution, statuses=statuses)
     dense = keep_raw_cues(camera, dense, raw, cues.disparity1, cues.valid1, cues.flow)
@@ -135,18 +140,18 @@ def _merge_static(camera: StereoCamera, solution: FrameSolution, instance_map: t
     bg = solution.index_of(0)
     h, w = instance_map.shape
     u, v = pixel_grid(h, w, cues.disparity0.dtype, cues.disparity0.device)
-    x0, ok0 = backproject(camera, u, v, cues.disparity0)
-    ok0 &= cues.valid0
     statuses = list(solution.statuses)
     motions, cov = solution.motions.clone(), solution.covariances.clone()
     changed = False
     for index, status in enumerate(statuses):
         if status.instance_id <= 0 or not status.ok or status.reason == STATIC:
             continue
-        sel = (instance_map == status.instance_id) & ok0
-        if not bool(sel.any()):
+        sel = (instance_map == status.instance_id) & cues.valid0
+        pu, pv = u[sel], v[sel]
+        pts, ok = backproject(camera, pu, pv, cues.disparity0[sel])
+        if not bool(ok.any()):
             continue
-        pts, pu, pv = x0[sel], u[sel], v[sel]
+        pts, pu, pv = pts[ok], pu[ok], pv[ok]
         f_k, d_k, _ = rigid_flow(camera, solution.motions[index], pts, pu, pv)
         f_0, d_0, _ = rigid_flow(camera, solution.motions[bg], pts, pu, pv)
         apart = torch.maximum((f_k - f_0).norm(dim=-1), (d_k - d_0).abs())
@@ -169,17 +174,15 @@ def _usable_motions(solution: FrameSolution) -> dict[int, torch.Tensor]:
     return out
 
 
-def _rigid_in_holes(camera: StereoCamera, solution: FrameSolution, instance_map: torch.Tensor, cues: DenseCues,
-                    dense: DenseSceneFlow) -> DenseSceneFlow:
-    """Flow and D1-warp for object pixels without depth, by their object's motion at a depth
-    filled from the object's own pixels (D0 and the scene flow stay unknown there)."""
-    filled_d, filled = fill_object_disparity(cues.disparity0, cues.valid0, instance_map)
+def _depth_unknown(dense: DenseSceneFlow, filled: torch.Tensor) -> DenseSceneFlow:
+    """``dense`` with D0, the scene flow and validity unknown at the ``filled`` pixels (their
+    depth was filled in, not measured); their flow and D1-warp stay."""
     if not bool(filled.any()):
         return dense
-    more = dense_scene_flow(camera, solution, instance_map, filled_d, cues.valid0 | filled)
-    take = filled & more.valid
+    nan = torch.tensor(float('nan'), dtype=dense.disparity0.dtype, device=filled.device)
     return replace(
         dense,
-        flow_rigid=torch.where(take[..., None], more.flow_rigid, dense.flow_rigid),
-        disparity_warp=torch.where(take, more.disparity_warp, dense.disparity_warp),
+        disparity0=torch.where(filled, nan, dense.disparity0),
+        scene_flow=torch.where(filled[..., None], nan, dense.scene_flow),
+        valid=dense.valid & ~filled,
     )
