@@ -32,11 +32,13 @@ from typing import Any, TextIO
 
 import cv2
 import numpy as np
+import torch
 
 from drisf_ros.eval import colour, kitti, odometry
 from drisf_ros.viz.colour import disparity_to_colour, flow_to_colour, instance_colours, write_png
 from drisf_ros.eval.kitti import Valued
 from drisf_ros.eval.metrics import SceneFlowEstimate, SceneFlowScores, frame_scores, rigid_motion_errors
+from drisf_ros.core import compose
 from drisf_ros.core.stereo_set import Cues, StereoFrame
 
 
@@ -122,15 +124,10 @@ def warp_disparity(
         ok &= ok1[yi, xi]
         out = d1[yi, xi]
     elif mode == 'bilinear':
-        x0 = np.clip(np.floor(xs).astype(np.int64), 0, max(w - 2, 0))
-        y0 = np.clip(np.floor(ys).astype(np.int64), 0, max(h - 2, 0))
-        x1 = np.minimum(x0 + 1, w - 1)
-        y1 = np.minimum(y0 + 1, h - 1)
-        fx = xs - x0
-        fy = ys - y0
-        ok &= ok1[y0, x0] & ok1[y0, x1] & ok1[y1, x0] & ok1[y1, x1]
-        out = ((1 - fy) * ((1 - fx) * d1[y0, x0] + fx * d1[y0, x1])
-               + fy * ((1 - fx) * d1[y1, x0] + fx * d1[y1, x1]))
+        # The read the pipeline's raw-cue outputs use (all four t1 neighbours must be valid).
+        target = torch.as_tensor(np.where(ok[..., None], flow, np.nan))
+        out = compose.warp_disparity(torch.as_tensor(disp1), torch.as_tensor(ok1), target).numpy()
+        ok = np.isfinite(out)
     else:
         msg = f"warp mode must be 'bilinear' or 'nearest', got {mode!r}"
         raise EvalError(msg)
