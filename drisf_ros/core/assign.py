@@ -27,7 +27,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from drisf_ros.core.geometry import StereoCamera, backproject, pixel_grid, project
+from drisf_ros.core.geometry import StereoCamera, backproject, project
 from drisf_ros.core.problem import sample_image
 
 # KITTI's outlier rule for flow: an end point error above 3 px and above 5 % of the flow.
@@ -109,8 +109,11 @@ def motion_costs(cues: DenseCues, motion: torch.Tensor, rows: slice, cols: slice
     cam = cues.camera
     h, w = cues.disparity0.shape
     dtype, device = cues.disparity0.dtype, cues.disparity0.device
-    u, v = pixel_grid(h, w, dtype, device)
-    u, v = u[rows, cols], v[rows, cols]
+    r0, r1, _ = rows.indices(h)
+    c0, c1, _ = cols.indices(w)
+    # The box's own pixel coordinates (a whole-image grid per call cost more than the costs).
+    v, u = torch.meshgrid(torch.arange(r0, r1, dtype=dtype, device=device),
+                          torch.arange(c0, c1, dtype=dtype, device=device), indexing='ij')
     d0 = cues.disparity0[rows, cols]
     x0, ok0 = backproject(cam, u, v, d0)
     ok0 = ok0 & cues.valid0[rows, cols]

@@ -21,7 +21,7 @@ from drisf_ros.core.assign import (AssignConfig, DenseCues, bounding_box, fill_o
                                    rigid_agreement, rigid_flow)
 from drisf_ros.core.compose import DenseSceneFlow, dense_scene_flow, keep_raw_cues
 from drisf_ros.core.gauss_newton import STATIC
-from drisf_ros.core.geometry import StereoCamera, backproject, pixel_grid
+from drisf_ros.core.geometry import StereoCamera, backproject
 from drisf_ros.core.solver import FrameSolution, SolverConfig, solve_frame
 
 NOT_RIGID = 'not_rigid'
@@ -32,9 +32,8 @@ class SceneSolution:
     """The final solution, its dense outputs, the map it was solved on and what the stage did.
 
     ``explained``: per object id, the share of its pixels its rigid flow explains (None where
-    not measured); ``raw_objects``: ids whose pixels kept the raw cues; ``refined``: whether
-    the masks changed and were solved again; ``timings_ms``: 'refine' (the pixel assignment)
-    and 'resolve' (the second solve) of the solve stage's time.
+    not measured); ``raw_objects``: ids whose pixels kept the raw cues; ``timings_ms``: 'refine' (the pixel assignment)
+    and 'resolve' (the second solve, 0 when the masks did not change) of the solve stage's time.
     """
 
     solution: FrameSolution
@@ -42,7 +41,6 @@ class SceneSolution:
     instance_map: torch.Tensor
     explained: dict[int, float | None]
     raw_objects: list[int]
-    refined: bool
     timings_ms: dict[str, float] = field(default_factory=dict)
 
 
@@ -64,7 +62,6 @@ def solve_scene(
         )
 
     solution = _merge_static(camera, solve(instance_map), instance_map, cues, assign)
-    refined = False
     timings = {'refine': 0.0, 'resolve': 0.0}
     if assign.enabled:
         motions = _usable_motions(solution)
@@ -74,7 +71,7 @@ def solve_scene(
             new_map = assignment.instance_map
             timings['refine'] = (time.perf_counter() - start) * 1e3
             if not torch.equal(new_map, instance_map):
-                instance_map, refined = new_map, True
+                instance_map = new_map
                 start = time.perf_counter()
                 solution = _merge_static(camera, solve(instance_map), instance_map, cues, assign)
                 timings['resolve'] = (time.perf_counter() - start) * 1e3
@@ -110,7 +107,7 @@ def solve_scene(
     if raw_objects:
         solution = replace(solution, statuses=statuses)
     dense = keep_raw_cues(camera, dense, raw, cues.disparity1, cues.valid1, cues.flow)
-    return SceneSolution(solution, dense, instance_map, explained, raw_objects, refined, timings)
+    return SceneSolution(solution, dense, instance_map, explained, raw_objects, timings)
 
 
 def _unsupported(cues: DenseCues, own: torch.Tensor, background: torch.Tensor, mask: torch.Tensor,
@@ -138,8 +135,6 @@ def _merge_static(camera: StereoCamera, solution: FrameSolution, instance_map: t
     if 0 not in solution.instance_ids or not solution.statuses[solution.index_of(0)].ok:
         return solution
     bg = solution.index_of(0)
-    h, w = instance_map.shape
-    u, v = pixel_grid(h, w, cues.disparity0.dtype, cues.disparity0.device)
     statuses = list(solution.statuses)
     motions, cov = solution.motions.clone(), solution.covariances.clone()
     changed = False
@@ -147,7 +142,8 @@ def _merge_static(camera: StereoCamera, solution: FrameSolution, instance_map: t
         if status.instance_id <= 0 or not status.ok or status.reason == STATIC:
             continue
         sel = (instance_map == status.instance_id) & cues.valid0
-        pu, pv = u[sel], v[sel]
+        rows, cols = torch.nonzero(sel, as_tuple=True)
+        pu, pv = cols.to(cues.disparity0.dtype), rows.to(cues.disparity0.dtype)
         pts, ok = backproject(camera, pu, pv, cues.disparity0[sel])
         if not bool(ok.any()):
             continue
