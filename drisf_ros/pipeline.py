@@ -17,8 +17,7 @@ import numpy as np
 import torch
 
 from drisf_ros.core import fused
-from drisf_ros.core.assign import AssignConfig
-from drisf_ros.core.assign import DenseCues
+from drisf_ros.core.assign import AssignConfig, DenseCues
 from drisf_ros.core.compose import DenseSceneFlow, EgoMotion, ObjectMotion, motion_outputs
 from drisf_ros.core.scene import SceneSolution, solve_scene
 from drisf_ros.core.solver import FrameSolution, InstanceStatus, SolverConfig
