@@ -19,7 +19,7 @@ import torch
 from drisf_ros.core import fused
 from drisf_ros.core.assign import AssignConfig, DenseCues
 from drisf_ros.core.compose import DenseSceneFlow, EgoMotion, ObjectMotion, motion_outputs
-from drisf_ros.core.scene import SceneSolution, solve_scene
+from drisf_ros.core.scene import EgoAgreement, EgoCheck, SceneSolution, solve_scene
 from drisf_ros.core.solver import FrameSolution, InstanceStatus, SolverConfig
 from drisf_ros.cues.base import InstanceContext, InstanceMap
 from drisf_ros.core.stereo_set import Cues, StereoFrame, to_grey
@@ -57,6 +57,8 @@ class PipelineConfig:
     solver: SolverConfig = field(default_factory=SolverConfig)
     # Masks that follow the solved motions, and the raw-cue fallback (core.assign).
     assign: AssignConfig = field(default_factory=AssignConfig)
+    # The background motion must explain the images better than no motion (core.scene).
+    ego_check: EgoCheck = field(default_factory=EgoCheck)
 
 
 @dataclass
@@ -83,6 +85,8 @@ class SceneFlowResult:
     cues: Cues
     timings_ms: dict[str, float]
     providers: dict[str, str]
+    # The ego check's photometric medians (core.scene.EgoCheck); None when it did not run.
+    ego_agreement: EgoAgreement | None = None
 
     @property
     def dt(self) -> float:
@@ -232,7 +236,7 @@ class SceneFlowPipeline:
         )
         matches = tens(cues.matches, self.dtype) if cues.matches is not None else None
         return solve_scene(camera, tens(cues.instances, torch.long), dense_cues, self.config.solver,
-                           self.config.assign, matches=matches)
+                           self.config.assign, matches=matches, ego_check=self.config.ego_check)
 
     @torch.inference_mode()
     def step(self, frame0: StereoFrame, frame1: StereoFrame) -> SceneFlowResult:
@@ -278,6 +282,7 @@ class SceneFlowPipeline:
             cues=cues,
             timings_ms=timings,
             providers=dict(self.providers),
+            ego_agreement=scene.ego,
         )
 
     def reset(self) -> None:

@@ -7,7 +7,11 @@
 3. dense composition (paper Eq. 10);
 4. never worse than the cues: an object whose motion failed, or whose single rigid motion does
    not explain most of its own pixels' flow (mis-segmented or not rigid), keeps the raw cues on
-   its pixels, and its status says why ('not_rigid', or the failure's reason).
+   its pixels, and its status says why ('not_rigid', or the failure's reason);
+5. the ego check (:class:`EgoCheck`): a background motion that explains the images no better
+   than no motion at all (two sets too far apart to share anything: the flow failed and the
+   solve settled near standing still) fails with status 'ego_inconsistent', so no odometry is
+   made of it.
 """
 
 from __future__ import annotations
@@ -19,12 +23,55 @@ import torch
 
 from drisf_ros.core.assign import (AssignConfig, DenseCues, bounding_box, fill_object_disparity, motion_costs, refine_instances,
                                    rigid_agreement, rigid_flow)
-from drisf_ros.core.compose import DenseSceneFlow, dense_scene_flow, keep_raw_cues
+from drisf_ros.core.compose import DenseSceneFlow, dense_scene_flow, keep_raw_cues, warp_disparity
 from drisf_ros.core.gauss_newton import STATIC
 from drisf_ros.core.geometry import StereoCamera, backproject
 from drisf_ros.core.solver import FrameSolution, SolverConfig, solve_frame
 
 NOT_RIGID = 'not_rigid'
+EGO_INCONSISTENT = 'ego_inconsistent'
+
+
+@dataclass(frozen=True)
+class EgoCheck:
+    """The background's motion must explain the images: over the background pixels it keeps in
+    view, the median |L1(p + F_rigid) - L0(p)| (grey in [0, 1]) must be at most ``still_ratio``
+    times the same median with no motion (L1(p)), unless it is under ``residual_floor`` (noise
+    and illumination change: a car standing still passes). On the shared odometry sequence
+    (docs/node.md) solved spans of up to 18 frames had ratios <= 0.57 and the failed ones,
+    whose motions were metres off, >= 0.78; consecutive frames ~0.2."""
+
+    enabled: bool = True
+    still_ratio: float = 0.75
+    residual_floor: float = 0.05
+    min_pixels: int = 500
+
+
+@dataclass(frozen=True)
+class EgoAgreement:
+    """What :func:`ego_agreement` measured: the two medians and over how many pixels."""
+
+    residual: float
+    still_residual: float
+    pixels: int
+
+    def consistent(self, check: EgoCheck) -> bool:
+        if self.pixels < check.min_pixels or self.residual <= check.residual_floor:
+            return True
+        return self.residual <= check.still_ratio * self.still_residual
+
+
+def ego_agreement(grey0: torch.Tensor, grey1: torch.Tensor, flow_rigid: torch.Tensor, mask: torch.Tensor) -> EgoAgreement:
+    """Photometric agreement of the ``mask`` pixels' rigid flow against no motion (EgoCheck)."""
+    # warp_disparity is the bilinear read of any t1 image at p + F(p) (NaN outside).
+    warped = warp_disparity(grey1, torch.ones_like(mask), flow_rigid)
+    ok = mask & torch.isfinite(warped)
+    n = int(ok.sum())
+    if n == 0:
+        return EgoAgreement(float('nan'), float('nan'), 0)
+    residual = (warped[ok] - grey0[ok]).abs().median()
+    still = (grey1[ok] - grey0[ok]).abs().median()
+    return EgoAgreement(float(residual), float(still), n)
 
 
 @dataclass
@@ -32,7 +79,7 @@ class SceneSolution:
     """The final solution, its dense outputs, the map it was solved on and what the stage did.
 
     ``explained``: per object id, the share of its pixels its rigid flow explains (None where
-    not measured); ``raw_objects``: ids whose pixels kept the raw cues; ``timings_ms``: 'refine' (the pixel assignment)
+    not measured); ``ego``: the ego check's measurement (None when not run); ``raw_objects``: ids whose pixels kept the raw cues; ``timings_ms``: 'refine' (the pixel assignment)
     and 'resolve' (the second solve, 0 when the masks did not change) of the solve stage's time.
     """
 
@@ -42,6 +89,7 @@ class SceneSolution:
     explained: dict[int, float | None]
     raw_objects: list[int]
     timings_ms: dict[str, float] = field(default_factory=dict)
+    ego: EgoAgreement | None = None
 
 
 def solve_scene(
@@ -51,6 +99,7 @@ def solve_scene(
     solver: SolverConfig,
     assign: AssignConfig,
     matches: torch.Tensor | None = None,
+    ego_check: EgoCheck | None = None,
 ) -> SceneSolution:
     """Dense cues (tensors in ``cues``) and a first instance map -> the whole solve stage's result."""
 
@@ -83,6 +132,16 @@ def solve_scene(
     else:
         disparity0, filled = cues.disparity0, torch.zeros_like(cues.valid0)
     dense = _depth_unknown(dense_scene_flow(camera, solution, instance_map, disparity0, cues.valid0 | filled), filled)
+    ego = None
+    check = ego_check or EgoCheck()
+    bg_index = solution.index_of(0) if 0 in solution.instance_ids else None
+    if check.enabled and bg_index is not None and solution.statuses[bg_index].ok:
+        ego = ego_agreement(cues.grey0, cues.grey1, dense.flow_rigid, (instance_map == 0) & dense.valid)
+        if not ego.consistent(check):
+            statuses = list(solution.statuses)
+            statuses[bg_index] = replace(statuses[bg_index], ok=False, converged=False, reason=EGO_INCONSISTENT)
+            solution = replace(solution, statuses=statuses)
+            dense = _depth_unknown(dense_scene_flow(camera, solution, instance_map, disparity0, cues.valid0 | filled), filled)
 
     explained: dict[int, float | None] = {}
     raw_objects: list[int] = []
@@ -107,7 +166,7 @@ def solve_scene(
     if raw_objects:
         solution = replace(solution, statuses=statuses)
     dense = keep_raw_cues(camera, dense, raw, cues.disparity1, cues.valid1, cues.flow)
-    return SceneSolution(solution, dense, instance_map, explained, raw_objects, timings)
+    return SceneSolution(solution, dense, instance_map, explained, raw_objects, timings, ego)
 
 
 def _unsupported(cues: DenseCues, own: torch.Tensor, background: torch.Tensor, mask: torch.Tensor,

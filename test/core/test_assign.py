@@ -8,7 +8,7 @@ import torch
 
 from drisf_ros.core.assign import AssignConfig, DenseCues, fill_object_disparity, refine_instances, rigid_agreement
 from drisf_ros.core.compose import dense_scene_flow, keep_raw_cues, warp_disparity
-from drisf_ros.core.scene import NOT_RIGID, solve_scene
+from drisf_ros.core.scene import EGO_INCONSISTENT, NOT_RIGID, EgoCheck, ego_agreement, solve_scene
 from drisf_ros.core.solver import SolverConfig
 from drisf_ros.synthetic import make_pair
 from solver_scenes import cues_from_pair
@@ -165,6 +165,41 @@ def test_a_rigid_scene_keeps_every_motion(pair) -> None:
     moving = [s for s in scene.solution.statuses if s.instance_id > 0 and s.reason == 'ok']
     assert moving, [s.reason for s in scene.solution.statuses]
     assert all(scene.explained[s.instance_id] > 0.9 for s in moving), scene.explained
+    # The ego check passed, and by a wide margin: the motion explains the images, no motion does not.
+    assert scene.ego is not None and scene.ego.consistent(EgoCheck())
+    assert scene.ego.residual < 0.5 * scene.ego.still_residual, scene.ego
+
+
+def test_ego_agreement_compares_the_motion_with_standing_still() -> None:
+    rng = np.random.default_rng(0)
+    grey0 = torch.from_numpy(rng.random((40, 60))).float()
+    grey1 = torch.roll(grey0, shifts=4, dims=1)  # everything moved 4 px right
+    mask = torch.ones(40, 60, dtype=torch.bool)
+    mask[:, :8] = False
+    shift = torch.zeros(40, 60, 2)
+    shift[..., 0] = 4.0
+    right = ego_agreement(grey0, grey1, shift, mask)
+    assert right.residual == pytest.approx(0.0, abs=1e-6) and right.consistent(EgoCheck())
+    still = ego_agreement(grey0, grey1, torch.zeros(40, 60, 2), mask)
+    assert still.residual == pytest.approx(still.still_residual) and still.residual > 0.2
+    assert not still.consistent(EgoCheck())
+    parked = ego_agreement(grey0, grey0.clone(), torch.zeros(40, 60, 2), mask)  # a car standing still
+    assert parked.residual == 0.0 and parked.consistent(EgoCheck())
+    assert ego_agreement(grey0, grey1, shift, torch.zeros_like(mask)).pixels == 0
+
+
+def test_two_sets_with_nothing_in_common_fail_the_ego_check(pair) -> None:
+    cues, truth = _cues(pair)
+    # t1's image from another street: the flow and disparities still say the car moved as before.
+    unrelated = _cues(make_pair(width=416, height=128, seed=9, n_cars=2))[0].grey1
+    scene = solve_scene(cues.camera, truth, DenseCues(**{**cues.__dict__, 'grey1': unrelated}), SolverConfig(),
+                        AssignConfig(enabled=False))
+    bg = {s.instance_id: s for s in scene.solution.statuses}[0]
+    assert (bg.ok, bg.reason) == (False, EGO_INCONSISTENT), scene.ego
+    assert not bool(scene.dense.valid[truth == 0].any())  # no rigid output from a rejected motion
+    off = solve_scene(cues.camera, truth, DenseCues(**{**cues.__dict__, 'grey1': unrelated}), SolverConfig(),
+                      AssignConfig(enabled=False), ego_check=EgoCheck(enabled=False))
+    assert off.ego is None and {s.instance_id: s for s in off.solution.statuses}[0].reason != EGO_INCONSISTENT
 
 
 def test_an_object_that_only_follows_a_wrong_flow_is_static(pair) -> None:
