@@ -602,9 +602,9 @@ def _run(reader: BagReader, writer: BagWriter, roles: TopicRoles, pipeline: Any,
         when = log_time if log_time is not None else (stamp if stamp is not None else 0)
         writer.write(error_topic, status, when)
 
-    def handle_set(frame: Any, stamp: int) -> None:
+    def handle_set(frame: Any, stamp: int, segment: int, sequence: int) -> None:
         t = time.perf_counter()
-        out = processor.process(frame, stamp_ns=stamp, with_points=options.with_points,
+        out = processor.process(frame, stamp_ns=stamp, segment=segment, sequence=sequence, with_points=options.with_points,
                                 with_colour=options.with_colour)
         summary.process_s += time.perf_counter() - t
         if out.kind == 'primed':
@@ -644,7 +644,7 @@ def _run(reader: BagReader, writer: BagWriter, roles: TopicRoles, pipeline: Any,
                 if event.kind == 'time_jump' and stamp is not None:
                     for dead_stamp, detail in book.flush_after(stamp):
                         error('incomplete', dead_stamp, detail)
-                if event.kind in ('time_jump', 'instances_missing', 'unmatched'):
+                if event.kind in ('time_jump', 'input_gap', 'instances_missing', 'unmatched'):
                     # Informational (nothing lost) or reported per set by the bookkeeper.
                     assembler_counts[event.kind] += event.count
                     continue
@@ -657,7 +657,7 @@ def _run(reader: BagReader, writer: BagWriter, roles: TopicRoles, pipeline: Any,
                 error(kind, event.stamp_ns, event.detail)
                 continue
             try:
-                handle_set(event.frame, event.stamp_ns)
+                handle_set(event.frame, event.stamp_ns, event.segment, event.sequence)
             except BagError:
                 raise
             except Exception as err:  # noqa: BLE001 - recorded in the bag and the summary, replay goes on
@@ -772,7 +772,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument('--sync', choices=('exact', 'approximate'), default='exact', help='synchroniser policy (as the node)')
     ap.add_argument('--slop', type=float, default=0.01, help='approximate sync slop (s)')
     ap.add_argument('--queue-size', type=int, default=100, help='synchroniser queue per input (sets)')
-    ap.add_argument('--max-gap', type=float, default=1.0, help='largest t1 - t0 (s) forming a pair')
+    ap.add_argument('--max-gap', type=float, default=1.0, help='largest stamp gap (s) between consecutive input sets; a longer one resets the pair')
     ap.add_argument('--instances-timeout', type=float, default=0.2,
                     help='s of log time a set waits for its instances mask (as the node parameter)')
     ap.add_argument('--no-points', action='store_true', help='do not write /drisf/points (the largest output)')

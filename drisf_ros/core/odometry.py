@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from drisf_ros.core.compose import EgoMotion
+from drisf_ros.core.compose import UNKNOWN_VARIANCE, EgoMotion
 from drisf_ros.core.geometry import adjoint, se3_inverse, se3_log
 
 __all__ = ['OPTICAL_TO_BODY', 'OdometryState', 'OdometryIntegrator']
@@ -58,6 +58,10 @@ class OdometryIntegrator:
     as Σ <- Ad_{M^-1} Σ Ad_{M^-1}^T + Σ_M and is published rotated into odom axes. The twist
     log(M) / dt is the base's constant body velocity over the pair (base_link axes, [v, w]), its
     covariance Σ_M / dt^2.
+
+    :meth:`mark_gap`: a stretch of motion that was never integrated (a pair that could not be
+    solved, an input gap) adds UNKNOWN_VARIANCE to every axis of the pose covariance: the pose is
+    held, but no longer claims to know where the car is (it never pretends the car stood still).
     """
 
     def __init__(self, camera_to_base: np.ndarray) -> None:
@@ -70,6 +74,12 @@ class OdometryIntegrator:
         self.pose = np.eye(4)
         self.covariance = np.zeros((6, 6))  # right tangent, base frame
         self.updates = 0
+        self.gaps = 0
+
+    def mark_gap(self) -> None:
+        """The motion since the last update is unknown: inflate the pose covariance (class docstring)."""
+        self.covariance = self.covariance + UNKNOWN_VARIANCE * np.eye(6)
+        self.gaps += 1
 
     def update(self, ego: EgoMotion, dt: float, stamp_ns: int) -> OdometryState | None:
         """Integrate one ego motion; None (nothing integrated) when ``ego.ok`` is False."""

@@ -16,6 +16,14 @@ names why (the counter key):
   of its input (and less than ``max_gap`` before it);
 - ``time_jump``: a stamp more than ``max_gap`` before the last set (bag loop, simulator
   restart): the synchroniser restarts and the message is used (informational, nothing lost);
+- ``input_gap``: a synchronised set more than ``max_gap`` of stamp time after the previous one
+  (camera dropout, paused client): informational, the set is used.
+
+Input segments: every synchronised set gets a ``sequence`` number (counting every set the
+input delivered, used or not) and a ``segment`` number that changes at each ``input_gap``,
+``time_jump`` or :meth:`restart`. A pair whose two sets lie in one segment spans no gap in the
+input, however long the node took to get from one to the other (the sets it skipped in between
+were received, not missing); ``sequence`` differences count the sets skipped.
 - ``unmatched``: messages that never joined a complete set (``count`` of them);
 - ``instances_missing``: no mask arrived within ``instances_timeout``; the set goes on without;
 - ``out_of_order``: a set at or before the last assembled one; ``rate_capped``: within
@@ -98,6 +106,8 @@ class Assembled:
     received: float
     masked: bool | None = None
     input_stamps: tuple[int, ...] = ()  # per input (LEFT..RIGHT_INFO), as synchronised
+    segment: int = 0  # input segment (module docstring)
+    sequence: int = 0  # synchronised sets before this one, over the assembler's life
 
 
 @dataclass(frozen=True)
@@ -123,8 +133,12 @@ class InputAssembler:
             self.sync = ApproximateTimeSynchronizer(4, c.queue_size, c.slop, monotonic=True)
         self._last_fired_ns: list[int | None] = [None] * 4
         self._last_ns: int | None = None  # the last assembled set
+        self._last_synced_ns: int | None = None  # the last synchronised set, used or not
+        self.segment = 0
+        self.sequence = 0
         self._masks: OrderedDict[int, Any] = OrderedDict()
-        self._pending: OrderedDict[int, tuple[tuple[Any, ...], float]] = OrderedDict()
+        # Sets waiting for a mask: stamp -> (messages, received, segment, sequence).
+        self._pending: OrderedDict[int, tuple[tuple[Any, ...], float, int, int]] = OrderedDict()
 
     @property
     def pending(self) -> int:
@@ -132,12 +146,15 @@ class InputAssembler:
         return len(self._pending)
 
     def restart(self) -> None:
-        """Forget every queued input, waiting set and the stamp history (``~/reset``, time jumps)."""
+        """Forget every queued input, waiting set and the stamp history (``~/reset``, time jumps);
+        later sets start a new input segment."""
         self.sync.clear()
         self._pending.clear()
         self._masks.clear()
         self._last_fired_ns = [None] * 4
         self._last_ns = None
+        self._last_synced_ns = None
+        self.segment += 1
 
     # --- inputs ----------------------------------------------------------------------------
 
@@ -187,15 +204,15 @@ class InputAssembler:
             return self.expire(now)
         older = [s for s in self._pending if s < stamp]
         events = self._without_masks(older)
-        msgs, received = self._pending.pop(stamp)
-        events += self._assemble(msgs, received, msg)
+        msgs, received, segment, sequence = self._pending.pop(stamp)
+        events += self._assemble(msgs, received, msg, segment, sequence)
         return events + self.expire(now)
 
     def expire(self, now: float) -> list[Assembled | Dropped]:
         """Sets that waited ``instances_timeout`` for their mask go on without (oldest first)."""
         timeout = self.config.instances_timeout
         due = []
-        for s, (_, received) in self._pending.items():
+        for s, (_, received, _, _) in self._pending.items():
             if now - received < timeout:
                 break
             due.append(s)
@@ -208,29 +225,39 @@ class InputAssembler:
     # --- internals -------------------------------------------------------------------------
 
     def _on_set(self, msgs: tuple[Any, ...], now: float) -> list[Assembled | Dropped]:
-        if not self.config.use_instances:
-            return self._assemble(msgs, now, None)
         stamp = header_stamp_ns(msgs[LEFT])
+        events: list[Assembled | Dropped] = []
+        last = self._last_synced_ns
+        if last is not None and stamp - last > sec_to_ns(self.config.max_gap):
+            self.segment += 1
+            events.append(Dropped('input_gap', f'the input paused: {ns_to_sec(stamp - last):.3f} s of stamp time between '
+                                               f'two stereo sets exceeds max_gap {self.config.max_gap:.3f} s', stamp))
+        self._last_synced_ns = stamp
+        segment, sequence = self.segment, self.sequence
+        self.sequence += 1
+        if not self.config.use_instances:
+            return events + self._assemble(msgs, now, None, segment, sequence)
         mask = self._masks.pop(stamp, None)
         for s in [s for s in self._masks if s < stamp]:
             del self._masks[s]
         if mask is None:
-            self._pending[stamp] = (msgs, now)
-            return self.expire(now)
+            self._pending[stamp] = (msgs, now, segment, sequence)
+            return events + self.expire(now)
         # Sets go out in stamp order: older ones still waiting go first, without a mask.
-        events = self._without_masks([s for s in self._pending if s < stamp])
-        return events + self._assemble(msgs, now, mask) + self.expire(now)
+        events += self._without_masks([s for s in self._pending if s < stamp])
+        return events + self._assemble(msgs, now, mask, segment, sequence) + self.expire(now)
 
     def _without_masks(self, stamps: list[int]) -> list[Assembled | Dropped]:
         events: list[Assembled | Dropped] = []
         for s in stamps:
-            msgs, received = self._pending.pop(s)
+            msgs, received, segment, sequence = self._pending.pop(s)
             events.append(Dropped('instances_missing', 'no instances mask arrived for a stereo set in time; '
                                                        'processing it without one', s))
-            events += self._assemble(msgs, received, None)
+            events += self._assemble(msgs, received, None, segment, sequence)
         return events
 
-    def _assemble(self, msgs: tuple[Any, ...], received: float, mask: Any) -> list[Assembled | Dropped]:
+    def _assemble(self, msgs: tuple[Any, ...], received: float, mask: Any, segment: int,
+                  sequence: int) -> list[Assembled | Dropped]:
         stamps = tuple(header_stamp_ns(m) for m in msgs)
         stamp = stamps[LEFT]
         last, cap = self._last_ns, self.config.rate_cap
@@ -247,4 +274,4 @@ class InputAssembler:
             return [Dropped(f'bad_input/{err.kind}', f'dropped a stereo set: {err}', stamp, input_stamps=stamps)]
         self._last_ns = stamp
         masked = None if not self.config.use_instances else mask is not None
-        return [Assembled(frame, stamp, received, masked, stamps)]
+        return [Assembled(frame, stamp, received, masked, stamps, segment, sequence)]

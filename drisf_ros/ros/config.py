@@ -36,8 +36,9 @@ class StreamConfig:
 
     ``camera_frame``: frame_id of the dense outputs and the object motions; '' takes the left
     image header's. ``camera_to_base``: (4, 4) pose of the left camera optical frame in
-    ``base_frame`` (X: x_base = X x_cam). ``max_gap``: largest t1 - t0 (s) that still forms a
-    pair. ``keep_t0_on_ego_failure``: after a failed ego solve keep t0, so the next pair spans
+    ``base_frame`` (X: x_base = X x_cam). ``max_gap``: largest stamp gap (s) between consecutive
+    input sets (judged by the InputAssembler; without input segments, between t0 and t1).
+    ``keep_t0_on_ego_failure``: after a failed ego solve keep t0 once, so the next pair spans
     the failed set. ``points_stride``: keep every n-th row and column in ``~/points``.
     ``require_equal_stamps``: left and right image stamps must be equal (ExactTime sync).
     """

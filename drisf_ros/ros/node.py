@@ -99,6 +99,8 @@ class _Job:
     frame: StereoFrame
     stamp_ns: int
     received: float  # time.monotonic() when the message completing the set arrived
+    segment: int = 0  # its place in the input stream (ros.assembler): gaps are judged on it
+    sequence: int = 0
 
 
 class _Throttle:
@@ -128,8 +130,9 @@ class _LogAdapter:
     def __init__(self, node: DrisfNode) -> None:
         self._node = node
 
-    def warning(self, text: str, *args: Any) -> None:
-        self._node._warn('stream', text % args if args else text)
+    def warning(self, text: str, *args: Any, extra: dict[str, Any] | None = None) -> None:
+        # Throttled per reason (extra={'key': ...}), so one kind of warning never hides another.
+        self._node._warn((extra or {}).get('key', 'stream'), text % args if args else text)
 
     def info(self, text: str, *args: Any) -> None:
         self._node.get_logger().info(text % args if args else text)
@@ -176,8 +179,10 @@ PARAMETERS: dict[str, tuple[Any, dict[str, Any]]] = {
     'compressed': (False, dict(description='subscribe to left/image_rect/compressed and right/image_rect/compressed (CompressedImage)' + _RESTART, read_only=True)),
     'instances_timeout': (0.2, dict(description='external instances: wait this long (s) for the mask of a set before processing it without', fmin=0.0, fmax=10.0)),
     'max_pixels': (MAX_INPUT_PIXELS, dict(description='largest accepted input (width x height), checked before allocation' + _RESTART, read_only=True, imin=1, imax=1 << 28)),
-    'max_gap': (1.0, dict(description='largest t1 - t0 (s) that still forms a pair; beyond it the pair resets', fmin=1e-3, fmax=3600.0)),
-    'keep_t0_on_ego_failure': (True, dict(description='after a failed ego solve pair the next set with the same t0')),
+    'max_gap': (1.0, dict(description='largest stamp gap (s) between consecutive input sets; a longer pause in the '
+                                      'input resets the pair (the node skipping sets it is too slow for never does)',
+                          fmin=1e-3, fmax=3600.0)),
+    'keep_t0_on_ego_failure': (True, dict(description='after a failed ego solve pair the next set with the same t0 (once)')),
     'frames.camera': ('', dict(description="frame_id of the dense outputs and object motions; '' = the left image header's")),
     'frames.odom': ('odom', dict(description='odometry frame (REP-105)')),
     'frames.base': ('base_link', dict(description='vehicle body frame (REP-105)')),
@@ -477,7 +482,7 @@ class DrisfNode(Node):
             if isinstance(event, Assembled):
                 self._input_times.append(event.received)
                 self._count('dispatched')
-                self.queue.put(_Job(event.frame, event.stamp_ns, event.received))
+                self.queue.put(_Job(event.frame, event.stamp_ns, event.received, event.segment, event.sequence))
                 continue
             kind = event.kind
             if kind in ('stamp_repeated', 'stamp_backwards'):
@@ -485,6 +490,8 @@ class DrisfNode(Node):
                 kind = f'bad_input/{kind}'
             elif kind == 'time_jump':
                 self._count('time_jumps')
+            elif kind == 'input_gap':
+                self._count('input_gaps')
             elif kind.startswith('bad_input/'):
                 self._count('bad_input')
             self._count(kind, event.count)
@@ -529,6 +536,8 @@ class DrisfNode(Node):
         out = self.processor.process(
             job.frame,
             stamp_ns=job.stamp_ns,
+            segment=job.segment,
+            sequence=job.sequence,
             with_points=points.get_subscription_count() > 0,
             with_colour=colour.get_subscription_count() > 0,
         )
@@ -573,8 +582,14 @@ class DrisfNode(Node):
             'latency_ms_last': lat[-1] if lat else float('nan'),
             'latency_ms_mean': float(np.mean(lat)) if lat else float('nan'),
             'latency_ms_max': max(lat) if lat else float('nan'),
+            'sets_received': self.assembler.sequence,
+            'sets_processed': pc.get('sets', 0),
             'queue_dropped': self.queue.dropped,
             'queue_length': len(self.queue),
+            'skipped_sets': pc.get('skipped_sets', 0),
+            'input_gaps': counters.get('input_gaps', 0),
+            'time_jumps': counters.get('time_jumps', 0),
+            'odometry_gaps': pc.get('odometry_gaps', 0),
             'sync_unmatched': counters.get('unmatched', 0),
             'stale_stamps': counters.get('stale_stamps', 0),
             'bad_input': counters.get('bad_input', 0),
@@ -586,6 +601,7 @@ class DrisfNode(Node):
             'pipeline_errors': pc.get('failed', 0),
             **{f'provider.{k}': v for k, v in self.pipeline.providers.items()},
             **{k: v for k, v in counters.items() if k.startswith('bad_input/')},
+            **{k: v for k, v in pc.items() if k.startswith(('reset/', 'ego_failed/', 'odometry_gap/'))},
         }
         problems = [k for k in ('bad_input', 'sync_unmatched', 'stale_stamps') if values[k]]
         level = 1 if problems or pc.get('ego_failed', 0) else 0

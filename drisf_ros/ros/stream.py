@@ -11,15 +11,23 @@
     out.status      diagnostic_msgs/DiagnosticStatus for the set (always built)
     out.result      SceneFlowResult or None; out.odometry OdometryState or None
     out.timings_ms  {'pipeline': ms, 'messages': ms} of a processed pair
-    processor.counters   Counter: sets, pairs, resets, reset/<reason>, failed, ego_failed,
+    processor.counters   Counter: sets, pairs, skipped_sets, resets, reset/<reason>, failed,
+                         ego_failed, ego_failed/<reason>, odometry_gaps, odometry_gap/<why>,
                          objects_failed, sets_without_instances, service_resets
     processor.reset()    forget t0 and restart odometry (the ~/reset service)
 
 Pairing (docs/conventions.md): t0 is the last processed set, t1 the newest received; dt from
-the stamps. A stamp at or before t0 (``stamp_backwards`` / ``stamp_repeated``), a gap beyond
-``max_gap`` (``gap``), or a size change (``size_change``) resets the pair: the new set becomes
-t0. A failed ego solve publishes no odometry (never fabricated motion) and, with
-``keep_t0_on_ego_failure``, keeps t0 so that the next pair spans the failed one.
+the stamps. A stamp at or before t0 (``stamp_backwards`` / ``stamp_repeated``), a gap in the
+input (``gap``) or a size change (``size_change``) resets the pair: the new set becomes t0.
+The gap is judged on the input stream: callers that know it (node and replay, from
+``InputAssembler``) pass each set's ``segment`` and ``sequence``; two sets of one segment pair
+however far apart their stamps are (the node skipped sets it was too slow for: it still has the
+whole input) and ``sequence`` says how many sets t0 -> t1 skipped. Without ``segment`` a pair
+more than ``max_gap`` apart is a gap. A failed ego solve publishes no odometry (never fabricated
+motion); with ``keep_t0_on_ego_failure`` t0 is kept once, so that the next pair spans the failed
+one. Where a stretch of motion is lost (a reset with a t0, a pipeline error, a second failure in
+a row) the odometry pose covariance is inflated (``OdometryIntegrator.mark_gap``), counted in
+``odometry_gaps`` and said in the status: the held pose never pretends the car stood still.
 """
 
 from __future__ import annotations
@@ -49,6 +57,8 @@ LOG = logging.getLogger('drisf_ros.ros.stream')
 class _Set:
     frame: StereoFrame
     stamp_ns: int
+    segment: int | None = None
+    sequence: int | None = None
 
 
 class PairTracker:
@@ -66,7 +76,8 @@ class PairTracker:
     def t0_stamp_ns(self) -> int | None:
         return None if self.t0 is None else self.t0.stamp_ns
 
-    def check(self, stamp_ns: int, shape: tuple[int, ...]) -> str | None:
+    def check(self, stamp_ns: int, shape: tuple[int, ...], segment: int | None = None) -> str | None:
+        """``segment``: the set's input segment (module docstring); None judges gaps by dt."""
         if self.t0 is None:
             return 'no_t0'
         dt_ns = stamp_ns - self.t0.stamp_ns
@@ -74,7 +85,10 @@ class PairTracker:
             return 'stamp_repeated'
         if dt_ns < 0:
             return 'stamp_backwards'
-        if dt_ns > sec_to_ns(self.max_gap):
+        if segment is not None and self.t0.segment is not None:
+            if segment != self.t0.segment:
+                return 'gap'
+        elif dt_ns > sec_to_ns(self.max_gap):
             return 'gap'
         if tuple(shape) != self.t0.frame.left.shape:
             return 'size_change'
@@ -89,13 +103,20 @@ class PairTracker:
         if reason in ('stamp_repeated', 'stamp_backwards'):
             return f'stamp {ns_to_sec(stamp_ns):.9f} s is not after t0 {ns_to_sec(t0.stamp_ns):.9f} s (dt {dt:+.6f} s); pair reset'
         if reason == 'gap':
-            return f'{dt:.3f} s since t0 exceeds max_gap {self.max_gap:.3f} s; pair reset'
+            return (f'the input had a gap longer than max_gap {self.max_gap:.3f} s between t0 and this set '
+                    f'({dt:.3f} s apart); pair reset')
         if reason == 'size_change':
             return f'image size changed from {t0.frame.left.shape} to {tuple(shape)}; pair reset'
         return reason
 
-    def set_t0(self, frame: StereoFrame, stamp_ns: int) -> None:
-        self.t0 = _Set(frame, int(stamp_ns))
+    def set_t0(self, frame: StereoFrame, stamp_ns: int, segment: int | None = None, sequence: int | None = None) -> None:
+        self.t0 = _Set(frame, int(stamp_ns), segment, sequence)
+
+    def skipped(self, sequence: int | None) -> int:
+        """Input sets received between t0 and a set numbered ``sequence`` (0 when unknown)."""
+        if sequence is None or self.t0 is None or self.t0.sequence is None:
+            return 0
+        return max(0, int(sequence) - self.t0.sequence - 1)
 
     def clear(self) -> None:
         self.t0 = None
@@ -117,6 +138,18 @@ class ProcessOutput:
 
 
 STATUS_NAME = 'drisf_ros: scene flow pair'
+
+
+def _stamp_text(stamp_ns: int) -> str:
+    # Full precision: the diagnostics format floats with 6 significant digits.
+    return f'{ns_to_sec(stamp_ns):.9f}'
+
+
+def _ego_check_values(agreement: Any) -> dict[str, Any]:
+    if agreement is None:
+        return {}
+    return {'ego_check.residual': agreement.residual, 'ego_check.still_residual': agreement.still_residual,
+            'ego_check.pixels': agreement.pixels}
 
 
 class StreamProcessor:
@@ -144,6 +177,7 @@ class StreamProcessor:
         self.odometry = OdometryIntegrator(self.config.camera_to_base)
         self.counters: Counter[str] = Counter()
         self.last_output: ProcessOutput | None = None
+        self._kept_t0 = False  # t0 was kept after a failed ego solve
 
     @property
     def t0_stamp_ns(self) -> int | None:
@@ -162,6 +196,7 @@ class StreamProcessor:
         self.pairing.clear()
         self.odometry.reset()
         self.pipeline.reset()
+        self._kept_t0 = False
         self.counters['service_resets'] += 1
 
     def _headers(self, frame: StereoFrame, stamp0: int, stamp1: int) -> tuple[Any, Any, Any]:
@@ -177,16 +212,26 @@ class StreamProcessor:
         return diagnostic_status(STATUS_NAME, level, message, values, types=self.types)
 
     def process(
-        self, frame: StereoFrame, *, stamp_ns: int | None = None, with_points: bool = False, with_colour: bool = False
+        self,
+        frame: StereoFrame,
+        *,
+        stamp_ns: int | None = None,
+        segment: int | None = None,
+        sequence: int | None = None,
+        with_points: bool = False,
+        with_colour: bool = False,
     ) -> ProcessOutput:
-        """Pair ``frame`` (t1) with t0 and build every output; ``stamp_ns`` defaults to frame.stamp."""
+        """Pair ``frame`` (t1) with t0 and build every output; ``stamp_ns`` defaults to frame.stamp;
+        ``segment`` / ``sequence``: the set's place in the input stream (module docstring)."""
         stamp1 = sec_to_ns(frame.stamp) if stamp_ns is None else int(stamp_ns)
         self.counters['sets'] += 1
-        reason = self.pairing.check(stamp1, frame.left.shape)
+        reason = self.pairing.check(stamp1, frame.left.shape, segment)
         if reason is not None:
-            return self._restart(frame, stamp1, reason)
+            return self._restart(frame, stamp1, reason, segment, sequence)
         t0 = self.pairing.t0
         assert t0 is not None
+        skipped = self.pairing.skipped(sequence)
+        self.counters['skipped_sets'] += skipped
         frame0 = t0.frame
         if getattr(getattr(self.pipeline, 'instance_provider', None), 'name', '') == 'external' and frame0.instances is None:
             # "Processed without it": no external mask means no objects, all background.
@@ -198,9 +243,11 @@ class StreamProcessor:
         except (CueError, ValueError, RuntimeError) as err:
             self.counters['failed'] += 1
             text = f'processing the pair {ns_to_sec(t0.stamp_ns):.6f} -> {ns_to_sec(stamp1):.6f} s failed: {err}'
-            self.log.warning(text)
-            self.pairing.set_t0(frame, stamp1)
-            status = self._status(ERROR, text, {'stamp1': ns_to_sec(stamp1)})
+            text += self._lose_motion('failed')
+            self.log.warning(text, extra={'key': 'failed'})
+            self.pairing.set_t0(frame, stamp1, segment, sequence)
+            self._kept_t0 = False
+            status = self._status(ERROR, text, {'stamp1': _stamp_text(stamp1), 'skipped_sets': skipped})
             return self._done(ProcessOutput('failed', {}, status, text, stamp0_ns=t0.stamp_ns, stamp1_ns=stamp1))
         self.counters['pairs'] += 1
         dt = ns_to_sec(stamp1 - t0.stamp_ns)
@@ -208,31 +255,42 @@ class StreamProcessor:
         failed_objects = [o for o in result.objects if not o.ok]
         self.counters['objects_failed'] += len(failed_objects)
         values: dict[str, Any] = {
-            'stamp0': ns_to_sec(t0.stamp_ns),
-            'stamp1': ns_to_sec(stamp1),
+            'stamp0': _stamp_text(t0.stamp_ns),
+            'stamp1': _stamp_text(stamp1),
             'dt': dt,
+            'skipped_sets': skipped,
             'ego_ok': result.ego.ok,
             'ego_reason': result.ego.status.reason,
             'ego_iterations': result.ego.status.iterations,
             'objects_ok': ' '.join(str(o.instance_id) for o in result.objects if o.ok),
             'objects_failed': ' '.join(f'{o.instance_id}:{o.status.reason}' for o in failed_objects),
             'valid_fraction': float(np.mean(result.valid)) if result.valid.size else 0.0,
+            'odometry_gaps': self.odometry.gaps,
+            **_ego_check_values(getattr(result, 'ego_agreement', None)),
             **{f'provider.{k}': v for k, v in result.providers.items()},
             **{f'time_ms.{k}': float(v) for k, v in result.timings_ms.items()},
         }
         if result.ego.ok:
             level, message = (WARN, f'{len(failed_objects)} object solve(s) failed') if failed_objects else (OK, 'ok')
-            self.pairing.set_t0(frame, stamp1)
+            self.pairing.set_t0(frame, stamp1, segment, sequence)
+            self._kept_t0 = False
         else:
             self.counters['ego_failed'] += 1
-            keep = self.config.keep_t0_on_ego_failure
+            self.counters[f'ego_failed/{result.ego.status.reason}'] += 1
+            # Keep t0 once: a second failure in a row (e.g. a span too long to solve, which
+            # only grows) moves on and says that the motion in between is lost.
+            keep = self.config.keep_t0_on_ego_failure and not self._kept_t0
             level = WARN
-            message = (
-                f'ego motion solve failed ({result.ego.status.reason}); odometry withheld'
-                + ('; t0 kept for the next pair' if keep else '')
-            )
-            if not keep:
-                self.pairing.set_t0(frame, stamp1)
+            message = f'ego motion solve failed ({result.ego.status.reason}); odometry withheld'
+            if keep:
+                message += '; t0 kept for the next pair'
+            else:
+                message += self._lose_motion('ego_failed')
+                self.pairing.set_t0(frame, stamp1, segment, sequence)
+                values['odometry_gaps'] = self.odometry.gaps
+            self._kept_t0 = keep
+            self.log.warning(f'pair {ns_to_sec(t0.stamp_ns):.6f} -> {ns_to_sec(stamp1):.6f} s ({skipped} set(s) skipped): '
+                             + message, extra={'key': f'ego_failed/{result.ego.status.reason}'})
         status = self._status(level, message, values)
         header0, header1, odom_header = self._headers(frame, t0.stamp_ns, stamp1)
         built = time.perf_counter()
@@ -255,19 +313,28 @@ class StreamProcessor:
         out = ProcessOutput('processed', messages, status, '', result, odom, t0.stamp_ns, stamp1, timings)
         return self._done(out)
 
-    def _restart(self, frame: StereoFrame, stamp1: int, reason: str) -> ProcessOutput:
+    def _lose_motion(self, reason: str) -> str:
+        """The motion since t0 will never be integrated: mark the odometry gap; text for the status."""
+        self.odometry.mark_gap()
+        self.counters['odometry_gaps'] += 1
+        self.counters[f'odometry_gap/{reason}'] += 1
+        return '; the motion since t0 is lost: odometry gap, pose covariance inflated'
+
+    def _restart(self, frame: StereoFrame, stamp1: int, reason: str, segment: int | None,
+                 sequence: int | None) -> ProcessOutput:
         if reason == 'no_t0':
-            self.pairing.set_t0(frame, stamp1)
-            status = self._status(OK, 'first set: waiting for the next one to form a pair', {'stamp1': ns_to_sec(stamp1)})
+            self.pairing.set_t0(frame, stamp1, segment, sequence)
+            status = self._status(OK, 'first set: waiting for the next one to form a pair', {'stamp1': _stamp_text(stamp1)})
             return self._done(ProcessOutput('primed', {}, status, 'no_t0', stamp1_ns=stamp1))
-        text = self.pairing.describe(reason, stamp1, frame.left.shape)
-        self.log.warning(text)
+        text = self.pairing.describe(reason, stamp1, frame.left.shape) + self._lose_motion(f'reset/{reason}')
+        self.log.warning(text, extra={'key': f'reset/{reason}'})
         self.counters['resets'] += 1
         self.counters[f'reset/{reason}'] += 1
         stamp0 = self.pairing.t0_stamp_ns
-        self.pairing.set_t0(frame, stamp1)
+        self.pairing.set_t0(frame, stamp1, segment, sequence)
+        self._kept_t0 = False
         self.pipeline.reset()
-        status = self._status(WARN, text, {'reason': reason, 'stamp1': ns_to_sec(stamp1)})
+        status = self._status(WARN, text, {'reason': reason, 'stamp1': _stamp_text(stamp1)})
         return self._done(ProcessOutput('reset', {}, status, reason, stamp0_ns=stamp0, stamp1_ns=stamp1))
 
     def _done(self, out: ProcessOutput) -> ProcessOutput:

@@ -232,7 +232,9 @@ def test_input_formats_replay_alike(tmp_path, tiny_sequence, reference, storage,
 def test_incomplete_and_bad_sets_become_error_records(tmp_path):
     from drisf_ros.synthetic import make_sequence
 
-    seq = make_sequence(4, width=128, height=48, seed=3, n_cars=1, n_parked=0)
+    # 4 m/s: the pair 0 -> 3 s that spans the lost sets is short enough to solve (at 10 m/s
+    # its 3 m on this 128 px image are not, and the ego check rightly withholds it).
+    seq = make_sequence(4, width=128, height=48, seed=3, n_cars=1, n_parked=0, ego_speed=4.0)
     _write_bag(tmp_path / 'in', seq, skip=1, corrupt=2)
     rc = main([str(tmp_path / 'in'), '--out', str(tmp_path / 'out'), '--stereo', 'sgbm', '--device', 'cpu',
                '--instances', 'none', '--gn-iterations', '5', '--no-progress', '--quiet'])

@@ -153,6 +153,18 @@ class Harness:
         self.publish(image_msgs(frame, stamp), mask)
         return stamp
 
+    def publish_at_rate(self, sets: list[tuple[StereoFrame, float]], rate: float, *, encoding: str = 'mono8',
+                        on_set: Callable[[int], None] | None = None) -> None:
+        """Publish (frame, stamp) sets at ``rate`` Hz of wall time, spinning in between."""
+        t_next = time.monotonic()
+        for k, (frame, stamp) in enumerate(sets):
+            self.publish(image_msgs(frame, sec_to_ns(stamp), encoding=encoding))
+            if on_set is not None:
+                on_set(k)
+            t_next += 1.0 / rate
+            while time.monotonic() < t_next:
+                self.executor.spin_once(timeout_sec=max(0.0, t_next - time.monotonic()))
+
     def pair_statuses(self) -> list[Any]:
         """Every per-set DiagnosticStatus the node published (one per set it processed)."""
         return [s for arr in self.diagnostics for s in arr.status if s.name.endswith('scene flow pair')]

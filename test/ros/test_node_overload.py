@@ -5,12 +5,11 @@ from __future__ import annotations
 import time
 
 import numpy as np
-from node_harness import Harness, TrajectoryPipeline, camera_pose, image_msgs, parameters, ros_context, tiny_frame
+from node_harness import Harness, TrajectoryPipeline, camera_pose, parameters, ros_context, tiny_frame
 
 from drisf_ros.ros.node import DrisfNode
 from drisf_ros.core.odometry import OPTICAL_TO_BODY
 from msg_adapters.motion import read_odometry
-from msg_adapters.stamps import sec_to_ns
 
 RATE = 30.0  # Hz, input
 X = OPTICAL_TO_BODY
@@ -25,19 +24,10 @@ def _rss_mb() -> float:
 
 
 def _stream(h: Harness, n: int, *, width: int, height: int, start: float, on_set=None) -> list[float]:
-    """Publish n sets at RATE Hz (wall clock and stamps), spinning in between."""
+    """Publish n copies of one set at RATE Hz (wall clock and stamps), spinning in between."""
     frame = tiny_frame(0.0, width=width, height=height)
-    stamps = []
-    t_next = time.monotonic()
-    for k in range(n):
-        stamp = start + k / RATE
-        h.publish(image_msgs(frame, sec_to_ns(stamp), encoding='mono8'))
-        stamps.append(stamp)
-        if on_set is not None:
-            on_set(k)
-        t_next += 1.0 / RATE
-        while time.monotonic() < t_next:
-            h.executor.spin_once(timeout_sec=max(0.0, t_next - time.monotonic()))
+    stamps = [start + k / RATE for k in range(n)]
+    h.publish_at_rate([(frame, s) for s in stamps], RATE, on_set=on_set)
     return stamps
 
 

@@ -201,7 +201,19 @@ def test_pair_tracker_rules():
     assert tracker.check(sec_to_ns(1.5), shape) is None  # exactly max_gap still pairs
     assert tracker.check(sec_to_ns(1.5) + 1, shape) == 'gap'
     assert tracker.check(sec_to_ns(1.1), (24, 40)) == 'size_change'
-    assert 'exceeds max_gap' in tracker.describe('gap', sec_to_ns(2.0), shape)
+    assert 'gap longer than max_gap 0.500 s' in tracker.describe('gap', sec_to_ns(2.0), shape)
+
+
+def test_pair_tracker_judges_gaps_on_the_input_segment():
+    # Node and replay pass the input segment: a long dt inside one segment is the node's own
+    # slowness (the sets in between were received) and pairs; a new segment is a gap.
+    tracker = PairTracker(max_gap=0.5)
+    shape = (24, 48)
+    tracker.set_t0(tiny_frame(1.0, width=48, height=24), sec_to_ns(1.0), segment=3, sequence=10)
+    assert tracker.check(sec_to_ns(20.0), shape, segment=3) is None
+    assert tracker.check(sec_to_ns(1.1), shape, segment=4) == 'gap'
+    assert tracker.check(sec_to_ns(0.9), shape, segment=3) == 'stamp_backwards'
+    assert tracker.skipped(55) == 44 and tracker.skipped(11) == 0 and tracker.skipped(None) == 0
 
 
 # --- odometry ----------------------------------------------------------------------------
@@ -362,6 +374,32 @@ def test_processor_pairs_resets_and_integrates():
     proc.reset()
     np.testing.assert_array_equal(proc.odometry.pose, np.eye(4))
     assert proc.process(tiny_frame(1.2)).kind == 'primed'
+
+
+def test_slow_processing_never_resets_and_lost_motion_is_an_odometry_gap():
+    # Every 15th set of a 30 Hz input is processed (1.5 s apart, max_gap 1 s): all pair.
+    pipe = TrajectoryPipeline(fail_stamps={round(45 / 30, 6), round(60 / 30, 6)})
+    proc = StreamProcessor(pipe, StreamConfig(max_gap=1.0))
+    outs = []
+    for seq in range(0, 91, 15):
+        stamp = round(seq / 30, 6)
+        outs.append(proc.process(tiny_frame(stamp), segment=0, sequence=seq))
+    assert [o.kind for o in outs] == ['primed'] + ['processed'] * 6
+    assert proc.counters['resets'] == 0 and proc.counters['skipped_sets'] == 5 * 14 + 29  # 1.0 -> 2.0 s spans the kept t0
+    assert outs[1].status.values[[v.key for v in outs[1].status.values].index('skipped_sets')].value == '14'
+    # 1.5 s fails: t0 (1.0 s) is kept once; 2.0 s fails again: t0 moves on, the motion
+    # 1.0 -> 2.0 s is lost, and the pose covariance says so (it no longer claims to know).
+    assert pipe.calls[3] == (1.0, 2.0) and pipe.calls[4] == (2.0, 2.5)
+    assert 't0 kept' in outs[3].status.message and 'odometry gap' in outs[4].status.message
+    assert proc.counters['odometry_gaps'] == 1 and proc.counters['odometry_gap/ego_failed'] == 1
+    odom = outs[5].odometry
+    assert odom is not None and np.all(np.diag(odom.pose_covariance) >= 1e5)
+    assert np.all(np.diag(outs[2].odometry.pose_covariance) < 1.0)
+    # Stamps in the status at full precision (diagnostics show other floats with 6 digits).
+    assert {kv.key: kv.value for kv in outs[5].status.values}['stamp0'] == '2.000000000'
+    # A new input segment (a real gap) still resets, and marks the gap too.
+    out = proc.process(tiny_frame(3.5), segment=1, sequence=91)
+    assert (out.kind, out.reason) == ('reset', 'gap') and proc.counters['odometry_gap/reset/gap'] == 1
 
 
 def test_processor_outputs_and_failure_status():
