@@ -3,6 +3,7 @@
     drisf-bench solver [--instances 1 4 16 64] [--points ...] [--breakdown INSTANCES POINTS]
     drisf-bench cues --kitti ROOT [--json FILE]      (per-provider accuracy and time)
     drisf-bench node [--sets N] [--scales 1.0 0.5]   (end-to-end latency and throughput)
+    drisf-bench live [--rate 30] [--duration 45] [--runs 5]   (the node as its own process, live input)
 """
 
 from __future__ import annotations
@@ -10,9 +11,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from drisf_ros.bench import cues, node, solver
+from drisf_ros.bench import cues, live, node, solver
 
-COMMANDS = {'solver': solver, 'cues': cues, 'node': node}
+COMMANDS = {'solver': solver, 'cues': cues, 'node': node, 'live': live}
 
 
 def main(argv: list[str] | None = None) -> int:

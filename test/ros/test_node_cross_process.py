@@ -4,9 +4,7 @@ every 1242x375 rgb8 stereo set (four ~1.4 MB images) is received and answered.""
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
-import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -17,6 +15,7 @@ import pytest
 import rclpy
 from node_harness import image_msgs
 
+from drisf_ros.bench.live import interrupt, node_command
 from drisf_ros.synthetic import make_sequence
 from msg_adapters.factory import RCLPY_TYPES
 from msg_adapters.motion import read_odometry
@@ -47,25 +46,13 @@ def node_process(tmp_path):
     env = {**os.environ, 'ROS_DOMAIN_ID': str(domain)}
     log = (tmp_path / 'node.log').open('w')
     # Default parameters, except the fast CPU providers and a short solve.
-    # The console script `make setup` installs, or the module when it is not there.
-    script = Path(sys.executable).with_name('drisf_node')
-    cmd = [str(script)] if script.is_file() else [sys.executable, '-m', 'drisf_ros.ros.node']
-    cmd += [
-        '--ros-args',
-        '-p', 'stereo:=sgbm', '-p', 'instances:=none',
-        '-p', 'solver.max_iterations:=5', '-p', 'solver.ransac_restarts:=1', '-p', 'solver.ransac_hypotheses:=32',
-    ]
+    cmd = node_command(['stereo:=sgbm', 'instances:=none', 'solver.max_iterations:=5', 'solver.ransac_restarts:=1',
+                        'solver.ransac_hypotheses:=32'])
     proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
     try:
         yield proc, domain, tmp_path / 'node.log'
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        interrupt(proc, timeout=15.0)
         log.close()
 
 
@@ -115,6 +102,9 @@ def test_full_resolution_sets_cross_process(node_process):
         assert [read_odometry(m).stamp_ns for m in odoms] == stamps[1:]
         for m in odoms:
             assert read_odometry(m).twist[0] > 5.0  # forward at ~10 m/s
+        # Ctrl-C (SIGINT) is a clean stop: exit code 0, no traceback.
+        assert interrupt(proc, timeout=15.0) == 0, log_path.read_text()
+        assert 'Traceback' not in log_path.read_text()
     finally:
         executor.shutdown()
         tester.destroy_node()

@@ -1,0 +1,317 @@
+"""`drisf-bench live`: the node as its own process under a live input stream (a benchmark, not a test).
+
+    drisf-bench live [--data DIR] [--rate 30] [--duration 45] [--runs 5] [--playback pingpong|loop]
+                     [--param NAME:=VALUE ...] [--settle 15] [--out DIR] [--json FILE]
+
+Per run: starts ``drisf_node`` as a separate process (its own DDS domain, node defaults unless
+``--param``), waits until it subscribes, and publishes the shared KITTI odometry sequence
+(``<shared data>/kitti_odometry/sequences/s1``, 51 frames, 1226x370 mono8) as an independent
+client would: ``--rate`` sets a second of wall time, stamped ``1/rate`` apart, for
+``--duration`` seconds. 51 frames last under two seconds at 30 Hz, so the client plays them
+``pingpong`` (0..50..0..; every set is next to the one before it, as a real camera's are) or
+``loop`` (0..50, 0..50: a jump back 60 m at each wrap). It reads back the node's odometry and
+per-set diagnostics, and when the input stops waits up to ``--settle`` s for the newest set to
+be paired. The node is then stopped with SIGINT.
+
+What a run records (``--json`` / ``--out DIR/live.json``; the node logs go to ``DIR/run<k>.log``):
+- sets sent and received (the node's ``sets_received``), pairs processed, queue drops, skipped
+  sets per pair (p50 / max), pair resets and ego failures by reason, odometry gaps;
+- whether every processed set after the first gave odometry, and the seconds from the end of
+  the input to the newest set being paired (``newest_paired_s``; None if it never was);
+- per-pair ego error against the sequence's poses (translation m, rotation deg: p50 / p95 /
+  max) and stamp-to-publish latency of the odometry (p50 / p95, this machine's clock);
+- the node's exit code after SIGINT.
+A run ``passes`` when it had no pair reset, odometry for every processed set after the first,
+and the newest set paired within ``--settle`` s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drisf_ros.paths import shared_data
+
+__all__ = ['add_parsers', 'run', 'playback_order', 'pair_errors', 'motion_from_twist', 'interrupt', 'node_command']
+
+COMMAND = 'live'
+STATUS_SUFFIX = 'scene flow pair'
+
+
+def add_parsers(sub: Any) -> None:
+    """Register ``live`` on drisf-bench's subparsers."""
+    sp = sub.add_parser(COMMAND, help='the node as its own process under a live input stream: pairing, odometry, latency')
+    sp.add_argument('--data', type=Path, default=None, help='shared data folder (default: <repo>/../shared/data or $DRISF_SHARED_DATA)')
+    sp.add_argument('--rate', type=float, default=30.0, help='input rate (Hz of wall time and of stamps)')
+    sp.add_argument('--duration', type=float, default=45.0, help='seconds of input per run')
+    sp.add_argument('--runs', type=int, default=5)
+    sp.add_argument('--playback', choices=('pingpong', 'loop'), default='pingpong')
+    sp.add_argument('--param', action='append', default=[], metavar='NAME:=VALUE', help='node parameter (repeatable)')
+    sp.add_argument('--settle', type=float, default=15.0, help='seconds to wait for the newest set to be paired')
+    sp.add_argument('--out', type=Path, default=None, help='folder for live.json and the node logs')
+    sp.add_argument('--json', type=Path, default=None, help='also write the records here')
+
+
+def playback_order(n_frames: int, n_sets: int, mode: str) -> list[int]:
+    """Frame index of each published set: 0..n-1 then back (pingpong) or again from 0 (loop)."""
+    if n_frames < 2:
+        msg = f'a playback needs at least two frames; got {n_frames}'
+        raise ValueError(msg)
+    if mode == 'loop':
+        return [k % n_frames for k in range(n_sets)]
+    if mode != 'pingpong':
+        msg = f"playback must be 'pingpong' or 'loop'; got {mode!r}"
+        raise ValueError(msg)
+    period = 2 * (n_frames - 1)
+    return [k % period if k % period < n_frames else period - k % period for k in range(n_sets)]
+
+
+def pair_errors(base_motions: list[np.ndarray], frame_pairs: list[tuple[int, int]], gt_poses: np.ndarray,
+                camera_to_base: np.ndarray) -> list[tuple[float, float]]:
+    """(translation m, rotation deg) error of each pair's base motion (pose of base1 in base0)
+    against the ground-truth camera poses of the pair's two frames (k0, k1)."""
+    x, x_inv = camera_to_base, np.linalg.inv(camera_to_base)
+    out = []
+    for motion, (k0, k1) in zip(base_motions, frame_pairs):
+        est = x_inv @ motion @ x  # camera motion, cam1 in cam0
+        err = np.linalg.inv(np.linalg.inv(gt_poses[k0]) @ gt_poses[k1]) @ est
+        cos = np.clip((np.trace(err[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+        out.append((float(np.linalg.norm(err[:3, 3])), float(np.degrees(np.arccos(cos)))))
+    return out
+
+
+def motion_from_twist(twist: np.ndarray, dt: float) -> np.ndarray:
+    """The base motion of a pair from its odometry twist ([v, w] over dt: log(M) / dt)."""
+    import torch
+
+    from drisf_ros.core.geometry import se3_exp
+
+    return se3_exp(torch.from_numpy(np.asarray(twist, dtype=np.float64) * dt)).numpy()
+
+
+def node_command(params: list[str]) -> list[str]:
+    """``drisf_node --ros-args -p P ...``: the console script `make setup` installs, or the module."""
+    script = Path(sys.executable).with_name('drisf_node')
+    cmd = [str(script)] if script.is_file() else [sys.executable, '-m', 'drisf_ros.ros.node']
+    cmd += ['--ros-args']
+    for p in params:
+        cmd += ['-p', p]
+    return cmd
+
+
+def interrupt(proc: subprocess.Popen, timeout: float) -> int:
+    """Stop a node process as Ctrl-C does (SIGINT), killing it after ``timeout`` s; its exit code."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    return int(proc.returncode)
+
+
+def _quantiles(values: list[float]) -> dict[str, float | None]:
+    if not values:
+        return {'p50': None, 'p95': None, 'max': None}
+    arr = np.asarray(values, dtype=np.float64)
+    return {'p50': float(np.percentile(arr, 50)), 'p95': float(np.percentile(arr, 95)), 'max': float(arr.max())}
+
+
+def _status_values(status: Any) -> dict[str, str]:
+    return {kv.key: kv.value for kv in status.values}
+
+
+def live_run(seq: Any, *, rate: float, duration: float, playback: str, params: list[str], settle: float,
+             log_path: Path, domain: int) -> dict[str, Any]:
+    """One run (module docstring); returns its record."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    from drisf_ros.core.odometry import OPTICAL_TO_BODY
+    from drisf_ros.eval.odometry import read_image
+    from msg_adapters.camera_info import camera_info_msgs_from_stereo
+    from msg_adapters.factory import RCLPY_TYPES
+    from msg_adapters.image import array_to_image
+    from msg_adapters.motion import read_odometry
+    from msg_adapters.stamps import make_header, ns_to_sec, sec_to_ns
+
+    header = make_header(0, 'camera')
+    frame_msgs = []
+    for k in range(len(seq)):
+        info_l, info_r = camera_info_msgs_from_stereo(seq.camera, header)
+        frame_msgs.append((array_to_image(read_image(seq.left[k]), 'mono8', header),
+                           array_to_image(read_image(seq.right[k]), 'mono8', header), info_l, info_r))
+    n_sets = int(round(duration * rate))
+    order = playback_order(len(seq), n_sets, playback)
+    base_s = 1000.0
+    stamps = [sec_to_ns(base_s) + sec_to_ns(k / rate) for k in range(n_sets)]
+
+    def frame_of(stamp_s: float) -> int | None:
+        """The frame published at a stamp (as the node reports it, in seconds)."""
+        k = int(round((stamp_s - base_s) * rate))
+        return order[k] if 0 <= k < n_sets else None
+
+    env = {**os.environ, 'ROS_DOMAIN_ID': str(domain)}
+    with log_path.open('w') as log:
+        proc = subprocess.Popen(node_command(params), env=env, stdout=log, stderr=subprocess.STDOUT)
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx, domain_id=domain)
+    client = rclpy.create_node('drisf_live_client', context=ctx)
+    image, info = RCLPY_TYPES['sensor_msgs/msg/Image'], RCLPY_TYPES['sensor_msgs/msg/CameraInfo']
+    pubs = [client.create_publisher(t, name, 10) for t, name in (
+        (image, '/left/image_rect'), (image, '/right/image_rect'), (info, '/left/camera_info'), (info, '/right/camera_info'))]
+    lock = threading.Lock()
+    odoms: list[tuple[float, Any]] = []
+    pair_statuses: list[Any] = []
+    node_statuses: list[Any] = []
+
+    def on_odom(msg: Any) -> None:
+        with lock:
+            odoms.append((time.time(), msg))
+
+    def on_diagnostics(msg: Any) -> None:
+        with lock:
+            for s in msg.status:
+                (pair_statuses if s.name.endswith(STATUS_SUFFIX) else node_statuses).append(s)
+
+    client.create_subscription(RCLPY_TYPES['nav_msgs/msg/Odometry'], '/drisf_node/odom', on_odom, 100)
+    client.create_subscription(RCLPY_TYPES['diagnostic_msgs/msg/DiagnosticArray'], '/diagnostics', on_diagnostics, 100)
+    executor = SingleThreadedExecutor(context=ctx)
+    executor.add_node(client)
+    spinner = threading.Thread(target=executor.spin, daemon=True)
+    spinner.start()
+    record: dict[str, Any] = {'sets_sent': n_sets, 'playback': playback, 'rate_hz': rate, 'duration_s': duration}
+    publish_wall: dict[int, float] = {}
+    try:
+        deadline = time.monotonic() + 120.0
+        while not all(p.get_subscription_count() for p in pubs):
+            if proc.poll() is not None or time.monotonic() > deadline:
+                msg = f'the node did not subscribe (exit code {proc.poll()}); see {log_path}'
+                raise RuntimeError(msg)
+            time.sleep(0.1)
+        t_next = time.monotonic()
+        for stamp, k in zip(stamps, order):
+            sec, nanosec = divmod(stamp, 10**9)
+            for pub, msg in zip(pubs, frame_msgs[k]):
+                msg.header.stamp.sec, msg.header.stamp.nanosec = int(sec), int(nanosec)
+                pub.publish(msg)
+            publish_wall[stamp] = time.time()
+            t_next += 1.0 / rate
+            time.sleep(max(0.0, t_next - time.monotonic()))
+        ended = time.monotonic()
+        newest_paired = None
+        while time.monotonic() - ended < settle:
+            with lock:
+                done = [s for s in pair_statuses
+                        if abs(float(_status_values(s).get('stamp1', 'nan')) - ns_to_sec(stamps[-1])) < 1e-4]
+            if done:
+                newest_paired = time.monotonic() - ended
+                break
+            time.sleep(0.05)
+        time.sleep(1.5)  # the node's 1 Hz diagnostics with the final counters
+    finally:
+        interrupt(proc, timeout=20.0)
+        executor.shutdown()
+        client.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+        spinner.join(timeout=5.0)
+
+    with lock:
+        statuses = [_status_values(s) | {'_message': s.message} for s in pair_statuses]
+        received = [(t, read_odometry(m)) for t, m in odoms]
+        final = _status_values(node_statuses[-1]) if node_statuses else {}
+    processed = [s for s in statuses if 'dt' in s]
+    resets: dict[str, int] = {}
+    for s in statuses:
+        if 'reason' in s:
+            resets[s['reason']] = resets.get(s['reason'], 0) + 1
+    ego_failures: dict[str, int] = {}
+    for s in processed:
+        if s.get('ego_ok') != 'True':
+            ego_failures[s.get('ego_reason', '?')] = ego_failures.get(s.get('ego_reason', '?'), 0) + 1
+    # Each odometry message's own pair (its status: stamp0, dt) against the frames it spans.
+    by_stamp1 = {int(round(float(s['stamp1']) * 1e6)): s for s in processed}  # by microsecond
+    motions, frame_pairs = [], []
+    for _, o in received:
+        s = by_stamp1.get(int(round(o.stamp_ns / 1e3)))
+        if s is None:
+            continue
+        k0, k1 = frame_of(float(s['stamp0'])), frame_of(ns_to_sec(o.stamp_ns))
+        if k0 is not None and k1 is not None:
+            motions.append(motion_from_twist(o.twist, float(s['dt'])))
+            frame_pairs.append((k0, k1))
+    errors = pair_errors(motions, frame_pairs, seq.poses, OPTICAL_TO_BODY)
+    latencies = [(t - publish_wall[o.stamp_ns]) * 1e3 for t, o in received if o.stamp_ns in publish_wall]
+    record.update({
+        'sets_received': int(final.get('sets_received', -1)),
+        'pairs_processed': len(processed),
+        'odometry_messages': len(received),
+        'queue_dropped': int(final.get('queue_dropped', -1)),
+        'skipped_sets': _quantiles([float(s.get('skipped_sets', 0)) for s in processed]),
+        'resets': resets,
+        'ego_failures': ego_failures,
+        'odometry_gaps': int(final.get('odometry_gaps', -1)),
+        'odometry_for_every_processed_set': len(received) == len(processed) and not ego_failures,
+        'newest_paired_s': newest_paired,
+        'error_translation_m': _quantiles([e[0] for e in errors]),
+        'error_rotation_deg': _quantiles([e[1] for e in errors]),
+        'latency_ms': _quantiles(latencies),
+        'exit_code': proc.returncode,
+    })
+    record['passes'] = bool(not resets and record['odometry_for_every_processed_set'] and newest_paired is not None)
+    return record
+
+
+def _line(k: int, r: dict[str, Any]) -> str:
+    et, er, lat = r['error_translation_m'], r['error_rotation_deg'], r['latency_ms']
+
+    def f(v: float | None, spec: str) -> str:
+        return '-' if v is None else format(v, spec)
+
+    return (f"run {k}: {'PASS' if r['passes'] else 'FAIL'} sent {r['sets_sent']} received {r['sets_received']} "
+            f"pairs {r['pairs_processed']} odom {r['odometry_messages']} skipped p50 {f(r['skipped_sets']['p50'], '.0f')} "
+            f"resets {r['resets'] or 0} ego failures {r['ego_failures'] or 0} newest paired after "
+            f"{f(r['newest_paired_s'], '.1f')} s; error p50 {f(et['p50'], '.3f')} m {f(er['p50'], '.2f')} deg, "
+            f"max {f(et['max'], '.3f')} m; latency p50 {f(lat['p50'], '.0f')} p95 {f(lat['p95'], '.0f')} ms; exit {r['exit_code']}")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the ``live`` subcommand: prints one line per run, a summary and the JSON records."""
+    from drisf_ros.eval.odometry import load_sequence
+
+    seq_dir = (args.data or shared_data()) / 'kitti_odometry' / 'sequences' / 's1'
+    if not seq_dir.is_dir():
+        print(f'drisf-bench live: the odometry sequence {seq_dir} is not there (the shared data)', file=sys.stderr)
+        return 1
+    seq = load_sequence(seq_dir)
+    out = args.out or Path('out/bench_live')
+    out.mkdir(parents=True, exist_ok=True)
+    print(f'input: {seq_dir} ({len(seq)} frames) at {args.rate} Hz for {args.duration} s, {args.playback}; node params: '
+          f"{' '.join(args.param) or 'defaults'}; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs", flush=True)
+    records = []
+    for k in range(args.runs):
+        rec = live_run(seq, rate=args.rate, duration=args.duration, playback=args.playback, params=list(args.param),
+                       settle=args.settle, log_path=out / f'run{k}.log', domain=100 + (os.getpid() + k) % 100)
+        records.append(rec)
+        print(_line(k, rec), flush=True)
+    passed = sum(r['passes'] for r in records)
+    print(f'{passed} of {len(records)} runs passed')
+    summary = {'params': list(args.param), 'sequence': str(seq_dir), 'runs': records, 'passed': passed,
+               'median_pairs_per_s': statistics.median(r['pairs_processed'] / r['duration_s'] for r in records)}
+    text = json.dumps(summary, indent=2)
+    (out / 'live.json').write_text(text)
+    if args.json:
+        args.json.write_text(text)
+    return 0
