@@ -167,7 +167,7 @@ def live_run(seq: Any, *, rate: float, duration: float, playback: str, params: l
     with log_path.open('w') as log:
         proc = subprocess.Popen(node_command(params), env=env, stdout=log, stderr=subprocess.STDOUT)
     ctx = rclpy.context.Context()
-    rclpy.init(context=ctx, domain_id=domain)
+    rclpy.init(args=[], context=ctx, domain_id=domain)  # not this command line (rcl would read its :=)
     client = rclpy.create_node('drisf_live_client', context=ctx)
     image, info = RCLPY_TYPES['sensor_msgs/msg/Image'], RCLPY_TYPES['sensor_msgs/msg/CameraInfo']
     pubs = [client.create_publisher(t, name, 10) for t, name in (
