@@ -1,4 +1,9 @@
-"""sensor_msgs/CameraInfo pair <-> :class:`drisf_ros.core.geometry.StereoCamera`.
+"""sensor_msgs/CameraInfo pair <-> plain rectified stereo intrinsics (:class:`StereoIntrinsics`).
+
+The adapter converts only: it returns a :class:`StereoIntrinsics` and accepts any object with
+the same read-only fields (:class:`StereoModel`, which ``drisf_ros.core.geometry.StereoCamera``
+satisfies), so this package imports nothing from ``drisf_ros``; the callers build their camera
+model from the fields (``StereoCamera(**dataclasses.asdict(intrinsics))``).
 
 The images are rectified, so only the projection matrix P (3x4, row-major) is used:
 fx = P[0], fy = P[5], cx = P[2], cy = P[6], Tx = P[3] = -fx * (position of the camera
@@ -9,24 +14,25 @@ names (``p``, ``k``) and the ROS 1 ones (``P``, ``K``) are read.
 
 Baseline B = (P_left[0,3] - P_right[0,3]) / fx (metres, positive), so it is right for ROS
 infos (left Tx = 0, right Tx = -fx*B) and for KITTI's P_rect_02/P_rect_03, whose Tx are both
-non-zero. ``doffs = cx_left - cx_right`` (see StereoCamera).
+non-zero. ``doffs = cx_left - cx_right`` (the offset-corrected disparity is x_l - x_r - doffs).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
-from drisf_ros.core.geometry import StereoCamera
 from msg_adapters.errors import CameraInfoError
 from msg_adapters.factory import RCLPY_TYPES, MsgTypes, new
 
 __all__ = [
     'Intrinsics',
+    'StereoIntrinsics',
+    'StereoModel',
     'intrinsics_from_info',
-    'stereo_camera_from_infos',
+    'stereo_intrinsics_from_infos',
     'camera_infos_from_stereo',
     'camera_info_msgs_from_stereo',
 ]
@@ -47,6 +53,45 @@ class Intrinsics:
     tx: float  # P[0,3] after binning: -fx * x-position of this camera in the reference frame
     width: int
     height: int
+
+
+@dataclass(frozen=True)
+class StereoIntrinsics:
+    """A rectified stereo pair read from two CameraInfo, left camera as reference.
+
+    The fields (and their meaning) are those of ``drisf_ros.core.geometry.StereoCamera``:
+    ``baseline`` (m, positive), ``doffs = cx_left - cx_right`` (px).
+    """
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    baseline: float
+    width: int
+    height: int
+    doffs: float = 0.0
+
+
+class StereoModel(Protocol):
+    """What the writers read of a stereo rig: StereoIntrinsics, or any camera with these fields."""
+
+    @property
+    def fx(self) -> float: ...
+    @property
+    def fy(self) -> float: ...
+    @property
+    def cx(self) -> float: ...
+    @property
+    def cy(self) -> float: ...
+    @property
+    def baseline(self) -> float: ...
+    @property
+    def width(self) -> int: ...
+    @property
+    def height(self) -> int: ...
+    @property
+    def doffs(self) -> float: ...
 
 
 def _field(msg: Any, *names: str) -> Any:
@@ -112,8 +157,8 @@ def intrinsics_from_info(info: Any, *, name: str = 'camera_info') -> Intrinsics:
     )
 
 
-def stereo_camera_from_infos(left_info: Any, right_info: Any) -> StereoCamera:
-    """Rectified left/right CameraInfo -> StereoCamera in the published image's pixels.
+def stereo_intrinsics_from_infos(left_info: Any, right_info: Any) -> StereoIntrinsics:
+    """Rectified left/right CameraInfo -> StereoIntrinsics in the published image's pixels.
 
     Raises CameraInfoError when a focal length is missing or zero, the right Tx has the wrong
     sign, the two images differ in size, or the pair is not rectified (fx, fy, cy differ).
@@ -146,7 +191,7 @@ def stereo_camera_from_infos(left_info: Any, right_info: Any) -> StereoCamera:
             f'(left Tx {left.tx}, right Tx {right.tx}: are left and right swapped?)'
         )
         raise CameraInfoError(msg)
-    return StereoCamera(
+    return StereoIntrinsics(
         fx=left.fx,
         fy=left.fy,
         cx=left.cx,
@@ -158,8 +203,8 @@ def stereo_camera_from_infos(left_info: Any, right_info: Any) -> StereoCamera:
     )
 
 
-def camera_infos_from_stereo(camera: StereoCamera) -> tuple[dict[str, Any], dict[str, Any]]:
-    """StereoCamera -> (left, right) CameraInfo fields (header and roi excluded).
+def camera_infos_from_stereo(camera: StereoModel) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Stereo rig -> (left, right) CameraInfo fields (header and roi excluded).
 
     Keys: height, width, distortion_model ('plumb_bob'), d (5 zeros), k (9), r (9, identity),
     p (12), binning_x, binning_y (0). Left Tx = 0, right Tx = -fx*B, right cx = cx - doffs.
@@ -185,9 +230,9 @@ def camera_infos_from_stereo(camera: StereoCamera) -> tuple[dict[str, Any], dict
 
 
 def camera_info_msgs_from_stereo(
-    camera: StereoCamera, left_header: Any, right_header: Any | None = None, *, types: MsgTypes = RCLPY_TYPES
+    camera: StereoModel, left_header: Any, right_header: Any | None = None, *, types: MsgTypes = RCLPY_TYPES
 ) -> tuple[Any, Any]:
-    """StereoCamera -> (left, right) sensor_msgs/CameraInfo of ``types`` (right header defaults to left's)."""
+    """Stereo rig -> (left, right) sensor_msgs/CameraInfo of ``types`` (right header defaults to left's)."""
     left_fields, right_fields = camera_infos_from_stereo(camera)
     msgs = []
     for fields, header in ((left_fields, left_header), (right_fields, right_header or left_header)):

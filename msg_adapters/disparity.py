@@ -14,7 +14,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from drisf_ros.core.geometry import StereoCamera
+from msg_adapters.camera_info import StereoModel
 from msg_adapters.errors import DisparityImageError, ImageFormatError
 from msg_adapters.factory import RCLPY_TYPES, MsgTypes, new
 from msg_adapters.image import MAX_PIXELS, array_to_image, image_to_array
@@ -42,7 +42,7 @@ class Disparity(NamedTuple):
 def disparity_to_msg(
     disparity: np.ndarray,
     header: Any,
-    camera: StereoCamera,
+    camera: StereoModel,
     *,
     min_disparity: float,
     max_disparity: float,

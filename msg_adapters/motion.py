@@ -1,6 +1,6 @@
 """Rigid motions <-> geometry_msgs, nav_msgs/Odometry, PoseArray, MultiDOFJointTrajectory, markers.
 
-Layouts (as ``drisf_ros.core.geometry``):
+Layouts (as ``drisf_ros.core.geometry``; the quaternion conversions are ``msg_adapters.rotation``):
 - transform: (4, 4) homogeneous matrix, or (N, 4, 4) for a batch; the frames are the caller's
   (a Pose in frame A of a child frame B is ``T_A_B``: X_A = T · X_B);
 - quaternion [qx, qy, qz, qw] (geometry_msgs order), qw >= 0 on output;
@@ -21,11 +21,10 @@ from collections.abc import Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
-import torch
 
-from drisf_ros.core.geometry import matrix_to_pose, pose_to_matrix
 from msg_adapters.errors import MotionError
 from msg_adapters.factory import RCLPY_TYPES, MsgTypes, new, resolve
+from msg_adapters.rotation import matrix_to_quaternion, quaternion_to_matrix
 from msg_adapters.stamps import make_duration, stamp_to_ns
 
 __all__ = [
@@ -56,7 +55,7 @@ _SYMMETRY_RTOL = 1e-6
 
 
 def _np(x: Any) -> np.ndarray:
-    if isinstance(x, torch.Tensor):
+    if hasattr(x, 'detach'):  # a torch tensor, read without importing torch
         x = x.detach().cpu().numpy()
     return np.asarray(x, dtype=np.float64)
 
@@ -118,7 +117,7 @@ def _check_covariance(cov: Any, what: str) -> np.ndarray:
 
 def _pose7(transforms: np.ndarray) -> np.ndarray:
     """(N, 4, 4) -> (N, 7) [t, q] with q in [x, y, z, w]."""
-    return matrix_to_pose(torch.from_numpy(transforms)).numpy()
+    return np.concatenate([transforms[:, :3, 3], matrix_to_quaternion(transforms[:, :3, :3])], axis=-1)
 
 
 def _point(types: MsgTypes, name: str, xyz: Sequence[float]) -> Any:
@@ -345,7 +344,10 @@ def _matrix(t: Any, q: Any, what: str) -> np.ndarray:
     if not np.isfinite(vec).all() or np.linalg.norm(vec[3:]) < 1e-12:
         msg = f'{what} must have finite values and a non-zero quaternion; got {vec.tolist()}'
         raise MotionError(msg)
-    return pose_to_matrix(torch.from_numpy(vec)).numpy()
+    out = np.eye(4)
+    out[:3, :3] = quaternion_to_matrix(vec[3:])
+    out[:3, 3] = vec[:3]
+    return out
 
 
 def twist_from_msg(twist: Any) -> np.ndarray:

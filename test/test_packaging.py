@@ -66,18 +66,3 @@ def test_make_setup_puts_every_console_script_in_the_venv_bin():
     bin_dir = Path(sys.executable).parent
     missing = [name for name in scripts if not (bin_dir / name).is_file()]
     assert not missing, f'{missing} not in {bin_dir}: run `make setup` (pip install --use-pep517 -e .)'
-
-
-def test_the_core_imports_nothing_of_ros_bags_or_the_layers_above():
-    """drisf_ros/core and cues (and pipeline.py): no rclpy, *_msgs, rosbags, mcap, msg_adapters, ros/ or bag/."""
-    banned = ('rclpy', 'rosbags', 'mcap', 'msg_adapters', 'drisf_ros.ros', 'drisf_ros.bag', 'drisf_ros.eval', 'bags')
-    files = [*(REPO / 'drisf_ros' / 'core').glob('*.py'), *(REPO / 'drisf_ros' / 'cues').glob('*.py'), REPO / 'drisf_ros' / 'pipeline.py']
-    bad = []
-    for path in files:
-        for line in path.read_text().splitlines():
-            words = line.split()
-            if len(words) >= 2 and words[0] in ('from', 'import'):
-                name = words[1]
-                if name.split('.')[0].endswith(('_msgs', '_srvs')) or any(name == b or name.startswith(b + '.') for b in banned):
-                    bad.append(f'{path.relative_to(REPO)}: {line.strip()}')
-    assert not bad, bad

@@ -3,7 +3,8 @@
 Layouts, fixed for the whole package:
 - transform: a (..., 4, 4) homogeneous matrix; batch shape = ``shape[:-2]``.
 - tangent: (..., 6) as ``[tau, phi]`` (translation part first, then rotation).
-- pose vector: (..., 7) as ``[tx, ty, tz, qx, qy, qz, qw]`` (geometry_msgs order).
+- quaternion: (..., 4) as ``[qx, qy, qz, qw]`` (geometry_msgs order); only the log map makes one
+  (pose/quaternion conversions for messages are ``msg_adapters.rotation``, numpy).
 - points: (..., 3) in a REP-103 optical frame (x right, y down, z forward).
 
 Perturbations are on the left: ``T <- exp(delta^) @ T``.
@@ -108,20 +109,6 @@ def matrix_to_quaternion(rot: torch.Tensor) -> torch.Tensor:
     return torch.where(q[..., 3:4] < 0, -q, q)
 
 
-def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
-    """(..., 4) quaternion [qx, qy, qz, qw] (normalised here) -> (..., 3, 3) rotation matrix."""
-    q = q / _safe_norm(q)[..., None]
-    x, y, z, w = q.unbind(-1)
-    return torch.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-            2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-            2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
-        ],
-        dim=-1,
-    ).reshape(*q.shape[:-1], 3, 3)
-
-
 def so3_log(rot: torch.Tensor) -> torch.Tensor:
     """(..., 3, 3) rotation -> (..., 3) rotation vector, stable near 0 and near pi (via quaternion)."""
     q = matrix_to_quaternion(rot)
@@ -178,16 +165,6 @@ def transform_points(transform: torch.Tensor, points: torch.Tensor) -> torch.Ten
     """Apply (B..., 4, 4) to (B..., N, 3) points: R p + t."""
     rot, t = transform[..., :3, :3], transform[..., :3, 3]
     return points @ rot.transpose(-1, -2) + t[..., None, :]
-
-
-def matrix_to_pose(transform: torch.Tensor) -> torch.Tensor:
-    """(..., 4, 4) -> (..., 7) [tx, ty, tz, qx, qy, qz, qw]."""
-    return torch.cat([transform[..., :3, 3], matrix_to_quaternion(transform[..., :3, :3])], dim=-1)
-
-
-def pose_to_matrix(pose: torch.Tensor) -> torch.Tensor:
-    """(..., 7) [tx, ty, tz, qx, qy, qz, qw] -> (..., 4, 4)."""
-    return from_rotation_translation(quaternion_to_matrix(pose[..., 3:]), pose[..., :3])
 
 
 def adjoint(transform: torch.Tensor) -> torch.Tensor:

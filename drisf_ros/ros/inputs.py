@@ -9,10 +9,12 @@ whose ``kind`` names the case (the counter key): ``encoding``, ``layout`` (step/
 
 from __future__ import annotations
 
+from dataclasses import asdict
 from typing import Any
 
 import numpy as np
 
+from drisf_ros.core.geometry import StereoCamera
 from drisf_ros.core.stereo_set import StereoFrame
 from drisf_ros.cues.base import CueError
 from drisf_ros.cues.instances import validate_instance_ids
@@ -29,7 +31,7 @@ from drisf_ros.ros.errors import (
     SizeMismatchError,
     StampMismatchError,
 )
-from msg_adapters.camera_info import stereo_camera_from_infos
+from msg_adapters.camera_info import stereo_intrinsics_from_infos
 from msg_adapters.errors import (
     AdapterError,
     CameraInfoError,
@@ -137,7 +139,7 @@ def frame_from_messages(
         text = f'left image stamp {ns_to_sec(stamp_l):.9f} s differs from right {ns_to_sec(stamp_r):.9f} s; expected equal (ExactTime)'
         raise StampMismatchError(text)
     try:
-        camera = stereo_camera_from_infos(left_info, right_info)
+        camera = StereoCamera(**asdict(stereo_intrinsics_from_infos(left_info, right_info)))
     except CameraInfoError as err:
         raise CameraInfoInputError(str(err)) from err
     # Header sizes first, so a mismatch costs no decoding.

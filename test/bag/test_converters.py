@@ -21,7 +21,7 @@ from bags.tools import (
     write_synthetic,
 )
 from drisf_ros.bag.io import open_bag
-from msg_adapters.camera_info import stereo_camera_from_infos
+from msg_adapters.camera_info import stereo_intrinsics_from_infos
 from msg_adapters.image import compressed_to_array, image_to_array
 from msg_adapters.motion import matrix_from_pose
 from msg_adapters.stamps import header_stamp_ns
@@ -94,7 +94,7 @@ def test_kitti_odometry_grey_to_one_bag(tmp_path):
         np.testing.assert_array_equal(s['right'], right)
         assert s['left_info'].p[3] == 0.0
         assert s['right_info'].p[3] == pytest.approx(-FX * 0.54)
-        cam = stereo_camera_from_infos(s['left_info'], s['right_info'])
+        cam = stereo_intrinsics_from_infos(s['left_info'], s['right_info'])
         assert (cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height) == (FX, FY, CX, CY, 64, 32)
         assert cam.baseline == pytest.approx(0.54)
         np.testing.assert_allclose(s['gt'], pose, atol=1e-6)
@@ -110,7 +110,7 @@ def test_kitti_colour_cameras_are_re_referenced_to_the_left_one(tmp_path):
         np.testing.assert_array_equal(s['right'], right)
         assert s['left_info'].p[3] == 0.0
         assert s['right_info'].p[3] == pytest.approx(-FX * baseline)
-        cam = stereo_camera_from_infos(s['left_info'], s['right_info'])
+        cam = stereo_intrinsics_from_infos(s['left_info'], s['right_info'])
         assert cam.baseline == pytest.approx(baseline)
         assert cam.cx == pytest.approx(CX + 2.0) and cam.doffs == pytest.approx(1.0)
 
@@ -121,7 +121,7 @@ def test_kitti_odometry_range_and_scale(tmp_path):
     assert info['frames'] == 2
     sets = _read_sets(tmp_path / 'bag')
     assert [s['stamp'] for s in sets] == [10_200_000_000, 10_300_000_000]
-    cam = stereo_camera_from_infos(sets[0]['left_info'], sets[0]['right_info'])
+    cam = stereo_intrinsics_from_infos(sets[0]['left_info'], sets[0]['right_info'])
     assert (cam.width, cam.height) == (32, 16) and sets[0]['left'].shape == (16, 32)
     assert cam.fx == pytest.approx(FX / 2) and cam.cx == pytest.approx((CX + 0.5) / 2 - 0.5)
     # Ground truth re-based on the first converted frame.
@@ -177,7 +177,7 @@ def test_kitti_scene_flow_gives_one_bag_per_pair_of_its_own_size(tmp_path):
         np.testing.assert_array_equal(sets[0]['right'], r0)
         np.testing.assert_array_equal(sets[1]['left'], l1)
         np.testing.assert_array_equal(sets[1]['right'], r1)
-        cam = stereo_camera_from_infos(sets[0]['left_info'], sets[0]['right_info'])
+        cam = stereo_intrinsics_from_infos(sets[0]['left_info'], sets[0]['right_info'])
         assert (cam.width, cam.height) == sizes[path.name]
         assert sets[0]['left_info'].p[3] == 0.0
         assert sets[0]['right_info'].p[3] == pytest.approx(-(P2_TX - P3_TX))
@@ -196,7 +196,7 @@ def test_synthetic_bag_and_ground_truth_agree_with_the_generator(tmp_path):
         np.testing.assert_array_equal(s['left'], seq.frames[k].left)
         np.testing.assert_array_equal(s['right'], seq.frames[k].right)
         np.testing.assert_allclose(s['gt'], seq.poses[k], atol=1e-9)
-        cam = stereo_camera_from_infos(s['left_info'], s['right_info'])
+        cam = stereo_intrinsics_from_infos(s['left_info'], s['right_info'])
         assert cam.fx == pytest.approx(seq.camera.fx) and cam.baseline == pytest.approx(seq.camera.baseline)
     loaded = load_ground_truth(tmp_path / 'syn_gt')
     assert loaded['stamps_ns'] == [0, 100_000_000, 200_000_000] == gt['stamps_ns']
@@ -251,7 +251,7 @@ def test_shared_kitti_sequence_converts_with_its_baseline(tmp_path):
     info = convert_kitti_odometry(seq, tmp_path / 'bag', frames='0:2')
     assert info['frames'] == 2
     sets = _read_sets(tmp_path / 'bag')
-    cam = stereo_camera_from_infos(sets[0]['left_info'], sets[0]['right_info'])
+    cam = stereo_intrinsics_from_infos(sets[0]['left_info'], sets[0]['right_info'])
     assert (cam.width, cam.height) == (1226, 370)
     assert cam.baseline == pytest.approx(379.8145 / 707.0912, rel=1e-6)  # 0.537 m
     assert sets[1]['gt'][2, 3] > 0.5  # the car drives forward

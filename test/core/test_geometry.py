@@ -68,16 +68,13 @@ def test_batch_shapes_and_float32():
     transform = g.se3_exp(xi)
     assert transform.shape == (2, 3, 4, 4, 4) and transform.dtype == torch.float32
     assert torch.allclose(g.se3_log(transform), xi, atol=1e-4)
-    pose = g.matrix_to_pose(transform)
-    assert pose.shape == (2, 3, 4, 7)
-    assert torch.allclose(g.pose_to_matrix(pose), transform, atol=1e-5)
+    assert g.matrix_to_quaternion(transform[..., :3, :3]).shape == (2, 3, 4, 4)
 
 
-def test_pose_layout_is_xyz_then_xyzw():
+def test_quaternion_layout_is_xyzw():
     rot = g.so3_exp(torch.tensor([0.0, 0.0, math.pi / 2]))
-    pose = g.matrix_to_pose(g.from_rotation_translation(rot, torch.tensor([1.0, 2.0, 3.0])))
     half = math.sqrt(0.5)
-    assert torch.allclose(pose, torch.tensor([1.0, 2.0, 3.0, 0.0, 0.0, half, half]), atol=1e-12)
+    assert torch.allclose(g.matrix_to_quaternion(rot), torch.tensor([0.0, 0.0, half, half]), atol=1e-12)
 
 
 def test_left_perturbation_and_adjoint():

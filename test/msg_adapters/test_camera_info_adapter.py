@@ -1,7 +1,8 @@
-"""CameraInfo pair <-> StereoCamera, with rclpy and rosbags message classes."""
+"""CameraInfo pair <-> StereoIntrinsics (and the core's StereoCamera, which has the same fields), with rclpy and rosbags message classes."""
 
 from __future__ import annotations
 
+from dataclasses import asdict
 from types import SimpleNamespace
 
 import numpy as np
@@ -13,7 +14,7 @@ from msg_adapters.camera_info import (
     camera_info_msgs_from_stereo,
     camera_infos_from_stereo,
     intrinsics_from_info,
-    stereo_camera_from_infos,
+    stereo_intrinsics_from_infos,
 )
 from msg_adapters.errors import CameraInfoError
 from msg_adapters.factory import RCLPY_TYPES
@@ -53,7 +54,7 @@ def info(backend: str, p: list[float], *, width: int = W, height: int = H, binni
 
 @pytest.mark.parametrize('backend', BACKENDS)
 def test_kitti_like_ros_infos_give_the_baseline(backend: str) -> None:
-    cam = stereo_camera_from_infos(info(backend, projection()), info(backend, projection(tx=-FX * 0.54)))
+    cam = stereo_intrinsics_from_infos(info(backend, projection()), info(backend, projection(tx=-FX * 0.54)))
     assert cam.baseline == pytest.approx(0.54, abs=1e-12)
     assert (cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height, cam.doffs) == (FX, FX, CX, CY, W, H, 0.0)
 
@@ -63,15 +64,15 @@ def test_kitti_raw_projections_with_both_tx_nonzero(backend: str) -> None:
     # P_rect_02 and P_rect_03 of KITTI: both Tx are non-zero; B uses their difference.
     left = info(backend, projection(tx=44.85728))
     right = info(backend, projection(tx=-339.5242))
-    cam = stereo_camera_from_infos(left, right)
+    cam = stereo_intrinsics_from_infos(left, right)
     assert cam.baseline == pytest.approx((44.85728 + 339.5242) / FX, rel=1e-12)
     assert cam.baseline == pytest.approx(0.53272, abs=1e-5)  # not 0.471 (left Tx forgotten)
 
 
 @pytest.mark.parametrize('backend', BACKENDS)
 def test_binning_two_halves_focal_length_and_size(backend: str) -> None:
-    plain = stereo_camera_from_infos(info(backend, projection()), info(backend, projection(tx=-FX * 0.54)))
-    binned = stereo_camera_from_infos(
+    plain = stereo_intrinsics_from_infos(info(backend, projection()), info(backend, projection(tx=-FX * 0.54)))
+    binned = stereo_intrinsics_from_infos(
         info(backend, projection(), binning=(2, 2)), info(backend, projection(tx=-FX * 0.54), binning=(2, 2))
     )
     assert binned.fx == pytest.approx(FX / 2) and binned.fy == pytest.approx(FX / 2)
@@ -87,7 +88,7 @@ def test_binning_two_halves_focal_length_and_size(backend: str) -> None:
 @pytest.mark.parametrize('backend', BACKENDS)
 def test_roi_offset_shifts_principal_point_and_sets_size(backend: str) -> None:
     roi = (100, 40, 800, 300)
-    cam = stereo_camera_from_infos(
+    cam = stereo_intrinsics_from_infos(
         info(backend, projection(), roi=roi), info(backend, projection(tx=-FX * 0.54), roi=roi)
     )
     assert (cam.cx, cam.cy) == pytest.approx((CX - 100, CY - 40))
@@ -99,7 +100,7 @@ def test_roi_offset_shifts_principal_point_and_sets_size(backend: str) -> None:
 
 
 def test_principal_point_offset_gives_doffs() -> None:
-    cam = stereo_camera_from_infos(info('rclpy', projection(cx=610.0)), info('rclpy', projection(cx=600.0, tx=-FX * 0.5)))
+    cam = stereo_intrinsics_from_infos(info('rclpy', projection(cx=610.0)), info('rclpy', projection(cx=600.0, tx=-FX * 0.5)))
     assert cam.doffs == pytest.approx(10.0)
 
 
@@ -107,32 +108,32 @@ def test_principal_point_offset_gives_doffs() -> None:
 @pytest.mark.parametrize('right_tx', [386.0, 0.0])
 def test_non_negative_right_tx_raises(backend: str, right_tx: float) -> None:
     with pytest.raises(CameraInfoError, match=rf'right camera_info P\[0,3\] must be negative \(-fx\*baseline\); got {right_tx}'):
-        stereo_camera_from_infos(info(backend, projection()), info(backend, projection(tx=right_tx)))
+        stereo_intrinsics_from_infos(info(backend, projection()), info(backend, projection(tx=right_tx)))
 
 
 def test_swapped_kitti_infos_raise() -> None:
     with pytest.raises(CameraInfoError, match=r'baseline .* m; expected a positive value .*swapped'):
-        stereo_camera_from_infos(info('rclpy', projection(tx=-339.5242)), info('rclpy', projection(tx=44.85728)))
+        stereo_intrinsics_from_infos(info('rclpy', projection(tx=-339.5242)), info('rclpy', projection(tx=44.85728)))
 
 
 @pytest.mark.parametrize('backend', BACKENDS)
 def test_uncalibrated_zero_projection_raises(backend: str) -> None:
     with pytest.raises(CameraInfoError, match=r'left camera_info P has focal lengths P\[0,0\]=0.0, P\[1,1\]=0.0; expected both positive'):
-        stereo_camera_from_infos(info(backend, [0.0] * 12), info(backend, projection(tx=-FX * 0.54)))
+        stereo_intrinsics_from_infos(info(backend, [0.0] * 12), info(backend, projection(tx=-FX * 0.54)))
     with pytest.raises(CameraInfoError, match=r'right camera_info P has focal lengths'):
-        stereo_camera_from_infos(info(backend, projection()), info(backend, [0.0] * 12))
+        stereo_intrinsics_from_infos(info(backend, projection()), info(backend, [0.0] * 12))
 
 
 def test_size_and_rectification_mismatches_raise() -> None:
     right = projection(tx=-FX * 0.54)
     with pytest.raises(CameraInfoError, match=r'left camera_info describes a 1242x375 image but right 1240x375'):
-        stereo_camera_from_infos(info('rclpy', projection()), info('rclpy', right, width=1240))
+        stereo_intrinsics_from_infos(info('rclpy', projection()), info('rclpy', right, width=1240))
     with pytest.raises(CameraInfoError, match=r'focal lengths differ \(fx 721.5377 vs 700.0'):
-        stereo_camera_from_infos(info('rclpy', projection()), info('rclpy', projection(fx=700.0, tx=-378.0)))
+        stereo_intrinsics_from_infos(info('rclpy', projection()), info('rclpy', projection(fx=700.0, tx=-378.0)))
     with pytest.raises(CameraInfoError, match=r'left and right cy differ \(172.854 vs 180.0 px\)'):
-        stereo_camera_from_infos(info('rclpy', projection()), info('rclpy', projection(cy=180.0, tx=-378.0)))
+        stereo_intrinsics_from_infos(info('rclpy', projection()), info('rclpy', projection(cy=180.0, tx=-378.0)))
     with pytest.raises(CameraInfoError, match=r'left camera_info image size is 0x0'):
-        stereo_camera_from_infos(info('rclpy', projection(), width=0, height=0), info('rclpy', right))
+        stereo_intrinsics_from_infos(info('rclpy', projection(), width=0, height=0), info('rclpy', right))
     with pytest.raises(CameraInfoError, match=r'roi \(x_offset=1200, y_offset=0, width=100, height=375\) does not fit'):
         intrinsics_from_info(info('rclpy', projection(), roi=(1200, 0, 100, 375)), name='left camera_info')
 
@@ -150,7 +151,7 @@ def test_bad_p_fields_raise() -> None:
 def test_ros1_style_upper_case_fields_are_read() -> None:
     left = SimpleNamespace(P=projection(), width=W, height=H, binning_x=0, binning_y=0)
     right = SimpleNamespace(P=projection(tx=-FX * 0.54), width=W, height=H)
-    assert stereo_camera_from_infos(left, right).baseline == pytest.approx(0.54)
+    assert stereo_intrinsics_from_infos(left, right).baseline == pytest.approx(0.54)
 
 
 @pytest.mark.parametrize('backend', BACKENDS)
@@ -167,11 +168,13 @@ def test_stereo_to_infos_and_back(backend: str) -> None:
     types = BACKENDS[backend]
     left, right = camera_info_msgs_from_stereo(camera, make_header(10, 'left', types=types), make_header(10, 'right', types=types), types=types)
     assert (left.header.frame_id, right.header.frame_id) == ('left', 'right')
-    back = stereo_camera_from_infos(left, right)
+    back = stereo_intrinsics_from_infos(left, right)
     for name in ('fx', 'fy', 'cx', 'cy', 'baseline', 'doffs'):
         assert getattr(back, name) == pytest.approx(getattr(camera, name), rel=1e-12), name
     assert (back.width, back.height) == (W, H)
+    # The fields are the core camera's: a caller builds its model from them as they are.
+    assert StereoCamera(**asdict(back)).fxb == pytest.approx(camera.fxb, rel=1e-12)
     if backend == 'rosbags':
         raw = TYPESTORE.serialize_cdr(right, right.__msgtype__)
         again = TYPESTORE.deserialize_cdr(raw, right.__msgtype__)
-        assert stereo_camera_from_infos(left, again).baseline == pytest.approx(0.54)
+        assert stereo_intrinsics_from_infos(left, again).baseline == pytest.approx(0.54)

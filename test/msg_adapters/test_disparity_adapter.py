@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from rosbags.typesys import Stores, get_typestore
 
-from drisf_ros.core.geometry import StereoCamera
+from msg_adapters.camera_info import StereoIntrinsics
 from msg_adapters.disparity import INVALID_BELOW, disparity_from_msg, disparity_to_msg
 from msg_adapters.errors import DisparityImageError
 from msg_adapters.factory import RCLPY_TYPES
@@ -17,7 +17,7 @@ from msg_adapters.stamps import header_stamp_ns, make_header
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 BACKENDS = {'rclpy': RCLPY_TYPES, 'rosbags': TYPESTORE.types}
-CAMERA = StereoCamera(fx=700.0, fy=700.0, cx=3.0, cy=2.0, baseline=0.5, width=6, height=4)
+CAMERA = StereoIntrinsics(fx=700.0, fy=700.0, cx=3.0, cy=2.0, baseline=0.5, width=6, height=4)
 
 
 def sample_disparity() -> np.ndarray:
@@ -51,7 +51,7 @@ def test_disparity_round_trip(backend: str) -> None:
     assert back.valid_window == (1, 0, 5, 4)
     assert (back.f, back.t, back.min_disparity, back.delta_d) == (700.0, 0.5, 0.0, 0.0625)
     # Depth from the published fields: Z = f * T / d.
-    assert back.f * back.t / back.image[3, 0] == pytest.approx(CAMERA.fxb / d[3, 0], rel=1e-6)
+    assert back.f * back.t / back.image[3, 0] == pytest.approx(CAMERA.fx * CAMERA.baseline / d[3, 0], rel=1e-6)
     if backend == 'rosbags':
         raw = TYPESTORE.serialize_cdr(msg, msg.__msgtype__)
         again = disparity_from_msg(TYPESTORE.deserialize_cdr(raw, msg.__msgtype__))
