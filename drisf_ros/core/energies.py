@@ -57,7 +57,6 @@ from drisf_ros.core.problem import InstanceProblem, segment_sum
 from drisf_ros.core.robust import Charbonnier
 
 PHOTO, RIGID, FLOW = 0, 1, 2
-TERM_NAMES = ('photometric', 'rigid', 'flow')
 
 
 @dataclass

@@ -43,7 +43,7 @@ from dataclasses import dataclass, field, replace
 import torch
 
 from drisf_ros.core.energies import EnergyEvaluator, InstanceSums
-from drisf_ros.core.geometry import from_rotation_translation, se3_exp
+from drisf_ros.core.geometry import se3_exp
 from drisf_ros.core.problem import InstanceProblem, compact_problem
 from drisf_ros.core.robust import Charbonnier
 
@@ -365,8 +365,3 @@ def _covariance(sums: InstanceSums, config: GaussNewtonConfig) -> tuple[torch.Te
         degenerate = degenerate | ~(rotation_var <= math.radians(config.max_rotation_sigma_deg) ** 2)
     return cov, degenerate
 
-
-def identity_motions(b: int, dtype: torch.dtype, device: torch.device | str) -> torch.Tensor:
-    return from_rotation_translation(
-        torch.eye(3, dtype=dtype, device=device).expand(b, 3, 3), torch.zeros(b, 3, dtype=dtype, device=device)
-    )

@@ -13,7 +13,6 @@ from typing import Any
 
 from drisf_ros.eval.metrics import METRICS, REGIONS
 
-METRIC_NAMES = {'D1': 'Disparity 1', 'D2': 'Disparity 2', 'Fl': 'Optical flow', 'SF': 'Scene flow'}
 BEFORE_AFTER_KEYS = ('D1-all', 'D2-all', 'Fl-all', 'SF-all')
 # The same with the background / foreground splits (obj_map), Table 1 order.
 SPLIT_KEYS = tuple(f'{m}-{r}' for m in METRICS for r in REGIONS)
