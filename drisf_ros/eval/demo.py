@@ -43,6 +43,7 @@ from drisf_ros.bag.replay import (
     pipeline_config_from_args,
     replay,
 )
+from drisf_ros.eval.instances import match_instances
 from drisf_ros.ros.config import StreamConfig
 
 __all__ = ['SAMPLE_BAG', 'SAMPLE_GT', 'IOU_MIN', 'match_instances', 'evaluate', 'main']
@@ -58,33 +59,6 @@ LARGE_FRACTION = 0.01
 
 class DemoError(Exception):
     """The sample bag or its ground truth is missing or malformed."""
-
-
-def match_instances(est: np.ndarray, gt: np.ndarray, iou_min: float = IOU_MIN) -> list[tuple[int, int, float]]:
-    """Greedy one-to-one matching of (H, W) id maps by IoU (0 = background in both).
-
-    Returns (est_id, gt_id, iou) for every match with IoU >= ``iou_min``, best first.
-    """
-    if est.shape != gt.shape:
-        msg = f'instance maps differ in size: {est.shape} vs {gt.shape}'
-        raise ValueError(msg)
-    e_ids = [int(i) for i in np.unique(est) if i != 0]
-    g_ids = [int(i) for i in np.unique(gt) if i != 0]
-    cands = []
-    for e in e_ids:
-        em = est == e
-        for g in g_ids:
-            gm = gt == g
-            inter = int(np.count_nonzero(em & gm))
-            if inter:
-                cands.append((inter / int(np.count_nonzero(em | gm)), e, g))
-    out, used_e, used_g = [], set(), set()
-    for iou, e, g in sorted(cands, key=lambda c: (-c[0], c[1], c[2])):
-        if iou >= iou_min and e not in used_e and g not in used_g:
-            out.append((e, g, float(iou)))
-            used_e.add(e)
-            used_g.add(g)
-    return out
 
 
 def _read_outputs(bag_path: Path) -> dict[str, dict[int, Any]]:
@@ -131,7 +105,7 @@ def evaluate(bag_path: str | Path, gt_dir: str | Path, *, camera_to_base: np.nda
             raise DemoError(msg)
         if gt_map.shape != est_map.shape:  # processing scale != 1: compare on the output grid
             gt_map = cv2.resize(gt_map, est_map.shape[::-1], interpolation=cv2.INTER_NEAREST)
-        matches = {g: (e, iou) for e, g, iou in match_instances(est_map, gt_map.astype(np.int64), iou_min)}
+        matches = {g: (e, iou) for e, g, iou in match_instances(est_map, gt_map.astype(np.int64), min_iou=iou_min)}
         est_motion = {}
         if s1 in motion_msgs:
             om = read_multi_dof_trajectory(motion_msgs[s1])

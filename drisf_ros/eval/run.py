@@ -37,6 +37,7 @@ import torch
 from drisf_ros.eval import colour, kitti, odometry
 from drisf_ros.viz.colour import disparity_to_colour, flow_to_colour, instance_colours, write_png
 from drisf_ros.eval.kitti import Valued
+from drisf_ros.eval.instances import instance_ious, match_instances
 from drisf_ros.eval.metrics import SceneFlowEstimate, SceneFlowScores, frame_scores, rigid_motion_errors
 from drisf_ros.core import compose
 from drisf_ros.core.stereo_set import Cues, StereoFrame
@@ -282,41 +283,6 @@ def synthetic_items(n_frames: int, *, width: int = 320, height: int = 96, seed: 
 # ---------------------------------------------------------------- instance-level figures
 
 
-def match_instances(pred: np.ndarray, gt: np.ndarray, *, min_iou: float = MATCH_IOU) -> list[tuple[int, int, float]]:
-    """Greedy one-to-one matching of (H, W) instance maps by IoU (0 = background in both).
-
-    Returns (pred_id, gt_id, iou) for pairs with IoU >= ``min_iou``, best IoU first.
-    """
-    pred = np.asarray(pred, np.int64)
-    gt = np.asarray(gt, np.int64)
-    if pred.shape != gt.shape:
-        msg = f'instance maps differ in size: {pred.shape} vs {gt.shape}'
-        raise EvalError(msg)
-    ious = instance_ious(pred, gt)
-    pairs = sorted(((iou, p, g) for (p, g), iou in ious.items() if iou >= min_iou), reverse=True)
-    used_p: set[int] = set()
-    used_g: set[int] = set()
-    out = []
-    for iou, p, g in pairs:
-        if p in used_p or g in used_g:
-            continue
-        used_p.add(p)
-        used_g.add(g)
-        out.append((p, g, iou))
-    return out
-
-
-def instance_ious(pred: np.ndarray, gt: np.ndarray) -> dict[tuple[int, int], float]:
-    """IoU of every overlapping (pred_id > 0, gt_id > 0) pair of two (H, W) instance maps."""
-    pred = np.asarray(pred, np.int64).ravel()
-    gt = np.asarray(gt, np.int64).ravel()
-    both = (pred > 0) & (gt > 0)
-    area_p = dict(zip(*np.unique(pred[pred > 0], return_counts=True), strict=True))
-    area_g = dict(zip(*np.unique(gt[gt > 0], return_counts=True), strict=True))
-    keys, inter = np.unique(np.stack([pred[both], gt[both]]), axis=1, return_counts=True)
-    return {(int(p), int(g)): float(n / (area_p[p] + area_g[g] - n)) for (p, g), n in zip(keys.T, inter, strict=True)}
-
-
 def _centroid_t0(pair: Any, mask: np.ndarray) -> np.ndarray:
     """Mean 3D point (cam0) of the ground-truth disparities under ``mask``."""
     cam = pair.camera
@@ -437,7 +403,7 @@ def instance_quality(objects: np.ndarray, instances: np.ndarray, raw_kept: np.nd
     objects = np.asarray(objects, np.int64)
     pred = np.asarray(instances, np.int64)
     ious = instance_ious(pred, objects)
-    matched = {g: p for p, g, _ in match_instances(pred, objects)}
+    matched = {g: p for p, g, _ in match_instances(pred, objects, min_iou=MATCH_IOU)}
     ids, areas = np.unique(objects[objects > 0], return_counts=True)
     rows = []
     for gid, area in zip(ids.tolist(), areas.tolist(), strict=True):

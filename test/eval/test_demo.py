@@ -1,4 +1,4 @@
-"""drisf-demo: instance matching, the end-to-end demo on a small bag, and the committed sample."""
+"""drisf-demo: the end-to-end demo on a small bag, and the committed sample."""
 
 from __future__ import annotations
 
@@ -6,27 +6,11 @@ import json
 
 import cv2
 import numpy as np
-import pytest
 
 from bags.tools import SAMPLE_BAG, SAMPLE_GT, SAMPLE_OPTIONS, load_ground_truth, write_synthetic
-from drisf_ros.eval.demo import _print_report, match_instances
+from drisf_ros.eval.demo import _print_report
 from drisf_ros.eval.demo import main as demo_main
 from drisf_ros.bag.io import open_bag
-
-
-def test_match_instances_is_greedy_one_to_one_by_iou():
-    gt = np.zeros((10, 20), np.int64)
-    gt[2:6, 2:6] = 7  # 16 px
-    gt[2:6, 10:18] = 9  # 32 px
-    est = np.zeros_like(gt)
-    est[2:6, 3:6] = 1  # inside 7: IoU 12/16
-    est[2:6, 10:14] = 2  # half of 9: IoU 16/32
-    est[2:6, 14:18] = 3  # other half of 9: IoU 16/32, loses the tie to id 2
-    est[8:10, 0:2] = 4  # matches nothing
-    assert match_instances(est, gt) == [(1, 7, 0.75), (2, 9, 0.5)]
-    assert match_instances(est, gt, iou_min=0.6) == [(1, 7, 0.75)]
-    with pytest.raises(ValueError, match='differ in size'):
-        match_instances(est[:5], gt)
 
 
 def test_demo_replays_scores_and_draws(tmp_path, capsys):

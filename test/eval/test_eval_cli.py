@@ -100,20 +100,6 @@ def test_integrate_ego_chains_and_holds_failed_pairs() -> None:
     assert np.allclose(poses[4][:3, 3], [1, 0, 1], atol=1e-12)
 
 
-def test_match_instances_and_ious() -> None:
-    gt = np.zeros((10, 10), int)
-    gt[0:4, 0:4] = 7          # 16 px
-    gt[6:10, 6:10] = 9        # 16 px
-    pred = np.zeros((10, 10), int)
-    pred[0:4, 0:2] = 1        # half of car 7: IoU 0.5
-    pred[6:10, 5:10] = 2      # car 9 plus a column: IoU 16 / 20
-    pred[0, 9] = 3            # touches nothing
-    ious = run.instance_ious(pred, gt)
-    assert ious == {(1, 7): 0.5, (2, 9): 0.8}
-    assert run.match_instances(pred, gt) == [(2, 9, 0.8), (1, 7, 0.5)]
-    assert run.match_instances(pred, gt, min_iou=0.6) == [(2, 9, 0.8)]
-
-
 def test_synthetic_ground_truth_layout() -> None:
     pair = synthetic.make_pair(width=160, height=48, seed=3, n_cars=2)
     gt, obj = run.synthetic_ground_truth(pair)
