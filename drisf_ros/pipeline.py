@@ -6,7 +6,6 @@ The node, the replay, the evaluation and the benchmarks all call ``SceneFlowPipe
 from __future__ import annotations
 
 import logging
-import os
 import time
 import zlib
 from dataclasses import dataclass, field, replace
@@ -23,6 +22,7 @@ from drisf_ros.core.scene import SceneSolution, solve_scene
 from drisf_ros.core.solver import FrameSolution, InstanceStatus, SolverConfig
 from drisf_ros.cues.base import InstanceContext, InstanceMap
 from drisf_ros.core.stereo_set import Cues, StereoFrame, to_grey
+from drisf_ros.core.threads import set_torch_threads
 
 LOG = logging.getLogger('drisf_ros.pipeline')
 
@@ -50,9 +50,7 @@ class PipelineConfig:
     device: str = 'auto'
     dtype: str = 'float32'
     processing_scale: float = 1.0
-    # Torch intra-op threads; None: one fewer than the CPU cores (at least 1). On this 2-core
-    # machine two threads made the solver 5-20x slower whenever anything else ran (OpenCV, DDS,
-    # a second process): the many mid-sized ops are dominated by thread hand-offs.
+    # Torch intra-op threads; None: one fewer than the CPU cores, at least 1 (core.threads).
     torch_threads: int | None = None
     solver: SolverConfig = field(default_factory=SolverConfig)
     # Masks that follow the solved motions, and the raw-cue fallback (core.assign).
@@ -121,8 +119,7 @@ class SceneFlowPipeline:
         from drisf_ros.cues import registry
 
         self.config = config or PipelineConfig()
-        threads = self.config.torch_threads or max(1, (os.cpu_count() or 2) - 1)
-        torch.set_num_threads(threads)
+        set_torch_threads(self.config.torch_threads)
         self.device = resolve_device(self.config.device)
         self.dtype = {'float32': torch.float32, 'float64': torch.float64}[self.config.dtype]
         stereo_name = self.config.stereo

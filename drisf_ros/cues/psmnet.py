@@ -30,6 +30,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from drisf_ros.core.geometry import StereoCamera
+from drisf_ros.core.threads import set_torch_threads
 from drisf_ros.cues.base import CueError, CueUnavailableError
 from drisf_ros.cues.checkpoints import read_state_dict
 
@@ -551,7 +552,7 @@ class PSMNetStereo:
             if threads < 1:
                 msg = f'threads must be >= 1, got {threads}'
                 raise ValueError(msg)
-            torch.set_num_threads(threads)
+            set_torch_threads(threads)
         self.max_disparity = max_disparity
         self.fp16 = self.device.type == 'cuda' if fp16 is None else fp16
         self.model = fuse_batchnorm_(load_psmnet(checkpoint, self.device, max_disparity))
