@@ -24,17 +24,17 @@ import csv
 import json
 import math
 import sys
-import time
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, is_dataclass
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any
 
 import cv2
 import numpy as np
 import torch
 
 from drisf_ros.eval import colour, kitti, odometry
+from drisf_ros.progress import progress_bar
 from drisf_ros.viz.colour import disparity_to_colour, flow_to_colour, instance_colours, write_png
 from drisf_ros.eval.kitti import Valued
 from drisf_ros.eval.instances import instance_ious, match_instances
@@ -56,41 +56,6 @@ MIN_GT_AREA_FRACTION = 0.002
 
 class EvalError(Exception):
     """An evaluation input is missing or inconsistent."""
-
-
-# ---------------------------------------------------------------- progress
-
-
-class Progress:
-    """A one-line progress bar on ``stream`` (stderr); one line per step when it is not a terminal."""
-
-    def __init__(self, total: int, label: str = '', *, stream: TextIO | None = None, width: int = 30, enabled: bool = True) -> None:
-        self.total = max(int(total), 0)
-        self.label = label
-        self.stream = stream if stream is not None else sys.stderr
-        self.width = width
-        self.enabled = enabled
-        self.done = 0
-        self.start = time.perf_counter()
-        self._tty = bool(getattr(self.stream, 'isatty', lambda: False)())
-
-    def update(self, info: str = '', step: int = 1) -> None:
-        self.done += step
-        if not self.enabled:
-            return
-        elapsed = time.perf_counter() - self.start
-        frac = self.done / self.total if self.total else 1.0
-        eta = elapsed / self.done * (self.total - self.done) if self.done else float('nan')
-        bar = '#' * int(round(frac * self.width))
-        line = (f'{self.label} [{bar:<{self.width}}] {self.done}/{self.total} '
-                f'{elapsed:6.1f} s elapsed, ~{eta:5.1f} s left  {info}')
-        if self._tty:
-            self.stream.write('\r' + line + '\x1b[K')
-            if self.done >= self.total:
-                self.stream.write('\n')
-        else:
-            self.stream.write(line.rstrip() + '\n')
-        self.stream.flush()
 
 
 # ---------------------------------------------------------------- estimates
@@ -700,7 +665,7 @@ def evaluate(
     print(f'drisf-eval {dataset}: providers ' + ', '.join(f'{k}={v}' for k, v in pipe.providers.items()), file=sys.stderr, flush=True)
     items = list(items) if total is None else items
     n = len(items) if total is None else total  # type: ignore[arg-type]
-    bar = Progress(n, dataset, enabled=progress)
+    bar = progress_bar(n, dataset, unit='frame', enabled=progress)
     scores = {m: SceneFlowScores() for m in METHODS}
     frames: list[dict[str, Any]] = []
     missing: dict[str, list[str]] = {}
@@ -756,7 +721,9 @@ def evaluate(
         elif 'drisf' in rec:
             info += ''.join(f" {k} raw {rec['raw'][k]:.2f}% -> DRISF {rec['drisf'][k]:.2f}%"
                             for k in ('D1-all', 'Fl-all') if k in rec['drisf'] and k in rec['raw'])
-        bar.update(info)
+        bar.set_postfix_str(info, refresh=False)
+        bar.update()
+    bar.close()
 
     summary: dict[str, Any] = {
         'dataset': dataset,
@@ -876,7 +843,7 @@ def run_odometry(sequence: str | Path, out_dir: str | Path, config: Any, *, n_fr
         return StereoFrame(odometry.read_image(seq.left[k]), odometry.read_image(seq.right[k]), seq.camera,
                            stamp=float(stamps[k]), frame_id='camera')
 
-    bar = Progress(n - 1, f'odometry {seq.name}', enabled=progress)
+    bar = progress_bar(n - 1, f'odometry {seq.name}', enabled=progress)
     motions: list[np.ndarray | None] = []
     pairs: list[dict[str, Any]] = []
     prev = frame(0)
@@ -893,8 +860,11 @@ def run_odometry(sequence: str | Path, out_dir: str | Path, config: Any, *, n_fr
             t_err, r_err = rigid_motion_errors(e, gt_rel)
             rec['t_err_m'], rec['r_err_deg'] = float(t_err), float(r_err)
         pairs.append(rec)
-        bar.update(f"pair {k - 1}->{k} {result.timings_ms.get('total', 0.0) / 1e3:.1f} s" + ('' if result.ego.ok else ' EGO FAILED'))
+        bar.set_postfix_str(f"pair {k - 1}->{k} {result.timings_ms.get('total', 0.0) / 1e3:.1f} s" + ('' if result.ego.ok else ' EGO FAILED'),
+                            refresh=False)
+        bar.update()
         prev = cur
+    bar.close()
     poses, failed = integrate_ego(motions)
     odometry.write_poses(out / 'poses.txt', poses)
     gt = seq.poses[:n] if seq.poses is not None else None
