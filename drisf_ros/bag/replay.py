@@ -54,14 +54,13 @@ import argparse
 import dataclasses
 import json
 import logging
-import math
 import sys
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any
 
 import numpy as np
 
@@ -71,6 +70,7 @@ from drisf_ros.ros.outputs import ERROR, WARN, diagnostic_status
 from drisf_ros.ros.stream import StreamProcessor
 from drisf_ros.cues.base import CueError
 from drisf_ros.bag.io import BagError, BagReader, BagReadError, BagTruncatedError, BagWriter, looks_like_bag
+from drisf_ros.progress import progress_bar
 from msg_adapters.motion import matrix_from_pose
 from msg_adapters.stamps import header_stamp_ns, ns_to_sec
 
@@ -86,7 +86,6 @@ __all__ = [
     'find_topics',
     'SetRecord',
     'ReplaySummary',
-    'Progress',
     'replay',
     'camera_trajectory',
     'main',
@@ -206,48 +205,6 @@ def _parse_topic_map(items: Iterable[str]) -> dict[str, str]:
                 raise ReplayError(msg)
             out[role.strip()] = topic.strip()
     return out
-
-
-# ---------------------------------------------------------------- progress
-
-
-class Progress:
-    """A one-line progress bar on a terminal stream (``\\r`` updates): count, rate, ETA."""
-
-    def __init__(self, total: int | None, *, stream: TextIO | None = None, enabled: bool | None = None,
-                 label: str = 'pairs', min_interval: float = 0.2) -> None:
-        self.total = total
-        self.stream = stream or sys.stderr
-        self.enabled = self.stream.isatty() if enabled is None else enabled
-        self.label = label
-        self.count = 0
-        self.start = time.perf_counter()
-        self._last = 0.0
-        self.min_interval = min_interval
-
-    def line(self) -> str:
-        elapsed = time.perf_counter() - self.start
-        rate = self.count / elapsed if elapsed > 0 else 0.0
-        if self.total:
-            frac = min(1.0, self.count / self.total)
-            bar = '#' * int(round(24 * frac)) + '-' * (24 - int(round(24 * frac)))
-            eta = (self.total - self.count) / rate if rate > 0 else math.inf
-            eta_s = f'{eta:5.0f}s' if math.isfinite(eta) else '    ?s'
-            return f'[{bar}] {self.count}/{self.total} {self.label} {rate:5.2f}/s ETA {eta_s}'
-        return f'{self.count} {self.label} {rate:5.2f}/s {elapsed:6.0f}s'
-
-    def update(self, n: int = 1) -> None:
-        self.count += n
-        now = time.perf_counter()
-        if self.enabled and (now - self._last >= self.min_interval or (self.total and self.count >= self.total)):
-            self._last = now
-            self.stream.write('\r' + self.line())
-            self.stream.flush()
-
-    def close(self) -> None:
-        if self.enabled:
-            self.stream.write('\r' + self.line() + '\n')
-            self.stream.flush()
 
 
 # ---------------------------------------------------------------- summary
@@ -588,7 +545,7 @@ def _run(reader: BagReader, writer: BagWriter, roles: TopicRoles, pipeline: Any,
     total = reader.counts.get(roles.left_image)
     if options.max_sets is not None and total is not None:
         total = min(total, options.max_sets)
-    progress = Progress(max(0, total - 1) if total else None, enabled=options.progress)
+    progress = progress_bar(max(0, total - 1) if total else None, enabled=options.progress)
     odom_poses: list[tuple[int, np.ndarray]] = []
     ego_motions: list[tuple[SetRecord, np.ndarray]] = []
     first_stamp: list[int] = []

@@ -354,25 +354,6 @@ def test_topic_map_picks_between_two_cameras(tmp_path, tiny_sequence, capsys):
     assert 'role=/topic' in capsys.readouterr().err
 
 
-def test_progress_bar_draws_count_rate_and_eta_on_its_stream():
-    import io
-
-    from drisf_ros.bag.replay import Progress
-
-    out = io.StringIO()
-    bar = Progress(4, stream=out, enabled=True, min_interval=0.0)
-    bar.update()
-    bar.update()
-    bar.close()
-    lines = out.getvalue().split('\r')[1:]
-    assert len(lines) == 3 and lines[-1].endswith('\n')
-    assert lines[1].startswith('[' + '#' * 12 + '-' * 12 + '] 2/4 pairs') and '/s ETA' in lines[1]
-    quiet = io.StringIO()
-    Progress(None, stream=quiet, enabled=False).update()
-    assert quiet.getvalue() == ''
-    assert Progress(None, stream=quiet, enabled=True).line().startswith('0 pairs')
-
-
 @pytest.mark.parametrize('value, ok', [(0.01, True), (1.0, True), (0.0, False), (-0.01, False), (1.5, False)])
 def test_continuation_option_is_range_checked(value, ok):
     from drisf_ros.bag.replay import ReplayError, _parser, pipeline_config_from_args
