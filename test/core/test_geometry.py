@@ -126,3 +126,39 @@ def test_camera_rejects_bad_parameters_and_scales():
     half = cam.scaled(0.5)
     assert (half.width, half.height) == (620, 188)
     assert half.fx == pytest.approx(350) and half.cx == pytest.approx(309.5)
+
+
+def twist_matrix(xi: torch.Tensor) -> torch.Tensor:
+    """(..., 6) [tau, phi] -> (..., 4, 4) [[hat(phi), tau], [0, 0]], built entry by entry (no geometry.hat)."""
+    tau, (wx, wy, wz) = xi[..., :3], xi[..., 3:].unbind(-1)
+    out = torch.zeros(*xi.shape[:-1], 4, 4, dtype=xi.dtype)
+    out[..., 0, 1], out[..., 0, 2] = -wz, wy
+    out[..., 1, 0], out[..., 1, 2] = wz, -wx
+    out[..., 2, 0], out[..., 2, 1] = -wy, wx
+    out[..., :3, 3] = tau
+    return out
+
+
+@pytest.mark.parametrize('angle', [0.0, 1e-12, 1e-8, 1e-5, 9e-5, 1.1e-4, 1e-3, 0.5, 2.0, math.pi - 1e-3, math.pi - 1e-7, math.pi])
+def test_se3_exp_matches_the_matrix_exponential_of_the_twist(angle):
+    """An oracle independent of the closed forms: exp of the 4x4 twist matrix, at angles from 0 to pi,
+    either side of SMALL_ANGLE (where the Taylor series takes over).
+
+    The rotation agrees to 1e-12; the translation to 1e-10 m for |tau| ~ 5 m: just above
+    SMALL_ANGLE the closed form (1 - cos t) / t^2 keeps only ~8 digits (2.6e-12 m here, at 1.1e-4 rad).
+    """
+    gen = torch.Generator().manual_seed(11)
+    axis = torch.nn.functional.normalize(torch.randn(16, 3, generator=gen), dim=-1)
+    tau = torch.randn(16, 3, generator=gen) * 3.0
+    xi = torch.cat([tau, axis * angle], dim=-1)
+    expected = torch.linalg.matrix_exp(twist_matrix(xi))
+    got = g.se3_exp(xi)
+    assert torch.allclose(got[:, :3, :3], expected[:, :3, :3], atol=1e-12, rtol=0.0)
+    assert torch.allclose(got, expected, atol=1e-10, rtol=0.0), (got - expected).abs().max()
+    assert torch.allclose(g.so3_exp(xi[:, 3:]), expected[:, :3, :3], atol=1e-12, rtol=0.0)
+
+
+def test_se3_exp_matches_the_matrix_exponential_in_float32():
+    xi = random_tangents(64, 12).float()
+    expected = torch.linalg.matrix_exp(twist_matrix(xi.double())).float()
+    assert torch.allclose(g.se3_exp(xi), expected, atol=2e-5)
