@@ -66,7 +66,7 @@ def kitti_frames(root: str | Path) -> list[CueFrame]:
 
 def synthetic_frames(n: int, width: int, height: int, seed: int = 0) -> list[CueFrame]:
     from drisf_ros import synthetic
-    from drisf_ros.eval.run import synthetic_ground_truth
+    from drisf_ros.eval.items import synthetic_ground_truth
 
     if n <= 0:
         return []

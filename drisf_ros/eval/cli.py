@@ -23,7 +23,7 @@ from drisf_ros.cues.base import CueError
 from drisf_ros.eval.kitti import KittiError
 from drisf_ros.eval.metrics import MetricsError
 from drisf_ros.eval.odometry import OdometryError
-from drisf_ros.eval.run import EvalError
+from drisf_ros.eval.errors import EvalError
 
 
 def _size(text: str) -> tuple[int, int]:
