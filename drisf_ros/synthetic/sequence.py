@@ -31,6 +31,20 @@ import numpy as np
 
 from drisf_ros.core.geometry import MIN_DEPTH, StereoCamera
 from drisf_ros.core.stereo_set import StereoFrame
+from drisf_ros.synthetic.render import _camera_rays, _cast, _render
+from drisf_ros.synthetic.scene import (
+    CarSpec,
+    _Box,
+    _inv,
+    _make_texture,
+    _Plane,
+    _rigid,
+    _rot_x,
+    _rot_y,
+    _rotate,
+    _Scene,
+    _Texture,
+)
 
 # KITTI Scene Flow 2015 colour rig: P_rect_02 / P_rect_03, baseline (44.85728 + 339.5242) / fx = 0.5327 m
 # (0.5372 m is the grey odometry pair's).
@@ -43,13 +57,8 @@ CAR_SIZE = (4.2, 1.6, 1.5)  # length, width, height (m)
 
 DEFAULT_WIDTH, DEFAULT_HEIGHT = 320, 96
 
-# Rays hitting a surface nearer than this (m along the optical axis) ignore it.
-_T_EPS = 1e-9
 # A t0 point counts as visible at t1 when the t1 ray through its projection hits within this relative depth.
 _VISIBLE_RTOL = 1e-6
-# Texture stack: texture side (texels, a power of two), texel size scale, blur levels.
-_TEX_SIZE = 256
-_TEX_LEVELS = 7
 # Clearance (m) kept between cars, between a car and the ego vehicle, and from the facades.
 _CLEARANCE = 0.5
 # Ego vehicle footprint in the camera's heading frame: x half-width and z range (m).
@@ -71,319 +80,6 @@ def kitti_camera(width: int = KITTI_CAMERA.width, height: int = KITTI_CAMERA.hei
         fx=k.fx * sx, fy=k.fy * sy, cx=(k.cx + 0.5) * sx - 0.5, cy=(k.cy + 0.5) * sy - 0.5,
         baseline=k.baseline, width=width, height=height, doffs=k.doffs * sx,
     )
-
-
-def _rot_y(angle: float) -> np.ndarray:
-    """Rotation about +y (down): maps +z towards +x for a positive angle."""
-    c, s = math.cos(angle), math.sin(angle)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-
-
-def _rot_x(angle: float) -> np.ndarray:
-    c, s = math.cos(angle), math.sin(angle)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
-def _rigid(rot: np.ndarray, t: np.ndarray | tuple[float, float, float]) -> np.ndarray:
-    out = np.eye(4)
-    out[:3, :3] = rot
-    out[:3, 3] = t
-    return out
-
-
-def _rotate(rot: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """(3, 3) rotation applied to (N, 3) points; written as R @ P^T because numpy's (N, 3) @ (3, 3) is ~10x slower."""
-    return (rot @ points.T).T
-
-
-def _inv(transform: np.ndarray) -> np.ndarray:
-    """Closed-form inverse of (..., 4, 4) rigid transforms."""
-    rot_t = np.swapaxes(transform[..., :3, :3], -1, -2)
-    out = np.zeros_like(transform)
-    out[..., :3, :3] = rot_t
-    out[..., :3, 3] = -(rot_t @ transform[..., :3, 3, None])[..., 0]
-    out[..., 3, 3] = 1.0
-    return out
-
-
-@dataclass(frozen=True, eq=False)
-class CarSpec:
-    """One box car. ``pose0``: (4, 4) world pose of its body frame at t = 0 (see module doc).
-
-    Motion: constant body-frame twist, ``speed`` (m/s) along body z and ``yaw_rate`` (rad/s)
-    about body y (vertical), i.e. a circular arc on the road.
-    """
-
-    id: int
-    length: float
-    width: float
-    height: float
-    pose0: np.ndarray
-    speed: float = 0.0
-    yaw_rate: float = 0.0
-
-    @property
-    def parked(self) -> bool:
-        return self.speed == 0.0 and self.yaw_rate == 0.0
-
-    def pose(self, t: float) -> np.ndarray:
-        """(4, 4) world pose of the body frame at time ``t`` (s): pose0 @ exp(t [0, 0, v, 0, w, 0])."""
-        theta = self.yaw_rate * t
-        if abs(theta) < 1e-9:
-            local = (0.0, 0.0, self.speed * t)
-        else:
-            r = self.speed / self.yaw_rate
-            local = (r * (1.0 - math.cos(theta)), 0.0, r * math.sin(theta))
-        return self.pose0 @ _rigid(_rot_y(theta), local)
-
-    def lower(self) -> np.ndarray:
-        return np.array([-self.width / 2, -self.height, -self.length / 2])
-
-    def upper(self) -> np.ndarray:
-        return np.array([self.width / 2, 0.0, self.length / 2])
-
-
-@dataclass(frozen=True)
-class _Texture:
-    """Periodic luminance texture stack: levels (L, N, N) float32, level 0 sharp, level k >= 1 blurred by sigma1 2^(k-1)."""
-
-    levels: np.ndarray
-    texel: float  # m per texel
-
-    def sample(self, a: np.ndarray, b: np.ndarray, blur: np.ndarray) -> np.ndarray:
-        """Luminance at surface coordinates (a, b) (m), prefiltered by a Gaussian of std ``blur`` (m): (N,) in (0, 1)."""
-        n = self.levels.shape[1]
-        mask = n - 1
-        sigma1 = self.texel
-        want = blur
-        lv = np.where(want <= sigma1, want / sigma1, 1.0 + np.log2(np.maximum(want, sigma1) / sigma1))
-        lv = np.clip(lv, 0.0, self.levels.shape[0] - 1.0)
-        l0 = np.minimum(np.floor(lv).astype(np.intp), self.levels.shape[0] - 2)
-        wl = lv - l0
-        x, y = a / self.texel, b / self.texel
-        x0f, y0f = np.floor(x), np.floor(y)
-        fx, fy = x - x0f, y - y0f
-        # Integer wrap with a power-of-two side: the texture tiles the plane.
-        x0 = x0f.astype(np.int64) & mask
-        y0 = y0f.astype(np.int64) & mask
-        x1, y1 = (x0 + 1) & mask, (y0 + 1) & mask
-        # Flat indexing into the stack: one gather per corner and level.
-        flat = self.levels.reshape(-1)
-        out = np.zeros_like(a)
-        for dl, wgt in ((0, 1.0 - wl), (1, wl)):
-            lvl = (l0 + dl) * n * n
-            v00 = flat[lvl + y0 * n + x0]
-            v01 = flat[lvl + y0 * n + x1]
-            v10 = flat[lvl + y1 * n + x0]
-            v11 = flat[lvl + y1 * n + x1]
-            val = (v00 * (1 - fx) + v01 * fx) * (1 - fy) + (v10 * (1 - fx) + v11 * fx) * fy
-            out += wgt * val
-        return out
-
-
-def _make_texture(rng: np.random.Generator, texel: float, wavelengths: tuple[float, float], contrast: float) -> _Texture:
-    """Band-limited periodic noise with a 1/f amplitude spectrum between the two wavelengths (m)."""
-    n = _TEX_SIZE
-    freq = np.fft.fftfreq(n, d=texel)  # cycles per metre
-    f = np.hypot(freq[:, None], np.fft.rfftfreq(n, d=texel)[None, :])
-    f_hi, f_lo = 1.0 / wavelengths[0], 1.0 / wavelengths[1]
-    amp = np.exp(-((f / f_hi) ** 2)) * (1.0 - np.exp(-((f / f_lo) ** 2))) / np.maximum(f, 1e-12)
-    amp[0, 0] = 0.0
-    noise = np.fft.irfft2(np.fft.rfft2(rng.standard_normal((n, n))) * amp, s=(n, n))
-    noise = (noise - noise.mean()) / noise.std()
-    # tanh keeps the luminance in (0.15, 0.85) smoothly (no clipping kinks).
-    lum = 0.5 + 0.35 * np.tanh(contrast * noise)
-    spec = np.fft.rfft2(lum)
-    levels = [lum]
-    for k in range(1, _TEX_LEVELS):
-        sigma = texel * 2.0 ** (k - 1)
-        levels.append(np.fft.irfft2(spec * np.exp(-2.0 * (math.pi * sigma * f) ** 2), s=(n, n)))
-    return _Texture(levels=np.stack(levels).astype(np.float32), texel=texel)
-
-
-@dataclass(frozen=True)
-class _Plane:
-    """World plane X[axis] = offset, textured in world coordinates (coord_axes) plus an offset."""
-
-    axis: int
-    offset: float
-    coord_axes: tuple[int, int]
-    tex_offset: tuple[float, float]
-    texture: _Texture
-    tint: np.ndarray  # (3,) RGB
-    shade: float
-
-
-@dataclass(frozen=True)
-class _Box:
-    car: CarSpec
-    texture: _Texture
-    tint: np.ndarray  # (3,)
-    # Per face (index axis * 2 + (0 lower, 1 upper)): brightness and texture offsets (m).
-    shades: np.ndarray  # (6,)
-    tex_offsets: np.ndarray  # (6, 2)
-
-
-# Texture coordinates on a box face with normal along axis k: the other two body axes.
-_FACE_A = np.array([2, 0, 0])
-_FACE_B = np.array([1, 2, 1])
-
-
-@dataclass
-class _Scene:
-    camera: StereoCamera
-    planes: list[_Plane]
-    boxes: list[_Box]
-    poses: np.ndarray  # (N, 4, 4) camera in world
-    car_poses: np.ndarray  # (N, K, 4, 4) body frames in world
-    z_far: float
-    texture_blur: float  # prefilter std per pixel footprint
-
-
-@dataclass
-class _Hit:
-    """Result of casting rays: depth along the camera z (N,), surface index (N,), box face (N,) or -1."""
-
-    t: np.ndarray
-    surface: np.ndarray
-    face: np.ndarray
-
-
-def _camera_rays(camera: StereoCamera, u: np.ndarray, v: np.ndarray, right: bool) -> tuple[np.ndarray, np.ndarray]:
-    """Rays of the left (or right) camera through pixels (u, v): origin (3,) and directions (N, 3) with z = 1, in the left frame."""
-    cx = camera.cx - camera.doffs if right else camera.cx
-    dirs = np.stack([(u - cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones_like(u)], axis=-1)
-    origin = np.array([camera.baseline if right else 0.0, 0.0, 0.0])
-    return origin, dirs
-
-
-def _cast(scene: _Scene, k: int, origin_c: np.ndarray, dirs_c: np.ndarray) -> _Hit:
-    """Nearest hit of rays given in the left camera frame of frame k. t is the camera-frame depth (dirs have z = 1)."""
-    pose = scene.poses[k]
-    rot, pos = pose[:3, :3], pose[:3, 3]
-    o_w = rot @ origin_c + pos
-    n = dirs_c.shape[0]
-    best = np.full(n, np.inf)
-    surface = np.full(n, -1, dtype=np.int64)
-    face = np.full(n, -1, dtype=np.int64)
-    dx, dy = np.ascontiguousarray(dirs_c[:, 0]), np.ascontiguousarray(dirs_c[:, 1])
-    with np.errstate(divide='ignore', invalid='ignore'):
-        for i, plane in enumerate(scene.planes):
-            d_axis = dirs_c @ rot[plane.axis]
-            t = (plane.offset - o_w[plane.axis]) / d_axis
-            hit = (t > _T_EPS) & (t < best)
-            best = np.where(hit, t, best)
-            surface[hit] = i
-        for j, box in enumerate(scene.boxes):
-            cand = _box_candidates(box, scene.car_poses[k, j], pose, origin_c, dx, dy)
-            if cand is not None and cand.size == 0:
-                continue
-            d_c = dirs_c if cand is None else dirs_c[cand]
-            # Body frame from camera frame.
-            body = _inv(scene.car_poses[k, j]) @ pose
-            o_l = body[:3, :3] @ origin_c + body[:3, 3]
-            d_l = _rotate(body[:3, :3], d_c)
-            lo, hi = box.car.lower(), box.car.upper()
-            t_near = np.full(d_c.shape[0], -np.inf)
-            t_far = np.full(d_c.shape[0], np.inf)
-            axis = np.zeros(d_c.shape[0], dtype=np.int64)
-            upper = np.zeros(d_c.shape[0], dtype=bool)
-            for ax in range(3):
-                inv = 1.0 / d_l[:, ax]
-                ta = (lo[ax] - o_l[ax]) * inv
-                tb = (hi[ax] - o_l[ax]) * inv
-                tmin = np.minimum(ta, tb)
-                later = tmin > t_near
-                t_near = np.where(later, tmin, t_near)
-                axis[later] = ax
-                # The ray enters through the upper face when it travels -axis.
-                upper[later] = d_l[later, ax] < 0
-                t_far = np.minimum(t_far, np.maximum(ta, tb))
-            idx = np.arange(n) if cand is None else cand
-            hit = (t_near <= t_far) & (t_near > _T_EPS) & (t_near < best[idx])
-            sel = idx[hit]
-            best[sel] = t_near[hit]
-            surface[sel] = len(scene.planes) + j
-            face[sel] = (axis * 2 + upper)[hit]
-    assert np.all(surface >= 0), 'every ray must hit the enclosing planes'
-    return _Hit(t=best, surface=surface, face=face)
-
-
-def _box_candidates(box: _Box, car_pose: np.ndarray, pose: np.ndarray, origin_c: np.ndarray,
-                    dx: np.ndarray, dy: np.ndarray) -> np.ndarray | None:
-    """Indices of rays inside the box's bounding slopes (a cheap cull); None when all rays must be tested."""
-    lo, hi = box.car.lower(), box.car.upper()
-    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-    cam = _inv(pose) @ car_pose
-    rel = corners @ cam[:3, :3].T + cam[:3, 3] - origin_c
-    if np.any(rel[:, 2] <= 1e-3):
-        return None
-    sx, sy = rel[:, 0] / rel[:, 2], rel[:, 1] / rel[:, 2]
-    pad = 1e-9
-    inside = (dx >= sx.min() - pad) & (dx <= sx.max() + pad) & (dy >= sy.min() - pad) & (dy <= sy.max() + pad)
-    return np.nonzero(inside)[0]
-
-
-def _shade(scene: _Scene, k: int, origin_c: np.ndarray, dirs_c: np.ndarray, hit: _Hit, focal: float) -> np.ndarray:
-    """RGB radiance (N, 3) in [0, 1] of the hit points; ``focal``: px per unit image-plane length (footprint)."""
-    pose = scene.poses[k]
-    rot, pos = pose[:3, :3], pose[:3, 3]
-    n = dirs_c.shape[0]
-    out = np.empty((n, 3))
-    dnorm = np.sqrt(np.einsum('ij,ij->i', dirs_c, dirs_c))
-    n_planes = len(scene.planes)
-    # Group rays by surface once (stable sort) instead of one full-size mask per surface.
-    order = np.argsort(hit.surface, kind='stable')
-    bounds = np.searchsorted(hit.surface[order], np.arange(n_planes + len(scene.boxes) + 1))
-    for s in range(n_planes + len(scene.boxes)):
-        m = order[bounds[s]:bounds[s + 1]]
-        if m.size == 0:
-            continue
-        t = hit.t[m]
-        d_c = dirs_c[m]
-        p_c = origin_c + t[:, None] * d_c
-        rows = np.arange(m.size)
-        if s < n_planes:
-            plane = scene.planes[s]
-            ia, ib = plane.coord_axes
-            cos_i = np.abs(d_c @ rot[plane.axis]) / dnorm[m]
-            a = p_c @ rot[ia] + (pos[ia] + plane.tex_offset[0])
-            b = p_c @ rot[ib] + (pos[ib] + plane.tex_offset[1])
-            texture, tint = plane.texture, plane.tint
-            shade: np.ndarray | float = plane.shade
-        else:
-            box = scene.boxes[s - n_planes]
-            body = _inv(scene.car_poses[k, s - n_planes]) @ pose
-            p_l = _rotate(body[:3, :3], p_c) + body[:3, 3]
-            d_l = _rotate(body[:3, :3], d_c)
-            f = hit.face[m]
-            ax = f // 2
-            cos_i = np.abs(d_l[rows, ax]) / dnorm[m]
-            a = p_l[rows, _FACE_A[ax]] + box.tex_offsets[f, 0]
-            b = p_l[rows, _FACE_B[ax]] + box.tex_offsets[f, 1]
-            texture, tint = box.texture, box.tint
-            shade = box.shades[f]
-        # Pixel footprint on the surface: sqrt of the pixel's area there, z / (f sqrt(|d| cos i)).
-        footprint = t / (focal * np.sqrt(dnorm[m] * np.maximum(cos_i, 1e-3)))
-        lum = texture.sample(a, b, scene.texture_blur * footprint) * shade
-        out[m] = lum[:, None] * tint[None, :]
-    return out
-
-
-def _render(scene: _Scene, k: int, right: bool, supersample: int) -> tuple[np.ndarray, _Hit | None]:
-    """(H, W, 3) float64 image of camera left/right at frame k; also the pixel-centre hits when supersample == 1."""
-    cam = scene.camera
-    h, w = cam.height, cam.width
-    offs = (np.arange(supersample) + 0.5) / supersample - 0.5
-    vv, uu = np.meshgrid(np.arange(h, dtype=np.float64), np.arange(w, dtype=np.float64), indexing='ij')
-    # Sub-samples last so that the mean over them is a reshape.
-    u = (uu[:, :, None, None] + offs[None, None, None, :]).repeat(supersample, axis=2)
-    v = (vv[:, :, None, None] + offs[None, None, :, None]).repeat(supersample, axis=3)
-    origin, dirs = _camera_rays(cam, u.reshape(-1), v.reshape(-1), right)
-    hit = _cast(scene, k, origin, dirs)
-    rgb = _shade(scene, k, origin, dirs, hit, math.sqrt(cam.fx * cam.fy) * supersample)
-    img = rgb.reshape(h, w, supersample * supersample, 3).mean(axis=2)
-    return img, (hit if supersample == 1 else None)
 
 
 def _footprint_rect(pose2d: np.ndarray, half_w: float, z_lo: float, z_hi: float) -> np.ndarray:
