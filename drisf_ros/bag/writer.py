@@ -1,0 +1,105 @@
+"""Writing bags (:class:`BagWriter`): rosbag2 mcap (default) or sqlite3, or ROS 1 (see
+``drisf_ros.bag.io`` for the chunking and overwrite rules)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from rosbags.rosbag1 import Writer as Writer1
+from rosbags.rosbag2 import StoragePlugin, Writer as Writer2
+
+from drisf_ros.bag.base import STORAGES, BagWriteError, default_typestore, msgtype_of, remove_bag
+
+
+class BagWriter:
+    """Write messages to a new bag: rosbag2 ``mcap`` (default) or ``sqlite3``, or ``ros1``.
+
+    ``write(topic, msg, timestamp_ns)`` serializes a rosbags dataclass message (build it with
+    ``types=writer.typestore``); the first message of a topic registers the topic.
+    ``overwrite=True`` deletes an existing bag at ``path`` first (never anything else).
+    """
+
+    def __init__(self, path: str | Path, *, storage: str = 'mcap', typestore: Any | None = None,
+                 overwrite: bool = False, version: int = 9) -> None:
+        if storage not in STORAGES:
+            msg = f'unknown bag storage {storage!r}; expected one of {", ".join(STORAGES)}'
+            raise BagWriteError(msg)
+        self.path = Path(path)
+        self.storage = storage
+        self.ros1 = storage == 'ros1'
+        self.typestore = typestore or default_typestore(self.ros1)
+        self.version = version
+        self.overwrite = overwrite
+        self.counts: dict[str, int] = {}
+        self.largest_message = 0
+        self._connections: dict[str, Any] = {}
+        self._writer: Any = None
+
+    def open(self) -> BagWriter:
+        if self.path.exists() or self.path.is_symlink():
+            if not self.overwrite:
+                msg = f'{self.path} exists already; not overwriting it (pass --force / overwrite=True to replace it)'
+                raise BagWriteError(msg)
+            remove_bag(self.path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            if self.ros1:
+                self._writer = Writer1(self.path)
+            else:
+                plugin = StoragePlugin.MCAP if self.storage == 'mcap' else StoragePlugin.SQLITE3
+                self._writer = Writer2(self.path, version=self.version, storage_plugin=plugin)
+            self._writer.open()
+        except Exception as err:  # noqa: BLE001 - rosbags WriterError, OSError
+            msg = f'cannot create bag {self.path}: {err}'
+            raise BagWriteError(msg) from err
+        return self
+
+    def _connection(self, topic: str, msgtype: str) -> Any:
+        conn = self._connections.get(topic)
+        if conn is None:
+            conn = self._writer.add_connection(topic, msgtype, typestore=self.typestore)
+            self._connections[topic] = conn
+            self.counts[topic] = 0
+        elif conn.msgtype != msgtype:
+            msg = f'topic {topic} was registered as {conn.msgtype}; cannot write a {msgtype} to it'
+            raise BagWriteError(msg)
+        return conn
+
+    def serialize(self, msg: Any, msgtype: str | None = None) -> memoryview:
+        msgtype = msgtype or msgtype_of(msg)
+        try:
+            if self.ros1:
+                return self.typestore.serialize_ros1(msg, msgtype)
+            return self.typestore.serialize_cdr(msg, msgtype)
+        except Exception as err:  # noqa: BLE001 - rosbags raises assorted errors on bad field values
+            msg_ = f'cannot serialize a {msgtype}: {type(err).__name__}: {err}'
+            raise BagWriteError(msg_) from err
+
+    def write(self, topic: str, msg: Any, timestamp: int, *, msgtype: str | None = None) -> int:
+        """Serialize and store ``msg`` at log time ``timestamp`` (ns); returns its size in bytes."""
+        msgtype = msgtype or msgtype_of(msg)
+        return self.write_raw(topic, msgtype, timestamp, self.serialize(msg, msgtype))
+
+    def write_raw(self, topic: str, msgtype: str, timestamp: int, data: bytes | memoryview) -> int:
+        """Store already serialized bytes."""
+        if self._writer is None:
+            msg = f'bag {self.path} is not open for writing'
+            raise BagWriteError(msg)
+        conn = self._connection(topic, msgtype)
+        self._writer.write(conn, int(timestamp), data)
+        self.counts[topic] += 1
+        self.largest_message = max(self.largest_message, len(data))
+        return len(data)
+
+    def close(self) -> None:
+        if self._writer is not None:
+            writer, self._writer = self._writer, None
+            writer.close()
+
+    def __enter__(self) -> BagWriter:
+        return self.open()
+
+    def __exit__(self, *exc: object) -> None:
+        # Close (write index and metadata) on errors too: whatever was written stays readable.
+        self.close()
