@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from drisf_ros.core.geometry import StereoCamera
-from drisf_ros.bag.io import BagWriter
+from drisf_ros.bag.writer import BagWriter
 from msg_adapters.camera_info import camera_infos_from_stereo
 from msg_adapters.factory import new
 from msg_adapters.image import array_to_compressed_image, array_to_image

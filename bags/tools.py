@@ -31,7 +31,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from drisf_ros.bag.io import STORAGES, BagError
+from drisf_ros.bag.base import STORAGES, BagError
 from bags.kitti import convert_kitti_odometry, convert_kitti_scene_flow
 from bags.stereo_bag import DEFAULT_PREFIX, GT_FRAME, GT_POSE_TOPIC, ConvertError, StereoBagWriter, StereoTopics, stereo_topics
 from bags.synthetic import SAMPLE_BAG, SAMPLE_GT, SAMPLE_OPTIONS, load_ground_truth, write_synthetic

@@ -229,7 +229,8 @@ class FusedSums:
     (each term keeps the rows of the chunks that use it), so building it copies nothing large."""
 
     def __init__(self, evaluator) -> None:
-        from drisf_ros.core.energies import FLOW, PHOTO, RIGID, scaled_image
+        from drisf_ros.core.energies import FLOW, PHOTO, RIGID
+        from drisf_ros.core.energy_rows import scaled_image
 
         problem = evaluator.problem
         # Not the evaluator itself: it owns this object, and a cycle would outlive its last use.
@@ -279,7 +280,7 @@ class FusedSums:
         return torch.cat([mc[:, :3, :3].reshape(-1, 9), mc[:, :3, 3]], dim=1).contiguous()
 
     def evaluate(self, motion: torch.Tensor, covariance: bool):
-        from drisf_ros.core.energies import InstanceSums
+        from drisf_ros.core.energy_rows import InstanceSums
 
         b = self.n_instances
         # A non-finite motion gets non-finite sums, as in eager torch (the solve then rejects the

@@ -42,7 +42,8 @@ from dataclasses import dataclass, field, replace
 
 import torch
 
-from drisf_ros.core.energies import EnergyEvaluator, InstanceSums
+from drisf_ros.core.energies import EnergyEvaluator
+from drisf_ros.core.energy_rows import InstanceSums
 from drisf_ros.core.geometry import se3_exp
 from drisf_ros.core.problem import InstanceProblem, compact_problem
 from drisf_ros.core.robust import Charbonnier

@@ -78,7 +78,7 @@ def _read_outputs(bag_path: Path) -> dict[str, dict[int, Any]]:
 def evaluate(bag_path: str | Path, gt_dir: str | Path, *, camera_to_base: np.ndarray | None = None,
              iou_min: float = IOU_MIN) -> dict[str, Any]:
     """Score a replay output bag against a synthetic ground-truth folder (see the module doc)."""
-    from bags.tools import load_ground_truth
+    from bags.synthetic import load_ground_truth
     from drisf_ros.eval.metrics import rigid_motion_errors, rotation_angle_deg
     from drisf_ros.eval.odometry import trajectory_drift
     from msg_adapters.image import image_to_array
@@ -180,7 +180,7 @@ def _label(img: np.ndarray, text: str) -> np.ndarray:
 def write_pair_pictures(input_bag: Path, output_bag: Path, gt_dir: Path, out_dir: Path, pairs: list[int],
                         *, upscale: int = 2) -> list[Path]:
     """For each pair index: left image | scene-flow colour | instances over GT outlines, stacked."""
-    from bags.tools import load_ground_truth
+    from bags.synthetic import load_ground_truth
     from drisf_ros.viz.colour import instance_colours, write_png
     from drisf_ros.bag.io import open_bag
     from msg_adapters.image import compressed_to_array, image_to_array
@@ -282,7 +282,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from drisf_ros.eval.odometry import plot_trajectory
-    from drisf_ros.bag.io import looks_like_bag
+    from drisf_ros.bag.base import looks_like_bag
 
     args = _parser().parse_args(argv)
     gt_dir = args.gt or args.bag.with_name(args.bag.name + '_gt')

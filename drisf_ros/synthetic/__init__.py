@@ -4,12 +4,12 @@
 textures and surfaces, ``render`` the ray caster.
 """
 
+from drisf_ros.synthetic.scene import CarSpec
 from drisf_ros.synthetic.sequence import (
     CAMERA_HEIGHT,
     CAR_SIZE,
     DT,
     KITTI_CAMERA,
-    CarSpec,
     SyntheticError,
     SyntheticPair,
     SyntheticSequence,
