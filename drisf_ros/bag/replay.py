@@ -64,6 +64,7 @@ from typing import Any
 
 import numpy as np
 
+from drisf_ros import options
 from drisf_ros.ros.assembler import INPUT_NAMES, AssemblerConfig, Dropped, InputAssembler
 from drisf_ros.ros.config import StreamConfig, Topics
 from drisf_ros.ros.outputs import ERROR, WARN, diagnostic_status
@@ -677,42 +678,16 @@ def _run(reader: BagReader, writer: BagWriter, roles: TopicRoles, pipeline: Any,
 
 def add_pipeline_arguments(ap: argparse.ArgumentParser) -> None:
     """The pipeline options shared by drisf-replay and drisf-demo."""
-    g = ap.add_argument_group('pipeline')
-    g.add_argument('--stereo', default='auto', help="stereo provider: auto (PSM-Net on CUDA, SGBM on CPU), sgbm, psmnet")
-    g.add_argument('--flow', default='dis', help='flow provider: dis, raft, raft_small, auto (RAFT on CUDA, DIS on CPU)')
-    g.add_argument('--matches', default='none', help='sparse matches: none, sift, orb')
-    g.add_argument('--instances', default='proposals', help='instances: proposals, external, none')
-    g.add_argument('--device', default='auto', help='torch device: auto, cpu, cuda')
-    g.add_argument('--processing-scale', type=float, default=1.0, help='resize images before processing (e.g. 0.5)')
-    g.add_argument('--gn-iterations', type=int, default=None, help='Gauss-Newton iteration cap (default: the solver default, 50)')
-    g.add_argument('--continuation', type=float, default=None, metavar='EPS',
-                   help='start the IRLS at this Charbonnier epsilon, /10 per stage down to 1e-5 (e.g. 0.01; default off)')
-    g.add_argument('--prefer-accuracy', action='store_true', help='PSM-Net stereo even on CPU (slow)')
+    g = ap.add_argument_group('pipeline (drisf_ros.options: the node parameters as --flags)')
+    options.add_arguments(g)
 
 
 def pipeline_config_from_args(args: argparse.Namespace) -> Any:
-    from drisf_ros.core.solver import SolverConfig
-    from drisf_ros.pipeline import PipelineConfig
-
-    solver = SolverConfig()
-    if args.gn_iterations is not None:
-        if args.gn_iterations < 1:
-            msg = f'--gn-iterations must be >= 1; got {args.gn_iterations}'
-            raise ReplayError(msg)
-        solver = dataclasses.replace(solver, gauss_newton=dataclasses.replace(solver.gauss_newton,
-                                                                            max_iterations=args.gn_iterations))
-    if args.continuation is not None:
-        if not 0.0 < args.continuation <= 1.0:
-            msg = f'--continuation must be in (0, 1]; got {args.continuation}'
-            raise ReplayError(msg)
-        solver = dataclasses.replace(solver, gauss_newton=dataclasses.replace(solver.gauss_newton,
-                                                                            continuation=args.continuation))
-    if not 0.05 <= args.processing_scale <= 4.0:
-        msg = f'--processing-scale must be in [0.05, 4]; got {args.processing_scale}'
-        raise ReplayError(msg)
-    return PipelineConfig(stereo=args.stereo, flow=args.flow, matches=args.matches, instances=args.instances,
-                          device=args.device, processing_scale=args.processing_scale,
-                          prefer_accuracy=args.prefer_accuracy, solver=solver)
+    """The PipelineConfig the pipeline flags ask for (profile, then explicit flags, over the defaults)."""
+    try:
+        return options.pipeline_config(options.resolve(options.given_values(args)))
+    except ValueError as err:
+        raise ReplayError(str(err)) from err
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -16,9 +16,8 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-from dataclasses import replace
 
-from drisf_ros.core.solver import SolverConfig
+from drisf_ros import options
 from drisf_ros.cues.base import CueError
 from drisf_ros.eval.kitti import KittiError
 from drisf_ros.eval.metrics import MetricsError
@@ -48,16 +47,7 @@ def _positive(text: str) -> float:
 
 def _common(p: argparse.ArgumentParser, *, pictures: bool) -> None:
     p.add_argument('--out', required=True, help='output folder (created)')
-    p.add_argument('--stereo', default='auto', help="stereo provider: auto (most accurate installed), psmnet, sgbm")
-    p.add_argument('--flow', default='dis', help='flow provider (dis)')
-    p.add_argument('--instances', default='proposals', help='instance provider: proposals, none, external')
-    p.add_argument('--matches', default='none', help='sparse matches: none, sift, orb')
-    p.add_argument('--scale', type=_positive, default=1.0, help='processing scale (outputs are resampled back for scoring)')
-    p.add_argument('--device', default='auto', help='auto, cpu, cuda, cuda:N')
-    p.add_argument('--solver-iterations', type=int, default=None, help='Gauss-Newton steps at most (default: the paper\'s 50)')
-    p.add_argument('--continuation', type=float, default=None, metavar='EPS',
-                   help='start the IRLS at this Charbonnier epsilon, /10 per stage down to 1e-5 (e.g. 0.01; default off)')
-    p.add_argument('--ransac-restarts', type=int, default=None, help='RANSAC restarts (default: the paper\'s 5)')
+    options.add_arguments(p)
     p.add_argument('--quiet', action='store_true', help='no progress bar')
     if pictures:
         p.add_argument('--no-pictures', action='store_true', help='skip the PNG pictures (result PNGs are still written)')
@@ -89,20 +79,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def pipeline_config(args: argparse.Namespace):
-    """The PipelineConfig the arguments ask for (prefer_accuracy: 'auto' stereo = PSM-Net when installed)."""
-    from drisf_ros.pipeline import PipelineConfig
-
-    solver = SolverConfig()
-    if args.solver_iterations is not None:
-        solver = replace(solver, gauss_newton=replace(solver.gauss_newton, max_iterations=args.solver_iterations))
-    if args.ransac_restarts is not None:
-        solver = replace(solver, ransac=replace(solver.ransac, restarts=args.ransac_restarts))
-    if args.continuation is not None:
-        if not 0.0 < args.continuation <= 1.0:
-            raise SystemExit(f'drisf-eval: --continuation must be in (0, 1]; got {args.continuation}')
-        solver = replace(solver, gauss_newton=replace(solver.gauss_newton, continuation=args.continuation))
-    return PipelineConfig(stereo=args.stereo, flow=args.flow, matches=args.matches, instances=args.instances,
-                          prefer_accuracy=True, device=args.device, processing_scale=args.scale, solver=solver)
+    """The PipelineConfig the arguments ask for (prefer_accuracy unless told otherwise: 'auto'
+    stereo = PSM-Net when installed)."""
+    try:
+        return options.pipeline_config(options.resolve({'prefer_accuracy': True} | options.given_values(args)))
+    except ValueError as err:
+        raise SystemExit(f'drisf-eval: {err}') from err
 
 
 def _print_summary(summary: dict, out: str) -> None:

@@ -13,11 +13,10 @@ the pipeline and publishes. Topics, types, frames, parameters and QoS: docs/node
 from __future__ import annotations
 
 import math
-import os
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -28,25 +27,21 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
+from drisf_ros import options
 from drisf_ros.ros import qos as qos_profiles
 from drisf_ros.core.stereo_set import StereoFrame
 from drisf_ros.ros.assembler import LEFT, LEFT_INFO, RIGHT, RIGHT_INFO, AssemblerConfig, Assembled, Dropped, InputAssembler
 from drisf_ros.ros.config import MAX_INPUT_PIXELS, OUTPUTS, StreamConfig, Topics
 from drisf_ros.ros.outputs import diagnostic_array, diagnostic_status
 from drisf_ros.ros.stream import StreamProcessor
+from drisf_ros.core.threads import set_torch_threads
+from msg_adapters.rotation import quaternion_to_matrix
 from msg_adapters.factory import RCLPY_TYPES
 from msg_adapters.stamps import make_header, ns_to_sec
 
 __all__ = ['DrisfNode', 'LatestQueue', 'main']
 
 NODE_NAME = 'drisf_node'
-STEREO_CHOICES = ('auto', 'psmnet', 'sgbm')
-FLOW_CHOICES = ('dis',)
-MATCH_CHOICES = ('none', 'sift', 'orb')
-INSTANCE_CHOICES = ('proposals', 'external', 'none')
-# drisf_ros.core.fused.KERNELS (spelled out: the node imports torch only when it builds the pipeline).
-KERNEL_CHOICES = ('auto', 'fused', 'eager')
-DEVICE_PREFIXES = ('auto', 'cpu', 'cuda')
 # The default camera optical frame in base_link, as a quaternion [qx, qy, qz, qw].
 OPTICAL_IN_BODY_QUATERNION = [-0.5, 0.5, -0.5, 0.5]
 
@@ -152,27 +147,8 @@ def _descriptor(description: str, *, read_only: bool = False, fmin: float | None
 
 # name -> (default, descriptor kwargs, restart needed). Read-only ones are set at start only.
 _RESTART = ' (read-only: set at start, e.g. -p name:=value)'
-PARAMETERS: dict[str, tuple[Any, dict[str, Any]]] = {
-    'stereo': ('auto', dict(description='stereo cue provider; auto = psmnet on CUDA, sgbm on CPU' + _RESTART, read_only=True, choices=STEREO_CHOICES)),
-    'flow': ('dis', dict(description='optical-flow provider' + _RESTART, read_only=True, choices=FLOW_CHOICES)),
-    'matches': ('none', dict(description='sparse match provider' + _RESTART, read_only=True, choices=MATCH_CHOICES)),
-    'instances': ('proposals', dict(description='instance provider; external subscribes to the instances topic' + _RESTART, read_only=True, choices=INSTANCE_CHOICES)),
-    'prefer_accuracy': (False, dict(description='auto stereo picks psmnet even on CPU (slow)' + _RESTART, read_only=True)),
-    'device': ('auto', dict(description='torch device: auto, cpu, cuda or cuda:N' + _RESTART, read_only=True)),
-    'dtype': ('float32', dict(description='solver precision: float32 or float64' + _RESTART, read_only=True, choices=('float32', 'float64'))),
-    'processing_scale': (1.0, dict(description='resize the images by this factor before processing (CPU-only vehicles: 0.5)' + _RESTART, read_only=True, fmin=0.1, fmax=1.0)),
+NODE_PARAMETERS: dict[str, tuple[Any, dict[str, Any]]] = {
     'rate_cap': (0.0, dict(description='process at most this many sets per second of stamp time (0 = no cap)', fmin=0.0, fmax=1000.0)),
-    'solver.max_iterations': (50, dict(description='Gauss-Newton steps per instance' + _RESTART, read_only=True, imin=1, imax=1000)),
-    'solver.extrapolate': (True, dict(description='extrapolate the slow IRLS crawl (SQUAREM); false = plain IRLS Gauss-Newton as in the paper' + _RESTART, read_only=True)),
-    'solver.continuation': (0.0, dict(description='start the IRLS at this Charbonnier epsilon and divide it by 10 down to 1e-5 (e.g. 0.01; 0 = off); helps large inter-frame motion' + _RESTART, read_only=True, fmin=0.0, fmax=1.0)),
-    'solver.kernel': ('auto', dict(description='Gauss-Newton energies and RANSAC passes: auto (compiled CPU kernel where it serves, else eager torch), fused or eager' + _RESTART, read_only=True, choices=KERNEL_CHOICES)),
-    'solver.foreground_weights': ([1.0, 1.0, 1.0], dict(description='energy weights [photometric, rigid, flow] of objects' + _RESTART, read_only=True)),
-    'solver.background_weights': ([1.0, 0.0, 0.0], dict(description='energy weights [photometric, rigid, flow] of the background' + _RESTART, read_only=True)),
-    'solver.occlusion_threshold': (30.0, dict(description='occlusion test threshold (px)' + _RESTART, read_only=True, fmin=0.0, fmax=10000.0)),
-    'solver.max_rotation_sigma_deg': (10.0, dict(description='report an instance degenerate when its rotation standard deviation exceeds this (deg; 0 = no such test)' + _RESTART, read_only=True, fmin=0.0, fmax=180.0)),
-    'solver.min_points': (50, dict(description='fewest usable points to solve an instance' + _RESTART, read_only=True, imin=3, imax=10_000_000)),
-    'solver.ransac_restarts': (5, dict(description='RANSAC restarts per instance' + _RESTART, read_only=True, imin=1, imax=100)),
-    'solver.ransac_hypotheses': (128, dict(description='RANSAC hypotheses per restart' + _RESTART, read_only=True, imin=1, imax=100_000)),
     'sync.mode': ('exact', dict(description='input synchronisation: exact (ExactTime) or approximate' + _RESTART, read_only=True, choices=('exact', 'approximate'))),
     'sync.queue_size': (10, dict(description='synchroniser queue per input' + _RESTART, read_only=True, imin=1, imax=1000)),
     'sync.slop': (0.01, dict(description='approximate sync: a set fires when max - min stamp < slop (s)' + _RESTART, read_only=True, fmin=0.0, fmax=10.0)),
@@ -196,18 +172,33 @@ PARAMETERS: dict[str, tuple[Any, dict[str, Any]]] = {
 }
 
 
+def _option_descriptor(option: options.Option) -> dict[str, Any]:
+    """Descriptor kwargs of a pipeline option (drisf_ros.options): read-only, with its range."""
+    opts: dict[str, Any] = dict(description=option.help + _RESTART, read_only=True, choices=option.choices)
+    if option.low is not None and isinstance(option.default, int) and not isinstance(option.default, bool):
+        opts.update(imin=int(option.low), imax=int(option.high))
+    elif option.low is not None:
+        opts.update(fmin=float(option.low), fmax=float(option.high))
+    return opts
+
+
+def declared_parameters(profile: str = 'balanced') -> dict[str, tuple[Any, dict[str, Any]]]:
+    """Every parameter the node declares, name -> (default, descriptor kwargs): the pipeline
+    options (drisf_ros.options) with ``profile``'s values as defaults, then the node's own."""
+    values = options.profile_defaults(profile)
+    pipeline = {o.name: (values[o.name], _option_descriptor(o)) for o in options.OPTIONS}
+    return pipeline | NODE_PARAMETERS
+
+
+PARAMETERS = declared_parameters()
+
+
 def _check_value(name: str, value: Any) -> str | None:
     """Reason a parameter value is refused, or None."""
-    choices = {'stereo': STEREO_CHOICES, 'flow': FLOW_CHOICES, 'matches': MATCH_CHOICES, 'instances': INSTANCE_CHOICES,
-               'dtype': ('float32', 'float64'), 'sync.mode': ('exact', 'approximate'), 'solver.kernel': KERNEL_CHOICES}
-    if name in choices and value not in choices[name]:
-        return f"{name} must be one of {', '.join(choices[name])}; got '{value}'"
-    if name == 'device' and not (value == 'auto' or value == 'cpu' or value == 'cuda' or (str(value).startswith('cuda:') and str(value)[5:].isdigit())):
-        return f"device must be auto, cpu, cuda or cuda:N; got '{value}'"
-    if name in ('solver.foreground_weights', 'solver.background_weights'):
-        w = list(value)
-        if len(w) != 3 or not all(math.isfinite(x) and x >= 0 for x in w) or not any(x > 0 for x in w):
-            return f'{name} must be 3 finite non-negative weights [photometric, rigid, flow], not all zero; got {w}'
+    if name in options.BY_NAME:
+        return options.check(name, value)
+    if name == 'sync.mode' and value not in ('exact', 'approximate'):
+        return f"sync.mode must be one of exact, approximate; got '{value}'"
     if name == 'extrinsic.translation':
         t = list(value)
         if len(t) != 3 or not all(math.isfinite(x) for x in t):
@@ -221,25 +212,9 @@ def _check_value(name: str, value: Any) -> str | None:
     return None
 
 
-def _set_torch_threads(n: int) -> None:
-    # Measured on 2 cores: a solve took 0.4 s with 1 intra-op thread beside a spinning executor and
-    # 3-20 s with 2, the OpenMP team fighting the executor thread for the cores.
-    import torch
-
-    if torch.get_num_threads() != n:
-        torch.set_num_threads(n)
-
-
 def _extrinsic(translation: list[float], quaternion: list[float]) -> np.ndarray:
-    q = np.asarray(quaternion, dtype=np.float64)
-    x, y, z, w = q / np.linalg.norm(q)
-    rot = np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
     out = np.eye(4)
-    out[:3, :3] = rot
+    out[:3, :3] = quaternion_to_matrix(quaternion)
     out[:3, 3] = translation
     return out
 
@@ -256,9 +231,17 @@ class DrisfNode(Node):
         super().__init__(node_name, **kwargs)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.add_post_set_parameters_callback(self._after_set_parameters)
-        for name, (default, opts) in PARAMETERS.items():
-            opts = dict(opts)
-            self.declare_parameter(name, default, _descriptor(**opts))
+        # The profile first: it gives the other pipeline parameters their defaults, and a value
+        # set on the command line or in a parameter file overrides those as usual.
+        profile_default, profile_opts = PARAMETERS['profile']
+        profile = self.declare_parameter('profile', profile_default, _descriptor(**profile_opts)).value
+        reason = options.check('profile', profile)
+        if reason is not None:
+            raise ValueError(reason)
+        self.parameter_table = declared_parameters(profile)
+        for name, (default, opts) in self.parameter_table.items():
+            if name != 'profile':
+                self.declare_parameter(name, default, _descriptor(**opts))
         p = self._param
         self._throttle = _Throttle(p('log_throttle'))
         self.counters: dict[str, int] = {}
@@ -266,8 +249,7 @@ class DrisfNode(Node):
         self.last_warning: dict[str, str] = {}
         self.warnings_logged: dict[str, int] = {}
 
-        self.torch_threads = self._param('torch_threads') or max(1, (os.cpu_count() or 2) - 1)
-        _set_torch_threads(self.torch_threads)
+        self.torch_threads = set_torch_threads(self._param('torch_threads'))
         if pipeline is None:
             pipeline = self._build_pipeline()
         self.pipeline = pipeline
@@ -349,36 +331,10 @@ class DrisfNode(Node):
         )
 
     def _build_pipeline(self) -> Any:
-        from drisf_ros.core.solver import SolverConfig
-        from drisf_ros.pipeline import PipelineConfig, SceneFlowPipeline
+        from drisf_ros.pipeline import SceneFlowPipeline
 
-        p = self._param
-        base = SolverConfig()
-        solver = replace(
-            base,
-            foreground_weights=tuple(p('solver.foreground_weights')),
-            background_weights=tuple(p('solver.background_weights')),
-            occlusion_threshold=p('solver.occlusion_threshold'),
-            min_points=p('solver.min_points'),
-            ransac=replace(base.ransac, restarts=p('solver.ransac_restarts'), hypotheses=p('solver.ransac_hypotheses'),
-                           kernel=p('solver.kernel')),
-            gauss_newton=replace(base.gauss_newton, max_iterations=p('solver.max_iterations'), extrapolate=p('solver.extrapolate'),
-                                 continuation=p('solver.continuation') or None, kernel=p('solver.kernel'),
-                                 max_rotation_sigma_deg=p('solver.max_rotation_sigma_deg') or None),
-        )
-        config = PipelineConfig(
-            stereo=p('stereo'),
-            flow=p('flow'),
-            matches=p('matches'),
-            instances=p('instances'),
-            prefer_accuracy=p('prefer_accuracy'),
-            device=p('device'),
-            dtype=p('dtype'),
-            processing_scale=p('processing_scale'),
-            torch_threads=self.torch_threads,
-            solver=solver,
-        )
-        return SceneFlowPipeline(config)
+        values = {o.name: self._param(o.name) for o in options.OPTIONS}
+        return SceneFlowPipeline(options.pipeline_config(values, torch_threads=self.torch_threads))
 
     # --- wiring ----------------------------------------------------------------------------
 
@@ -501,7 +457,7 @@ class DrisfNode(Node):
     # --- worker ----------------------------------------------------------------------------
 
     def _work(self) -> None:
-        _set_torch_threads(self.torch_threads)
+        set_torch_threads(self.torch_threads)
         while not self._stop.is_set():
             if self._reset_requested.is_set():
                 self._reset_requested.clear()

@@ -355,14 +355,3 @@ def test_topic_map_picks_between_two_cameras(tmp_path, tiny_sequence, capsys):
     assert main(base + ['--out', str(tmp_path / 'o3'), '--topic-map', 'left_image']) == 2
     assert 'role=/topic' in capsys.readouterr().err
 
-
-@pytest.mark.parametrize('value, ok', [(0.01, True), (1.0, True), (0.0, False), (-0.01, False), (1.5, False)])
-def test_continuation_option_is_range_checked(value, ok):
-    from drisf_ros.bag.replay import ReplayError, _parser, pipeline_config_from_args
-
-    args = _parser().parse_args(['in.mcap', '--out', 'out', '--continuation', str(value)])
-    if ok:
-        assert pipeline_config_from_args(args).solver.gauss_newton.continuation == value
-    else:
-        with pytest.raises(ReplayError, match=rf'--continuation must be in \(0, 1\]; got {value}'):
-            pipeline_config_from_args(args)

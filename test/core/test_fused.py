@@ -399,10 +399,11 @@ def test_non_finite_and_huge_motions_cannot_crash_the_kernel():
         assert bool(torch.isfinite(got.energy[2])) and torch.allclose(got.energy[2], eager.energy[2], rtol=1e-6)
 
 
-def test_the_node_offers_exactly_the_kernel_settings():
-    """node.py spells the choices out (it imports torch only when it builds the pipeline)."""
-    from drisf_ros.ros.node import KERNEL_CHOICES, _check_value
+def test_the_options_offer_exactly_the_kernel_settings():
+    """drisf_ros.options spells the choices out (reading the options imports no torch)."""
+    from drisf_ros.options import KERNEL_CHOICES
+    from drisf_ros.ros.node import _check_value
 
     assert KERNEL_CHOICES == fused.KERNELS
     assert _check_value('solver.kernel', 'fused') is None
-    assert _check_value('solver.kernel', 'gpu') == "solver.kernel must be one of auto, fused, eager; got 'gpu'"
+    assert _check_value('solver.kernel', 'gpu') == "solver.kernel must be one of 'auto', 'fused', 'eager'; got 'gpu'"

@@ -290,14 +290,3 @@ def test_real_frames_drisf_beats_its_raw_cues(tmp_path: Path) -> None:
     assert s['drisf']['SF-all'] < s['raw']['SF-all'], (s['raw']['SF-all'], s['drisf']['SF-all'], elapsed)
     assert s['drisf']['D2-all'] < s['raw']['D2-all']
 
-
-@pytest.mark.parametrize('value, ok', [(0.01, True), (1.0, True), (0.0, False), (2.0, False)])
-def test_continuation_option_is_range_checked(value, ok):
-    from drisf_ros.eval.cli import build_parser, pipeline_config
-
-    args = build_parser().parse_args(['kitti', 'ROOT', '--out', 'OUT', '--continuation', str(value)])
-    if ok:
-        assert pipeline_config(args).solver.gauss_newton.continuation == value
-    else:
-        with pytest.raises(SystemExit, match=rf'drisf-eval: --continuation must be in \(0, 1\]; got {value}'):
-            pipeline_config(args)
