@@ -23,10 +23,11 @@ import torch
 
 from drisf_ros.core.assign import (AssignConfig, DenseCues, bounding_box, fill_object_disparity, motion_costs, refine_instances,
                                    rigid_agreement, rigid_flow)
-from drisf_ros.core.compose import DenseSceneFlow, dense_scene_flow, keep_raw_cues, warp_disparity
+from drisf_ros.core.compose import DenseSceneFlow, dense_scene_flow, keep_raw_cues
 from drisf_ros.core.gauss_newton import STATIC
 from drisf_ros.core.geometry import StereoCamera, backproject
-from drisf_ros.core.solver import FrameSolution, SolverConfig, solve_frame
+from drisf_ros.core.problem import sample_image
+from drisf_ros.core.solver import FrameSolution, SolverConfig, background_grid, solve_frame
 
 NOT_RIGID = 'not_rigid'
 EGO_INCONSISTENT = 'ego_inconsistent'
@@ -45,6 +46,7 @@ class EgoCheck:
     still_ratio: float = 0.75
     residual_floor: float = 0.05
     min_pixels: int = 500
+    max_pixels: int | None = 20_000  # measured on a regular grid of about this many (None: all)
 
 
 @dataclass(frozen=True)
@@ -61,16 +63,25 @@ class EgoAgreement:
         return self.residual <= check.still_ratio * self.still_residual
 
 
-def ego_agreement(grey0: torch.Tensor, grey1: torch.Tensor, flow_rigid: torch.Tensor, mask: torch.Tensor) -> EgoAgreement:
-    """Photometric agreement of the ``mask`` pixels' rigid flow against no motion (EgoCheck)."""
-    # warp_disparity is the bilinear read of any t1 image at p + F(p) (NaN outside).
-    warped = warp_disparity(grey1, torch.ones_like(mask), flow_rigid)
-    ok = mask & torch.isfinite(warped)
-    n = int(ok.sum())
+def ego_agreement(grey0: torch.Tensor, grey1: torch.Tensor, flow_rigid: torch.Tensor, mask: torch.Tensor,
+                  max_pixels: int | None = None) -> EgoAgreement:
+    """Photometric agreement of the ``mask`` pixels' rigid flow against no motion (EgoCheck),
+    measured on at most about ``max_pixels`` of them (a regular grid; None: all)."""
+    if max_pixels is not None:
+        mask = mask & background_grid(mask, mask, max_pixels)
+    rows, cols = torch.nonzero(mask, as_tuple=True)
+    h, w = mask.shape
+    target = torch.stack([cols.to(flow_rigid.dtype), rows.to(flow_rigid.dtype)], dim=-1) + flow_rigid[rows, cols]
+    inside = torch.isfinite(target).all(-1) & (target[:, 0] >= 0) & (target[:, 0] <= w - 1)
+    inside &= (target[:, 1] >= 0) & (target[:, 1] <= h - 1)
+    n = int(inside.sum())
     if n == 0:
         return EgoAgreement(float('nan'), float('nan'), 0)
-    residual = (warped[ok] - grey0[ok]).abs().median()
-    still = (grey1[ok] - grey0[ok]).abs().median()
+    rows, cols, target = rows[inside], cols[inside], target[inside]
+    warped = sample_image(grey1[None, None].to(flow_rigid.dtype), target)[:, 0]
+    before = grey0[rows, cols].to(warped.dtype)
+    residual = (warped - before).abs().median()
+    still = (grey1[rows, cols].to(warped.dtype) - before).abs().median()
     return EgoAgreement(float(residual), float(still), n)
 
 
@@ -79,8 +90,8 @@ class SceneSolution:
     """The final solution, its dense outputs, the map it was solved on and what the stage did.
 
     ``explained``: per object id, the share of its pixels its rigid flow explains (None where
-    not measured); ``ego``: the ego check's measurement (None when not run); ``raw_objects``: ids whose pixels kept the raw cues; ``timings_ms``: 'refine' (the pixel assignment)
-    and 'resolve' (the second solve, 0 when the masks did not change) of the solve stage's time.
+    not measured); ``ego``: the ego check's measurement (None when not run); ``raw_objects``:
+    ids whose pixels kept the raw cues; ``timings_ms``: 'refine' (the pixel assignment) and 'resolve' (the second solve, 0 when the masks did not change) of the solve stage's time.
     """
 
     solution: FrameSolution
@@ -136,7 +147,7 @@ def solve_scene(
     check = ego_check or EgoCheck()
     bg_index = solution.index_of(0) if 0 in solution.instance_ids else None
     if check.enabled and bg_index is not None and solution.statuses[bg_index].ok:
-        ego = ego_agreement(cues.grey0, cues.grey1, dense.flow_rigid, (instance_map == 0) & dense.valid)
+        ego = ego_agreement(cues.grey0, cues.grey1, dense.flow_rigid, (instance_map == 0) & dense.valid, check.max_pixels)
         if not ego.consistent(check):
             statuses = list(solution.statuses)
             statuses[bg_index] = replace(statuses[bg_index], ok=False, converged=False, reason=EGO_INCONSISTENT)

@@ -6,6 +6,8 @@ is an object. All instances are solved together in one batch.
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass, field
 
 import torch
@@ -36,9 +38,32 @@ class SolverConfig:
     smooth_radius: int = 2
     smooth_tolerance_px: float = 2.0
     min_points: int = 50
+    # The background's points for RANSAC and Gauss-Newton: at most about this many, on a regular
+    # pixel grid (every s-th row and column); None: all. Its motion has six unknowns and the
+    # background hundreds of thousands of pixels, so a uniform subsample gives the same motion
+    # for a fraction of the time; the dense outputs still cover every pixel.
+    background_points: int | None = None
     chunk: int = DEFAULT_CHUNK
     ransac: RansacConfig = field(default_factory=RansacConfig)
     gauss_newton: GaussNewtonConfig = field(default_factory=GaussNewtonConfig)
+
+
+def background_grid(background: torch.Tensor, usable: torch.Tensor, target: int) -> torch.Tensor:
+    """(H, W) bool: every pixel outside ``background``, and of the ``usable`` background pixels
+    those on the coarsest regular grid (every s-th row and column) that keeps >= ``target``."""
+    if target < 1:
+        msg = f'background_points must be >= 1 (or None for all); got {target}'
+        raise ValueError(msg)
+    n = int((background & usable).sum())
+    stride = max(1, int(math.sqrt(n / target)))
+    if stride == 1:
+        return torch.ones_like(background)
+    h, w = background.shape
+    rows = torch.zeros(h, dtype=torch.bool, device=background.device)
+    cols = torch.zeros(w, dtype=torch.bool, device=background.device)
+    rows[::stride] = True
+    cols[::stride] = True
+    return ~background | (rows[:, None] & cols[None, :])
 
 
 def _explained_by_background(problem, gn, weights, bg: int | None, active, config: SolverConfig) -> torch.Tensor:
@@ -131,6 +156,9 @@ def solve_frame(
         present = sorted(int(i) for i in torch.unique(runs).tolist() if int(i) >= 0)
         instance_ids = [0] + [i for i in present if i != 0]
     occluded = occlusion_mask(disparity0.detach(), disparity1.detach(), flow.detach(), config.occlusion_threshold)
+    keep = ~occluded
+    if config.background_points is not None:
+        keep &= background_grid(instance_map == 0, valid0 & keep, config.background_points)
     visible_before = {i: int(((instance_map == i) & valid0).sum()) for i in instance_ids}
     kernel = config.gauss_newton.kernel
     d0 = smooth_disparity(disparity0, valid0, config.smooth_radius, config.smooth_tolerance_px, instance_map, kernel=kernel)
@@ -147,7 +175,7 @@ def solve_frame(
         flow_valid=flow_valid,
         grey0=grey0,
         grey1=grey1,
-        keep=~occluded,
+        keep=keep,
         chunk=config.chunk,
         matches=matches,
     )

@@ -181,7 +181,7 @@ def test_ego_agreement_compares_the_motion_with_standing_still() -> None:
     right = ego_agreement(grey0, grey1, shift, mask)
     assert right.residual == pytest.approx(0.0, abs=1e-6) and right.consistent(EgoCheck())
     still = ego_agreement(grey0, grey1, torch.zeros(40, 60, 2), mask)
-    assert still.residual == pytest.approx(still.still_residual) and still.residual > 0.2
+    assert still.residual == pytest.approx(still.still_residual, abs=1e-5) and still.residual > 0.2
     assert not still.consistent(EgoCheck())
     parked = ego_agreement(grey0, grey0.clone(), torch.zeros(40, 60, 2), mask)  # a car standing still
     assert parked.residual == 0.0 and parked.consistent(EgoCheck())

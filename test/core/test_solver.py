@@ -6,7 +6,7 @@ from dataclasses import replace
 import pytest
 import torch
 
-from drisf_ros.core.solver import SolverConfig
+from drisf_ros.core.solver import SolverConfig, background_grid
 from drisf_ros.synthetic import make_pair
 
 from solver_scenes import motion_errors, pixel_counts, solve_pair
@@ -42,6 +42,31 @@ def test_paper_default_energies_on_rendered_images(scene, kernel):
     for inst in [i for i in sol.instance_ids if counts[i] >= 500]:
         t_err, r_err = errors[inst]
         assert t_err < 0.01 and r_err < 1e-3, (inst, errors[inst], sol.statuses[sol.index_of(inst)])
+
+
+def test_background_grid_keeps_objects_whole_and_a_regular_background_subsample():
+    background = torch.ones(100, 120, dtype=torch.bool)
+    background[40:60, 50:80] = False  # an object
+    grid = background_grid(background, background, 1000)
+    assert bool(grid[~background].all())  # every object pixel stays
+    kept = grid & background
+    assert 1000 <= int(kept.sum()) < 4 * 1000
+    rows = torch.nonzero(kept.any(1)).flatten()
+    assert torch.equal(rows, torch.arange(0, 100, int(rows[1] - rows[0])))  # every s-th row
+    assert bool(background_grid(background, background, 10**9).all())  # fewer than asked: all
+    with pytest.raises(ValueError, match='background_points must be >= 1'):
+        background_grid(background, background, 0)
+
+
+def test_a_background_subsample_recovers_the_same_motions(scene):
+    counts = pixel_counts(scene)
+    assert counts[0] > 8 * 2000
+    full = motion_errors(solve_pair(scene, SolverConfig()), scene)
+    sub_solution = solve_pair(scene, SolverConfig(background_points=2000))
+    sub = motion_errors(sub_solution, scene)
+    assert sub_solution.statuses[0].points < counts[0] / 4  # the background really was subsampled
+    for inst in [i for i in sub_solution.instance_ids if counts[i] >= 500]:
+        assert sub[inst][0] < 0.01 and sub[inst][1] < 1e-3, (inst, sub[inst], full[inst])
 
 
 @pytest.mark.parametrize('kernel', ['eager', 'fused'])
