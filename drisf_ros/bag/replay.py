@@ -64,7 +64,7 @@ from typing import Any
 
 import numpy as np
 
-from drisf_ros import options
+from drisf_ros import options as pipeline_options  # (replay() has a parameter named options)
 from drisf_ros.ros.assembler import INPUT_NAMES, AssemblerConfig, Dropped, InputAssembler
 from drisf_ros.ros.config import StreamConfig, Topics
 from drisf_ros.ros.outputs import ERROR, WARN, diagnostic_status
@@ -240,6 +240,9 @@ class ReplaySummary:
     largest_message: int = 0
     wall_s: float = 0.0
     process_s: float = 0.0
+    # From the first message read to the last output written (model loading and bag opening excluded).
+    stream_s: float = 0.0
+    first_read_at: float | None = field(default=None, repr=False)  # time.perf_counter() then
     providers: dict[str, str] = field(default_factory=dict)
     counters: dict[str, int] = field(default_factory=dict)
     truncated: str | None = None
@@ -259,7 +262,8 @@ class ReplaySummary:
 
     @property
     def pairs_per_s(self) -> float:
-        return self.pairs / self.process_s if self.process_s > 0 else 0.0
+        """Processed pairs per second of ``stream_s`` (first message read to last output written)."""
+        return self.pairs / self.stream_s if self.stream_s > 0 else 0.0
 
     def to_json(self) -> dict[str, Any]:
         def rec(r: SetRecord) -> dict[str, Any]:
@@ -279,6 +283,7 @@ class ReplaySummary:
             'largest_message_bytes': self.largest_message,
             'wall_s': self.wall_s,
             'process_s': self.process_s,
+            'stream_s': self.stream_s,
             'pairs_per_s': self.pairs_per_s,
             'mean_timings_ms': _mean_timings(self.records),
             'providers': self.providers,
@@ -310,7 +315,8 @@ class ReplaySummary:
                      f'largest {self.largest_message / 1e6:.2f} MB')
         timing = _mean_timings(self.records)
         if self.pairs:
-            lines.append(f'  speed: {self.pairs_per_s:.2f} pairs/s ({self.process_s:.1f} s processing, {self.wall_s:.1f} s in all); '
+            lines.append(f'  speed: {self.pairs_per_s:.2f} pairs/s ({self.stream_s:.1f} s from the first message read to the last '
+                         f'output written, {self.process_s:.1f} s of it processing, {self.wall_s:.1f} s in all); '
                          'mean ms: ' + ', '.join(f'{k} {v:.0f}' for k, v in timing.items()))
         if self.drift is not None:
             d = self.drift
@@ -467,7 +473,7 @@ def replay(input_path: str | Path, output_path: str | Path, *, pipeline_config: 
     ``pipeline``: an existing SceneFlowPipeline (else one is built from ``pipeline_config``).
     Raises ReplayError when it cannot start; per-set problems become error records.
     """
-    from drisf_ros.pipeline import PipelineConfig, SceneFlowPipeline
+    from drisf_ros.pipeline import SceneFlowPipeline
 
     options = options or ReplayOptions()
     stream_config = stream_config or StreamConfig()
@@ -501,7 +507,7 @@ def replay(input_path: str | Path, output_path: str | Path, *, pipeline_config: 
         if reader.recovered:
             log(f'drisf-replay: {input_path}: {reader.recovered}')
         if pipeline is None:
-            cfg = pipeline_config or PipelineConfig()
+            cfg = pipeline_config or pipeline_options.pipeline_config(pipeline_options.resolve({}))  # the default profile
             if roles.instances and cfg.instances == 'proposals':
                 cfg = dataclasses.replace(cfg, instances='external')
             try:
@@ -519,6 +525,8 @@ def replay(input_path: str | Path, output_path: str | Path, *, pipeline_config: 
             _run(reader, writer, roles, pipeline, stream_config, options, summary, log)
         finally:
             writer.close()
+            if summary.first_read_at is not None:
+                summary.stream_s = time.perf_counter() - summary.first_read_at
             summary.written = dict(writer.counts)
             summary.largest_message = writer.largest_message
     finally:
@@ -624,6 +632,8 @@ def _run(reader: BagReader, writer: BagWriter, roles: TopicRoles, pipeline: Any,
 
     try:
         for m in reader.messages(wanted):
+            if summary.first_read_at is None:
+                summary.first_read_at = time.perf_counter()
             summary.messages_read += 1
             try:
                 msg = reader.deserialize(m)
@@ -679,13 +689,13 @@ def _run(reader: BagReader, writer: BagWriter, roles: TopicRoles, pipeline: Any,
 def add_pipeline_arguments(ap: argparse.ArgumentParser) -> None:
     """The pipeline options shared by drisf-replay and drisf-demo."""
     g = ap.add_argument_group('pipeline (drisf_ros.options: the node parameters as --flags)')
-    options.add_arguments(g)
+    pipeline_options.add_arguments(g)
 
 
 def pipeline_config_from_args(args: argparse.Namespace) -> Any:
     """The PipelineConfig the pipeline flags ask for (profile, then explicit flags, over the defaults)."""
     try:
-        return options.pipeline_config(options.resolve(options.given_values(args)))
+        return pipeline_options.pipeline_config(pipeline_options.resolve(pipeline_options.given_values(args)))
     except ValueError as err:
         raise ReplayError(str(err)) from err
 

@@ -57,6 +57,7 @@ def add_parsers(sub: Any) -> None:
     sp.add_argument('--duration', type=float, default=45.0, help='seconds of input per run')
     sp.add_argument('--runs', type=int, default=5)
     sp.add_argument('--playback', choices=('pingpong', 'loop'), default='pingpong')
+    sp.add_argument('--profile', choices=('fast', 'balanced', 'accurate'), default=None, help='the node profile (default: its default)')
     sp.add_argument('--param', action='append', default=[], metavar='NAME:=VALUE', help='node parameter (repeatable)')
     sp.add_argument('--settle', type=float, default=15.0, help='seconds to wait for the newest set to be paired')
     sp.add_argument('--out', type=Path, default=None, help='folder for live.json and the node logs')
@@ -296,6 +297,8 @@ def run(args: argparse.Namespace) -> int:
         print(f'drisf-bench live: the odometry sequence {seq_dir} is not there (the shared data)', file=sys.stderr)
         return 1
     seq = load_sequence(seq_dir)
+    if args.profile:
+        args.param = [f'profile:={args.profile}', *args.param]
     out = args.out or Path('out/bench_live')
     out.mkdir(parents=True, exist_ok=True)
     print(f'input: {seq_dir} ({len(seq)} frames) at {args.rate} Hz for {args.duration} s, {args.playback}; node params: '

@@ -53,6 +53,7 @@ def add_parsers(sub: Any) -> None:
     sp.add_argument('--stereo', default='sgbm', help="stereo provider (sgbm = the fast CPU path; 'auto' = psmnet on CUDA)")
     sp.add_argument('--instances', default='proposals', help='instance provider (default: the node default)')
     sp.add_argument('--device', default='auto')
+    sp.add_argument('--profile', choices=('fast', 'balanced', 'accurate'), default=None, help='the node profile (default: its default)')
     sp.add_argument('--param', action='append', default=[], metavar='NAME:=VALUE', help='extra node parameter (repeatable)')
     sp.add_argument('--json', type=Path, default=None, help='also write the records here')
 
@@ -226,6 +227,8 @@ def run(args: argparse.Namespace) -> int:
     print(f'input: {len(frames)} sets of {source}, stamps {1 / args.rate:.3f} s apart, {how}; '
           f'load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs', flush=True)
     extra = dict(_parse_param(p) for p in args.param)
+    if args.profile:
+        extra = {'profile': args.profile, **extra}
     records = []
     for scale in args.scales:
         rec = bench_node(frames, scale=scale, rate=args.rate, stereo=args.stereo, instances=args.instances,

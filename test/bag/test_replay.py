@@ -221,6 +221,10 @@ def test_input_formats_replay_alike(tmp_path, tiny_sequence, reference, storage,
     summary = replay(src, tmp_path / 'out', pipeline_config=_config(instances='none'),
                      options=ReplayOptions(progress=False), log=_quiet)
     assert summary.pairs == 2 and not summary.errors
+    # pairs/s over the stream (first message read to last output written), not the processing alone.
+    assert 0 < summary.process_s < summary.stream_s < summary.wall_s
+    assert summary.pairs_per_s == pytest.approx(summary.pairs / summary.stream_s)
+    assert summary.to_json()['pairs_per_s'] == summary.pairs_per_s
     got = _read(tmp_path / 'out')
     assert sorted(got) == sorted(reference)
     if compressed == 'jpeg':  # lossy: same topics and stamps, other pixels
