@@ -100,11 +100,36 @@ def _gt_subset(gt: dict[str, Valued], keys: Sequence[str]) -> dict[str, Valued]:
     return {k: gt[k] for k in keys if k in gt}
 
 
-def bench_stereo(name: str, frames: Sequence[CueFrame], device: str, repeats: int, log=None) -> dict[str, Any]:
+def provider_spec(spec: str) -> tuple[str, dict[str, Any]]:
+    """'dis:preset=fast,fb_check=false' -> ('dis', {'preset': 'fast', 'fb_check': False}): a
+    provider and its constructor options (ints, floats, true/false and words)."""
+    name, _, rest = spec.partition(':')
+    options: dict[str, Any] = {}
+    for item in filter(None, rest.split(',')):
+        key, sep, raw = item.partition('=')
+        if not sep or not key:
+            msg = f"provider options are key=value pairs after ':', e.g. dis:preset=fast; got {item!r} in {spec!r}"
+            raise ValueError(msg)
+        value: Any = raw
+        if raw in ('true', 'false'):
+            value = raw == 'true'
+        else:
+            for cast in (int, float):
+                try:
+                    value = cast(raw)
+                    break
+                except ValueError:
+                    pass
+        options[key] = value
+    return name, options
+
+
+def bench_stereo(spec: str, frames: Sequence[CueFrame], device: str, repeats: int, log=None) -> dict[str, Any]:
     from drisf_ros.cues import registry
     from drisf_ros.eval.metrics import SceneFlowEstimate, SceneFlowScores
 
-    provider = registry.make_stereo(name, device=None if name in CPU_ONLY else device)
+    name, options = provider_spec(spec)
+    provider = registry.make_stereo(name, device=None if name in CPU_ONLY else device, **options)
     scores = SceneFlowScores()
     times: list[float] = []
     reps = 1 if name in SLOW else repeats
@@ -118,17 +143,18 @@ def bench_stereo(name: str, frames: Sequence[CueFrame], device: str, repeats: in
             if log:
                 log(f'stereo {name} {device} {f.dataset} {f.frame_id}: {statistics.median(t):.0f} ms')
     s = scores.summary() if scores.frames else {}
-    return {'kind': 'stereo', 'provider': name, 'dataset': frames[0].dataset, 'device': device, 'frames': len(frames),
+    return {'kind': 'stereo', 'provider': spec, 'dataset': frames[0].dataset, 'device': device, 'frames': len(frames),
             'D1-all': s.get('D1-all'), 'est/D1-all': s.get('est/D1-all'), 'noc/D1-all': s.get('noc/D1-all'),
             'density': s.get('density/D1'), 'EPE': s.get('EPE/D1'), 'est/EPE': s.get('est/EPE/D1'),
             'ms': statistics.median(times), 'runs': len(times)}
 
 
-def bench_flow(name: str, frames: Sequence[CueFrame], device: str, repeats: int, log=None) -> dict[str, Any]:
+def bench_flow(spec: str, frames: Sequence[CueFrame], device: str, repeats: int, log=None) -> dict[str, Any]:
     from drisf_ros.cues import registry
     from drisf_ros.eval.metrics import SceneFlowEstimate, SceneFlowScores
 
-    provider = registry.make_flow(name, device=None if name in CPU_ONLY else device)
+    name, options = provider_spec(spec)
+    provider = registry.make_flow(name, device=None if name in CPU_ONLY else device, **options)
     scores, dense = SceneFlowScores(), SceneFlowScores()
     times: list[float] = []
     reps = 1 if name in SLOW else repeats
@@ -144,7 +170,7 @@ def bench_flow(name: str, frames: Sequence[CueFrame], device: str, repeats: int,
                 log(f'flow {name} {device} {f.dataset} {f.frame_id}: {statistics.median(t):.0f} ms')
     s = scores.summary() if scores.frames else {}
     d = dense.summary() if dense.frames else {}
-    return {'kind': 'flow', 'provider': name, 'dataset': frames[0].dataset, 'device': device, 'frames': len(frames),
+    return {'kind': 'flow', 'provider': spec, 'dataset': frames[0].dataset, 'device': device, 'frames': len(frames),
             'Fl-all': s.get('Fl-all'), 'est/Fl-all': s.get('est/Fl-all'), 'noc/Fl-all': s.get('noc/Fl-all'),
             'dense/Fl-all': d.get('Fl-all'), 'density': s.get('density/Fl'), 'EPE': s.get('EPE/Fl'),
             'est/EPE': s.get('est/EPE/Fl'), 'dense/EPE': d.get('EPE/Fl'), 'ms': statistics.median(times), 'runs': len(times)}
@@ -211,7 +237,7 @@ def bench_cues(frames_by_dataset: dict[str, list[CueFrame]], *, stereo: Sequence
     jobs = [('stereo', n, bench_stereo) for n in stereo] + [('flow', n, bench_flow) for n in flow] \
         + [('matches', n, bench_matches) for n in matches if n != 'none']
     for kind, name, fn in jobs:
-        for device in (['cpu'] if name in CPU_ONLY else devices):
+        for device in (['cpu'] if provider_spec(name)[0] in CPU_ONLY else devices):
             for dataset, frames in frames_by_dataset.items():
                 if not frames:
                     continue
@@ -231,21 +257,21 @@ def _f(v: Any, digits: int = 2) -> str:
 
 def format_table(records: Sequence[dict[str, Any]]) -> str:
     """A plain-text table of the records."""
-    head = f"{'kind':<8} {'provider':<8} {'dataset':<9} {'device':<6} {'outl. %':>8} {'est/ %':>7} {'EPE px':>7} {'density':>7} {'ms':>9}  extra"
+    head = f"{'kind':<8} {'provider':<28} {'dataset':<9} {'device':<6} {'outl. %':>8} {'est/ %':>7} {'EPE px':>7} {'density':>7} {'ms':>9}  extra"
     lines = [head, '-' * len(head)]
     for r in records:
         if 'unavailable' in r:
-            lines.append(f"{r['kind']:<8} {r['provider']:<8} {r['dataset']:<9} {r['device']:<6} unavailable: {r['unavailable']}")
+            lines.append(f"{r['kind']:<8} {r['provider']:<28} {r['dataset']:<9} {r['device']:<6} unavailable: {r['unavailable']}")
             continue
         if r['kind'] == 'matches':
-            lines.append(f"{r['kind']:<8} {r['provider']:<8} {r['dataset']:<9} {r['device']:<6} {_f(r['outliers']):>8} {'':>7} "
+            lines.append(f"{r['kind']:<8} {r['provider']:<28} {r['dataset']:<9} {r['device']:<6} {_f(r['outliers']):>8} {'':>7} "
                          f"{_f(r['EPE']):>7} {'':>7} {_f(r['ms'], 1):>9}  {r['matches']:.0f} matches, {r['with_gt']} with GT, median EPE {_f(r['median_EPE'])}")
             continue
         key = 'D1-all' if r['kind'] == 'stereo' else 'Fl-all'
         extra = f"noc {_f(r.get('noc/' + key))}"
         if r['kind'] == 'flow':
             extra += f", dense {_f(r.get('dense/Fl-all'))} % / {_f(r.get('dense/EPE'))} px"
-        lines.append(f"{r['kind']:<8} {r['provider']:<8} {r['dataset']:<9} {r['device']:<6} {_f(r.get(key)):>8} "
+        lines.append(f"{r['kind']:<8} {r['provider']:<28} {r['dataset']:<9} {r['device']:<6} {_f(r.get(key)):>8} "
                      f"{_f(r.get('est/' + key)):>7} {_f(r.get('EPE')):>7} {_f(r.get('density'), 1):>7} {_f(r['ms'], 1):>9}  {extra}")
     return '\n'.join(lines)
 
@@ -266,8 +292,8 @@ def add_parsers(sub) -> None:
     p.add_argument('--synthetic', type=int, default=2, help='number of synthetic pairs (0: none)')
     p.add_argument('--size', type=_size, default=(1242, 375), help='synthetic image size WxH (default KITTI 1242x375)')
     p.add_argument('--seed', type=int, default=0)
-    p.add_argument('--stereo', nargs='*', default=['psmnet', 'sgbm'])
-    p.add_argument('--flow', nargs='*', default=['dis'])
+    p.add_argument('--stereo', nargs='*', default=['psmnet', 'sgbm'], help="providers, each optionally with options: sgbm:block_size=3,mode=hh")
+    p.add_argument('--flow', nargs='*', default=['dis'], help='providers, each optionally with options: dis:preset=fast')
     p.add_argument('--matches', nargs='*', default=['sift'])
     p.add_argument('--device', nargs='+', default=None, help='cpu and/or cuda for learned providers (default: cpu, plus cuda when present)')
     p.add_argument('--repeats', type=int, default=3, help='timed runs per frame of the fast providers (median reported)')
