@@ -68,6 +68,7 @@ OPTIONS: tuple[Option, ...] = (
     Option('dtype', 'float32', 'solver precision', choices=('float32', 'float64')),
     Option('processing_scale', 1.0, 'resize the images by this factor before processing (CPU-only vehicles: 0.5)',
            low=0.05, high=1.0, aliases=('--scale',)),
+    Option('stereo_lr_check', True, "SGBM's left-right consistency check (off: ~40 % faster, slightly more outliers)"),
     Option('flow_preset', '', "DIS preset: ultrafast, fast or medium ('' = the provider's default, medium)",
            choices=('', 'ultrafast', 'fast', 'medium')),
     Option('solver.max_iterations', 50, 'Gauss-Newton steps per instance', low=1, high=1000,
@@ -93,7 +94,7 @@ BY_NAME = {o.name: o for o in OPTIONS}
 # What each profile changes from the defaults (docs/results.md, "Profiles", has the measurements).
 PROFILES: dict[str, dict[str, Any]] = {
     'balanced': {'solver.background_points': 20_000},
-    'fast': {'stereo': 'sgbm', 'flow': 'dis', 'flow_preset': 'fast', 'solver.background_points': 10_000,
+    'fast': {'stereo': 'sgbm', 'stereo_lr_check': False, 'flow': 'dis', 'flow_preset': 'fast', 'solver.background_points': 10_000,
              'solver.max_iterations': 20, 'solver.ransac_restarts': 2},
     'accurate': {'prefer_accuracy': True, 'flow': 'raft'},
 }
@@ -164,10 +165,12 @@ def pipeline_config(values: Mapping[str, Any], *, torch_threads: int | None = No
                              kernel=v['solver.kernel'], max_rotation_sigma_deg=float(v['solver.max_rotation_sigma_deg']) or None),
     )
     flow_options = {'preset': v['flow_preset']} if v['flow_preset'] and v['flow'] in ('dis', 'auto') else {}
+    stereo_options = {'lr_check': False} if v['stereo'] == 'sgbm' and not v['stereo_lr_check'] else {}
     return PipelineConfig(
         stereo=v['stereo'], flow=v['flow'], matches=v['matches'], instances=v['instances'],
         prefer_accuracy=bool(v['prefer_accuracy']), device=v['device'], dtype=v['dtype'],
-        processing_scale=float(v['processing_scale']), flow_options=flow_options, torch_threads=torch_threads, solver=solver,
+        processing_scale=float(v['processing_scale']), stereo_options=stereo_options, flow_options=flow_options,
+        torch_threads=torch_threads, solver=solver,
     )
 
 
