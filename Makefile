@@ -2,11 +2,15 @@
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+# The interface packages (interfaces/: tf2_msgs, drisf_msgs) built into the venv's prefix; rebuilt
+# when a definition changes or the venv is set up anew.
+IFACE_STAMP := $(VENV)/.interfaces
+IFACE_SOURCES := $(wildcard interfaces/*/msg/*.msg interfaces/*/package.xml interfaces/*/CMakeLists.txt interfaces/cmake/*.cmake) interfaces/build.sh
 PYTHON ?= python3
 
 .PHONY: setup demo test bench clean
 
-setup: $(STAMP)
+setup: $(STAMP) $(IFACE_STAMP)
 
 $(STAMP): Makefile requirements.txt setup.py setup.cfg package.xml
 	$(PYTHON) -m venv $(VENV)
@@ -18,6 +22,10 @@ $(STAMP): Makefile requirements.txt setup.py setup.cfg package.xml
 	# Build the solver's compiled energy kernel now (a missing compiler only warns: eager torch then).
 	$(PY) -c "import torch; from drisf_ros.core import fused; fused.available('auto', torch.float32, torch.device('cpu')); fused.available('auto', torch.float64, torch.device('cpu'))"
 	touch $(STAMP)
+
+$(IFACE_STAMP): $(STAMP) $(IFACE_SOURCES)
+	interfaces/build.sh $(VENV) build/interfaces
+	touch $(IFACE_STAMP)
 
 demo: setup
 	$(VENV)/bin/drisf-demo --out out/demo
