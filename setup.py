@@ -8,7 +8,7 @@ setup(
     packages=find_packages(include=['drisf_ros', 'drisf_ros.*', 'msg_adapters', 'msg_adapters.*', 'bags']),
     package_data={
         'drisf_ros': ['config/*', 'core/*.c', 'py.typed'],
-        'msg_adapters': ['py.typed'],
+        'msg_adapters': ['py.typed', 'msg/*/*.msg'],
         'bags': ['README.md', 'sample/*', 'sample_gt/*.json', 'sample_gt/*.txt', 'sample_gt/*/*.png'],
     },
     data_files=[

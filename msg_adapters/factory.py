@@ -64,7 +64,7 @@ _DTYPE_RE = re.compile(r'np\.dtype\[np\.(\w+)\]')
 
 def resolve(types: MsgTypes, name: str) -> type:
     """The class for ``name`` in ``types`` (see module docstring), or MessageTypeError."""
-    mapping = getattr(types, 'types', types)
+    mapping: Any = getattr(types, 'types', types)
     try:
         return mapping[name]
     except MessageTypeError:

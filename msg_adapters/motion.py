@@ -26,6 +26,7 @@ import torch
 from drisf_ros.core.geometry import matrix_to_pose, pose_to_matrix
 from msg_adapters.errors import MotionError
 from msg_adapters.factory import RCLPY_TYPES, MsgTypes, new, resolve
+from msg_adapters.rigid import RIGID_TOL, check_covariance
 from msg_adapters.stamps import make_duration, stamp_to_ns
 
 __all__ = [
@@ -49,11 +50,6 @@ __all__ = [
     'read_multi_dof_trajectory',
 ]
 
-# Tolerance on |R^T R - I| and on the bottom row of an input transform.
-_RIGID_TOL = 1e-3
-# Relative asymmetry tolerated in an input covariance (it is symmetrised on output).
-_SYMMETRY_RTOL = 1e-6
-
 
 def _np(x: Any) -> np.ndarray:
     if isinstance(x, torch.Tensor):
@@ -75,7 +71,7 @@ def _check_transforms(transforms: Any, what: str) -> np.ndarray:
     err_rot = np.abs(rot.transpose(0, 2, 1) @ rot - np.eye(3)).max(initial=0.0)
     err_row = np.abs(batch[:, 3] - np.array([0.0, 0.0, 0.0, 1.0])).max(initial=0.0)
     det_ok = (np.linalg.det(rot) > 0).all() if len(batch) else True
-    if err_rot > _RIGID_TOL or err_row > _RIGID_TOL or not det_ok:
+    if err_rot > RIGID_TOL or err_row > RIGID_TOL or not det_ok:
         msg = f'{what} is not rigid: max |R^T R - I| = {err_rot:.3g}, max |bottom row - [0 0 0 1]| = {err_row:.3g}, det(R) > 0: {det_ok}'
         raise MotionError(msg)
     return batch
@@ -99,21 +95,7 @@ def _check_covariance(cov: Any, what: str) -> np.ndarray:
     """(6, 6) or (36,) -> (36,) float64 row-major, symmetrised; None -> zeros (unknown)."""
     if cov is None:
         return np.zeros(36)
-    c = _np(cov)
-    if c.shape == (36,):
-        c = c.reshape(6, 6)
-    if c.shape != (6, 6):
-        msg = f'{what} must be (6, 6) in the order x y z rotx roty rotz; got shape {c.shape}'
-        raise MotionError(msg)
-    if not np.isfinite(c).all():
-        msg = f'{what} holds NaN or inf; inflate it or withhold the output instead'
-        raise MotionError(msg)
-    scale = max(float(np.abs(c).max()), 1e-300)
-    asym = float(np.abs(c - c.T).max())
-    if asym > _SYMMETRY_RTOL * scale or (np.diag(c) < 0).any():
-        msg = f'{what} must be symmetric with a non-negative diagonal; got asymmetry {asym:.3g}, diagonal {np.diag(c).tolist()}'
-        raise MotionError(msg)
-    return ((c + c.T) / 2).reshape(-1)
+    return check_covariance(_np(cov), what, 'inflate it or withhold the output instead').reshape(-1)
 
 
 def _pose7(transforms: np.ndarray) -> np.ndarray:
