@@ -9,9 +9,9 @@ from pathlib import Path
 
 import pytest
 
+from drisf_ros import options
 from drisf_ros.eval import run
 from drisf_ros.paths import shared_data
-from drisf_ros.pipeline import PipelineConfig
 
 SF15 = shared_data() / 'kitti_sf15'
 needs_frames = pytest.mark.skipif(not (SF15 / 'training' / 'obj_map').is_dir(),
@@ -32,8 +32,9 @@ RAW_PINS = {  # the raw cues' table of the moving-objects issue (DIS flow, D2 = 
 
 
 def _run(stereo: str, out: Path) -> dict:
-    return run.run_kitti(SF15, out, PipelineConfig(stereo=stereo, instances='proposals', prefer_accuracy=True),
-                         pictures=False, progress=False)
+    # The product's default (the balanced profile, as drisf-eval and the README use it).
+    config = options.pipeline_config(options.resolve({'stereo': stereo, 'instances': 'proposals', 'prefer_accuracy': True}))
+    return run.run_kitti(SF15, out, config, pictures=False, progress=False)
 
 
 def _check_pins(summary: dict, stereo: str) -> None:

@@ -261,12 +261,15 @@ def test_approximate_sync_and_sim_time():
                 msgs[3].header = make_header(sec_to_ns(stamp + 0.004), 'left_camera_optical')
                 h.publish(tuple(msgs))
                 assert h.wait_sets(k + 1, 10.0)
-            # A right image 30 ms off (beyond the slop) never pairs.
+            # A right image 30 ms off (beyond the slop) never pairs: the set after it (20.3, in
+            # slop) proves the node had received it, and pairs with 20.1 directly.
             msgs = list(image_msgs(tiny_frame(20.2), sec_to_ns(20.2), encoding='mono8'))
             msgs[1].header = make_header(sec_to_ns(20.23), 'left_camera_optical')
             h.publish(tuple(msgs))
-            assert h.spin_until(lambda: len(h.received['odom']) == 1, 5.0)
-            assert pipe.calls == [(20.0, 20.1)]
+            h.publish(image_msgs(tiny_frame(20.3), sec_to_ns(20.3), encoding='mono8'))
+            assert h.wait_sets(3, 10.0)
+            assert pipe.calls == [(20.0, 20.1), (20.1, 20.3)]
+            assert h.spin_until(lambda: len(h.received['odom']) == 2, 5.0)
             odom = read_odometry(h.received['odom'][0])
             assert odom.stamp_ns == sec_to_ns(20.1)  # the left stamp
             assert header_stamp_ns(h.diagnostics[-1]) == sec_to_ns(4242.5)
