@@ -134,13 +134,56 @@ def _status_values(status: Any) -> dict[str, str]:
     return {kv.key: kv.value for kv in status.values}
 
 
+def _outcome(statuses: list[dict[str, str]], received: list[tuple[float, Any]], final: dict[str, str],
+             frame_of: Any, publish_wall: dict[int, float], gt_poses: np.ndarray) -> dict[str, Any]:
+    """What a run's pair statuses, odometry and last node status say (the module docstring's list)."""
+    from drisf_ros.core.odometry import OPTICAL_TO_BODY
+    from msg_adapters.stamps import ns_to_sec
+
+    processed = [s for s in statuses if 'dt' in s]
+    resets: dict[str, int] = {}
+    for s in statuses:
+        if 'reason' in s:
+            resets[s['reason']] = resets.get(s['reason'], 0) + 1
+    ego_failures: dict[str, int] = {}
+    for s in processed:
+        if s.get('ego_ok') != 'True':
+            ego_failures[s.get('ego_reason', '?')] = ego_failures.get(s.get('ego_reason', '?'), 0) + 1
+    # Each odometry message's own pair (its status: stamp0, dt) against the frames it spans.
+    by_stamp1 = {int(round(float(s['stamp1']) * 1e6)): s for s in processed}  # by microsecond
+    motions, frame_pairs = [], []
+    for _, o in received:
+        s = by_stamp1.get(int(round(o.stamp_ns / 1e3)))
+        if s is None:
+            continue
+        k0, k1 = frame_of(float(s['stamp0'])), frame_of(ns_to_sec(o.stamp_ns))
+        if k0 is not None and k1 is not None:
+            motions.append(motion_from_twist(o.twist, float(s['dt'])))
+            frame_pairs.append((k0, k1))
+    errors = pair_errors(motions, frame_pairs, gt_poses, OPTICAL_TO_BODY)
+    latencies = [(t - publish_wall[o.stamp_ns]) * 1e3 for t, o in received if o.stamp_ns in publish_wall]
+    return {
+        'sets_received': int(final.get('sets_received', -1)),
+        'pairs_processed': len(processed),
+        'odometry_messages': len(received),
+        'queue_dropped': int(final.get('queue_dropped', -1)),
+        'skipped_sets': _quantiles([float(s.get('skipped_sets', 0)) for s in processed]),
+        'resets': resets,
+        'ego_failures': ego_failures,
+        'odometry_gaps': int(final.get('odometry_gaps', -1)),
+        'odometry_for_every_processed_set': len(received) == len(processed) and not ego_failures,
+        'error_translation_m': _quantiles([e[0] for e in errors]),
+        'error_rotation_deg': _quantiles([e[1] for e in errors]),
+        'latency_ms': _quantiles(latencies),
+    }
+
+
 def live_run(seq: Any, *, rate: float, duration: float, playback: str, params: list[str], settle: float,
              log_path: Path, domain: int) -> dict[str, Any]:
     """One run (module docstring); returns its record."""
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
 
-    from drisf_ros.core.odometry import OPTICAL_TO_BODY
     from drisf_ros.eval.odometry import read_image
     from msg_adapters.camera_info import camera_info_msgs_from_stereo
     from msg_adapters.factory import RCLPY_TYPES
@@ -233,45 +276,9 @@ def live_run(seq: Any, *, rate: float, duration: float, playback: str, params: l
         statuses = [_status_values(s) | {'_message': s.message} for s in pair_statuses]
         received = [(t, read_odometry(m)) for t, m in odoms]
         final = _status_values(node_statuses[-1]) if node_statuses else {}
-    processed = [s for s in statuses if 'dt' in s]
-    resets: dict[str, int] = {}
-    for s in statuses:
-        if 'reason' in s:
-            resets[s['reason']] = resets.get(s['reason'], 0) + 1
-    ego_failures: dict[str, int] = {}
-    for s in processed:
-        if s.get('ego_ok') != 'True':
-            ego_failures[s.get('ego_reason', '?')] = ego_failures.get(s.get('ego_reason', '?'), 0) + 1
-    # Each odometry message's own pair (its status: stamp0, dt) against the frames it spans.
-    by_stamp1 = {int(round(float(s['stamp1']) * 1e6)): s for s in processed}  # by microsecond
-    motions, frame_pairs = [], []
-    for _, o in received:
-        s = by_stamp1.get(int(round(o.stamp_ns / 1e3)))
-        if s is None:
-            continue
-        k0, k1 = frame_of(float(s['stamp0'])), frame_of(ns_to_sec(o.stamp_ns))
-        if k0 is not None and k1 is not None:
-            motions.append(motion_from_twist(o.twist, float(s['dt'])))
-            frame_pairs.append((k0, k1))
-    errors = pair_errors(motions, frame_pairs, seq.poses, OPTICAL_TO_BODY)
-    latencies = [(t - publish_wall[o.stamp_ns]) * 1e3 for t, o in received if o.stamp_ns in publish_wall]
-    record.update({
-        'sets_received': int(final.get('sets_received', -1)),
-        'pairs_processed': len(processed),
-        'odometry_messages': len(received),
-        'queue_dropped': int(final.get('queue_dropped', -1)),
-        'skipped_sets': _quantiles([float(s.get('skipped_sets', 0)) for s in processed]),
-        'resets': resets,
-        'ego_failures': ego_failures,
-        'odometry_gaps': int(final.get('odometry_gaps', -1)),
-        'odometry_for_every_processed_set': len(received) == len(processed) and not ego_failures,
-        'newest_paired_s': newest_paired,
-        'error_translation_m': _quantiles([e[0] for e in errors]),
-        'error_rotation_deg': _quantiles([e[1] for e in errors]),
-        'latency_ms': _quantiles(latencies),
-        'exit_code': proc.returncode,
-    })
-    record['passes'] = bool(not resets and record['odometry_for_every_processed_set'] and newest_paired is not None)
+    record.update(_outcome(statuses, received, final, frame_of, publish_wall, seq.poses))
+    record.update(newest_paired_s=newest_paired, exit_code=proc.returncode)
+    record['passes'] = bool(not record['resets'] and record['odometry_for_every_processed_set'] and newest_paired is not None)
     return record
 
 

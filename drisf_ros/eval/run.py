@@ -81,6 +81,69 @@ __all__ = [  # the names other code and tests have imported from here, wherever 
 ]
 
 
+def _frame_record(item: EvalItem, result: Any, est: dict[str, Any], scores: dict[str, SceneFlowScores],
+                  on_result: Callable[[EvalItem, Any], dict[str, Any] | None] | None) -> dict[str, Any]:
+    """One frame's record for frames.json: scores (added to the pooled ``scores`` too), timings,
+    ego and objects, instance quality, and what ``on_result`` adds."""
+    shape = item.frame0.left.shape[:2]
+    rec: dict[str, Any] = {'frame_id': item.frame_id}
+    if item.gt:
+        for m in METHODS:
+            scores[m].add(est[m], item.gt, item.obj_map)
+            rec[m] = with_density(frame_scores(est[m], item.gt, item.obj_map))
+    rec['timings_ms'] = {k: float(v) for k, v in result.timings_ms.items()}
+    rec['ego_ok'] = bool(result.ego.ok)
+    rec['ego_motion'] = np.asarray(result.ego.motion).tolist()
+    rec['objects'] = [{'id': int(o.instance_id), 'ok': bool(o.ok), 'pixels': int(o.pixels),
+                       'speed_m_s': float(np.linalg.norm(o.linear)) if o.ok else None,
+                       'reason': o.status.reason} for o in result.objects]
+    rec['instances'] = int(len([i for i in np.unique(result.instances) if i > 0]))
+    if item.objects_gt is not None:
+        kept = getattr(result, 'raw_kept', None)
+        kept = None if kept is None else resample_labels(np.asarray(kept, np.uint8), shape) > 0
+        rec['instance_quality'] = instance_quality(item.objects_gt, resample_labels(result.instances, shape), kept)
+    if on_result is not None:
+        extra = on_result(item, result)
+        if extra is not None:
+            rec['extra'] = extra
+    return rec
+
+
+def _summary(dataset: str, source: str, frames: list[dict[str, Any]], scores: dict[str, SceneFlowScores], cfg: dict[str, Any],
+             missing: dict[str, list[str]], frames_without_gt: list[str], frames_without_obj: list[str],
+             quality: list[dict[str, Any]]) -> dict[str, Any]:
+    """summary.json's content: pooled scores per method, configuration, gaps, timings, notes."""
+    from drisf_ros.eval import report
+
+    summary: dict[str, Any] = {
+        'dataset': dataset,
+        'source': source,
+        'frame_ids': [f['frame_id'] for f in frames],
+        **{m: with_density(scores[m].summary()) if scores[m].frames else {} for m in METHODS},
+        'config': cfg,
+        'missing': missing,
+        'frames_without_gt': frames_without_gt,
+        'frames_without_obj_map': frames_without_obj,
+        **({'instance_quality': summarise_instance_quality(quality)} if quality else {}),
+        'timings_ms': timing_summary(frames),
+        'timings_ms_median': timing_median(frames),
+        'frames': frames,
+    }
+    summary['notes'] = report.notes_for(summary)
+    return summary
+
+
+def _summary_pictures(summary: dict[str, Any], dataset: str, pic_dir: Path, pic_files: dict[str, dict[str, str]]) -> dict[str, Any]:
+    """The before/after chart (when there are scores to chart) and the per-frame picture files."""
+    from drisf_ros.eval import report
+
+    groups = report.before_after_groups(summary)
+    if not groups:
+        return {'frames': pic_files}
+    colour.bar_chart(groups, pic_dir / 'before_after.png', title=f'{report.dataset_label(dataset)}: raw cues vs DRISF (outliers %)')
+    return {'before_after': 'pictures/before_after.png', 'frames': pic_files}
+
+
 def evaluate(
     items: Iterable[EvalItem],
     out_dir: str | Path,
@@ -131,34 +194,16 @@ def evaluate(
             e = est[m]
             kitti.write_submission(sub, item.frame_id, e.disp0, e.disp1, e.flow,
                                    disp0_valid=e.disp0_valid, disp1_valid=e.disp1_valid, flow_valid=e.flow_valid)
-        rec: dict[str, Any] = {'frame_id': item.frame_id}
+        rec = _frame_record(item, result, est, scores, on_result)
         for key in item.missing:
             missing.setdefault(key, []).append(item.frame_id)
         if item.obj_map is None:
             frames_without_obj.append(item.frame_id)
-        if item.gt:
-            for m in METHODS:
-                scores[m].add(est[m], item.gt, item.obj_map)
-                rec[m] = with_density(frame_scores(est[m], item.gt, item.obj_map))
-        else:
+        if not item.gt:
             frames_without_gt.append(item.frame_id)
-        rec['timings_ms'] = {k: float(v) for k, v in result.timings_ms.items()}
-        rec['ego_ok'] = bool(result.ego.ok)
-        rec['ego_motion'] = np.asarray(result.ego.motion).tolist()
-        rec['objects'] = [{'id': int(o.instance_id), 'ok': bool(o.ok), 'pixels': int(o.pixels),
-                           'speed_m_s': float(np.linalg.norm(o.linear)) if o.ok else None,
-                           'reason': o.status.reason} for o in result.objects]
-        rec['instances'] = int(len([i for i in np.unique(result.instances) if i > 0]))
-        instances = resample_labels(result.instances, shape)
-        if item.objects_gt is not None:
-            kept = getattr(result, 'raw_kept', None)
-            kept = None if kept is None else resample_labels(np.asarray(kept, np.uint8), shape) > 0
-            rec['instance_quality'] = instance_quality(item.objects_gt, instances, kept)
+        if 'instance_quality' in rec:
             quality.append(rec['instance_quality'])
-        if on_result is not None:
-            extra = on_result(item, result)
-            if extra is not None:
-                rec['extra'] = extra
+        instances = resample_labels(result.instances, shape)
         if pictures:
             pic_files[item.frame_id] = frame_pictures(pic_dir, item, {m: est[m] for m in PICTURE_METHODS}, instances)
         frames.append(rec)
@@ -172,28 +217,9 @@ def evaluate(
         bar.update()
     bar.close()
 
-    summary: dict[str, Any] = {
-        'dataset': dataset,
-        'source': source,
-        'frame_ids': [f['frame_id'] for f in frames],
-        **{m: with_density(scores[m].summary()) if scores[m].frames else {} for m in METHODS},
-        'config': cfg,
-        'missing': missing,
-        'frames_without_gt': frames_without_gt,
-        'frames_without_obj_map': frames_without_obj,
-        **({'instance_quality': summarise_instance_quality(quality)} if quality else {}),
-        'timings_ms': timing_summary(frames),
-        'timings_ms_median': timing_median(frames),
-        'frames': frames,
-    }
-    summary['notes'] = report.notes_for(summary)
+    summary = _summary(dataset, source, frames, scores, cfg, missing, frames_without_gt, frames_without_obj, quality)
     if pictures and frames:
-        groups = report.before_after_groups(summary)
-        if groups:
-            colour.bar_chart(groups, pic_dir / 'before_after.png', title=f'{report.dataset_label(dataset)}: raw cues vs DRISF (outliers %)')
-            summary['pictures'] = {'before_after': 'pictures/before_after.png', 'frames': pic_files}
-        else:
-            summary['pictures'] = {'frames': pic_files}
+        summary['pictures'] = _summary_pictures(summary, dataset, pic_dir, pic_files)
     write_frames(out, frames)
     write_json(out / 'summary.json', summary)
     (out / 'report.md').write_text(report.scene_flow_report(summary))

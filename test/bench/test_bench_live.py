@@ -49,3 +49,42 @@ def test_motion_from_twist_inverts_the_odometry_twist():
     motion = OPTICAL_TO_BODY @ _camera_pose(1.3, 2.0) @ np.linalg.inv(OPTICAL_TO_BODY)
     twist = se3_log(torch.from_numpy(motion)).numpy() / 0.4
     np.testing.assert_allclose(motion_from_twist(twist, 0.4), motion, atol=1e-12)
+
+
+def test_outcome_counts_pairs_failures_and_errors_from_the_statuses():
+    from types import SimpleNamespace
+
+    import torch
+
+    from drisf_ros.bench.live import _outcome
+    from drisf_ros.core.geometry import se3_log
+
+    gt = np.stack([_camera_pose(1.2 * k, 0.0) for k in range(6)])
+    x = OPTICAL_TO_BODY
+    rate, base = 30.0, 1000.0
+    order = [0, 1, 2, 3, 4, 5]
+
+    def frame_of(stamp_s: float) -> int:
+        return order[int(round((stamp_s - base) * rate))]
+
+    def stamp(k: int) -> float:
+        return base + k / rate
+
+    base_motion = x @ np.linalg.inv(gt[1]) @ gt[3] @ np.linalg.inv(x)  # the pair 1 -> 3, exact
+    twist = se3_log(torch.from_numpy(base_motion)).numpy() / (2 / rate)
+    statuses = [
+        {'stamp1': f'{stamp(1):.9f}'},  # primed
+        {'stamp0': f'{stamp(1):.9f}', 'stamp1': f'{stamp(2):.9f}', 'dt': '0.0333', 'ego_ok': 'False',
+         'ego_reason': 'ego_inconsistent', 'skipped_sets': '0'},
+        {'stamp0': f'{stamp(1):.9f}', 'stamp1': f'{stamp(3):.9f}', 'dt': f'{2 / rate}', 'ego_ok': 'True',
+         'ego_reason': 'ok', 'skipped_sets': '1'},
+        {'reason': 'gap', 'stamp1': f'{stamp(5):.9f}'},
+    ]
+    odom = SimpleNamespace(stamp_ns=int(round(stamp(3) * 1e9)), twist=twist)
+    out = _outcome(statuses, [(0.0, odom)], {'sets_received': '6', 'queue_dropped': '2', 'odometry_gaps': '1'},
+                   frame_of, {odom.stamp_ns: -0.25}, gt)
+    assert (out['pairs_processed'], out['odometry_messages'], out['sets_received']) == (2, 1, 6)
+    assert out['resets'] == {'gap': 1} and out['ego_failures'] == {'ego_inconsistent': 1}
+    assert not out['odometry_for_every_processed_set']
+    assert out['error_translation_m']['max'] == pytest.approx(0.0, abs=1e-9)
+    assert out['skipped_sets']['max'] == 1.0 and out['latency_ms']['p50'] == pytest.approx(250.0)
