@@ -176,7 +176,12 @@ def _solve_stage(
 ) -> GaussNewtonResult:
     """One IRLS Gauss-Newton run at config.robust on the (already compacted) problem;
     ``final=False`` skips the covariance (a continuation stage: only the motions, ok and
-    iterations are used)."""
+    iterations are used).
+
+    Why one function (~120 lines): the damped step, the SQUAREM jump, acceptance, damping
+    update, plateau test and chunk compaction update the same per-instance state (motion,
+    energy, H, g, damping, running, the extrapolation history) every iteration; the loop reads
+    as the algorithm it implements only when that state stays in view."""
     dtype = problem.points0.dtype
     device = problem.points0.device
     b = problem.n_instances

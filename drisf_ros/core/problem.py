@@ -186,6 +186,10 @@ def build_problem(
     (u1 - u0, v1 - v0) and whose D0 and L0 are sampled bilinearly at (u0, v0). They give RANSAC
     and the solver correct correspondences where large motions defeat the dense flow.
     Gradients flow from the returned points back to ``disparity0``, ``disparity1`` and ``flow``.
+
+    Why one function (~120 lines): one gather from dense sources (pixels, then matches) into the
+    chunked layout, every per-point quantity indexed by the same index lists; splitting it
+    would pass those lists and a dozen source arrays between the parts.
     """
     h, w = instance_map.shape
     dtype, device = disparity0.dtype, disparity0.device

@@ -138,6 +138,10 @@ def ransac(problem: InstanceProblem, usable: torch.Tensor, config: RansacConfig)
     The per-point work runs in float32 on coordinates centred on each instance's mean (so no
     precision is lost to 20-80 m offsets); minimal fits, moments and the returned motions are
     float64 and in camera coordinates.
+
+    Why one function (~130 lines): restarts, hypotheses, preemptive scoring and the refinement
+    passes share a dozen batched (B, ...) tensors and their masks; split up, each part would take
+    most of them as arguments, and the loop is easier to check against the algorithm as one piece.
     """
     b = problem.n_instances
     device = problem.points0.device

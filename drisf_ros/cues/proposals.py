@@ -64,6 +64,12 @@ class MotionProposals:
         self.config = ProposalConfig(**options)
 
     def instances(self, context: InstanceContext) -> InstanceMap:
+        """Motion proposals for one pair (the module docstring lists the steps).
+
+        Why one function (~120 lines): the five steps (ground plane, ego motion, motion evidence,
+        candidates, per-candidate motion) share the back-projected points, validity masks and the
+        ego fit; they run in the module docstring's order.
+        """
         cfg = self.config
         cam = context.camera
         h, w = context.disparity0.shape
