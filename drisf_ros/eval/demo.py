@@ -75,23 +75,13 @@ def _read_outputs(bag_path: Path) -> dict[str, dict[int, Any]]:
     return out
 
 
-def evaluate(bag_path: str | Path, gt_dir: str | Path, *, camera_to_base: np.ndarray | None = None,
-             iou_min: float = IOU_MIN) -> dict[str, Any]:
-    """Score a replay output bag against a synthetic ground-truth folder (see the module doc)."""
-    from bags.synthetic import load_ground_truth
-    from drisf_ros.eval.metrics import rigid_motion_errors, rotation_angle_deg
-    from drisf_ros.eval.odometry import trajectory_drift
+def _object_records(gt: dict[str, Any], gt_root: Path, inst_msgs: dict[int, Any], motion_msgs: dict[int, Any],
+                    frame_of: dict[int, int], iou_min: float) -> list[dict[str, Any]]:
+    """One record per ground-truth car and processed pair: matched (one rule, eval.instances),
+    its estimated world motion's error at the car's centroid."""
+    from drisf_ros.eval.metrics import rotation_angle_deg
     from msg_adapters.image import image_to_array
-    from msg_adapters.motion import read_multi_dof_trajectory, read_odometry
-
-    gt = load_ground_truth(gt_dir)
-    gt_root = Path(gt['root'])
-    outputs = _read_outputs(Path(bag_path))
-    inst_msgs = outputs[f'{OUTPUT_PREFIX}/instances']
-    motion_msgs = outputs[f'{OUTPUT_PREFIX}/objects/motions']
-    odom_msgs = outputs[f'{OUTPUT_PREFIX}/odom']
-    stamps = gt['stamps_ns']
-    frame_of = {s: k for k, s in enumerate(stamps)}
+    from msg_adapters.motion import read_multi_dof_trajectory
 
     objects: list[dict[str, Any]] = []
     for pair in gt['pairs']:
@@ -125,9 +115,17 @@ def evaluate(bag_path: str | Path, gt_dir: str | Path, *, camera_to_base: np.nda
                     rec['t_err_m'] = float(np.linalg.norm((w[:3, :3] - w_gt[:3, :3]) @ c + w[:3, 3] - w_gt[:3, 3]))
                     rec['r_err_deg'] = float(rotation_angle_deg(w[:3, :3].T @ w_gt[:3, :3]))
             objects.append(rec)
+    return objects
 
-    # Ego: odometry -> camera poses in the first camera; frames without odometry are left out.
-    x = StreamConfig().camera_to_base if camera_to_base is None else camera_to_base
+
+def _ego_records(gt: dict[str, Any], odom_msgs: dict[int, Any], stamps: list[int], frame_of: dict[int, int],
+                 x: np.ndarray) -> tuple[list[tuple[int, np.ndarray]], np.ndarray, np.ndarray, dict[str, float], list[dict[str, Any]]]:
+    """Odometry -> camera poses in the first camera (frames without odometry left out), their
+    drift against the ground truth and each step's error."""
+    from drisf_ros.eval.metrics import rigid_motion_errors
+    from drisf_ros.eval.odometry import trajectory_drift
+    from msg_adapters.motion import read_odometry
+
     odom = [(stamps[0], np.eye(4))] + [(s, read_odometry(odom_msgs[s]).pose) for s in stamps[1:] if s in odom_msgs]
     traj = camera_trajectory(odom, x)
     est_poses = np.stack([p for _, p in traj])
@@ -140,6 +138,27 @@ def evaluate(bag_path: str | Path, gt_dir: str | Path, *, camera_to_base: np.nda
         t_err, r_err = rigid_motion_errors(np.linalg.inv(pa) @ pb, e_gt)
         ego.append({'frames': [ka, kb], 't_err_m': float(t_err), 'r_err_deg': float(r_err),
                     'gt_step_m': float(np.linalg.norm(e_gt[:3, 3]))})
+    return traj, est_poses, gt_poses, drift, ego
+
+
+def evaluate(bag_path: str | Path, gt_dir: str | Path, *, camera_to_base: np.ndarray | None = None,
+             iou_min: float = IOU_MIN) -> dict[str, Any]:
+    """Score a replay output bag against a synthetic ground-truth folder (see the module doc)."""
+    from bags.synthetic import load_ground_truth
+    from msg_adapters.image import image_to_array
+
+    gt = load_ground_truth(gt_dir)
+    gt_root = Path(gt['root'])
+    outputs = _read_outputs(Path(bag_path))
+    inst_msgs = outputs[f'{OUTPUT_PREFIX}/instances']
+    motion_msgs = outputs[f'{OUTPUT_PREFIX}/objects/motions']
+    odom_msgs = outputs[f'{OUTPUT_PREFIX}/odom']
+    stamps = gt['stamps_ns']
+    frame_of = {s: k for k, s in enumerate(stamps)}
+
+    objects = _object_records(gt, gt_root, inst_msgs, motion_msgs, frame_of, iou_min)
+    x = StreamConfig().camera_to_base if camera_to_base is None else camera_to_base
+    traj, est_poses, gt_poses, drift, ego = _ego_records(gt, odom_msgs, stamps, frame_of, x)
 
     moving = [o for o in objects if not o['parked']]
     scored = [o for o in moving if 't_err_m' in o]
