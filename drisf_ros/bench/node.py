@@ -162,6 +162,13 @@ def bench_node(frames: list[Any], *, scale: float, rate: float, stereo: str, ins
         rclpy.try_shutdown(context=ctx)
         spinner.join(timeout=5.0)
 
+    return _record(log, frames, scale=scale, rate=rate, paced=paced, processed=processed, dropped=dropped,
+                   elapsed=elapsed, odometry_messages=len(odoms), providers=providers, threads=threads)
+
+
+def _record(log: list[dict[str, Any]], frames: list[Any], *, scale: float, rate: float, paced: bool, processed: int,
+            dropped: int, elapsed: float, odometry_messages: int, providers: dict[str, str], threads: int) -> dict[str, Any]:
+    """The benchmark record from the node's per-pair latency log (the first pair, warm-up, left out)."""
     steady = log[1:] if len(log) > 1 else log
 
     def mean(key: str) -> float:
@@ -194,10 +201,11 @@ def bench_node(frames: list[Any], *, scale: float, rate: float, stereo: str, ins
         'pipeline_split_ms': split,
         'max_rate_hz': 1e3 / statistics.mean(service) if service else float('nan'),
         'ego_failures': sum(not x['ego_ok'] for x in log),
-        'odometry_messages': len(odoms),
+        'odometry_messages': odometry_messages,
         'providers': providers,
         'torch_threads': threads,
     }
+
 
 
 def _table(records: list[dict[str, Any]]) -> str:
