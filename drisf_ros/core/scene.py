@@ -114,11 +114,11 @@ def solve_scene(
 ) -> SceneSolution:
     """Dense cues (tensors in ``cues``) and a first instance map -> the whole solve stage's result."""
 
-    def solve(ids: torch.Tensor) -> FrameSolution:
+    def solve(ids: torch.Tensor, only: list[int] | None = None) -> FrameSolution:
         return solve_frame(
             camera=camera, instance_map=ids, disparity0=cues.disparity0, valid0=cues.valid0,
             disparity1=cues.disparity1, valid1=cues.valid1, flow=cues.flow, flow_valid=cues.flow_valid,
-            grey0=cues.grey0, grey1=cues.grey1, config=solver, matches=matches,
+            grey0=cues.grey0, grey1=cues.grey1, config=solver, matches=matches, instance_ids=only,
         )
 
     solution = _merge_static(camera, solve(instance_map), instance_map, cues, assign)
@@ -131,9 +131,14 @@ def solve_scene(
             new_map = assignment.instance_map
             timings['refine'] = (time.perf_counter() - start) * 1e3
             if not torch.equal(new_map, instance_map):
-                instance_map = new_map
                 start = time.perf_counter()
-                solution = _merge_static(camera, solve(instance_map), instance_map, cues, assign)
+                # Only the objects whose masks changed are solved again; the background (it
+                # gave or took a few pixels at object edges) and the others keep their motions.
+                changed = [k for k in motions if k > 0 and not torch.equal(new_map == k, instance_map == k)]
+                present = set(int(i) for i in torch.unique(new_map).tolist())
+                resolved = solve(new_map, [k for k in changed if k in present]) if any(k in present for k in changed) else None
+                instance_map = new_map
+                solution = _merge_static(camera, _splice(solution, resolved, present), instance_map, cues, assign)
                 timings['resolve'] = (time.perf_counter() - start) * 1e3
     # Object pixels without depth get their object's flow and D1-warp at a depth filled from the
     # object's own pixels (one composition for all pixels); their D0 and scene flow stay unknown.
@@ -229,6 +234,26 @@ def _merge_static(camera: StereoCamera, solution: FrameSolution, instance_map: t
     if not changed:
         return solution
     return replace(solution, statuses=statuses, motions=motions, covariances=cov)
+
+
+def _splice(first: FrameSolution, resolved: FrameSolution | None, present: set[int]) -> FrameSolution:
+    """``first`` with the instances of ``resolved`` replaced by their new solutions and the ids
+    no longer ``present`` in the map dropped. ``problem``, ``initial_motions`` and ``inliers``
+    stay those of ``first`` (its full solve)."""
+    keep = [i for i in first.instance_ids if i == 0 or i in present]
+    rows: list[tuple[FrameSolution, int]] = []
+    for i in keep:
+        if resolved is not None and i in resolved.instance_ids:
+            rows.append((resolved, resolved.index_of(i)))
+        else:
+            rows.append((first, first.index_of(i)))
+    return replace(
+        first,
+        instance_ids=keep,
+        motions=torch.stack([sol.motions[j] for sol, j in rows]),
+        covariances=torch.stack([sol.covariances[j] for sol, j in rows]),
+        statuses=[sol.statuses[j] for sol, j in rows],
+    )
 
 
 def _usable_motions(solution: FrameSolution) -> dict[int, torch.Tensor]:

@@ -218,3 +218,27 @@ def test_an_object_that_only_follows_a_wrong_flow_is_static(pair) -> None:
     assert status.reason == 'static', status
     bg = scene.solution.index_of(0)
     assert torch.equal(scene.solution.motions[scene.solution.index_of(42)], scene.solution.motions[bg])
+
+
+def test_the_resolve_solves_again_only_the_objects_whose_masks_changed(pair) -> None:
+    from drisf_ros.core.solver import solve_frame
+
+    cues, truth = _cues(pair)
+    car = _moving_car(pair)
+    exact = truth.numpy() == car
+    _, reach = AssignConfig().scaled(exact.shape[1])
+    rows, cols = np.nonzero(exact)
+    start = truth.numpy().copy()
+    start[rows.min():rows.max() + 1, max(0, cols.min() - reach):cols.min()] = car  # leaks to its left
+    start = torch.as_tensor(start)
+    kwargs = {k: getattr(cues, k) for k in ('disparity0', 'valid0', 'disparity1', 'valid1', 'flow', 'flow_valid', 'grey0', 'grey1')}
+    first = solve_frame(camera=cues.camera, instance_map=start, config=SolverConfig(), **kwargs)
+    scene = solve_scene(cues.camera, start, cues, SolverConfig(), AssignConfig())
+    assert scene.timings_ms['resolve'] > 0 and not torch.equal(scene.instance_map, start)
+    sol = scene.solution
+    # The background kept its first solution exactly; the leaked car was solved again.
+    assert torch.equal(sol.motions[sol.index_of(0)], first.motions[first.index_of(0)])
+    assert not torch.equal(sol.motions[sol.index_of(car)], first.motions[first.index_of(car)])
+    errors = {i: np.linalg.norm(sol.motions[sol.index_of(i)].numpy()[:3, 3] - pair.instance_motions[i][:3, 3]) for i in (0, car)}
+    assert errors[car] < 0.05 and errors[0] < 0.01, errors
+    assert sorted(sol.instance_ids) == sorted(int(i) for i in torch.unique(scene.instance_map).tolist())
