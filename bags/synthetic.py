@@ -25,6 +25,57 @@ def _mat_list(m: np.ndarray) -> list[float]:
     return [float(x) for x in np.asarray(m, dtype=np.float64).reshape(-1)]
 
 
+def _pair_records(seq: Any, stamps_ns: list[int]) -> list[dict[str, Any]]:
+    """gt.json's per-pair records: ego motion and, per car, its motions, t0 centroid and pixels."""
+    cam = seq.camera
+    h, w = cam.height, cam.width
+    vv, uu = np.meshgrid(np.arange(h, dtype=np.float64), np.arange(w, dtype=np.float64), indexing='ij')
+    parked = {c.id for c in seq.cars if c.parked}
+    pairs = []
+    for k in range(len(seq.frames) - 1):
+        depth = cam.fxb / seq.disparities[k]
+        pts = np.stack([(uu - cam.cx) / cam.fx * depth, (vv - cam.cy) / cam.fy * depth, depth], axis=-1)
+        objects = []
+        for cid in sorted(int(i) for i in np.unique(seq.instances[k]) if i != 0):
+            mask = seq.instances[k] == cid
+            objects.append({
+                'id': cid,
+                'parked': cid in parked,
+                'pixels': int(mask.sum()),
+                'centroid0': [float(x) for x in pts[mask].mean(axis=0)],
+                'motion': _mat_list(seq.object_motions[k][cid]),
+                'world_motion': _mat_list(seq.object_world_motions[k][cid]),
+            })
+        pairs.append({'index': k, 'stamp0_ns': stamps_ns[k], 'stamp1_ns': stamps_ns[k + 1],
+                      'ego_motion': _mat_list(seq.ego_motions[k]), 'objects': objects})
+    return pairs
+
+
+def _write_dense_maps(gt_dir: Path, seq: Any, dense: str) -> dict[str, str]:
+    """The instance (and, for dense='all', disparity and flow) PNGs; gt.json's 'files' entry."""
+    from drisf_ros.eval.kitti import write_disparity_png, write_flow_png
+
+    files: dict[str, str] = {}
+    n_frames = len(seq.frames)
+    if dense in ('instances', 'all'):
+        files['instances'] = 'instances/{k:06d}.png (uint16 ids of frame k, 0 = static background)'
+        for k in range(n_frames):
+            path = gt_dir / 'instances' / f'{k:06d}.png'
+            path.parent.mkdir(exist_ok=True)
+            if not cv2.imwrite(str(path), seq.instances[k].astype(np.uint16)):
+                msg = f'could not write {path}'
+                raise ConvertError(msg)
+    if dense == 'all':
+        files['disparity'] = 'disparity/{k:06d}.png (KITTI devkit encoding, frame k)'
+        files['flow'] = 'flow/{k:06d}.png (KITTI devkit encoding, pair k -> k+1, t0 grid)'
+        for k in range(n_frames):
+            write_disparity_png(gt_dir / 'disparity' / f'{k:06d}.png', seq.disparities[k])
+        for k in range(n_frames - 1):
+            pair = seq.pair(k)
+            write_flow_png(gt_dir / 'flow' / f'{k:06d}.png', pair.flow)
+    return files
+
+
 def write_synthetic(out: str | Path, gt_dir: str | Path | None = None, *, n_frames: int = 21, width: int = 416,
                     height: int = 128, seed: int = 0, n_cars: int = 4, n_parked: int | None = None,
                     compressed: str | None = 'png', dense: str = 'all', storage: str = 'mcap',
@@ -38,7 +89,6 @@ def write_synthetic(out: str | Path, gt_dir: str | Path | None = None, *, n_fram
     ``'all'`` adds ``disparity/<k>.png`` (frame k) and ``flow/<k>.png`` (pair k -> k + 1), both in
     the KITTI devkit encoding; ``'none'`` writes no maps. Returns the gt.json content.
     """
-    from drisf_ros.eval.kitti import write_disparity_png, write_flow_png
     from drisf_ros.synthetic import make_sequence
 
     if dense not in ('none', 'instances', 'all'):
@@ -68,26 +118,7 @@ def write_synthetic(out: str | Path, gt_dir: str | Path | None = None, *, n_fram
 
         shutil.rmtree(gt_dir)
     gt_dir.mkdir(parents=True)
-    h, w = cam.height, cam.width
-    vv, uu = np.meshgrid(np.arange(h, dtype=np.float64), np.arange(w, dtype=np.float64), indexing='ij')
-    parked = {c.id for c in seq.cars if c.parked}
-    pairs = []
-    for k in range(n_frames - 1):
-        depth = cam.fxb / seq.disparities[k]
-        pts = np.stack([(uu - cam.cx) / cam.fx * depth, (vv - cam.cy) / cam.fy * depth, depth], axis=-1)
-        objects = []
-        for cid in sorted(int(i) for i in np.unique(seq.instances[k]) if i != 0):
-            mask = seq.instances[k] == cid
-            objects.append({
-                'id': cid,
-                'parked': cid in parked,
-                'pixels': int(mask.sum()),
-                'centroid0': [float(x) for x in pts[mask].mean(axis=0)],
-                'motion': _mat_list(seq.object_motions[k][cid]),
-                'world_motion': _mat_list(seq.object_world_motions[k][cid]),
-            })
-        pairs.append({'index': k, 'stamp0_ns': stamps_ns[k], 'stamp1_ns': stamps_ns[k + 1],
-                      'ego_motion': _mat_list(seq.ego_motions[k]), 'objects': objects})
+    pairs = _pair_records(seq, stamps_ns)
     gt = {
         'description': ('drisf_ros synthetic sequence (drisf_ros.synthetic.make_sequence). Matrices are 4x4 '
                         'row-major. poses[k]: left camera of frame k in the left camera of frame 0. '
@@ -109,22 +140,7 @@ def write_synthetic(out: str | Path, gt_dir: str | Path | None = None, *, n_fram
     from drisf_ros.eval.odometry import write_poses
 
     write_poses(gt_dir / 'poses.txt', seq.poses)
-    if dense in ('instances', 'all'):
-        gt['files']['instances'] = 'instances/{k:06d}.png (uint16 ids of frame k, 0 = static background)'
-        for k in range(n_frames):
-            path = gt_dir / 'instances' / f'{k:06d}.png'
-            path.parent.mkdir(exist_ok=True)
-            if not cv2.imwrite(str(path), seq.instances[k].astype(np.uint16)):
-                msg = f'could not write {path}'
-                raise ConvertError(msg)
-    if dense == 'all':
-        gt['files']['disparity'] = 'disparity/{k:06d}.png (KITTI devkit encoding, frame k)'
-        gt['files']['flow'] = 'flow/{k:06d}.png (KITTI devkit encoding, pair k -> k+1, t0 grid)'
-        for k in range(n_frames):
-            write_disparity_png(gt_dir / 'disparity' / f'{k:06d}.png', seq.disparities[k])
-        for k in range(n_frames - 1):
-            pair = seq.pair(k)
-            write_flow_png(gt_dir / 'flow' / f'{k:06d}.png', pair.flow)
+    gt['files'] = _write_dense_maps(gt_dir, seq, dense)
     (gt_dir / 'gt.json').write_text(json.dumps(gt, indent=1) + '\n')
     return gt
 
