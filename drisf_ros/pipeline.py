@@ -8,6 +8,7 @@ from __future__ import annotations
 import logging
 import time
 import zlib
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -150,6 +151,10 @@ class SceneFlowPipeline:
         }
         LOG.info('cue providers: %s', ', '.join(f'{k}={v}' for k, v in self.providers.items()))
         self._stereo_cache: tuple[tuple, tuple[np.ndarray, np.ndarray]] | None = None
+        # The next pair's cues, computing on a second thread while this pair solves (step's
+        # ``next_frame``): (frame0, frame1, future). One worker: the providers are not shared.
+        self._prefetched: tuple[StereoFrame, StereoFrame, Future] | None = None
+        self._cue_worker: ThreadPoolExecutor | None = None
 
     def _disparity(self, frame: StereoFrame) -> tuple[np.ndarray, np.ndarray]:
         # Stamp, size and a checksum of a pixel subsample identify the set cheaply.
@@ -235,9 +240,46 @@ class SceneFlowPipeline:
         return solve_scene(camera, tens(cues.instances, torch.long), dense_cues, self.config.solver,
                            self.config.assign, matches=matches, ego_check=self.config.ego_check)
 
+    supports_prefetch = True  # step() takes next_frame (ros.stream passes it when it knows one)
+
+    def _resized_cues(self, frame0: StereoFrame, frame1: StereoFrame) -> Cues:
+        with torch.inference_mode():
+            return self.compute_cues(resize_frame(frame0, self.config.processing_scale),
+                                     resize_frame(frame1, self.config.processing_scale))
+
+    def _take_prefetched(self, frame0: StereoFrame, frame1: StereoFrame) -> Cues | None:
+        """The prefetched cues when they are this pair's; otherwise wait for the prefetch to end
+        (the providers are not thread-safe) and drop it."""
+        if self._prefetched is None:
+            return None
+        p0, p1, future = self._prefetched
+        self._prefetched = None
+        if p0 is frame0 and p1 is frame1:
+            return future.result()  # a provider error surfaces here, as it would have sequentially
+        try:
+            future.result()
+        except Exception:  # noqa: BLE001 - another pair's cues: its error is not this pair's
+            LOG.debug('dropped prefetched cues whose computation raised', exc_info=True)
+        return None
+
+    def _prefetch(self, frame0: StereoFrame, frame1: StereoFrame) -> None:
+        if self._cue_worker is None:
+            threads = self.config.torch_threads
+
+            def init() -> None:
+                set_torch_threads(threads)
+
+            self._cue_worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix='drisf_cues', initializer=init)
+        self._prefetched = (frame0, frame1, self._cue_worker.submit(self._resized_cues, frame0, frame1))
+
     @torch.inference_mode()
-    def step(self, frame0: StereoFrame, frame1: StereoFrame) -> SceneFlowResult:
-        """Two stereo sets (t0, t1) -> the result; the stamps give dt."""
+    def step(self, frame0: StereoFrame, frame1: StereoFrame, next_frame: StereoFrame | None = None) -> SceneFlowResult:
+        """Two stereo sets (t0, t1) -> the result; the stamps give dt.
+
+        ``next_frame``: the set expected after t1. Its cues with t1 (the pair a stream forms next
+        when this one succeeds) are computed on a second thread while this pair solves; the next
+        step((frame1, next_frame)) takes them, any other pair computes its own (same results).
+        """
         if frame0.left.shape != frame1.left.shape:
             msg = f'the two stereo sets differ in size: {frame0.left.shape} vs {frame1.left.shape}'
             raise ValueError(msg)
@@ -247,7 +289,9 @@ class SceneFlowPipeline:
         start = time.perf_counter()
         f0 = resize_frame(frame0, self.config.processing_scale)
         f1 = resize_frame(frame1, self.config.processing_scale)
-        cues = self.compute_cues(f0, f1)
+        cues = self._take_prefetched(frame0, frame1) or self.compute_cues(f0, f1)
+        if next_frame is not None and next_frame.left.shape == frame1.left.shape and next_frame.stamp > frame1.stamp:
+            self._prefetch(frame1, next_frame)
         t = time.perf_counter()
         scene = self.solve_scene(f0.camera, cues)
         solution, dense = scene.solution, scene.dense
@@ -283,6 +327,9 @@ class SceneFlowPipeline:
         )
 
     def reset(self) -> None:
+        if self._prefetched is not None:
+            self._prefetched[2].result()
+            self._prefetched = None
         self._stereo_cache = None
 
 

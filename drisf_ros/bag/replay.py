@@ -408,6 +408,9 @@ class ReplayOptions:
     max_sets: int | None = None  # stop after this many sets (None: all)
     prefix: str = OUTPUT_PREFIX  # output topic namespace (the node's is its name, /drisf_node)
     instances_timeout: float = 0.2  # s of log time a set waits for its instances mask (the node's parameter)
+    # Read one set ahead and compute its cues on a second thread while the current pair solves
+    # (SceneFlowPipeline.step's next_frame); the outputs are the same as without.
+    overlap: bool = True
 
 
 def _strip_timings(msg: Any) -> Any:
@@ -568,9 +571,10 @@ def _run(reader: BagReader, writer: BagWriter, roles: TopicRoles, pipeline: Any,
         when = log_time if log_time is not None else (stamp if stamp is not None else 0)
         writer.write(error_topic, status, when)
 
-    def handle_set(frame: Any, stamp: int, segment: int, sequence: int) -> None:
+    def handle_set(frame: Any, stamp: int, segment: int, sequence: int, next_frame: Any = None) -> None:
         t = time.perf_counter()
-        out = processor.process(frame, stamp_ns=stamp, segment=segment, sequence=sequence, with_points=options.with_points,
+        out = processor.process(frame, stamp_ns=stamp, segment=segment, sequence=sequence, next_frame=next_frame,
+                                with_points=options.with_points,
                                 with_colour=options.with_colour)
         summary.process_s += time.perf_counter() - t
         if out.kind == 'primed':
@@ -622,13 +626,24 @@ def _run(reader: BagReader, writer: BagWriter, roles: TopicRoles, pipeline: Any,
                 kind = event.kind.replace('bad_input/', 'input/') if event.kind.startswith('bad_input/') else f'input/{event.kind}'
                 error(kind, event.stamp_ns, event.detail)
                 continue
-            try:
-                handle_set(event.frame, event.stamp_ns, event.segment, event.sequence)
-            except BagError:
-                raise
-            except Exception as err:  # noqa: BLE001 - recorded in the bag and the summary, replay goes on
-                LOG.exception('internal error on the set at %s', event.stamp_ns)
-                error('internal', event.stamp_ns, f'{type(err).__name__}: {err}')
+            if not options.overlap:
+                process(event, None)
+                continue
+            # One set read ahead: the held set is processed once the next one is known.
+            if held:
+                process(held.pop(), event.frame)
+            held.append(event)
+
+    def process(event: Any, next_frame: Any) -> None:
+        try:
+            handle_set(event.frame, event.stamp_ns, event.segment, event.sequence, next_frame)
+        except BagError:
+            raise
+        except Exception as err:  # noqa: BLE001 - recorded in the bag and the summary, replay goes on
+            LOG.exception('internal error on the set at %s', event.stamp_ns)
+            error('internal', event.stamp_ns, f'{type(err).__name__}: {err}')
+
+    held: list[Any] = []  # the set read ahead (overlap)
 
     try:
         for m in reader.messages(wanted):
@@ -677,6 +692,8 @@ def _run(reader: BagReader, writer: BagWriter, roles: TopicRoles, pipeline: Any,
         handle(assembler.flush())
         for stamp, detail in book.rest():
             error('incomplete', stamp, detail)
+    if held and not summary.interrupted:
+        process(held.pop(), None)
     summary.counters = {**processor.counters, **{f'assembler/{k}': v for k, v in assembler_counts.items()}}
     summary.sets = sets_done
     summary.trajectory = camera_trajectory(odom_poses, stream_config.camera_to_base)
@@ -725,6 +742,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument('--summary-json', type=Path, default=None, help='also write the summary as JSON here')
     ap.add_argument('--progress', dest='progress', action='store_true', default=None, help='progress bar even without a terminal')
     ap.add_argument('--no-progress', dest='progress', action='store_false', help='no progress bar')
+    ap.add_argument('--no-overlap', dest='overlap', action='store_false',
+                    help="one set at a time (default: the next set's cues are computed while a pair solves)")
     ap.add_argument('--quiet', '-q', action='store_true', help='print only errors')
     add_pipeline_arguments(ap)
     return ap
@@ -738,7 +757,7 @@ def main(argv: list[str] | None = None) -> int:
                                 queue_size=args.queue_size, with_points=not args.no_points,
                                 with_colour=not args.no_colour, force=args.force, progress=args.progress,
                                 max_sets=args.max_sets, prefix=args.prefix,
-                                instances_timeout=args.instances_timeout)
+                                instances_timeout=args.instances_timeout, overlap=args.overlap)
         try:
             stream_config = StreamConfig(max_gap=args.max_gap, points_stride=args.points_stride)
         except ValueError as err:

@@ -220,9 +220,12 @@ class StreamProcessor:
         sequence: int | None = None,
         with_points: bool = False,
         with_colour: bool = False,
+        next_frame: StereoFrame | None = None,
     ) -> ProcessOutput:
         """Pair ``frame`` (t1) with t0 and build every output; ``stamp_ns`` defaults to frame.stamp;
-        ``segment`` / ``sequence``: the set's place in the input stream (module docstring)."""
+        ``segment`` / ``sequence``: the set's place in the input stream (module docstring);
+        ``next_frame``: the set that will come next, if known (the replay reads one ahead): its
+        cues with this one are computed while this pair solves (SceneFlowPipeline.step)."""
         stamp1 = sec_to_ns(frame.stamp) if stamp_ns is None else int(stamp_ns)
         self.counters['sets'] += 1
         reason = self.pairing.check(stamp1, frame.left.shape, segment)
@@ -239,7 +242,10 @@ class StreamProcessor:
             self.counters['sets_without_instances'] += 1
         start = time.perf_counter()
         try:
-            result = self.pipeline.step(frame0, frame)
+            if next_frame is not None and getattr(self.pipeline, 'supports_prefetch', False):
+                result = self.pipeline.step(frame0, frame, next_frame)
+            else:
+                result = self.pipeline.step(frame0, frame)
         except (CueError, ValueError, RuntimeError) as err:
             self.counters['failed'] += 1
             text = f'processing the pair {ns_to_sec(t0.stamp_ns):.6f} -> {ns_to_sec(stamp1):.6f} s failed: {err}'

@@ -359,3 +359,26 @@ def test_topic_map_picks_between_two_cameras(tmp_path, tiny_sequence, capsys):
     assert main(base + ['--out', str(tmp_path / 'o3'), '--topic-map', 'left_image']) == 2
     assert 'role=/topic' in capsys.readouterr().err
 
+
+
+def test_overlapped_cues_give_the_outputs_of_one_set_at_a_time(tmp_path):
+    """The next set's cues computed while a pair solves (the default) change no output byte, also
+    where a lost set makes the pair span two frames."""
+    from drisf_ros.pipeline import SceneFlowPipeline
+    from drisf_ros.synthetic import make_sequence
+
+    seq = make_sequence(6, width=160, height=64, seed=4, n_cars=1, n_parked=0, ego_speed=4.0)
+    src = _write_bag(tmp_path / 'in', seq, skip=3)
+    outs, prefetched = {}, {}
+    for overlap in (True, False):
+        pipe = SceneFlowPipeline(_config(instances='proposals'))
+        calls = []
+        original = pipe._resized_cues
+        pipe._resized_cues = lambda f0, f1, original=original, calls=calls: (calls.append(f1.stamp), original(f0, f1))[1]
+        out = tmp_path / f'out_{overlap}'
+        summary = replay(src, out, pipeline=pipe, options=ReplayOptions(progress=False, overlap=overlap), log=_quiet)
+        assert summary.pairs == 4, summary.report()
+        outs[overlap], prefetched[overlap] = _read(out), len(calls)
+    assert outs[True] == outs[False]
+    assert {len(v) for k, v in outs[True].items() if k.endswith('/odom')} == {4}
+    assert prefetched == {True: 3, False: 0}  # every pair after the first had its cues ready
