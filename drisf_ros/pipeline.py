@@ -10,6 +10,7 @@ import time
 import zlib
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
+from collections.abc import Callable
 from typing import Any
 
 import cv2
@@ -273,12 +274,15 @@ class SceneFlowPipeline:
         self._prefetched = (frame0, frame1, self._cue_worker.submit(self._resized_cues, frame0, frame1))
 
     @torch.inference_mode()
-    def step(self, frame0: StereoFrame, frame1: StereoFrame, next_frame: StereoFrame | None = None) -> SceneFlowResult:
+    def step(self, frame0: StereoFrame, frame1: StereoFrame,
+             next_frame: StereoFrame | Callable[[], StereoFrame | None] | None = None) -> SceneFlowResult:
         """Two stereo sets (t0, t1) -> the result; the stamps give dt.
 
-        ``next_frame``: the set expected after t1. Its cues with t1 (the pair a stream forms next
-        when this one succeeds) are computed on a second thread while this pair solves; the next
-        step((frame1, next_frame)) takes them, any other pair computes its own (same results).
+        ``next_frame``: the set expected after t1, or a function asked for it once this pair's
+        cues are done (the node takes the newest waiting set then). Its cues with t1 (the pair a
+        stream forms next when this one succeeds) are computed on a second thread while this pair
+        solves; the next step((frame1, next_frame)) takes them, any other pair computes its own
+        (same results).
         """
         if frame0.left.shape != frame1.left.shape:
             msg = f'the two stereo sets differ in size: {frame0.left.shape} vs {frame1.left.shape}'
@@ -290,8 +294,9 @@ class SceneFlowPipeline:
         f0 = resize_frame(frame0, self.config.processing_scale)
         f1 = resize_frame(frame1, self.config.processing_scale)
         cues = self._take_prefetched(frame0, frame1) or self.compute_cues(f0, f1)
-        if next_frame is not None and next_frame.left.shape == frame1.left.shape and next_frame.stamp > frame1.stamp:
-            self._prefetch(frame1, next_frame)
+        upcoming = next_frame() if callable(next_frame) else next_frame
+        if upcoming is not None and upcoming.left.shape == frame1.left.shape and upcoming.stamp > frame1.stamp:
+            self._prefetch(frame1, upcoming)
         t = time.perf_counter()
         scene = self.solve_scene(f0.camera, cues)
         solution, dense = scene.solution, scene.dense

@@ -34,3 +34,18 @@ def test_reset_waits_for_a_prefetch_and_drops_it(frames):
     pipe.step(f0, f1, next_frame=f2)
     pipe.reset()
     assert pipe._prefetched is None and pipe._stereo_cache is None
+
+
+def test_next_frame_may_be_asked_for_once_the_cues_are_done(frames):
+    f0, f1, f2, _ = frames
+    pipe = _pipe()
+    asked = []
+
+    def newest():
+        asked.append(pipe._prefetched)  # nothing prefetching yet: this pair's cues are done
+        return f2
+
+    pipe.step(f0, f1, next_frame=newest)
+    assert asked == [None] and pipe._prefetched is not None and pipe._prefetched[1] is f2
+    pipe.step(f1, f2, next_frame=lambda: None)
+    assert pipe._prefetched is None
