@@ -19,9 +19,12 @@ is rate-capped; after a stamp jump back (a looped log) the synchroniser restarts
 OUTPUT: a new rosbag2 mcap holding every output topic of the node under ``/drisf``
 (``/drisf/scene_flow``, ``/drisf/disparity``, ``/drisf/disparity_warped``, ``/drisf/flow``,
 ``/drisf/instances``, ``/drisf/points``, ``/drisf/scene_flow_colour``, ``/drisf/objects``,
-``/drisf/objects/motions``, ``/drisf/objects/markers``, ``/drisf/odom``) and ``/diagnostics``,
-each logged at the t1 stamp of its pair. Differences from the live node, for reproducibility:
-the wall-clock ``time_ms.*`` values are left out of the diagnostics (they are in the summary).
+``/drisf/objects/motions``, ``/drisf/objects/markers``, ``/drisf/odom``), ``/diagnostics``,
+``/tf`` (odom -> base_link, one per odometry message) and ``/tf_static`` (base_link -> the
+camera frame, written on the first set and again when the left image's frame_id changes; its
+topic metadata offers transient-local QoS, so ``ros2 bag play`` latches it), each logged at the
+t1 stamp of its pair. Differences from the live node, for reproducibility: the wall-clock
+``time_ms.*`` values are left out of the diagnostics (they are in the summary).
 
 Nothing is lost: every set that does not yield outputs gets an error record, a
 ``diagnostic_msgs/DiagnosticStatus`` on **``/drisf/errors``** (level WARN or ERROR; ``name`` says
@@ -71,6 +74,7 @@ from drisf_ros.ros.outputs import ERROR, WARN, diagnostic_status
 from drisf_ros.ros.stream import StreamProcessor
 from drisf_ros.cues.base import CueError
 from drisf_ros.bag.io import BagError, BagReader, BagReadError, BagTruncatedError, BagWriter, looks_like_bag
+from drisf_ros.bag.writer import offered_qos
 from drisf_ros.progress import progress_bar
 from msg_adapters.motion import matrix_from_pose
 from msg_adapters.stamps import header_stamp_ns, ns_to_sec
@@ -516,7 +520,8 @@ def replay(input_path: str | Path, output_path: str | Path, *, pipeline_config: 
                 msg = f'cannot build the pipeline ({cfg.stereo}/{cfg.flow}/{cfg.instances} on {cfg.device}): {err}'
                 raise ReplayError(msg) from err
         summary.providers = dict(pipeline.providers)
-        writer = BagWriter(output_path, storage='mcap', overwrite=options.force)
+        writer = BagWriter(output_path, storage='mcap', overwrite=options.force,
+                           qos={'/tf_static': [offered_qos(1, transient_local=True)], '/tf': [offered_qos(100)]})
         try:
             writer.open()
         except BagError as err:
@@ -573,6 +578,9 @@ def _run(reader: BagReader, writer: BagWriter, roles: TopicRoles, pipeline: Any,
         out = processor.process(frame, stamp_ns=stamp, segment=segment, sequence=sequence, with_points=options.with_points,
                                 with_colour=options.with_colour)
         summary.process_s += time.perf_counter() - t
+        if out.kind != 'processed':
+            for topic, msg in out.messages.items():  # /tf_static, due on any set
+                writer.write(topic, msg, stamp)
         if out.kind == 'primed':
             summary.records.append(SetRecord(stamp, 'primed'))
             first_stamp.append(stamp)

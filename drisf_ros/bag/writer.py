@@ -3,13 +3,27 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
 from rosbags.rosbag1 import Writer as Writer1
 from rosbags.rosbag2 import StoragePlugin, Writer as Writer2
 
 from drisf_ros.bag.base import STORAGES, BagWriteError, default_typestore, msgtype_of, remove_bag
+
+__all__ = ['BagWriter', 'offered_qos']
+
+_INFINITE = QosTime(9223372036, 854775807)  # RMW_DURATION_INFINITE, as rosbag2 (Jazzy) records it
+
+
+def offered_qos(depth: int, *, transient_local: bool = False) -> Qos:
+    """A reliable keep-last QoS profile of a recorded publisher (volatile, or transient-local:
+    ``ros2 bag play`` then offers it latched, as ``/tf_static`` is)."""
+    return Qos(QosHistory.KEEP_LAST, int(depth), QosReliability.RELIABLE,
+               QosDurability.TRANSIENT_LOCAL if transient_local else QosDurability.VOLATILE,
+               _INFINITE, _INFINITE, QosLiveliness.AUTOMATIC, _INFINITE, False)
 
 
 class BagWriter:
@@ -18,10 +32,11 @@ class BagWriter:
     ``write(topic, msg, timestamp_ns)`` serializes a rosbags dataclass message (build it with
     ``types=writer.typestore``); the first message of a topic registers the topic.
     ``overwrite=True`` deletes an existing bag at ``path`` first (never anything else).
+    ``qos``: topic -> the offered QoS profiles stored in a rosbag2 topic's metadata (others: none).
     """
 
     def __init__(self, path: str | Path, *, storage: str = 'mcap', typestore: Any | None = None,
-                 overwrite: bool = False, version: int = 9) -> None:
+                 overwrite: bool = False, version: int = 9, qos: Mapping[str, Sequence[Qos]] | None = None) -> None:
         if storage not in STORAGES:
             msg = f'unknown bag storage {storage!r}; expected one of {", ".join(STORAGES)}'
             raise BagWriteError(msg)
@@ -31,6 +46,7 @@ class BagWriter:
         self.typestore = typestore or default_typestore(self.ros1)
         self.version = version
         self.overwrite = overwrite
+        self.qos = dict(qos or {})
         self.counts: dict[str, int] = {}
         self.largest_message = 0
         self._connections: dict[str, Any] = {}
@@ -58,7 +74,11 @@ class BagWriter:
     def _connection(self, topic: str, msgtype: str) -> Any:
         conn = self._connections.get(topic)
         if conn is None:
-            conn = self._writer.add_connection(topic, msgtype, typestore=self.typestore)
+            if self.ros1:
+                conn = self._writer.add_connection(topic, msgtype, typestore=self.typestore)
+            else:
+                conn = self._writer.add_connection(topic, msgtype, typestore=self.typestore,
+                                                   offered_qos_profiles=self.qos.get(topic, ()))
             self._connections[topic] = conn
             self.counts[topic] = 0
         elif conn.msgtype != msgtype:

@@ -8,7 +8,7 @@ import numpy as np
 
 from drisf_ros.core.odometry import OPTICAL_TO_BODY
 
-__all__ = ['MAX_INPUT_PIXELS', 'OPTICAL_TO_BODY', 'OUTPUTS', 'StreamConfig', 'Topics']
+__all__ = ['ABSOLUTE_OUTPUTS', 'MAX_INPUT_PIXELS', 'OPTICAL_TO_BODY', 'OUTPUTS', 'StreamConfig', 'Topics']
 
 # Largest input accepted by default (16.7 Mpx, e.g. 4096x4096), checked before any allocation.
 MAX_INPUT_PIXELS = 1 << 24
@@ -27,7 +27,11 @@ OUTPUTS: dict[str, tuple[str, str]] = {
     'object_markers': ('objects/markers', 'visualization_msgs/msg/MarkerArray'),
     'odom': ('odom', 'nav_msgs/msg/Odometry'),
     'diagnostics': ('', 'diagnostic_msgs/msg/DiagnosticArray'),
+    'tf': ('', 'tf2_msgs/msg/TFMessage'),
+    'tf_static': ('', 'tf2_msgs/msg/TFMessage'),
 }
+# Outputs on absolute topics, named by the Topics field of the same name (not under the prefix).
+ABSOLUTE_OUTPUTS = ('diagnostics', 'tf', 'tf_static')
 
 
 @dataclass(frozen=True)
@@ -71,17 +75,20 @@ class StreamConfig:
 @dataclass(frozen=True)
 class Topics:
     """Output topic names: ``'<prefix>/<suffix>'`` of OUTPUTS ('~/odom' in the node,
-    '/drisf/odom' with prefix '/drisf' in the replay); diagnostics go to ``diagnostics``."""
+    '/drisf/odom' with prefix '/drisf' in the replay); diagnostics and the transforms go to
+    ``diagnostics``, ``tf`` and ``tf_static`` (ABSOLUTE_OUTPUTS)."""
 
     prefix: str = '~'
     diagnostics: str = '/diagnostics'
+    tf: str = '/tf'
+    tf_static: str = '/tf_static'
 
     def name(self, key: str) -> str:
         if key not in OUTPUTS:
             msg = f"unknown output '{key}'; expected one of {sorted(OUTPUTS)}"
             raise KeyError(msg)
-        if key == 'diagnostics':
-            return self.diagnostics
+        if key in ABSOLUTE_OUTPUTS:
+            return str(getattr(self, key))
         return f'{self.prefix.rstrip("/")}/{OUTPUTS[key][0]}'
 
     @property

@@ -1,4 +1,4 @@
-"""The ROS 2 node: stereo images in, scene flow, object motions and ego odometry out.
+"""The ROS 2 node: stereo images in, scene flow, object motions, ego odometry and TF out.
 
     ros2 run drisf_ros drisf_node --ros-args -p stereo:=sgbm -r left/image_rect:=/cam/left/image_rect
     .venv/bin/drisf_node --ros-args ...          (same entry point, without ROS tooling)
@@ -159,10 +159,11 @@ NODE_PARAMETERS: dict[str, tuple[Any, dict[str, Any]]] = {
                                       'input resets the pair (the node skipping sets it is too slow for never does)',
                           fmin=1e-3, fmax=3600.0)),
     'keep_t0_on_ego_failure': (True, dict(description='after a failed ego solve pair the next set with the same t0 (once)')),
-    'frames.camera': ('', dict(description="frame_id of the dense outputs and object motions; '' = the left image header's")),
+    'frames.camera': ('', dict(description="frame_id of the dense outputs and object motions and the child of /tf_static "
+                                           "(sent at start when set); '' = the left image header's (sent with the first set)")),
     'frames.odom': ('odom', dict(description='odometry frame (REP-105)')),
     'frames.base': ('base_link', dict(description='vehicle body frame (REP-105)')),
-    'extrinsic.translation': ([0.0, 0.0, 0.0], dict(description='position [x, y, z] (m) of the left camera optical frame in frames.base; a change restarts odometry')),
+    'extrinsic.translation': ([0.0, 0.0, 0.0], dict(description='position [x, y, z] (m) of the left camera optical frame in frames.base (/tf_static); a change restarts odometry')),
     'extrinsic.rotation': (list(OPTICAL_IN_BODY_QUATERNION), dict(description='orientation [qx, qy, qz, qw] of the left camera optical frame in frames.base (default: optical -> body axes); a change restarts odometry')),
     'points_stride': (1, dict(description='~/points keeps every n-th row and column', imin=1, imax=64)),
     'torch_threads': (0, dict(description='torch intra-op threads of the worker; 0 = one less than the CPU count (at least 1), '
@@ -274,6 +275,8 @@ class DrisfNode(Node):
 
         self._make_subscriptions()
         self._make_publishers()
+        if self._param('frames.camera'):
+            self._publish_static_transform()  # else on the first set, with the left image's frame_id
         from std_srvs.srv import Trigger
 
         self.reset_service = self.create_service(Trigger, '~/reset', self._on_reset)
@@ -385,6 +388,10 @@ class DrisfNode(Node):
             if key == 'diagnostics':
                 continue
             topic = self.topics.name(key)
+            if key in ('tf', 'tf_static'):
+                profile = qos_profiles.TF_STATIC_QOS if key == 'tf_static' else qos_profiles.TF_QOS
+                self.publishers_by_topic[topic] = self.create_publisher(RCLPY_TYPES[type_name], topic, profile)
+                continue
             self.publishers_by_topic[topic] = self.create_publisher(
                 RCLPY_TYPES[type_name], topic, qos_profiles.OUTPUT_QOS, qos_overriding_options=qos_profiles.overriding_options()
             )
@@ -484,6 +491,14 @@ class DrisfNode(Node):
         if not np.array_equal(config.camera_to_base, self.processor.config.camera_to_base):
             self.get_logger().info('camera-to-base extrinsic changed: odometry restarts')
         self.processor.configure(config)
+        if config.camera_frame:
+            self._publish_static_transform()  # a new extrinsic or frame at once (else with the next set)
+
+    def _publish_static_transform(self) -> None:
+        """base -> camera on /tf_static now, when it differs from the one last sent."""
+        msg = self.processor.static_transform('', self.get_clock().now().nanoseconds)
+        if msg is not None:
+            self.publishers_by_topic[self.topics.name('tf_static')].publish(msg)
 
     def _process(self, job: _Job) -> None:
         started = time.monotonic()

@@ -3,7 +3,7 @@
 Every outgoing message is built with ``msg_adapters`` from a ``types`` source
 (``msg_adapters.factory.RCLPY_TYPES`` for the node, a rosbags typestore for the replay).
 Topics and stamps (docs/conventions.md): dense outputs on the t0 left grid, stamped t0;
-object motions and odometry stamped t1.
+object motions, odometry and its ``/tf`` transform stamped t1.
 """
 
 from __future__ import annotations
@@ -23,8 +23,11 @@ from msg_adapters.factory import RCLPY_TYPES, MsgTypes, is_rosbags_class, new, r
 from msg_adapters.image import array_to_image
 from msg_adapters.motion import marker_array_msg, multi_dof_trajectory_msg, odometry_msg, pose_array_msg
 from msg_adapters.pointcloud2 import create_cloud, scene_flow_points
+from msg_adapters.stamps import stamp_to_ns
+from msg_adapters.tf import tf_message, transform_stamped
 
-__all__ = ['OK', 'WARN', 'ERROR', 'DisparityRange', 'disparity_range', 'diagnostic_status', 'diagnostic_array', 'result_messages']
+__all__ = ['OK', 'WARN', 'ERROR', 'DisparityRange', 'disparity_range', 'diagnostic_status', 'diagnostic_array', 'odom_tf_message',
+           'static_tf_message', 'result_messages']
 
 # diagnostic_msgs/DiagnosticStatus levels.
 OK, WARN, ERROR = 0, 1, 2
@@ -90,6 +93,17 @@ def _points(result: Any, stride: int) -> np.ndarray:
     return scene_flow_points(xyz.numpy()[keep], sf[v, u][keep].astype(np.float64), inst[keep])
 
 
+def odom_tf_message(pose: Any, odom_frame: str, base_frame: str, stamp_ns: int, *, types: MsgTypes = RCLPY_TYPES) -> Any:
+    """``/tf``: tf2_msgs/TFMessage with the one transform odom -> base_link (the odometry's pose)."""
+    return tf_message([transform_stamped(pose, odom_frame, base_frame, stamp_ns, types=types)], types=types)
+
+
+def static_tf_message(camera_to_base: Any, base_frame: str, camera_frame: str, stamp_ns: int, *,
+                      types: MsgTypes = RCLPY_TYPES) -> Any:
+    """``/tf_static``: tf2_msgs/TFMessage with base_link -> the camera frame (the extrinsic X)."""
+    return tf_message([transform_stamped(camera_to_base, base_frame, camera_frame, stamp_ns, types=types)], types=types)
+
+
 def result_messages(
     result: Any,
     header0: Any,
@@ -109,7 +123,8 @@ def result_messages(
     """Every output message of one SceneFlowResult, keyed by topic name (see the module docstring).
 
     ``header0``: t0 stamp + camera frame (dense outputs); ``header1``: t1 stamp + camera frame
-    (objects); ``odom_header``: t1 stamp + odom frame (``odometry`` None: no odometry message);
+    (objects); ``odom_header``: t1 stamp + odom frame of the odometry and its ``/tf`` transform
+    (``odometry`` None: neither);
     ``status``: a DiagnosticStatus to publish on ``topics.diagnostics`` (stamped t1).
     """
     out: dict[str, Any] = {}
@@ -157,6 +172,8 @@ def result_messages(
             child_frame_id=base_frame,
             types=types,
         )
+        out[name('tf')] = odom_tf_message(odometry.pose, str(odom_header.frame_id), base_frame, stamp_to_ns(odom_header.stamp),
+                                          types=types)
     if status is not None:
         out[name('diagnostics')] = diagnostic_array(header1, [status], types=types)
     return out

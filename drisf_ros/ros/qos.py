@@ -10,16 +10,20 @@ Every profile can be overridden by parameters (rclpy QoS overriding options):
 
 from __future__ import annotations
 
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_policy_name_from_kind
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_policy_name_from_kind
 from rclpy.qos_overriding_options import QoSOverridingOptions
 
-__all__ = ['IMAGE_QOS', 'INFO_QOS', 'OUTPUT_QOS', 'overriding_options', 'override_parameter', 'incompatible_qos_message']
+__all__ = ['IMAGE_QOS', 'INFO_QOS', 'OUTPUT_QOS', 'TF_QOS', 'TF_STATIC_QOS', 'overriding_options', 'override_parameter', 'incompatible_qos_message']
 
 # Input images: reliable, a few sets deep (the synchroniser holds the rest).
 IMAGE_QOS = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
 INFO_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
 # Outputs: reliable (both reliable and best-effort subscribers match), shallow: each is a full image.
 OUTPUT_QOS = QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
+# /tf and /tf_static as tf2's broadcasters offer them (not overridable: every tf2 listener expects these).
+TF_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
+TF_STATIC_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
+                           durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 def overriding_options() -> QoSOverridingOptions:

@@ -7,7 +7,8 @@
                     set becomes t0, no outputs) | 'processed' | 'failed' (the pipeline
                     raised; the set becomes t0)
     out.reason      reset / failure reason ('' when processed)
-    out.messages    {topic name: message} — every output of the pair (drisf_ros.ros.outputs)
+    out.messages    {topic name: message} — every output of the pair (drisf_ros.ros.outputs),
+                    and of any set the ``/tf_static`` message when it is due (below)
     out.status      diagnostic_msgs/DiagnosticStatus for the set (always built)
     out.result      SceneFlowResult or None; out.odometry OdometryState or None
     out.timings_ms  {'pipeline': ms, 'messages': ms} of a processed pair
@@ -15,6 +16,14 @@
                          ego_failed, ego_failed/<reason>, odometry_gaps, odometry_gap/<why>,
                          objects_failed, sets_without_instances, service_resets
     processor.reset()    forget t0 and restart odometry (the ~/reset service)
+    processor.static_transform(frame_id, stamp_ns)   the /tf_static TFMessage base -> camera
+                         when it is due, else None (the node calls it at start)
+
+Transforms: a processed pair with odometry carries ``/tf`` (odom -> base_link at t1). The static
+transform base -> camera (the extrinsic; child ``camera_frame``, or the left image's frame_id
+where that is '') is due whenever it differs from the last one built: on the first set, when
+the left frame_id changes (camera_frame ''), or after ``configure`` changed the extrinsic or
+the frames.
 
 Pairing (docs/conventions.md): t0 is the last processed set, t1 the newest received; dt from
 the stamps. A stamp at or before t0 (``stamp_backwards`` / ``stamp_repeated``), a gap in the
@@ -44,7 +53,8 @@ from drisf_ros.core.odometry import OdometryIntegrator, OdometryState
 from drisf_ros.core.stereo_set import StereoFrame
 from drisf_ros.cues.base import CueError
 from drisf_ros.ros.config import StreamConfig, Topics
-from drisf_ros.ros.outputs import ERROR, OK, WARN, diagnostic_status, disparity_range, result_messages
+from drisf_ros.ros.outputs import ERROR, OK, WARN, diagnostic_status, disparity_range, result_messages, static_tf_message
+from msg_adapters.errors import MotionError
 from msg_adapters.factory import RCLPY_TYPES, MsgTypes
 from msg_adapters.stamps import make_header, ns_to_sec, sec_to_ns
 
@@ -178,6 +188,7 @@ class StreamProcessor:
         self.counters: Counter[str] = Counter()
         self.last_output: ProcessOutput | None = None
         self._kept_t0 = False  # t0 was kept after a failed ego solve
+        self._static_key: tuple[str, str, bytes] | None = None  # the last /tf_static transform built
 
     @property
     def t0_stamp_ns(self) -> int | None:
@@ -198,6 +209,23 @@ class StreamProcessor:
         self.pipeline.reset()
         self._kept_t0 = False
         self.counters['service_resets'] += 1
+
+    def static_transform(self, frame_id: str, stamp_ns: int) -> Any | None:
+        """The ``/tf_static`` TFMessage base -> camera (the extrinsic) when it differs from the last
+        one built, else None. The child is ``config.camera_frame``, or ``frame_id`` (the left
+        image's) where that is ''. A child that tf2 would refuse ('' or the base frame) is logged
+        once and gives None."""
+        child = self.config.camera_frame or str(frame_id)
+        key = (self.config.base_frame, child, self.config.camera_to_base.tobytes())
+        if key == self._static_key:
+            return None
+        self._static_key = key
+        try:
+            return static_tf_message(self.config.camera_to_base, self.config.base_frame, child, stamp_ns, types=self.types)
+        except MotionError as err:
+            self.counters['tf_static_skipped'] += 1
+            self.log.warning(f'no /tf_static transform for the camera: {err} (set frames.camera)', extra={'key': 'tf_static'})
+            return None
 
     def _headers(self, frame: StereoFrame, stamp0: int, stamp1: int) -> tuple[Any, Any, Any]:
         cam = self.config.camera_frame or frame.frame_id
@@ -224,6 +252,14 @@ class StreamProcessor:
         """Pair ``frame`` (t1) with t0 and build every output; ``stamp_ns`` defaults to frame.stamp;
         ``segment`` / ``sequence``: the set's place in the input stream (module docstring)."""
         stamp1 = sec_to_ns(frame.stamp) if stamp_ns is None else int(stamp_ns)
+        static = self.static_transform(frame.frame_id, stamp1)
+        out = self._process(frame, stamp1, segment, sequence, with_points, with_colour)
+        if static is not None:
+            out.messages[self.topics.name('tf_static')] = static
+        return out
+
+    def _process(self, frame: StereoFrame, stamp1: int, segment: int | None, sequence: int | None, with_points: bool,
+                 with_colour: bool) -> ProcessOutput:
         self.counters['sets'] += 1
         reason = self.pairing.check(stamp1, frame.left.shape, segment)
         if reason is not None:

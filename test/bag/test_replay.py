@@ -119,7 +119,8 @@ def test_every_output_type_round_trips_through_the_mcap(synthetic):
         types = bag.topics
         counts = bag.counts
     assert types == topics.types()  # every output of the node, nothing on ERROR_TOPIC
-    assert all(counts[topic] == 2 for topic in types), counts
+    # One per pair; the static transform once (the frame never changes).
+    assert counts == {topic: 1 if topic == '/tf_static' else 2 for topic in types}, counts
     # The mcap package reads the same messages, byte for byte.
     from mcap.reader import make_reader
 
@@ -169,6 +170,50 @@ def test_every_output_type_round_trips_through_the_mcap(synthetic):
     diag = first('diagnostics')
     keys = {kv.key for kv in diag.status[0].values}
     assert {'stamp0', 'stamp1', 'ego_ok'} <= keys and not any(k.startswith('time_ms.') for k in keys)
+
+
+def test_replay_writes_tf_that_rosbags_and_the_mcap_reader_decode(synthetic):
+    """/tf: odom -> base_link equal to /drisf/odom, per pair; /tf_static: base_link -> the camera
+    frame (the extrinsic), once, offered transient-local; both decode with rosbags' AnyReader
+    (its Jazzy typestore has TFMessage) and from the mcap reader's records with rclpy's tf2_msgs."""
+    from mcap.reader import make_reader
+    from rclpy.serialization import deserialize_message
+    from rosbags.highlevel import AnyReader
+    from rosbags.interfaces import QosDurability
+    from rosbags.typesys import Stores, get_typestore
+    from tf2_msgs.msg import TFMessage
+
+    from drisf_ros.core.odometry import OPTICAL_TO_BODY
+    from msg_adapters.motion import read_odometry
+    from msg_adapters.tf import read_tf_message
+
+    root, _ = synthetic
+    with AnyReader([root / 'out'], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+        conns = [c for c in reader.connections if c.topic in ('/tf', '/tf_static', '/drisf/odom')]
+        qos = {c.topic: c.ext.offered_qos_profiles for c in conns}
+        decoded: dict[str, list] = {}
+        for c, t, raw in reader.messages(connections=conns):
+            decoded.setdefault(c.topic, []).append((t, reader.deserialize(raw, c.msgtype)))
+    assert [q.durability for q in qos['/tf_static']] == [QosDurability.TRANSIENT_LOCAL] and qos['/tf_static'][0].depth == 1
+    assert [q.durability for q in qos['/tf']] == [QosDurability.VOLATILE]
+    odoms = [read_odometry(m) for _, m in decoded['/drisf/odom']]
+    tfs = [read_tf_message(m) for _, m in decoded['/tf']]
+    assert len(tfs) == len(odoms) == 2
+    for (log_time, _), (tf,), odom in zip(decoded['/tf'], tfs, odoms):
+        assert (tf.parent, tf.child, tf.stamp_ns, log_time) == ('odom', 'base_link', odom.stamp_ns, odom.stamp_ns)
+        np.testing.assert_allclose(tf.matrix, odom.pose, atol=1e-9)
+    ((static_time, static_msg),) = decoded['/tf_static']
+    (static,) = read_tf_message(static_msg)
+    assert (static.parent, static.child) == ('base_link', 'camera') and static_time < odoms[0].stamp_ns  # at the first set
+    np.testing.assert_allclose(static.matrix, OPTICAL_TO_BODY, atol=1e-12)
+    # The mcap reader: a ros2msg schema, CDR records that rclpy's TFMessage decodes to the same transforms.
+    with (root / 'out' / 'out.mcap').open('rb') as f:
+        records = [(s, c, m) for s, c, m in make_reader(f).iter_messages(topics=['/tf', '/tf_static'], log_time_order=True)]
+    assert {(s.name, s.encoding, c.message_encoding) for s, c, _ in records} == {('tf2_msgs/msg/TFMessage', 'ros2msg', 'cdr')}
+    by_topic: dict[str, list] = {}
+    for _, c, m in records:
+        by_topic.setdefault(c.topic, []).append(read_tf_message(deserialize_message(m.data, TFMessage)))
+    assert repr(by_topic['/tf']) == repr(tfs) and repr(by_topic['/tf_static']) == repr([[static]])
 
 
 # ---------------------------------------------------------------- inputs

@@ -45,6 +45,13 @@ FAST_PARAMETERS = {
 }
 
 
+def domain_id() -> int:
+    """One DDS domain per test run, so concurrent runs on this machine do not hear each other."""
+    import os
+
+    return int(os.environ.get('DRISF_TEST_DOMAIN_ID', 1 + os.getpid() % 200))
+
+
 @contextlib.contextmanager
 def ros_context() -> Iterator[Any]:
     """A private rclpy context, shut down on exit."""

@@ -13,7 +13,7 @@ import cv2
 
 import pytest
 import rclpy
-from node_harness import image_msgs
+from node_harness import domain_id, image_msgs
 
 from drisf_ros.bench.live import interrupt, node_command
 from drisf_ros.synthetic import make_sequence
@@ -22,11 +22,6 @@ from msg_adapters.motion import read_odometry
 from msg_adapters.stamps import sec_to_ns
 
 N_SETS = 3
-
-
-def _domain_id() -> int:
-    # One DDS domain per test run, so concurrent runs on this machine do not hear each other.
-    return int(os.environ.get('DRISF_TEST_DOMAIN_ID', 1 + os.getpid() % 200))
 
 
 def _full_resolution_frames():
@@ -42,7 +37,7 @@ def _full_resolution_frames():
 
 @pytest.fixture
 def node_process(tmp_path):
-    domain = _domain_id()
+    domain = domain_id()
     env = {**os.environ, 'ROS_DOMAIN_ID': str(domain)}
     log = (tmp_path / 'node.log').open('w')
     # Default parameters, except the fast CPU providers and a short solve.
