@@ -20,6 +20,7 @@
   <exec_depend>diagnostic_msgs</exec_depend>
   <!-- Built into the venv by `make setup` (interfaces/); where a ROS install provides tf2_msgs, that one. -->
   <depend>tf2_msgs</depend>
+  <depend>drisf_msgs</depend>
   <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-opencv</exec_depend>

@@ -19,7 +19,8 @@ is rate-capped; after a stamp jump back (a looped log) the synchroniser restarts
 OUTPUT: a new rosbag2 mcap holding every output topic of the node under ``/drisf``
 (``/drisf/scene_flow``, ``/drisf/disparity``, ``/drisf/disparity_warped``, ``/drisf/flow``,
 ``/drisf/instances``, ``/drisf/points``, ``/drisf/scene_flow_colour``, ``/drisf/objects``,
-``/drisf/objects/motions``, ``/drisf/objects/markers``, ``/drisf/odom``), ``/diagnostics``,
+``/drisf/objects/motions``, ``/drisf/objects/markers``, ``/drisf/objects/motion_array``
+(drisf_msgs/ObjectMotionArray, every object in odom), ``/drisf/odom``), ``/diagnostics``,
 ``/tf`` (odom -> base_link, one per odometry message) and ``/tf_static`` (base_link -> the
 camera frame, written on the first set and again when the left image's frame_id changes; its
 topic metadata offers transient-local QoS, so ``ros2 bag play`` latches it), each logged at the
@@ -73,9 +74,11 @@ from drisf_ros.ros.config import StreamConfig, Topics
 from drisf_ros.ros.outputs import ERROR, WARN, diagnostic_status
 from drisf_ros.ros.stream import StreamProcessor
 from drisf_ros.cues.base import CueError
+from drisf_ros.bag.base import default_typestore
 from drisf_ros.bag.io import BagError, BagReader, BagReadError, BagTruncatedError, BagWriter, looks_like_bag
 from drisf_ros.bag.writer import offered_qos
 from drisf_ros.progress import progress_bar
+from msg_adapters.interfaces import register_drisf_types
 from msg_adapters.motion import matrix_from_pose
 from msg_adapters.stamps import header_stamp_ns, ns_to_sec
 
@@ -92,6 +95,7 @@ __all__ = [
     'SetRecord',
     'ReplaySummary',
     'replay',
+    'output_typestore',
     'camera_trajectory',
     'main',
 ]
@@ -469,6 +473,13 @@ class _Bookkeeper:
                 f'but lacks {", ".join(lacks) or "nothing (it arrived after a newer set fired)"}')
 
 
+def output_typestore() -> Any:
+    """The output bag's typestore: ROS 2 Jazzy's (tf2_msgs included) with drisf_msgs registered."""
+    store = default_typestore()
+    register_drisf_types(store)
+    return store
+
+
 def replay(input_path: str | Path, output_path: str | Path, *, pipeline_config: Any = None,
            stream_config: StreamConfig | None = None, options: ReplayOptions | None = None,
            pipeline: Any = None, log: Callable[[str], None] | None = None) -> ReplaySummary:
@@ -520,7 +531,7 @@ def replay(input_path: str | Path, output_path: str | Path, *, pipeline_config: 
                 msg = f'cannot build the pipeline ({cfg.stereo}/{cfg.flow}/{cfg.instances} on {cfg.device}): {err}'
                 raise ReplayError(msg) from err
         summary.providers = dict(pipeline.providers)
-        writer = BagWriter(output_path, storage='mcap', overwrite=options.force,
+        writer = BagWriter(output_path, storage='mcap', overwrite=options.force, typestore=output_typestore(),
                            qos={'/tf_static': [offered_qos(1, transient_local=True)], '/tf': [offered_qos(100)]})
         try:
             writer.open()

@@ -14,7 +14,7 @@ import torch
 from drisf_ros.core.compose import UNKNOWN_VARIANCE, EgoMotion
 from drisf_ros.core.geometry import adjoint, se3_inverse, se3_log
 
-__all__ = ['OPTICAL_TO_BODY', 'OdometryState', 'OdometryIntegrator']
+__all__ = ['OPTICAL_TO_BODY', 'OdometryState', 'OdometryIntegrator', 'adjoint_of', 'rotate_covariance']
 
 # Pose of a REP-103 optical frame (x right, y down, z forward) in a REP-103 body frame
 # (x forward, y left, z up): x_body = z_opt, y_body = -x_opt, z_body = -y_opt.
@@ -37,11 +37,13 @@ class OdometryState:
     motion: np.ndarray
 
 
-def _adjoint(transform: np.ndarray) -> np.ndarray:
+def adjoint_of(transform: np.ndarray) -> np.ndarray:
+    """(6, 6) adjoint of a (4, 4) numpy transform, tangent order [tau, phi] (core.geometry.adjoint)."""
     return adjoint(torch.from_numpy(np.asarray(transform, dtype=np.float64))).numpy()
 
 
-def _block_rotate(rot: np.ndarray, cov: np.ndarray) -> np.ndarray:
+def rotate_covariance(rot: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """A (6, 6) covariance of [translation, rotation] expressed in axes rotated by ``rot`` (symmetrised)."""
     r6 = np.zeros((6, 6))
     r6[:3, :3] = rot
     r6[3:, 3:] = rot
@@ -67,7 +69,7 @@ class OdometryIntegrator:
     def __init__(self, camera_to_base: np.ndarray) -> None:
         self.x = np.asarray(camera_to_base, dtype=np.float64)
         self.x_inv = se3_inverse(torch.from_numpy(self.x)).numpy()
-        self.ad_x = _adjoint(self.x)
+        self.ad_x = adjoint_of(self.x)
         self.reset()
 
     def reset(self) -> None:
@@ -91,7 +93,7 @@ class OdometryIntegrator:
         e = np.asarray(ego.motion, dtype=np.float64)
         m = self.x @ e @ self.x_inv
         cov_m = self.ad_x @ np.asarray(ego.covariance, dtype=np.float64) @ self.ad_x.T
-        ad_m_inv = _adjoint(se3_inverse(torch.from_numpy(m)).numpy())
+        ad_m_inv = adjoint_of(se3_inverse(torch.from_numpy(m)).numpy())
         self.covariance = ad_m_inv @ self.covariance @ ad_m_inv.T + cov_m
         self.covariance = (self.covariance + self.covariance.T) / 2
         self.pose = self.pose @ m
@@ -104,7 +106,7 @@ class OdometryIntegrator:
         return OdometryState(
             stamp_ns=int(stamp_ns),
             pose=self.pose.copy(),
-            pose_covariance=_block_rotate(self.pose[:3, :3], self.covariance),
+            pose_covariance=rotate_covariance(self.pose[:3, :3], self.covariance),
             twist=twist,
             twist_covariance=cov_m / dt**2,
             motion=m,

@@ -25,6 +25,7 @@ OUTPUTS: dict[str, tuple[str, str]] = {
     'objects': ('objects', 'geometry_msgs/msg/PoseArray'),
     'object_motions': ('objects/motions', 'trajectory_msgs/msg/MultiDOFJointTrajectory'),
     'object_markers': ('objects/markers', 'visualization_msgs/msg/MarkerArray'),
+    'object_motion_array': ('objects/motion_array', 'drisf_msgs/msg/ObjectMotionArray'),
     'odom': ('odom', 'nav_msgs/msg/Odometry'),
     'diagnostics': ('', 'diagnostic_msgs/msg/DiagnosticArray'),
     'tf': ('', 'tf2_msgs/msg/TFMessage'),

@@ -15,19 +15,20 @@ import numpy as np
 import torch
 
 from drisf_ros.core.geometry import backproject
-from drisf_ros.core.odometry import OdometryState
+from drisf_ros.core.odometry import OPTICAL_TO_BODY, OdometryState, adjoint_of, rotate_covariance
 from drisf_ros.ros.config import Topics
 from drisf_ros.viz.colour import id_colours, scene_flow_to_colour
 from msg_adapters.disparity import disparity_to_msg
 from msg_adapters.factory import RCLPY_TYPES, MsgTypes, is_rosbags_class, new, resolve
 from msg_adapters.image import array_to_image
 from msg_adapters.motion import marker_array_msg, multi_dof_trajectory_msg, odometry_msg, pose_array_msg
+from msg_adapters.objects import STATUS_OK, STATUS_STATIC, ObjectRecord, object_motion_array, status_for_reason
 from msg_adapters.pointcloud2 import create_cloud, scene_flow_points
 from msg_adapters.stamps import stamp_to_ns
 from msg_adapters.tf import tf_message, transform_stamped
 
-__all__ = ['OK', 'WARN', 'ERROR', 'DisparityRange', 'disparity_range', 'diagnostic_status', 'diagnostic_array', 'odom_tf_message',
-           'static_tf_message', 'result_messages']
+__all__ = ['OK', 'WARN', 'ERROR', 'DisparityRange', 'disparity_range', 'diagnostic_status', 'diagnostic_array', 'object_records',
+           'odom_tf_message', 'static_tf_message', 'result_messages']
 
 # diagnostic_msgs/DiagnosticStatus levels.
 OK, WARN, ERROR = 0, 1, 2
@@ -104,6 +105,51 @@ def static_tf_message(camera_to_base: Any, base_frame: str, camera_frame: str, s
     return tf_message([transform_stamped(camera_to_base, base_frame, camera_frame, stamp_ns, types=types)], types=types)
 
 
+def object_records(result: Any, odometry: OdometryState | None, camera_to_base: np.ndarray) -> list[ObjectRecord]:
+    """Every object of a SceneFlowResult (failed ones too) in the odom frame, for ObjectMotionArray.
+
+    With O1 the odometry pose (odom -> base_link at t1), X the extrinsic and E the ego motion, the
+    camera at t1 is C1 = O1 X and at t0 C0 = C1 E^-1. An object's pose is its t1 centroid C1 c1;
+    its world motion C0 (E T_i) C0^-1 (odom points at t0 -> t1) with covariance
+    Ad_C1 (Σ_i + Σ_E) Ad_C1^T (its own solve's and the ego motion's); its twist (cam1 axes) is
+    rotated into odom axes. Objects without an estimate (their solve failed, or the ego solve
+    did: no odometry) get status FAILED or the solver's, identity pose and motion, zero twist
+    and no covariance (-1). The reason of an object the ego failure left without a motion is
+    'ego_failed'.
+    """
+    cues = getattr(result, 'cues', None)
+    classes = getattr(cues, 'instance_classes', None) or {}
+    scores = getattr(cues, 'instance_scores', None) or {}
+    ego = getattr(result, 'ego', None)
+    world_cam1 = None
+    if odometry is not None and ego is not None:
+        world_cam1 = np.asarray(odometry.pose, dtype=np.float64) @ np.asarray(camera_to_base, dtype=np.float64)
+        world_cam0 = world_cam1 @ np.linalg.inv(np.asarray(ego.motion, dtype=np.float64))
+        ad = adjoint_of(world_cam1)
+        ego_cov = np.asarray(ego.covariance, dtype=np.float64)
+    out = []
+    for o in result.objects:
+        oid = int(o.instance_id)
+        reason = str(o.status.reason)
+        extra = {'points': int(o.pixels), 'class_name': str(classes.get(oid, '')), 'score': float(scores.get(oid, float('nan')))}
+        if not o.ok or world_cam1 is None:
+            if status_for_reason(reason) in (STATUS_OK, STATUS_STATIC):  # its own solve was fine, the ego's was not
+                reason = 'ego_failed'
+            out.append(ObjectRecord(oid, status_for_reason(reason), reason, False, np.eye(4), **extra))
+            continue
+        pose = np.eye(4)
+        pose[:3, 3] = world_cam1[:3, :3] @ np.asarray(o.centroid, dtype=np.float64) + world_cam1[:3, 3]
+        world = world_cam0 @ np.asarray(o.world_motion, dtype=np.float64) @ np.linalg.inv(world_cam0)
+        motion_cov = ad @ (np.asarray(o.motion_covariance, dtype=np.float64) + ego_cov) @ ad.T
+        motion_cov = (motion_cov + motion_cov.T) / 2
+        rot = world_cam1[:3, :3]
+        twist = np.concatenate([rot @ np.asarray(o.linear, dtype=np.float64), rot @ np.asarray(o.angular, dtype=np.float64)])
+        twist_cov = rotate_covariance(rot, np.asarray(o.twist_covariance, dtype=np.float64))
+        out.append(ObjectRecord(oid, status_for_reason(reason), reason, reason != 'static', pose, world, motion_cov, twist, twist_cov,
+                                **extra))
+    return out
+
+
 def result_messages(
     result: Any,
     header0: Any,
@@ -113,6 +159,7 @@ def result_messages(
     odometry: OdometryState | None,
     odom_header: Any | None = None,
     base_frame: str = 'base_link',
+    camera_to_base: np.ndarray | None = None,
     topics: Topics = Topics(),
     status: Any = None,
     with_points: bool = False,
@@ -123,8 +170,9 @@ def result_messages(
     """Every output message of one SceneFlowResult, keyed by topic name (see the module docstring).
 
     ``header0``: t0 stamp + camera frame (dense outputs); ``header1``: t1 stamp + camera frame
-    (objects); ``odom_header``: t1 stamp + odom frame of the odometry and its ``/tf`` transform
-    (``odometry`` None: neither);
+    (objects); ``odom_header``: t1 stamp + odom frame, of the ObjectMotionArray (in odom, see
+    :func:`object_records`; ``camera_to_base`` X, default the optical -> body rotation) and of the
+    odometry and its ``/tf`` transform (``odometry`` None: neither; no ``odom_header``: no array);
     ``status``: a DiagnosticStatus to publish on ``topics.diagnostics`` (stamped t1).
     """
     out: dict[str, Any] = {}
@@ -159,6 +207,9 @@ def result_messages(
     out[name('object_motions')] = multi_dof_trajectory_msg(header1, obj_ids, world, twists, types=types)
     out[name('object_markers')] = marker_array_msg(header1, obj_ids, centroids, twists[:, :3], colours=id_colours(np.array(obj_ids)),
                                                    types=types)
+    if odom_header is not None:
+        x = OPTICAL_TO_BODY if camera_to_base is None else camera_to_base
+        out[name('object_motion_array')] = object_motion_array(odom_header, object_records(result, odometry, x), types=types)
     if odometry is not None:
         if odom_header is None:
             msg = 'odometry given without an odom_header'

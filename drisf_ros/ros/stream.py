@@ -338,6 +338,7 @@ class StreamProcessor:
             odometry=odom,
             odom_header=odom_header,
             base_frame=self.config.base_frame,
+            camera_to_base=self.config.camera_to_base,
             topics=self.topics,
             status=status,
             with_points=with_points,

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from bags.tools import StereoBagWriter, convert_kitti_odometry, write_synthetic
+from node_harness import check_object_motion_array
 from drisf_ros.core.gauss_newton import GaussNewtonConfig
 from drisf_ros.core.solver import SolverConfig
 from drisf_ros.paths import shared_data
@@ -170,6 +171,8 @@ def test_every_output_type_round_trips_through_the_mcap(synthetic):
     diag = first('diagnostics')
     keys = {kv.key for kv in diag.status[0].values}
     assert {'stamp0', 'stamp1', 'ego_ok'} <= keys and not any(k.startswith('time_ms.') for k in keys)
+    # The one object message: every object of the result (failed ones too), in odom at t1.
+    check_object_motion_array(first('object_motion_array'), result, odom.pose, stamps[1])
 
 
 def test_replay_writes_tf_that_rosbags_and_the_mcap_reader_decode(synthetic):

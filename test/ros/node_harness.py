@@ -1,7 +1,8 @@
 """Shared pieces of the node tests: a private rclpy context, a test node that publishes stereo
 sets and records every output, cue-provider doubles, and message builders.
 
-Imported by the test_node_*.py files (pytest puts this folder on sys.path).
+Imported by the test_node_*.py files (pytest puts this folder on sys.path) and, for the shared
+checks, by test/bag (its conftest puts this folder on sys.path).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from dataclasses import replace
 from typing import Any
 
 import numpy as np
+import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
@@ -94,6 +96,7 @@ class Harness:
         'objects': 'geometry_msgs/msg/PoseArray',
         'objects/motions': 'trajectory_msgs/msg/MultiDOFJointTrajectory',
         'objects/markers': 'visualization_msgs/msg/MarkerArray',
+        'objects/motion_array': 'drisf_msgs/msg/ObjectMotionArray',
     }
 
     def __init__(self, ctx: Any, node: Node, *, outputs: dict[str, str] | None = None, input_qos: QoSProfile | None = None,
@@ -347,3 +350,42 @@ def tiny_frame(stamp: float, *, width: int = 64, height: int = 32, seed: int = 0
     rng = np.random.default_rng(seed)
     left = rng.integers(0, 255, (height, width), dtype=np.uint8)
     return StereoFrame(left=left, right=np.roll(left, -2, axis=1), camera=kitti_camera(width, height), stamp=stamp)
+
+
+# --- checks shared with the replay tests ----------------------------------------------------
+
+
+def check_object_motion_array(msg: Any, result: Any, odom_pose: np.ndarray, stamp1_ns: int,
+                              camera_to_base: np.ndarray | None = None) -> None:
+    """drisf_msgs/ObjectMotionArray vs the pipeline result's objects and the pair's odometry pose O1
+    (odom -> base_link at t1): every object in order, status and reason of the solver, in odom
+    (camera at t1 C1 = O1 X), covariance Ad_C1 (Σ_i + Σ_E) Ad_C1^T (used by the node and replay tests)."""
+    import torch
+
+    from drisf_ros.core.geometry import adjoint
+    from drisf_ros.core.odometry import OPTICAL_TO_BODY
+    from msg_adapters.objects import STATUS_OK, STATUS_STATIC, read_object_motion_array, status_for_reason
+
+    arr = read_object_motion_array(msg)
+    assert (arr.frame_id, arr.stamp_ns) == ('odom', stamp1_ns)
+    assert [o.id for o in arr.objects] == [o.instance_id for o in result.objects] and arr.objects
+    cam1 = odom_pose @ (OPTICAL_TO_BODY if camera_to_base is None else camera_to_base)
+    ad = adjoint(torch.from_numpy(cam1)).numpy()
+    for got, want in zip(arr.objects, result.objects):
+        reason = want.status.reason
+        if not want.ok and status_for_reason(reason) in (STATUS_OK, STATUS_STATIC):
+            reason = 'ego_failed'  # its own solve was fine; without the ego motion it has no world motion
+        assert (got.status, got.reason, got.points) == (status_for_reason(reason), reason, want.pixels)
+        assert got.moving == (want.ok and want.status.reason != 'static')
+        if not want.ok:
+            assert got.world_motion_covariance is None and got.twist_covariance is None
+            continue
+        assert got.status in (STATUS_OK, STATUS_STATIC)
+        np.testing.assert_allclose(got.pose[:3, 3], (cam1 @ np.append(want.centroid, 1.0))[:3], atol=1e-6)
+        cov = ad @ (want.motion_covariance + result.ego.covariance) @ ad.T
+        np.testing.assert_allclose(got.world_motion_covariance, (cov + cov.T) / 2, rtol=1e-9, atol=1e-15)
+        # The world motion in odom: odom points at t0 -> t1 (C0 = C1 E^-1 the camera at t0).
+        cam0 = cam1 @ np.linalg.inv(result.ego.motion)
+        np.testing.assert_allclose(got.world_motion, cam0 @ want.world_motion @ np.linalg.inv(cam0), atol=1e-6)
+        np.testing.assert_allclose(got.twist[:3], cam1[:3, :3] @ want.linear, atol=1e-6)
+        assert np.trace(got.twist_covariance) == pytest.approx(np.trace(want.twist_covariance), rel=1e-9)

@@ -9,6 +9,7 @@ import pytest
 import rclpy
 from node_harness import (
     CAMERA_FRAME,
+    check_object_motion_array,
     FAST_PARAMETERS,
     NODE,
     Harness,
@@ -29,6 +30,7 @@ from drisf_ros.synthetic import make_sequence
 from msg_adapters.disparity import disparity_from_msg
 from msg_adapters.image import image_to_array
 from msg_adapters.motion import read_multi_dof_trajectory, read_odometry, read_pose_array
+from msg_adapters.objects import STATUS_OK, STATUS_STATIC, read_object_motion_array
 from msg_adapters.pointcloud2 import read_points
 from msg_adapters.stamps import header_stamp_ns, sec_to_ns
 
@@ -50,8 +52,12 @@ def sequence():
 
 def test_outputs_with_ground_truth_cues(sequence):
     seq = sequence
+    pipeline = ground_truth_pipeline(seq)
+    results = []  # what the pipeline returned, pair by pair
+    step = pipeline.step
+    pipeline.step = lambda f0, f1: results.append(step(f0, f1)) or results[-1]
     with ros_context() as ctx:
-        node = DrisfNode(context=ctx, pipeline=ground_truth_pipeline(seq), parameter_overrides=parameters(instances='external'))
+        node = DrisfNode(context=ctx, pipeline=pipeline, parameter_overrides=parameters(instances='external'))
         h = Harness(ctx, node)
         try:
             assert node.use_instances
@@ -132,6 +138,20 @@ def test_outputs_with_ground_truth_cues(sequence):
                     assert 0 <= u < 320 and 0 <= v < 96
                 markers = r['objects/markers'][k].markers
                 assert sorted(m.id for m in markers if m.ns.endswith('/velocity')) == gt_ids
+                # The one object message: every object of the result (ids, status, covariances), in odom.
+                odom_pose = read_odometry(r['odom'][k]).pose
+                check_object_motion_array(r['objects/motion_array'][k], results[k], odom_pose, t1)
+                arr = read_object_motion_array(r['objects/motion_array'][k])
+                solved = [o for o in arr.objects if o.status in (STATUS_OK, STATUS_STATIC)]
+                assert [o.id for o in solved] == gt_ids
+                assert {o.id for o in solved if o.moving} == {o.id for o in solved if o.status == STATUS_OK} != set()
+                for o in solved:
+                    # Ground truth, in odom (C0 = O1 X E^-1 the camera at t0): the motion at the object's centroid.
+                    cam0 = odom_pose @ X @ np.linalg.inv(e_gt)
+                    want = cam0 @ pair.object_world_motions[o.id] @ np.linalg.inv(cam0)
+                    assert _angle_deg(o.world_motion, want) < 0.5, o.id
+                    assert np.linalg.norm((o.world_motion @ o.pose)[:3, 3] - (want @ o.pose)[:3, 3]) < 0.05, o.id
+                    assert np.all(np.diag(o.world_motion_covariance) > 0) and np.all(np.diag(o.twist_covariance) > 0)
             # The cloud while subscribed: t0 header, one point per valid pixel, ids of the instance map.
             # (subscribed before set 2 arrived: the pairs 1 -> 2 and 2 -> 3.)
             cloud = read_points(r['points'][0])

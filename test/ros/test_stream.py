@@ -434,3 +434,60 @@ def test_processor_without_external_instances_processes_without():
     assert proc.process(tiny_frame(0.1)).kind == 'processed'
     assert proc.counters['sets_without_instances'] == 1
     assert seen[0] is not None and not seen[0].any()
+
+
+@pytest.mark.parametrize('types_name', ['rclpy', 'rosbags'])
+def test_object_motion_array_in_odom_every_object_and_empty_without_objects(types_name):
+    """drisf_msgs/ObjectMotionArray: every object in order (failed ones with no covariance), in odom
+    at t1 (C1 = O1 X); without odometry (a failed ego solve) no object has a motion, and an object
+    whose own solve was fine says why ('ego_failed'); no objects give an empty list."""
+    from msg_adapters.factory import RCLPY_TYPES
+    from msg_adapters.objects import STATUS_FAILED, STATUS_OK, STATUS_TOO_FEW_POINTS, read_object_motion_array
+
+    if types_name == 'rosbags':
+        from rosbags.typesys import Stores, get_typestore
+
+        from msg_adapters.interfaces import register_drisf_types
+
+        types = get_typestore(Stores.ROS2_JAZZY)
+        register_drisf_types(types)
+    else:
+        types = RCLPY_TYPES
+    t1 = sec_to_ns(3.1)
+    h = make_header(t1, 'cam', types=types)
+    odom_h = make_header(t1, 'odom', types=types)
+    step = se3_exp(torch.tensor([0.0, 0.0, 1.0, 0.0, 0.02, 0.0], dtype=torch.float64)).numpy()
+    res = _result()
+    res.ego = _ego(step)
+    integrator = OdometryIntegrator(OPTICAL_TO_BODY)
+    odom = integrator.update(res.ego, 0.1, t1)
+    topics = Topics('/drisf')
+    stereo = disparity_range(SimpleNamespace(max_disparity=128, delta_d=1 / 16))
+
+    def array(result, odometry):
+        msgs = result_messages(result, h, h, stereo=stereo, odometry=odometry, odom_header=odom_h, topics=topics, types=types)
+        return read_object_motion_array(msgs['/drisf/objects/motion_array'])
+
+    got = array(res, odom)
+    assert (got.frame_id, got.stamp_ns) == ('odom', t1)
+    assert [(o.id, o.status, o.reason, o.moving, o.points) for o in got.objects] == [
+        (2, STATUS_OK, 'ok', True, 200), (3, STATUS_TOO_FEW_POINTS, 'too_few_points', False, 200), (4, STATUS_OK, 'ok', True, 200)]
+    cam1 = odom.pose @ OPTICAL_TO_BODY
+    for o, want in zip(got.objects, res.objects):
+        if not want.ok:
+            assert o.world_motion_covariance is None and o.twist_covariance is None
+            np.testing.assert_array_equal(o.world_motion, np.eye(4))
+            continue
+        np.testing.assert_allclose(o.pose[:3, 3], cam1[:3, :3] @ want.centroid + cam1[:3, 3], atol=1e-9)
+        # The covariance is of a motion in odom: its trace (rotation invariant) is the solve's plus the ego's ...
+        rot_trace = np.trace(o.world_motion_covariance[3:, 3:])
+        assert rot_trace == pytest.approx(np.trace(np.eye(6)[3:, 3:] + res.ego.covariance[3:, 3:]), rel=1e-9)
+        # ... and the twist is the cam1 one in odom axes.
+        np.testing.assert_allclose(o.twist[:3], cam1[:3, :3] @ want.linear, atol=1e-12)
+        np.testing.assert_allclose(o.twist[3:], cam1[:3, :3] @ want.angular, atol=1e-12)
+    # A failed ego solve: no odometry, no object motion; 'ok' objects say the ego failed.
+    res.ego = _ego(np.eye(4), ok=False)
+    assert [(o.status, o.reason, o.world_motion_covariance) for o in array(res, None).objects] == [
+        (STATUS_FAILED, 'ego_failed', None), (STATUS_TOO_FEW_POINTS, 'too_few_points', None), (STATUS_FAILED, 'ego_failed', None)]
+    # No objects: an empty list, still published.
+    assert array(_result(objects_ok=()), odom).objects == []
