@@ -14,7 +14,8 @@ setup(
     data_files=[
         ('share/ament_index/resource_index/packages', [f'resource/{PACKAGE}']),
         (f'share/{PACKAGE}', ['package.xml']),
-        (f'share/{PACKAGE}/config', ['drisf_ros/config/large_images_fastdds.xml']),
+        # The node's parameter file (--params-file), beside the Fast DDS profile for large images.
+        (f'share/{PACKAGE}/config', ['drisf_ros/config/large_images_fastdds.xml', 'config/drisf_node.yaml']),
     ],
     install_requires=['setuptools'],
     zip_safe=False,  # core/fused_energies.c is read (and compiled) from the installed package

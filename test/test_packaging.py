@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-PACKAGE_FILES = ['package.xml', 'setup.py', 'setup.cfg', 'resource', 'drisf_ros', 'msg_adapters', 'bags']
+PACKAGE_FILES = ['package.xml', 'setup.py', 'setup.cfg', 'resource', 'config', 'drisf_ros', 'msg_adapters', 'bags']
 
 
 def test_package_xml_declares_every_ros_message_package_the_code_imports():
@@ -50,6 +50,8 @@ def test_colcon_build_installs_the_ros2_run_entry_points(tmp_path):
         assert (lib / script).is_file(), f'{script} missing from {lib}: {sorted(p.name for p in lib.iterdir())}'
     share = tmp_path / 'ws' / 'install' / 'drisf_ros' / 'share'
     assert (share / 'drisf_ros' / 'package.xml').is_file()
+    # The parameter file, as `ros2 run drisf_ros drisf_node --ros-args --params-file` takes it from share/.
+    assert (share / 'drisf_ros' / 'config' / 'drisf_node.yaml').read_text() == (REPO / 'config' / 'drisf_node.yaml').read_text()
     assert (share / 'ament_index' / 'resource_index' / 'packages' / 'drisf_ros').is_file()
     # The energy kernel's C source travels with the package: it is compiled on first use.
     kernels = list((tmp_path / 'ws' / 'install' / 'drisf_ros').glob('lib/python*/site-packages/drisf_ros/core/fused_energies.c'))

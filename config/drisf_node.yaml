@@ -1,0 +1,112 @@
+# drisf_node's parameters, every one with its default (use_sim_time aside: rclpy's own).
+#
+#   ros2 run drisf_ros drisf_node --ros-args --params-file config/drisf_node.yaml
+#   .venv/bin/drisf_node --ros-args --params-file config/drisf_node.yaml
+#
+# Installed as share/drisf_ros/config/drisf_node.yaml. Meanings, ranges and which ones change at
+# runtime: docs/node.md ("Parameters"); `ros2 param describe /drisf_node <name>` too.
+# The pipeline values (profile .. solver.ransac_hypotheses) are the 'balanced' profile's: a value
+# here overrides the profile, so to run another profile set `profile` and delete the keys it
+# should set. A stack sets frames.camera (e.g. camera_left_optical) so /tf_static goes out at
+# start; '' takes the left image's frame_id and sends it with the first set.
+# test/ros/test_node_params_file.py checks the keys against drisf_ros.ros.node.PARAMETERS.
+drisf_node:
+  ros__parameters:
+    # cues and solver budget together: fast, balanced (the default configuration) or accurate;
+    # explicit options override it (set at start)
+    profile: balanced
+    # stereo cue provider; auto = psmnet on CUDA (or with prefer_accuracy), sgbm on CPU (set at
+    # start)
+    stereo: auto
+    # optical-flow provider; auto = raft on CUDA, dis on CPU (set at start)
+    flow: dis
+    # sparse match provider (set at start)
+    matches: "none"
+    # instance provider; external takes masks from the input (set at start)
+    instances: proposals
+    # auto stereo picks psmnet even on CPU (slow) (set at start)
+    prefer_accuracy: false
+    # torch device: auto, cpu, cuda or cuda:N (set at start)
+    device: auto
+    # solver precision (set at start)
+    dtype: float32
+    # resize the images by this factor before processing (CPU-only vehicles: 0.5) (set at start)
+    processing_scale: 1.0
+    # SGBM's left-right consistency check (off: ~40 % faster, slightly more outliers) (set at start)
+    stereo_lr_check: true
+    # DIS preset: ultrafast, fast or medium ('' = the provider's default, medium) (set at start)
+    flow_preset: ''
+    solver:
+      # Gauss-Newton steps per instance (set at start)
+      max_iterations: 50
+      # extrapolate the slow IRLS crawl (SQUAREM); false = plain IRLS as in the paper (set at start)
+      extrapolate: true
+      # start the IRLS at this Charbonnier epsilon, /10 per stage down to 1e-5 (e.g. 0.01; 0 = off);
+      # helps large inter-frame motion (set at start)
+      continuation: 0.0
+      # energies and RANSAC passes: auto (compiled CPU kernel where it serves, else eager torch),
+      # fused or eager (set at start)
+      kernel: auto
+      # the background's points for RANSAC and Gauss-Newton, at most about this many on a regular
+      # pixel grid (0 = all) (set at start)
+      background_points: 20000
+      # energy weights [photometric, rigid, flow] of objects (set at start)
+      foreground_weights: [1.0, 1.0, 1.0]
+      # energy weights [photometric, rigid, flow] of the background (set at start)
+      background_weights: [1.0, 0.0, 0.0]
+      # occlusion test threshold (px) (set at start)
+      occlusion_threshold: 30.0
+      # report an instance degenerate when its rotation standard deviation exceeds this (deg; 0 = no
+      # such test) (set at start)
+      max_rotation_sigma_deg: 10.0
+      # fewest usable points to solve an instance (set at start)
+      min_points: 50
+      # RANSAC restarts per instance (set at start)
+      ransac_restarts: 5
+      # RANSAC hypotheses per restart (set at start)
+      ransac_hypotheses: 128
+    # process at most this many sets per second of stamp time (0 = no cap)
+    rate_cap: 0.0
+    sync:
+      # input synchronisation: exact (ExactTime) or approximate (set at start)
+      mode: exact
+      # synchroniser queue per input (set at start)
+      queue_size: 10
+      # approximate sync: a set fires when max - min stamp < slop (s) (set at start)
+      slop: 0.01
+    # subscribe to left/image_rect/compressed and right/image_rect/compressed (CompressedImage) (set
+    # at start)
+    compressed: false
+    # external instances: wait this long (s) for the mask of a set before processing it without
+    instances_timeout: 0.2
+    # largest accepted input (width x height), checked before allocation (set at start)
+    max_pixels: 16777216
+    # largest stamp gap (s) between consecutive input sets; a longer pause in the input resets the
+    # pair (the node skipping sets it is too slow for never does)
+    max_gap: 1.0
+    # after a failed ego solve pair the next set with the same t0 (once)
+    keep_t0_on_ego_failure: true
+    frames:
+      # frame_id of the dense outputs and object motions and the child of /tf_static (sent at start
+      # when set); '' = the left image header's (sent with the first set)
+      camera: ''
+      # odometry frame (REP-105)
+      odom: odom
+      # vehicle body frame (REP-105)
+      base: base_link
+    extrinsic:
+      # position [x, y, z] (m) of the left camera optical frame in frames.base (/tf_static); a
+      # change restarts odometry
+      translation: [0.0, 0.0, 0.0]
+      # orientation [qx, qy, qz, qw] of the left camera optical frame in frames.base (default:
+      # optical -> body axes); a change restarts odometry
+      rotation: [-0.5, 0.5, -0.5, 0.5]
+    # ~/points keeps every n-th row and column
+    points_stride: 1
+    # torch intra-op threads of the worker; 0 = one less than the CPU count (at least 1), so the
+    # executor keeps a core (set at start)
+    torch_threads: 0
+    # sets waiting for the worker (the newest are kept) (set at start)
+    queue_size: 1
+    # at most one warning per kind every this many seconds
+    log_throttle: 5.0

@@ -1,0 +1,124 @@
+"""config/drisf_node.yaml: every declared parameter with its default; a node started with
+``--params-file`` (a modified copy) has every value applied and publishes /tf_static before any
+image arrives; with the shipped file it has the defaults."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import rclpy
+import yaml
+from node_harness import TrajectoryPipeline
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+from drisf_ros.ros.node import NODE_NAME, PARAMETERS, DrisfNode
+from msg_adapters.rotation import quaternion_to_matrix
+from msg_adapters.tf import read_tf_message
+
+REPO = Path(__file__).resolve().parents[2]
+PARAMS_FILE = REPO / 'config' / 'drisf_node.yaml'
+
+
+def flatten(tree: dict[str, Any], prefix: str = '') -> dict[str, Any]:
+    """{'solver': {'min_points': 50}} -> {'solver.min_points': 50}, as rcl reads a parameter file."""
+    out: dict[str, Any] = {}
+    for key, value in tree.items():
+        name = f'{prefix}{key}'
+        if isinstance(value, dict):
+            out.update(flatten(value, name + '.'))
+        else:
+            out[name] = value
+    return out
+
+
+def file_parameters(path: Path = PARAMS_FILE) -> dict[str, Any]:
+    doc = yaml.safe_load(path.read_text())
+    assert list(doc) == [NODE_NAME] and list(doc[NODE_NAME]) == ['ros__parameters'], list(doc)
+    return flatten(doc[NODE_NAME]['ros__parameters'])
+
+
+def test_the_parameter_file_holds_every_declared_parameter_with_its_default():
+    values = file_parameters()
+    assert 'use_sim_time' not in values  # rclpy's own
+    assert list(values) == list(PARAMETERS)  # the same names, in the declaration order
+    for name, (default, _) in PARAMETERS.items():
+        # The same type too: rclpy refuses a 1 for a double parameter.
+        assert (type(values[name]), values[name]) == (type(default), default), name
+
+
+def test_a_node_started_with_a_modified_parameter_file(tmp_path):
+    changed = {
+        'stereo': 'sgbm', 'flow': 'dis', 'instances': 'none', 'device': 'cpu',
+        'solver.max_iterations': 7, 'solver.ransac_restarts': 1, 'solver.foreground_weights': [1.0, 0.5, 0.5],
+        'sync.mode': 'approximate', 'sync.slop': 0.02, 'max_gap': 2.5, 'points_stride': 2, 'log_throttle': 1.0,
+        'frames.camera': 'camera_left_optical', 'frames.base': 'vehicle', 'extrinsic.translation': [1.2, -0.1, 1.6],
+        'extrinsic.rotation': [-0.5, 0.5, -0.5, 0.5],
+    }
+    doc = yaml.safe_load(PARAMS_FILE.read_text())
+    params = doc[NODE_NAME]['ros__parameters']
+    for name, value in changed.items():
+        *groups, leaf = name.split('.')
+        node = params
+        for g in groups:
+            node = node[g]
+        assert leaf in node, name
+        node[leaf] = value
+    path = tmp_path / 'drisf_node.yaml'
+    path.write_text(yaml.safe_dump(doc))
+    want = file_parameters(path)
+    assert {k: v for k, v in want.items() if v != PARAMETERS[k][0]} == {k: v for k, v in changed.items() if v != PARAMETERS[k][0]}
+
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx, args=['--ros-args', '--params-file', str(path)])
+    try:
+        # /tf_static as tf2's static listener subscribes: reliable, transient-local.
+        static_qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        node = DrisfNode(context=ctx)  # the pipeline built from the file's values
+        tester = rclpy.create_node('drisf_params_tester', context=ctx)
+        executor = SingleThreadedExecutor(context=ctx)
+        executor.add_node(node)
+        executor.add_node(tester)
+        try:
+            got = {name: node._param(name) for name in PARAMETERS}
+            assert got == want  # every value of the file applied
+            assert node.pipeline.providers['stereo'] == 'sgbm' and node.pipeline.providers['instances'] == 'none'
+            assert node.pipeline.config.solver.gauss_newton.max_iterations == 7
+            assert node.pipeline.config.solver.foreground_weights == (1.0, 0.5, 0.5)
+            assert (node.assembler.config.sync, node.assembler.config.slop) == ('approximate', 0.02)
+            assert (node.processor.config.max_gap, node.processor.config.points_stride) == (2.5, 2)
+            # No image was ever published: the static transform is there from the start.
+            static: list[Any] = []
+            tester.create_subscription(node.publishers_by_topic['/tf_static'].msg_type, '/tf_static', static.append, static_qos)
+            deadline = time.monotonic() + 10.0
+            while time.monotonic() < deadline and not static:
+                executor.spin_once(timeout_sec=0.05)
+            assert node.counter('dispatched') == 0 and len(static) == 1
+            (tf,) = read_tf_message(static[0])
+            assert (tf.parent, tf.child) == ('vehicle', 'camera_left_optical')
+            x = np.eye(4)
+            x[:3, :3] = quaternion_to_matrix(changed['extrinsic.rotation'])
+            x[:3, 3] = changed['extrinsic.translation']
+            np.testing.assert_allclose(tf.matrix, x, atol=1e-12)
+        finally:
+            executor.shutdown()
+            tester.destroy_node()
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)
+
+
+def test_a_node_started_with_the_shipped_parameter_file_has_the_defaults():
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx, args=['--ros-args', '--params-file', str(PARAMS_FILE)])
+    try:
+        node = DrisfNode(context=ctx, pipeline=TrajectoryPipeline())
+        try:
+            assert {name: node._param(name) for name in PARAMETERS} == {name: default for name, (default, _) in PARAMETERS.items()}
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)
