@@ -27,6 +27,7 @@ setup(
     entry_points={
         'console_scripts': [
             'drisf_node = drisf_ros.ros.node:main',
+            'drisf_lifecycle_node = drisf_ros.ros.lifecycle:main',
             'drisf-replay = drisf_ros.bag.replay:main',
             'drisf-eval = drisf_ros.eval.cli:main',
             'drisf-bench = drisf_ros.bench.cli:main',

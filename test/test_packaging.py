@@ -46,7 +46,7 @@ def test_colcon_build_installs_the_ros2_run_entry_points(tmp_path):
     )
     assert run.returncode == 0, run.stdout + run.stderr
     lib = tmp_path / 'ws' / 'install' / 'drisf_ros' / 'lib' / 'drisf_ros'
-    for script in ('drisf_node', 'drisf-replay', 'drisf-eval', 'drisf-bench'):
+    for script in ('drisf_node', 'drisf_lifecycle_node', 'drisf-replay', 'drisf-eval', 'drisf-bench'):
         assert (lib / script).is_file(), f'{script} missing from {lib}: {sorted(p.name for p in lib.iterdir())}'
     share = tmp_path / 'ws' / 'install' / 'drisf_ros' / 'share'
     assert (share / 'drisf_ros' / 'package.xml').is_file()
@@ -64,7 +64,7 @@ def test_make_setup_puts_every_console_script_in_the_venv_bin():
     from importlib.metadata import distribution
 
     scripts = [ep.name for ep in distribution('drisf_ros').entry_points if ep.group == 'console_scripts']
-    assert {'drisf-demo', 'drisf-replay', 'drisf-bench', 'drisf_node'} <= set(scripts), scripts
+    assert {'drisf-demo', 'drisf-replay', 'drisf-bench', 'drisf_node', 'drisf_lifecycle_node'} <= set(scripts), scripts
     bin_dir = Path(sys.executable).parent
     missing = [name for name in scripts if not (bin_dir / name).is_file()]
     assert not missing, f'{missing} not in {bin_dir}: run `make setup` (pip install --use-pep517 -e .)'

@@ -228,8 +228,21 @@ class DrisfNode(Node):
     ``**kwargs`` go to ``rclpy.node.Node`` (``context=``, ``parameter_overrides=``, ...).
     """
 
+    # The plain node configures and activates in its constructor; DrisfLifecycleNode (ros.lifecycle)
+    # runs the same phases on its transitions.
+    _ACTIVE_AT_START = True
+
     def __init__(self, node_name: str = NODE_NAME, *, pipeline: Any = None, **kwargs: Any) -> None:
         super().__init__(node_name, **kwargs)
+        self._declare_parameters()
+        self._given_pipeline = pipeline
+        if self._ACTIVE_AT_START:
+            self._configure()
+            self._activate()
+
+    # --- phases: declare (always), configure, activate, deactivate, cleanup ----------------
+
+    def _declare_parameters(self) -> None:
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.add_post_set_parameters_callback(self._after_set_parameters)
         # The profile first: it gives the other pipeline parameters their defaults, and a value
@@ -243,16 +256,25 @@ class DrisfNode(Node):
         for name, (default, opts) in self.parameter_table.items():
             if name != 'profile':
                 self.declare_parameter(name, default, _descriptor(**opts))
-        p = self._param
-        self._throttle = _Throttle(p('log_throttle'))
+        self._throttle = _Throttle(self._param('log_throttle'))
         self.counters: dict[str, int] = {}
         self._counter_lock = threading.Lock()
         self.last_warning: dict[str, str] = {}
         self.warnings_logged: dict[str, int] = {}
+        self._stop = threading.Event()
+        self._busy = threading.Event()
+        self._reset_requested = threading.Event()
+        self._worker: threading.Thread | None = None
+        self.subscriptions_by_input: dict[int, Any] = {}
+        self.publishers_by_topic: dict[str, Any] = {}
+        self.processor: StreamProcessor | None = None
 
-        self.torch_threads = set_torch_threads(self._param('torch_threads'))
-        if pipeline is None:
-            pipeline = self._build_pipeline()
+    def _configure(self) -> None:
+        """Build the pipeline (models, kernels), the stream processor, the input path, the
+        publishers and the ~/reset service."""
+        p = self._param
+        self.torch_threads = set_torch_threads(p('torch_threads'))
+        pipeline = self._given_pipeline if self._given_pipeline is not None else self._build_pipeline()
         self.pipeline = pipeline
         self.processor = StreamProcessor(pipeline, self._stream_config(), topics=Topics('~'), types=RCLPY_TYPES,
                                          logger=_LogAdapter(self))
@@ -269,22 +291,54 @@ class DrisfNode(Node):
         # One record per processed pair (stamp_ns, latency_ms, wait_ms, publish_ms, pipeline
         # timings), for benchmarks.
         self.latency_log: deque[dict[str, Any]] = deque(maxlen=10000)
-        self._reset_requested = threading.Event()
-        self._stop = threading.Event()
-        self._busy = threading.Event()
-
-        self._make_subscriptions()
         self._make_publishers()
-        if self._param('frames.camera'):
-            self._publish_static_transform()  # else on the first set, with the left image's frame_id
         from std_srvs.srv import Trigger
 
         self.reset_service = self.create_service(Trigger, '~/reset', self._on_reset)
+
+    def _activate(self) -> None:
+        """Subscribe, start the worker and the timers; /tf_static now when frames.camera is set."""
+        self._make_subscriptions()
+        if self._param('frames.camera'):
+            self._publish_static_transform()  # else on the first set, with the left image's frame_id
         self.diagnostics_timer = self.create_timer(1.0, self._publish_node_diagnostics)
-        if self.use_instances:
-            self.instances_timer = self.create_timer(0.05, self._expire_pending)
+        self.instances_timer = self.create_timer(0.05, self._expire_pending) if self.use_instances else None
+        self._stop.clear()
         self._worker = threading.Thread(target=self._work, name='drisf_worker', daemon=True)
         self._worker.start()
+
+    def _deactivate(self) -> None:
+        """Unsubscribe, stop the worker (after the set in hand) and the timers; drop queued sets."""
+        self._stop.set()
+        if self._worker is not None and self._worker.is_alive():
+            self._worker.join(timeout=30.0)
+        self._worker = None
+        for sub in list(self.subscriptions_by_input.values()) + [getattr(self, 'instances_subscription', None)]:
+            if sub is not None:
+                self.destroy_subscription(sub)
+        self.subscriptions_by_input = {}
+        self.instances_subscription = None
+        for name in ('diagnostics_timer', 'instances_timer'):
+            timer = getattr(self, name, None)
+            if timer is not None:
+                self.destroy_timer(timer)
+            setattr(self, name, None)
+        if hasattr(self, 'queue'):
+            self.queue.clear()
+
+    def _cleanup(self) -> None:
+        """Release what configure built: publishers, the service, the processor and the pipeline."""
+        for pub in list(self.publishers_by_topic.values()) + [getattr(self, 'diagnostics_publisher', None)]:
+            if pub is not None:
+                self.destroy_publisher(pub)
+        self.publishers_by_topic = {}
+        self.diagnostics_publisher = None
+        service = getattr(self, 'reset_service', None)
+        if service is not None:
+            self.destroy_service(service)
+        self.reset_service = None
+        self.processor = None
+        self.pipeline = None
 
     # --- parameters ------------------------------------------------------------------------
 
@@ -307,7 +361,7 @@ class DrisfNode(Node):
 
     def _after_set_parameters(self, params: list[Parameter]) -> None:
         # The values are stored now; the worker applies them before its next set.
-        if hasattr(self, 'processor') and any(p.name in PARAMETERS for p in params):
+        if getattr(self, 'processor', None) is not None and any(p.name in PARAMETERS for p in params):
             self._params_changed = True
             if hasattr(self, 'assembler'):
                 with self._sync_lock:
@@ -383,7 +437,7 @@ class DrisfNode(Node):
 
     def _make_publishers(self) -> None:
         self.topics = Topics('~')
-        self.publishers_by_topic: dict[str, Any] = {}
+        self.publishers_by_topic = {}
         for key, (_, type_name) in OUTPUTS.items():
             if key == 'diagnostics':
                 continue
@@ -408,7 +462,7 @@ class DrisfNode(Node):
         with self._counter_lock:
             if key in self.counters:
                 return self.counters[key]
-        return int(self.processor.counters.get(key, 0))
+        return int(self.processor.counters.get(key, 0)) if self.processor is not None else 0
 
     def _warn(self, key: str, text: str) -> None:
         self.last_warning[key] = text
@@ -604,18 +658,17 @@ class DrisfNode(Node):
         return len(self.queue) == 0 and not self._busy.is_set() and not self._reset_requested.is_set()
 
     def destroy_node(self) -> None:
-        self._stop.set()
-        if self._worker.is_alive():
-            self._worker.join(timeout=30.0)
+        self._deactivate()
         super().destroy_node()
 
 
-def main(argv: list[str] | None = None) -> None:
-    """Console script ``drisf_node``: takes the usual ``--ros-args`` (remaps, ``-p name:=value``)."""
+def main(argv: list[str] | None = None, *, node_class: type[DrisfNode] | None = None) -> None:
+    """Console script ``drisf_node``: takes the usual ``--ros-args`` (remaps, ``-p name:=value``,
+    ``--params-file``); spins ``node_class`` (default DrisfNode) until Ctrl-C."""
     rclpy.init(args=argv)
     node = None
     try:
-        node = DrisfNode()
+        node = (node_class or DrisfNode)()
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         executor.spin()
