@@ -14,7 +14,8 @@ setup(
     data_files=[
         ('share/ament_index/resource_index/packages', [f'resource/{PACKAGE}']),
         (f'share/{PACKAGE}', ['package.xml']),
-        (f'share/{PACKAGE}/config', ['drisf_ros/config/large_images_fastdds.xml']),
+        # The node's parameter file (--params-file), beside the Fast DDS profile for large images.
+        (f'share/{PACKAGE}/config', ['drisf_ros/config/large_images_fastdds.xml', 'config/drisf_node.yaml']),
     ],
     install_requires=['setuptools'],
     zip_safe=False,  # core/fused_energies.c is read (and compiled) from the installed package
@@ -26,6 +27,7 @@ setup(
     entry_points={
         'console_scripts': [
             'drisf_node = drisf_ros.ros.node:main',
+            'drisf_lifecycle_node = drisf_ros.ros.lifecycle:main',
             'drisf-replay = drisf_ros.bag.replay:main',
             'drisf-eval = drisf_ros.eval.cli:main',
             'drisf-bench = drisf_ros.bench.cli:main',

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-PACKAGE_FILES = ['package.xml', 'setup.py', 'setup.cfg', 'resource', 'drisf_ros', 'msg_adapters', 'bags']
+PACKAGE_FILES = ['package.xml', 'setup.py', 'setup.cfg', 'resource', 'config', 'drisf_ros', 'msg_adapters', 'bags']
 
 
 def test_package_xml_declares_every_ros_message_package_the_code_imports():
@@ -46,10 +46,12 @@ def test_colcon_build_installs_the_ros2_run_entry_points(tmp_path):
     )
     assert run.returncode == 0, run.stdout + run.stderr
     lib = tmp_path / 'ws' / 'install' / 'drisf_ros' / 'lib' / 'drisf_ros'
-    for script in ('drisf_node', 'drisf-replay', 'drisf-eval', 'drisf-bench'):
+    for script in ('drisf_node', 'drisf_lifecycle_node', 'drisf-replay', 'drisf-eval', 'drisf-bench'):
         assert (lib / script).is_file(), f'{script} missing from {lib}: {sorted(p.name for p in lib.iterdir())}'
     share = tmp_path / 'ws' / 'install' / 'drisf_ros' / 'share'
     assert (share / 'drisf_ros' / 'package.xml').is_file()
+    # The parameter file, as `ros2 run drisf_ros drisf_node --ros-args --params-file` takes it from share/.
+    assert (share / 'drisf_ros' / 'config' / 'drisf_node.yaml').read_text() == (REPO / 'config' / 'drisf_node.yaml').read_text()
     assert (share / 'ament_index' / 'resource_index' / 'packages' / 'drisf_ros').is_file()
     # The energy kernel's C source travels with the package: it is compiled on first use.
     kernels = list((tmp_path / 'ws' / 'install' / 'drisf_ros').glob('lib/python*/site-packages/drisf_ros/core/fused_energies.c'))
@@ -62,7 +64,7 @@ def test_make_setup_puts_every_console_script_in_the_venv_bin():
     from importlib.metadata import distribution
 
     scripts = [ep.name for ep in distribution('drisf_ros').entry_points if ep.group == 'console_scripts']
-    assert {'drisf-demo', 'drisf-replay', 'drisf-bench', 'drisf_node'} <= set(scripts), scripts
+    assert {'drisf-demo', 'drisf-replay', 'drisf-bench', 'drisf_node', 'drisf_lifecycle_node'} <= set(scripts), scripts
     bin_dir = Path(sys.executable).parent
     missing = [name for name in scripts if not (bin_dir / name).is_file()]
     assert not missing, f'{missing} not in {bin_dir}: run `make setup` (pip install --use-pep517 -e .)'

@@ -1,4 +1,4 @@
-"""The ROS 2 node: stereo images in, scene flow, object motions and ego odometry out.
+"""The ROS 2 node: stereo images in, scene flow, object motions, ego odometry and TF out.
 
     ros2 run drisf_ros drisf_node --ros-args -p stereo:=sgbm -r left/image_rect:=/cam/left/image_rect
     .venv/bin/drisf_node --ros-args ...          (same entry point, without ROS tooling)
@@ -159,10 +159,11 @@ NODE_PARAMETERS: dict[str, tuple[Any, dict[str, Any]]] = {
                                       'input resets the pair (the node skipping sets it is too slow for never does)',
                           fmin=1e-3, fmax=3600.0)),
     'keep_t0_on_ego_failure': (True, dict(description='after a failed ego solve pair the next set with the same t0 (once)')),
-    'frames.camera': ('', dict(description="frame_id of the dense outputs and object motions; '' = the left image header's")),
+    'frames.camera': ('', dict(description="frame_id of the dense outputs and object motions and the child of /tf_static "
+                                           "(sent at start when set); '' = the left image header's (sent with the first set)")),
     'frames.odom': ('odom', dict(description='odometry frame (REP-105)')),
     'frames.base': ('base_link', dict(description='vehicle body frame (REP-105)')),
-    'extrinsic.translation': ([0.0, 0.0, 0.0], dict(description='position [x, y, z] (m) of the left camera optical frame in frames.base; a change restarts odometry')),
+    'extrinsic.translation': ([0.0, 0.0, 0.0], dict(description='position [x, y, z] (m) of the left camera optical frame in frames.base (/tf_static); a change restarts odometry')),
     'extrinsic.rotation': (list(OPTICAL_IN_BODY_QUATERNION), dict(description='orientation [qx, qy, qz, qw] of the left camera optical frame in frames.base (default: optical -> body axes); a change restarts odometry')),
     'points_stride': (1, dict(description='~/points keeps every n-th row and column', imin=1, imax=64)),
     'torch_threads': (0, dict(description='torch intra-op threads of the worker; 0 = one less than the CPU count (at least 1), '
@@ -227,8 +228,21 @@ class DrisfNode(Node):
     ``**kwargs`` go to ``rclpy.node.Node`` (``context=``, ``parameter_overrides=``, ...).
     """
 
+    # The plain node configures and activates in its constructor; DrisfLifecycleNode (ros.lifecycle)
+    # runs the same phases on its transitions.
+    _ACTIVE_AT_START = True
+
     def __init__(self, node_name: str = NODE_NAME, *, pipeline: Any = None, **kwargs: Any) -> None:
         super().__init__(node_name, **kwargs)
+        self._declare_parameters()
+        self._given_pipeline = pipeline
+        if self._ACTIVE_AT_START:
+            self._configure()
+            self._activate()
+
+    # --- phases: declare (always), configure, activate, deactivate, cleanup ----------------
+
+    def _declare_parameters(self) -> None:
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.add_post_set_parameters_callback(self._after_set_parameters)
         # The profile first: it gives the other pipeline parameters their defaults, and a value
@@ -242,16 +256,25 @@ class DrisfNode(Node):
         for name, (default, opts) in self.parameter_table.items():
             if name != 'profile':
                 self.declare_parameter(name, default, _descriptor(**opts))
-        p = self._param
-        self._throttle = _Throttle(p('log_throttle'))
+        self._throttle = _Throttle(self._param('log_throttle'))
         self.counters: dict[str, int] = {}
         self._counter_lock = threading.Lock()
         self.last_warning: dict[str, str] = {}
         self.warnings_logged: dict[str, int] = {}
+        self._stop = threading.Event()
+        self._busy = threading.Event()
+        self._reset_requested = threading.Event()
+        self._worker: threading.Thread | None = None
+        self.subscriptions_by_input: dict[int, Any] = {}
+        self.publishers_by_topic: dict[str, Any] = {}
+        self.processor: StreamProcessor | None = None
 
-        self.torch_threads = set_torch_threads(self._param('torch_threads'))
-        if pipeline is None:
-            pipeline = self._build_pipeline()
+    def _configure(self) -> None:
+        """Build the pipeline (models, kernels), the stream processor, the input path, the
+        publishers and the ~/reset service."""
+        p = self._param
+        self.torch_threads = set_torch_threads(p('torch_threads'))
+        pipeline = self._given_pipeline if self._given_pipeline is not None else self._build_pipeline()
         self.pipeline = pipeline
         self.processor = StreamProcessor(pipeline, self._stream_config(), topics=Topics('~'), types=RCLPY_TYPES,
                                          logger=_LogAdapter(self))
@@ -268,20 +291,54 @@ class DrisfNode(Node):
         # One record per processed pair (stamp_ns, latency_ms, wait_ms, publish_ms, pipeline
         # timings), for benchmarks.
         self.latency_log: deque[dict[str, Any]] = deque(maxlen=10000)
-        self._reset_requested = threading.Event()
-        self._stop = threading.Event()
-        self._busy = threading.Event()
-
-        self._make_subscriptions()
         self._make_publishers()
         from std_srvs.srv import Trigger
 
         self.reset_service = self.create_service(Trigger, '~/reset', self._on_reset)
+
+    def _activate(self) -> None:
+        """Subscribe, start the worker and the timers; /tf_static now when frames.camera is set."""
+        self._make_subscriptions()
+        if self._param('frames.camera'):
+            self._publish_static_transform()  # else on the first set, with the left image's frame_id
         self.diagnostics_timer = self.create_timer(1.0, self._publish_node_diagnostics)
-        if self.use_instances:
-            self.instances_timer = self.create_timer(0.05, self._expire_pending)
+        self.instances_timer = self.create_timer(0.05, self._expire_pending) if self.use_instances else None
+        self._stop.clear()
         self._worker = threading.Thread(target=self._work, name='drisf_worker', daemon=True)
         self._worker.start()
+
+    def _deactivate(self) -> None:
+        """Unsubscribe, stop the worker (after the set in hand) and the timers; drop queued sets."""
+        self._stop.set()
+        if self._worker is not None and self._worker.is_alive():
+            self._worker.join(timeout=30.0)
+        self._worker = None
+        for sub in list(self.subscriptions_by_input.values()) + [getattr(self, 'instances_subscription', None)]:
+            if sub is not None:
+                self.destroy_subscription(sub)
+        self.subscriptions_by_input = {}
+        self.instances_subscription = None
+        for name in ('diagnostics_timer', 'instances_timer'):
+            timer = getattr(self, name, None)
+            if timer is not None:
+                self.destroy_timer(timer)
+            setattr(self, name, None)
+        if hasattr(self, 'queue'):
+            self.queue.clear()
+
+    def _cleanup(self) -> None:
+        """Release what configure built: publishers, the service, the processor and the pipeline."""
+        for pub in list(self.publishers_by_topic.values()) + [getattr(self, 'diagnostics_publisher', None)]:
+            if pub is not None:
+                self.destroy_publisher(pub)
+        self.publishers_by_topic = {}
+        self.diagnostics_publisher = None
+        service = getattr(self, 'reset_service', None)
+        if service is not None:
+            self.destroy_service(service)
+        self.reset_service = None
+        self.processor = None
+        self.pipeline = None
 
     # --- parameters ------------------------------------------------------------------------
 
@@ -304,7 +361,7 @@ class DrisfNode(Node):
 
     def _after_set_parameters(self, params: list[Parameter]) -> None:
         # The values are stored now; the worker applies them before its next set.
-        if hasattr(self, 'processor') and any(p.name in PARAMETERS for p in params):
+        if getattr(self, 'processor', None) is not None and any(p.name in PARAMETERS for p in params):
             self._params_changed = True
             if hasattr(self, 'assembler'):
                 with self._sync_lock:
@@ -380,11 +437,15 @@ class DrisfNode(Node):
 
     def _make_publishers(self) -> None:
         self.topics = Topics('~')
-        self.publishers_by_topic: dict[str, Any] = {}
+        self.publishers_by_topic = {}
         for key, (_, type_name) in OUTPUTS.items():
             if key == 'diagnostics':
                 continue
             topic = self.topics.name(key)
+            if key in ('tf', 'tf_static'):
+                profile = qos_profiles.TF_STATIC_QOS if key == 'tf_static' else qos_profiles.TF_QOS
+                self.publishers_by_topic[topic] = self.create_publisher(RCLPY_TYPES[type_name], topic, profile)
+                continue
             self.publishers_by_topic[topic] = self.create_publisher(
                 RCLPY_TYPES[type_name], topic, qos_profiles.OUTPUT_QOS, qos_overriding_options=qos_profiles.overriding_options()
             )
@@ -401,7 +462,7 @@ class DrisfNode(Node):
         with self._counter_lock:
             if key in self.counters:
                 return self.counters[key]
-        return int(self.processor.counters.get(key, 0))
+        return int(self.processor.counters.get(key, 0)) if self.processor is not None else 0
 
     def _warn(self, key: str, text: str) -> None:
         self.last_warning[key] = text
@@ -484,6 +545,14 @@ class DrisfNode(Node):
         if not np.array_equal(config.camera_to_base, self.processor.config.camera_to_base):
             self.get_logger().info('camera-to-base extrinsic changed: odometry restarts')
         self.processor.configure(config)
+        if config.camera_frame:
+            self._publish_static_transform()  # a new extrinsic or frame at once (else with the next set)
+
+    def _publish_static_transform(self) -> None:
+        """base -> camera on /tf_static now, when it differs from the one last sent."""
+        msg = self.processor.static_transform('', self.get_clock().now().nanoseconds)
+        if msg is not None:
+            self.publishers_by_topic[self.topics.name('tf_static')].publish(msg)
 
     def _process(self, job: _Job) -> None:
         started = time.monotonic()
@@ -589,18 +658,17 @@ class DrisfNode(Node):
         return len(self.queue) == 0 and not self._busy.is_set() and not self._reset_requested.is_set()
 
     def destroy_node(self) -> None:
-        self._stop.set()
-        if self._worker.is_alive():
-            self._worker.join(timeout=30.0)
+        self._deactivate()
         super().destroy_node()
 
 
-def main(argv: list[str] | None = None) -> None:
-    """Console script ``drisf_node``: takes the usual ``--ros-args`` (remaps, ``-p name:=value``)."""
+def main(argv: list[str] | None = None, *, node_class: type[DrisfNode] | None = None) -> None:
+    """Console script ``drisf_node``: takes the usual ``--ros-args`` (remaps, ``-p name:=value``,
+    ``--params-file``); spins ``node_class`` (default DrisfNode) until Ctrl-C."""
     rclpy.init(args=argv)
     node = None
     try:
-        node = DrisfNode()
+        node = (node_class or DrisfNode)()
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         executor.spin()
