@@ -106,6 +106,9 @@ drisf_node:
     # torch intra-op threads of the worker; 0 = one less than the CPU count (at least 1), so the
     # executor keeps a core (set at start)
     torch_threads: 0
+    # compute the next set's cues while a pair solves (the newest set waiting when the pair's
+    # cues are done becomes the next t1); false: one set at a time
+    overlap: true
     # sets waiting for the worker (the newest are kept) (set at start)
     queue_size: 1
     # at most one warning per kind every this many seconds

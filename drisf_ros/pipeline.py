@@ -241,8 +241,6 @@ class SceneFlowPipeline:
         return solve_scene(camera, tens(cues.instances, torch.long), dense_cues, self.config.solver,
                            self.config.assign, matches=matches, ego_check=self.config.ego_check)
 
-    supports_prefetch = True  # step() takes next_frame (ros.stream passes it when it knows one)
-
     def _resized_cues(self, frame0: StereoFrame, frame1: StereoFrame) -> Cues:
         with torch.inference_mode():
             return self.compute_cues(resize_frame(frame0, self.config.processing_scale),

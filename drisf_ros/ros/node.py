@@ -168,6 +168,8 @@ NODE_PARAMETERS: dict[str, tuple[Any, dict[str, Any]]] = {
     'points_stride': (1, dict(description='~/points keeps every n-th row and column', imin=1, imax=64)),
     'torch_threads': (0, dict(description='torch intra-op threads of the worker; 0 = one less than the CPU count (at least 1), '
                               'so the executor keeps a core' + _RESTART, read_only=True, imin=0, imax=1024)),
+    'overlap': (True, dict(description="compute the next set's cues while a pair solves (the newest set waiting when "
+                                       "the pair's cues are done becomes the next t1); false: one set at a time")),
     'queue_size': (1, dict(description='sets waiting for the worker (the newest are kept)' + _RESTART, read_only=True, imin=1, imax=100)),
     'log_throttle': (5.0, dict(description='at most one warning per kind every this many seconds', fmin=0.0, fmax=3600.0)),
 }
@@ -265,6 +267,9 @@ class DrisfNode(Node):
         self._busy = threading.Event()
         self._reset_requested = threading.Event()
         self._worker: threading.Thread | None = None
+        # The set taken from the queue as the next t1 once the current pair's cues were done, so
+        # that its cues compute while the current pair solves (two stages); worker thread only.
+        self._claimed: _Job | None = None
         self.subscriptions_by_input: dict[int, Any] = {}
         self.publishers_by_topic: dict[str, Any] = {}
         self.processor: StreamProcessor | None = None
@@ -521,13 +526,16 @@ class DrisfNode(Node):
         set_torch_threads(self.torch_threads)
         while not self._stop.is_set():
             if self._reset_requested.is_set():
+                if self._claimed is not None:
+                    self._claimed = None
+                    self.queue.dropped += 1  # a set taken for the next pair, dropped with the queue
                 self._reset_requested.clear()
                 self.processor.reset()
                 self.get_logger().info('reset: t0 forgotten, odometry restarted')
             if getattr(self, '_params_changed', False):
                 self._params_changed = False
                 self._apply_parameters()
-            job = self.queue.get(timeout=0.1)
+            job, self._claimed = self._claimed or self.queue.get(timeout=0.1), None
             if job is None:
                 continue
             self._busy.set()
@@ -554,6 +562,13 @@ class DrisfNode(Node):
         if msg is not None:
             self.publishers_by_topic[self.topics.name('tf_static')].publish(msg)
 
+    def _claim_next(self) -> StereoFrame | None:
+        """The newest waiting set becomes the next t1 now (the pipeline computes its cues while
+        this pair solves); None when nothing waits."""
+        job = self.queue.get(timeout=0.0)
+        self._claimed = job
+        return None if job is None else job.frame
+
     def _process(self, job: _Job) -> None:
         started = time.monotonic()
         points = self.publishers_by_topic[self.topics.name('points')]
@@ -565,6 +580,7 @@ class DrisfNode(Node):
             sequence=job.sequence,
             with_points=points.get_subscription_count() > 0,
             with_colour=colour.get_subscription_count() > 0,
+            next_frame=self._claim_next if self._param('overlap') else None,
         )
         publishing = time.monotonic()
         for topic, msg in out.messages.items():
@@ -655,7 +671,8 @@ class DrisfNode(Node):
 
     def idle(self) -> bool:
         """True when no set is queued or being processed (tests and benchmarks wait on it)."""
-        return len(self.queue) == 0 and not self._busy.is_set() and not self._reset_requested.is_set()
+        return (len(self.queue) == 0 and self._claimed is None and not self._busy.is_set()
+                and not self._reset_requested.is_set())
 
     def destroy_node(self) -> None:
         self._deactivate()

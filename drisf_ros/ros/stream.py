@@ -41,6 +41,7 @@ a row) the odometry pose covariance is inflated (``OdometryIntegrator.mark_gap``
 
 from __future__ import annotations
 
+import inspect
 import logging
 import time
 from collections import Counter
@@ -150,6 +151,15 @@ class ProcessOutput:
 STATUS_NAME = 'drisf_ros: scene flow pair'
 
 
+def _takes_next_frame(step: Any) -> bool:
+    """Whether a pipeline's ``step`` takes ``next_frame`` (SceneFlowPipeline's does; doubles,
+    wrappers and patched steps in tests and benchmarks need not)."""
+    try:
+        return 'next_frame' in inspect.signature(step).parameters
+    except (TypeError, ValueError):
+        return False
+
+
 def _stamp_text(stamp_ns: int) -> str:
     # Full precision: the diagnostics format floats with 6 significant digits.
     return f'{ns_to_sec(stamp_ns):.9f}'
@@ -248,21 +258,22 @@ class StreamProcessor:
         sequence: int | None = None,
         with_points: bool = False,
         with_colour: bool = False,
-        next_frame: StereoFrame | None = None,
+        next_frame: Any = None,
     ) -> ProcessOutput:
         """Pair ``frame`` (t1) with t0 and build every output; ``stamp_ns`` defaults to frame.stamp;
         ``segment`` / ``sequence``: the set's place in the input stream (module docstring);
-        ``next_frame``: the set that will come next, if known (the replay reads one ahead): its
-        cues with this one are computed while this pair solves (SceneFlowPipeline.step)."""
+        ``next_frame``: the set that will come next, if known (the replay reads one ahead), or a
+        function that gives it once this pair's cues are done (the node): its cues with this set
+        are computed while this pair solves (SceneFlowPipeline.step)."""
         stamp1 = sec_to_ns(frame.stamp) if stamp_ns is None else int(stamp_ns)
         static = self.static_transform(frame.frame_id, stamp1)
-        out = self._process(frame, stamp1, segment, sequence, with_points, with_colour)
+        out = self._process(frame, stamp1, segment, sequence, with_points, with_colour, next_frame)
         if static is not None:
             out.messages[self.topics.name('tf_static')] = static
         return out
 
     def _process(self, frame: StereoFrame, stamp1: int, segment: int | None, sequence: int | None, with_points: bool,
-                 with_colour: bool) -> ProcessOutput:
+                 with_colour: bool, next_frame: Any = None) -> ProcessOutput:
         self.counters['sets'] += 1
         reason = self.pairing.check(stamp1, frame.left.shape, segment)
         if reason is not None:
@@ -278,8 +289,8 @@ class StreamProcessor:
             self.counters['sets_without_instances'] += 1
         start = time.perf_counter()
         try:
-            if next_frame is not None and getattr(self.pipeline, 'supports_prefetch', False):
-                result = self.pipeline.step(frame0, frame, next_frame)
+            if next_frame is not None and _takes_next_frame(self.pipeline.step):
+                result = self.pipeline.step(frame0, frame, next_frame=next_frame)
             else:
                 result = self.pipeline.step(frame0, frame)
         except (CueError, ValueError, RuntimeError) as err:

@@ -31,9 +31,9 @@ class Slowed:
         self._pipeline = pipeline
         self.seconds = seconds
 
-    def step(self, frame0: Any, frame1: Any) -> Any:
+    def step(self, frame0: Any, frame1: Any, next_frame: Any = None) -> Any:
         start = time.monotonic()
-        result = self._pipeline.step(frame0, frame1)
+        result = self._pipeline.step(frame0, frame1, next_frame)
         time.sleep(max(0.0, self.seconds - (time.monotonic() - start)))
         return result
 
