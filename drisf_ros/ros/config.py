@@ -17,6 +17,9 @@ MAX_INPUT_PIXELS = 1 << 24
 OUTPUTS: dict[str, tuple[str, str]] = {
     'scene_flow': ('scene_flow', 'sensor_msgs/msg/Image'),
     'scene_flow_colour': ('scene_flow_colour', 'sensor_msgs/msg/Image'),
+    'flow_colour': ('flow_colour', 'sensor_msgs/msg/Image'),
+    'instances_colour': ('instances_colour', 'sensor_msgs/msg/Image'),
+    'camera_info': ('camera_info', 'sensor_msgs/msg/CameraInfo'),
     'disparity': ('disparity', 'stereo_msgs/msg/DisparityImage'),
     'disparity_warped': ('disparity_warped', 'sensor_msgs/msg/Image'),
     'flow': ('flow', 'sensor_msgs/msg/Image'),

@@ -572,14 +572,14 @@ class DrisfNode(Node):
     def _process(self, job: _Job) -> None:
         started = time.monotonic()
         points = self.publishers_by_topic[self.topics.name('points')]
-        colour = self.publishers_by_topic[self.topics.name('scene_flow_colour')]
+        colour = [self.publishers_by_topic[self.topics.name(k)] for k in ('scene_flow_colour', 'flow_colour', 'instances_colour')]
         out = self.processor.process(
             job.frame,
             stamp_ns=job.stamp_ns,
             segment=job.segment,
             sequence=job.sequence,
             with_points=points.get_subscription_count() > 0,
-            with_colour=colour.get_subscription_count() > 0,
+            with_colour=any(pub.get_subscription_count() > 0 for pub in colour),  # built only while watched
             next_frame=self._claim_next if self._param('overlap') else None,
         )
         publishing = time.monotonic()

@@ -17,7 +17,8 @@ import torch
 from drisf_ros.core.geometry import backproject
 from drisf_ros.core.odometry import OPTICAL_TO_BODY, OdometryState, adjoint_of, rotate_covariance
 from drisf_ros.ros.config import Topics
-from drisf_ros.viz.colour import id_colours, scene_flow_to_colour
+from drisf_ros.viz.colour import flow_to_colour, id_colours, instance_colours, scene_flow_to_colour
+from msg_adapters.camera_info import camera_info_msgs_from_stereo
 from msg_adapters.disparity import disparity_to_msg
 from msg_adapters.factory import RCLPY_TYPES, MsgTypes, is_rosbags_class, new, resolve
 from msg_adapters.image import array_to_image
@@ -193,8 +194,13 @@ def result_messages(
     out[name('instances')] = array_to_image(ids, '16UC1' if ids.max(initial=0) <= 65535 else '32SC1', header0, types=types)
     if with_points:
         out[name('points')] = create_cloud(header0, _points(result, points_stride), types=types)
+    # The processed grid's camera (processing_scale < 1 shrinks it), on the dense outputs' stamp.
+    out[name('camera_info')] = camera_info_msgs_from_stereo(result.camera, header0, types=types)[0]
     if with_colour:
+        # rgb8 pictures any image viewer shows (RViz and Foxglove show no 32FC2/32FC3 or 16UC1 ids).
         out[name('scene_flow_colour')] = array_to_image(scene_flow_to_colour(result.scene_flow), 'rgb8', header0, types=types)
+        out[name('flow_colour')] = array_to_image(flow_to_colour(result.flow_rigid), 'rgb8', header0, types=types)
+        out[name('instances_colour')] = array_to_image(instance_colours(ids), 'rgb8', header0, types=types)
 
     good = [o for o in result.objects if o.ok]
     obj_ids = [int(o.instance_id) for o in good]
