@@ -18,9 +18,11 @@ is rate-capped; after a stamp jump back (a looped log) the synchroniser restarts
 
 OUTPUT: a new rosbag2 mcap holding every output topic of the node under ``/drisf``
 (``/drisf/scene_flow``, ``/drisf/disparity``, ``/drisf/disparity_warped``, ``/drisf/flow``,
-``/drisf/instances``, ``/drisf/points``, ``/drisf/scene_flow_colour``, ``/drisf/objects``,
+``/drisf/instances``, ``/drisf/points``, ``/drisf/scene_flow_colour``, ``/drisf/flow_colour``,
+``/drisf/instances_colour``, ``/drisf/camera_info``, ``/drisf/status`` (every set's status), ``/drisf/objects``,
 ``/drisf/objects/motions``, ``/drisf/objects/markers``, ``/drisf/objects/motion_array``
-(drisf_msgs/ObjectMotionArray, every object in odom), ``/drisf/odom``), ``/diagnostics``,
+(drisf_msgs/ObjectMotionArray, every object in odom), ``/drisf/odom``), ``/diagnostics`` (the
+latest set's status at ~1 Hz of bag time, as the node publishes it),
 ``/tf`` (odom -> base_link, one per odometry message) and ``/tf_static`` (base_link -> the
 camera frame, written on the first set and again when the left image's frame_id changes; its
 topic metadata offers transient-local QoS, so ``ros2 bag play`` latches it), each logged at the
@@ -71,7 +73,7 @@ import numpy as np
 from drisf_ros import options as pipeline_options  # (replay() has a parameter named options)
 from drisf_ros.ros.assembler import INPUT_NAMES, AssemblerConfig, Dropped, InputAssembler
 from drisf_ros.ros.config import StreamConfig, Topics
-from drisf_ros.ros.outputs import ERROR, WARN, diagnostic_status
+from drisf_ros.ros.outputs import ERROR, WARN, diagnostic_array, diagnostic_status
 from drisf_ros.ros.stream import StreamProcessor
 from drisf_ros.cues.base import CueError
 from drisf_ros.bag.base import default_typestore
@@ -80,7 +82,7 @@ from drisf_ros.bag.writer import offered_qos
 from drisf_ros.progress import progress_bar
 from msg_adapters.interfaces import register_drisf_types
 from msg_adapters.motion import matrix_from_pose
-from msg_adapters.stamps import header_stamp_ns, ns_to_sec
+from msg_adapters.stamps import header_stamp_ns, make_header, ns_to_sec
 
 __all__ = [
     'OUTPUT_PREFIX',
@@ -618,9 +620,14 @@ def _run(reader: BagReader, writer: BagWriter, roles: TopicRoles, pipeline: Any,
         if out.odometry is not None:
             odom_poses.append((stamp, np.asarray(out.odometry.pose, dtype=np.float64)))
         for topic, msg in out.messages.items():
-            if topic == topics.diagnostics:
+            if topic == topics.name('status'):
                 msg = _strip_timings(msg)
             writer.write(topic, msg, stamp)
+        # /diagnostics at ~1 Hz of bag time (the node's rate), with the latest set's status.
+        if not last_diagnostics or stamp - last_diagnostics[-1] >= 1_000_000_000:
+            last_diagnostics[:] = [stamp]
+            writer.write(topics.diagnostics, _strip_timings(diagnostic_array(make_header(stamp, '', types=types), [out.status],
+                                                                             types=types)), stamp)
         progress.update()
 
     def handle(events: list[Any], idx: int | None = None, stamp: int | None = None) -> None:
@@ -663,6 +670,7 @@ def _run(reader: BagReader, writer: BagWriter, roles: TopicRoles, pipeline: Any,
             error('internal', event.stamp_ns, f'{type(err).__name__}: {err}')
 
     held: list[Any] = []  # the set read ahead (overlap)
+    last_diagnostics: list[int] = []  # bag stamp of the last /diagnostics message
 
     try:
         for m in reader.messages(wanted):

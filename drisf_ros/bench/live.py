@@ -225,13 +225,19 @@ def live_run(seq: Any, *, rate: float, duration: float, playback: str, params: l
         with lock:
             odoms.append((time.time(), msg))
 
-    def on_diagnostics(msg: Any) -> None:
+    def on_diagnostics(msg: Any) -> None:  # /diagnostics (1 Hz, the node's own) and ~/status (per set)
         with lock:
             for s in msg.status:
-                (pair_statuses if s.name.endswith(STATUS_SUFFIX) else node_statuses).append(s)
+                if s.name.endswith(': node'):
+                    node_statuses.append(s)
+
+    def on_status(msg: Any) -> None:
+        with lock:
+            pair_statuses.extend(s for s in msg.status if s.name.endswith(STATUS_SUFFIX))
 
     client.create_subscription(RCLPY_TYPES['nav_msgs/msg/Odometry'], '/drisf_node/odom', on_odom, 100)
     client.create_subscription(RCLPY_TYPES['diagnostic_msgs/msg/DiagnosticArray'], '/diagnostics', on_diagnostics, 100)
+    client.create_subscription(RCLPY_TYPES['diagnostic_msgs/msg/DiagnosticArray'], '/drisf_node/status', on_status, 100)
     executor = SingleThreadedExecutor(context=ctx)
     executor.add_node(client)
     spinner = threading.Thread(target=executor.spin, daemon=True)

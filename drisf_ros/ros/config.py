@@ -30,6 +30,7 @@ OUTPUTS: dict[str, tuple[str, str]] = {
     'object_markers': ('objects/markers', 'visualization_msgs/msg/MarkerArray'),
     'object_motion_array': ('objects/motion_array', 'drisf_msgs/msg/ObjectMotionArray'),
     'odom': ('odom', 'nav_msgs/msg/Odometry'),
+    'status': ('status', 'diagnostic_msgs/msg/DiagnosticArray'),
     'diagnostics': ('', 'diagnostic_msgs/msg/DiagnosticArray'),
     'tf': ('', 'tf2_msgs/msg/TFMessage'),
     'tf_static': ('', 'tf2_msgs/msg/TFMessage'),

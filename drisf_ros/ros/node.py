@@ -267,6 +267,7 @@ class DrisfNode(Node):
         self._busy = threading.Event()
         self._reset_requested = threading.Event()
         self._worker: threading.Thread | None = None
+        self._last_pair_status: Any = None  # the latest set's status, in the 1 Hz /diagnostics
         # The set taken from the queue as the next t1 once the current pair's cues were done, so
         # that its cues compute while the current pair solves (two stages); worker thread only.
         self._claimed: _Job | None = None
@@ -282,6 +283,7 @@ class DrisfNode(Node):
         pipeline = self._given_pipeline if self._given_pipeline is not None else self._build_pipeline()
         self.pipeline = pipeline
         self.processor = StreamProcessor(pipeline, self._stream_config(), topics=Topics('~'), types=RCLPY_TYPES,
+                                         status_name=f'{self.get_name()}: scene flow pair',
                                          logger=_LogAdapter(self))
         self.get_logger().info('cue providers: ' + ', '.join(f'{k}={v}' for k, v in pipeline.providers.items()))
 
@@ -602,7 +604,13 @@ class DrisfNode(Node):
                 **{f'pipeline.{k}_ms': float(v) for k, v in out.result.timings_ms.items()},
             })
         self._count(f'sets/{out.kind}')
-        self._publish_diagnostics(out.status)
+        # The set's own status on ~/status (every set, processed or not); /diagnostics carries the
+        # node's status at ~1 Hz with the latest of these.
+        status_topic = self.topics.name('status')
+        if status_topic not in out.messages:
+            header = make_header(out.stamp1_ns, self.processor.config.camera_frame or job.frame.frame_id)
+            self.publishers_by_topic[status_topic].publish(diagnostic_array(header, [out.status]))
+        self._last_pair_status = out.status
 
     # --- diagnostics and services ----------------------------------------------------------
 
@@ -655,7 +663,7 @@ class DrisfNode(Node):
         self.diagnostics_publisher.publish(diagnostic_array(header, statuses))
 
     def _publish_node_diagnostics(self) -> None:
-        self._publish_diagnostics(None)
+        self._publish_diagnostics(self._last_pair_status)
 
     def _on_reset(self, request: Any, response: Any) -> Any:
         dropped = self.queue.clear()

@@ -174,7 +174,8 @@ def result_messages(
     (objects); ``odom_header``: t1 stamp + odom frame, of the ObjectMotionArray (in odom, see
     :func:`object_records`; ``camera_to_base`` X, default the optical -> body rotation) and of the
     odometry and its ``/tf`` transform (``odometry`` None: neither; no ``odom_header``: no array);
-    ``status``: a DiagnosticStatus to publish on ``topics.diagnostics`` (stamped t1).
+    ``status``: the set's DiagnosticStatus, on ``~/status`` (stamped t1; /diagnostics carries the
+    node's own at ~1 Hz, with the latest of these).
     """
     out: dict[str, Any] = {}
     name = topics.name
@@ -232,5 +233,5 @@ def result_messages(
         out[name('tf')] = odom_tf_message(odometry.pose, str(odom_header.frame_id), base_frame, stamp_to_ns(odom_header.stamp),
                                           types=types)
     if status is not None:
-        out[name('diagnostics')] = diagnostic_array(header1, [status], types=types)
+        out[name('status')] = diagnostic_array(header1, [status], types=types)
     return out

@@ -187,8 +187,10 @@ class StreamProcessor:
         topics: Topics | None = None,
         types: MsgTypes = RCLPY_TYPES,
         logger: logging.Logger | None = None,
+        status_name: str = STATUS_NAME,
     ) -> None:
         self.pipeline = pipeline
+        self.status_name = status_name  # the node's: '<node name>: scene flow pair' (two nodes never collide)
         self.config = config or StreamConfig()
         self.topics = topics or Topics()
         self.types = types
@@ -247,7 +249,7 @@ class StreamProcessor:
         )
 
     def _status(self, level: int, message: str, values: dict[str, Any]) -> Any:
-        return diagnostic_status(STATUS_NAME, level, message, values, types=self.types)
+        return diagnostic_status(self.status_name, level, message, values, types=self.types)
 
     def process(
         self,

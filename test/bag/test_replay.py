@@ -120,8 +120,9 @@ def test_every_output_type_round_trips_through_the_mcap(synthetic):
         types = bag.topics
         counts = bag.counts
     assert types == topics.types()  # every output of the node, nothing on ERROR_TOPIC
-    # One per pair; the static transform once (the frame never changes).
-    assert counts == {topic: 1 if topic == '/tf_static' else 2 for topic in types}, counts
+    # One per pair; the static transform once (the frame never changes); /diagnostics at ~1 Hz
+    # of bag time (the two pairs are 0.1 s apart: one).
+    assert counts == {topic: 1 if topic in ('/tf_static', '/diagnostics') else 2 for topic in types}, counts
     # The mcap package reads the same messages, byte for byte.
     from mcap.reader import make_reader
 
@@ -168,9 +169,11 @@ def test_every_output_type_round_trips_through_the_mcap(synthetic):
     assert (odom.frame_id, odom.child_frame_id, odom.stamp_ns) == ('odom', 'base_link', stamps[1])
     # Camera forward (optical z) is base_link x: the ego drove ~1 m forward.
     assert odom.pose[0, 3] == pytest.approx(result.ego.motion[2, 3], abs=1e-9) and odom.pose[0, 3] > 0.8
-    diag = first('diagnostics')
-    keys = {kv.key for kv in diag.status[0].values}
+    status = first('status')  # per set on /drisf/status; /diagnostics at ~1 Hz of bag time
+    keys = {kv.key for kv in status.status[0].values}
     assert {'stamp0', 'stamp1', 'ego_ok'} <= keys and not any(k.startswith('time_ms.') for k in keys)
+    diagnostics = _decoded(root / 'out', '/diagnostics')
+    assert diagnostics and diagnostics[0].status[0].name == 'drisf_ros: scene flow pair'
     # The one object message: every object of the result (failed ones too), in odom at t1.
     check_object_motion_array(first('object_motion_array'), result, odom.pose, stamps[1])
 

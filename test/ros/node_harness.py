@@ -128,6 +128,9 @@ class Harness:
                 self.subscribe(name, type_name)
         self.subs.append(self.tester.create_subscription(
             RCLPY_TYPES['diagnostic_msgs/msg/DiagnosticArray'], '/diagnostics', self.diagnostics.append, 50))
+        self.statuses: list[Any] = []  # ~/status: one array per set the node answered
+        self.subs.append(self.tester.create_subscription(
+            RCLPY_TYPES['diagnostic_msgs/msg/DiagnosticArray'], f'{NODE}/status', self.statuses.append, 50))
 
     def subscribe(self, name: str, type_name: str) -> Any:
         from msg_adapters.factory import RCLPY_TYPES
@@ -176,8 +179,8 @@ class Harness:
                 self.executor.spin_once(timeout_sec=max(0.0, t_next - time.monotonic()))
 
     def pair_statuses(self) -> list[Any]:
-        """Every per-set DiagnosticStatus the node published (one per set it processed)."""
-        return [s for arr in self.diagnostics for s in arr.status if s.name.endswith('scene flow pair')]
+        """Every per-set DiagnosticStatus the node published on ~/status (one per set it processed)."""
+        return [s for arr in self.statuses for s in arr.status if s.name == f'{NODE[1:]}: scene flow pair']
 
     def wait_sets(self, n: int, timeout: float) -> bool:
         """Until the node has answered n sets (a pair status each) and is idle."""

@@ -69,7 +69,7 @@ def test_full_resolution_sets_cross_process(node_process):
         subs = [
             tester.create_subscription(RCLPY_TYPES['nav_msgs/msg/Odometry'], '/drisf_node/odom', odoms.append, 10),
             tester.create_subscription(
-                RCLPY_TYPES['diagnostic_msgs/msg/DiagnosticArray'], '/diagnostics',
+                RCLPY_TYPES['diagnostic_msgs/msg/DiagnosticArray'], '/drisf_node/status',
                 lambda m: statuses.extend(s for s in m.status if s.name.endswith('scene flow pair')), 10),
         ]
 

@@ -161,10 +161,17 @@ def test_outputs_with_ground_truth_cues(sequence):
             assert set(np.unique(cloud['instance'])) == set(np.unique(seq.instances[1]))
             colour = r['scene_flow_colour'][0]
             assert (colour.encoding, header_stamp_ns(colour)) == ('rgb8', stamps[1])
-            # Diagnostics: one pair status per set, with the providers in use.
+            # Diagnostics: one pair status per set on ~/status, named after the node; the node's
+            # own status at ~1 Hz on /diagnostics, with the latest pair status beside it.
             statuses = h.pair_statuses()
             assert [status_values(s).get('ego_ok') for s in statuses] == [None, 'True', 'True', 'True']
-            node_status = [s for a in h.diagnostics for s in a.status if s.name.endswith(': node')][-1]
+
+            def node_statuses():
+                return [s for a in h.diagnostics for s in a.status if s.name == 'drisf_node: node']
+
+            assert h.spin_until(lambda: any(status_values(s)['pairs'] == '3' for s in node_statuses()), 3.0)
+            assert [s.name for s in h.diagnostics[-1].status] == ['drisf_node: node', 'drisf_node: scene flow pair']
+            node_status = node_statuses()[-1]
             values = status_values(node_status)
             assert values['provider.stereo'] == 'ground_truth' and values['pairs'] == '3'
             assert float(values['latency_ms_last']) > 0

@@ -100,7 +100,7 @@ def test_tf_chain_cross_process(node):
     statuses = []  # the node's status of every set it processed
     subs = [t.create_subscription(TFMessage, '/tf', dynamic.append, TF_QOS),
             t.create_subscription(RCLPY_TYPES['nav_msgs/msg/Odometry'], '/drisf_node/odom', odoms.append, 10),
-            t.create_subscription(RCLPY_TYPES['diagnostic_msgs/msg/DiagnosticArray'], '/diagnostics',
+            t.create_subscription(RCLPY_TYPES['diagnostic_msgs/msg/DiagnosticArray'], '/drisf_node/status',
                                   lambda m: statuses.extend(s for s in m.status if s.name.endswith('scene flow pair')), 10)]
     pubs = stereo_publishers(t)
     assert node.spin_until(lambda: all(s.get_publisher_count() for s in subs), 60.0), f'node not discovered:\n{node.log()}'

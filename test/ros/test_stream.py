@@ -424,7 +424,7 @@ def test_processor_outputs_and_failure_status():
     odom = read_odometry(out.messages['~/odom'])
     assert (odom.frame_id, odom.child_frame_id, odom.stamp_ns) == ('map_odom', 'body', sec_to_ns(0.1))
     assert out.messages['~/scene_flow'].header.frame_id == 'cam'
-    assert out.messages['/diagnostics'].status[0].level == b'\x00'
+    assert out.messages['~/status'].status[0].level == b'\x00' and '/diagnostics' not in out.messages
     failed = proc.process(tiny_frame(0.2))
     assert failed.kind == 'processed' and '~/odom' not in failed.messages
     assert failed.status.level == b'\x01' and 'ego motion solve failed (not_converged)' in failed.status.message
