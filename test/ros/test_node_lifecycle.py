@@ -79,9 +79,15 @@ def test_configure_activate_deactivate_cleanup_with_outputs_only_while_active():
             assert node.trigger_configure() == SUCCESS and node.trigger_activate() == SUCCESS
             h.wait_connected()
             before = len(h.received['odom'])
-            for t in (10.0, 10.1):
-                _send(h, t)
-            assert h.spin_until(lambda: len(h.received['odom']) == before + 1, 20.0)
+            # The first messages after a fresh discovery can be lost while the reliable
+            # connection settles (the cross-process TF test sees the same): send pairs until one
+            # is answered, at most five times.
+            for k in range(5):
+                for t in (10.0 + k, 10.1 + k):
+                    _send(h, t)
+                if h.spin_until(lambda: len(h.received['odom']) > before, 4.0):
+                    break
+            assert len(h.received['odom']) > before, 'no odometry after configure -> activate again'
         finally:
             h.close()
 
