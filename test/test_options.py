@@ -23,7 +23,7 @@ def _eval_args(*flags: str):
 def test_continuation_is_range_checked_alike_everywhere(value, ok):
     from drisf_ros.bag.replay import ReplayError, pipeline_config_from_args
     from drisf_ros.eval.cli import pipeline_config
-    from drisf_ros.ros.node import _check_value
+    from drisf_ros.ros.params import _check_value
 
     for flag in ('--continuation', '--solver-continuation'):
         replay_args, eval_args = _replay_args(flag, str(value)), _eval_args(flag, str(value))
@@ -76,7 +76,7 @@ def test_profiles_set_cues_and_budget_and_explicit_values_win():
 
 
 def test_the_node_declares_every_option_with_its_range():
-    from drisf_ros.ros.node import PARAMETERS, declared_parameters
+    from drisf_ros.ros.params import PARAMETERS, declared_parameters
 
     assert set(options.BY_NAME) <= set(PARAMETERS)
     default, opts = PARAMETERS['solver.max_iterations']

@@ -12,16 +12,14 @@ the pipeline and publishes. Topics, types, frames, parameters and QoS: docs/node
 
 from __future__ import annotations
 
-import math
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import rclpy
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
@@ -31,92 +29,18 @@ from drisf_ros import options
 from drisf_ros.ros import qos as qos_profiles
 from drisf_ros.core.stereo_set import StereoFrame
 from drisf_ros.ros.assembler import LEFT, LEFT_INFO, RIGHT, RIGHT_INFO, AssemblerConfig, Assembled, Dropped, InputAssembler
-from drisf_ros.ros.config import MAX_INPUT_PIXELS, OUTPUTS, StreamConfig, Topics
+from drisf_ros.ros.config import OUTPUTS, StreamConfig, Topics
 from drisf_ros.ros.outputs import diagnostic_array, diagnostic_status
+from drisf_ros.ros.worker import Job, LatestQueue, Throttle
+from drisf_ros.ros.params import PARAMETERS, _check_value, _descriptor, _extrinsic, declared_parameters
 from drisf_ros.ros.stream import StreamProcessor
 from drisf_ros.core.threads import set_torch_threads
-from msg_adapters.rotation import quaternion_to_matrix
 from msg_adapters.factory import RCLPY_TYPES
 from msg_adapters.stamps import make_header, ns_to_sec
 
 __all__ = ['DrisfNode', 'LatestQueue', 'main']
 
 NODE_NAME = 'drisf_node'
-# The default camera optical frame in base_link, as a quaternion [qx, qy, qz, qw].
-OPTICAL_IN_BODY_QUATERNION = [-0.5, 0.5, -0.5, 0.5]
-
-
-class LatestQueue:
-    """A bounded queue that keeps the newest items: a put beyond ``capacity`` drops the oldest
-    (counted in ``dropped``). Thread-safe; ``get`` waits up to ``timeout`` seconds."""
-
-    def __init__(self, capacity: int = 1) -> None:
-        if capacity < 1:
-            msg = f'queue capacity must be >= 1; got {capacity}'
-            raise ValueError(msg)
-        self._items: deque = deque()
-        self.capacity = capacity
-        self.dropped = 0
-        self.put_count = 0
-        self.max_length = 0
-        self._cond = threading.Condition()
-
-    def put(self, item: Any) -> None:
-        with self._cond:
-            self._items.append(item)
-            self.put_count += 1
-            while len(self._items) > self.capacity:
-                self._items.popleft()
-                self.dropped += 1
-            self.max_length = max(self.max_length, len(self._items))
-            self._cond.notify()
-
-    def get(self, timeout: float) -> Any | None:
-        with self._cond:
-            if not self._items:
-                self._cond.wait(timeout)
-            return self._items.popleft() if self._items else None
-
-    def clear(self) -> int:
-        with self._cond:
-            n = len(self._items)
-            self._items.clear()
-            self.dropped += n
-            return n
-
-    def __len__(self) -> int:
-        with self._cond:
-            return len(self._items)
-
-
-@dataclass
-class _Job:
-    frame: StereoFrame
-    stamp_ns: int
-    received: float  # time.monotonic() when the message completing the set arrived
-    segment: int = 0  # its place in the input stream (ros.assembler): gaps are judged on it
-    sequence: int = 0
-
-
-class _Throttle:
-    """At most one log line per key every ``period`` seconds; counts what it held back."""
-
-    def __init__(self, period: float) -> None:
-        self.period = period
-        self._last: dict[str, float] = {}
-        self._held: dict[str, int] = {}
-        self._lock = threading.Lock()
-
-    def __call__(self, key: str) -> int | None:
-        """None to stay quiet, else the number of lines held back since the last one."""
-        now = time.monotonic()
-        with self._lock:
-            last = self._last.get(key)
-            if last is not None and now - last < self.period:
-                self._held[key] = self._held.get(key, 0) + 1
-                return None
-            self._last[key] = now
-            return self._held.pop(key, 0)
 
 
 class _LogAdapter:
@@ -131,95 +55,6 @@ class _LogAdapter:
 
     def info(self, text: str, *args: Any) -> None:
         self._node.get_logger().info(text % args if args else text)
-
-
-def _descriptor(description: str, *, read_only: bool = False, fmin: float | None = None, fmax: float | None = None,
-                imin: int | None = None, imax: int | None = None, choices: tuple[str, ...] | None = None) -> ParameterDescriptor:
-    d = ParameterDescriptor(description=description, read_only=read_only)
-    if choices:
-        d.additional_constraints = 'one of: ' + ', '.join(choices)
-    if fmin is not None:
-        d.floating_point_range = [FloatingPointRange(from_value=float(fmin), to_value=float(fmax), step=0.0)]
-    if imin is not None:
-        d.integer_range = [IntegerRange(from_value=int(imin), to_value=int(imax), step=1)]
-    return d
-
-
-# name -> (default, descriptor kwargs, restart needed). Read-only ones are set at start only.
-_RESTART = ' (read-only: set at start, e.g. -p name:=value)'
-NODE_PARAMETERS: dict[str, tuple[Any, dict[str, Any]]] = {
-    'rate_cap': (0.0, dict(description='process at most this many sets per second of stamp time (0 = no cap)', fmin=0.0, fmax=1000.0)),
-    'sync.mode': ('exact', dict(description='input synchronisation: exact (ExactTime) or approximate' + _RESTART, read_only=True, choices=('exact', 'approximate'))),
-    'sync.queue_size': (10, dict(description='synchroniser queue per input' + _RESTART, read_only=True, imin=1, imax=1000)),
-    'sync.slop': (0.01, dict(description='approximate sync: a set fires when max - min stamp < slop (s)' + _RESTART, read_only=True, fmin=0.0, fmax=10.0)),
-    'compressed': (False, dict(description='subscribe to left/image_rect/compressed and right/image_rect/compressed (CompressedImage)' + _RESTART, read_only=True)),
-    'instances_timeout': (0.2, dict(description='external instances: wait this long (s) for the mask of a set before processing it without', fmin=0.0, fmax=10.0)),
-    'max_pixels': (MAX_INPUT_PIXELS, dict(description='largest accepted input (width x height), checked before allocation' + _RESTART, read_only=True, imin=1, imax=1 << 28)),
-    'max_gap': (1.0, dict(description='largest stamp gap (s) between consecutive input sets; a longer pause in the '
-                                      'input resets the pair (the node skipping sets it is too slow for never does)',
-                          fmin=1e-3, fmax=3600.0)),
-    'keep_t0_on_ego_failure': (True, dict(description='after a failed ego solve pair the next set with the same t0 (once)')),
-    'frames.camera': ('', dict(description="frame_id of the dense outputs and object motions and the child of /tf_static "
-                                           "(sent at start when set); '' = the left image header's (sent with the first set)")),
-    'frames.odom': ('odom', dict(description='odometry frame (REP-105)')),
-    'frames.base': ('base_link', dict(description='vehicle body frame (REP-105)')),
-    'extrinsic.translation': ([0.0, 0.0, 0.0], dict(description='position [x, y, z] (m) of the left camera optical frame in frames.base (/tf_static); a change restarts odometry')),
-    'extrinsic.rotation': (list(OPTICAL_IN_BODY_QUATERNION), dict(description='orientation [qx, qy, qz, qw] of the left camera optical frame in frames.base (default: optical -> body axes); a change restarts odometry')),
-    'points_stride': (1, dict(description='~/points keeps every n-th row and column', imin=1, imax=64)),
-    'torch_threads': (0, dict(description='torch intra-op threads of the worker; 0 = one less than the CPU count (at least 1), '
-                              'so the executor keeps a core' + _RESTART, read_only=True, imin=0, imax=1024)),
-    'overlap': (True, dict(description="compute the next set's cues while a pair solves (the newest set waiting when "
-                                       "the pair's cues are done becomes the next t1); false: one set at a time")),
-    'queue_size': (1, dict(description='sets waiting for the worker (the newest are kept)' + _RESTART, read_only=True, imin=1, imax=100)),
-    'log_throttle': (5.0, dict(description='at most one warning per kind every this many seconds', fmin=0.0, fmax=3600.0)),
-}
-
-
-def _option_descriptor(option: options.Option) -> dict[str, Any]:
-    """Descriptor kwargs of a pipeline option (drisf_ros.options): read-only, with its range."""
-    opts: dict[str, Any] = dict(description=option.help + _RESTART, read_only=True, choices=option.choices)
-    if option.low is not None and isinstance(option.default, int) and not isinstance(option.default, bool):
-        opts.update(imin=int(option.low), imax=int(option.high))
-    elif option.low is not None:
-        opts.update(fmin=float(option.low), fmax=float(option.high))
-    return opts
-
-
-def declared_parameters(profile: str = 'balanced') -> dict[str, tuple[Any, dict[str, Any]]]:
-    """Every parameter the node declares, name -> (default, descriptor kwargs): the pipeline
-    options (drisf_ros.options) with ``profile``'s values as defaults, then the node's own."""
-    values = options.profile_defaults(profile)
-    pipeline = {o.name: (values[o.name], _option_descriptor(o)) for o in options.OPTIONS}
-    return pipeline | NODE_PARAMETERS
-
-
-PARAMETERS = declared_parameters()
-
-
-def _check_value(name: str, value: Any) -> str | None:
-    """Reason a parameter value is refused, or None."""
-    if name in options.BY_NAME:
-        return options.check(name, value)
-    if name == 'sync.mode' and value not in ('exact', 'approximate'):
-        return f"sync.mode must be one of exact, approximate; got '{value}'"
-    if name == 'extrinsic.translation':
-        t = list(value)
-        if len(t) != 3 or not all(math.isfinite(x) for x in t):
-            return f'extrinsic.translation must be 3 finite values [x, y, z] (m); got {t}'
-    if name == 'extrinsic.rotation':
-        q = list(value)
-        if len(q) != 4 or not all(math.isfinite(x) for x in q) or math.sqrt(sum(x * x for x in q)) < 1e-6:
-            return f'extrinsic.rotation must be a quaternion [qx, qy, qz, qw] with a non-zero norm; got {q}'
-    if name in ('frames.odom', 'frames.base') and not str(value):
-        return f'{name} must not be empty'
-    return None
-
-
-def _extrinsic(translation: list[float], quaternion: list[float]) -> np.ndarray:
-    out = np.eye(4)
-    out[:3, :3] = quaternion_to_matrix(quaternion)
-    out[:3, 3] = translation
-    return out
 
 
 class DrisfNode(Node):
@@ -258,7 +93,7 @@ class DrisfNode(Node):
         for name, (default, opts) in self.parameter_table.items():
             if name != 'profile':
                 self.declare_parameter(name, default, _descriptor(**opts))
-        self._throttle = _Throttle(self._param('log_throttle'))
+        self._throttle = Throttle(self._param('log_throttle'))
         self.counters: dict[str, int] = {}
         self._counter_lock = threading.Lock()
         self.last_warning: dict[str, str] = {}
@@ -270,7 +105,7 @@ class DrisfNode(Node):
         self._last_pair_status: Any = None  # the latest set's status, in the 1 Hz /diagnostics
         # The set taken from the queue as the next t1 once the current pair's cues were done, so
         # that its cues compute while the current pair solves (two stages); worker thread only.
-        self._claimed: _Job | None = None
+        self._claimed: Job | None = None
         self.subscriptions_by_input: dict[int, Any] = {}
         self.publishers_by_topic: dict[str, Any] = {}
         self.processor: StreamProcessor | None = None
@@ -506,7 +341,7 @@ class DrisfNode(Node):
             if isinstance(event, Assembled):
                 self._input_times.append(event.received)
                 self._count('dispatched')
-                self.queue.put(_Job(event.frame, event.stamp_ns, event.received, event.segment, event.sequence))
+                self.queue.put(Job(event.frame, event.stamp_ns, event.received, event.segment, event.sequence))
                 continue
             kind = event.kind
             if kind in ('stamp_repeated', 'stamp_backwards'):
@@ -571,7 +406,7 @@ class DrisfNode(Node):
         self._claimed = job
         return None if job is None else job.frame
 
-    def _process(self, job: _Job) -> None:
+    def _process(self, job: Job) -> None:
         started = time.monotonic()
         points = self.publishers_by_topic[self.topics.name('points')]
         colour = [self.publishers_by_topic[self.topics.name(k)] for k in ('scene_flow_colour', 'flow_colour', 'instances_colour')]

@@ -402,7 +402,7 @@ def test_non_finite_and_huge_motions_cannot_crash_the_kernel():
 def test_the_options_offer_exactly_the_kernel_settings():
     """drisf_ros.options spells the choices out (reading the options imports no torch)."""
     from drisf_ros.options import KERNEL_CHOICES
-    from drisf_ros.ros.node import _check_value
+    from drisf_ros.ros.params import _check_value
 
     assert KERNEL_CHOICES == fused.KERNELS
     assert _check_value('solver.kernel', 'fused') is None

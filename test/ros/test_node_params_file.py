@@ -15,7 +15,8 @@ from node_harness import TrajectoryPipeline
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
-from drisf_ros.ros.node import NODE_NAME, PARAMETERS, DrisfNode
+from drisf_ros.ros.node import NODE_NAME, DrisfNode
+from drisf_ros.ros.params import PARAMETERS
 from msg_adapters.rotation import quaternion_to_matrix
 from msg_adapters.tf import read_tf_message
 
