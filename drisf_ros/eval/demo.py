@@ -39,10 +39,10 @@ from drisf_ros.bag.replay import (
     ReplayError,
     ReplayOptions,
     add_pipeline_arguments,
-    camera_trajectory,
     pipeline_config_from_args,
     replay,
 )
+from drisf_ros.bag.summary import camera_trajectory
 from drisf_ros.eval.instances import match_instances
 from drisf_ros.ros.config import StreamConfig
 
