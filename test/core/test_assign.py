@@ -39,6 +39,22 @@ def _moving_car(pair) -> int:
     return best
 
 
+def _leaked_mask(truth: torch.Tensor, car: int, *, shrink: bool) -> tuple[np.ndarray, np.ndarray]:
+    """(instance map, the car's wrong mask): the car's mask leaking as far as an object may reach
+    onto everything to its left; ``shrink`` also drops its lowest ``reach`` rows (the wheels)."""
+    ids = truth.numpy()
+    exact = ids == car
+    _, reach = AssignConfig().scaled(exact.shape[1])
+    rows, cols = np.nonzero(exact)
+    wrong = exact.copy()
+    if shrink:
+        wrong[rows.max() - reach + 1:, :] = False
+    wrong[rows.min():rows.max() + 1, max(0, cols.min() - reach):cols.min()] = True
+    start = np.where(exact, 0, ids)
+    start[wrong] = car
+    return start, wrong
+
+
 def _iou(a: np.ndarray, b: np.ndarray) -> float:
     return float((a & b).sum() / max((a | b).sum(), 1))
 
@@ -49,14 +65,7 @@ def test_leaked_and_shrunk_mask_snaps_back_to_the_car(pair) -> None:
     exact = truth.numpy() == car
     # A first mask that misses the car's lowest rows (its wheels: as far as the object may
     # reach) and leaks as far onto everything to its left.
-    _, reach = AssignConfig().scaled(exact.shape[1])
-    rows, cols = np.nonzero(exact)
-    wrong = exact.copy()
-    wrong[rows.max() - reach + 1:, :] = False
-    left = cols.min()
-    wrong[rows.min():rows.max() + 1, max(0, left - reach):left] = True
-    start = np.where(truth.numpy() == car, 0, truth.numpy())
-    start[wrong] = car
+    start, wrong = _leaked_mask(truth, car, shrink=True)
     motions = {i: torch.as_tensor(m, dtype=torch.float64) for i, m in pair.instance_motions.items() if i in (0, car)}
     assert _iou(wrong, exact) < 0.85, _iou(wrong, exact)
     result = refine_instances(cues, torch.as_tensor(start), motions, AssignConfig())
@@ -225,12 +234,7 @@ def test_the_resolve_solves_again_only_the_objects_whose_masks_changed(pair) -> 
 
     cues, truth = _cues(pair)
     car = _moving_car(pair)
-    exact = truth.numpy() == car
-    _, reach = AssignConfig().scaled(exact.shape[1])
-    rows, cols = np.nonzero(exact)
-    start = truth.numpy().copy()
-    start[rows.min():rows.max() + 1, max(0, cols.min() - reach):cols.min()] = car  # leaks to its left
-    start = torch.as_tensor(start)
+    start = torch.as_tensor(_leaked_mask(truth, car, shrink=False)[0])  # leaks to its left
     kwargs = {k: getattr(cues, k) for k in ('disparity0', 'valid0', 'disparity1', 'valid1', 'flow', 'flow_valid', 'grey0', 'grey1')}
     first = solve_frame(camera=cues.camera, instance_map=start, config=SolverConfig(), **kwargs)
     scene = solve_scene(cues.camera, start, cues, SolverConfig(), AssignConfig())
