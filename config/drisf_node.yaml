@@ -1,4 +1,5 @@
-# drisf_node's parameters, every one with its default (use_sim_time aside: rclpy's own).
+# drisf_node's parameters, every one with its default (use_sim_time aside: rclpy's own), except
+# frames.camera: set here to camera_left_optical (the declared default is '').
 #
 #   ros2 run drisf_ros drisf_node --ros-args --params-file config/drisf_node.yaml
 #   .venv/bin/drisf_node --ros-args --params-file config/drisf_node.yaml
@@ -7,9 +8,10 @@
 # runtime: docs/node.md ("Parameters"); `ros2 param describe /drisf_node <name>` too.
 # The pipeline values (profile .. solver.ransac_hypotheses) are the 'balanced' profile's: a value
 # here overrides the profile, so to run another profile set `profile` and delete the keys it
-# should set. A stack sets frames.camera (e.g. camera_left_optical) so /tf_static goes out at
-# start; '' takes the left image's frame_id and sends it with the first set.
-# test/ros/test_node_params_file.py checks the keys against drisf_ros.ros.node.PARAMETERS.
+# should set. frames.camera is camera_left_optical, so /tf_static (base_link -> camera_left_optical)
+# goes out at start and every dense output and object motion carries that frame: set it to your
+# left optical frame; '' takes the left image's frame_id and sends /tf_static with the first set.
+# test/ros/test_node_params_file.py checks the keys against drisf_ros.ros.params.PARAMETERS.
 drisf_node:
   ros__parameters:
     # cues and solver budget together: fast, balanced (the default configuration) or accurate;
@@ -88,8 +90,9 @@ drisf_node:
     keep_t0_on_ego_failure: true
     frames:
       # frame_id of the dense outputs and object motions and the child of /tf_static (sent at start
-      # when set); '' = the left image header's (sent with the first set)
-      camera: ''
+      # when set); '' = the left image header's (sent with the first set). Declared default '';
+      # this file sets it
+      camera: camera_left_optical
       # odometry frame (REP-105)
       odom: odom
       # vehicle body frame (REP-105)

@@ -1,6 +1,7 @@
-"""config/drisf_node.yaml: every declared parameter with its default; a node started with
-``--params-file`` (a modified copy) has every value applied and publishes /tf_static before any
-image arrives; with the shipped file it has the defaults."""
+"""config/drisf_node.yaml: every declared parameter with its default (frames.camera aside, which
+the file sets); a node started with ``--params-file`` (a modified copy) has every value applied
+and publishes /tf_static before any image arrives; with the shipped file it has the defaults and
+that override, and sends base_link -> camera_left_optical at start."""
 
 from __future__ import annotations
 
@@ -22,6 +23,10 @@ from msg_adapters.tf import read_tf_message
 
 REPO = Path(__file__).resolve().parents[2]
 PARAMS_FILE = REPO / 'config' / 'drisf_node.yaml'
+# The one value the shipped file sets away from the declared default (issue 17: a stack names its
+# camera frame, so /tf_static goes out at start); the file's comments say so.
+FILE_OVERRIDES = {'frames.camera': 'camera_left_optical'}
+STATIC_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 def flatten(tree: dict[str, Any], prefix: str = '') -> dict[str, Any]:
@@ -42,13 +47,30 @@ def file_parameters(path: Path = PARAMS_FILE) -> dict[str, Any]:
     return flatten(doc[NODE_NAME]['ros__parameters'])
 
 
+def shipped_values() -> dict[str, Any]:
+    """What a node started with the shipped file has: the defaults, and FILE_OVERRIDES."""
+    return {name: FILE_OVERRIDES.get(name, default) for name, (default, _) in PARAMETERS.items()}
+
+
+def wait_for_static(executor: SingleThreadedExecutor, tester: Any, msg_type: Any) -> list[Any]:
+    """/tf_static as tf2's static listener subscribes (reliable, transient-local), up to 10 s."""
+    static: list[Any] = []
+    tester.create_subscription(msg_type, '/tf_static', static.append, STATIC_QOS)
+    deadline = time.monotonic() + 10.0
+    while time.monotonic() < deadline and not static:
+        executor.spin_once(timeout_sec=0.05)
+    return static
+
+
 def test_the_parameter_file_holds_every_declared_parameter_with_its_default():
     values = file_parameters()
     assert 'use_sim_time' not in values  # rclpy's own
     assert list(values) == list(PARAMETERS)  # the same names, in the declaration order
-    for name, (default, _) in PARAMETERS.items():
+    assert set(FILE_OVERRIDES) <= set(PARAMETERS)
+    for name, value in shipped_values().items():
         # The same type too: rclpy refuses a 1 for a double parameter.
-        assert (type(values[name]), values[name]) == (type(default), default), name
+        assert (type(values[name]), values[name]) == (type(value), value), name
+    assert PARAMS_FILE.read_text().count('camera_left_optical') >= 2  # the override is stated in a comment too
 
 
 def test_a_node_started_with_a_modified_parameter_file(tmp_path):
@@ -76,8 +98,6 @@ def test_a_node_started_with_a_modified_parameter_file(tmp_path):
     ctx = rclpy.context.Context()
     rclpy.init(context=ctx, args=['--ros-args', '--params-file', str(path)])
     try:
-        # /tf_static as tf2's static listener subscribes: reliable, transient-local.
-        static_qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
         node = DrisfNode(context=ctx)  # the pipeline built from the file's values
         tester = rclpy.create_node('drisf_params_tester', context=ctx)
         executor = SingleThreadedExecutor(context=ctx)
@@ -92,11 +112,7 @@ def test_a_node_started_with_a_modified_parameter_file(tmp_path):
             assert (node.assembler.config.sync, node.assembler.config.slop) == ('approximate', 0.02)
             assert (node.processor.config.max_gap, node.processor.config.points_stride) == (2.5, 2)
             # No image was ever published: the static transform is there from the start.
-            static: list[Any] = []
-            tester.create_subscription(node.publishers_by_topic['/tf_static'].msg_type, '/tf_static', static.append, static_qos)
-            deadline = time.monotonic() + 10.0
-            while time.monotonic() < deadline and not static:
-                executor.spin_once(timeout_sec=0.05)
+            static = wait_for_static(executor, tester, node.publishers_by_topic['/tf_static'].msg_type)
             assert node.counter('dispatched') == 0 and len(static) == 1
             (tf,) = read_tf_message(static[0])
             assert (tf.parent, tf.child) == ('vehicle', 'camera_left_optical')
@@ -117,9 +133,24 @@ def test_a_node_started_with_the_shipped_parameter_file_has_the_defaults():
     rclpy.init(context=ctx, args=['--ros-args', '--params-file', str(PARAMS_FILE)])
     try:
         node = DrisfNode(context=ctx, pipeline=TrajectoryPipeline())
+        tester = rclpy.create_node('drisf_params_tester', context=ctx)
+        executor = SingleThreadedExecutor(context=ctx)
+        executor.add_node(node)
+        executor.add_node(tester)
         try:
-            assert {name: node._param(name) for name in PARAMETERS} == {name: default for name, (default, _) in PARAMETERS.items()}
+            assert {name: node._param(name) for name in PARAMETERS} == shipped_values()
+            # frames.camera is set: the extrinsic goes out before any image, base_link -> camera_left_optical.
+            static = wait_for_static(executor, tester, node.publishers_by_topic['/tf_static'].msg_type)
+            assert node.counter('dispatched') == 0 and len(static) == 1
+            (tf,) = read_tf_message(static[0])
+            assert (tf.parent, tf.child) == ('base_link', 'camera_left_optical')
+            x = np.eye(4)
+            x[:3, :3] = quaternion_to_matrix(PARAMETERS['extrinsic.rotation'][0])
+            x[:3, 3] = PARAMETERS['extrinsic.translation'][0]
+            np.testing.assert_allclose(tf.matrix, x, atol=1e-12)
         finally:
+            executor.shutdown()
+            tester.destroy_node()
             node.destroy_node()
     finally:
         rclpy.try_shutdown(context=ctx)
