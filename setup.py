@@ -14,8 +14,10 @@ setup(
     data_files=[
         ('share/ament_index/resource_index/packages', [f'resource/{PACKAGE}']),
         (f'share/{PACKAGE}', ['package.xml']),
-        # The node's parameter file (--params-file), beside the Fast DDS profile for large images.
-        (f'share/{PACKAGE}/config', ['drisf_ros/config/large_images_fastdds.xml', 'config/drisf_node.yaml']),
+        # The node's parameter file (--params-file), beside the Fast DDS profile for large images
+        # and the Foxglove layout for the replay's output bag (docs/stack.md).
+        (f'share/{PACKAGE}/config', ['drisf_ros/config/large_images_fastdds.xml', 'config/drisf_node.yaml',
+                                     'config/foxglove_replay_layout.json']),
     ],
     install_requires=['setuptools'],
     zip_safe=False,  # core/fused_energies.c is read (and compiled) from the installed package

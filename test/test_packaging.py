@@ -51,7 +51,8 @@ def test_colcon_build_installs_the_ros2_run_entry_points(tmp_path):
     share = tmp_path / 'ws' / 'install' / 'drisf_ros' / 'share'
     assert (share / 'drisf_ros' / 'package.xml').is_file()
     # The parameter file, as `ros2 run drisf_ros drisf_node --ros-args --params-file` takes it from share/.
-    assert (share / 'drisf_ros' / 'config' / 'drisf_node.yaml').read_text() == (REPO / 'config' / 'drisf_node.yaml').read_text()
+    for name in ('drisf_node.yaml', 'foxglove_replay_layout.json'):  # and the Foxglove layout (docs/stack.md)
+        assert (share / 'drisf_ros' / 'config' / name).read_text() == (REPO / 'config' / name).read_text(), name
     assert (share / 'ament_index' / 'resource_index' / 'packages' / 'drisf_ros').is_file()
     # The energy kernel's C source travels with the package: it is compiled on first use.
     kernels = list((tmp_path / 'ws' / 'install' / 'drisf_ros').glob('lib/python*/site-packages/drisf_ros/core/fused_energies.c'))
