@@ -504,3 +504,26 @@ def test_object_motion_array_in_odom_every_object_and_empty_without_objects(type
         (STATUS_FAILED, 'ego_failed', None), (STATUS_TOO_FEW_POINTS, 'too_few_points', None), (STATUS_FAILED, 'ego_failed', None)]
     # No objects: an empty list, still published.
     assert array(_result(objects_ok=()), odom).objects == []
+
+
+def test_static_transform_with_the_first_set_and_again_only_when_the_camera_frame_changes():
+    """/tf_static (issue 17 item 1): with camera_frame '' the child is the left image's frame_id,
+    sent with the first set and re-sent when that frame changes; a set camera_frame wins."""
+    from msg_adapters.tf import read_tf_message
+
+    def edge(msg):
+        return [(t.parent, t.child) for t in read_tf_message(msg)]
+
+    proc = StreamProcessor(TrajectoryPipeline())
+    assert edge(proc.static_transform('cam_a', 1)) == [('base_link', 'cam_a')]
+    assert proc.static_transform('cam_a', 2) is None
+    assert edge(proc.static_transform('cam_b', 3)) == [('base_link', 'cam_b')]
+    assert proc.static_transform('cam_b', 4) is None
+    named = StreamProcessor(TrajectoryPipeline(), StreamConfig(camera_frame='camera_left_optical'))
+    assert edge(named.static_transform('cam_a', 1)) == [('base_link', 'camera_left_optical')]
+    assert named.static_transform('cam_b', 2) is None  # the image's frame does not matter then
+    # Through process(): the first set carries it, the next one (same frame) not.
+    proc = StreamProcessor(TrajectoryPipeline())
+    first, second = proc.process(tiny_frame(0.0)), proc.process(tiny_frame(0.1))
+    assert '/tf_static' in first.messages and '/tf_static' not in second.messages
+    assert second.kind == 'processed' and '/tf' in second.messages
