@@ -47,7 +47,10 @@ class AssignConfig:
     far pixels without depth may be claimed; depth_px + depth_relative * d (+ three robust
     standard deviations of the object's own disparity noise): how far from the object's own
     disparity d nearby a pixel's disparity may be for it to join; static_flow_px: an object whose motion moves its
-    points (median) less than this from the background's is static (core.scene).
+    points (median) less than this from the background's is static (core.scene); fill_without_depth: object
+    pixels without depth take their object's motion at a depth filled from its own pixels;
+    raw_flow_without_depth: the pixels still without a rigid flow keep the measured flow where it
+    passed the forward-backward check (core.scene).
     """
 
     enabled: bool = True
@@ -65,6 +68,7 @@ class AssignConfig:
     depth_px: float = 2.0
     depth_relative: float = 0.25
     fill_without_depth: bool = True
+    raw_flow_without_depth: bool = True
 
     def scaled(self, width: int) -> tuple[int, int]:
         """(window, reach) in px for an image ``width`` px wide (window odd, both >= 1)."""

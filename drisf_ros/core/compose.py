@@ -37,7 +37,8 @@ class DenseSceneFlow:
     ``motion_source`` (H, W) int: the instance whose motion each pixel took (a failed object
     takes the background's, as the paper does for a missed object; -1 where none).
     ``raw_kept`` (H, W) bool: pixels whose outputs are the raw cues (D0, D1 warped by the flow,
-    the flow) because their instance's single rigid motion does not explain them.
+    the flow) because their instance's single rigid motion does not explain them, or because
+    they have no depth and so no rigid flow (core.scene).
     """
 
     disparity0: torch.Tensor

@@ -7,7 +7,9 @@
 3. dense composition (paper Eq. 10);
 4. never worse than the cues: an object whose motion failed, or whose single rigid motion does
    not explain most of its own pixels' flow (mis-segmented or not rigid), keeps the raw cues on
-   its pixels, and its status says why ('not_rigid', or the failure's reason);
+   its pixels, and its status says why ('not_rigid', or the failure's reason); a pixel without
+   depth (so without a rigid flow) keeps its measured flow where that passed the
+   forward-backward check;
 5. the ego check (:class:`EgoCheck`): a background motion that explains the images no better
    than no motion at all (two sets too far apart to share anything: the flow failed and the
    solve settled near standing still) fails with status 'ego_inconsistent', so no odometry is
@@ -181,6 +183,12 @@ def solve_scene(
             statuses[index] = replace(status, ok=False, converged=False, reason=NOT_RIGID)
     if raw_objects:
         solution = replace(solution, statuses=statuses)
+    if assign.raw_flow_without_depth:
+        # A pixel without depth has no rigid flow although its instance has a motion; its
+        # measured flow, where it passed the forward-backward check, is the best estimate there
+        # is (and D1 warped by it). A rejected motion's pixels stay without output.
+        no_rigid = (dense.motion_source >= 0) & ~torch.isfinite(dense.flow_rigid).all(-1)
+        raw |= no_rigid & cues.flow_valid & torch.isfinite(cues.flow).all(-1)
     dense = keep_raw_cues(camera, dense, raw, cues.disparity1, cues.valid1, cues.flow)
     return SceneSolution(solution, dense, instance_map, explained, raw_objects, timings, ego)
 

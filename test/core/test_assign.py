@@ -246,3 +246,26 @@ def test_the_resolve_solves_again_only_the_objects_whose_masks_changed(pair) -> 
     errors = {i: np.linalg.norm(sol.motions[sol.index_of(i)].numpy()[:3, 3] - pair.instance_motions[i][:3, 3]) for i in (0, car)}
     assert errors[car] < 0.05 and errors[0] < 0.01, errors
     assert sorted(sol.instance_ids) == sorted(int(i) for i in torch.unique(scene.instance_map).tolist())
+
+
+def test_background_pixels_without_depth_keep_their_measured_flow(pair) -> None:
+    cues, truth = _cues(pair)
+    h, w = truth.shape
+    hole = torch.zeros(h, w, dtype=torch.bool)
+    hole[h // 8: h // 3, w // 16: w // 4] = True
+    hole &= truth == 0
+    checked = hole.clone()
+    checked[:, w // 6:] = False  # the left part of the hole passed the forward-backward check
+    unchecked = hole & ~checked
+    holed = DenseCues(**{**cues.__dict__, 'valid0': cues.valid0 & ~hole, 'flow_valid': cues.flow_valid & ~unchecked})
+    scene = solve_scene(cues.camera, truth, holed, SolverConfig(), AssignConfig())
+    dense = scene.dense
+    assert int(checked.sum()) > 100 and int(unchecked.sum()) > 100
+    assert torch.equal(dense.flow_rigid[checked], holed.flow[checked].to(dense.flow_rigid.dtype))
+    assert bool(dense.raw_kept[checked].all()) and bool((dense.motion_source[checked] == -1).all())
+    # Without depth there is no scene flow, and a flow that failed its check is not used.
+    assert not bool(dense.valid[hole].any()) and bool(torch.isnan(dense.scene_flow[hole]).all())
+    assert bool(torch.isnan(dense.flow_rigid[unchecked]).all()) and not bool(dense.raw_kept[unchecked].any())
+    assert scene.raw_objects == []
+    off = solve_scene(cues.camera, truth, holed, SolverConfig(), AssignConfig(raw_flow_without_depth=False)).dense
+    assert bool(torch.isnan(off.flow_rigid[hole]).all()) and not bool(off.raw_kept[hole].any())
