@@ -150,15 +150,22 @@ class MotionProposals:
         max_area = cfg.max_segment_fraction * h * w
         for label in range(1, n_seg):
             area = seg_stats[label, cv2.CC_STAT_AREA]
-            if area < min_area or area > max_area:
+            if area < min_area:
                 continue
             region = seg_labels == label
-            sel = region & fv_np
-            if sel.sum() < min_area // 2:
-                continue
-            if (np.median(flow_res_np[sel]) > cfg.segment_flow_residual_px
-                    or np.median(disp_res_np[sel]) > cfg.segment_disparity_residual_px):
-                candidates.append(region)
+            if area > max_area:
+                # A car far ahead joins the facades beside it into one wide segment: look inside
+                # for compact parts whose residual stands out locally.
+                parts = self._moving_parts(region, flow_res_np, fv_np, min_area, max_area, cfg)
+            else:
+                parts = [region]
+            for part in parts:
+                sel = part & fv_np
+                if sel.sum() < min_area // 2:
+                    continue
+                if (np.median(flow_res_np[sel]) > cfg.segment_flow_residual_px
+                        or np.median(disp_res_np[sel]) > cfg.segment_disparity_residual_px):
+                    candidates.append(part)
         if not candidates:
             return InstanceMap(ids, classes)
 
@@ -268,6 +275,22 @@ class MotionProposals:
                 break
             region = grown
         return region
+
+    @staticmethod
+    def _moving_parts(region: np.ndarray, flow_res: np.ndarray, flow_valid: np.ndarray, min_area: int, max_area: float,
+                      cfg: ProposalConfig) -> list[np.ndarray]:
+        """Connected parts of a too-large segment where the local mean flow residual (a window
+        ~15 px wide at 1242 px, residuals clipped so one bad match cannot make a part) is above
+        ``segment_flow_residual_px``; each part between ``min_area`` and ``max_area``."""
+        h, w = region.shape
+        window = max(3, int(round(15 * w / 1242.0)) | 1)
+        sel = (region & flow_valid).astype(np.float32)
+        clipped = np.minimum(flow_res, 3.0 * cfg.segment_flow_residual_px).astype(np.float32) * sel
+        count = cv2.blur(sel, (window, window))
+        mean = cv2.blur(clipped, (window, window)) / np.maximum(count, 1e-6)
+        hot = (region & (count > 0.5) & (mean > cfg.segment_flow_residual_px)).astype(np.uint8)
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(hot, connectivity=4)
+        return [labels == k for k in range(1, n) if min_area <= stats[k, cv2.CC_STAT_AREA] <= max_area]
 
     @staticmethod
     def _same_as_ego(cam, motion, ego_inv, points: torch.Tensor, cfg: ProposalConfig) -> bool:

@@ -67,3 +67,22 @@ def test_a_moving_car_missing_from_the_external_masks_is_still_found(pair):
     iou, found_id = best_iou(result.ids, pair.instances == missed)
     assert iou > 0.5 and found_id not in (0, 40)
     assert result.classes[found_id] == 'moving'
+
+
+def test_a_car_far_ahead_inside_a_segment_wider_than_any_car_is_found():
+    # The bundled sample's scene, pair 15: car 2 drives ahead a little faster than the ego car,
+    # ~40 m away; it shares its depth with the facades on both sides, so its above-ground segment
+    # spans the image and is too wide to be one object.
+    from bags.synthetic import SAMPLE_OPTIONS
+    from drisf_ros.synthetic import make_sequence
+
+    keys = ('n_frames', 'width', 'height', 'seed', 'n_cars', 'n_parked')
+    pair = make_sequence(**{k: SAMPLE_OPTIONS[k] for k in keys}).pair(15)
+    car = pair.instances == 2
+    assert 200 < car.sum() < 0.01 * car.size * 1.2
+    result = MotionProposals().instances(context_from_pair(pair))
+    iou, found = best_iou(result.ids, car)
+    assert iou > 0.5, iou
+    assert result.classes[found] == 'moving'
+    # Nothing static became an object.
+    assert (pair.instances[result.ids > 0] > 0).mean() > 0.8
