@@ -86,3 +86,16 @@ def test_committed_sample_is_small_long_enough_and_regenerates_exactly(tmp_path)
         name = f'{k:06d}.png'
         np.testing.assert_array_equal(cv2.imread(str(SAMPLE_GT / 'instances' / name), cv2.IMREAD_UNCHANGED),
                                       cv2.imread(str(tmp_path / 'sample_gt' / 'instances' / name), cv2.IMREAD_UNCHANGED))
+
+
+def test_make_demo_meets_the_moving_objects_bar(tmp_path, capsys):
+    # What `make demo` runs (the default pipeline on the committed sample), with the moving-objects
+    # issue's bar: more than 16 moving cars matched, more than 15 with a motion, mean error below
+    # 0.21 m / 2.65 deg (measured: 23, 21, 0.201 m / 2.11 deg), and the ego odometry as before.
+    assert demo_main(['--out', str(tmp_path / 'demo'), '--pictures', '', '--no-progress']) == 0
+    capsys.readouterr()
+    doc = json.loads((tmp_path / 'demo' / 'summary.json').read_text())
+    assert doc['moving_matched'] > 16 and doc['moving_with_motion'] > 15, (doc['moving_matched'], doc['moving_with_motion'])
+    assert doc['object_t_err_m_mean'] < 0.21 and doc['object_r_err_deg_mean'] < 2.65
+    assert doc['parked_split_off'] == 0
+    assert doc['drift']['t_err_m'] < 0.035 and doc['ego_t_err_m_mean'] < 0.005
