@@ -348,7 +348,7 @@ def _covariance(sums: InstanceSums, config: GaussNewtonConfig) -> tuple[torch.Te
     scale = diag.rsqrt()
     normed = h64 * scale[:, :, None] * scale[:, None, :]
     finite = torch.isfinite(normed).all(-1).all(-1)
-    normed = torch.where(finite[:, None, None], normed, torch.eye(6, dtype=torch.float64).expand_as(normed))
+    normed = torch.where(finite[:, None, None], normed, torch.eye(6, dtype=torch.float64, device=h64.device).expand_as(normed))
     eig = torch.linalg.eigvalsh(normed)
     degenerate = ~finite | (eig[:, 0] < config.degenerate_eigenvalue) | (count < 6)
     eye6 = torch.eye(6, dtype=dtype, device=hess.device)
