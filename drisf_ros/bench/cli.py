@@ -4,6 +4,8 @@
     drisf-bench cues --kitti ROOT [--json FILE]      (per-provider accuracy and time)
     drisf-bench node [--sets N] [--scales 1.0 0.5]   (end-to-end latency and throughput)
     drisf-bench live [--rate 30] [--duration 45] [--runs 5]   (the node as its own process, live input)
+    drisf-bench gpu-kit [--out gpu_kit]              (fp16 weights + two KITTI frames for a GPU machine)
+    drisf-bench gpu [--kit gpu_kit] [--device cpu --small]   (the GPU profile's check, one JSON; docs/gpu.md)
 """
 
 from __future__ import annotations
@@ -11,9 +13,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from drisf_ros.bench import cues, live, node, solver
+from drisf_ros.bench import cues, gpu, gpu_kit, live, node, solver
 
-COMMANDS = {'solver': solver, 'cues': cues, 'node': node, 'live': live}
+COMMANDS = {'solver': solver, 'cues': cues, 'node': node, 'live': live, 'gpu': gpu, 'gpu-kit': gpu_kit}
 
 
 def main(argv: list[str] | None = None) -> int:
