@@ -1,7 +1,8 @@
 """Trying a learned cue network's speed-ups one by one and keeping what pays (`drisf-bench gpu`).
 
-Each candidate makes a model from the best one so far (``channels_last``: PSM-Net's 3D volumes
-and kernels NDHWC; ``compile``: ``torch.compile``, with CUDA graphs for RAFT). It is built and
+Each candidate makes a model from the best one so far (``literal_volume``: PSM-Net's cost volume
+built in memory, as the paper does, instead of the CPU-chosen fast forms; ``channels_last``: its 3D
+volumes and kernels NDHWC; ``compile``: ``torch.compile``, with CUDA graphs for RAFT). It is built and
 warmed up under a time limit (SIGALRM, main thread), timed, and compared with the eager output;
 one that fails, runs out of time, moves the output or is not faster is dropped with a note, and
 the provider keeps the best model. No ROS or bag imports.
@@ -104,6 +105,14 @@ def channels_last(model: torch.nn.Module) -> torch.nn.Module:
     return twin
 
 
+def literal_volume(model: torch.nn.Module) -> torch.nn.Module:
+    """A copy of PSM-Net computing its first 3D layer, classifiers and regression in the literal form
+    (``PSMNet.fast = False``: the cost volume in memory; the fast forms were chosen on the CPU)."""
+    twin = copy.deepcopy(model)
+    twin.fast = False
+    return twin
+
+
 def compiled(mode: str | None) -> Callable[[torch.nn.Module], torch.nn.Module]:
     def make(model: torch.nn.Module) -> torch.nn.Module:
         return torch.compile(model, mode=mode, dynamic=False)  # type: ignore[return-value]
@@ -112,11 +121,11 @@ def compiled(mode: str | None) -> Callable[[torch.nn.Module], torch.nn.Module]:
 
 
 def candidates_for(network: str, device: torch.device, compile_models: bool) -> list[Candidate]:
-    """What is tried after the eager model: channels-last (PSM-Net on CUDA), then torch.compile
+    """What is tried after the eager model: the literal cost volume and channels-last (PSM-Net on CUDA), then torch.compile
     (PSM-Net: inductor; RAFT: 'reduce-overhead', i.e. CUDA graphs over the GRU iterations)."""
     out = []
     if network == 'psmnet' and device.type == 'cuda':
-        out.append(Candidate('channels_last', channels_last))
+        out += [Candidate('literal_volume', literal_volume), Candidate('channels_last', channels_last)]
     if compile_models:
         mode = 'reduce-overhead' if network.startswith('raft') and device.type == 'cuda' else None
         out.append(Candidate(f"compile({mode or 'default'})", compiled(mode), compiles=True))

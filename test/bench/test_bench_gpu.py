@@ -141,6 +141,27 @@ def test_optimise_keeps_eager_when_candidates_fail_or_move_the_output() -> None:
     assert not wrong['ok'] and 'refused' in wrong['note'] and wrong['median_diff_px'] == 1.0
 
 
+def test_psmnet_candidates_compute_the_eager_function() -> None:
+    """The CUDA candidates (literal cost volume, channels-last volumes) run here too and keep the output."""
+    from drisf_ros.cues.psmnet import fuse_batchnorm_
+
+    torch.manual_seed(1)
+    provider, x = _Provider(), torch.randn(1, 3, 32, 64)
+    provider.model = fuse_batchnorm_(PSMNet(32).eval())
+    cands = [gpu_optimise.Candidate('literal_volume', gpu_optimise.literal_volume),
+             gpu_optimise.Candidate('channels_last', gpu_optimise.channels_last)]
+    with torch.inference_mode():
+        rec = gpu_optimise.optimise(provider, 'psmnet', lambda: provider.model(x, x).numpy(), torch.device('cpu'),
+                                    gpu_optimise.Budget(600), compile_models=False, reserve_s=0, compile_timeout_s=60, repeats=1,
+                                    candidates=cands)
+    assert [t['name'] for t in rec['tried']] == ['literal_volume', 'channels_last']
+    assert all('median_diff_px' in t and t['median_diff_px'] < 1e-3 for t in rec['tried']), rec['tried']
+    assert [c.name for c in gpu_optimise.candidates_for('psmnet', torch.device('cuda'), True)] == \
+        ['literal_volume', 'channels_last', 'compile(default)']
+    assert [c.name for c in gpu_optimise.candidates_for('raft', torch.device('cuda'), True)] == ['compile(reduce-overhead)']
+    assert gpu_optimise.candidates_for('raft', torch.device('cpu'), False) == []
+
+
 def test_optimise_skips_a_compile_the_budget_cannot_hold() -> None:
     provider = _Provider()
     cand = gpu_optimise.Candidate('compile(slow)', _raise, compiles=True)
