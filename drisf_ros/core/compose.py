@@ -145,7 +145,13 @@ def warp_disparity(disparity1: torch.Tensor, valid1: torch.Tensor, flow: torch.T
     leaves the image, the flow is not finite, or any of the four t1 neighbours is invalid)."""
     h, w = disparity1.shape
     u, v = pixel_grid(h, w, disparity1.dtype, disparity1.device)
-    x, y = u + flow[..., 0], v + flow[..., 1]
+    return sample_disparity(disparity1, valid1, u + flow[..., 0], v + flow[..., 1])
+
+
+def sample_disparity(disparity1: torch.Tensor, valid1: torch.Tensor, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """The (H, W) t1 disparity read bilinearly at the points (x, y) (any shape, px), NaN where a
+    point leaves the image or is not finite, or any of its four neighbours is invalid."""
+    h, w = disparity1.shape
     ok = torch.isfinite(x) & torch.isfinite(y) & (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
     xs, ys = torch.where(ok, x, torch.zeros_like(x)), torch.where(ok, y, torch.zeros_like(y))
     x0 = xs.floor().long().clamp(0, max(w - 2, 0))
@@ -169,29 +175,37 @@ def keep_raw_cues(
 ) -> DenseSceneFlow:
     """``dense`` with the raw cues at the ``raw`` (H, W) pixels: the measured flow wherever it is
     finite, D1 warped by it, and the scene flow between the two back-projected points where both
-    disparities exist (each output NaN where its own cues are missing)."""
+    disparities exist (each output NaN where its own cues are missing). Computed at the ``raw``
+    pixels only: every pair has some (pixels without depth)."""
     if not bool(raw.any()):
         return dense
-    h, w = raw.shape
     dtype = dense.disparity0.dtype
-    flow = flow.to(dtype)
-    d_warp = warp_disparity(disparity1.to(dtype), valid1, flow)
-    u, v = pixel_grid(h, w, dtype, raw.device)
-    x0, ok0 = backproject(camera, u, v, dense.disparity0)
-    x1, ok1 = backproject(camera, u + flow[..., 0], v + flow[..., 1], d_warp)
-    flow_ok = raw & torch.isfinite(flow).all(-1)
+    rows, cols = torch.nonzero(raw, as_tuple=True)
+    f = flow[rows, cols].to(dtype)
+    u, v = cols.to(dtype), rows.to(dtype)
+    d_warp = sample_disparity(disparity1.to(dtype), valid1, u + f[:, 0], v + f[:, 1])
+    d0 = dense.disparity0[rows, cols]
+    x0, ok0 = backproject(camera, u, v, d0)
+    x1, ok1 = backproject(camera, u + f[:, 0], v + f[:, 1], d_warp)
+    flow_ok = torch.isfinite(f).all(-1)
     warp_ok = flow_ok & torch.isfinite(d_warp)
-    sf_ok = warp_ok & torch.isfinite(dense.disparity0) & ok0 & ok1
+    sf_ok = warp_ok & torch.isfinite(d0) & ok0 & ok1
     nan = torch.tensor(float('nan'), dtype=dtype, device=raw.device)
-    keep = ~raw
+    disparity_warp, flow_rigid, scene_flow = dense.disparity_warp.clone(), dense.flow_rigid.clone(), dense.scene_flow.clone()
+    valid, source = dense.valid.clone(), dense.motion_source.clone()
+    disparity_warp[rows, cols] = torch.where(warp_ok, d_warp, nan)
+    flow_rigid[rows, cols] = torch.where(flow_ok[:, None], f, nan)
+    scene_flow[rows, cols] = torch.where(sf_ok[:, None], x1 - x0, nan)
+    valid[rows, cols] = sf_ok
+    source[rows, cols] = -1
     return DenseSceneFlow(
         disparity0=dense.disparity0,
-        disparity_warp=torch.where(keep, dense.disparity_warp, torch.where(warp_ok, d_warp, nan)),
-        flow_rigid=torch.where(keep[..., None], dense.flow_rigid, torch.where(flow_ok[..., None], flow, nan)),
-        scene_flow=torch.where(keep[..., None], dense.scene_flow, torch.where(sf_ok[..., None], x1 - x0, nan)),
-        valid=torch.where(keep, dense.valid, sf_ok),
+        disparity_warp=disparity_warp,
+        flow_rigid=flow_rigid,
+        scene_flow=scene_flow,
+        valid=valid,
         instances=dense.instances,
-        motion_source=torch.where(keep, dense.motion_source, torch.full_like(dense.motion_source, -1)),
+        motion_source=source,
         raw_kept=dense.raw_kept | raw,
     )
 
