@@ -192,7 +192,9 @@ def add_arguments(parser: Any, *, skip: tuple[str, ...] = ()) -> None:
             continue
         others = [f'{p} {v[o.name]}' for p, v in PROFILES.items() if p != 'balanced' and o.name in v]
         shown = f"default: {balanced[o.name]!r}" + (f"; profile {', '.join(others)}" if others else '')
-        kwargs: dict[str, Any] = {'dest': o.dest, 'default': argparse.SUPPRESS, 'help': f'{o.help} ({shown})'}
+        # argparse %-formats help texts: a literal '%' must be doubled.
+        text = f'{o.help} ({shown})'.replace('%', '%%')
+        kwargs: dict[str, Any] = {'dest': o.dest, 'default': argparse.SUPPRESS, 'help': text}
         if isinstance(o.default, bool):
             # '--prefer-accuracy' alone means true; '--solver-extrapolate false' turns one off.
             kwargs.update(type=_parse_bool, nargs='?', const=True, metavar='BOOL')
