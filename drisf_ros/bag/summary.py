@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 if TYPE_CHECKING:
-    from drisf_ros.bag.replay import TopicRoles
+    from drisf_ros.bag.replay_topics import TopicRoles
 
 __all__ = ['ERROR_TOPIC', 'ReplaySummary', 'SetRecord', 'camera_trajectory', 'evaluate_ground_truth']
 
