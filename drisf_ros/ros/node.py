@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import threading
 from collections import deque
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -158,23 +159,25 @@ class DrisfNode(NodeInputs, NodeOutputs, Node):
             self._worker.join(timeout=30.0)
         self._worker = None
         self._destroy_subscriptions()
-        for name in ('diagnostics_timer', 'instances_timer'):
-            timer = getattr(self, name, None)
-            if timer is not None:
-                self.destroy_timer(timer)
-            setattr(self, name, None)
+        self._release(self.destroy_timer, getattr(self, 'diagnostics_timer', None), getattr(self, 'instances_timer', None))
+        self.diagnostics_timer = self.instances_timer = None
         if hasattr(self, 'queue'):
             self.queue.clear()
 
     def _cleanup(self) -> None:
         """Release what configure built: publishers, the service, the processor and the pipeline."""
         self._destroy_publishers()
-        service = getattr(self, 'reset_service', None)
-        if service is not None:
-            self.destroy_service(service)
+        self._release(self.destroy_service, getattr(self, 'reset_service', None))
         self.reset_service = None
         self.processor = None
         self.pipeline = None
+
+    @staticmethod
+    def _release(destroy: Callable[[Any], Any], *entities: Any) -> None:
+        """``destroy`` each of ``entities`` that exists (None: never created or already released)."""
+        for entity in entities:
+            if entity is not None:
+                destroy(entity)
 
     # --- parameters ------------------------------------------------------------------------
 

@@ -93,9 +93,8 @@ class NodeInputs:
         return sub
 
     def _destroy_subscriptions(self) -> None:
-        for sub in list(self.subscriptions_by_input.values()) + [getattr(self, 'instances_subscription', None)]:
-            if sub is not None:
-                self.destroy_subscription(sub)
+        self._release(self.destroy_subscription, *self.subscriptions_by_input.values(),
+                      getattr(self, 'instances_subscription', None))
         self.subscriptions_by_input = {}
         self.instances_subscription = None
 

@@ -56,9 +56,7 @@ class NodeOutputs:
         self.diagnostics_publisher = self.create_publisher(RCLPY_TYPES['diagnostic_msgs/msg/DiagnosticArray'], '/diagnostics', 10)
 
     def _destroy_publishers(self) -> None:
-        for pub in list(self.publishers_by_topic.values()) + [getattr(self, 'diagnostics_publisher', None)]:
-            if pub is not None:
-                self.destroy_publisher(pub)
+        self._release(self.destroy_publisher, *self.publishers_by_topic.values(), getattr(self, 'diagnostics_publisher', None))
         self.publishers_by_topic = {}
         self.diagnostics_publisher = None
 
