@@ -45,6 +45,7 @@ import inspect
 import logging
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -165,6 +166,11 @@ def _stamp_text(stamp_ns: int) -> str:
     return f'{ns_to_sec(stamp_ns):.9f}'
 
 
+def _pair_text(stamp0: int, stamp1: int) -> str:
+    """'t0 -> t1 s', for the log and the status text."""
+    return f'{ns_to_sec(stamp0):.6f} -> {ns_to_sec(stamp1):.6f} s'
+
+
 def _ego_check_values(agreement: Any) -> dict[str, Any]:
     if agreement is None:
         return {}
@@ -276,6 +282,7 @@ class StreamProcessor:
 
     def _process(self, frame: StereoFrame, stamp1: int, segment: int | None, sequence: int | None, with_points: bool,
                  with_colour: bool, next_frame: Any = None) -> ProcessOutput:
+        """Pair the set (t1) with t0: solve, judge, move t0 on and build the messages."""
         self.counters['sets'] += 1
         reason = self.pairing.check(stamp1, frame.left.shape, segment)
         if reason is not None:
@@ -284,33 +291,53 @@ class StreamProcessor:
         assert t0 is not None
         skipped = self.pairing.skipped(sequence)
         self.counters['skipped_sets'] += skipped
-        frame0 = t0.frame
-        if getattr(getattr(self.pipeline, 'instance_provider', None), 'name', '') == 'external' and frame0.instances is None:
-            # "Processed without it": no external mask means no objects, all background.
-            frame0 = replace(frame0, instances=np.zeros(frame0.left.shape[:2], dtype=np.int32))
-            self.counters['sets_without_instances'] += 1
+        frame0 = self._with_instances(t0.frame)
         start = time.perf_counter()
         try:
-            if next_frame is not None and _takes_next_frame(self.pipeline.step):
-                result = self.pipeline.step(frame0, frame, next_frame=next_frame)
-            else:
-                result = self.pipeline.step(frame0, frame)
+            result = self._step(frame0, frame, next_frame)
         except (CueError, ValueError, RuntimeError) as err:
-            self.counters['failed'] += 1
-            text = f'processing the pair {ns_to_sec(t0.stamp_ns):.6f} -> {ns_to_sec(stamp1):.6f} s failed: {err}'
-            text += self._lose_motion('failed')
-            self.log.warning(text, extra={'key': 'failed'})
-            self.pairing.set_t0(frame, stamp1, segment, sequence)
-            self._kept_t0 = False
-            status = self._status(ERROR, text, {'stamp1': _stamp_text(stamp1), 'skipped_sets': skipped})
-            return self._done(ProcessOutput('failed', {}, status, text, stamp0_ns=t0.stamp_ns, stamp1_ns=stamp1))
+            return self._failed(err, t0.stamp_ns, frame, stamp1, segment, sequence, skipped)
         self.counters['pairs'] += 1
         dt = ns_to_sec(stamp1 - t0.stamp_ns)
         odom = self.odometry.update(result.ego, dt, stamp1)
         failed_objects = [o for o in result.objects if not o.ok]
         self.counters['objects_failed'] += len(failed_objects)
-        values: dict[str, Any] = {
-            'stamp0': _stamp_text(t0.stamp_ns),
+        values = self._pair_values(result, t0.stamp_ns, stamp1, dt, skipped, failed_objects)
+        level, message = self._judge(result, failed_objects, t0.stamp_ns, stamp1, skipped, values,
+                                     lambda: self.pairing.set_t0(frame, stamp1, segment, sequence))
+        status = self._status(level, message, values)
+        return self._done(self._processed(result, odom, status, frame, t0.stamp_ns, stamp1, with_points, with_colour, start))
+
+    def _with_instances(self, frame0: StereoFrame) -> StereoFrame:
+        """t0 as the pipeline gets it: with external masks and none for t0, an all-background mask."""
+        if getattr(getattr(self.pipeline, 'instance_provider', None), 'name', '') == 'external' and frame0.instances is None:
+            # "Processed without it": no external mask means no objects, all background.
+            frame0 = replace(frame0, instances=np.zeros(frame0.left.shape[:2], dtype=np.int32))
+            self.counters['sets_without_instances'] += 1
+        return frame0
+
+    def _step(self, frame0: StereoFrame, frame: StereoFrame, next_frame: Any) -> Any:
+        if next_frame is not None and _takes_next_frame(self.pipeline.step):
+            return self.pipeline.step(frame0, frame, next_frame=next_frame)
+        return self.pipeline.step(frame0, frame)
+
+    def _failed(self, err: Exception, stamp0: int, frame: StereoFrame, stamp1: int, segment: int | None,
+                sequence: int | None, skipped: int) -> ProcessOutput:
+        """The pipeline raised on the pair: the motion since t0 is lost, this set becomes t0."""
+        self.counters['failed'] += 1
+        text = f'processing the pair {_pair_text(stamp0, stamp1)} failed: {err}'
+        text += self._lose_motion('failed')
+        self.log.warning(text, extra={'key': 'failed'})
+        self.pairing.set_t0(frame, stamp1, segment, sequence)
+        self._kept_t0 = False
+        status = self._status(ERROR, text, {'stamp1': _stamp_text(stamp1), 'skipped_sets': skipped})
+        return self._done(ProcessOutput('failed', {}, status, text, stamp0_ns=stamp0, stamp1_ns=stamp1))
+
+    def _pair_values(self, result: Any, stamp0: int, stamp1: int, dt: float, skipped: int,
+                     failed_objects: list[Any]) -> dict[str, Any]:
+        """The values of a solved pair's DiagnosticStatus."""
+        return {
+            'stamp0': _stamp_text(stamp0),
             'stamp1': _stamp_text(stamp1),
             'dt': dt,
             'skipped_sets': skipped,
@@ -325,29 +352,36 @@ class StreamProcessor:
             **{f'provider.{k}': v for k, v in result.providers.items()},
             **{f'time_ms.{k}': float(v) for k, v in result.timings_ms.items()},
         }
+
+    def _judge(self, result: Any, failed_objects: list[Any], stamp0: int, stamp1: int, skipped: int, values: dict[str, Any],
+               advance_t0: Callable[[], None]) -> tuple[int, str]:
+        """The level and message of a solved pair; t0 moves on to this set (``advance_t0``), but
+        is kept once after a failed ego solve when keep_t0_on_ego_failure is set."""
         if result.ego.ok:
-            level, message = (WARN, f'{len(failed_objects)} object solve(s) failed') if failed_objects else (OK, 'ok')
-            self.pairing.set_t0(frame, stamp1, segment, sequence)
+            advance_t0()
             self._kept_t0 = False
+            return (WARN, f'{len(failed_objects)} object solve(s) failed') if failed_objects else (OK, 'ok')
+        self.counters['ego_failed'] += 1
+        self.counters[f'ego_failed/{result.ego.status.reason}'] += 1
+        # Keep t0 once: a second failure in a row (e.g. a span too long to solve, which
+        # only grows) moves on and says that the motion in between is lost.
+        keep = self.config.keep_t0_on_ego_failure and not self._kept_t0
+        message = f'ego motion solve failed ({result.ego.status.reason}); odometry withheld'
+        if keep:
+            message += '; t0 kept for the next pair'
         else:
-            self.counters['ego_failed'] += 1
-            self.counters[f'ego_failed/{result.ego.status.reason}'] += 1
-            # Keep t0 once: a second failure in a row (e.g. a span too long to solve, which
-            # only grows) moves on and says that the motion in between is lost.
-            keep = self.config.keep_t0_on_ego_failure and not self._kept_t0
-            level = WARN
-            message = f'ego motion solve failed ({result.ego.status.reason}); odometry withheld'
-            if keep:
-                message += '; t0 kept for the next pair'
-            else:
-                message += self._lose_motion('ego_failed')
-                self.pairing.set_t0(frame, stamp1, segment, sequence)
-                values['odometry_gaps'] = self.odometry.gaps
-            self._kept_t0 = keep
-            self.log.warning(f'pair {ns_to_sec(t0.stamp_ns):.6f} -> {ns_to_sec(stamp1):.6f} s ({skipped} set(s) skipped): '
-                             + message, extra={'key': f'ego_failed/{result.ego.status.reason}'})
-        status = self._status(level, message, values)
-        header0, header1, odom_header = self._headers(frame, t0.stamp_ns, stamp1)
+            message += self._lose_motion('ego_failed')
+            advance_t0()
+            values['odometry_gaps'] = self.odometry.gaps
+        self._kept_t0 = keep
+        self.log.warning(f'pair {_pair_text(stamp0, stamp1)} ({skipped} set(s) skipped): ' + message,
+                         extra={'key': f'ego_failed/{result.ego.status.reason}'})
+        return WARN, message
+
+    def _processed(self, result: Any, odom: Any, status: Any, frame: StereoFrame, stamp0: int, stamp1: int,
+                   with_points: bool, with_colour: bool, start: float) -> ProcessOutput:
+        """A solved pair's output: every message of its result (``start``: when the pipeline began)."""
+        header0, header1, odom_header = self._headers(frame, stamp0, stamp1)
         built = time.perf_counter()
         messages = result_messages(
             result,
@@ -366,9 +400,7 @@ class StreamProcessor:
             types=self.types,
         )
         timings = {'pipeline': (built - start) * 1e3, 'messages': (time.perf_counter() - built) * 1e3}
-        out = ProcessOutput('processed', messages, status, '', result, odom, t0.stamp_ns, stamp1, timings)
-        return self._done(out)
-
+        return ProcessOutput('processed', messages, status, '', result, odom, stamp0, stamp1, timings)
     def _lose_motion(self, reason: str) -> str:
         """The motion since t0 will never be integrated: mark the odometry gap; text for the status."""
         self.odometry.mark_gap()
