@@ -177,6 +177,21 @@ def result_messages(
     ``status``: the set's DiagnosticStatus, on ``~/status`` (stamped t1; /diagnostics carries the
     node's own at ~1 Hz, with the latest of these).
     """
+    out = _dense_messages(result, header0, stereo, topics, with_points, with_colour, points_stride, types)
+    out.update(_object_messages(result, header1, odometry, odom_header, camera_to_base, topics, types))
+    if odometry is not None:
+        if odom_header is None:
+            msg = 'odometry given without an odom_header'
+            raise ValueError(msg)
+        out.update(_odometry_messages(odometry, odom_header, base_frame, topics, types))
+    if status is not None:
+        out[topics.name('status')] = diagnostic_array(header1, [status], types=types)
+    return out
+
+
+def _dense_messages(result: Any, header0: Any, stereo: DisparityRange, topics: Topics, with_points: bool,
+                    with_colour: bool, points_stride: int, types: MsgTypes) -> dict[str, Any]:
+    """The per-pixel outputs at t0: scene flow, disparities, flow, instances, points, camera_info, pictures."""
     out: dict[str, Any] = {}
     name = topics.name
     out[name('scene_flow')] = array_to_image(result.scene_flow, '32FC3', header0, types=types)
@@ -202,7 +217,14 @@ def result_messages(
         out[name('scene_flow_colour')] = array_to_image(scene_flow_to_colour(result.scene_flow), 'rgb8', header0, types=types)
         out[name('flow_colour')] = array_to_image(flow_to_colour(result.flow_rigid), 'rgb8', header0, types=types)
         out[name('instances_colour')] = array_to_image(instance_colours(ids), 'rgb8', header0, types=types)
+    return out
 
+
+def _object_messages(result: Any, header1: Any, odometry: OdometryState | None, odom_header: Any | None,
+                     camera_to_base: np.ndarray | None, topics: Topics, types: MsgTypes) -> dict[str, Any]:
+    """The solved objects at t1 (camera frame), and their ObjectMotionArray in odom when ``odom_header``."""
+    out: dict[str, Any] = {}
+    name = topics.name
     good = [o for o in result.objects if o.ok]
     obj_ids = [int(o.instance_id) for o in good]
     centroids = np.array([o.centroid for o in good]).reshape(-1, 3)
@@ -217,11 +239,14 @@ def result_messages(
     if odom_header is not None:
         x = OPTICAL_TO_BODY if camera_to_base is None else camera_to_base
         out[name('object_motion_array')] = object_motion_array(odom_header, object_records(result, odometry, x), types=types)
-    if odometry is not None:
-        if odom_header is None:
-            msg = 'odometry given without an odom_header'
-            raise ValueError(msg)
-        out[name('odom')] = odometry_msg(
+    return out
+
+
+def _odometry_messages(odometry: OdometryState, odom_header: Any, base_frame: str, topics: Topics,
+                       types: MsgTypes) -> dict[str, Any]:
+    """The ego odometry and its odom -> base ``/tf`` transform."""
+    return {
+        topics.name('odom'): odometry_msg(
             odom_header,
             odometry.pose,
             odometry.twist,
@@ -229,9 +254,7 @@ def result_messages(
             twist_covariance=odometry.twist_covariance,
             child_frame_id=base_frame,
             types=types,
-        )
-        out[name('tf')] = odom_tf_message(odometry.pose, str(odom_header.frame_id), base_frame, stamp_to_ns(odom_header.stamp),
-                                          types=types)
-    if status is not None:
-        out[name('status')] = diagnostic_array(header1, [status], types=types)
-    return out
+        ),
+        topics.name('tf'): odom_tf_message(odometry.pose, str(odom_header.frame_id), base_frame,
+                                           stamp_to_ns(odom_header.stamp), types=types),
+    }
