@@ -3,6 +3,8 @@ frames as stereo bags (the CameraInfo and pose conventions are in ``bags.tools``
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -19,14 +21,24 @@ KITTI_DT = 0.1  # s, KITTI's 10 Hz
 # ---------------------------------------------------------------- KITTI odometry
 
 
-def _parse_calib(path: Path) -> dict[str, np.ndarray]:
-    """The 3x4 projection matrices of a calibration file, by key."""
-    from drisf_ros.eval.kitti import KittiError, read_key_values
+@contextmanager
+def _convert_errors() -> Iterator[None]:
+    """The KITTI and odometry readers' errors as ConvertError (the bag tools' error)."""
+    from drisf_ros.eval.kitti import KittiError
+    from drisf_ros.eval.odometry import OdometryError
 
     try:
-        values = read_key_values(path)
-    except KittiError as err:
+        yield
+    except (KittiError, OdometryError) as err:
         raise ConvertError(str(err)) from err
+
+
+def _parse_calib(path: Path) -> dict[str, np.ndarray]:
+    """The 3x4 projection matrices of a calibration file, by key."""
+    from drisf_ros.eval.kitti import read_key_values
+
+    with _convert_errors():
+        values = read_key_values(path)
     return {key: vals.reshape(3, 4) for key, vals in values.items() if vals.size == 12}
 
 
@@ -69,8 +81,8 @@ def convert_kitti_odometry(seq_dir: str | Path, out: str | Path, *, cameras: str
     re-based on the first converted frame. ``scale`` resizes images and camera; ``frames``
     'START:END' picks a range. Returns a summary (frames, size, camera, stamps).
     """
-    from drisf_ros.eval.kitti import KittiError, read_image as read_colour, stereo_camera_from_projections
-    from drisf_ros.eval.odometry import OdometryError, paired_images, read_image as read_grey, read_poses
+    from drisf_ros.eval.kitti import read_image as read_colour
+    from drisf_ros.eval.odometry import paired_images, read_image as read_grey
 
     seq = Path(seq_dir)
     if not seq.is_dir():
@@ -81,63 +93,88 @@ def convert_kitti_odometry(seq_dir: str | Path, out: str | Path, *, cameras: str
     if cameras not in ('grey', 'colour'):
         msg = f"cameras must be 'auto', 'grey' or 'colour'; got {cameras!r}"
         raise ConvertError(msg)
-    left_dir, right_dir, pl, pr = ('image_0', 'image_1', 'P0', 'P1') if cameras == 'grey' else ('image_2', 'image_3', 'P2', 'P3')
-    try:
+    left_dir, right_dir = ('image_0', 'image_1') if cameras == 'grey' else ('image_2', 'image_3')
+    with _convert_errors():
         left, right = paired_images(seq, left_dir, right_dir)
-    except OdometryError as err:
-        raise ConvertError(str(err)) from err
-    calib = _parse_calib(seq / 'calib.txt')
-    for key in (pl, pr):
-        if key not in calib:
-            msg = f'{seq / "calib.txt"} has no {key}: line (12 numbers) for the {cameras} cameras'
-            raise ConvertError(msg)
     reader = read_grey if cameras == 'grey' else read_colour
-    try:
-        first = reader(left[0])
-        camera = stereo_camera_from_projections(calib[pl], calib[pr], first.shape[1], first.shape[0],
-                                                str(seq / 'calib.txt'))
-    except (KittiError, OdometryError) as err:
-        raise ConvertError(str(err)) from err
-    if scale != 1.0:
-        if not 0.0 < scale <= 4.0:
-            msg = f'scale must be in (0, 4]; got {scale}'
-            raise ConvertError(msg)
-        camera_out = camera.scaled(scale)
-    else:
-        camera_out = camera
+    camera = _sequence_camera(seq, cameras, reader, left[0])
+    camera_out = _scaled(camera, scale)
     n = len(left)
-    times = np.arange(n) * KITTI_DT
-    if (seq / 'times.txt').is_file():
-        times = np.loadtxt(seq / 'times.txt', dtype=np.float64, ndmin=1)
-        if len(times) != n:
-            msg = f'{seq / "times.txt"} has {len(times)} stamps for {n} images'
-            raise ConvertError(msg)
-    poses = None
-    if (seq / 'poses.txt').is_file():
-        try:
-            poses = read_poses(seq / 'poses.txt')
-        except OdometryError as err:
-            raise ConvertError(str(err)) from err
-        if len(poses) != n:
-            msg = f'{seq / "poses.txt"} has {len(poses)} poses for {n} images'
-            raise ConvertError(msg)
+    times = _sequence_times(seq, n)
+    poses = _sequence_poses(seq, n)
     idx = _parse_range(frames, n)
     base = np.linalg.inv(poses[idx[0]]) if poses is not None else None
     with StereoBagWriter(out, prefix=prefix, compressed=compressed, storage=storage, overwrite=overwrite) as writer:
         for k in idx:
-            try:
-                img_l, img_r = reader(left[k]), reader(right[k])
-            except (KittiError, OdometryError) as err:
-                raise ConvertError(str(err)) from err
-            if img_l.shape[:2] != (camera.height, camera.width) or img_r.shape[:2] != (camera.height, camera.width):
-                msg = (f'{left[k].name}: images are {img_l.shape[1]}x{img_l.shape[0]} / {img_r.shape[1]}x{img_r.shape[0]} '
-                       f'but the first frame is {camera.width}x{camera.height}')
-                raise ConvertError(msg)
+            img_l, img_r = _read_pair(reader, left[k], right[k], camera)
             gt = base @ poses[k] if poses is not None else None
             writer.write_set(sec_to_ns(float(times[k]) + start_stamp), _resize(img_l, camera_out),
                              _resize(img_r, camera_out), camera_out, gt_pose=gt)
     return {'frames': len(idx), 'first': idx[0], 'camera': camera_out, 'cameras': cameras,
             'ground_truth': poses is not None, 'path': str(out)}
+
+
+def _sequence_camera(seq: Path, cameras: str, reader: Callable[[Path], np.ndarray], first_left: Path) -> StereoCamera:
+    """The stereo camera of ``calib.txt`` (P0/P1 for the grey cameras, P2/P3 for the colour ones)
+    at the size of the first left image."""
+    from drisf_ros.eval.kitti import stereo_camera_from_projections
+
+    pl, pr = ('P0', 'P1') if cameras == 'grey' else ('P2', 'P3')
+    calib = _parse_calib(seq / 'calib.txt')
+    for key in (pl, pr):
+        if key not in calib:
+            msg = f'{seq / "calib.txt"} has no {key}: line (12 numbers) for the {cameras} cameras'
+            raise ConvertError(msg)
+    with _convert_errors():
+        first = reader(first_left)
+        return stereo_camera_from_projections(calib[pl], calib[pr], first.shape[1], first.shape[0],
+                                              str(seq / 'calib.txt'))
+
+
+def _scaled(camera: StereoCamera, scale: float) -> StereoCamera:
+    if scale == 1.0:
+        return camera
+    if not 0.0 < scale <= 4.0:
+        msg = f'scale must be in (0, 4]; got {scale}'
+        raise ConvertError(msg)
+    return camera.scaled(scale)
+
+
+def _sequence_times(seq: Path, n: int) -> np.ndarray:
+    """The ``n`` stamps (s) of ``times.txt``, or 10 Hz from 0 without one."""
+    if not (seq / 'times.txt').is_file():
+        return np.arange(n) * KITTI_DT
+    times = np.loadtxt(seq / 'times.txt', dtype=np.float64, ndmin=1)
+    if len(times) != n:
+        msg = f'{seq / "times.txt"} has {len(times)} stamps for {n} images'
+        raise ConvertError(msg)
+    return times
+
+
+def _sequence_poses(seq: Path, n: int) -> np.ndarray | None:
+    """The ``n`` camera poses of ``poses.txt``, or None without one."""
+    from drisf_ros.eval.odometry import read_poses
+
+    if not (seq / 'poses.txt').is_file():
+        return None
+    with _convert_errors():
+        poses = read_poses(seq / 'poses.txt')
+    if len(poses) != n:
+        msg = f'{seq / "poses.txt"} has {len(poses)} poses for {n} images'
+        raise ConvertError(msg)
+    return poses
+
+
+def _read_pair(reader: Callable[[Path], np.ndarray], left: Path, right: Path,
+               camera: StereoCamera) -> tuple[np.ndarray, np.ndarray]:
+    """One stereo pair, checked to have the first frame's size."""
+    with _convert_errors():
+        img_l, img_r = reader(left), reader(right)
+    if img_l.shape[:2] != (camera.height, camera.width) or img_r.shape[:2] != (camera.height, camera.width):
+        msg = (f'{left.name}: images are {img_l.shape[1]}x{img_l.shape[0]} / {img_r.shape[1]}x{img_r.shape[0]} '
+               f'but the first frame is {camera.width}x{camera.height}')
+        raise ConvertError(msg)
+    return img_l, img_r
 
 
 # ---------------------------------------------------------------- KITTI scene flow
@@ -151,12 +188,10 @@ def convert_kitti_scene_flow(root: str | Path, out_dir: str | Path, *, frames: l
     The frames are unrelated scenes of differing sizes, so each pair gets its own bag (and
     CameraInfo) with stamps 0 and 0.1 s.
     """
-    from drisf_ros.eval.kitti import KittiError, list_frames, load_frame
+    from drisf_ros.eval.kitti import list_frames, load_frame
 
-    try:
+    with _convert_errors():
         ids = list_frames(root)
-    except KittiError as err:
-        raise ConvertError(str(err)) from err
     if frames:
         unknown = sorted(set(frames) - set(ids))
         if unknown:
@@ -170,10 +205,8 @@ def convert_kitti_scene_flow(root: str | Path, out_dir: str | Path, *, frames: l
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
     for fid in ids:
-        try:
+        with _convert_errors():
             frame = load_frame(root, fid)
-        except KittiError as err:
-            raise ConvertError(str(err)) from err
         path = out_dir / (fid + ('.bag' if storage == 'ros1' else ''))
         with StereoBagWriter(path, prefix=prefix, compressed=compressed, storage=storage, overwrite=overwrite) as w:
             w.write_set(0, frame.left0, frame.right0, frame.camera)
