@@ -228,6 +228,34 @@ def _nice_step(span: float, target: int = 6) -> float:
     return float(10 * mag)
 
 
+@dataclass(frozen=True)
+class _PlotArea:
+    """Where metres land on the picture: a square plot of ``plot`` px at (left, top), ``scale``
+    px per metre around ``centre`` (x, z); x right, z forward up."""
+
+    left: int
+    top: int
+    plot: int
+    scale: float
+    centre: np.ndarray
+
+    @property
+    def box(self) -> tuple[int, int, int, int]:
+        return self.left, self.top, self.left + self.plot, self.top + self.plot
+
+    def x_px(self, x: float | np.ndarray) -> float | np.ndarray:
+        return self.left + self.plot / 2 + (x - self.centre[0]) * self.scale
+
+    def y_px(self, z: float | np.ndarray) -> float | np.ndarray:
+        return self.top + self.plot / 2 - (z - self.centre[1]) * self.scale  # z forward is up
+
+    def to_px(self, pts: np.ndarray) -> np.ndarray:
+        return np.stack([self.x_px(pts[:, 0]), self.y_px(pts[:, 1])], axis=1)
+
+
+_FONT = cv2.FONT_HERSHEY_SIMPLEX
+
+
 def plot_trajectory(
     est: np.ndarray | None,
     gt: np.ndarray | None,
@@ -249,57 +277,26 @@ def plot_trajectory(
     xz = np.concatenate([t[1][:, [0, 2]] for t in tracks])
     lo, hi = xz.min(axis=0), xz.max(axis=0)
     span = float(max(hi[0] - lo[0], hi[1] - lo[1], 1.0))
-    centre = (lo + hi) / 2
     margin_l, margin_r, margin_t, margin_b = 70, 20, 60, 50
     plot = size - max(margin_l + margin_r, margin_t + margin_b)
-    scale = plot / (span * 1.05)  # px per metre
-
-    def to_px(pts: np.ndarray) -> np.ndarray:
-        x = margin_l + plot / 2 + (pts[:, 0] - centre[0]) * scale
-        y = margin_t + plot / 2 - (pts[:, 1] - centre[1]) * scale  # z forward is up
-        return np.stack([x, y], axis=1)
+    area = _PlotArea(margin_l, margin_t, plot, plot / (span * 1.05), (lo + hi) / 2)  # scale: px per metre
 
     img = np.full((size, size, 3), 255, np.uint8)
-    font = cv2.FONT_HERSHEY_SIMPLEX
-    x0, y0, x1, y1 = margin_l, margin_t, margin_l + plot, margin_t + plot
     step = _nice_step(span * 1.05)
-    half = span * 1.05 / 2
-    for axis in (0, 1):
-        first = np.ceil((centre[axis] - half) / step) * step
-        for val in np.arange(first, centre[axis] + half + 1e-9, step):
-            label = f'{round(float(val), 9) + 0.0:g}'  # + 0.0 turns -0 into 0
-            if axis == 0:
-                px = int(round(margin_l + plot / 2 + (val - centre[0]) * scale))
-                cv2.line(img, (px, y0), (px, y1), (235, 235, 235), 1)
-                cv2.putText(img, label, (px - 10, y1 + 18), font, 0.4, (80, 80, 80), 1, cv2.LINE_AA)
-            else:
-                py = int(round(margin_t + plot / 2 - (val - centre[1]) * scale))
-                cv2.line(img, (x0, py), (x1, py), (235, 235, 235), 1)
-                cv2.putText(img, label, (5, py + 4), font, 0.4, (80, 80, 80), 1, cv2.LINE_AA)
-    cv2.rectangle(img, (x0, y0), (x1, y1), _AXIS_BGR, 1)
-    cv2.putText(img, 'x [m]', (x1 - 40, y1 + 38), font, 0.45, (60, 60, 60), 1, cv2.LINE_AA)
-    cv2.putText(img, 'z [m]', (5, y0 - 8), font, 0.45, (60, 60, 60), 1, cv2.LINE_AA)
-
+    _draw_grid(img, area, step, span * 1.05 / 2)
     for k, (_, pts, colour) in enumerate(tracks):
-        px = np.round(to_px(pts[:, [0, 2]])).astype(np.int32)
+        px = np.round(area.to_px(pts[:, [0, 2]])).astype(np.int32)
         # Ground truth wider, so an estimate on top of it leaves it visible.
         cv2.polylines(img, [px.reshape(-1, 1, 2)], False, colour, 4 if k == 0 and len(tracks) > 1 else 2, cv2.LINE_AA)
         cv2.circle(img, tuple(int(v) for v in px[0]), 5, colour, 1, cv2.LINE_AA)
-
-    # Scale bar: one tick step, bottom-right inside the plot.
-    bar = int(round(step * scale))
-    bx1, by = x1 - 15, y1 - 15
-    cv2.line(img, (bx1 - bar, by), (bx1, by), (0, 0, 0), 2)
-    for bx in (bx1 - bar, bx1):
-        cv2.line(img, (bx, by - 4), (bx, by + 4), (0, 0, 0), 2)
-    cv2.putText(img, f'{step:g} m', (bx1 - bar, by - 8), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-
+    _draw_scale_bar(img, area, step)
+    x0, y0 = area.left, area.top
     for k, (name, _, colour) in enumerate(tracks):
         ly = y0 + 20 + 20 * k
         cv2.line(img, (x0 + 10, ly - 4), (x0 + 35, ly - 4), colour, 3)
-        cv2.putText(img, name, (x0 + 42, ly), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(img, name, (x0 + 42, ly), _FONT, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
     if title:
-        cv2.putText(img, title, (margin_l, 30), font, 0.6, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(img, title, (margin_l, 30), _FONT, 0.6, (0, 0, 0), 1, cv2.LINE_AA)
 
     rgb = np.ascontiguousarray(img[..., ::-1])
     if path_png is not None:
@@ -309,3 +306,34 @@ def plot_trajectory(
             msg = f'could not write {path}'
             raise OdometryError(msg)
     return rgb
+
+
+def _draw_grid(img: np.ndarray, area: _PlotArea, step: float, half: float) -> None:
+    """Grid lines every ``step`` m over ``half`` m either side of the centre, labelled; the frame, axis names."""
+    x0, y0, x1, y1 = area.box
+    for axis in (0, 1):
+        first = np.ceil((area.centre[axis] - half) / step) * step
+        for val in np.arange(first, area.centre[axis] + half + 1e-9, step):
+            label = f'{round(float(val), 9) + 0.0:g}'  # + 0.0 turns -0 into 0
+            if axis == 0:
+                px = int(round(area.x_px(val)))
+                cv2.line(img, (px, y0), (px, y1), (235, 235, 235), 1)
+                cv2.putText(img, label, (px - 10, y1 + 18), _FONT, 0.4, (80, 80, 80), 1, cv2.LINE_AA)
+            else:
+                py = int(round(area.y_px(val)))
+                cv2.line(img, (x0, py), (x1, py), (235, 235, 235), 1)
+                cv2.putText(img, label, (5, py + 4), _FONT, 0.4, (80, 80, 80), 1, cv2.LINE_AA)
+    cv2.rectangle(img, (x0, y0), (x1, y1), _AXIS_BGR, 1)
+    cv2.putText(img, 'x [m]', (x1 - 40, y1 + 38), _FONT, 0.45, (60, 60, 60), 1, cv2.LINE_AA)
+    cv2.putText(img, 'z [m]', (5, y0 - 8), _FONT, 0.45, (60, 60, 60), 1, cv2.LINE_AA)
+
+
+def _draw_scale_bar(img: np.ndarray, area: _PlotArea, step: float) -> None:
+    """One tick step, bottom-right inside the plot."""
+    bar = int(round(step * area.scale))
+    _, _, x1, y1 = area.box
+    bx1, by = x1 - 15, y1 - 15
+    cv2.line(img, (bx1 - bar, by), (bx1, by), (0, 0, 0), 2)
+    for bx in (bx1 - bar, bx1):
+        cv2.line(img, (bx, by - 4), (bx, by + 4), (0, 0, 0), 2)
+    cv2.putText(img, f'{step:g} m', (bx1 - bar, by - 8), _FONT, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
