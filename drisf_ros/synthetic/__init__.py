@@ -1,7 +1,7 @@
 """Synthetic stereo sequences with exact ground truth (ray-cast road scenes with moving cars).
 
 ``make_sequence`` / ``make_pair`` (``sequence``) are the entry points; ``scene`` holds the cars,
-textures and surfaces, ``render`` the ray caster.
+textures and surfaces, ``traffic`` the ego path and where the cars go, ``render`` the ray caster.
 """
 
 from drisf_ros.synthetic.scene import CarSpec

@@ -15,6 +15,10 @@ _TEX_SIZE = 256
 _TEX_LEVELS = 7
 
 
+class SyntheticError(ValueError):
+    """The requested synthetic scene cannot be built (bad option, or cars do not fit)."""
+
+
 def _rot_y(angle: float) -> np.ndarray:
     """Rotation about +y (down): maps +z towards +x for a positive angle."""
     c, s = math.cos(angle), math.sin(angle)

@@ -23,7 +23,6 @@ the background, ``E = P0^-1 P1`` (docs/conventions.md).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -32,15 +31,14 @@ import numpy as np
 from drisf_ros.core.geometry import MIN_DEPTH, StereoCamera
 from drisf_ros.core.stereo_set import StereoFrame
 from drisf_ros.synthetic.render import _camera_rays, _cast, _render
+from drisf_ros.synthetic.traffic import ego_poses, place_cars
 from drisf_ros.synthetic.scene import (
     CarSpec,
+    SyntheticError,
     _Box,
     _inv,
     _make_texture,
     _Plane,
-    _rigid,
-    _rot_x,
-    _rot_y,
     _rotate,
     _Scene,
     _Texture,
@@ -59,14 +57,6 @@ DEFAULT_WIDTH, DEFAULT_HEIGHT = 320, 96
 
 # A t0 point counts as visible at t1 when the t1 ray through its projection hits within this relative depth.
 _VISIBLE_RTOL = 1e-6
-# Clearance (m) kept between cars, between a car and the ego vehicle, and from the facades.
-_CLEARANCE = 0.5
-# Ego vehicle footprint in the camera's heading frame: x half-width and z range (m).
-_EGO_HALF_WIDTH, _EGO_Z = 1.0, (-4.0, 1.5)
-
-
-class SyntheticError(ValueError):
-    """The requested synthetic scene cannot be built (bad option, or cars do not fit)."""
 
 
 def kitti_camera(width: int = KITTI_CAMERA.width, height: int = KITTI_CAMERA.height) -> StereoCamera:
@@ -80,59 +70,6 @@ def kitti_camera(width: int = KITTI_CAMERA.width, height: int = KITTI_CAMERA.hei
         fx=k.fx * sx, fy=k.fy * sy, cx=(k.cx + 0.5) * sx - 0.5, cy=(k.cy + 0.5) * sy - 0.5,
         baseline=k.baseline, width=width, height=height, doffs=k.doffs * sx,
     )
-
-
-def _footprint_rect(pose2d: np.ndarray, half_w: float, z_lo: float, z_hi: float) -> np.ndarray:
-    """(4, 2) corners (x, z) of a rectangle given in a frame with (x, z, heading) pose2d."""
-    x, z, psi = pose2d
-    c, s = math.cos(psi), math.sin(psi)
-    loc = np.array([[-half_w, z_lo], [half_w, z_lo], [half_w, z_hi], [-half_w, z_hi]])
-    # Heading psi maps body z to (sin psi, cos psi) in world (x, z): same as _rot_y.
-    wx = x + c * loc[:, 0] + s * loc[:, 1]
-    wz = z - s * loc[:, 0] + c * loc[:, 1]
-    return np.stack([wx, wz], axis=1)
-
-
-def _rects_overlap(a: np.ndarray, b: np.ndarray, margin: float) -> bool:
-    """Separating-axis test of two convex (4, 2) rectangles, each grown by margin/2."""
-    for poly in (a, b):
-        for i in range(4):
-            edge = poly[(i + 1) % 4] - poly[i]
-            axis = np.array([-edge[1], edge[0]]) / np.linalg.norm(edge)
-            pa, pb = a @ axis, b @ axis
-            if pa.max() + margin < pb.min() or pb.max() + margin < pa.min():
-                return False
-    return True
-
-
-def _pose2d(transform: np.ndarray) -> np.ndarray:
-    """(x, z, heading) of a world pose whose rotation is about y."""
-    return np.array([transform[0, 3], transform[2, 3], math.atan2(transform[0, 2], transform[2, 2])])
-
-
-def _ego_poses(n: int, dt: float, speed: float, yaw_amp: float, yaw_period: float, pitch_amp: float,
-               pitch_period: float, rng: np.random.Generator) -> np.ndarray:
-    """(n, 4, 4) camera poses: heading yaw_amp (sin(w t + phase) - sin phase) integrated at ``speed``; pose 0 = I."""
-    phase_y, phase_p = rng.uniform(0, 2 * math.pi, size=2)
-    wy, wp = 2 * math.pi / yaw_period, 2 * math.pi / pitch_period
-
-    def yaw(t: np.ndarray) -> np.ndarray:
-        return yaw_amp * (np.sin(wy * t + phase_y) - math.sin(phase_y))
-
-    poses = np.empty((n, 4, 4))
-    steps = 64  # trapezoid steps per frame for the path integral (the poses define the truth)
-    x = z = 0.0
-    for k in range(n):
-        t = k * dt
-        if k > 0:
-            ts = np.linspace(t - dt, t, steps + 1)
-            th = yaw(ts)
-            x += speed * np.trapezoid(np.sin(th), ts)
-            z += speed * np.trapezoid(np.cos(th), ts)
-        pitch = pitch_amp * (math.sin(wp * t + phase_p) - math.sin(phase_p))
-        poses[k] = _rigid(_rot_y(float(yaw(np.array(t)))) @ _rot_x(pitch), (x, 0.0, z))
-    poses[0] = np.eye(4)
-    return poses
 
 
 @dataclass(eq=False)
@@ -265,68 +202,6 @@ class SyntheticSequence:
         )
 
 
-def _place_cars(rng: np.random.Generator, *, n_cars: int, n_parked: int, poses: np.ndarray, camera: StereoCamera,
-                dt: float, car_distance: tuple[float, float], car_speed: tuple[float, float], car_yaw_rate: float,
-                car_size: tuple[float, float, float], size_jitter: float, camera_height: float,
-                street_half_width: float, z_far: float) -> list[CarSpec]:
-    """Rejection-sample cars that stay on the street, clear of each other and of the ego vehicle, visible at frame 0."""
-    n = poses.shape[0]
-    times = np.arange(n) * dt
-    ego_rects = [_footprint_rect(_pose2d(p), _EGO_HALF_WIDTH, *_EGO_Z) for p in poses]
-    cars: list[CarSpec] = []
-    rects: list[list[np.ndarray]] = []
-    lanes = (-3.5, 0.0, 3.5)  # oncoming on the left (right-hand traffic), ego lane, right lane
-    for idx in range(n_cars):
-        parked = idx < n_parked
-        for _ in range(500):
-            scale = 1.0 + rng.uniform(-size_jitter, size_jitter, size=3)
-            length, width, height = (float(s * c) for s, c in zip(scale, car_size))
-            z = rng.uniform(*car_distance)
-            if parked:
-                side = rng.choice((-1.0, 1.0))
-                x = side * (street_half_width - width / 2 - _CLEARANCE - rng.uniform(0.0, 0.6))
-                heading = rng.choice((0.0, math.pi)) + rng.normal(0.0, 0.05)
-                speed = yaw_rate = 0.0
-            else:
-                lane = lanes[int(rng.integers(len(lanes)))]
-                x = lane + rng.uniform(-0.4, 0.4)
-                heading = (math.pi if lane < 0 else 0.0) + rng.uniform(-0.1, 0.1)
-                speed = rng.uniform(*car_speed)
-                yaw_rate = rng.uniform(-car_yaw_rate, car_yaw_rate)
-            car = CarSpec(id=idx + 1, length=length, width=width, height=height,
-                          pose0=_rigid(_rot_y(heading), (x, camera_height, z)), speed=speed, yaw_rate=yaw_rate)
-            if _car_fits(car, times, ego_rects, rects, camera, poses[0], street_half_width, z_far):
-                cars.append(car)
-                rects.append([_footprint_rect(_pose2d(car.pose(t)), width / 2, -length / 2, length / 2) for t in times])
-                break
-        else:
-            msg = (f'could not place car {idx + 1} of {n_cars} clear of the others over {n} frames; '
-                   'use fewer cars, a wider car_distance range or a shorter sequence')
-            raise SyntheticError(msg)
-    return cars
-
-
-def _car_fits(car: CarSpec, times: np.ndarray, ego_rects: list[np.ndarray], others: list[list[np.ndarray]],
-              camera: StereoCamera, pose0: np.ndarray, street_half_width: float, z_far: float) -> bool:
-    # Visible at frame 0: the box centre projects inside the image, in front of the camera.
-    centre = (_inv(pose0) @ car.pose0 @ np.array([0.0, -car.height / 2, 0.0, 1.0]))[:3]
-    if centre[2] <= MIN_DEPTH:
-        return False
-    u = camera.fx * centre[0] / centre[2] + camera.cx
-    v = camera.fy * centre[1] / centre[2] + camera.cy
-    if not (0 <= u <= camera.width - 1 and 0 <= v <= camera.height - 1):
-        return False
-    for k, t in enumerate(times):
-        rect = _footprint_rect(_pose2d(car.pose(t)), car.width / 2, -car.length / 2, car.length / 2)
-        if np.abs(rect[:, 0]).max() > street_half_width - 0.2 or rect[:, 1].max() > z_far - 1.0:
-            return False
-        if _rects_overlap(rect, ego_rects[k], _CLEARANCE):
-            return False
-        if any(_rects_overlap(rect, other[k], _CLEARANCE) for other in others):
-            return False
-    return True
-
-
 def _finish_image(rgb: np.ndarray, rng: np.random.Generator, *, colour: bool, float_images: bool, noise_std: float) -> np.ndarray:
     img = rgb if colour else rgb @ np.array([0.299, 0.587, 0.114])
     if noise_std > 0:
@@ -388,12 +263,51 @@ def make_sequence(
     if n_frames < 1:
         msg = f'n_frames must be at least 1, got {n_frames}'
         raise SyntheticError(msg)
+    camera = _sequence_camera(camera, width, height)
+    n_parked = n_cars // 2 if n_parked is None else n_parked
+    _check_arguments(n_cars=n_cars, n_parked=n_parked, car_distance=car_distance,
+                     car_speed=car_speed, supersample=supersample, texture_blur=texture_blur, dt=dt,
+                     camera_height=camera_height, street_half_width=street_half_width,
+                     far_wall_distance=far_wall_distance)
+
+    rng = np.random.default_rng(seed)
+    poses = ego_poses(n_frames, dt, ego_speed, ego_yaw_amplitude, ego_yaw_period, ego_pitch_amplitude,
+                       ego_pitch_period, rng)
+    z_far = float(poses[:, 2, 3].max()) + far_wall_distance
+    cars = place_cars(rng, n_cars=n_cars, n_parked=n_parked, poses=poses, camera=camera, dt=dt,
+                       car_distance=car_distance, car_speed=car_speed, car_yaw_rate=car_yaw_rate, car_size=car_size,
+                       size_jitter=size_jitter, camera_height=camera_height, street_half_width=street_half_width,
+                       z_far=z_far)
+    times = np.arange(n_frames) * dt
+    car_poses = np.stack([np.stack([c.pose(t) for c in cars]) if cars else np.zeros((0, 4, 4)) for t in times])
+    scene = _street_scene(rng, camera, cars, poses, car_poses, z_far=z_far, camera_height=camera_height,
+                          street_half_width=street_half_width, texture_blur=texture_blur)
+    frames, depths, instances = _render_frames(
+        scene, rng, cars, stamps=start_stamp + times, supersample=supersample, frame_instances=frame_instances,
+        finish=dict(colour=colour, float_images=float_images, noise_std=noise_std))
+    ego, obj, obj_world = _true_motions(poses, car_poses, cars)
+    return SyntheticSequence(
+        frames=frames, camera=camera, stamps=start_stamp + times, poses=poses, cars=tuple(cars), car_poses=car_poses,
+        disparities=camera.fxb / depths, instances=instances, ego_motions=ego, object_motions=obj,
+        object_world_motions=obj_world, camera_height=camera_height, street_half_width=street_half_width,
+        z_far=z_far, _scene=scene, _depths=depths,
+    )
+
+
+def _sequence_camera(camera: StereoCamera | None, width: int | None, height: int | None) -> StereoCamera:
+    """``camera``, else the KITTI rig at ``width`` x ``height`` (defaults 320 x 96)."""
     if camera is None:
-        camera = kitti_camera(width or DEFAULT_WIDTH, height or DEFAULT_HEIGHT)
-    elif (width is not None and width != camera.width) or (height is not None and height != camera.height):
+        return kitti_camera(width or DEFAULT_WIDTH, height or DEFAULT_HEIGHT)
+    if (width is not None and width != camera.width) or (height is not None and height != camera.height):
         msg = f'width/height {width}x{height} disagree with the camera model {camera.width}x{camera.height}'
         raise SyntheticError(msg)
-    n_parked = n_cars // 2 if n_parked is None else n_parked
+    return camera
+
+
+def _check_arguments(*, n_cars: int, n_parked: int, car_distance: tuple[float, float],
+                     car_speed: tuple[float, float], supersample: int, texture_blur: float, dt: float,
+                     camera_height: float, street_half_width: float, far_wall_distance: float) -> None:
+    """SyntheticError for an argument of make_sequence (the scene's and the cars') out of its range."""
     if n_cars < 0 or not 0 <= n_parked <= n_cars:
         msg = f'need 0 <= n_parked <= n_cars, got n_parked={n_parked}, n_cars={n_cars}'
         raise SyntheticError(msg)
@@ -411,16 +325,11 @@ def make_sequence(
                f'far_wall_distance={far_wall_distance} (must exceed car_distance {car_distance[1]})')
         raise SyntheticError(msg)
 
-    rng = np.random.default_rng(seed)
-    poses = _ego_poses(n_frames, dt, ego_speed, ego_yaw_amplitude, ego_yaw_period, ego_pitch_amplitude,
-                       ego_pitch_period, rng)
-    z_far = float(poses[:, 2, 3].max()) + far_wall_distance
-    cars = _place_cars(rng, n_cars=n_cars, n_parked=n_parked, poses=poses, camera=camera, dt=dt,
-                       car_distance=car_distance, car_speed=car_speed, car_yaw_rate=car_yaw_rate, car_size=car_size,
-                       size_jitter=size_jitter, camera_height=camera_height, street_half_width=street_half_width,
-                       z_far=z_far)
-    times = np.arange(n_frames) * dt
-    car_poses = np.stack([np.stack([c.pose(t) for c in cars]) if cars else np.zeros((0, 4, 4)) for t in times])
+
+def _street_scene(rng: np.random.Generator, camera: StereoCamera, cars: list[CarSpec], poses: np.ndarray,
+                  car_poses: np.ndarray, *, z_far: float, camera_height: float, street_half_width: float,
+                  texture_blur: float) -> _Scene:
+    """The road, two facades and the far wall, and a textured box per car (textures and tints from ``rng``)."""
 
     def tex(wavelengths: tuple[float, float], texel: float = 0.04, contrast: float = 1.0) -> _Texture:
         return _make_texture(rng, texel, wavelengths, contrast)
@@ -442,14 +351,21 @@ def make_sequence(
              shades=np.array([0.7, 0.8, 1.0, 0.5, 0.9, 0.85]), tex_offsets=rng.uniform(0, 10, (6, 2)))
         for c in cars
     ]
-    scene = _Scene(camera=camera, planes=planes, boxes=boxes, poses=poses, car_poses=car_poses, z_far=z_far,
-                   texture_blur=texture_blur)
+    return _Scene(camera=camera, planes=planes, boxes=boxes, poses=poses, car_poses=car_poses, z_far=z_far,
+                  texture_blur=texture_blur)
 
+
+def _render_frames(scene: _Scene, rng: np.random.Generator, cars: list[CarSpec], *, stamps: np.ndarray,
+                   supersample: int, frame_instances: bool,
+                   finish: dict[str, Any]) -> tuple[list[StereoFrame], np.ndarray, np.ndarray]:
+    """Every frame's stereo images (``finish``: _finish_image's options, noise from ``rng``), depth and instance map."""
+    camera = scene.camera
+    n_frames = len(stamps)
     h, w = camera.height, camera.width
     frames: list[StereoFrame] = []
     depths = np.empty((n_frames, h, w))
     instances = np.empty((n_frames, h, w), dtype=np.int32)
-    ids_of_surface = np.array([0] * len(planes) + [c.id for c in cars], dtype=np.int32)
+    ids_of_surface = np.array([0] * len(scene.planes) + [c.id for c in cars], dtype=np.int32)
     for k in range(n_frames):
         left, hit = _render(scene, k, right=False, supersample=supersample)
         right, _ = _render(scene, k, right=True, supersample=supersample)
@@ -459,12 +375,17 @@ def make_sequence(
             hit = _cast(scene, k, origin, dirs)
         depths[k] = hit.t.reshape(h, w)
         instances[k] = ids_of_surface[hit.surface].reshape(h, w)
-        opts = dict(colour=colour, float_images=float_images, noise_std=noise_std)
         frames.append(StereoFrame(
-            left=_finish_image(left, rng, **opts), right=_finish_image(right, rng, **opts), camera=camera,
-            stamp=start_stamp + float(times[k]), instances=instances[k].copy() if frame_instances else None,
+            left=_finish_image(left, rng, **finish), right=_finish_image(right, rng, **finish), camera=camera,
+            stamp=float(stamps[k]), instances=instances[k].copy() if frame_instances else None,
         ))
+    return frames, depths, instances
 
+
+def _true_motions(poses: np.ndarray, car_poses: np.ndarray,
+                  cars: list[CarSpec]) -> tuple[np.ndarray, list[dict[int, np.ndarray]], list[dict[int, np.ndarray]]]:
+    """Per pair k -> k+1: the ego motion, and each car's motion in camera k coordinates and composed with the ego's."""
+    n_frames = len(poses)
     ego = np.stack([_inv(poses[k]) @ poses[k + 1] for k in range(n_frames - 1)]) if n_frames > 1 else np.zeros((0, 4, 4))
     obj: list[dict[int, np.ndarray]] = []
     obj_world: list[dict[int, np.ndarray]] = []
@@ -477,12 +398,7 @@ def make_sequence(
             ow[c.id] = ego[k] @ o[c.id]
         obj.append(o)
         obj_world.append(ow)
-    return SyntheticSequence(
-        frames=frames, camera=camera, stamps=start_stamp + times, poses=poses, cars=tuple(cars), car_poses=car_poses,
-        disparities=camera.fxb / depths, instances=instances, ego_motions=ego, object_motions=obj,
-        object_world_motions=obj_world, camera_height=camera_height, street_half_width=street_half_width,
-        z_far=z_far, _scene=scene, _depths=depths,
-    )
+    return ego, obj, obj_world
 
 
 def make_pair(**kwargs: Any) -> SyntheticPair:
