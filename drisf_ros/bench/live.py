@@ -178,18 +178,12 @@ def _outcome(statuses: list[dict[str, str]], received: list[tuple[float, Any]], 
     }
 
 
-def live_run(seq: Any, *, rate: float, duration: float, playback: str, params: list[str], settle: float,
-             log_path: Path, domain: int) -> dict[str, Any]:
-    """One run (module docstring); returns its record."""
-    import rclpy
-    from rclpy.executors import SingleThreadedExecutor
-
+def _frame_messages(seq: Any) -> list[tuple[Any, Any, Any, Any]]:
+    """(left image, right image, left info, right info) of every frame, ready to stamp and publish."""
     from drisf_ros.eval.odometry import read_image
     from msg_adapters.camera_info import camera_info_msgs_from_stereo
-    from msg_adapters.factory import RCLPY_TYPES
     from msg_adapters.image import array_to_image
-    from msg_adapters.motion import read_odometry
-    from msg_adapters.stamps import make_header, ns_to_sec, sec_to_ns
+    from msg_adapters.stamps import make_header
 
     header = make_header(0, 'camera')
     frame_msgs = []
@@ -197,6 +191,111 @@ def live_run(seq: Any, *, rate: float, duration: float, playback: str, params: l
         info_l, info_r = camera_info_msgs_from_stereo(seq.camera, header)
         frame_msgs.append((array_to_image(read_image(seq.left[k]), 'mono8', header),
                            array_to_image(read_image(seq.right[k]), 'mono8', header), info_l, info_r))
+    return frame_msgs
+
+
+class _LiveClient:
+    """The independent client of a run, in its own rclpy context on ``domain``: publishes the four
+    stereo topics and collects the node's odometry, per-set statuses and node statuses."""
+
+    def __init__(self, domain: int) -> None:
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+
+        from msg_adapters.factory import RCLPY_TYPES
+
+        self._rclpy = rclpy
+        self.ctx = rclpy.context.Context()
+        rclpy.init(args=[], context=self.ctx, domain_id=domain)  # not this command line (rcl would read its :=)
+        self.node = rclpy.create_node('drisf_live_client', context=self.ctx)
+        image, info = RCLPY_TYPES['sensor_msgs/msg/Image'], RCLPY_TYPES['sensor_msgs/msg/CameraInfo']
+        self.pubs = [self.node.create_publisher(t, name, 10) for t, name in (
+            (image, '/left/image_rect'), (image, '/right/image_rect'), (info, '/left/camera_info'), (info, '/right/camera_info'))]
+        self.lock = threading.Lock()
+        self.odoms: list[tuple[float, Any]] = []
+        self.pair_statuses: list[Any] = []
+        self.node_statuses: list[Any] = []
+        array = RCLPY_TYPES['diagnostic_msgs/msg/DiagnosticArray']
+        self.node.create_subscription(RCLPY_TYPES['nav_msgs/msg/Odometry'], '/drisf_node/odom', self._on_odom, 100)
+        self.node.create_subscription(array, '/diagnostics', self._on_diagnostics, 100)
+        self.node.create_subscription(array, '/drisf_node/status', self._on_status, 100)
+        self.executor = SingleThreadedExecutor(context=self.ctx)
+        self.executor.add_node(self.node)
+        self.spinner = threading.Thread(target=self.executor.spin, daemon=True)
+        self.spinner.start()
+
+    def _on_odom(self, msg: Any) -> None:
+        with self.lock:
+            self.odoms.append((time.time(), msg))
+
+    def _on_diagnostics(self, msg: Any) -> None:  # /diagnostics (1 Hz, the node's own)
+        with self.lock:
+            for s in msg.status:
+                if s.name.endswith(': node'):
+                    self.node_statuses.append(s)
+
+    def _on_status(self, msg: Any) -> None:  # ~/status (per set)
+        with self.lock:
+            self.pair_statuses.extend(s for s in msg.status if s.name.endswith(STATUS_SUFFIX))
+
+    def wait_subscribed(self, proc: subprocess.Popen, log_path: Path, timeout: float = 120.0) -> None:
+        """Until the node subscribes to all four topics; RuntimeError if it exits or ``timeout`` s pass."""
+        deadline = time.monotonic() + timeout
+        while not all(p.get_subscription_count() for p in self.pubs):
+            if proc.poll() is not None or time.monotonic() > deadline:
+                msg = f'the node did not subscribe (exit code {proc.poll()}); see {log_path}'
+                raise RuntimeError(msg)
+            time.sleep(0.1)
+
+    def play(self, frame_msgs: list[tuple[Any, ...]], stamps: list[int], order: list[int], rate: float) -> dict[int, float]:
+        """Publish frame ``order[i]`` stamped ``stamps[i]``, ``rate`` sets per wall second; {stamp: wall time}."""
+        publish_wall: dict[int, float] = {}
+        t_next = time.monotonic()
+        for stamp, k in zip(stamps, order):
+            sec, nanosec = divmod(stamp, 10**9)
+            for pub, msg in zip(self.pubs, frame_msgs[k]):
+                msg.header.stamp.sec, msg.header.stamp.nanosec = int(sec), int(nanosec)
+                pub.publish(msg)
+            publish_wall[stamp] = time.time()
+            t_next += 1.0 / rate
+            time.sleep(max(0.0, t_next - time.monotonic()))
+        return publish_wall
+
+    def newest_paired(self, stamp_s: float, settle: float) -> float | None:
+        """Seconds until a pair status has t1 = ``stamp_s`` (None if none within ``settle`` s)."""
+        ended = time.monotonic()
+        while time.monotonic() - ended < settle:
+            with self.lock:
+                done = [s for s in self.pair_statuses
+                        if abs(float(_status_values(s).get('stamp1', 'nan')) - stamp_s) < 1e-4]
+            if done:
+                return time.monotonic() - ended
+            time.sleep(0.05)
+        return None
+
+    def results(self) -> tuple[list[dict[str, str]], list[tuple[float, Any]], dict[str, str]]:
+        """(pair status values, (wall time, odometry) received, the last node status's values)."""
+        from msg_adapters.motion import read_odometry
+
+        with self.lock:
+            statuses = [_status_values(s) | {'_message': s.message} for s in self.pair_statuses]
+            received = [(t, read_odometry(m)) for t, m in self.odoms]
+            final = _status_values(self.node_statuses[-1]) if self.node_statuses else {}
+        return statuses, received, final
+
+    def close(self) -> None:
+        self.executor.shutdown()
+        self.node.destroy_node()
+        self._rclpy.try_shutdown(context=self.ctx)
+        self.spinner.join(timeout=5.0)
+
+
+def live_run(seq: Any, *, rate: float, duration: float, playback: str, params: list[str], settle: float,
+             log_path: Path, domain: int) -> dict[str, Any]:
+    """One run (module docstring); returns its record."""
+    from msg_adapters.stamps import ns_to_sec, sec_to_ns
+
+    frame_msgs = _frame_messages(seq)
     n_sets = int(round(duration * rate))
     order = playback_order(len(seq), n_sets, playback)
     base_s = 1000.0
@@ -210,78 +309,19 @@ def live_run(seq: Any, *, rate: float, duration: float, playback: str, params: l
     env = {**os.environ, 'ROS_DOMAIN_ID': str(domain)}
     with log_path.open('w') as log:
         proc = subprocess.Popen(node_command(params), env=env, stdout=log, stderr=subprocess.STDOUT)
-    ctx = rclpy.context.Context()
-    rclpy.init(args=[], context=ctx, domain_id=domain)  # not this command line (rcl would read its :=)
-    client = rclpy.create_node('drisf_live_client', context=ctx)
-    image, info = RCLPY_TYPES['sensor_msgs/msg/Image'], RCLPY_TYPES['sensor_msgs/msg/CameraInfo']
-    pubs = [client.create_publisher(t, name, 10) for t, name in (
-        (image, '/left/image_rect'), (image, '/right/image_rect'), (info, '/left/camera_info'), (info, '/right/camera_info'))]
-    lock = threading.Lock()
-    odoms: list[tuple[float, Any]] = []
-    pair_statuses: list[Any] = []
-    node_statuses: list[Any] = []
-
-    def on_odom(msg: Any) -> None:
-        with lock:
-            odoms.append((time.time(), msg))
-
-    def on_diagnostics(msg: Any) -> None:  # /diagnostics (1 Hz, the node's own) and ~/status (per set)
-        with lock:
-            for s in msg.status:
-                if s.name.endswith(': node'):
-                    node_statuses.append(s)
-
-    def on_status(msg: Any) -> None:
-        with lock:
-            pair_statuses.extend(s for s in msg.status if s.name.endswith(STATUS_SUFFIX))
-
-    client.create_subscription(RCLPY_TYPES['nav_msgs/msg/Odometry'], '/drisf_node/odom', on_odom, 100)
-    client.create_subscription(RCLPY_TYPES['diagnostic_msgs/msg/DiagnosticArray'], '/diagnostics', on_diagnostics, 100)
-    client.create_subscription(RCLPY_TYPES['diagnostic_msgs/msg/DiagnosticArray'], '/drisf_node/status', on_status, 100)
-    executor = SingleThreadedExecutor(context=ctx)
-    executor.add_node(client)
-    spinner = threading.Thread(target=executor.spin, daemon=True)
-    spinner.start()
+    client = _LiveClient(domain)
     record: dict[str, Any] = {'sets_sent': n_sets, 'playback': playback, 'rate_hz': rate, 'duration_s': duration}
     publish_wall: dict[int, float] = {}
     try:
-        deadline = time.monotonic() + 120.0
-        while not all(p.get_subscription_count() for p in pubs):
-            if proc.poll() is not None or time.monotonic() > deadline:
-                msg = f'the node did not subscribe (exit code {proc.poll()}); see {log_path}'
-                raise RuntimeError(msg)
-            time.sleep(0.1)
-        t_next = time.monotonic()
-        for stamp, k in zip(stamps, order):
-            sec, nanosec = divmod(stamp, 10**9)
-            for pub, msg in zip(pubs, frame_msgs[k]):
-                msg.header.stamp.sec, msg.header.stamp.nanosec = int(sec), int(nanosec)
-                pub.publish(msg)
-            publish_wall[stamp] = time.time()
-            t_next += 1.0 / rate
-            time.sleep(max(0.0, t_next - time.monotonic()))
-        ended = time.monotonic()
-        newest_paired = None
-        while time.monotonic() - ended < settle:
-            with lock:
-                done = [s for s in pair_statuses
-                        if abs(float(_status_values(s).get('stamp1', 'nan')) - ns_to_sec(stamps[-1])) < 1e-4]
-            if done:
-                newest_paired = time.monotonic() - ended
-                break
-            time.sleep(0.05)
+        client.wait_subscribed(proc, log_path)
+        publish_wall = client.play(frame_msgs, stamps, order, rate)
+        newest_paired = client.newest_paired(ns_to_sec(stamps[-1]), settle)
         time.sleep(1.5)  # the node's 1 Hz diagnostics with the final counters
     finally:
         interrupt(proc, timeout=20.0)
-        executor.shutdown()
-        client.destroy_node()
-        rclpy.try_shutdown(context=ctx)
-        spinner.join(timeout=5.0)
+        client.close()
 
-    with lock:
-        statuses = [_status_values(s) | {'_message': s.message} for s in pair_statuses]
-        received = [(t, read_odometry(m)) for t, m in odoms]
-        final = _status_values(node_statuses[-1]) if node_statuses else {}
+    statuses, received, final = client.results()
     record.update(_outcome(statuses, received, final, frame_of, publish_wall, seq.poses))
     record.update(newest_paired_s=newest_paired, exit_code=proc.returncode)
     record['passes'] = bool(not record['resets'] and record['odometry_for_every_processed_set'] and newest_paired is not None)
