@@ -120,6 +120,8 @@ class _SetLoop:
     # ------------------------------------------------------------ reading
 
     def run(self, reader: BagReader) -> None:
+        """Every wanted message of ``reader`` in log order (to max_sets sets); damage and Ctrl-C end
+        the reading with a record, and what was read is still finished."""
         wanted = self.roles.inputs() + [t for t in (self.roles.instances, self.roles.gt_pose) if t]
         total = reader.counts.get(self.roles.left_image)
         if self.options.max_sets is not None and total is not None:
