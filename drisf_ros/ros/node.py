@@ -121,7 +121,7 @@ class DrisfNode(NodeInputs, NodeOutputs, Node):
         pipeline = self._given_pipeline if self._given_pipeline is not None else self._build_pipeline()
         self.pipeline = pipeline
         self.processor = StreamProcessor(pipeline, self._stream_config(), topics=Topics('~'), types=RCLPY_TYPES,
-                                         status_name=f'{self.get_name()}: scene flow pair',
+                                         status_name=f'{self.diagnostic_name}: scene flow pair',
                                          logger=_LogAdapter(self))
         self.get_logger().info('cue providers: ' + ', '.join(f'{k}={v}' for k, v in pipeline.providers.items()))
 

@@ -96,6 +96,12 @@ class NodeOutputs:
         t = list(times)
         return (len(t) - 1) / (t[-1] - t[0]) if len(t) >= 2 and t[-1] > t[0] else 0.0
 
+    @property
+    def diagnostic_name(self) -> str:
+        """The node's name in its diagnostics: namespace included ('left/drisf_node'), so two
+        nodes of one name in two namespaces never collide; 'drisf_node' in the root namespace."""
+        return self.get_fully_qualified_name().lstrip('/')
+
     def node_status(self) -> Any:
         """DiagnosticStatus of the node: rates, latency, drops, resets, failures, providers."""
         pc = self.processor.counters
@@ -132,7 +138,7 @@ class NodeOutputs:
         problems = [k for k in ('bad_input', 'sync_unmatched', 'stale_stamps') if values[k]]
         level = 1 if problems or pc.get('ego_failed', 0) else 0
         message = 'running' if not problems else 'running; dropped input: ' + ', '.join(problems)
-        return diagnostic_status(f'{self.get_name()}: node', level, message, values, hardware_id=self.get_fully_qualified_name())
+        return diagnostic_status(f'{self.diagnostic_name}: node', level, message, values, hardware_id=self.get_fully_qualified_name())
 
     def _publish_diagnostics(self, pair_status: Any = None) -> None:
         header = make_header(self.get_clock().now().nanoseconds, '')
