@@ -19,7 +19,7 @@ is rate-capped; after a stamp jump back (a looped log) the synchroniser restarts
 OUTPUT: a new rosbag2 mcap holding every output topic of the node under ``/drisf``
 (``/drisf/scene_flow``, ``/drisf/disparity``, ``/drisf/disparity_warped``, ``/drisf/flow``,
 ``/drisf/instances``, ``/drisf/points``, ``/drisf/scene_flow_colour``, ``/drisf/flow_colour``,
-``/drisf/instances_colour``, ``/drisf/camera_info``, ``/drisf/status`` (every set's status), ``/drisf/objects``,
+``/drisf/instances_colour``, ``/drisf/disparity_colour``, ``/drisf/camera_info``, ``/drisf/status`` (every set's status), ``/drisf/objects``,
 ``/drisf/objects/motions``, ``/drisf/objects/markers``, ``/drisf/objects/motion_array``
 (drisf_msgs/ObjectMotionArray, every object in odom), ``/drisf/odom``), ``/diagnostics`` (the
 latest set's status at ~1 Hz of bag time, as the node publishes it),

@@ -69,7 +69,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help='s of log time a set waits for its instances mask (as the node parameter)')
     ap.add_argument('--no-points', action='store_true', help='do not write /drisf/points (the largest output)')
     ap.add_argument('--points-stride', type=int, default=1, help='keep every n-th row/column in /drisf/points')
-    ap.add_argument('--no-colour', action='store_true', help='do not write the rgb8 pictures (/drisf/scene_flow_colour, flow_colour, instances_colour)')
+    ap.add_argument('--no-colour', action='store_true', help='do not write the rgb8 pictures (/drisf/scene_flow_colour, flow_colour, instances_colour, disparity_colour)')
     ap.add_argument('--max-sets', type=int, default=None, help='stop after this many stereo sets')
     ap.add_argument('--prefix', default=OUTPUT_PREFIX, help=f'output topic namespace (default {OUTPUT_PREFIX}; the node publishes under /drisf_node)')
     ap.add_argument('--summary-json', type=Path, default=None, help='also write the summary as JSON here')

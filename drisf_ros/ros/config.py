@@ -8,7 +8,7 @@ import numpy as np
 
 from drisf_ros.core.odometry import OPTICAL_TO_BODY
 
-__all__ = ['ABSOLUTE_OUTPUTS', 'MAX_INPUT_PIXELS', 'OPTICAL_TO_BODY', 'OUTPUTS', 'StreamConfig', 'Topics']
+__all__ = ['ABSOLUTE_OUTPUTS', 'COLOUR_OUTPUTS', 'MAX_INPUT_PIXELS', 'OPTICAL_TO_BODY', 'OUTPUTS', 'StreamConfig', 'Topics']
 
 # Largest input accepted by default (16.7 Mpx, e.g. 4096x4096), checked before any allocation.
 MAX_INPUT_PIXELS = 1 << 24
@@ -19,6 +19,7 @@ OUTPUTS: dict[str, tuple[str, str]] = {
     'scene_flow_colour': ('scene_flow_colour', 'sensor_msgs/msg/Image'),
     'flow_colour': ('flow_colour', 'sensor_msgs/msg/Image'),
     'instances_colour': ('instances_colour', 'sensor_msgs/msg/Image'),
+    'disparity_colour': ('disparity_colour', 'sensor_msgs/msg/Image'),
     'camera_info': ('camera_info', 'sensor_msgs/msg/CameraInfo'),
     'disparity': ('disparity', 'stereo_msgs/msg/DisparityImage'),
     'disparity_warped': ('disparity_warped', 'sensor_msgs/msg/Image'),
@@ -35,6 +36,8 @@ OUTPUTS: dict[str, tuple[str, str]] = {
     'tf': ('', 'tf2_msgs/msg/TFMessage'),
     'tf_static': ('', 'tf2_msgs/msg/TFMessage'),
 }
+# The rgb8 pictures: built only while watched (node), written unless --no-colour (replay).
+COLOUR_OUTPUTS = ('scene_flow_colour', 'flow_colour', 'instances_colour', 'disparity_colour')
 # Outputs on absolute topics, named by the Topics field of the same name (not under the prefix).
 ABSOLUTE_OUTPUTS = ('diagnostics', 'tf', 'tf_static')
 

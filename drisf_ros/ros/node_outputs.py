@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from drisf_ros.ros import qos as qos_profiles
-from drisf_ros.ros.config import OUTPUTS, Topics
+from drisf_ros.ros.config import COLOUR_OUTPUTS, OUTPUTS, Topics
 from drisf_ros.ros.outputs import diagnostic_array, diagnostic_status
 from drisf_ros.ros.worker import Job
 from msg_adapters.factory import RCLPY_TYPES
@@ -64,7 +64,7 @@ class NodeOutputs:
         """(points, colour): whether anyone subscribes to ~/points, to any of the colour pictures
         (they are built only while watched)."""
         points = self.publishers_by_topic[self.topics.name('points')]
-        colour = [self.publishers_by_topic[self.topics.name(k)] for k in ('scene_flow_colour', 'flow_colour', 'instances_colour')]
+        colour = [self.publishers_by_topic[self.topics.name(k)] for k in COLOUR_OUTPUTS]
         return points.get_subscription_count() > 0, any(pub.get_subscription_count() > 0 for pub in colour)
 
     def _publish_static_transform(self) -> None:

@@ -17,7 +17,7 @@ import torch
 from drisf_ros.core.geometry import backproject
 from drisf_ros.core.odometry import OPTICAL_TO_BODY, OdometryState, adjoint_of, rotate_covariance
 from drisf_ros.ros.config import Topics
-from drisf_ros.viz.colour import flow_to_colour, id_colours, instance_colours, scene_flow_to_colour
+from drisf_ros.viz.colour import disparity_to_colour, flow_to_colour, id_colours, instance_colours, scene_flow_to_colour
 from msg_adapters.camera_info import camera_info_msgs_from_stereo
 from msg_adapters.disparity import disparity_to_msg
 from msg_adapters.factory import RCLPY_TYPES, MsgTypes, is_rosbags_class, new, resolve
@@ -217,6 +217,10 @@ def _dense_messages(result: Any, header0: Any, stereo: DisparityRange, topics: T
         out[name('scene_flow_colour')] = array_to_image(scene_flow_to_colour(result.scene_flow), 'rgb8', header0, types=types)
         out[name('flow_colour')] = array_to_image(flow_to_colour(result.flow_rigid), 'rgb8', header0, types=types)
         out[name('instances_colour')] = array_to_image(instance_colours(ids), 'rgb8', header0, types=types)
+        # D0 in the devkit's colours on the matcher's whole range (the same colour for the same
+        # depth in every set); Foxglove's Image panel cannot show a DisparityImage.
+        out[name('disparity_colour')] = array_to_image(disparity_to_colour(result.disparity0, max_disp=stereo.max_disparity),
+                                                       'rgb8', header0, types=types)
     return out
 
 

@@ -148,7 +148,7 @@ def test_every_topic_of_the_layout_is_in_a_replay_output_bag(layout, replayed):
             assert types[config['topicToRender']] == DIAGNOSTIC_TYPE, panel_id
     # Every picture the replay writes for looking at (rgb8) has its Image panel.
     pictures = {t for t, ty in types.items() if ty == 'sensor_msgs/msg/Image' and first[t].encoding == 'rgb8'}
-    assert pictures == {'/drisf/flow_colour', '/drisf/instances_colour', '/drisf/scene_flow_colour'}
+    assert pictures == {'/drisf/flow_colour', '/drisf/instances_colour', '/drisf/scene_flow_colour', '/drisf/disparity_colour'}
     assert pictures <= referenced['Image']
 
 

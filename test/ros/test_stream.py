@@ -29,7 +29,7 @@ from drisf_ros.ros.errors import (
 )
 from drisf_ros.ros.inputs import frame_from_messages
 from drisf_ros.ros.outputs import disparity_range, result_messages
-from drisf_ros.viz.colour import flow_to_colour, instance_colours
+from drisf_ros.viz.colour import disparity_to_colour, flow_to_colour, instance_colours
 from drisf_ros.ros.stream import PairTracker, StreamProcessor
 from drisf_ros.synthetic import kitti_camera
 from msg_adapters.disparity import disparity_from_msg
@@ -314,7 +314,7 @@ def test_result_messages_content(types_name):
     topics = Topics('/drisf')
     msgs = result_messages(res, h0, h1, stereo=disparity_range(SimpleNamespace(max_disparity=128, delta_d=1 / 16)),
                            odometry=None, topics=topics, with_points=True, with_colour=True, types=types)
-    pictures = ('scene_flow_colour', 'flow_colour', 'instances_colour')
+    pictures = ('scene_flow_colour', 'flow_colour', 'instances_colour', 'disparity_colour')
     assert set(msgs) == {topics.name(k) for k in ('scene_flow', 'disparity', 'disparity_warped', 'flow', 'instances', 'points',
                                                   'camera_info', 'objects', 'object_motions', 'object_markers', *pictures)}
     assert set(msgs) <= set(topics.types())
@@ -326,6 +326,9 @@ def test_result_messages_content(types_name):
     np.testing.assert_array_equal(image_to_array(msgs[topics.name('flow_colour')]), flow_to_colour(res.flow_rigid))
     np.testing.assert_array_equal(image_to_array(msgs[topics.name('instances_colour')]),
                                   instance_colours(np.clip(res.instances, 0, None)))
+    # D0 on the matcher's whole range: the same depth has the same colour in every set.
+    np.testing.assert_array_equal(image_to_array(msgs[topics.name('disparity_colour')]),
+                                  disparity_to_colour(res.disparity0, max_disp=128))
     info = msgs[topics.name('camera_info')]
     assert (info.width, info.height, info.k[0], info.k[2]) == (res.camera.width, res.camera.height, res.camera.fx, res.camera.cx)
     without = result_messages(res, h0, h1, stereo=disparity_range(SimpleNamespace(max_disparity=128, delta_d=1 / 16)),
