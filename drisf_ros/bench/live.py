@@ -41,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from drisf_ros.eval.metrics import rigid_motion_errors
 from drisf_ros.paths import shared_data
 
 __all__ = ['add_parsers', 'run', 'playback_order', 'pair_errors', 'motion_from_twist', 'interrupt', 'node_command']
@@ -86,9 +87,8 @@ def pair_errors(base_motions: list[np.ndarray], frame_pairs: list[tuple[int, int
     out = []
     for motion, (k0, k1) in zip(base_motions, frame_pairs):
         est = x_inv @ motion @ x  # camera motion, cam1 in cam0
-        err = np.linalg.inv(np.linalg.inv(gt_poses[k0]) @ gt_poses[k1]) @ est
-        cos = np.clip((np.trace(err[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
-        out.append((float(np.linalg.norm(err[:3, 3])), float(np.degrees(np.arccos(cos)))))
+        t_err, r_err = rigid_motion_errors(est, np.linalg.inv(gt_poses[k0]) @ gt_poses[k1])
+        out.append((float(t_err), float(r_err)))
     return out
 
 
