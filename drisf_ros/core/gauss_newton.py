@@ -178,7 +178,7 @@ def _solve_stage(
     ``final=False`` skips the covariance (a continuation stage: only the motions, ok and
     iterations are used).
 
-    Why one function (~120 lines): the damped step, the SQUAREM jump, acceptance, damping
+    Why one function (~130 lines): the damped step, the SQUAREM jump, acceptance, damping
     update, plateau test and chunk compaction update the same per-instance state (motion,
     energy, H, g, damping, running, the extrapolation history) every iteration; the loop reads
     as the algorithm it implements only when that state stays in view."""

@@ -187,7 +187,7 @@ def build_problem(
     and the solver correct correspondences where large motions defeat the dense flow.
     Gradients flow from the returned points back to ``disparity0``, ``disparity1`` and ``flow``.
 
-    Why one function (~120 lines): one gather from dense sources (pixels, then matches) into the
+    Why one function (~125 lines): one gather from dense sources (pixels, then matches) into the
     chunked layout, every per-point quantity indexed by the same index lists; splitting it
     would pass those lists and a dozen source arrays between the parts.
     """

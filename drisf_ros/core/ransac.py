@@ -139,7 +139,7 @@ def ransac(problem: InstanceProblem, usable: torch.Tensor, config: RansacConfig)
     precision is lost to 20-80 m offsets); minimal fits, moments and the returned motions are
     float64 and in camera coordinates.
 
-    Why one function (~130 lines): restarts, hypotheses, preemptive scoring and the refinement
+    Why one function (~135 lines): restarts, hypotheses, preemptive scoring and the refinement
     passes share a dozen batched (B, ...) tensors and their masks; split up, each part would take
     most of them as arguments, and the loop is easier to check against the algorithm as one piece.
     """

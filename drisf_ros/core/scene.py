@@ -161,6 +161,21 @@ def solve_scene(
             solution = replace(solution, statuses=statuses)
             dense = _depth_unknown(dense_scene_flow(camera, solution, instance_map, disparity0, cues.valid0 | filled), filled)
 
+    solution, raw, explained, raw_objects = _not_rigid(solution, dense, instance_map, cues, filled, assign)
+    if assign.raw_flow_without_depth:
+        # A pixel without depth has no rigid flow although its instance has a motion; its
+        # measured flow, where it passed the forward-backward check, is the best estimate there
+        # is (and D1 warped by it). A rejected motion's pixels stay without output.
+        no_rigid = (dense.motion_source >= 0) & ~torch.isfinite(dense.flow_rigid).all(-1)
+        raw |= no_rigid & cues.flow_valid & torch.isfinite(cues.flow).all(-1)
+    dense = keep_raw_cues(camera, dense, raw, cues.disparity1, cues.valid1, cues.flow)
+    return SceneSolution(solution, dense, instance_map, explained, raw_objects, timings, ego)
+
+
+def _not_rigid(solution: FrameSolution, dense: DenseSceneFlow, instance_map: torch.Tensor, cues: DenseCues,
+               filled: torch.Tensor, assign: AssignConfig) -> tuple[FrameSolution, torch.Tensor, dict[int, float | None], list[int]]:
+    """Objects whose single rigid motion does not explain most of their own flow -> (solution
+    with their status 'not_rigid', (H, W) their pixels, per object the share explained, their ids)."""
     explained: dict[int, float | None] = {}
     raw_objects: list[int] = []
     raw = torch.zeros_like(instance_map, dtype=torch.bool)
@@ -183,14 +198,7 @@ def solve_scene(
             statuses[index] = replace(status, ok=False, converged=False, reason=NOT_RIGID)
     if raw_objects:
         solution = replace(solution, statuses=statuses)
-    if assign.raw_flow_without_depth:
-        # A pixel without depth has no rigid flow although its instance has a motion; its
-        # measured flow, where it passed the forward-backward check, is the best estimate there
-        # is (and D1 warped by it). A rejected motion's pixels stay without output.
-        no_rigid = (dense.motion_source >= 0) & ~torch.isfinite(dense.flow_rigid).all(-1)
-        raw |= no_rigid & cues.flow_valid & torch.isfinite(cues.flow).all(-1)
-    dense = keep_raw_cues(camera, dense, raw, cues.disparity1, cues.valid1, cues.flow)
-    return SceneSolution(solution, dense, instance_map, explained, raw_objects, timings, ego)
+    return solution, raw, explained, raw_objects
 
 
 def _unsupported(cues: DenseCues, own: torch.Tensor, background: torch.Tensor, mask: torch.Tensor,

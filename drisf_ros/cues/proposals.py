@@ -66,7 +66,7 @@ class MotionProposals:
     def instances(self, context: InstanceContext) -> InstanceMap:
         """Motion proposals for one pair (the module docstring lists the steps).
 
-        Why one function (~120 lines): the five steps (ground plane, ego motion, motion evidence,
+        Why one function (~115 lines): the five steps (ground plane, ego motion, motion evidence,
         candidates, per-candidate motion) share the back-projected points, validity masks and the
         ego fit; they run in the module docstring's order.
         """
@@ -144,28 +144,8 @@ class MotionProposals:
         covered = np.zeros((h, w), bool)
         for region in candidates:
             covered |= region
-        seg_mask = (grow_ok & ~edge & ~covered).astype(np.uint8)
-        n_seg, seg_labels, seg_stats, _ = cv2.connectedComponentsWithStats(seg_mask, connectivity=4)
-        flow_res_np, disp_res_np, fv_np = flow_res.numpy(), disp_res.numpy(), fv.numpy()
-        max_area = cfg.max_segment_fraction * h * w
-        for label in range(1, n_seg):
-            area = seg_stats[label, cv2.CC_STAT_AREA]
-            if area < min_area:
-                continue
-            region = seg_labels == label
-            if area > max_area:
-                # A car far ahead joins the facades beside it into one wide segment: look inside
-                # for compact parts whose residual stands out locally.
-                parts = self._moving_parts(region, flow_res_np, fv_np, min_area, max_area, cfg)
-            else:
-                parts = [region]
-            for part in parts:
-                sel = part & fv_np
-                if sel.sum() < min_area // 2:
-                    continue
-                if (np.median(flow_res_np[sel]) > cfg.segment_flow_residual_px
-                        or np.median(disp_res_np[sel]) > cfg.segment_disparity_residual_px):
-                    candidates.append(part)
+        candidates += self._slow_movers(grow_ok & ~edge & ~covered, flow_res.numpy(), disp_res.numpy(), fv.numpy(),
+                                        min_area, cfg)
         if not candidates:
             return InstanceMap(ids, classes)
 
@@ -275,6 +255,32 @@ class MotionProposals:
                 break
             region = grown
         return region
+
+    def _slow_movers(self, allowed: np.ndarray, flow_res: np.ndarray, disp_res: np.ndarray, flow_valid: np.ndarray,
+                     min_area: int, cfg: ProposalConfig) -> list[np.ndarray]:
+        """Above-ground segments (``allowed``, cut at depth edges) whose median flow or t1
+        disparity residual is above the segment thresholds; a segment too large to be an object
+        is searched for compact parts that stand out (``_moving_parts``)."""
+        h, w = allowed.shape
+        n_seg, seg_labels, seg_stats, _ = cv2.connectedComponentsWithStats(allowed.astype(np.uint8), connectivity=4)
+        max_area = cfg.max_segment_fraction * h * w
+        found = []
+        for label in range(1, n_seg):
+            area = seg_stats[label, cv2.CC_STAT_AREA]
+            if area < min_area:
+                continue
+            region = seg_labels == label
+            # A car far ahead joins the facades beside it into one wide segment: look inside
+            # for compact parts whose residual stands out locally.
+            parts = self._moving_parts(region, flow_res, flow_valid, min_area, max_area, cfg) if area > max_area else [region]
+            for part in parts:
+                sel = part & flow_valid
+                if sel.sum() < min_area // 2:
+                    continue
+                if (np.median(flow_res[sel]) > cfg.segment_flow_residual_px
+                        or np.median(disp_res[sel]) > cfg.segment_disparity_residual_px):
+                    found.append(part)
+        return found
 
     @staticmethod
     def _moving_parts(region: np.ndarray, flow_res: np.ndarray, flow_valid: np.ndarray, min_area: int, max_area: float,
