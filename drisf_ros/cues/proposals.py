@@ -98,19 +98,11 @@ class MotionProposals:
         # The ego motion only seeds the motion test: every other pixel in each direction is plenty.
         sparse = np.full((h, w), -1, np.int64)
         sparse[:: cfg.ego_stride, :: cfg.ego_stride] = 0
-        bg_problem = build_problem(
-            camera=cam,
-            instance_map=torch.as_tensor(np.where(taken, -1, sparse)),
-            instance_ids=[0],
-            disparity0=d0,
-            valid0=v0,
-            disparity1=d1,
-            valid1=v1,
-            flow=flow,
-            flow_valid=fv,
-            grey0=torch.zeros(h, w, dtype=dt),
-            grey1=torch.zeros(h, w, dtype=dt),
-        )
+        # 3D-3D correspondences only (RANSAC needs no brightness): one cue set for both problems.
+        no_grey = torch.zeros(h, w, dtype=dt)
+        cues = dict(camera=cam, disparity0=d0, valid0=v0, disparity1=d1, valid1=v1, flow=flow, flow_valid=fv,
+                    grey0=no_grey, grey1=no_grey)
+        bg_problem = build_problem(instance_map=torch.as_tensor(np.where(taken, -1, sparse)), instance_ids=[0], **cues)
         rs = ransac(bg_problem, bg_problem.rigid_valid, RansacConfig(seed=cfg.seed))
         if not bool(rs.ok[0]):
             return InstanceMap(ids, classes)
@@ -152,19 +144,8 @@ class MotionProposals:
         cand_map = np.zeros((h, w), np.int64)
         for k, region in enumerate(candidates, start=1):
             cand_map[region & (cand_map == 0)] = k
-        cand_problem = build_problem(
-            camera=cam,
-            instance_map=torch.as_tensor(cand_map),
-            instance_ids=list(range(1, len(candidates) + 1)),
-            disparity0=d0,
-            valid0=v0,
-            disparity1=d1,
-            valid1=v1,
-            flow=flow,
-            flow_valid=fv,
-            grey0=torch.zeros(h, w, dtype=dt),
-            grey1=torch.zeros(h, w, dtype=dt),
-        )
+        cand_problem = build_problem(instance_map=torch.as_tensor(cand_map), instance_ids=list(range(1, len(candidates) + 1)),
+                                     **cues)
         crs = ransac(cand_problem, cand_problem.rigid_valid, RansacConfig(seed=cfg.seed + 1))
         for k in range(len(candidates)):
             if not bool(crs.ok[k]):
