@@ -147,12 +147,14 @@ def sample_image(image: torch.Tensor, pixels: torch.Tensor) -> torch.Tensor:
     return out[0, :, 0, :].transpose(0, 1).reshape(*shape, image.shape[1])
 
 
-def _neighbour_spread(image: torch.Tensor) -> torch.Tensor:
-    """(H, W) -> max - min over the 2x2 block whose top-left pixel is each pixel (border replicated)."""
-    padded = F.pad(image[None, None].detach(), (0, 1, 0, 1), mode='replicate')
-    hi = F.max_pool2d(padded, 2, stride=1)
-    lo = -F.max_pool2d(-padded, 2, stride=1)
-    return (hi - lo)[0, 0]
+def _neighbour_spread(image: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
+    """max - min over the 2x2 block of (H, W) ``image`` whose top-left pixel is (rows, cols)
+    (border replicated), at those pixels only: the problem's points are a fraction of the image."""
+    h, w = image.shape
+    img = image.detach()
+    r1, c1 = (rows + 1).clamp(max=h - 1), (cols + 1).clamp(max=w - 1)
+    block = torch.stack([img[rows, cols], img[rows, c1], img[r1, cols], img[r1, c1]])
+    return block.amax(0) - block.amin(0)
 
 
 def inside_image(pixels: torch.Tensor, width: int, height: int) -> torch.Tensor:
@@ -260,9 +262,8 @@ def build_problem(
     d1 = d1_sampled[..., 0]
     # The four bilinear neighbours must all be valid (a partial weight means a hole) and agree
     # within ``d1_edge_px`` (interpolating across a depth edge invents a point between surfaces).
-    spread = _neighbour_spread(d1_clean)
-    qi = (q[:, 1].detach().floor().clamp(0, h - 1).long() * w + q[:, 0].detach().floor().clamp(0, w - 1).long())
-    d1_ok = (d1_sampled[..., 1] > 1 - 1e-6) & q_inside & (d1 > 0) & (spread.reshape(-1)[qi] <= d1_edge_px)
+    spread = _neighbour_spread(d1_clean, q[:, 1].detach().floor().clamp(0, h - 1).long(), q[:, 0].detach().floor().clamp(0, w - 1).long())
+    d1_ok = (d1_sampled[..., 1] > 1 - 1e-6) & q_inside & (d1 > 0) & (spread <= d1_edge_px)
     points1, ok1 = backproject(camera, q[:, 0], q[:, 1], torch.where(d1_ok, d1, torch.ones_like(d1)))
     i0 = src_i0[gather]
 

@@ -73,7 +73,7 @@ class MotionProposals:
         cfg = self.config
         cam = context.camera
         h, w = context.disparity0.shape
-        dt = torch.float64
+        dt = torch.float32
         d0 = torch.as_tensor(context.disparity0, dtype=dt)
         v0 = torch.as_tensor(context.valid0) & torch.isfinite(d0) & (d0 > 0)
         d1 = torch.as_tensor(context.disparity1, dtype=dt)
