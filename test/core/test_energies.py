@@ -147,3 +147,20 @@ def test_photometric_hessian_is_weighted_jtj_on_a_linear_image(kernel):
     assert torch.allclose(ne.gradient[1], 2.0 * jac.T @ res, rtol=1e-9, atol=1e-12)
     assert torch.allclose(ne.energy[1], (res * res).sum(), rtol=1e-12)
     assert float(ne.hessian[0].abs().max()) == 0.0
+
+
+def test_the_t1_disparity_spread_at_points_is_the_2x2_block_range():
+    # build_problem's depth-edge test: max - min of the 2x2 block whose top-left pixel is each
+    # point's, the border replicated; read at the points (what two whole-image max-pools gave).
+    import torch.nn.functional as F
+
+    from drisf_ros.core.problem import _neighbour_spread
+
+    gen = torch.Generator().manual_seed(3)
+    img = torch.rand(37, 53, dtype=torch.float64, generator=gen)
+    padded = F.pad(img[None, None], (0, 1, 0, 1), mode='replicate')
+    pooled = (F.max_pool2d(padded, 2, stride=1) + F.max_pool2d(-padded, 2, stride=1))[0, 0]
+    rows, cols = torch.meshgrid(torch.arange(37), torch.arange(53), indexing='ij')
+    got = _neighbour_spread(img, rows.reshape(-1), cols.reshape(-1)).reshape(37, 53)
+    assert torch.equal(got, pooled)
+    assert float(got[-1, -1]) == 0.0 and float(got[0, 0]) == float(img[:2, :2].max() - img[:2, :2].min())
