@@ -29,6 +29,7 @@ setup(
             'drisf_node = drisf_ros.ros.node:main',
             'drisf_lifecycle_node = drisf_ros.ros.lifecycle:main',
             'drisf-replay = drisf_ros.bag.replay:main',
+            'drisf-fleet = drisf_ros.bag.fleet:main',
             'drisf-eval = drisf_ros.eval.cli:main',
             'drisf-bench = drisf_ros.bench.cli:main',
             'drisf-demo = drisf_ros.eval.demo:main',

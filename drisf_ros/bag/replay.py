@@ -79,6 +79,7 @@ from drisf_ros.cues.base import CueError
 from drisf_ros.bag.base import default_typestore
 from drisf_ros.bag.io import BagError, BagReader, BagReadError, BagTruncatedError, BagWriter, looks_like_bag
 from drisf_ros.bag.summary import ERROR_TOPIC, ReplaySummary, SetRecord, evaluate_ground_truth, camera_trajectory
+from drisf_ros.bag.window import ReplayWindow, WindowedWriter
 from drisf_ros.bag.writer import offered_qos
 from drisf_ros.progress import progress_bar
 from msg_adapters.interfaces import register_drisf_types
@@ -239,6 +240,8 @@ class ReplayOptions:
     # Read one set ahead and compute its cues on a second thread while the current pair solves
     # (SceneFlowPipeline.step's next_frame); the outputs are the same as without.
     overlap: bool = True
+    # Only a part of the input (drisf-fleet's chunks; drisf_ros.bag.window); None: all of it.
+    window: ReplayWindow | None = None
 
 
 def _strip_timings(msg: Any) -> Any:
@@ -361,7 +364,8 @@ def replay(input_path: str | Path, output_path: str | Path, *, pipeline_config: 
         except BagError as err:
             raise ReplayError(str(err)) from err
         try:
-            _run(reader, writer, roles, pipeline, stream_config, options, summary, log)
+            out = WindowedWriter(writer, options.window) if options.window is not None else writer
+            _run(reader, out, roles, pipeline, stream_config, options, summary, log)
         finally:
             writer.close()
             if summary.first_read_at is not None:
@@ -492,6 +496,10 @@ def _run(reader: BagReader, writer: BagWriter, roles: TopicRoles, pipeline: Any,
 
     try:
         for m in reader.messages(wanted):
+            if options.window is not None and options.window.before(m.timestamp):
+                continue
+            if options.window is not None and options.window.after(m.timestamp):
+                break
             if summary.first_read_at is None:
                 summary.first_read_at = time.perf_counter()
             summary.messages_read += 1

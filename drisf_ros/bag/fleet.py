@@ -1,0 +1,317 @@
+"""``drisf-fleet``: replay many bags on a Ray cluster, long ones in chunks, with the replay's own code.
+
+    drisf-fleet BAG_OR_FOLDER... | --manifest FILE  --out DIR [--address ADDR] [--chunk-pairs N] [pipeline options]
+
+Inputs: a bag file (.mcap, .db3, .bag) or a folder with ``metadata.yaml`` is one bag; other
+folders are searched for bags. ``--address`` joins an existing Ray cluster (``auto``, or
+``HOST:PORT``); by default a local one is started with this machine's cores (``--num-cpus``),
+without the dashboard, bound to 127.0.0.1; usage statistics are off (``RAY_USAGE_STATS_ENABLED=0``).
+On a cluster, every node needs drisf_ros installed and ``DIR`` (and the inputs) on a shared
+filesystem: the workers write the bags themselves, only summaries travel through Ray.
+
+Output: ``DIR/<bag path relative to the bags' common root>/`` holds the merged output in
+``drisf-replay --out`` form, or ``error.json`` (input, reason) for a bag that failed;
+``DIR/summary.json`` and ``DIR/report.md``; ``DIR/.fleet/`` the state a rerun resumes from (the
+chunk outputs while a bag is in work, and each finished bag's record and full replay summary).
+
+A bag with more than ``--chunk-pairs`` pairs is split (drisf_ros.bag.fleet_plan); each chunk is
+a Ray task (retried where its worker dies, ``--max-retries``) that runs drisf_ros.bag.replay over
+its window; the merge (drisf_ros.bag.fleet_merge) recomposes the odometry into one trajectory.
+A rerun skips a bag whose output is complete and verified (it opens, its message counts are those
+recorded) for the same fingerprint: input (path, sizes, mtimes), configuration, package version
+and weights (sha256 of the checkpoints the options may load); the summary says what was skipped
+and why, and why the others were redone.
+
+Exit status: 0 every bag replayed without error records; 2 some bags failed or have error
+records; 1 bad arguments or the cluster could not be used.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from drisf_ros import options as pipeline_options
+from drisf_ros.bag import fleet_plan as plan
+from drisf_ros.bag.fleet_plan import BagJob, FleetError
+from drisf_ros.bag.fleet_report import bag_entry, write_outputs
+from drisf_ros.progress import progress_bar
+
+__all__ = ['main', 'run']
+
+DEFAULT_CHUNK_PAIRS = 300
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog='drisf-fleet', description=__doc__.split('\n\n')[0].replace('``', ''),
+                                 formatter_class=argparse.RawDescriptionHelpFormatter,
+                                 epilog='Exit status 0 all bags clean, 2 some bags failed or have error records, 1 could not run.')
+    ap.add_argument('inputs', type=Path, nargs='*', help='bags (rosbag2 folder, .mcap, .db3, .bag) or folders to search')
+    ap.add_argument('--manifest', type=Path, action='append', default=[], help='a file with one bag path per line')
+    ap.add_argument('--out', '-o', type=Path, required=True, help='output folder')
+    ap.add_argument('--address', default=None, help='an existing Ray cluster (auto, or HOST:PORT); default: a local one')
+    ap.add_argument('--num-cpus', type=int, default=None, help='CPUs of the local cluster (default: this machine\'s cores)')
+    ap.add_argument('--cpus-per-task', type=int, default=1, help='CPUs per chunk (torch threads: one fewer, at least 1)')
+    ap.add_argument('--gpus-per-task', type=float, default=None, help='GPUs per chunk (default: 1 where the cluster has GPUs)')
+    ap.add_argument('--chunk-pairs', type=int, default=DEFAULT_CHUNK_PAIRS, help=f'pairs per chunk (default {DEFAULT_CHUNK_PAIRS})')
+    ap.add_argument('--max-retries', type=int, default=3, help='retries of a task whose worker died (default 3)')
+    ap.add_argument('--topic-map', action='append', default=[], metavar='ROLE=TOPIC[,ROLE=TOPIC...]',
+                    help='name input topics, as drisf-replay')
+    ap.add_argument('--max-gap', type=float, default=1.0, help='largest stamp gap (s) between input sets, as drisf-replay')
+    ap.add_argument('--no-points', action='store_true', help='do not write /drisf/points')
+    ap.add_argument('--no-colour', action='store_true', help='do not write the rgb8 pictures')
+    ap.add_argument('--no-overlap', dest='overlap', action='store_false', help='one set at a time in each chunk')
+    ap.add_argument('--progress', dest='progress', action='store_true', default=None, help='progress bar even without a terminal')
+    ap.add_argument('--no-progress', dest='progress', action='store_false', help='no progress bar')
+    ap.add_argument('--quiet', '-q', action='store_true', help='print only errors')
+    g = ap.add_argument_group('pipeline (drisf_ros.options: the node parameters as --flags)')
+    pipeline_options.add_arguments(g)
+    return ap
+
+
+def _settings(args: argparse.Namespace) -> dict[str, Any]:
+    """Everything about the configuration that changes an output (the fingerprint's 'configuration')."""
+    from drisf_ros.bag.replay import ReplayError, _parse_topic_map
+
+    if args.chunk_pairs < 1 or args.cpus_per_task < 1 or args.max_retries < 0:
+        msg = '--chunk-pairs and --cpus-per-task must be >= 1, --max-retries >= 0'
+        raise FleetError(msg)
+    try:
+        values = pipeline_options.resolve(pipeline_options.given_values(args))
+        topic_map = _parse_topic_map(args.topic_map)
+    except (ValueError, ReplayError) as err:
+        raise FleetError(str(err)) from err
+    return {
+        'options': values,
+        'replay': {'topic_map': topic_map, 'with_points': not args.no_points, 'with_colour': not args.no_colour,
+                   'overlap': args.overlap},
+        'stream': {'max_gap': args.max_gap},
+        'chunk_pairs': args.chunk_pairs,
+    }
+
+
+class _Run:
+    """One drisf-fleet run: the jobs, what Ray is doing for them, and what came back."""
+
+    def __init__(self, args: argparse.Namespace, settings: dict[str, Any], jobs: list[BagJob]) -> None:
+        self.args, self.settings, self.jobs = args, settings, jobs
+        self.common = {'configuration': settings, 'version': plan.package_version(),
+                       'weights': plan.weights_fingerprint(settings['options'])}
+        self.entries: dict[str, dict[str, Any]] = {}  # rel -> the summary's entry for the bag
+        self.chunk_results: dict[str, dict[int, dict[str, Any]]] = {}
+        self.chunks: dict[str, list[plan.Chunk]] = {}
+        self.plans: dict[str, dict[str, Any]] = {}
+        self.pending: dict[Any, tuple[str, str, int]] = {}  # ObjectRef -> (kind, rel, chunk index)
+        self.workers: dict[str, dict[str, float]] = {}
+        self.wall_s = 0.0
+
+    def parts(self, job: BagJob) -> dict[str, Any]:
+        return {'input': plan.input_identity(job.input), **self.common}
+
+    # ------------------------------------------------------------ resume
+
+    def resumable(self, job: BagJob) -> tuple[bool, str]:
+        """Whether the bag's output is complete and verified for this fingerprint; why (not)."""
+        record = job.state / 'done.json'
+        if not record.is_file():
+            return False, 'no finished output'
+        done = json.loads(record.read_text())
+        parts = self.parts(job)
+        if done.get('fingerprint') != plan.fingerprint(parts):
+            changed = [k for k in parts if plan.fingerprint({k: parts[k]}) != plan.fingerprint({k: done['parts'].get(k)})]
+            detail = _changed_options(done['parts'], parts) if changed == ['configuration'] else ''
+            return False, f'{", ".join(changed) or "fingerprint"} changed{detail}: redone'
+        if not _verified(job.output, done['entry'].get('written', {})):
+            return False, 'the output is missing or incomplete: redone'
+        return True, 'complete and verified for the same input, configuration, package version and weights'
+
+    # ------------------------------------------------------------ Ray
+
+    def submit(self, ray: Any, tasks: dict[str, Any]) -> None:
+        todo = []
+        for job in self.jobs:
+            ok, why = self.resumable(job)
+            if ok:
+                entry = json.loads((job.state / 'done.json').read_text())['entry']
+                self.entries[job.rel] = {**entry, 'skipped': why}
+            else:
+                todo.append((job, why))
+        for job, why in todo:
+            self.entries[job.rel] = {'input': str(job.input), 'output': str(job.output), 'redone': why}
+            ref = tasks['plan'].remote(str(job.input), self.settings['replay']['topic_map'])
+            self.pending[ref] = ('plan', job.rel, -1)
+
+    def wait(self, ray: Any, tasks: dict[str, Any]) -> None:
+        by_rel = {j.rel: j for j in self.jobs}
+        bar = progress_bar(0, 'fleet', enabled=False if self.args.quiet else self.args.progress)
+        try:
+            while self.pending:
+                ready, _ = ray.wait(list(self.pending), num_returns=1)
+                kind, rel, index = self.pending.pop(ready[0])
+                try:
+                    result = ray.get(ready[0])
+                except Exception as err:  # noqa: BLE001 - a task error (or retries spent) fails its bag, not the run
+                    self.fail(by_rel[rel], f'{kind} task failed: {type(err).__name__}: {_first_line(err)}')
+                    continue
+                job = by_rel[rel]
+                if kind == 'plan':
+                    self.planned(job, result, ray, tasks, bar)
+                elif kind == 'chunk':
+                    self.chunk_done(job, index, result, tasks, bar)
+                else:
+                    self.entries[rel] = {**self.entries[rel], **result}
+        finally:
+            bar.close()
+
+    def planned(self, job: BagJob, result: dict[str, Any], ray: Any, tasks: dict[str, Any], bar: Any) -> None:
+        if 'error' in result:
+            self.fail(job, result['error'])
+            return
+        self.plans[job.rel] = result
+        chunks = plan.chunks_of(result['log_times'], result['stamps'], self.settings['chunk_pairs'])
+        self.chunks[job.rel], self.chunk_results[job.rel] = chunks, {}
+        bar.total = (bar.total or 0) + max(0, len(result['log_times']) - 1)
+        bar.refresh()
+        if job.output.exists():
+            shutil.rmtree(job.output)  # an old output or error record: this run replaces it
+        for c in chunks:
+            spec = self.chunk_spec(job, c, external=result['topics'].get('instances') is not None)
+            Path(spec['attempts']).unlink(missing_ok=True)
+            self.pending[tasks['chunk'].remote(spec)] = ('chunk', job.rel, c.index)
+
+    def chunk_spec(self, job: BagJob, c: plan.Chunk, *, external: bool) -> dict[str, Any]:
+        s = self.settings
+        return {'input': str(job.input), 'output': str(job.state / f'chunk-{c.index:04d}'),
+                'attempts': str(job.state / f'chunk-{c.index:04d}.attempts'),
+                'window': c.to_json()['window'], 'values': s['options'], 'replay': s['replay'], 'stream': s['stream'],
+                'external_instances': external, 'torch_threads': max(1, self.args.cpus_per_task - 1)}
+
+    def chunk_done(self, job: BagJob, index: int, result: dict[str, Any], tasks: dict[str, Any], bar: Any) -> None:
+        if 'error' in result:
+            self.fail(job, f'chunk {index}: {result["error"]}')
+            return
+        w = self.workers.setdefault(result['worker'], {'pairs': 0, 'busy_s': 0.0, 'chunks': 0})
+        w['pairs'] += result['pairs']
+        w['busy_s'] += result['task_s']
+        w['chunks'] += 1
+        bar.update(result['pairs'])
+        results = self.chunk_results.get(job.rel)
+        if results is None:
+            return  # the bag failed already
+        results[index] = result
+        if len(results) == len(self.chunks[job.rel]):
+            chunks = [c.to_json() for c in self.chunks[job.rel]]
+            spec = {'input': str(job.input), 'output': str(job.output), 'state': str(job.state), 'chunks': chunks,
+                    'results': [results[c.index] for c in self.chunks[job.rel]], 'plan': self.plans[job.rel],
+                    'parts': self.parts(job)}
+            self.pending[tasks['merge'].remote(spec)] = ('merge', job.rel, -1)
+
+    def fail(self, job: BagJob, reason: str) -> None:
+        self.chunk_results.pop(job.rel, None)
+        if job.output.exists():
+            shutil.rmtree(job.output)
+        job.output.mkdir(parents=True)
+        (job.output / 'error.json').write_text(json.dumps({'input': str(job.input), 'reason': reason}, indent=1) + '\n')
+        (job.state / 'done.json').unlink(missing_ok=True)
+        self.entries[job.rel] = {**self.entries.get(job.rel, {}), **bag_entry(str(job.input), str(job.output), reason=reason,
+                                                                           plan=self.plans.get(job.rel))}
+
+
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip().splitlines()
+    return (text[-1] if text else '')[:300]
+
+
+def _changed_options(old: dict[str, Any], new: dict[str, Any]) -> str:
+    a, b = old.get('configuration', {}).get('options', {}), new['configuration']['options']
+    diff = [f'{k} {a.get(k)!r} -> {b[k]!r}' for k in sorted(b) if a.get(k) != b[k]]
+    return f' ({"; ".join(diff)})' if diff else ''
+
+
+def _verified(output: Path, written: dict[str, int]) -> bool:
+    from drisf_ros.bag.io import BagError, open_bag
+
+    if not (output / 'metadata.yaml').is_file() or not written:
+        return False
+    try:
+        with open_bag(output) as bag:
+            return bag.recovered is None and {k: v for k, v in bag.counts.items() if v} == written
+    except BagError:
+        return False
+
+
+def _start_ray(args: argparse.Namespace) -> Any:
+    os.environ['RAY_USAGE_STATS_ENABLED'] = '0'
+    import ray
+
+    try:
+        if args.address:
+            ray.init(address=args.address, include_dashboard=False, log_to_driver=not args.quiet)
+        else:
+            ray.init(num_cpus=args.num_cpus or os.cpu_count(), include_dashboard=False, _node_ip_address='127.0.0.1',
+                     log_to_driver=not args.quiet)
+    except Exception as err:  # noqa: BLE001 - ConnectionError, RuntimeError, ValueError of ray.init
+        msg = f'cannot start or reach the Ray cluster{f" at {args.address}" if args.address else ""}: {err}'
+        raise FleetError(msg) from err
+    return ray
+
+
+def _tasks(ray: Any, args: argparse.Namespace) -> dict[str, Any]:
+    from drisf_ros.bag import fleet_task
+
+    gpus = args.gpus_per_task
+    if gpus is None:
+        gpus = 1.0 if ray.cluster_resources().get('GPU', 0) > 0 else 0.0
+    return {
+        'plan': ray.remote(num_cpus=1, max_retries=args.max_retries)(fleet_task.plan_task),
+        'chunk': ray.remote(num_cpus=args.cpus_per_task, num_gpus=gpus, max_retries=args.max_retries)(fleet_task.run_chunk),
+        'merge': ray.remote(num_cpus=1, max_retries=args.max_retries)(fleet_task.merge_task),
+    }
+
+
+def run(args: argparse.Namespace) -> int:
+    settings = _settings(args)
+    inputs = list(args.inputs)
+    for manifest in args.manifest:
+        inputs += plan.read_manifest(manifest)
+    if not inputs:
+        msg = 'no inputs: give bags or folders, or --manifest FILE'
+        raise FleetError(msg)
+    jobs = plan.jobs_for(plan.find_bags(inputs), args.out.resolve())
+    r = _Run(args, settings, jobs)
+    start = time.perf_counter()
+    if all(r.resumable(j)[0] for j in jobs):
+        r.submit(None, {})  # nothing to do: no cluster needed
+    else:
+        ray = _start_ray(args)
+        try:
+            tasks = _tasks(ray, args)
+            r.submit(ray, tasks)
+            r.wait(ray, tasks)
+        finally:
+            ray.shutdown()
+    r.wall_s = time.perf_counter() - start
+    entries = [r.entries[j.rel] for j in jobs]
+    report = write_outputs(args.out, entries, workers=r.workers, wall_s=r.wall_s, common=r.common)
+    if not args.quiet:
+        print(report)
+    return 0 if all(e['status'] == 'ok' for e in entries) else 2
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        return run(args)
+    except FleetError as err:
+        print(f'drisf-fleet: error: {err}', file=sys.stderr)
+        return 1
+
+
+if __name__ == '__main__':
+    sys.exit(main())
