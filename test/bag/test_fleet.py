@@ -1,0 +1,262 @@
+"""drisf-fleet: chunks, the odometry re-composed across joins, a local Ray cluster of 2 workers over
+three small bags (one in 3 chunks, one corrupt) against the serial replay; a killed worker;
+resuming; a changed option."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from bags.tools import StereoBagWriter
+from drisf_ros.bag import fleet
+from drisf_ros.bag.fleet_merge import Recomposer
+from drisf_ros.bag.fleet_plan import chunk_ranges, chunks_of, find_bags, jobs_for
+from drisf_ros.bag.io import open_bag
+from drisf_ros.bag.replay import ReplayOptions, replay
+from drisf_ros.core.odometry import OPTICAL_TO_BODY, OdometryIntegrator
+from drisf_ros.core.solver import SolverConfig
+from drisf_ros.core.gauss_newton import GaussNewtonConfig
+from drisf_ros.pipeline import PipelineConfig
+from msg_adapters.motion import read_odometry
+from test_replay import _read  # every message of a bag: {topic: [(log time, bytes)]}
+
+# The fastest settings (as test_replay's): SGBM, no instances, 5 Gauss-Newton steps.
+FAST = ['--stereo', 'sgbm', '--device', 'cpu', '--instances', 'none', '--gn-iterations', '5']
+SERIAL = PipelineConfig(stereo='sgbm', device='cpu', instances='none', solver=SolverConfig(gauss_newton=GaussNewtonConfig(max_iterations=5)))
+# Topics a merge rewrites (the odometry re-composed across the joins): compared to 1 mm / 0.01 deg.
+RECOMPOSED = ('/drisf/odom', '/tf')
+
+
+# ---------------------------------------------------------------- plan and odometry, no Ray
+
+
+def test_chunks_start_one_set_earlier_and_split_half_way():
+    assert chunk_ranges(10, 3) == [(1, 4), (4, 7), (7, 10)]
+    assert chunk_ranges(10, 9) == [(1, 10)]
+    times = [100 * k for k in range(10)]
+    stamps = [100 * k + 7 for k in range(10)]
+    chunks = chunks_of(times, stamps, 3)
+    assert [(c.first_pair, c.stop_pair) for c in chunks] == [(1, 4), (4, 7), (7, 10)]
+    first, second, last = (c.window for c in chunks)
+    assert (first.read_from_ns, first.write_from_ns) == (None, None) and first.read_until_ns == 351
+    # The second chunk reads set 3 (its overlap set, t0 of pair 4), writes from set 4 on, ends after set 6.
+    assert (second.read_from_ns, second.write_from_ns, second.read_until_ns) == (251, 358, 651)
+    assert second.before(250) and not second.before(300) and not second.writes(307) and second.writes(407)
+    assert second.after(651) and not second.after(600)
+    assert last.read_until_ns is None
+    # Stamps that do not increase: no bounds, one chunk for the whole bag.
+    assert len(chunks_of(times, [0] * 10, 3)) == 1
+
+
+def test_bags_are_found_in_folders_and_keep_their_path_under_the_common_root(tmp_path):
+    (tmp_path / 'a' / 'one').mkdir(parents=True)
+    (tmp_path / 'a' / 'one' / 'metadata.yaml').write_text('x')
+    (tmp_path / 'a' / 'one' / 'one.mcap').write_text('x')
+    (tmp_path / 'b').mkdir()
+    (tmp_path / 'b' / 'two.bag').write_text('x')
+    (tmp_path / 'b' / 'notes.txt').write_text('x')
+    bags = find_bags([tmp_path])
+    assert bags == [(tmp_path / 'a' / 'one').resolve(), (tmp_path / 'b' / 'two.bag').resolve()]
+    assert [j.rel for j in jobs_for(bags, tmp_path / 'out')] == ['a/one', 'b/two.bag']
+    with pytest.raises(fleet.FleetError, match='does not exist'):
+        find_bags([tmp_path / 'nope'])
+
+
+def _random_motion(rng: np.random.Generator) -> np.ndarray:
+    q = rng.normal(size=4) * np.array([0.02, 0.02, 0.02, 0]) + np.array([0, 0, 0, 1.0])
+    from msg_adapters.rotation import quaternion_to_matrix
+
+    m = np.eye(4)
+    m[:3, :3] = quaternion_to_matrix(q / np.linalg.norm(q))
+    m[:3, 3] = rng.normal(size=3) * 0.1 + np.array([0, 0, 1.0])
+    return m
+
+
+def test_recomposed_odometry_equals_one_integration_gaps_included():
+    """Two integrators from the identity (one per chunk), re-composed, give the one integration's
+    poses and covariances, also where gaps (inflated covariance) fall before and after a join."""
+    rng = np.random.default_rng(5)
+    steps = [(_random_motion(rng), np.diag(rng.uniform(1e-6, 1e-4, 6))) for _ in range(8)]
+    gaps_after = {2, 4, 5}  # a gap after steps 2 (chunk 0), 4 (the last of chunk 0) and 5 (chunk 1)
+
+    def integrate(part: list[int]) -> tuple[list, int]:
+        odo, out = OdometryIntegrator(OPTICAL_TO_BODY), []
+        for k in part:
+            e, c = steps[k]
+            state = odo.update(SimpleNamespace(ok=True, motion=e, covariance=c), 0.1, k)
+            out.append((state.pose, state.pose_covariance, odo.gaps))
+            if k in gaps_after:
+                odo.mark_gap()
+        return out, odo.gaps
+
+    serial, _ = integrate(list(range(8)))
+    rec = Recomposer()
+    merged = []
+    for part in (list(range(5)), list(range(5, 8))):
+        states, gaps = integrate(part)
+        for k, (pose, cov, g) in zip(part, states):
+            rec.status_gaps[k] = g
+            merged.append(rec.pose(pose, cov, k))
+        rec.end_chunk(gaps)
+    for (p, c, _), (mp, mc) in zip(serial, merged):
+        np.testing.assert_allclose(mp, p, atol=1e-9)
+        np.testing.assert_allclose(mc, c, rtol=1e-9, atol=1e-9)
+
+
+# ---------------------------------------------------------------- on a local Ray cluster
+
+
+def _write_bag(path: Path, n: int, seed: int) -> Path:
+    from drisf_ros.synthetic import make_sequence
+
+    seq = make_sequence(n, width=128, height=48, seed=seed, n_cars=1, n_parked=0, ego_speed=4.0)
+    with StereoBagWriter(path) as w:
+        for k, f in enumerate(seq.frames):
+            w.write_set(int(round(f.stamp * 1e9)), f.left, f.right, seq.camera, gt_pose=seq.poses[k])
+    return path
+
+
+def _odometry(path: Path) -> list:
+    with open_bag(path) as bag:
+        return [read_odometry(bag.deserialize(m)) for m in bag.messages(['/drisf/odom'])]
+
+
+@pytest.fixture(scope='module')
+def inputs(tmp_path_factory):
+    root = tmp_path_factory.mktemp('fleet')
+    bags = root / 'bags'
+    _write_bag(bags / 'drive' / 'long', 10, 3)  # 9 pairs: 3 chunks of 3
+    _write_bag(bags / 'short', 3, 4)
+    (bags / 'drive' / 'bad.mcap').write_bytes(b'\x89MCAP0\r\n' + bytes(range(256)) * 8)  # the magic, then garbage
+    serial = {}
+    for name in ('drive/long', 'short'):
+        replay(bags / name, root / 'serial' / name, pipeline_config=SERIAL, options=ReplayOptions(progress=False), log=lambda _: None)
+        serial[name] = root / 'serial' / name
+    return SimpleNamespace(root=root, bags=bags, serial=serial)
+
+
+def _fleet(out: Path, *inputs: Path, extra: tuple[str, ...] = ()) -> int:
+    return fleet.main([*map(str, inputs), '--out', str(out), '--num-cpus', '2', '--chunk-pairs', '3', '--no-progress', '-q',
+                       *FAST, *extra])
+
+
+def _assert_same_as_serial(got: Path, serial: Path) -> None:
+    a, b = _read(got), _read(serial)
+    assert sorted(a) == sorted(b)
+    for topic in b:
+        assert [t for t, _ in a[topic]] == [t for t, _ in b[topic]], topic  # same stamps, same order
+        if topic not in RECOMPOSED:
+            assert a[topic] == b[topic], topic  # byte for byte
+    odo_a, odo_b = _odometry(got), _odometry(serial)
+    assert len(odo_a) == len(odo_b) == 9
+    for x, y in zip(odo_a, odo_b):
+        assert x.stamp_ns == y.stamp_ns
+        assert np.abs(x.pose[:3, 3] - y.pose[:3, 3]).max() < 1e-3  # 1 mm
+        cos = (np.trace(x.pose[:3, :3].T @ y.pose[:3, :3]) - 1) / 2
+        assert np.degrees(np.arccos(min(1.0, cos))) < 0.01
+        np.testing.assert_allclose(x.pose_covariance, y.pose_covariance, rtol=1e-6, atol=1e-12)
+        np.testing.assert_array_equal(x.twist, y.twist)
+        np.testing.assert_array_equal(x.twist_covariance, y.twist_covariance)
+
+
+@pytest.fixture(scope='module')
+def first_run(inputs):
+    out = inputs.root / 'out'
+    rc = _fleet(out, inputs.bags)
+    return SimpleNamespace(rc=rc, out=out, summary=json.loads((out / 'summary.json').read_text()))
+
+
+def test_three_bags_one_chunked_one_corrupt_give_the_serial_outputs_and_error_json(inputs, first_run):
+    out, s = first_run.out, first_run.summary
+    assert first_run.rc == 2  # the corrupt bag
+    by_input = {Path(e['input']).name: e for e in s['entries']}
+    long, short, bad = by_input['long'], by_input['short'], by_input['bad.mcap']
+    assert [c['pairs'] for c in long['chunks']] == [[1, 4], [4, 7], [7, 10]]  # the summary lists the chunk ranges
+    assert len({c['worker'] for c in long['chunks'] + short['chunks']}) == 2  # both workers took chunks
+    _assert_same_as_serial(out / 'drive' / 'long', inputs.serial['drive/long'])
+    assert _read(out / 'short') == _read(inputs.serial['short'])  # one chunk: the serial replay itself
+    error = json.loads((out / 'drive' / 'bad.mcap' / 'error.json').read_text())
+    assert error['input'] == str((inputs.bags / 'drive' / 'bad.mcap').resolve()) and 'bad.mcap' in error['reason']
+    assert bad['status'] == 'failed' and not (out / 'drive' / 'bad.mcap' / 'metadata.yaml').exists()
+    # The counts add up: per bag and in total.
+    assert (long['status'], long['sets_in'], long['pairs_in'], long['pairs'], long['error_records']) == ('ok', 10, 9, 9, 0)
+    assert (short['sets_in'], short['pairs'], bad['pairs'], bad['error_records']) == (3, 2, 0, 1)
+    assert all(e['unaccounted'] == 0 for e in s['entries'])
+    for key in ('sets_in', 'pairs_in', 'pairs', 'error_records'):
+        assert s['totals'][key] == sum(e[key] for e in s['entries']), key
+    assert (s['bags'], s['ok'], s['failed'], s['pairs_this_run']) == (3, 2, 1, 11)
+    assert sum(w['pairs'] for w in s['workers'].values()) == 11 and all(w['pairs_per_s'] > 0 for w in s['workers'].values())
+    assert long['drift'] is not None and long['drift']['frames'] == 10.0  # the ground-truth poses of every set
+    report = (out / 'report.md').read_text()
+    assert 'bad.mcap' in report and '11 pairs' in report
+    assert not list((out / '.fleet').rglob('chunk-*'))  # merged chunks removed
+
+
+def _kill_first_attempt(state: Path, killed: list[int], stop: threading.Event) -> None:
+    """Kill (SIGKILL) the worker of the first chunk that starts writing its output bag."""
+    while not stop.is_set():
+        for attempts in sorted(state.glob('chunk-*.attempts')):
+            chunk = attempts.with_suffix('')
+            lines = attempts.read_text().splitlines()
+            if len(lines) == 1 and not (chunk / "metadata.yaml").exists() and any(chunk.glob('*.mcap')):
+                pid = int(lines[0].rsplit(':', 1)[1])
+                os.kill(pid, signal.SIGKILL)
+                killed.append(pid)
+                return
+        time.sleep(0.005)
+
+
+def test_a_killed_worker_is_retried_a_rerun_does_no_work_a_changed_option_redoes(inputs, first_run, monkeypatch):
+    out = inputs.root / 'killed'
+    bags = [inputs.bags / 'drive' / 'long', inputs.bags / 'short']
+    killed: list[int] = []
+    stop = threading.Event()
+    watcher = threading.Thread(target=_kill_first_attempt, args=(out / '.fleet' / 'drive' / 'long', killed, stop), daemon=True)
+    watcher.start()
+    try:
+        assert _fleet(out, *bags) == 0
+    finally:
+        stop.set()
+        watcher.join()
+    assert len(killed) == 1, 'no chunk was caught mid-way'
+    s = json.loads((out / 'summary.json').read_text())
+    long = next(e for e in s['entries'] if e['input'].endswith('long'))
+    assert sorted(c['attempt'] for c in long['chunks']) == [1, 1, 2]  # the killed chunk ran again
+    assert all(str(killed[0]) != c['worker'].rsplit(':', 1)[1] for c in long['chunks'])
+    assert _read(out / 'drive' / 'long') == _read(first_run.out / 'drive' / 'long')  # identical outputs
+    # A second run over the same outputs: nothing to do, not even a cluster.
+    stamp = (out / 'drive' / 'long' / 'metadata.yaml').stat().st_mtime_ns
+
+    def no_cluster(_):
+        raise AssertionError('a run with nothing to do started Ray')
+
+    monkeypatch.setattr(fleet, '_start_ray', no_cluster)
+    assert _fleet(out, *bags) == 0
+    s = json.loads((out / 'summary.json').read_text())
+    assert s['skipped'] == 2 and s['pairs_this_run'] == 0 and s['totals']['pairs'] == 11
+    assert all('same input, configuration, package version and weights' in e['skipped'] for e in s['entries'])
+    assert (out / 'drive' / 'long' / 'metadata.yaml').stat().st_mtime_ns == stamp
+    monkeypatch.undo()
+    # A changed option redoes both, and says why.
+    assert _fleet(out, *bags, extra=('--gn-iterations', '6')) == 0
+    s = json.loads((out / 'summary.json').read_text())
+    assert s['skipped'] == 0 and s['pairs_this_run'] == 11
+    assert all('solver.max_iterations 5 -> 6' in e['redone'] for e in s['entries'])
+    assert (out / 'drive' / 'long' / 'metadata.yaml').stat().st_mtime_ns != stamp
+
+
+def test_usage_errors_exit_1(tmp_path, capsys):
+    assert fleet.main([str(tmp_path / 'missing'), '--out', str(tmp_path / 'o')]) == 1
+    assert 'does not exist' in capsys.readouterr().err
+    assert fleet.main(['--out', str(tmp_path / 'o')]) == 1
+    assert fleet.main([str(tmp_path), '--out', str(tmp_path / 'o'), '--chunk-pairs', '0']) == 1
+    assert fleet.main([str(tmp_path), '--out', str(tmp_path / 'o'), '--solver-max-iterations', '0']) == 1
+    assert 'solver.max_iterations' in capsys.readouterr().err
