@@ -156,12 +156,14 @@ def merge_task(spec: dict[str, Any]) -> dict[str, Any]:
     from drisf_ros.bag.fleet_report import bag_entry
     from drisf_ros.bag.replay import TopicRoles
 
+    start = time.perf_counter()
     state = Path(spec['state'])
     results = spec['results']
     paths = [(state / f'chunk-{c["index"]:04d}', int(r['counters'].get('odometry_gaps', 0))) for c, r in zip(spec['chunks'], results)]
     merged = merge_chunks(paths, Path(spec['output']), prefix=spec.get('prefix', '/drisf'))
     summary = bag_summary(spec['input'], spec['output'], TopicRoles(**spec['plan']['topics']), results, merged)
     entry = bag_entry(spec['input'], spec['output'], summary, plan=spec['plan'], chunks=spec['chunks'], results=results)
+    entry['merge_s'] = time.perf_counter() - start
     (state / 'summary.json').write_text(json.dumps(summary.to_json(), indent=1) + '\n')
     done = {'fingerprint': fingerprint(spec['parts']), 'parts': spec['parts'], 'entry': entry}
     (state / 'done.json').write_text(json.dumps(done, indent=1, default=str) + '\n')

@@ -260,3 +260,15 @@ def test_usage_errors_exit_1(tmp_path, capsys):
     assert fleet.main([str(tmp_path), '--out', str(tmp_path / 'o'), '--chunk-pairs', '0']) == 1
     assert fleet.main([str(tmp_path), '--out', str(tmp_path / 'o'), '--solver-max-iterations', '0']) == 1
     assert 'solver.max_iterations' in capsys.readouterr().err
+
+
+def test_a_worker_builds_its_pipeline_once_per_configuration():
+    """The weights are loaded once per worker process: later chunks with the same options reuse it."""
+    from drisf_ros import options
+    from drisf_ros.bag import fleet_task
+
+    values = options.resolve({'stereo': 'sgbm', 'device': 'cpu', 'instances': 'none'})
+    first = fleet_task.pipeline_for(values, external_instances=False, torch_threads=1)
+    assert fleet_task.pipeline_for(values, external_instances=False, torch_threads=1) is first
+    masks = fleet_task.pipeline_for({**values, 'instances': 'proposals'}, external_instances=True, torch_threads=1)
+    assert masks is not first and masks.providers['instances'] == 'external'  # a bag with masks, as the replay does
