@@ -18,12 +18,14 @@ A bag with more than ``--chunk-pairs`` pairs is split (drisf_ros.bag.fleet_plan)
 a Ray task (retried where its worker dies, ``--max-retries``) that runs drisf_ros.bag.replay over
 its window; the merge (drisf_ros.bag.fleet_merge) recomposes the odometry into one trajectory.
 A rerun skips a bag whose output is complete and verified (it opens, its message counts are those
-recorded) for the same fingerprint: input (path, sizes, mtimes), configuration, package version
-and weights (sha256 of the checkpoints the options may load); the summary says what was skipped
-and why, and why the others were redone.
+recorded), and after an interrupted run each finished chunk, for the same fingerprint: input
+(path, sizes, mtimes), configuration, package version (with the git commit of a checkout;
+uncommitted edits are not seen) and weights (sha256 of the checkpoints the options may load);
+the summary says what was skipped and why, and why the others were redone.
 
 Exit status: 0 every bag replayed without error records; 2 some bags failed or have error
-records; 1 bad arguments or the cluster could not be used.
+records; 1 bad arguments or the cluster could not be used; 130 interrupted (Ctrl-C: the chunks
+and bags finished so far are kept, the same command resumes).
 """
 
 from __future__ import annotations
@@ -157,7 +159,8 @@ class _Run:
                 try:
                     result = ray.get(ready[0])
                 except Exception as err:  # noqa: BLE001 - a task error (or retries spent) fails its bag, not the run
-                    self.fail(by_rel[rel], f'{kind} task failed: {type(err).__name__}: {_first_line(err)}')
+                    self.fail(by_rel[rel], f'{kind} task failed: {type(err).__name__}: {_first_line(err)}',
+                              kind=f'{kind} task failed ({type(err).__name__})')
                     continue
                 job = by_rel[rel]
                 if kind == 'plan':
@@ -171,7 +174,7 @@ class _Run:
 
     def planned(self, job: BagJob, result: dict[str, Any], ray: Any, tasks: dict[str, Any], bar: Any) -> None:
         if 'error' in result:
-            self.fail(job, result['error'])
+            self.fail(job, result['error'], kind='cannot be replayed')
             return
         self.plans[job.rel] = result
         chunks = plan.chunks_of(result['log_times'], result['stamps'], self.settings['chunk_pairs'])
@@ -181,9 +184,28 @@ class _Run:
         if job.output.exists():
             shutil.rmtree(job.output)  # an old output or error record: this run replaces it
         for c in chunks:
+            stored = self.stored_chunk(job, c)
+            if stored is not None:
+                self.chunk_results[job.rel][c.index] = {**stored, 'reused': True}
+                bar.update(stored['pairs'])
+                continue
             spec = self.chunk_spec(job, c, external=result['topics'].get('instances') is not None)
             Path(spec['attempts']).unlink(missing_ok=True)
             self.pending[tasks['chunk'].remote(spec)] = ('chunk', job.rel, c.index)
+        self.maybe_merge(job, tasks)
+
+    def chunk_print(self, job: BagJob, c: plan.Chunk) -> str:
+        return plan.fingerprint({**self.parts(job), 'chunk': c.to_json()})
+
+    def stored_chunk(self, job: BagJob, c: plan.Chunk) -> dict[str, Any] | None:
+        """The result of a chunk an interrupted run finished, when complete and verified for this fingerprint."""
+        record = job.state / f'chunk-{c.index:04d}.json'
+        if not record.is_file():
+            return None
+        stored = json.loads(record.read_text())
+        if stored.get('fingerprint') != self.chunk_print(job, c):
+            return None
+        return stored['result'] if _verified(job.state / f'chunk-{c.index:04d}', stored['result']['written']) else None
 
     def chunk_spec(self, job: BagJob, c: plan.Chunk, *, external: bool) -> dict[str, Any]:
         s = self.settings
@@ -194,7 +216,7 @@ class _Run:
 
     def chunk_done(self, job: BagJob, index: int, result: dict[str, Any], tasks: dict[str, Any], bar: Any) -> None:
         if 'error' in result:
-            self.fail(job, f'chunk {index}: {result["error"]}')
+            self.fail(job, f'chunk {index}: {result["error"]}', kind='chunk replay refused')
             return
         w = self.workers.setdefault(result['worker'], {'pairs': 0, 'busy_s': 0.0, 'chunks': 0})
         w['pairs'] += result['pairs']
@@ -205,22 +227,32 @@ class _Run:
         if results is None:
             return  # the bag failed already
         results[index] = result
-        if len(results) == len(self.chunks[job.rel]):
-            chunks = [c.to_json() for c in self.chunks[job.rel]]
-            spec = {'input': str(job.input), 'output': str(job.output), 'state': str(job.state), 'chunks': chunks,
-                    'results': [results[c.index] for c in self.chunks[job.rel]], 'plan': self.plans[job.rel],
-                    'parts': self.parts(job)}
-            self.pending[tasks['merge'].remote(spec)] = ('merge', job.rel, -1)
+        chunk = self.chunks[job.rel][index]
+        record = {'fingerprint': self.chunk_print(job, chunk), 'result': result}
+        (job.state / f'chunk-{index:04d}.json').write_text(json.dumps(record, default=str) + '\n')
+        self.maybe_merge(job, tasks)
 
-    def fail(self, job: BagJob, reason: str) -> None:
+    def maybe_merge(self, job: BagJob, tasks: dict[str, Any]) -> None:
+        """Once every chunk of the bag is done, its merge task."""
+        results = self.chunk_results.get(job.rel)
+        if results is None or len(results) < len(self.chunks[job.rel]):
+            return
+        chunks = [c.to_json() for c in self.chunks[job.rel]]
+        spec = {'input': str(job.input), 'output': str(job.output), 'state': str(job.state), 'chunks': chunks,
+                'results': [results[c.index] for c in self.chunks[job.rel]], 'plan': self.plans[job.rel],
+                'parts': self.parts(job)}
+        self.pending[tasks['merge'].remote(spec)] = ('merge', job.rel, -1)
+
+    def fail(self, job: BagJob, reason: str, *, kind: str) -> None:
+        """The bag gets an error.json (input, reason) instead of an output; ``kind`` groups the failures."""
         self.chunk_results.pop(job.rel, None)
         if job.output.exists():
             shutil.rmtree(job.output)
         job.output.mkdir(parents=True)
-        (job.output / 'error.json').write_text(json.dumps({'input': str(job.input), 'reason': reason}, indent=1) + '\n')
+        (job.output / 'error.json').write_text(json.dumps({'input': str(job.input), 'reason': reason, 'kind': kind}, indent=1) + '\n')
         (job.state / 'done.json').unlink(missing_ok=True)
         self.entries[job.rel] = {**self.entries.get(job.rel, {}), **bag_entry(str(job.input), str(job.output), reason=reason,
-                                                                           plan=self.plans.get(job.rel))}
+                                                                           plan=self.plans.get(job.rel)), 'failure': kind}
 
 
 def _first_line(err: BaseException) -> str:
@@ -286,6 +318,7 @@ def run(args: argparse.Namespace) -> int:
     jobs = plan.jobs_for(plan.find_bags(inputs), args.out.resolve())
     r = _Run(args, settings, jobs)
     start = time.perf_counter()
+    interrupted = False
     if all(r.resumable(j)[0] for j in jobs):
         r.submit(None, {})  # nothing to do: no cluster needed
     else:
@@ -294,13 +327,21 @@ def run(args: argparse.Namespace) -> int:
             tasks = _tasks(ray, args)
             r.submit(ray, tasks)
             r.wait(ray, tasks)
+        except KeyboardInterrupt:
+            interrupted = True  # the finished chunks and bags are kept: a rerun resumes from them
         finally:
             ray.shutdown()
     r.wall_s = time.perf_counter() - start
     entries = [r.entries[j.rel] for j in jobs]
+    for e in entries:
+        if 'status' not in e:
+            e.update(status='interrupted', pairs=0, error_records=0, unaccounted=0)
     report = write_outputs(args.out, entries, workers=r.workers, wall_s=r.wall_s, common=r.common)
     if not args.quiet:
         print(report)
+    if interrupted:
+        print('drisf-fleet: interrupted; run the same command again to resume', file=sys.stderr)
+        return 130
     return 0 if all(e['status'] == 'ok' for e in entries) else 2
 
 

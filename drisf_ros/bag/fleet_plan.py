@@ -144,24 +144,22 @@ def chunks_of(log_times: list[int], stamps: list[int], chunk_pairs: int) -> list
 
 
 def package_version() -> str:
-    """drisf_ros's version, and the git commit of its source tree where there is one."""
+    """drisf_ros's version, and the git commit of its source tree where it runs from a checkout."""
+    import subprocess
     from importlib import metadata
 
     try:
         version = metadata.version('drisf_ros')
     except metadata.PackageNotFoundError:
         version = 'unknown'
-    head = Path(__file__).resolve().parents[2] / '.git'
+    root = Path(__file__).resolve().parents[2]
     commit = ''
-    try:
-        ref = (head / 'HEAD').read_text().strip() if head.is_dir() else ''
-        if ref.startswith('ref: '):
-            ref_path = head / ref[5:]
-            commit = ref_path.read_text().strip() if ref_path.is_file() else ref[5:]
-        else:
-            commit = ref
-    except OSError:
-        commit = ''
+    if (root / '.git').exists():  # a folder, or a file in a git worktree
+        try:
+            done = subprocess.run(['git', '-C', str(root), 'rev-parse', 'HEAD'], capture_output=True, text=True, timeout=10)
+            commit = done.stdout.strip() if done.returncode == 0 else ''
+        except (OSError, subprocess.SubprocessError):
+            commit = ''
     return f'{version}+{commit[:12]}' if commit else version
 
 

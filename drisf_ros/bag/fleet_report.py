@@ -46,8 +46,8 @@ def bag_entry(input_path: str, output: str, summary: Any = None, *, reason: str 
         'written': summary.written,
         'busy_s': busy,
         'pairs_per_s': summary.pairs / busy if busy > 0 else 0.0,
-        'chunks': [{**c, 'worker': r['worker'], 'attempt': r['attempt'], 'pairs_done': r['pairs'], 'task_s': r['task_s']}
-                   for c, r in zip(chunks or [], results or [])],
+        'chunks': [{**c, 'worker': r['worker'], 'attempt': r['attempt'], 'pairs_done': r['pairs'], 'task_s': r['task_s'],
+                    'reused': bool(r.get('reused'))} for c, r in zip(chunks or [], results or [])],
     }
 
 
@@ -65,7 +65,7 @@ def write_outputs(out: Path, entries: list[dict[str, Any]], *, workers: dict[str
     failures: Counter[str] = Counter()
     for e in entries:
         if e['status'] == 'failed':
-            failures[str(e['reason']).split(':', 1)[0][:120]] += 1
+            failures[str(e.get('failure', 'failed'))] += 1
         for kind, n in e.get('error_kinds', {}).items():
             if e['status'] != 'failed':
                 failures[f'error record: {kind}'] += n
@@ -73,7 +73,9 @@ def write_outputs(out: Path, entries: list[dict[str, Any]], *, workers: dict[str
     speed = {wid: {**w, 'pairs_per_s': w['pairs'] / w['busy_s'] if w['busy_s'] > 0 else 0.0} for wid, w in sorted(workers.items())}
     summary = {
         'bags': len(entries), 'ok': status['ok'], 'with_error_records': status['errors'], 'failed': status['failed'],
-        'skipped': sum('skipped' in e for e in entries), 'totals': totals, 'failures_by_reason': dict(failures),
+        'skipped': sum('skipped' in e for e in entries),
+        'chunks_reused': sum(c.get('reused', False) for e in entries if 'skipped' not in e for c in e.get('chunks', [])),
+        'totals': totals, 'failures_by_reason': dict(failures),
         'pairs_this_run': done, 'wall_s': wall_s, 'pairs_per_s': done / wall_s if wall_s > 0 else 0.0, 'workers': speed,
         'configuration': common['configuration'], 'version': common['version'], 'weights': common['weights'],
         'entries': entries,
@@ -89,7 +91,8 @@ def _report(s: dict[str, Any]) -> str:
     t = s['totals']
     lines = ['# drisf-fleet report', '',
              f"{s['bags']} bags: {s['ok']} clean, {s['with_error_records']} with error records, {s['failed']} failed; "
-             f"{s['skipped']} skipped (complete and verified for the same fingerprint).",
+             f"{s['skipped']} skipped (complete and verified for the same fingerprint); "
+             f"{s['chunks_reused']} chunks reused from an interrupted run.",
              f"Pairs: {t['pairs']} of {t['pairs_in']} in ({t['sets_in']} sets), {t['error_records']} error records, "
              f"{t['unaccounted']} sets unaccounted.",
              f"This run: {s['pairs_this_run']} pairs in {s['wall_s']:.1f} s, {s['pairs_per_s']:.2f} pairs/s in total "
@@ -99,7 +102,7 @@ def _report(s: dict[str, Any]) -> str:
         d = e.get('drift')
         drift = f"{d['t_err_m']:.3f} m, {d['r_err_deg']:.3f} deg" if d and d.get('segments', 0) > 0 else ''
         note = e.get('reason') or e.get('skipped') or ''
-        lines.append(f"| {e['input']} | {e['status']}{f' ({note})' if note else ''} | {e['pairs']} / {e['pairs_in']} | "
+        lines.append(f"| {e['input']} | {e['status']}{f' ({note})' if note else ''} | {e['pairs']} / {e.get('pairs_in', '?')} | "
                      f"{e['error_records']} | {len(e.get('chunks', []))} | {e.get('pairs_per_s', 0.0):.2f} | {drift} |")
     if s['workers']:
         lines += ['', '| worker | chunks | pairs | busy s | pairs/s |', '|---|---:|---:|---:|---:|']

@@ -169,5 +169,6 @@ def merge_task(spec: dict[str, Any]) -> dict[str, Any]:
     (state / 'done.json').write_text(json.dumps(done, indent=1, default=str) + '\n')
     for path, _ in paths:
         shutil.rmtree(path, ignore_errors=True)
-        path.with_name(path.name + '.attempts').unlink(missing_ok=True)
+        for suffix in ('.attempts', '.json'):
+            path.with_name(path.name + suffix).unlink(missing_ok=True)
     return entry

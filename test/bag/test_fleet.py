@@ -7,6 +7,8 @@ from __future__ import annotations
 import json
 import os
 import signal
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -31,6 +33,7 @@ from test_replay import _read  # every message of a bag: {topic: [(log time, byt
 # The fastest settings (as test_replay's): SGBM, no instances, 5 Gauss-Newton steps.
 FAST = ['--stereo', 'sgbm', '--device', 'cpu', '--instances', 'none', '--gn-iterations', '5']
 SERIAL = PipelineConfig(stereo='sgbm', device='cpu', instances='none', solver=SolverConfig(gauss_newton=GaussNewtonConfig(max_iterations=5)))
+REPO = Path(__file__).resolve().parents[2]
 # Topics a merge rewrites (the odometry re-composed across the joins): compared to 1 mm / 0.01 deg.
 RECOMPOSED = ('/drisf/odom', '/tf')
 
@@ -251,6 +254,30 @@ def test_a_killed_worker_is_retried_a_rerun_does_no_work_a_changed_option_redoes
     assert s['skipped'] == 0 and s['pairs_this_run'] == 11
     assert all('solver.max_iterations 5 -> 6' in e['redone'] for e in s['entries'])
     assert (out / 'drive' / 'long' / 'metadata.yaml').stat().st_mtime_ns != stamp
+
+
+def test_an_interrupted_run_resumes_from_the_chunks_it_finished(inputs, first_run):
+    """Ctrl-C after the first chunk of the long bag (one worker: the chunks run one by one): the
+    rerun reuses that chunk (verified, same fingerprint), replays the rest, and merges the same bag."""
+    out = inputs.root / 'interrupted'
+    long = inputs.bags / 'drive' / 'long'
+    env = {**os.environ, 'PYTHONPATH': os.pathsep.join([str(REPO), os.environ.get('PYTHONPATH', '')])}
+    cmd = [sys.executable, '-m', 'drisf_ros.bag.fleet', str(long), '--out', str(out), '--num-cpus', '1', '--chunk-pairs', '3',
+           '--no-progress', '-q', *FAST]
+    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    record = out / '.fleet' / 'long' / 'chunk-0000.json'
+    deadline = time.monotonic() + 240
+    while not record.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert 'resume' in err and not (out / 'long' / 'metadata.yaml').exists()
+    assert _fleet(out, long) == 0
+    entry = json.loads((out / 'summary.json').read_text())['entries'][0]
+    reused = [c['index'] for c in entry['chunks'] if c['reused']]
+    assert reused and reused[0] == 0 and len(reused) < 3, entry['chunks']
+    assert _read(out / 'long') == _read(first_run.out / 'drive' / 'long')
 
 
 def test_usage_errors_exit_1(tmp_path, capsys):
