@@ -65,7 +65,10 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument('--max-retries', type=int, default=3, help='retries of a task whose worker died (default 3)')
     ap.add_argument('--topic-map', action='append', default=[], metavar='ROLE=TOPIC[,ROLE=TOPIC...]',
                     help='name input topics, as drisf-replay')
+    ap.add_argument('--sync', choices=('exact', 'approximate'), default='exact', help='synchroniser policy, as drisf-replay')
+    ap.add_argument('--slop', type=float, default=0.01, help='approximate sync slop (s)')
     ap.add_argument('--max-gap', type=float, default=1.0, help='largest stamp gap (s) between input sets, as drisf-replay')
+    ap.add_argument('--points-stride', type=int, default=1, help='keep every n-th row/column in /drisf/points')
     ap.add_argument('--no-points', action='store_true', help='do not write /drisf/points')
     ap.add_argument('--no-colour', action='store_true', help='do not write the rgb8 pictures')
     ap.add_argument('--no-overlap', dest='overlap', action='store_false', help='one set at a time in each chunk')
@@ -91,9 +94,10 @@ def _settings(args: argparse.Namespace) -> dict[str, Any]:
         raise FleetError(str(err)) from err
     return {
         'options': values,
-        'replay': {'topic_map': topic_map, 'with_points': not args.no_points, 'with_colour': not args.no_colour,
+        'replay': {'topic_map': topic_map, 'sync': args.sync, 'slop': args.slop, 'with_points': not args.no_points,
+                   'with_colour': not args.no_colour,
                    'overlap': args.overlap},
-        'stream': {'max_gap': args.max_gap},
+        'stream': {'max_gap': args.max_gap, 'points_stride': args.points_stride},
         'chunk_pairs': args.chunk_pairs,
     }
 
@@ -135,15 +139,23 @@ class _Run:
 
     # ------------------------------------------------------------ Ray
 
-    def submit(self, ray: Any, tasks: dict[str, Any]) -> None:
+    def triage(self) -> list[tuple[BagJob, str]]:
+        """Skip the bags that are done (their recorded entry), fail those whose output path holds
+        something else; the bags to replay, with why."""
         todo = []
         for job in self.jobs:
             ok, why = self.resumable(job)
             if ok:
                 entry = json.loads((job.state / 'done.json').read_text())['entry']
                 self.entries[job.rel] = {**entry, 'skipped': why}
+            elif not _clear_output(job.output):
+                self.fail(job, f'{job.output} exists and is not a drisf-fleet output (a bag or an error.json); not replacing it',
+                          kind='output in the way')
             else:
                 todo.append((job, why))
+        return todo
+
+    def submit(self, todo: list[tuple[BagJob, str]], tasks: dict[str, Any]) -> None:
         for job, why in todo:
             self.entries[job.rel] = {'input': str(job.input), 'output': str(job.output), 'redone': why}
             ref = tasks['plan'].remote(str(job.input), self.settings['replay']['topic_map'])
@@ -181,8 +193,6 @@ class _Run:
         self.chunks[job.rel], self.chunk_results[job.rel] = chunks, {}
         bar.total = (bar.total or 0) + max(0, len(result['log_times']) - 1)
         bar.refresh()
-        if job.output.exists():
-            shutil.rmtree(job.output)  # an old output or error record: this run replaces it
         for c in chunks:
             stored = self.stored_chunk(job, c)
             if stored is not None:
@@ -246,13 +256,27 @@ class _Run:
     def fail(self, job: BagJob, reason: str, *, kind: str) -> None:
         """The bag gets an error.json (input, reason) instead of an output; ``kind`` groups the failures."""
         self.chunk_results.pop(job.rel, None)
-        if job.output.exists():
-            shutil.rmtree(job.output)
-        job.output.mkdir(parents=True)
-        (job.output / 'error.json').write_text(json.dumps({'input': str(job.input), 'reason': reason, 'kind': kind}, indent=1) + '\n')
+        where = job.output
+        if not _clear_output(where):
+            where = where.with_name(where.name + '.error')  # beside what is in the way
+            _clear_output(where)
+        where.mkdir(parents=True)
+        (where / 'error.json').write_text(json.dumps({'input': str(job.input), 'reason': reason, 'kind': kind}, indent=1) + '\n')
         (job.state / 'done.json').unlink(missing_ok=True)
-        self.entries[job.rel] = {**self.entries.get(job.rel, {}), **bag_entry(str(job.input), str(job.output), reason=reason,
-                                                                           plan=self.plans.get(job.rel)), 'failure': kind}
+        entry = bag_entry(str(job.input), str(where), reason=reason, plan=self.plans.get(job.rel))
+        self.entries[job.rel] = {**self.entries.get(job.rel, {}), **entry, 'failure': kind}
+
+
+def _clear_output(path: Path) -> bool:
+    """Remove an earlier output (a bag, or a folder with only error.json); False for anything else there."""
+    from drisf_ros.bag.io import looks_like_bag
+
+    if not path.exists():
+        return True
+    if path.is_dir() and (looks_like_bag(path) or {p.name for p in path.iterdir()} <= {'error.json'}):
+        shutil.rmtree(path)
+        return True
+    return False
 
 
 def _first_line(err: BaseException) -> str:
@@ -315,17 +339,18 @@ def run(args: argparse.Namespace) -> int:
     if not inputs:
         msg = 'no inputs: give bags or folders, or --manifest FILE'
         raise FleetError(msg)
-    jobs = plan.jobs_for(plan.find_bags(inputs), args.out.resolve())
+    out = args.out.resolve()
+    bags = [b for b in plan.find_bags(inputs) if out != b and out not in b.parents]  # not our own outputs
+    jobs = plan.jobs_for(bags, out)
     r = _Run(args, settings, jobs)
     start = time.perf_counter()
     interrupted = False
-    if all(r.resumable(j)[0] for j in jobs):
-        r.submit(None, {})  # nothing to do: no cluster needed
-    else:
+    todo = r.triage()
+    if todo:  # else nothing to do: no cluster needed
         ray = _start_ray(args)
         try:
             tasks = _tasks(ray, args)
-            r.submit(ray, tasks)
+            r.submit(todo, tasks)
             r.wait(ray, tasks)
         except KeyboardInterrupt:
             interrupted = True  # the finished chunks and bags are kept: a rerun resumes from them

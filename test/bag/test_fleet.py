@@ -299,3 +299,19 @@ def test_a_worker_builds_its_pipeline_once_per_configuration():
     assert fleet_task.pipeline_for(values, external_instances=False, torch_threads=1) is first
     masks = fleet_task.pipeline_for({**values, 'instances': 'proposals'}, external_instances=True, torch_threads=1)
     assert masks is not first and masks.providers['instances'] == 'external'  # a bag with masks, as the replay does
+
+
+def test_an_output_in_the_way_is_not_replaced_and_outputs_are_not_inputs(inputs, tmp_path):
+    """A folder at a bag's output path that is not a drisf-fleet output stays; the bag fails beside it.
+    An --out inside the inputs is not searched for bags."""
+    bags = tmp_path / 'bags'
+    _write_bag(bags / 'one', 2, 5)
+    mine = bags / 'out' / 'one'
+    mine.mkdir(parents=True)
+    (mine / 'notes.txt').write_text('mine')
+    assert _fleet(bags / 'out', bags) == 2
+    assert (mine / 'notes.txt').read_text() == 'mine'
+    error = json.loads((bags / 'out' / 'one.error' / 'error.json').read_text())
+    assert error['kind'] == 'output in the way' and 'not a drisf-fleet output' in error['reason']
+    s = json.loads((bags / 'out' / 'summary.json').read_text())
+    assert s['bags'] == 1 and s['failures_by_reason'] == {'output in the way': 1}
