@@ -303,9 +303,15 @@ def _verified(output: Path, written: dict[str, int]) -> bool:
 
 
 def _start_ray(args: argparse.Namespace) -> Any:
+    """Join ``--address``, or start a local Ray bound to 127.0.0.1 (Ray's local-only mode: its
+    servers listen on the loopback address, not on every interface) without the dashboard."""
     os.environ['RAY_USAGE_STATS_ENABLED'] = '0'
+    if not args.address:
+        os.environ['RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER'] = '0'  # read by Ray's processes at start
     import ray
+    from ray._private import ray_constants
 
+    ray_constants.ENABLE_RAY_CLUSTER = bool(args.address)  # and by this one (ray may be imported already)
     try:
         if args.address:
             ray.init(address=args.address, include_dashboard=False, log_to_driver=not args.quiet)

@@ -315,3 +315,50 @@ def test_an_output_in_the_way_is_not_replaced_and_outputs_are_not_inputs(inputs,
     assert error['kind'] == 'output in the way' and 'not a drisf-fleet output' in error['reason']
     s = json.loads((bags / 'out' / 'summary.json').read_text())
     assert s['bags'] == 1 and s['failures_by_reason'] == {'output in the way': 1}
+
+
+def _listening(pids: set[int]) -> list[str]:
+    """The local addresses (hex, as /proc/net/tcp* write them) that these processes listen on."""
+    inodes = set()
+    for pid in pids:
+        try:
+            links = [os.readlink(f'/proc/{pid}/fd/{fd}') for fd in os.listdir(f'/proc/{pid}/fd')]
+        except OSError:
+            continue
+        inodes |= {link[8:-1] for link in links if link.startswith('socket:[')}
+    out = []
+    for table in ('/proc/net/tcp', '/proc/net/tcp6'):
+        for line in Path(table).read_text().splitlines()[1:]:
+            f = line.split()
+            if f[3] == '0A' and f[9] in inodes:  # LISTEN
+                out.append(f[1].split(':')[0])
+    return out
+
+
+def _descendants(pid: int) -> set[int]:
+    children: dict[int, list[int]] = {}
+    for p in filter(str.isdigit, os.listdir('/proc')):
+        try:
+            ppid = int(Path(f'/proc/{p}/stat').read_text().rsplit(')', 1)[1].split()[1])
+        except (OSError, IndexError, ValueError):
+            continue
+        children.setdefault(ppid, []).append(int(p))
+    out, todo = set(), [pid]
+    while todo:
+        p = todo.pop()
+        out.add(p)
+        todo += children.get(p, [])
+    return out
+
+
+def test_the_local_cluster_listens_on_the_loopback_address_only():
+    ray = fleet._start_ray(SimpleNamespace(address=None, num_cpus=1, quiet=True))
+    try:
+        assert os.environ['RAY_USAGE_STATS_ENABLED'] == '0'
+        assert ray.get_runtime_context().gcs_address.startswith('127.0.0.1:')
+        addresses = _listening(_descendants(os.getpid()))
+        assert len(addresses) >= 3  # the GCS, the raylet's two servers, ...
+        loopback = ('0100007F', '0000000000000000FFFF00000100007F', '00000000000000000000000001000000')
+        assert all(a in loopback for a in addresses), addresses
+    finally:
+        ray.shutdown()
