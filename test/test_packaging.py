@@ -46,7 +46,7 @@ def test_colcon_build_installs_the_ros2_run_entry_points(tmp_path):
     )
     assert run.returncode == 0, run.stdout + run.stderr
     lib = tmp_path / 'ws' / 'install' / 'drisf_ros' / 'lib' / 'drisf_ros'
-    for script in ('drisf_node', 'drisf_lifecycle_node', 'drisf-replay', 'drisf-eval', 'drisf-bench'):
+    for script in ('drisf_node', 'drisf_lifecycle_node', 'drisf-replay', 'drisf-fleet', 'drisf-eval', 'drisf-bench'):
         assert (lib / script).is_file(), f'{script} missing from {lib}: {sorted(p.name for p in lib.iterdir())}'
     share = tmp_path / 'ws' / 'install' / 'drisf_ros' / 'share'
     assert (share / 'drisf_ros' / 'package.xml').is_file()

@@ -9,6 +9,12 @@ Rewritten with it: ``~/odom``, ``/tf`` and ``~/objects/motion_array`` (in odom).
 value ``odometry_gaps`` counts from the bag's start. ``/diagnostics`` (~1 Hz of bag time, the
 latest pair's status) is rebuilt from ``~/status`` by the replay's rule, across the joins.
 Every other message is copied byte for byte.
+
+Where a join can differ from the serial replay (docs/results.md, "Fleet replay on Ray"): a set
+lost (incomplete, undecodable) exactly at the overlap set loses the pair that spans it; a failed
+ego solve at the overlap set is not kept as t0 across the join; with approximate sync, a set
+whose messages' log times straddle a chunk bound; a stamp-less error record (an undecodable
+message) of the overlap set's messages is counted by both chunks' summaries.
 """
 
 from __future__ import annotations

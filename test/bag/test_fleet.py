@@ -34,6 +34,7 @@ from test_replay import _read  # every message of a bag: {topic: [(log time, byt
 FAST = ['--stereo', 'sgbm', '--device', 'cpu', '--instances', 'none', '--gn-iterations', '5']
 SERIAL = PipelineConfig(stereo='sgbm', device='cpu', instances='none', solver=SolverConfig(gauss_newton=GaussNewtonConfig(max_iterations=5)))
 REPO = Path(__file__).resolve().parents[2]
+os.environ['RAY_USAGE_STATS_ENABLED'] = '0'  # no usage statistics from these tests' clusters (drisf-fleet sets it too)
 # Topics a merge rewrites (the odometry re-composed across the joins): compared to 1 mm / 0.01 deg.
 RECOMPOSED = ('/drisf/odom', '/tf')
 
