@@ -115,6 +115,7 @@ class _Run:
         self.plans: dict[str, dict[str, Any]] = {}
         self.pending: dict[Any, tuple[str, str, int]] = {}  # ObjectRef -> (kind, rel, chunk index)
         self.workers: dict[str, dict[str, float]] = {}
+        self.failed: set[str] = set()
         self.wall_s = 0.0
 
     def parts(self, job: BagJob) -> dict[str, Any]:
@@ -255,6 +256,9 @@ class _Run:
 
     def fail(self, job: BagJob, reason: str, *, kind: str) -> None:
         """The bag gets an error.json (input, reason) instead of an output; ``kind`` groups the failures."""
+        if job.rel in self.failed:
+            return  # a second chunk of a failed bag: the first reason stands
+        self.failed.add(job.rel)
         self.chunk_results.pop(job.rel, None)
         where = job.output
         if not _clear_output(where):
