@@ -6,7 +6,8 @@ the pairs ``[first, stop)`` and reads the sets ``first - 1 .. stop - 1``: it sta
 earlier, that overlap set (the previous chunk's last) becomes t0 and writes nothing, so no pair
 at a join is lost. The sets are the left-image messages in log-time order; a chunk's read
 window is bounded half-way between neighbouring left-image log times, its write window half-way
-between neighbouring stamps (drisf_ros.bag.window).
+between neighbouring stamps (drisf_ros.bag.window): the chunks' write windows partition the
+output's log times, so every output and error record has one chunk.
 """
 
 from __future__ import annotations
@@ -139,7 +140,8 @@ def chunks_of(log_times: list[int], stamps: list[int], chunk_pairs: int) -> list
         read_from = _between(log_times[a - 2], log_times[a - 1]) if a >= 2 else None
         read_until = _between(log_times[b - 1], log_times[b]) if b < n else None
         write_from = _between(stamps[a - 1], stamps[a]) if a >= 2 else None
-        chunks.append(Chunk(j, a, b, ReplayWindow(read_from, read_until, write_from)))
+        write_until = _between(stamps[b - 1], stamps[b]) if b < n else None
+        chunks.append(Chunk(j, a, b, ReplayWindow(read_from, read_until, write_from, write_until)))
     return chunks
 
 

@@ -110,7 +110,7 @@ def run_chunk(spec: dict[str, Any]) -> dict[str, Any]:
 
 def _chunk_result(summary: Any, window: ReplayWindow, attempt: int, task_s: float, notes: list[str]) -> dict[str, Any]:
     """The chunk's summary: the records it owns (none of the overlap set's), counts, timings, ground truth."""
-    owned = [r for r in summary.records if r.stamp_ns is None or window.writes(r.stamp_ns)]
+    owned = [r for r in summary.records if window.writes(r.stamp_ns if r.stamp_ns is not None else r.log_time_ns or 0)]
     full = summary.to_json()
     return {
         'worker': worker_id(),

@@ -404,7 +404,7 @@ def _run(reader: BagReader, writer: BagWriter, roles: TopicRoles, pipeline: Any,
     sets_done = 0
 
     def error(kind: str, stamp: int | None, detail: str, log_time: int | None = None, level: int = ERROR) -> None:
-        rec = SetRecord(stamp, kind, detail)
+        rec = SetRecord(stamp, kind, detail, log_time_ns=log_time)
         summary.records.append(rec)
         values = {'kind': kind, 'stamp_ns': '' if stamp is None else stamp, 'detail': detail}
         status = diagnostic_status(f'{ERROR_STATUS_NAME}: {kind}', level, detail, values, types=types)

@@ -30,6 +30,7 @@ class SetRecord:
     ego_ok: bool | None = None
     objects: list[int] = field(default_factory=list)
     timings_ms: dict[str, float] = field(default_factory=dict)
+    log_time_ns: int | None = None  # where a record without a set stamp was logged (a message's log time)
 
     @property
     def is_error(self) -> bool:

@@ -2,8 +2,9 @@
 
 A chunk reads the messages whose log time is in ``[read_from_ns, read_until_ns)``; its first
 set (the overlap set, also the previous chunk's last) only becomes t0 and writes nothing: every
-output logged before ``write_from_ns`` is dropped. ``None`` leaves a bound open, so the default
-window is the whole bag, written whole (the plain replay).
+output logged before ``write_from_ns`` is dropped, and every one from ``write_until_ns`` on (the
+next chunk's), so the chunks' outputs partition the output's log times. ``None`` leaves a bound
+open, so the default window is the whole bag, written whole (the plain replay).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ class ReplayWindow:
     read_from_ns: int | None = None
     read_until_ns: int | None = None
     write_from_ns: int | None = None
+    write_until_ns: int | None = None  # the next chunk's write_from_ns: what it writes, this one does not
 
     def before(self, log_time: int) -> bool:
         """The message is before the window (skip it)."""
@@ -29,7 +31,8 @@ class ReplayWindow:
         return self.read_until_ns is not None and log_time >= self.read_until_ns
 
     def writes(self, log_time: int) -> bool:
-        return self.write_from_ns is None or log_time >= self.write_from_ns
+        return (self.write_from_ns is None or log_time >= self.write_from_ns) and \
+            (self.write_until_ns is None or log_time < self.write_until_ns)
 
 
 class WindowedWriter:

@@ -55,6 +55,9 @@ def test_chunks_start_one_set_earlier_and_split_half_way():
     assert (second.read_from_ns, second.write_from_ns, second.read_until_ns) == (251, 358, 651)
     assert second.before(250) and not second.before(300) and not second.writes(307) and second.writes(407)
     assert second.after(651) and not second.after(600)
+    # The write windows partition the output's log times: the first writes up to set 3, the second from set 4.
+    assert (first.write_until_ns, second.write_until_ns, last.write_until_ns) == (358, 658, None)
+    assert second.writes(657) and not second.writes(658) and last.writes(658)
     assert last.read_until_ns is None
     # Stamps that do not increase: no bounds, one chunk for the whole bag.
     assert len(chunks_of(times, [0] * 10, 3)) == 1
