@@ -121,13 +121,18 @@ def test_recomposed_odometry_equals_one_integration_gaps_included():
 # ---------------------------------------------------------------- on a local Ray cluster
 
 
-def _write_bag(path: Path, n: int, seed: int) -> Path:
+def _write_bag(path: Path, n: int, seed: int, *, undecodable_gt: int | None = None) -> Path:
+    """A small synthetic bag; ``undecodable_gt``: the set whose ground-truth pose is garbage bytes."""
+    from drisf_ros.bag.replay import GT_POSE_TOPIC
     from drisf_ros.synthetic import make_sequence
 
     seq = make_sequence(n, width=128, height=48, seed=seed, n_cars=1, n_parked=0, ego_speed=4.0)
     with StereoBagWriter(path) as w:
         for k, f in enumerate(seq.frames):
-            w.write_set(int(round(f.stamp * 1e9)), f.left, f.right, seq.camera, gt_pose=seq.poses[k])
+            stamp = int(round(f.stamp * 1e9))
+            w.write_set(stamp, f.left, f.right, seq.camera, gt_pose=seq.poses[k] if k != undecodable_gt else None)
+            if k == undecodable_gt:
+                w.bag.write_raw(GT_POSE_TOPIC, 'geometry_msgs/msg/PoseStamped', stamp, b'\x00\x01\x00\x00garbage')
     return path
 
 
@@ -140,7 +145,9 @@ def _odometry(path: Path) -> list:
 def inputs(tmp_path_factory):
     root = tmp_path_factory.mktemp('fleet')
     bags = root / 'bags'
-    _write_bag(bags / 'drive' / 'long', 10, 3)  # 9 pairs: 3 chunks of 3
+    # 9 pairs: 3 chunks of 3; an undecodable message at set 3, the overlap set of chunks 0 and 1
+    # (both read it): one error record, as in the serial replay.
+    _write_bag(bags / 'drive' / 'long', 10, 3, undecodable_gt=3)
     _write_bag(bags / 'short', 3, 4)
     (bags / 'drive' / 'bad.mcap').write_bytes(b'\x89MCAP0\r\n' + bytes(range(256)) * 8)  # the magic, then garbage
     serial = {}
@@ -194,14 +201,16 @@ def test_three_bags_one_chunked_one_corrupt_give_the_serial_outputs_and_error_js
     assert error['input'] == str((inputs.bags / 'drive' / 'bad.mcap').resolve()) and 'bad.mcap' in error['reason']
     assert bad['status'] == 'failed' and not (out / 'drive' / 'bad.mcap' / 'metadata.yaml').exists()
     # The counts add up: per bag and in total.
-    assert (long['status'], long['sets_in'], long['pairs_in'], long['pairs'], long['error_records']) == ('ok', 10, 9, 9, 0)
+    assert (long['status'], long['sets_in'], long['pairs_in'], long['pairs'], long['error_records']) == ('errors', 10, 9, 9, 1)
+    assert long['error_kinds'] == {'decode': 1} and len(_read(out / 'drive' / 'long')['/drisf/errors']) == 1
     assert (short['sets_in'], short['pairs'], bad['pairs'], bad['error_records']) == (3, 2, 0, 1)
     assert all(e['unaccounted'] == 0 for e in s['entries'])
     for key in ('sets_in', 'pairs_in', 'pairs', 'error_records'):
         assert s['totals'][key] == sum(e[key] for e in s['entries']), key
-    assert (s['bags'], s['ok'], s['failed'], s['pairs_this_run']) == (3, 2, 1, 11)
+    assert (s['bags'], s['ok'], s['with_error_records'], s['failed'], s['pairs_this_run']) == (3, 1, 1, 1, 11)
+    assert s['failures_by_reason'] == {'cannot be replayed': 1, 'error record: decode': 1}
     assert sum(w['pairs'] for w in s['workers'].values()) == 11 and all(w['pairs_per_s'] > 0 for w in s['workers'].values())
-    assert long['drift'] is not None and long['drift']['frames'] == 10.0  # the ground-truth poses of every set
+    assert long['drift'] is not None and long['drift']['frames'] == 9.0  # the ground-truth poses of every set but set 3
     report = (out / 'report.md').read_text()
     assert 'bad.mcap' in report and '11 pairs' in report
     assert not list((out / '.fleet').rglob('chunk-*'))  # merged chunks removed
@@ -229,7 +238,7 @@ def test_a_killed_worker_is_retried_a_rerun_does_no_work_a_changed_option_redoes
     watcher = threading.Thread(target=_kill_first_attempt, args=(out / '.fleet' / 'drive' / 'long', killed, stop), daemon=True)
     watcher.start()
     try:
-        assert _fleet(out, *bags) == 0
+        assert _fleet(out, *bags) == 2  # the long bag has its error record
     finally:
         stop.set()
         watcher.join()
@@ -246,14 +255,14 @@ def test_a_killed_worker_is_retried_a_rerun_does_no_work_a_changed_option_redoes
         raise AssertionError('a run with nothing to do started Ray')
 
     monkeypatch.setattr(fleet, '_start_ray', no_cluster)
-    assert _fleet(out, *bags) == 0
+    assert _fleet(out, *bags) == 2
     s = json.loads((out / 'summary.json').read_text())
     assert s['skipped'] == 2 and s['pairs_this_run'] == 0 and s['totals']['pairs'] == 11
     assert all('same input, configuration, package version and weights' in e['skipped'] for e in s['entries'])
     assert (out / 'drive' / 'long' / 'metadata.yaml').stat().st_mtime_ns == stamp
     monkeypatch.undo()
     # A changed option redoes both, and says why.
-    assert _fleet(out, *bags, extra=('--gn-iterations', '6')) == 0
+    assert _fleet(out, *bags, extra=('--gn-iterations', '6')) == 2
     s = json.loads((out / 'summary.json').read_text())
     assert s['skipped'] == 0 and s['pairs_this_run'] == 11
     assert all('solver.max_iterations 5 -> 6' in e['redone'] for e in s['entries'])
@@ -277,7 +286,7 @@ def test_an_interrupted_run_resumes_from_the_chunks_it_finished(inputs, first_ru
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
     assert 'resume' in err and not (out / 'long' / 'metadata.yaml').exists()
-    assert _fleet(out, long) == 0
+    assert _fleet(out, long) == 2
     entry = json.loads((out / 'summary.json').read_text())['entries'][0]
     reused = [c['index'] for c in entry['chunks'] if c['reused']]
     assert reused and reused[0] == 0 and len(reused) < 3, entry['chunks']
