@@ -12,9 +12,10 @@ Every other message is copied byte for byte.
 
 Where a join can differ from the serial replay (docs/results.md, "Fleet replay on Ray"): a set
 lost (incomplete, undecodable) exactly at the overlap set loses the pair that spans it; a failed
-ego solve at the overlap set is not kept as t0 across the join; with approximate sync, a set
-whose messages' log times straddle a chunk bound; a stamp-less error record (an undecodable
-message) of the overlap set's messages is counted by both chunks' summaries.
+ego solve at the overlap set is not kept as t0 across the join; a set whose messages' log
+times straddle a chunk's read bound (half-way between two left images) is incomplete in the
+chunk that owns it. Error records are not doubled: the chunks' write windows partition the
+output's log times.
 """
 
 from __future__ import annotations
