@@ -82,14 +82,15 @@ def _parser() -> argparse.ArgumentParser:
 
 def _settings(args: argparse.Namespace) -> dict[str, Any]:
     """Everything about the configuration that changes an output (the fingerprint's 'configuration')."""
-    from drisf_ros.bag.replay import ReplayError, _parse_topic_map
+    from drisf_ros.bag.replay_options import ReplayError
+    from drisf_ros.bag.replay_topics import parse_topic_map
 
     if args.chunk_pairs < 1 or args.cpus_per_task < 1 or args.max_retries < 0:
         msg = '--chunk-pairs and --cpus-per-task must be >= 1, --max-retries >= 0'
         raise FleetError(msg)
     try:
         values = pipeline_options.resolve(pipeline_options.given_values(args))
-        topic_map = _parse_topic_map(args.topic_map)
+        topic_map = parse_topic_map(args.topic_map)
     except (ValueError, ReplayError) as err:
         raise FleetError(str(err)) from err
     return {

@@ -27,9 +27,9 @@ from typing import Any
 
 import numpy as np
 
-from drisf_ros.bag.io import BagWriter, open_bag
+from drisf_ros.bag.io import open_bag
+from drisf_ros.bag.replay_output import DIAGNOSTICS_PERIOD_NS, open_output_bag
 from drisf_ros.bag.summary import ReplaySummary, SetRecord, camera_trajectory, evaluate_ground_truth
-from drisf_ros.bag.writer import offered_qos
 from drisf_ros.core.compose import UNKNOWN_VARIANCE
 from drisf_ros.core.odometry import OPTICAL_TO_BODY, adjoint_of, rotate_covariance
 from drisf_ros.ros.config import Topics
@@ -40,8 +40,6 @@ from msg_adapters.stamps import make_header
 from msg_adapters.tf import read_tf_message
 
 __all__ = ['Recomposer', 'merge_chunks', 'bag_summary']
-
-DIAGNOSTICS_PERIOD_NS = 1_000_000_000  # the replay's /diagnostics rate (~1 Hz of bag time)
 
 
 def _sym(m: np.ndarray) -> np.ndarray:
@@ -120,62 +118,73 @@ def _status(msg: Any, rec: Recomposer, stamp: int) -> Any:
     return dataclasses.replace(msg, status=statuses)
 
 
+class _Merger:
+    """Copies the chunks' messages into the merged bag, re-composing what depends on the odometry."""
+
+    def __init__(self, writer: Any, topics: Topics) -> None:
+        self.writer, self.topics, self.types = writer, topics, writer.typestore.types
+        self.odom, self.status, self.array, self.tf = (topics.name(k) for k in ('odom', 'status', 'object_motion_array', 'tf'))
+        self.rec = Recomposer()
+        self.poses: list[tuple[int, list[float]]] = []  # the bag's odom -> base_link poses
+        self.last_diagnostics: int | None = None
+
+    def chunk(self, reader: Any) -> None:
+        moved = not self.rec.identity  # chunk 0: nothing to re-compose, copied as it is
+        for m in reader.messages():
+            if m.topic == self.topics.diagnostics:
+                continue  # rebuilt from the status
+            msg = None
+            if m.topic == self.status:
+                msg = _status(reader.deserialize(m), self.rec, m.timestamp)
+                self.diagnostics(msg, m.timestamp)
+            elif m.topic == self.odom:
+                msg = self.odometry(reader.deserialize(m), m.timestamp)
+            elif moved and m.topic == self.tf:
+                (t,) = read_tf_message(reader.deserialize(m))
+                msg = odom_tf_message(self.rec.g @ t.matrix, t.parent, t.child, t.stamp_ns, types=self.types)
+            elif moved and m.topic == self.array:
+                msg = _objects(reader.deserialize(m), self.rec.g, self.types)
+            if moved and msg is not None:
+                self.writer.write(m.topic, msg, m.timestamp)
+            else:
+                self.writer.write_raw(m.topic, m.msgtype, m.timestamp, m.data)
+
+    def odometry(self, msg: Any, stamp: int) -> Any:
+        f = read_odometry(msg)
+        pose, cov = self.rec.pose(f.pose, f.pose_covariance, stamp)
+        self.poses.append((stamp, pose.reshape(-1).tolist()))
+        return odometry_msg(msg.header, pose, f.twist, pose_covariance=cov, twist_covariance=f.twist_covariance,
+                            child_frame_id=f.child_frame_id, types=self.types)
+
+    def diagnostics(self, status: Any, stamp: int) -> None:
+        """/diagnostics by the replay's rule (~1 Hz of bag time, the latest pair's status), across the joins."""
+        if self.last_diagnostics is None or stamp - self.last_diagnostics >= DIAGNOSTICS_PERIOD_NS:
+            self.last_diagnostics = stamp
+            array = diagnostic_array(make_header(stamp, '', types=self.types), list(status.status), types=self.types)
+            self.writer.write(self.topics.diagnostics, array, stamp)
+
+
 def merge_chunks(chunks: list[tuple[Path, int]], output: Path, *, prefix: str = '/drisf') -> dict[str, Any]:
     """Merge the chunk bags (path, the chunk's odometry_gaps counter), in order, into ``output``.
 
     Returns the written counts, the largest message and the bag's odom -> base_link poses.
     """
-    from drisf_ros.bag.replay import output_typestore
-
     topics = Topics(prefix=prefix)
     if len(chunks) == 1:
         return _take_whole(chunks[0][0], output, topics.name('odom'))
-    odom, status, array, tf = (topics.name(k) for k in ('odom', 'status', 'object_motion_array', 'tf'))
     tmp = chunks[0][0].parent / 'merging'  # beside the chunks, in the state folder
     if tmp.exists():
         shutil.rmtree(tmp)
-    writer = BagWriter(tmp, storage='mcap', typestore=output_typestore(),
-                       qos={'/tf_static': [offered_qos(1, transient_local=True)], '/tf': [offered_qos(100)]})
-    types = writer.typestore.types
-    rec = Recomposer()
-    poses: list[tuple[int, list[float]]] = []
-    last_diagnostics: int | None = None
-    with writer:
+    writer = open_output_bag(tmp, overwrite=False)  # as the replay's: the same typestore and QoS
+    merger = _Merger(writer, topics)
+    try:
         for path, chunk_gaps in chunks:
-            moved = not rec.identity
             with open_bag(path) as reader:
-                for m in reader.messages():
-                    if m.topic == topics.diagnostics:
-                        continue  # rebuilt below from the status
-                    if m.topic == status:
-                        msg = _status(reader.deserialize(m), rec, m.timestamp)
-                        if moved:
-                            writer.write(m.topic, msg, m.timestamp)
-                        else:
-                            writer.write_raw(m.topic, m.msgtype, m.timestamp, m.data)
-                        if last_diagnostics is None or m.timestamp - last_diagnostics >= DIAGNOSTICS_PERIOD_NS:
-                            last_diagnostics = m.timestamp
-                            header = make_header(m.timestamp, '', types=types)
-                            writer.write(topics.diagnostics, diagnostic_array(header, list(msg.status), types=types), m.timestamp)
-                        continue
-                    if m.topic == odom:
-                        f = read_odometry(msg := reader.deserialize(m))
-                        pose, cov = rec.pose(f.pose, f.pose_covariance, m.timestamp)
-                        poses.append((m.timestamp, pose.reshape(-1).tolist()))
-                        if moved:
-                            msg = odometry_msg(msg.header, pose, f.twist, pose_covariance=cov, twist_covariance=f.twist_covariance,
-                                               child_frame_id=f.child_frame_id, types=types)
-                            writer.write(m.topic, msg, m.timestamp)
-                            continue
-                    elif moved and m.topic == tf:
-                        (t,) = read_tf_message(reader.deserialize(m))
-                        writer.write(m.topic, odom_tf_message(rec.g @ t.matrix, t.parent, t.child, t.stamp_ns, types=types), m.timestamp)
-                        continue
-                    elif moved and m.topic == array:
-                        writer.write(m.topic, _objects(reader.deserialize(m), rec.g, types), m.timestamp)
-                        continue
-                    writer.write_raw(m.topic, m.msgtype, m.timestamp, m.data)
-            rec.end_chunk(chunk_gaps)
+                merger.chunk(reader)
+            merger.rec.end_chunk(chunk_gaps)
+    finally:
+        writer.close()
+    poses = merger.poses
     if output.exists():
         shutil.rmtree(output)
     output.parent.mkdir(parents=True, exist_ok=True)

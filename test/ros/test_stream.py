@@ -29,7 +29,7 @@ from drisf_ros.ros.errors import (
 )
 from drisf_ros.ros.inputs import frame_from_messages
 from drisf_ros.ros.outputs import disparity_range, result_messages
-from drisf_ros.viz.colour import flow_to_colour, instance_colours
+from drisf_ros.viz.colour import disparity_to_colour, flow_to_colour, instance_colours
 from drisf_ros.ros.stream import PairTracker, StreamProcessor
 from drisf_ros.synthetic import kitti_camera
 from msg_adapters.disparity import disparity_from_msg
@@ -314,7 +314,7 @@ def test_result_messages_content(types_name):
     topics = Topics('/drisf')
     msgs = result_messages(res, h0, h1, stereo=disparity_range(SimpleNamespace(max_disparity=128, delta_d=1 / 16)),
                            odometry=None, topics=topics, with_points=True, with_colour=True, types=types)
-    pictures = ('scene_flow_colour', 'flow_colour', 'instances_colour')
+    pictures = ('scene_flow_colour', 'flow_colour', 'instances_colour', 'disparity_colour')
     assert set(msgs) == {topics.name(k) for k in ('scene_flow', 'disparity', 'disparity_warped', 'flow', 'instances', 'points',
                                                   'camera_info', 'objects', 'object_motions', 'object_markers', *pictures)}
     assert set(msgs) <= set(topics.types())
@@ -326,6 +326,9 @@ def test_result_messages_content(types_name):
     np.testing.assert_array_equal(image_to_array(msgs[topics.name('flow_colour')]), flow_to_colour(res.flow_rigid))
     np.testing.assert_array_equal(image_to_array(msgs[topics.name('instances_colour')]),
                                   instance_colours(np.clip(res.instances, 0, None)))
+    # D0 on the matcher's whole range: the same depth has the same colour in every set.
+    np.testing.assert_array_equal(image_to_array(msgs[topics.name('disparity_colour')]),
+                                  disparity_to_colour(res.disparity0, max_disp=128))
     info = msgs[topics.name('camera_info')]
     assert (info.width, info.height, info.k[0], info.k[2]) == (res.camera.width, res.camera.height, res.camera.fx, res.camera.cx)
     without = result_messages(res, h0, h1, stereo=disparity_range(SimpleNamespace(max_disparity=128, delta_d=1 / 16)),
@@ -504,3 +507,26 @@ def test_object_motion_array_in_odom_every_object_and_empty_without_objects(type
         (STATUS_FAILED, 'ego_failed', None), (STATUS_TOO_FEW_POINTS, 'too_few_points', None), (STATUS_FAILED, 'ego_failed', None)]
     # No objects: an empty list, still published.
     assert array(_result(objects_ok=()), odom).objects == []
+
+
+def test_static_transform_with_the_first_set_and_again_only_when_the_camera_frame_changes():
+    """/tf_static (issue 17 item 1): with camera_frame '' the child is the left image's frame_id,
+    sent with the first set and re-sent when that frame changes; a set camera_frame wins."""
+    from msg_adapters.tf import read_tf_message
+
+    def edge(msg):
+        return [(t.parent, t.child) for t in read_tf_message(msg)]
+
+    proc = StreamProcessor(TrajectoryPipeline())
+    assert edge(proc.static_transform('cam_a', 1)) == [('base_link', 'cam_a')]
+    assert proc.static_transform('cam_a', 2) is None
+    assert edge(proc.static_transform('cam_b', 3)) == [('base_link', 'cam_b')]
+    assert proc.static_transform('cam_b', 4) is None
+    named = StreamProcessor(TrajectoryPipeline(), StreamConfig(camera_frame='camera_left_optical'))
+    assert edge(named.static_transform('cam_a', 1)) == [('base_link', 'camera_left_optical')]
+    assert named.static_transform('cam_b', 2) is None  # the image's frame does not matter then
+    # Through process(): the first set carries it, the next one (same frame) not.
+    proc = StreamProcessor(TrajectoryPipeline())
+    first, second = proc.process(tiny_frame(0.0)), proc.process(tiny_frame(0.1))
+    assert '/tf_static' in first.messages and '/tf_static' not in second.messages
+    assert second.kind == 'processed' and '/tf' in second.messages
