@@ -313,8 +313,12 @@ def _start_ray(args: argparse.Namespace) -> Any:
     os.environ['RAY_USAGE_STATS_ENABLED'] = '0'
     if not args.address:
         os.environ['RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER'] = '0'  # read by Ray's processes at start
-    import ray
-    from ray._private import ray_constants
+    try:
+        import ray
+        from ray._private import ray_constants
+    except ImportError as err:
+        msg = f'Ray is not installed ({err}); install it with `pip install -r requirements.txt` (make setup)'
+        raise FleetError(msg) from err
 
     ray_constants.ENABLE_RAY_CLUSTER = bool(args.address)  # and by this one (ray may be imported already)
     try:
