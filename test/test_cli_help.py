@@ -10,6 +10,7 @@ import pytest
 
 COMMANDS = {
     'drisf-replay': 'drisf_ros.bag.replay',
+    'drisf-fleet': 'drisf_ros.bag.fleet',
     'drisf-eval': 'drisf_ros.eval.cli',
     'drisf-bench': 'drisf_ros.bench.cli',
     'drisf-demo': 'drisf_ros.eval.demo',

@@ -85,6 +85,7 @@ from drisf_ros.bag.replay_options import OUTPUT_PREFIX, ReplayError, ReplayOptio
 from drisf_ros.bag.replay_output import ReplayOutput, open_output_bag, output_typestore
 from drisf_ros.bag.replay_topics import DEFAULT_SUFFIXES, GT_POSE_TOPIC, ROLES, TopicRoles, find_topics
 from drisf_ros.bag.summary import ERROR_TOPIC, ReplaySummary, SetRecord, camera_trajectory
+from drisf_ros.bag.window import WindowedWriter
 from drisf_ros.cues.base import CueError
 from drisf_ros.ros.config import StreamConfig, Topics
 
@@ -140,7 +141,8 @@ def replay(input_path: str | Path, output_path: str | Path, *, pipeline_config: 
         summary.providers = dict(pipeline.providers)
         writer = open_output_bag(output_path, overwrite=options.force)
         try:
-            output = ReplayOutput(writer, Topics(prefix=options.prefix), summary)
+            bag = WindowedWriter(writer, options.window) if options.window is not None else writer  # a chunk
+            output = ReplayOutput(bag, Topics(prefix=options.prefix), summary)
             run_sets(reader, output, roles, pipeline, stream_config, options, summary)
         finally:
             writer.close()

@@ -129,6 +129,11 @@ class _SetLoop:
         self.progress = progress_bar(max(0, total - 1) if total else None, enabled=self.options.progress)
         try:
             for m in reader.messages(wanted):
+                window = self.options.window
+                if window is not None and window.before(m.timestamp):
+                    continue
+                if window is not None and window.after(m.timestamp):
+                    break
                 self._read(reader, m)
                 if self._enough():
                     break

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from drisf_ros.bag.window import ReplayWindow
+
 __all__ = ['OUTPUT_PREFIX', 'ReplayError', 'ReplayOptions']
 
 OUTPUT_PREFIX = '/drisf'
@@ -32,3 +34,5 @@ class ReplayOptions:
     # Read one set ahead and compute its cues on a second thread while the current pair solves
     # (SceneFlowPipeline.step's next_frame); the outputs are the same as without.
     overlap: bool = True
+    # Only a part of the input (drisf-fleet's chunks; drisf_ros.bag.window); None: all of it.
+    window: ReplayWindow | None = None

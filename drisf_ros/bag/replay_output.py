@@ -65,7 +65,7 @@ class ReplayOutput:
               level: int = ERROR) -> SetRecord:
         """One error record: in the summary, and a DiagnosticStatus on the error topic (at ``log_time``,
         else at the set's stamp)."""
-        rec = SetRecord(stamp, kind, detail)
+        rec = SetRecord(stamp, kind, detail, log_time_ns=log_time)
         self.summary.records.append(rec)
         values = {'kind': kind, 'stamp_ns': '' if stamp is None else stamp, 'detail': detail}
         status = diagnostic_status(f'{ERROR_STATUS_NAME}: {kind}', level, detail, values, types=self.types)
