@@ -51,7 +51,7 @@ drisf_node:
       kernel: auto
       # the background's points for RANSAC and Gauss-Newton, at most about this many on a regular
       # pixel grid (0 = all) (set at start)
-      background_points: 20000
+      background_points: 40000
       # energy weights [photometric, rigid, flow] of objects (set at start)
       foreground_weights: [1.0, 1.0, 1.0]
       # energy weights [photometric, rigid, flow] of the background (set at start)

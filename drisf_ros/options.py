@@ -93,7 +93,7 @@ BY_NAME = {o.name: o for o in OPTIONS}
 
 # What each profile changes from the defaults (docs/results.md, "Profiles", has the measurements).
 PROFILES: dict[str, dict[str, Any]] = {
-    'balanced': {'solver.background_points': 20_000},
+    'balanced': {'solver.background_points': 40_000},
     'fast': {'stereo': 'sgbm', 'stereo_lr_check': False, 'flow': 'dis', 'flow_preset': 'fast', 'solver.background_points': 10_000,
              'solver.max_iterations': 20, 'solver.ransac_restarts': 2},
     'accurate': {'prefer_accuracy': True, 'flow': 'raft'},

@@ -22,8 +22,8 @@ PIN_TOLERANCE = 0.3
 METRICS = ('Fl-bg', 'Fl-fg', 'SF-bg', 'SF-fg', 'SF-all')
 # Measured at the commit that added the pins (drisf-eval kitti, this machine); see docs/results.md.
 PINS = {
-    'psmnet': {'000002': (0.35, 4.32, 0.70, 4.33, 1.11), '000003': (2.02, 0.09, 2.87, 0.13, 2.62)},
-    'sgbm': {'000002': (2.49, 7.30, 10.03, 40.19, 13.37), '000003': (7.67, 4.62, 14.11, 20.68, 14.70)},
+    'psmnet': {'000002': (0.35, 4.33, 0.71, 4.34, 1.11), '000003': (2.05, 0.09, 2.87, 0.13, 2.62)},
+    'sgbm': {'000002': (2.50, 7.28, 10.04, 40.19, 13.38), '000003': (7.70, 4.63, 14.12, 20.68, 14.71)},
 }
 RAW_PINS = {  # the raw cues' table of the moving-objects issue (DIS flow, D2 = D1 warped by it)
     'psmnet': {'Fl-bg': 11.30, 'Fl-fg': 5.26, 'SF-bg': 13.29, 'SF-fg': 5.66, 'SF-all': 12.52},
@@ -67,7 +67,7 @@ def test_psmnet_drisf_fixes_the_background_and_the_moving_cars(tmp_path: Path) -
 def test_sgbm_drisf_per_frame_figures_are_pinned(tmp_path: Path) -> None:
     summary = _run('sgbm', tmp_path)
     assert summary['drisf']['SF-all'] < summary['raw']['SF-all']
-    assert summary['drisf']['SF-bg'] <= 12.44, summary['drisf']  # the figure before the moving-objects rework; 12.03 measured
+    assert summary['drisf']['SF-bg'] <= 12.44, summary['drisf']  # the figure before the moving-objects rework; 12.04 measured
     for frame in summary['frames']:
         assert frame['drisf']['SF-fg'] <= frame['raw']['SF-fg'] + 0.2, frame['frame_id']
     # Fl-fg is within the bar on 000002 only: on 000003 SGBM gives the van's roof edge the
