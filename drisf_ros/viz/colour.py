@@ -63,6 +63,12 @@ def _finite_vectors(x: np.ndarray, valid: np.ndarray | None) -> tuple[np.ndarray
 def instance_colours(ids: np.ndarray) -> np.ndarray:
     """(H, W) instance ids -> (H, W, 3) RGB uint8 picture (:func:`id_colours` per id)."""
     ids = np.asarray(ids, dtype=np.int64)
+    if ids.size == 0:
+        return np.zeros((*ids.shape, 3), np.uint8)
+    lo, hi = int(ids.min()), int(ids.max())
+    if hi - lo < 1 << 16:  # the usual few small ids: one table row per id in range, no sort
+        table = np.rint(id_colours(np.arange(lo, hi + 1)) * 255.0).astype(np.uint8)
+        return table[ids - lo]
     uniq, inverse = np.unique(ids, return_inverse=True)
     table = np.rint(id_colours(uniq) * 255.0).astype(np.uint8)
     return table[inverse.reshape(ids.shape)]

@@ -164,3 +164,12 @@ def test_bar_chart_heights_follow_values(tmp_path: Path) -> None:
     assert heights[('drisf', 'SF')] / heights[('drisf', 'D1')] == pytest.approx(6.31 / 2.0, rel=0.06)
     with pytest.raises(ValueError, match='at least one'):
         colour.bar_chart({}, None, '')
+
+
+def test_instance_colours_are_the_palette_per_id_whatever_the_ids() -> None:
+    # Few small ids (a table per id in range), ids far apart (sorted), negative ids, no pixels.
+    rng = np.random.default_rng(1)
+    for ids in (rng.integers(0, 9, (50, 70)), rng.integers(-3, 5, (20, 30)), np.array([[0, 1 << 20, 5]]), np.zeros((0, 4), int)):
+        want = np.rint(maps.id_colours(ids) * 255.0).astype(np.uint8)
+        np.testing.assert_array_equal(maps.instance_colours(ids), want)
+    assert tuple(maps.instance_colours(np.array([[0]]))[0, 0]) == maps.BACKGROUND_RGB
