@@ -9,6 +9,8 @@ import logging
 import time
 from collections import Counter
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import nullcontext
 from typing import Any
 
 import numpy as np
@@ -82,7 +84,15 @@ def run_sets(reader: BagReader, output: ReplayOutput, roles: TopicRoles, pipelin
              stream_config: StreamConfig, options: ReplayOptions, summary: ReplaySummary) -> None:
     """Read ``reader`` to its end (or to ``options.max_sets`` sets), writing into ``output``; fills
     ``summary`` (records, counters, trajectory, ground-truth errors)."""
-    _SetLoop(output, roles, pipeline, stream_config, options, summary).run(reader)
+    loop = _SetLoop(output, roles, pipeline, stream_config, options, summary)
+    # With overlap, each pair's messages are built on a worker beside the next pair's solve.
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix='drisf-messages') if options.overlap else nullcontext() as executor:
+        loop.processor.message_executor = executor
+        output.deferred = executor is not None
+        try:
+            loop.run(reader)
+        finally:
+            output.flush()
 
 
 def _error_kind(dropped: str) -> str:
@@ -287,4 +297,4 @@ class _SetLoop:
             self.ego_motions.append((rec, np.asarray(result.ego.motion, dtype=np.float64)))
         if out.odometry is not None:
             self.odom_poses.append((stamp, np.asarray(out.odometry.pose, dtype=np.float64)))
-        self.output.write_processed(out.messages, out.status, stamp)
+        self.output.write_processed(out.all_messages, out.status, stamp)

@@ -5,7 +5,8 @@ bag time, all without the wall-clock ``time_ms.*`` values (they would break dete
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
+from collections import deque
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -51,7 +52,12 @@ def strip_timings(msg: Any) -> Any:
 
 
 class ReplayOutput:
-    """The output side of one replay: writes into ``writer`` and records problems in ``summary``."""
+    """The output side of one replay: writes into ``writer`` and records problems in ``summary``.
+
+    Writes go out in the order they are asked for. With ``deferred`` (the replay's output stage:
+    a pair's messages are built beside the next pair's solve) they wait in a queue: each processed
+    set's write lets out everything queued before it, ``flush`` the rest; records go into the
+    summary at once either way."""
 
     def __init__(self, writer: BagWriter, topics: Topics, summary: ReplaySummary) -> None:
         self.writer = writer
@@ -60,6 +66,21 @@ class ReplayOutput:
         self.types = writer.typestore.types
         self.error_topic = topics.prefix.rstrip('/') + '/errors'  # ERROR_TOPIC with the default prefix
         self._last_diagnostics: int | None = None  # bag stamp of the last /diagnostics message
+        self.deferred = False
+        self._queue: deque[Callable[[], None]] = deque()
+
+    def _enqueue(self, write: Callable[[], None], *, processed: bool = False) -> None:
+        self._queue.append(write)
+        if not self.deferred:
+            self.flush()
+        elif processed:
+            while len(self._queue) > 1:
+                self._queue.popleft()()
+
+    def flush(self) -> None:
+        """Every queued write, in order (waits for messages still being built)."""
+        while self._queue:
+            self._queue.popleft()()
 
     def error(self, kind: str, stamp: int | None, detail: str, log_time: int | None = None,
               level: int = ERROR) -> SetRecord:
@@ -70,16 +91,23 @@ class ReplayOutput:
         values = {'kind': kind, 'stamp_ns': '' if stamp is None else stamp, 'detail': detail}
         status = diagnostic_status(f'{ERROR_STATUS_NAME}: {kind}', level, detail, values, types=self.types)
         when = log_time if log_time is not None else (stamp if stamp is not None else 0)
-        self.writer.write(self.error_topic, status, when)
+        self._enqueue(lambda: self.writer.write(self.error_topic, status, when))
         return rec
 
     def write(self, messages: Mapping[str, Any], stamp: int) -> None:
         """Messages as they are, at ``stamp`` (e.g. the /tf_static due on any set)."""
-        for topic, msg in messages.items():
-            self.writer.write(topic, msg, stamp)
+        def write() -> None:
+            for topic, msg in messages.items():
+                self.writer.write(topic, msg, stamp)
+        self._enqueue(write)
 
-    def write_processed(self, messages: Mapping[str, Any], status: Any, stamp: int) -> None:
-        """A processed set's messages (its status without timings), then /diagnostics when one is due."""
+    def write_processed(self, messages: Mapping[str, Any] | Callable[[], Mapping[str, Any]], status: Any, stamp: int) -> None:
+        """A processed set's messages (or a function that gives them once built; its status
+        without timings), then /diagnostics when one is due."""
+        self._enqueue(lambda: self._write_processed(messages() if callable(messages) else messages, status, stamp),
+                      processed=True)
+
+    def _write_processed(self, messages: Mapping[str, Any], status: Any, stamp: int) -> None:
         status_topic = self.topics.name('status')
         for topic, msg in messages.items():
             self.writer.write(topic, strip_timings(msg) if topic == status_topic else msg, stamp)

@@ -47,6 +47,7 @@ import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -147,6 +148,16 @@ class ProcessOutput:
     stamp0_ns: int | None = None
     stamp1_ns: int = 0
     timings_ms: dict[str, float] = field(default_factory=dict)
+    # The pair's messages still being built (a Future, when the processor has a
+    # ``message_executor``): ``messages`` then holds only what was added beside them (/tf_static).
+    pending: Any = None
+
+    def all_messages(self) -> dict[str, Any]:
+        """Every message of the set, in the order a processor without an executor gives them
+        (waits for the pending ones)."""
+        if self.pending is None:
+            return self.messages
+        return {**self.pending.result(), **self.messages}
 
 
 STATUS_NAME = 'drisf_ros: scene flow pair'
@@ -197,6 +208,9 @@ class StreamProcessor:
     ) -> None:
         self.pipeline = pipeline
         self.status_name = status_name  # the node's: '<node name>: scene flow pair' (two nodes never collide)
+        # Where a pair's messages are built (an executor with one worker: the replay's output
+        # stage); None: at once, in process().
+        self.message_executor: Any = None
         self.config = config or StreamConfig()
         self.topics = topics or Topics()
         self.types = types
@@ -383,7 +397,8 @@ class StreamProcessor:
         """A solved pair's output: every message of its result (``start``: when the pipeline began)."""
         header0, header1, odom_header = self._headers(frame, stamp0, stamp1)
         built = time.perf_counter()
-        messages = result_messages(
+        build = partial(
+            result_messages,
             result,
             header0,
             header1,
@@ -399,6 +414,12 @@ class StreamProcessor:
             points_stride=self.config.points_stride,
             types=self.types,
         )
+        if self.message_executor is not None:
+            # Built beside the next pair's solve; the messages read only this pair's result,
+            # headers, status and odometry snapshot, none of which changes afterwards.
+            return ProcessOutput('processed', {}, status, '', result, odom, stamp0, stamp1,
+                                 {'pipeline': (built - start) * 1e3}, pending=self.message_executor.submit(build))
+        messages = build()
         timings = {'pipeline': (built - start) * 1e3, 'messages': (time.perf_counter() - built) * 1e3}
         return ProcessOutput('processed', messages, status, '', result, odom, stamp0, stamp1, timings)
     def _lose_motion(self, reason: str) -> str:

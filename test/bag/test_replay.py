@@ -412,15 +412,27 @@ def test_topic_map_picks_between_two_cameras(tmp_path, tiny_sequence, capsys):
 
 
 
-def test_overlapped_cues_give_the_outputs_of_one_set_at_a_time(tmp_path):
-    """The next set's cues computed while a pair solves (the default) change no output byte, also
-    where a lost set makes the pair span two frames."""
+def test_overlapped_cues_give_the_outputs_of_one_set_at_a_time(tmp_path, monkeypatch):
+    """The next set's cues computed while a pair solves, and each pair's messages built while the
+    next one solves (the default), change no output byte and no message's place in the bag, also
+    where a lost set makes the pair span two frames and an error record goes between pairs."""
     from drisf_ros.pipeline import SceneFlowPipeline
     from drisf_ros.synthetic import make_sequence
 
     seq = make_sequence(6, width=160, height=64, seed=4, n_cars=1, n_parked=0, ego_speed=4.0)
     src = _write_bag(tmp_path / 'in', seq, skip=3)
-    outs, prefetched = {}, {}
+    outs, prefetched, order, builders = {}, {}, {}, {}
+    import threading
+
+    from drisf_ros.ros import stream
+
+    real_messages = stream.result_messages
+
+    def spied(*args, **kwargs):
+        builders.setdefault(overlap, set()).add(threading.current_thread().name.split('_')[0])
+        return real_messages(*args, **kwargs)
+
+    monkeypatch.setattr(stream, 'result_messages', spied)
     for overlap in (True, False):
         pipe = SceneFlowPipeline(_config(instances='proposals'))
         calls = []
@@ -430,6 +442,11 @@ def test_overlapped_cues_give_the_outputs_of_one_set_at_a_time(tmp_path):
         summary = replay(src, out, pipeline=pipe, options=ReplayOptions(progress=False, overlap=overlap), log=_quiet)
         assert summary.pairs == 4, summary.report()
         outs[overlap], prefetched[overlap] = _read(out), len(calls)
+        with open_bag(out) as bag:
+            order[overlap] = [(m.topic, m.timestamp, bytes(m.data)) for m in bag.messages()]
     assert outs[True] == outs[False]
+    assert order[True] == order[False]
+    assert any(topic == '/drisf/errors' for topic, _, _ in order[True])
     assert {len(v) for k, v in outs[True].items() if k.endswith('/odom')} == {4}
     assert prefetched == {True: 3, False: 0}  # every pair after the first had its cues ready
+    assert builders == {True: {'drisf-messages'}, False: {'MainThread'}}  # the output stage ran beside
