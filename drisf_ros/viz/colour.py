@@ -52,8 +52,9 @@ def id_colours(ids: np.ndarray) -> np.ndarray:
 
 
 def _finite_vectors(x: np.ndarray, valid: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-    """(..., C) -> (float64 values with invalid ones zeroed, (...,) bool mask of the valid ones)."""
-    v = np.asarray(x, dtype=np.float64)
+    """(..., C) -> (float32 values with invalid ones zeroed, (...,) bool mask of the valid ones).
+    float32: pictures need no more, and a full-resolution picture is built every pair."""
+    v = np.asarray(x, dtype=np.float32)
     ok = np.asarray(np.isfinite(v).all(-1), dtype=bool)
     if valid is not None:
         ok &= np.asarray(valid, dtype=bool)
@@ -98,18 +99,20 @@ def disparity_to_colour(disp: np.ndarray, valid: np.ndarray | None = None, max_d
 
     ``max_disp`` None (or <= 1): the largest valid value, at least 1. Invalid pixels are black.
     """
-    d = np.asarray(disp, dtype=np.float64)
+    d = np.asarray(disp, dtype=np.float32)  # float32, a channel at a time: a picture every pair
     ok = np.isfinite(d) if valid is None else (np.asarray(valid, dtype=bool) & np.isfinite(d))
     if max_disp is None or max_disp <= 1.0:
         max_disp = max(float(d[ok].max()) if ok.any() else 0.0, 1.0)
-    val = np.clip(np.where(ok, d, 0.0) / max_disp, 0.0, 1.0)
+    val = np.clip(np.where(ok, d, np.float32(0.0)) / np.float32(max_disp), 0.0, 1.0)
     weights_raw = _DISP_MAP[:-1, 3]
     total = _DISP_MAP[:, 3].sum()
     cum = np.concatenate([[0.0], np.cumsum(weights_raw / total)])  # 8 bin edges
     i = np.clip(np.searchsorted(cum[1:], val, side='right'), 0, 6)
-    w = 1.0 - (val - cum[i]) * (total / weights_raw[i])
-    rgb = w[..., None] * _DISP_MAP[i, :3] + (1.0 - w[..., None]) * _DISP_MAP[i + 1, :3]
-    out = np.clip(rgb * 255.0, 0, 255).astype(np.uint8)
+    w = 1 - (val - cum[i].astype(np.float32)) * (total / weights_raw[i]).astype(np.float32)
+    out = np.empty((*d.shape, 3), np.uint8)
+    for c in range(3):
+        lo, hi = _DISP_MAP[:, c].astype(np.float32)[i], _DISP_MAP[:, c].astype(np.float32)[i + 1]
+        out[..., c] = np.clip((w * lo + (1 - w) * hi) * 255, 0, 255).astype(np.uint8)
     out[~ok] = 0
     return out
 
@@ -131,20 +134,30 @@ def _middlebury_wheel() -> np.ndarray:
 MIDDLEBURY_WHEEL = _middlebury_wheel()
 
 
+_WHEEL01 = (MIDDLEBURY_WHEEL / 255.0).astype(np.float32)
+
+
 def _wheel_colour(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Unit-normalised (u, v) -> (..., 3) uint8 wheel colour; radius > 1 is darkened by 0.75."""
-    ncols = len(MIDDLEBURY_WHEEL)
+    """Unit-normalised (u, v) -> (..., 3) uint8 wheel colour; radius > 1 is darkened by 0.75.
+    In float32, one channel at a time (a full-resolution picture every pair)."""
+    u, v = np.asarray(u, np.float32), np.asarray(v, np.float32)
+    ncols = len(_WHEEL01)
     rad = np.sqrt(u * u + v * v)
     # -(v + 0.0): a signed zero v gives -pi either way, so exact rightward motion is wheel entry 0.
-    a = np.arctan2(-(v + 0.0), -u) / np.pi
-    fk = (a + 1.0) / 2.0 * (ncols - 1)
-    k0 = np.floor(fk).astype(int)
-    k1 = (k0 + 1) % ncols
-    f = (fk - k0)[..., None]
-    col = (1 - f) * MIDDLEBURY_WHEEL[k0] / 255.0 + f * MIDDLEBURY_WHEEL[k1] / 255.0
-    inside = (rad <= 1)[..., None]
-    col = np.where(inside, 1 - rad[..., None] * (1 - col), col * 0.75)
-    return np.floor(255.0 * np.clip(col, 0, 1)).astype(np.uint8)
+    a = np.arctan2(-(v + np.float32(0.0)), -u) / np.float32(np.pi)
+    fk = (a + np.float32(1.0)) * np.float32((ncols - 1) / 2.0)
+    k0 = fk.astype(np.intp)  # fk >= 0: truncation is the floor
+    f = fk - k0
+    k1 = k0 + 1
+    k1[k1 == ncols] = 0
+    inside = rad <= 1
+    out = np.empty((*u.shape, 3), np.uint8)
+    for c in range(3):
+        wheel = _WHEEL01[:, c]
+        col = wheel[k0] * (1 - f) + wheel[k1] * f
+        col = np.where(inside, 1 - rad * (1 - col), col * np.float32(0.75))
+        out[..., c] = (np.clip(col, 0, 1) * 255).astype(np.uint8)  # >= 0: truncation is the floor
+    return out
 
 
 def flow_to_colour(flow: np.ndarray, valid: np.ndarray | None = None, max_flow: float | None = None) -> np.ndarray:
