@@ -62,6 +62,19 @@ def wait_for_static(executor: SingleThreadedExecutor, tester: Any, msg_type: Any
     return static
 
 
+def check_static_extrinsic(node: Any, executor: SingleThreadedExecutor, tester: Any, base: str,
+                           rotation: Any, translation: Any) -> None:
+    """Before any image, one /tf_static: ``base`` -> camera_left_optical, the given extrinsic."""
+    static = wait_for_static(executor, tester, node.publishers_by_topic['/tf_static'].msg_type)
+    assert node.counter('dispatched') == 0 and len(static) == 1
+    (tf,) = read_tf_message(static[0])
+    assert (tf.parent, tf.child) == (base, 'camera_left_optical')
+    x = np.eye(4)
+    x[:3, :3] = quaternion_to_matrix(rotation)
+    x[:3, 3] = translation
+    np.testing.assert_allclose(tf.matrix, x, atol=1e-12)
+
+
 def test_the_parameter_file_holds_every_declared_parameter_with_its_default():
     values = file_parameters()
     assert 'use_sim_time' not in values  # rclpy's own
@@ -112,14 +125,8 @@ def test_a_node_started_with_a_modified_parameter_file(tmp_path):
             assert (node.assembler.config.sync, node.assembler.config.slop) == ('approximate', 0.02)
             assert (node.processor.config.max_gap, node.processor.config.points_stride) == (2.5, 2)
             # No image was ever published: the static transform is there from the start.
-            static = wait_for_static(executor, tester, node.publishers_by_topic['/tf_static'].msg_type)
-            assert node.counter('dispatched') == 0 and len(static) == 1
-            (tf,) = read_tf_message(static[0])
-            assert (tf.parent, tf.child) == ('vehicle', 'camera_left_optical')
-            x = np.eye(4)
-            x[:3, :3] = quaternion_to_matrix(changed['extrinsic.rotation'])
-            x[:3, 3] = changed['extrinsic.translation']
-            np.testing.assert_allclose(tf.matrix, x, atol=1e-12)
+            check_static_extrinsic(node, executor, tester, 'vehicle', changed['extrinsic.rotation'],
+                                   changed['extrinsic.translation'])
         finally:
             executor.shutdown()
             tester.destroy_node()
@@ -140,14 +147,8 @@ def test_a_node_started_with_the_shipped_parameter_file_has_the_defaults():
         try:
             assert {name: node._param(name) for name in PARAMETERS} == shipped_values()
             # frames.camera is set: the extrinsic goes out before any image, base_link -> camera_left_optical.
-            static = wait_for_static(executor, tester, node.publishers_by_topic['/tf_static'].msg_type)
-            assert node.counter('dispatched') == 0 and len(static) == 1
-            (tf,) = read_tf_message(static[0])
-            assert (tf.parent, tf.child) == ('base_link', 'camera_left_optical')
-            x = np.eye(4)
-            x[:3, :3] = quaternion_to_matrix(PARAMETERS['extrinsic.rotation'][0])
-            x[:3, 3] = PARAMETERS['extrinsic.translation'][0]
-            np.testing.assert_allclose(tf.matrix, x, atol=1e-12)
+            check_static_extrinsic(node, executor, tester, 'base_link', PARAMETERS['extrinsic.rotation'][0],
+                                   PARAMETERS['extrinsic.translation'][0])
         finally:
             executor.shutdown()
             tester.destroy_node()
