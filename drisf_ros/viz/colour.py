@@ -111,8 +111,8 @@ def disparity_to_colour(disp: np.ndarray, valid: np.ndarray | None = None, max_d
     w = 1 - (val - cum[i].astype(np.float32)) * (total / weights_raw[i]).astype(np.float32)
     out = np.empty((*d.shape, 3), np.uint8)
     for c in range(3):
-        lo, hi = _DISP_MAP[:, c].astype(np.float32)[i], _DISP_MAP[:, c].astype(np.float32)[i + 1]
-        out[..., c] = np.clip((w * lo + (1 - w) * hi) * 255, 0, 255).astype(np.uint8)
+        knots = _DISP_MAP[:, c].astype(np.float32)
+        out[..., c] = np.clip((w * knots[i] + (1 - w) * knots[i + 1]) * 255, 0, 255).astype(np.uint8)
     out[~ok] = 0
     return out
 
