@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from drisf_ros.bench.timing import timed
 from drisf_ros.core.geometry import StereoCamera
 from drisf_ros.eval.kitti import Valued
 
@@ -79,23 +80,6 @@ def synthetic_frames(n: int, width: int, height: int, seed: int = 0) -> list[Cue
     return out
 
 
-def _sync(device: str) -> None:
-    if device.startswith('cuda'):
-        torch.cuda.synchronize()
-
-
-def _timed(fn, repeats: int, device: str) -> tuple[Any, list[float]]:
-    times = []
-    out = None
-    for _ in range(max(repeats, 1)):
-        _sync(device)
-        t = time.perf_counter()
-        out = fn()
-        _sync(device)
-        times.append((time.perf_counter() - t) * 1e3)
-    return out, times
-
-
 def _gt_subset(gt: dict[str, Valued], keys: Sequence[str]) -> dict[str, Valued]:
     return {k: gt[k] for k in keys if k in gt}
 
@@ -135,7 +119,7 @@ def bench_stereo(spec: str, frames: Sequence[CueFrame], device: str, repeats: in
     reps = 1 if name in SLOW else repeats
     with torch.inference_mode():
         for f in frames:
-            (disp, valid), t = _timed(lambda f=f: provider.disparity(f.left0, f.right0, f.camera), reps, device)
+            (disp, valid), t = timed(lambda f=f: provider.disparity(f.left0, f.right0, f.camera), reps, device)
             times += t
             gt = _gt_subset(f.gt, ('disp_occ_0', 'disp_noc_0'))
             if gt:
@@ -160,7 +144,7 @@ def bench_flow(spec: str, frames: Sequence[CueFrame], device: str, repeats: int,
     reps = 1 if name in SLOW else repeats
     with torch.inference_mode():
         for f in frames:
-            (flow, valid), t = _timed(lambda f=f: provider.flow(f.left0, f.left1), reps, device)
+            (flow, valid), t = timed(lambda f=f: provider.flow(f.left0, f.left1), reps, device)
             times += t
             gt = _gt_subset(f.gt, ('flow_occ', 'flow_noc'))
             if gt:

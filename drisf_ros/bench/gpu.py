@@ -24,7 +24,6 @@ others did not, errors of a stage that failed (the rest still runs). The whole c
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import platform
@@ -32,19 +31,19 @@ import statistics
 import sys
 import time
 import traceback
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 from drisf_ros.bench.gpu_kit import read_kit
-from drisf_ros.bench.gpu_optimise import Budget, optimise, synchronize
+from drisf_ros.bench.gpu_optimise import Budget, optimise
+from drisf_ros.bench.timing import synchronize
 
 SCHEMA = 'drisf-bench-gpu/1'
-STAGES = ('stereo', 'flow', 'instances', 'solve')
+STAGES = ('stereo', 'flow', 'instances', 'solver')  # the pipeline's own timing names
 ACCURACY_KEYS = tuple(f'{m}-{r}' for m in ('D1', 'D2', 'Fl', 'SF') for r in ('all', 'bg', 'fg')) + ('EPE/D1', 'EPE/Fl')
 FLOWS = ('raft', 'raft_small')
 TRAINED_NOTE = ("PSM-Net's KITTI 2015 and RAFT's 'kitti' weights were fine-tuned on KITTI 2015 training, which holds "
@@ -88,7 +87,7 @@ def add_arguments(parser: Any) -> None:
                         help='try torch.compile on the networks (default: on for CUDA, off for the CPU)')
     parser.add_argument('--budget-s', type=float, default=270.0, help='the whole check, compiles included (default 270)')
     parser.add_argument('--compile-timeout-s', type=float, default=120.0, help='at most this per compile (default 120)')
-    parser.add_argument('--reserve-s', type=float, default=None, help='budget kept for the pipeline runs when compiling (default 90)')
+    parser.add_argument('--reserve-s', type=float, default=90.0, help='budget kept for the pipeline runs when compiling (default 90)')
 
 
 def add_parsers(sub: Any) -> None:
@@ -116,7 +115,7 @@ def settings(args: argparse.Namespace) -> Settings:
         max_disparity=max(16, 4 * math.ceil(192 * scale / 4)),
         compile=bool(args.compile) if args.compile is not None else device.startswith('cuda'),
         budget_s=float(args.budget_s), compile_timeout_s=float(args.compile_timeout_s),
-        reserve_s=float(args.reserve_s) if args.reserve_s is not None else 90.0,
+        reserve_s=float(args.reserve_s),
     )
 
 
@@ -139,21 +138,6 @@ def device_record(device: torch.device) -> dict[str, Any]:
     else:
         rec['name'] = platform.processor() or platform.machine()
     return rec
-
-
-def finite_json(obj: Any) -> Any:
-    """NaN and infinities -> None (strict JSON), numpy scalars -> Python numbers, paths -> strings."""
-    if isinstance(obj, dict):
-        return {str(k): finite_json(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [finite_json(v) for v in obj]
-    if isinstance(obj, np.generic):
-        obj = obj.item()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if isinstance(obj, Path):
-        return str(obj)
-    return obj
 
 
 def cpu_kernel_available() -> bool:
@@ -198,9 +182,11 @@ def build_pipeline(checkpoints: dict[str, Path], s: Settings) -> Any:
 
 def timed_run(pipe: Any, frames: Sequence[Any], s: Settings, device: torch.device) -> dict[str, Any]:
     """``s.warmup`` + ``s.repeats`` pairs of each frame through ``pipe.step``: stage medians, rates, memory, accuracy."""
+    from drisf_ros.eval.records import timing_median
+
     if device.type == 'cuda':
         torch.cuda.reset_peak_memory_stats(device)
-    stages: dict[str, list[float]] = {}
+    timings: list[dict[str, Any]] = []
     pair_ms: list[float] = []
     results = {}
     start = time.perf_counter()
@@ -215,10 +201,9 @@ def timed_run(pipe: Any, frames: Sequence[Any], s: Settings, device: torch.devic
             if k < s.warmup:
                 continue
             pair_ms.append((time.perf_counter() - t) * 1e3)
-            for name, ms in result.timings_ms.items():
-                stages.setdefault('solve' if name == 'solver' else name, []).append(ms)
+            timings.append({'timings_ms': result.timings_ms})
         results[frame.frame_id] = result
-    med = {k: round(statistics.median(v), 2) for k, v in stages.items()}
+    med = {k: round(v, 2) for k, v in timing_median(timings).items()}
     pair = statistics.median(pair_ms)
     rec: dict[str, Any] = {
         'stage_ms': {k: med.get(k) for k in STAGES},
@@ -247,22 +232,21 @@ def guarded(name: str, notes: list[str], fn: Any, *args: Any) -> dict[str, Any]:
 
 def optimise_networks(pipe: Any, small_flow: Any, frames: Sequence[Any], s: Settings, device: torch.device,
                       budget: Budget) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
-    """Each network alone on the first frame: (records, {name: provider}, {name: eager model}); the
-    providers keep the fastest model."""
+    """Each network that will run, alone on the first frame: (records, {name: provider}, {name:
+    eager model}); the providers keep the fastest model."""
     from drisf_ros.pipeline import resize_frame
 
     f0, f1 = (resize_frame(f, s.scale) for f in frames[0].stereo_frames())
-    providers = {'psmnet': pipe.stereo, 'raft': pipe.flow}
-    if small_flow is not None:
-        providers['raft_small'] = small_flow
-    calls = {'psmnet': lambda: pipe.stereo.disparity(f0.left, f0.right, f0.camera)[0],
-             'raft': lambda: pipe.flow.flow(f0.left, f1.left)[0]}
-    if small_flow is not None:
-        calls['raft_small'] = lambda: small_flow.flow(f0.left, f1.left)[0]
+    flows = {'raft': pipe.flow, 'raft_small': small_flow}
+    networks: dict[str, tuple[Any, Callable[[], Any]]] = {
+        'psmnet': (pipe.stereo, lambda: pipe.stereo.disparity(f0.left, f0.right, f0.camera)[0])}
+    for name in s.flows:
+        networks[name] = (flows[name], lambda flow=flows[name]: flow.flow(f0.left, f1.left)[0])
+    providers = {name: provider for name, (provider, _) in networks.items()}
     eager = {name: p.model for name, p in providers.items()}
     records = {}
-    for name, provider in providers.items():
-        records[name] = optimise(provider, name, calls[name], device, budget, compile_models=s.compile, reserve_s=s.reserve_s,
+    for name, (provider, call) in networks.items():
+        records[name] = optimise(provider, name, call, device, budget, compile_models=s.compile, reserve_s=s.reserve_s,
                                  compile_timeout_s=s.compile_timeout_s, repeats=max(s.repeats, 1))
     return records, providers, eager
 
@@ -271,11 +255,11 @@ def pipeline_runs(pipe: Any, providers: dict[str, Any], eager: dict[str, Any], c
                   s: Settings, device: torch.device, budget: Budget, notes: list[str]) -> list[dict[str, Any]]:
     """'eager' (RAFT), 'optimised' (RAFT, when any network's choice is not eager), then RAFT-small."""
     best = {name: p.model for name, p in providers.items()}
-    plan = [('eager', 'raft', eager)] if 'raft' in s.flows or 'raft_small' not in providers else []
+    plan = [('eager', 'raft', eager)] if 'raft' in s.flows else []
     optimised = any(c != 'eager' for c in chosen.values())
     if optimised and plan:
         plan.append(('optimised', 'raft', best))
-    if 'raft_small' in providers:
+    if 'raft_small' in s.flows:
         plan.append(('optimised' if optimised else 'eager', 'raft_small', best))
     runs: list[dict[str, Any]] = []
     for label, flow, models in plan:
@@ -370,9 +354,10 @@ def table(record: dict[str, Any]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     s = settings(args)
-    record = finite_json(run_check(s))
-    s.out.parent.mkdir(parents=True, exist_ok=True)
-    s.out.write_text(json.dumps(record, indent=2, allow_nan=False) + '\n')
+    from drisf_ros.eval.records import write_json
+
+    record = run_check(s)
+    write_json(s.out, record)  # strict JSON: NaN -> null, numpy numbers and paths converted
     print(table(record))
     print(f'wrote {s.out}')
     failed = 'error' in record or not record.get('runs') or any('error' in r for r in record['runs'])

@@ -138,8 +138,7 @@ def write_frames(folder: Path, frames: Sequence[KittiFrame]) -> list[str]:
 
 def _camera(values: np.ndarray) -> StereoCamera:
     v = dict(zip(CAMERA_FIELDS, (float(x) for x in values)))
-    return StereoCamera(fx=v['fx'], fy=v['fy'], cx=v['cx'], cy=v['cy'], baseline=v['baseline'],
-                        width=int(v['width']), height=int(v['height']), doffs=v['doffs'])
+    return StereoCamera(**{**v, 'width': int(v['width']), 'height': int(v['height'])})
 
 
 def read_frame(path: Path) -> KittiFrame:

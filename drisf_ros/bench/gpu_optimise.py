@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from drisf_ros.bench.cues import _timed
+from drisf_ros.bench.timing import synchronize, timed
 
 # A candidate whose output differs from the eager one by more than this (median |difference|, px) is refused.
 MAX_MEDIAN_DIFF_PX = 0.25
@@ -70,16 +70,11 @@ class Budget:
         return self.total_s - self.elapsed()
 
 
-def synchronize(device: torch.device) -> None:
-    if device.type == 'cuda':
-        torch.cuda.synchronize(device)
-
-
 def time_calls(call: Callable[[], np.ndarray], device: torch.device, warmup: int, repeats: int) -> tuple[float, np.ndarray]:
     """(median ms of ``repeats`` calls after ``warmup`` more, the last output)."""
     for _ in range(warmup):
         call()
-    out, times = _timed(call, repeats, str(device))
+    out, times = timed(call, repeats, device)
     return statistics.median(times), out
 
 
@@ -156,12 +151,12 @@ def try_candidate(provider: Any, best: torch.nn.Module, cand: Candidate, call: C
         record['build_s'] = round(time.perf_counter() - t, 2)
         ms, out = time_calls(call, device, 0, repeats)
     except (Exception, StepTimeout) as err:  # noqa: BLE001 - any failure means: keep the eager model
-        provider.model = best
         if cand.compiles:
             _reset_compiler()
         record.update(build_s=round(time.perf_counter() - t, 2), ok=False, note=f'fell back: {type(err).__name__}: {str(err)[:300]}')
         return record, None
-    provider.model = best
+    finally:
+        provider.model = best
     diff = median_diff(out, reference)
     record.update(ms=round(ms, 3), median_diff_px=diff, ok=diff <= MAX_MEDIAN_DIFF_PX)
     if not record['ok']:

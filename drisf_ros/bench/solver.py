@@ -17,6 +17,7 @@ from dataclasses import replace
 
 import torch
 
+from drisf_ros.bench.timing import synchronize
 from drisf_ros.core import fused
 from drisf_ros.core.gauss_newton import GaussNewtonConfig, solve
 from drisf_ros.core.geometry import StereoCamera, se3_exp, transform_points
@@ -76,11 +77,6 @@ def random_problem(instances: int, points: int, *, chunk: int = 2048, device: st
     return prob, motions.to(device, dtype)
 
 
-def _sync(device: str) -> None:
-    if device.startswith('cuda'):
-        torch.cuda.synchronize()
-
-
 def _solver_case(n_inst: int, n_pts: int, device: str) -> tuple:
     """The timed problem: the paper's default energies (all three on every instance), RANSAC's
     inliers all points, a start 0.01 (rad, m) off the true motions."""
@@ -104,14 +100,14 @@ def bench_solver(instances: list[int], points: list[int], iterations: int, devic
             solve(prob, init, alpha, weights, active, replace(config, max_iterations=1))
             gn_ms, rs_ms = [], []
             for _ in range(repeats):
-                _sync(device)
+                synchronize(device)
                 t = time.perf_counter()
                 ransac(prob, prob.rigid_valid, rs_cfg)
-                _sync(device)
+                synchronize(device)
                 rs_ms.append((time.perf_counter() - t) * 1e3)
                 t = time.perf_counter()
                 result = solve(prob, init, alpha, weights, active, config)
-                _sync(device)
+                synchronize(device)
                 gn_ms.append((time.perf_counter() - t) * 1e3)
             records.append({
                 'device': device,
@@ -156,7 +152,7 @@ def solver_breakdown(n_inst: int, n_pts: int, iterations: int, device: str, kern
         t = time.perf_counter()
         for _ in range(runs):
             solve(prob, init, alpha, weights, active, config)
-        _sync(device)
+        synchronize(device)
         wall_ms = (time.perf_counter() - t) * 1e3 / runs
         with _quiet_stderr():
             prof.stop()
@@ -188,11 +184,11 @@ def streaming_floor_ms(device: str, repeats: int = 5) -> float:
     x = torch.rand(16, 20000, 16, device=device)
     best = float('inf')
     for _ in range(repeats):
-        _sync(device)
+        synchronize(device)
         t = time.perf_counter()
         for _ in range(10):
             x.sum(dim=1)
-        _sync(device)
+        synchronize(device)
         best = min(best, (time.perf_counter() - t) * 1e3)
     return best
 
