@@ -43,6 +43,7 @@ from drisf_ros import options as pipeline_options
 from drisf_ros.bag import fleet_plan as plan
 from drisf_ros.bag.fleet_plan import BagJob, FleetError
 from drisf_ros.bag.fleet_report import bag_entry, write_outputs
+from drisf_ros.bag.replay_cli import add_pipeline_arguments, add_stream_arguments, stream_config_from_args
 from drisf_ros.progress import progress_bar
 
 __all__ = ['main', 'run']
@@ -63,20 +64,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument('--gpus-per-task', type=float, default=None, help='GPUs per chunk (default: 1 where the cluster has GPUs)')
     ap.add_argument('--chunk-pairs', type=int, default=DEFAULT_CHUNK_PAIRS, help=f'pairs per chunk (default {DEFAULT_CHUNK_PAIRS})')
     ap.add_argument('--max-retries', type=int, default=3, help='retries of a task whose worker died (default 3)')
-    ap.add_argument('--topic-map', action='append', default=[], metavar='ROLE=TOPIC[,ROLE=TOPIC...]',
-                    help='name input topics, as drisf-replay')
-    ap.add_argument('--sync', choices=('exact', 'approximate'), default='exact', help='synchroniser policy, as drisf-replay')
-    ap.add_argument('--slop', type=float, default=0.01, help='approximate sync slop (s)')
-    ap.add_argument('--max-gap', type=float, default=1.0, help='largest stamp gap (s) between input sets, as drisf-replay')
-    ap.add_argument('--points-stride', type=int, default=1, help='keep every n-th row/column in /drisf/points')
-    ap.add_argument('--no-points', action='store_true', help='do not write /drisf/points')
-    ap.add_argument('--no-colour', action='store_true', help='do not write the rgb8 pictures')
-    ap.add_argument('--no-overlap', dest='overlap', action='store_false', help='one set at a time in each chunk')
-    ap.add_argument('--progress', dest='progress', action='store_true', default=None, help='progress bar even without a terminal')
-    ap.add_argument('--no-progress', dest='progress', action='store_false', help='no progress bar')
-    ap.add_argument('--quiet', '-q', action='store_true', help='print only errors')
-    g = ap.add_argument_group('pipeline (drisf_ros.options: the node parameters as --flags)')
-    pipeline_options.add_arguments(g)
+    add_stream_arguments(ap)  # as drisf-replay, applied to every chunk
+    add_pipeline_arguments(ap)
     return ap
 
 
@@ -91,6 +80,7 @@ def _settings(args: argparse.Namespace) -> dict[str, Any]:
     try:
         values = pipeline_options.resolve(pipeline_options.given_values(args))
         topic_map = parse_topic_map(args.topic_map)
+        stream = stream_config_from_args(args)  # its checks (--points-stride 0 is a usage error here, not in a chunk)
     except (ValueError, ReplayError) as err:
         raise FleetError(str(err)) from err
     return {
@@ -98,7 +88,7 @@ def _settings(args: argparse.Namespace) -> dict[str, Any]:
         'replay': {'topic_map': topic_map, 'sync': args.sync, 'slop': args.slop, 'with_points': not args.no_points,
                    'with_colour': not args.no_colour,
                    'overlap': args.overlap},
-        'stream': {'max_gap': args.max_gap, 'points_stride': args.points_stride},
+        'stream': {'max_gap': stream.max_gap, 'points_stride': stream.points_stride},
         'chunk_pairs': args.chunk_pairs,
     }
 

@@ -13,7 +13,7 @@ from drisf_ros.bag.replay_topics import parse_topic_map
 from drisf_ros.bag.summary import ERROR_TOPIC
 from drisf_ros.ros.config import StreamConfig
 
-__all__ = ['DESCRIPTION', 'add_pipeline_arguments', 'build_parser', 'options_from_args', 'pipeline_config_from_args',
+__all__ = ['DESCRIPTION', 'add_pipeline_arguments', 'add_stream_arguments', 'build_parser', 'options_from_args', 'pipeline_config_from_args',
            'stream_config_from_args']
 
 DESCRIPTION = 'drisf-replay: run the scene-flow pipeline over a bag, bag in, bag out.'
@@ -23,6 +23,24 @@ def add_pipeline_arguments(ap: argparse.ArgumentParser) -> None:
     """The pipeline options shared by drisf-replay and drisf-demo."""
     g = ap.add_argument_group('pipeline (drisf_ros.options: the node parameters as --flags)')
     pipeline_options.add_arguments(g)
+
+
+def add_stream_arguments(ap: argparse.ArgumentParser) -> None:
+    """The flags of how a bag is read and written, shared by drisf-replay and drisf-fleet."""
+    ap.add_argument('--topic-map', action='append', default=[], metavar='ROLE=TOPIC[,ROLE=TOPIC...]',
+                    help=('name input topics (repeatable, or comma-separated); roles: left_image, right_image, '
+                          'left_info, right_info, instances, gt_pose'))
+    ap.add_argument('--sync', choices=('exact', 'approximate'), default='exact', help='synchroniser policy (as the node)')
+    ap.add_argument('--slop', type=float, default=0.01, help='approximate sync slop (s)')
+    ap.add_argument('--max-gap', type=float, default=1.0, help='largest stamp gap (s) between consecutive input sets; a longer one resets the pair')
+    ap.add_argument('--no-points', action='store_true', help='do not write /drisf/points (the largest output)')
+    ap.add_argument('--points-stride', type=int, default=1, help='keep every n-th row/column in /drisf/points')
+    ap.add_argument('--no-colour', action='store_true', help='do not write the rgb8 pictures (/drisf/scene_flow_colour, flow_colour, instances_colour, disparity_colour)')
+    ap.add_argument('--progress', dest='progress', action='store_true', default=None, help='progress bar even without a terminal')
+    ap.add_argument('--no-progress', dest='progress', action='store_false', help='no progress bar')
+    ap.add_argument('--no-overlap', dest='overlap', action='store_false',
+                    help="one set at a time (default: the next set's cues are computed while a pair solves)")
+    ap.add_argument('--quiet', '-q', action='store_true', help='print only errors')
 
 
 def pipeline_config_from_args(args: argparse.Namespace) -> Any:
@@ -58,25 +76,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument('input', type=Path, help='input bag: rosbag2 folder, .mcap, .db3 or ROS 1 .bag')
     ap.add_argument('--out', '-o', type=Path, required=True, help='output rosbag2 mcap folder (must not exist)')
     ap.add_argument('--force', action='store_true', help='replace an existing output bag')
-    ap.add_argument('--topic-map', action='append', default=[], metavar='ROLE=TOPIC[,ROLE=TOPIC...]',
-                    help=('name input topics (repeatable, or comma-separated); roles: left_image, right_image, '
-                          'left_info, right_info, instances, gt_pose'))
-    ap.add_argument('--sync', choices=('exact', 'approximate'), default='exact', help='synchroniser policy (as the node)')
-    ap.add_argument('--slop', type=float, default=0.01, help='approximate sync slop (s)')
+    add_stream_arguments(ap)
     ap.add_argument('--queue-size', type=int, default=100, help='synchroniser queue per input (sets)')
-    ap.add_argument('--max-gap', type=float, default=1.0, help='largest stamp gap (s) between consecutive input sets; a longer one resets the pair')
     ap.add_argument('--instances-timeout', type=float, default=0.2,
                     help='s of log time a set waits for its instances mask (as the node parameter)')
-    ap.add_argument('--no-points', action='store_true', help='do not write /drisf/points (the largest output)')
-    ap.add_argument('--points-stride', type=int, default=1, help='keep every n-th row/column in /drisf/points')
-    ap.add_argument('--no-colour', action='store_true', help='do not write the rgb8 pictures (/drisf/scene_flow_colour, flow_colour, instances_colour, disparity_colour)')
     ap.add_argument('--max-sets', type=int, default=None, help='stop after this many stereo sets')
     ap.add_argument('--prefix', default=OUTPUT_PREFIX, help=f'output topic namespace (default {OUTPUT_PREFIX}; the node publishes under /drisf_node)')
     ap.add_argument('--summary-json', type=Path, default=None, help='also write the summary as JSON here')
-    ap.add_argument('--progress', dest='progress', action='store_true', default=None, help='progress bar even without a terminal')
-    ap.add_argument('--no-progress', dest='progress', action='store_false', help='no progress bar')
-    ap.add_argument('--no-overlap', dest='overlap', action='store_false',
-                    help="one set at a time (default: the next set's cues are computed while a pair solves)")
-    ap.add_argument('--quiet', '-q', action='store_true', help='print only errors')
     add_pipeline_arguments(ap)
     return ap

@@ -300,6 +300,9 @@ def test_usage_errors_exit_1(tmp_path, capsys):
     assert fleet.main([str(tmp_path), '--out', str(tmp_path / 'o'), '--chunk-pairs', '0']) == 1
     assert fleet.main([str(tmp_path), '--out', str(tmp_path / 'o'), '--solver-max-iterations', '0']) == 1
     assert 'solver.max_iterations' in capsys.readouterr().err
+    # The replay's stream checks are usage errors here too, not a failure in every chunk.
+    assert fleet.main([str(tmp_path), '--out', str(tmp_path / 'o'), '--points-stride', '0']) == 1
+    assert 'points_stride must be >= 1' in capsys.readouterr().err
 
 
 def test_a_worker_builds_its_pipeline_once_per_configuration():
