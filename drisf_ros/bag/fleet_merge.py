@@ -28,15 +28,14 @@ from typing import Any
 import numpy as np
 
 from drisf_ros.bag.io import open_bag
-from drisf_ros.bag.replay_output import DIAGNOSTICS_PERIOD_NS, open_output_bag
+from drisf_ros.bag.replay_output import diagnostics_due, diagnostics_message, open_output_bag
 from drisf_ros.bag.summary import ReplaySummary, SetRecord, camera_trajectory, evaluate_ground_truth
 from drisf_ros.core.compose import UNKNOWN_VARIANCE
 from drisf_ros.core.odometry import OPTICAL_TO_BODY, adjoint_of, rotate_covariance
 from drisf_ros.ros.config import Topics
-from drisf_ros.ros.outputs import diagnostic_array, odom_tf_message
+from drisf_ros.ros.outputs import odom_tf_message
 from msg_adapters.motion import odometry_msg, read_odometry
 from msg_adapters.objects import object_motion_array, read_object_motion_array
-from msg_adapters.stamps import make_header
 from msg_adapters.tf import read_tf_message
 
 __all__ = ['Recomposer', 'merge_chunks', 'bag_summary']
@@ -158,10 +157,9 @@ class _Merger:
 
     def diagnostics(self, status: Any, stamp: int) -> None:
         """/diagnostics by the replay's rule (~1 Hz of bag time, the latest pair's status), across the joins."""
-        if self.last_diagnostics is None or stamp - self.last_diagnostics >= DIAGNOSTICS_PERIOD_NS:
+        if diagnostics_due(self.last_diagnostics, stamp):
             self.last_diagnostics = stamp
-            array = diagnostic_array(make_header(stamp, '', types=self.types), list(status.status), types=self.types)
-            self.writer.write(self.topics.diagnostics, array, stamp)
+            self.writer.write(self.topics.diagnostics, diagnostics_message(stamp, list(status.status), self.types), stamp)
 
 
 def merge_chunks(chunks: list[tuple[Path, int]], output: Path, *, prefix: str = '/drisf') -> dict[str, Any]:
@@ -234,7 +232,5 @@ def bag_summary(input_path: str, output: str, topics: Any, chunks: list[dict[str
     odom_poses = ([(first, np.eye(4))] if first is not None else []) + \
         [(int(t), np.asarray(p).reshape(4, 4)) for t, p in merged['odom_poses']]
     s.trajectory = camera_trajectory(odom_poses, camera_to_base)
-    ego_errors, s.ego_errors = s.ego_errors, []
-    evaluate_ground_truth(s, first, [])
-    s.ego_errors = ego_errors
+    evaluate_ground_truth(s, first, [])  # the drift; each chunk's ego errors are in already
     return s

@@ -110,8 +110,8 @@ def run_chunk(spec: dict[str, Any]) -> dict[str, Any]:
 
 def _chunk_result(summary: Any, window: ReplayWindow, attempt: int, task_s: float, notes: list[str]) -> dict[str, Any]:
     """The chunk's summary: the records it owns (none of the overlap set's), counts, timings, ground truth."""
-    owned = [r for r in summary.records if window.writes(r.stamp_ns if r.stamp_ns is not None else r.log_time_ns or 0)]
-    full = summary.to_json()
+    # A chunk owns the records its window writes: where each record went into its bag.
+    owned = [r for r in summary.records if window.writes(r.written_at)]
     return {
         'worker': worker_id(),
         'attempt': attempt,
@@ -131,7 +131,7 @@ def _chunk_result(summary: Any, window: ReplayWindow, attempt: int, task_s: floa
         'process_s': summary.process_s,
         'stream_s': summary.stream_s,
         'gt_poses': {str(k): v.reshape(-1).tolist() for k, v in summary.gt_poses.items()},
-        'ego_errors': [e for e in full['ego_errors'] if window.writes(int(e['stamp1_ns']))],
+        'ego_errors': [e for e in summary.ego_errors if window.writes(int(e['stamp1_ns']))],
     }
 
 

@@ -20,10 +20,21 @@ from drisf_ros.ros.outputs import ERROR, diagnostic_array, diagnostic_status
 from msg_adapters.interfaces import register_drisf_types
 from msg_adapters.stamps import make_header
 
-__all__ = ['ERROR_STATUS_NAME', 'ReplayOutput', 'open_output_bag', 'output_typestore', 'strip_timings']
+__all__ = ['ERROR_STATUS_NAME', 'ReplayOutput', 'diagnostics_due', 'diagnostics_message', 'open_output_bag', 'output_typestore', 'strip_timings']
 
 ERROR_STATUS_NAME = 'drisf_ros replay'
 DIAGNOSTICS_PERIOD_NS = 1_000_000_000  # /diagnostics at ~1 Hz of bag time, the node's rate
+
+
+def diagnostics_due(last: int | None, stamp: int) -> bool:
+    """Whether a /diagnostics message is due at bag time ``stamp`` (the first set, then ~1 Hz;
+    ``last``: the stamp of the last one, None before any)."""
+    return last is None or stamp - last >= DIAGNOSTICS_PERIOD_NS
+
+
+def diagnostics_message(stamp: int, statuses: list[Any], types: Any) -> Any:
+    """The /diagnostics DiagnosticArray at bag time ``stamp``."""
+    return diagnostic_array(make_header(stamp, '', types=types), statuses, types=types)
 
 
 def output_typestore() -> Any:
@@ -90,8 +101,7 @@ class ReplayOutput:
         self.summary.records.append(rec)
         values = {'kind': kind, 'stamp_ns': '' if stamp is None else stamp, 'detail': detail}
         status = diagnostic_status(f'{ERROR_STATUS_NAME}: {kind}', level, detail, values, types=self.types)
-        when = log_time if log_time is not None else (stamp if stamp is not None else 0)
-        self._enqueue(lambda: self.writer.write(self.error_topic, status, when))
+        self._enqueue(lambda: self.writer.write(self.error_topic, status, rec.written_at))
         return rec
 
     def write(self, messages: Mapping[str, Any], stamp: int) -> None:
@@ -111,7 +121,6 @@ class ReplayOutput:
         status_topic = self.topics.name('status')
         for topic, msg in messages.items():
             self.writer.write(topic, strip_timings(msg) if topic == status_topic else msg, stamp)
-        if self._last_diagnostics is None or stamp - self._last_diagnostics >= DIAGNOSTICS_PERIOD_NS:
+        if diagnostics_due(self._last_diagnostics, stamp):
             self._last_diagnostics = stamp
-            array = diagnostic_array(make_header(stamp, '', types=self.types), [status], types=self.types)
-            self.writer.write(self.topics.diagnostics, strip_timings(array), stamp)
+            self.writer.write(self.topics.diagnostics, strip_timings(diagnostics_message(stamp, [status], self.types)), stamp)

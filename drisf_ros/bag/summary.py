@@ -36,6 +36,13 @@ class SetRecord:
     def is_error(self) -> bool:
         return self.kind not in ('primed', 'processed')
 
+    @property
+    def written_at(self) -> int:
+        """Where its error record goes in the output bag: its log time if it has one, else the set's stamp."""
+        if self.log_time_ns is not None:
+            return self.log_time_ns
+        return self.stamp_ns if self.stamp_ns is not None else 0
+
 
 @dataclass
 class ReplaySummary:
