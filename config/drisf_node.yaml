@@ -34,6 +34,9 @@ drisf_node:
     dtype: float32
     # resize the images by this factor before processing (CPU-only vehicles: 0.5) (set at start)
     processing_scale: 1.0
+    # where the next pair's cues compute while a pair solves: process (its own interpreter: both
+    # cores really work), thread, or auto (process on the CPU, thread on CUDA) (set at start)
+    cue_worker: auto
     # SGBM's left-right consistency check (off: ~40 % faster, slightly more outliers) (set at start)
     stereo_lr_check: true
     # DIS preset: ultrafast, fast or medium ('' = the provider's default, medium) (set at start)

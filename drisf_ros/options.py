@@ -30,6 +30,8 @@ MATCH_CHOICES = ('none', 'sift', 'orb')
 INSTANCE_CHOICES = ('proposals', 'external', 'none')
 # drisf_ros.core.fused.KERNELS (spelled out: reading the options imports no torch).
 KERNEL_CHOICES = ('auto', 'fused', 'eager')
+# drisf_ros.pipeline.CUE_WORKERS.
+CUE_WORKER_CHOICES = ('auto', 'process', 'thread')
 PROFILE_CHOICES = ('fast', 'balanced', 'accurate')
 
 
@@ -68,6 +70,9 @@ OPTIONS: tuple[Option, ...] = (
     Option('dtype', 'float32', 'solver precision', choices=('float32', 'float64')),
     Option('processing_scale', 1.0, 'resize the images by this factor before processing (CPU-only vehicles: 0.5)',
            low=0.05, high=1.0, aliases=('--scale',)),
+    Option('cue_worker', 'auto', "where the next pair's cues compute while a pair solves: process (its own "
+           'interpreter: both cores really work), thread, or auto (process on the CPU, thread on CUDA)',
+           choices=CUE_WORKER_CHOICES),
     Option('stereo_lr_check', True, "SGBM's left-right consistency check (off: ~40 % faster, slightly more outliers)"),
     Option('flow_preset', '', "DIS preset: ultrafast, fast or medium ('' = the provider's default, medium)",
            choices=('', 'ultrafast', 'fast', 'medium')),
@@ -170,7 +175,7 @@ def pipeline_config(values: Mapping[str, Any], *, torch_threads: int | None = No
         stereo=v['stereo'], flow=v['flow'], matches=v['matches'], instances=v['instances'],
         prefer_accuracy=bool(v['prefer_accuracy']), device=v['device'], dtype=v['dtype'],
         processing_scale=float(v['processing_scale']), stereo_options=stereo_options, flow_options=flow_options,
-        torch_threads=torch_threads, solver=solver,
+        torch_threads=torch_threads, solver=solver, cue_worker=v['cue_worker'],
     )
 
 

@@ -6,9 +6,11 @@ The node, the replay, the evaluation and the benchmarks all call ``SceneFlowPipe
 from __future__ import annotations
 
 import logging
+import multiprocessing
 import time
 import zlib
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field, replace
 from collections.abc import Callable
 from typing import Any
@@ -59,6 +61,11 @@ class PipelineConfig:
     assign: AssignConfig = field(default_factory=AssignConfig)
     # The background motion must explain the images better than no motion (core.scene).
     ego_check: EgoCheck = field(default_factory=EgoCheck)
+    # Where the next pair's cues compute while a pair solves (step's next_frame): 'process' (a
+    # child process with its own providers: the cue and solve stages share no interpreter lock,
+    # so they really run on two cores), 'thread', or 'auto' (process on the CPU; thread on CUDA,
+    # where a second process would hold a second copy of the networks on the GPU).
+    cue_worker: str = 'auto'
 
 
 @dataclass
@@ -115,6 +122,9 @@ def resize_frame(frame: StereoFrame, scale: float) -> StereoFrame:
     return replace(frame, left=left, right=right, camera=cam, instances=inst)
 
 
+CUE_WORKERS = ('auto', 'process', 'thread')
+
+
 class SceneFlowPipeline:
     """Cue providers + solver + composition, with a one-frame stereo cache.
 
@@ -155,7 +165,12 @@ class SceneFlowPipeline:
         # The next pair's cues, computing on a second thread while this pair solves (step's
         # ``next_frame``): (frame0, frame1, future). One worker: the providers are not shared.
         self._prefetched: tuple[StereoFrame, StereoFrame, Future] | None = None
-        self._cue_worker: ThreadPoolExecutor | None = None
+        self._cue_worker: Executor | None = None
+        if self.config.cue_worker not in CUE_WORKERS:
+            msg = f"cue_worker must be one of {', '.join(CUE_WORKERS)}; got {self.config.cue_worker!r}"
+            raise ValueError(msg)
+        self.cue_worker_kind = (self.config.cue_worker if self.config.cue_worker != 'auto'
+                                else 'process' if torch.device(self.device).type == 'cpu' else 'thread')
 
     def _disparity(self, frame: StereoFrame) -> tuple[np.ndarray, np.ndarray]:
         # Stamp, size and a checksum of a pixel subsample identify the set cheaply.
@@ -253,23 +268,55 @@ class SceneFlowPipeline:
             return None
         p0, p1, future = self._prefetched
         self._prefetched = None
-        if p0 is frame0 and p1 is frame1:
-            return future.result()  # a provider error surfaces here, as it would have sequentially
         try:
+            if p0 is frame0 and p1 is frame1:
+                return future.result()  # a provider error surfaces here, as it would have sequentially
             future.result()
+        except BrokenProcessPool as err:
+            self._cue_process_lost(err)  # this pair's cues are then computed here
         except Exception:  # noqa: BLE001 - another pair's cues: its error is not this pair's
+            if p0 is frame0 and p1 is frame1:
+                raise
             LOG.debug('dropped prefetched cues whose computation raised', exc_info=True)
         return None
 
     def _prefetch(self, frame0: StereoFrame, frame1: StereoFrame) -> None:
         if self._cue_worker is None:
-            threads = self.config.torch_threads
+            if self.cue_worker_kind == 'process':
+                # spawn: a fresh interpreter (a fork would copy this one's OpenMP and DDS threads).
+                self._cue_worker = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context('spawn'),
+                                                       initializer=_start_cue_process, initargs=(self.config,))
+            else:
+                threads = self.config.torch_threads
 
-            def init() -> None:
-                set_torch_threads(threads)
+                def init() -> None:
+                    set_torch_threads(threads)
 
-            self._cue_worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix='drisf_cues', initializer=init)
-        self._prefetched = (frame0, frame1, self._cue_worker.submit(self._resized_cues, frame0, frame1))
+                self._cue_worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix='drisf_cues', initializer=init)
+        work = _cues_in_process if self.cue_worker_kind == 'process' else self._resized_cues
+        try:
+            future = self._cue_worker.submit(work, frame0, frame1)
+        except BrokenProcessPool as err:
+            self._cue_process_lost(err)
+            self._prefetch(frame0, frame1)
+            return
+        self._prefetched = (frame0, frame1, future)
+
+    def _cue_process_lost(self, err: BaseException) -> None:
+        """The child died (killed, out of memory): the cues compute in this process from now on."""
+        LOG.error('the cue process ended unexpectedly (%s); computing cues in this process from now on', err)
+        self._close_worker()
+        self.cue_worker_kind = 'thread'
+
+    def _close_worker(self) -> None:
+        if self._cue_worker is not None:
+            self._cue_worker.shutdown(wait=True, cancel_futures=True)
+            self._cue_worker = None
+
+    def close(self) -> None:
+        """End the cue worker (a child process on the CPU); a later step starts a new one."""
+        self.reset()
+        self._close_worker()
 
     @torch.inference_mode()
     def step(self, frame0: StereoFrame, frame1: StereoFrame,
@@ -331,9 +378,28 @@ class SceneFlowPipeline:
 
     def reset(self) -> None:
         if self._prefetched is not None:
-            self._prefetched[2].result()
+            try:
+                self._prefetched[2].result()
+            except Exception:  # noqa: BLE001 - the dropped prefetch's own error is no one's
+                LOG.debug('dropped prefetched cues whose computation raised', exc_info=True)
             self._prefetched = None
         self._stereo_cache = None
+
+
+# The cue stage of a 'process' cue worker: one pipeline per child process, built from the
+# parent's configuration (the same providers, so the same cues as computed in the parent).
+_PROCESS_PIPELINE: SceneFlowPipeline | None = None
+
+
+def _start_cue_process(config: PipelineConfig) -> None:
+    global _PROCESS_PIPELINE
+    cv2.setNumThreads(1)  # one core for this stage; the solve stage has the other
+    _PROCESS_PIPELINE = SceneFlowPipeline(replace(config, cue_worker='thread'))
+
+
+def _cues_in_process(frame0: StereoFrame, frame1: StereoFrame) -> Cues:
+    assert _PROCESS_PIPELINE is not None, 'the cue process was not initialised'
+    return _PROCESS_PIPELINE._resized_cues(frame0, frame1)
 
 
 def _to_cpu64(obj):

@@ -2,14 +2,21 @@
 
 from __future__ import annotations
 
+import logging
+import os
+import signal
+from concurrent.futures import ProcessPoolExecutor
+
 import numpy as np
 import pytest
 
 from drisf_ros.pipeline import PipelineConfig, SceneFlowPipeline
 from drisf_ros.synthetic import make_sequence
 
-def _pipe() -> SceneFlowPipeline:
-    return SceneFlowPipeline(PipelineConfig(stereo='sgbm', flow='dis', instances='none', device='cpu'))
+
+def _pipe(cue_worker: str = 'thread') -> SceneFlowPipeline:
+    return SceneFlowPipeline(PipelineConfig(stereo='sgbm', flow='dis', instances='none', device='cpu', cue_worker=cue_worker))
+
 
 @pytest.fixture(scope='module')
 def frames():
@@ -49,3 +56,53 @@ def test_next_frame_may_be_asked_for_once_the_cues_are_done(frames):
     assert asked == [None] and pipe._prefetched is not None and pipe._prefetched[1] is f2
     pipe.step(f1, f2, next_frame=lambda: None)
     assert pipe._prefetched is None
+
+
+def test_the_cue_process_gives_the_sequential_results_and_the_parent_computes_none(frames, monkeypatch):
+    f0, f1, f2, f3 = frames
+    pipe, fresh = _pipe('auto'), _pipe()
+    assert pipe.cue_worker_kind == 'process'  # auto on the CPU
+    try:
+        pipe.step(f0, f1, next_frame=f2)
+        assert isinstance(pipe._cue_worker, ProcessPoolExecutor)
+        in_parent = []
+        real = pipe.compute_cues
+        monkeypatch.setattr(pipe, 'compute_cues', lambda *a: in_parent.append(a) or real(*a))
+        second = pipe.step(f1, f2, next_frame=f3)
+        third = pipe.step(f2, f3)
+        assert in_parent == []  # both pairs' cues came from the child
+        fresh.step(f0, f1)
+        for got, pair in ((second, (f1, f2)), (third, (f2, f3))):
+            want = fresh.step(*pair)
+            np.testing.assert_array_equal(got.cues.disparity0, want.cues.disparity0)
+            np.testing.assert_array_equal(got.cues.flow, want.cues.flow)
+            np.testing.assert_array_equal(got.flow_rigid, want.flow_rigid)
+            np.testing.assert_array_equal(got.scene_flow, want.scene_flow)
+    finally:
+        pipe.close()
+    assert pipe._cue_worker is None
+
+
+def test_a_cue_process_that_dies_costs_no_pair(frames, caplog):
+    f0, f1, f2, f3 = frames
+    pipe, fresh = _pipe('process'), _pipe()
+    try:
+        pipe.step(f0, f1, next_frame=f2)
+        pipe._prefetched[2].result()  # the child is up and idle
+        for pid in list(pipe._cue_worker._processes):
+            os.kill(pid, signal.SIGKILL)
+        with caplog.at_level(logging.ERROR, logger='drisf_ros.pipeline'):
+            pipe._prefetch(f1, f2)  # work for a dead child (or, once the pool knows, a thread's)
+            got = pipe.step(f1, f2, next_frame=f3)
+        assert 'the cue process ended unexpectedly' in caplog.text
+        assert pipe.cue_worker_kind == 'thread' and pipe._prefetched is not None  # (f2, f3) on a thread now
+        fresh.step(f0, f1)
+        np.testing.assert_array_equal(got.flow_rigid, fresh.step(f1, f2).flow_rigid)
+        np.testing.assert_array_equal(pipe.step(f2, f3).flow_rigid, fresh.step(f2, f3).flow_rigid)
+    finally:
+        pipe.close()
+
+
+def test_an_unknown_cue_worker_is_refused_by_name():
+    with pytest.raises(ValueError, match="cue_worker must be one of auto, process, thread; got 'fork'"):
+        _pipe('fork')

@@ -136,6 +136,7 @@ def replay(input_path: str | Path, output_path: str | Path, *, pipeline_config: 
         summary.topics = roles
         if reader.recovered:
             log(f'drisf-replay: {input_path}: {reader.recovered}')
+        built = pipeline is None
         if pipeline is None:
             pipeline = _build_pipeline(pipeline_config, roles)
         summary.providers = dict(pipeline.providers)
@@ -145,6 +146,8 @@ def replay(input_path: str | Path, output_path: str | Path, *, pipeline_config: 
             output = ReplayOutput(bag, Topics(prefix=options.prefix), summary)
             run_sets(reader, output, roles, pipeline, stream_config, options, summary)
         finally:
+            if built:
+                pipeline.close()  # its cue process
             writer.close()
             if summary.first_read_at is not None:
                 summary.stream_s = time.perf_counter() - summary.first_read_at

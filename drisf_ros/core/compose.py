@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import torch
 
+from drisf_ros.core import fused
 from drisf_ros.core.geometry import (
     MIN_DEPTH,
     StereoCamera,
@@ -96,8 +97,12 @@ def dense_scene_flow(
     instance_map: torch.Tensor,
     disparity0: torch.Tensor,
     valid0: torch.Tensor,
+    kernel: str = 'auto',
 ) -> DenseSceneFlow:
-    """Eq. 10: D0, D_warp = z_K(T X0), F_rigid = pi(T X0) - p for every pixel of the t0 grid."""
+    """Eq. 10: D0, D_warp = z_K(T X0), F_rigid = pi(T X0) - p for every pixel of the t0 grid.
+
+    ``kernel`` (core.fused): 'auto' composes with the compiled CPU kernel where it serves (on the
+    CPU, no gradient recorded), eager torch otherwise."""
     h, w = instance_map.shape
     dtype, device = disparity0.dtype, disparity0.device
     ok = torch.tensor([s.ok for s in solution.statuses], dtype=torch.bool, device=device)
@@ -112,8 +117,14 @@ def dense_scene_flow(
     has_motion = source_row >= 0
     if bg >= 0 and not bool(ok[bg]):
         has_motion = has_motion & (source_row != bg)
-    row = source_row.clamp_min(0)
     motions = solution.motions.to(dtype)
+    needs_grad = torch.is_grad_enabled() and (disparity0.requires_grad or motions.requires_grad)
+    if not needs_grad and fused.available(kernel, dtype, disparity0.device):
+        d0, d_warp, flow, scene_flow, valid, source = fused.dense_compose(
+            camera, torch.where(has_motion, source_row, torch.full_like(source_row, -1)), motions, ids, disparity0, valid0)
+        return DenseSceneFlow(disparity0=d0, disparity_warp=d_warp, flow_rigid=flow, scene_flow=scene_flow, valid=valid,
+                              instances=instance_map, motion_source=source, raw_kept=torch.zeros_like(valid))
+    row = source_row.clamp_min(0)
     u, v = pixel_grid(h, w, dtype, device)
     x0, ok0 = backproject(camera, u, v, disparity0)
     # Each pixel's [R | t] rows gathered once, (H, W, 3, 4), applied by three multiply-adds

@@ -9,7 +9,9 @@ cache and called through ctypes. Chunks are split, by work, among the threads of
 OpenMP pool (the kernel links libgomp, which resolves to the copy torch has loaded).
 ``fused_ransac.c`` does the same for RANSAC's hypothesis scoring and refinement passes
 (``ransac.py``), which are not differentiated and use it whenever it serves, and
-``fused_problem.c`` for ``problem.smooth_disparity`` (when no gradient is recorded).
+``fused_problem.c`` for ``problem.smooth_disparity`` (when no gradient is recorded),
+``fused_compose.c`` for ``compose.dense_scene_flow`` (likewise), and
+``fused_pictures.c`` for the flow and scene-flow pictures of ``viz/colour.py``.
 
 Kernels: ``'auto'`` (default) uses it when it is available, the problem is on the CPU in
 float32/float64 and no gradient is recorded, and falls back to eager torch otherwise (with one
@@ -41,7 +43,7 @@ from drisf_ros.core.geometry import MIN_DEPTH
 from drisf_ros.core import problem as _problem  # a module import: problem.py imports this one
 
 KERNELS = ('auto', 'fused', 'eager')
-SOURCES = [Path(__file__).with_name(name) for name in ('fused_energies.c', 'fused_ransac.c', 'fused_problem.c')]
+SOURCES = [Path(__file__).with_name(name) for name in ('fused_energies.c', 'fused_ransac.c', 'fused_problem.c', 'fused_compose.c', 'fused_pictures.c')]
 ABI_VERSION = 5
 # 256-bit vectors where gcc's tuning would pick 128 (x86 only: other targets reject the flag).
 _X86 = platform.machine().lower() in ('x86_64', 'amd64', 'i686', 'i386')
@@ -188,6 +190,14 @@ def _load(double: bool) -> ctypes.CDLL:
     lib.drisf_rigid_fit3.argtypes = [i64, ptr, ptr, ptr, ptr, cint]
     lib.drisf_smooth_disparity.argtypes = [i64, i64, ptr, ptr, ptr, i64, ctypes.c_double, ptr, ptr, cint]
     lib.drisf_smooth_disparity.restype = cint
+    dbl = ctypes.c_double
+    lib.drisf_dense_compose.argtypes = [i64, i64, ptr, ptr, ptr, ptr, ptr, dbl, dbl, dbl, dbl, dbl, dbl,
+                                        ptr, ptr, ptr, ptr, ptr, ptr, cint]
+    lib.drisf_dense_compose.restype = None
+    lib.drisf_max_norm.argtypes = [i64, i64, ptr, ptr]
+    lib.drisf_max_norm.restype = ctypes.c_double
+    lib.drisf_wheel_picture.argtypes = [i64, i64, ptr, ptr, cint, ctypes.c_double, ptr, i64, ptr, cint]
+    lib.drisf_wheel_picture.restype = None
     lib.drisf_ransac_score.restype = lib.drisf_ransac_refine.restype = lib.drisf_rigid_fit3.restype = cint
     return lib
 
@@ -393,3 +403,39 @@ def smooth_disparity(disparity: torch.Tensor, valid: torch.Tensor, radius: int, 
     if code != 0:
         raise MemoryError('the disparity smoothing kernel could not allocate its row buffers')
     return torch.where(valid & (count > 0), mean, disparity)
+
+
+def dense_compose(camera, row: torch.Tensor, motions: torch.Tensor, ids: torch.Tensor, disparity0: torch.Tensor,
+                  valid0: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """compose.dense_scene_flow's per-pixel part, compiled (CPU float32/float64, no gradient).
+
+    row (H, W): each pixel's row in ``motions`` (K, 4, 4), -1 where it has no usable motion; ids
+    (K,) -> disparity0 (NaN where invalid), disparity_warp, flow_rigid (H, W, 2), scene_flow
+    (H, W, 3), valid (bool), motion_source (the pixel's instance id, -1 without a motion)."""
+    h, w = disparity0.shape
+    dtype = disparity0.dtype
+    d = disparity0.detach().contiguous()
+    flags = valid0.to(torch.bool).contiguous()
+    rows = row.to(torch.int64).contiguous()
+    rt = motions.detach()[:, :3, :].reshape(-1, 12).to(dtype).contiguous()
+    id_list = ids.to(torch.int64).contiguous()
+    d0_out, d_warp = torch.empty(h, w, dtype=dtype), torch.empty(h, w, dtype=dtype)
+    flow, scene_flow = torch.empty(h, w, 2, dtype=dtype), torch.empty(h, w, 3, dtype=dtype)
+    valid, source = torch.empty(h, w, dtype=torch.bool), torch.empty(h, w, dtype=torch.int64)
+    library(dtype == torch.float64).drisf_dense_compose(
+        h, w, d.data_ptr(), flags.data_ptr(), rows.data_ptr(), rt.data_ptr(), id_list.data_ptr(),
+        camera.fx, camera.fy, camera.cx, camera.cy, camera.fxb, MIN_DEPTH,
+        d0_out.data_ptr(), d_warp.data_ptr(), flow.data_ptr(), scene_flow.data_ptr(), valid.data_ptr(), source.data_ptr(),
+        torch.get_num_threads())
+    return d0_out, d_warp, flow, scene_flow, valid, source
+
+
+def picture_kernel() -> ctypes.CDLL | None:
+    """The float32 library for ``viz/colour.py``'s wheel pictures, or None where it cannot serve
+    (``DRISF_KERNEL=eager``, or no compiler: the pictures then use numpy, same colours)."""
+    if resolve_kernel('auto') == 'eager':
+        return None
+    try:
+        return library(False)
+    except KernelUnavailable:
+        return None

@@ -149,7 +149,8 @@ def solve_scene(
         disparity0 = torch.where(filled, fill, cues.disparity0)  # measured values (and their gradients) kept
     else:
         disparity0, filled = cues.disparity0, torch.zeros_like(cues.valid0)
-    dense = _depth_unknown(dense_scene_flow(camera, solution, instance_map, disparity0, cues.valid0 | filled), filled)
+    dense = _depth_unknown(dense_scene_flow(camera, solution, instance_map, disparity0, cues.valid0 | filled,
+                                                   solver.gauss_newton.kernel), filled)
     ego = None
     check = ego_check or EgoCheck()
     bg_index = solution.index_of(0) if 0 in solution.instance_ids else None
@@ -159,7 +160,8 @@ def solve_scene(
             statuses = list(solution.statuses)
             statuses[bg_index] = replace(statuses[bg_index], ok=False, converged=False, reason=EGO_INCONSISTENT)
             solution = replace(solution, statuses=statuses)
-            dense = _depth_unknown(dense_scene_flow(camera, solution, instance_map, disparity0, cues.valid0 | filled), filled)
+            dense = _depth_unknown(dense_scene_flow(camera, solution, instance_map, disparity0, cues.valid0 | filled,
+                                                   solver.gauss_newton.kernel), filled)
 
     solution, raw, explained, raw_objects = _not_rigid(solution, dense, instance_map, cues, filled, assign)
     if assign.raw_flow_without_depth:

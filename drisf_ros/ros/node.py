@@ -170,6 +170,9 @@ class DrisfNode(NodeInputs, NodeOutputs, Node):
         self._release(self.destroy_service, getattr(self, 'reset_service', None))
         self.reset_service = None
         self.processor = None
+        built = getattr(self, 'pipeline', None)
+        if built is not None and self._given_pipeline is None and hasattr(built, 'close'):
+            built.close()  # its cue process
         self.pipeline = None
 
     @staticmethod

@@ -160,10 +160,48 @@ def _wheel_colour(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     return out
 
 
+def _kernel_picture(vectors: np.ndarray, valid: np.ndarray | None, components: int,
+                    max_norm: float | None) -> np.ndarray | None:
+    """flow_to_colour (``components`` 2) or scene_flow_to_colour (3) by the compiled kernel
+    (``core/fused_pictures.c``: one pass instead of ~25 full-size numpy temporaries, ~5x
+    faster), or None where the kernel cannot serve (no compiler, ``DRISF_KERNEL=eager``, an
+    unusual shape): the numpy code below is then used, for the same colours (a few pixels in a
+    million one level apart, where atan2f and numpy's arctan2 round differently)."""
+    x = np.asarray(vectors)
+    if x.ndim < 1 or x.shape[-1] != components:
+        return None
+    from drisf_ros.core.fused import picture_kernel  # torch: only when a picture is drawn
+
+    lib = picture_kernel()
+    if lib is None:
+        return None
+    import ctypes
+
+    from drisf_ros.core.threads import resolve_torch_threads
+
+    x = np.ascontiguousarray(x, dtype=np.float32)
+    n = x.size // components
+    mask = None
+    if valid is not None:
+        mask = np.ascontiguousarray(np.broadcast_to(np.asarray(valid, dtype=bool), x.shape[:-1])).view(np.uint8)
+    mask_ptr = mask.ctypes.data_as(ctypes.c_void_p) if mask is not None else None
+    if max_norm is None or max_norm <= 0:
+        largest = lib.drisf_max_norm(n, components, x.ctypes.data_as(ctypes.c_void_p), mask_ptr)
+        max_norm = largest if largest >= 0 else 1.0
+    out = np.empty((*x.shape[:-1], 3), np.uint8)
+    lib.drisf_wheel_picture(n, components, x.ctypes.data_as(ctypes.c_void_p), mask_ptr, components - 2,
+                            max(float(max_norm), 1e-9), _WHEEL01.ctypes.data_as(ctypes.c_void_p), len(_WHEEL01),
+                            out.ctypes.data_as(ctypes.c_void_p), resolve_torch_threads(None))
+    return out
+
+
 def flow_to_colour(flow: np.ndarray, valid: np.ndarray | None = None, max_flow: float | None = None) -> np.ndarray:
     """(H, W, 2) flow (u, v) -> Middlebury colours: hue = direction (right red, down yellow,
     left cyan, up blue-violet), saturation = magnitude / ``max_flow`` (default: largest valid
     magnitude); zero flow is white, invalid pixels black."""
+    fast = _kernel_picture(flow, valid, 2, max_flow)
+    if fast is not None:
+        return fast
     f, ok = _finite_vectors(flow, valid)
     mag = np.sqrt((f**2).sum(-1))
     if max_flow is None or max_flow <= 0:
@@ -209,6 +247,9 @@ def scene_flow_to_colour(
     saturation = full 3D magnitude / ``max_magnitude`` (default: largest valid), so a still
     point is white. Invalid (or non-finite) pixels are black.
     """
+    fast = _kernel_picture(scene_flow, valid, 3, max_magnitude)
+    if fast is not None:
+        return fast
     s, ok = _finite_vectors(scene_flow, valid)
     mag = np.sqrt((s**2).sum(-1))
     if max_magnitude is None or max_magnitude <= 0:

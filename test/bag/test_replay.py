@@ -435,11 +435,16 @@ def test_overlapped_cues_give_the_outputs_of_one_set_at_a_time(tmp_path, monkeyp
     monkeypatch.setattr(stream, 'result_messages', spied)
     for overlap in (True, False):
         pipe = SceneFlowPipeline(_config(instances='proposals'))
-        calls = []
-        original = pipe._resized_cues
-        pipe._resized_cues = lambda f0, f1, original=original, calls=calls: (calls.append(f1.stamp), original(f0, f1))[1]
+        assert pipe.cue_worker_kind == 'process'  # the default on the CPU
+        calls = []  # pairs whose cues were ready, computed in the cue process while the last pair solved
+        original = pipe._take_prefetched
+        pipe._take_prefetched = lambda f0, f1, original=original, calls=calls: (
+            lambda cues: (cues is not None and calls.append(f1.stamp), cues)[1])(original(f0, f1))
         out = tmp_path / f'out_{overlap}'
-        summary = replay(src, out, pipeline=pipe, options=ReplayOptions(progress=False, overlap=overlap), log=_quiet)
+        try:
+            summary = replay(src, out, pipeline=pipe, options=ReplayOptions(progress=False, overlap=overlap), log=_quiet)
+        finally:
+            pipe.close()
         assert summary.pairs == 4, summary.report()
         outs[overlap], prefetched[overlap] = _read(out), len(calls)
         with open_bag(out) as bag:

@@ -407,3 +407,44 @@ def test_the_options_offer_exactly_the_kernel_settings():
     assert KERNEL_CHOICES == fused.KERNELS
     assert _check_value('solver.kernel', 'fused') is None
     assert _check_value('solver.kernel', 'gpu') == "solver.kernel must be one of 'auto', 'fused', 'eager'; got 'gpu'"
+
+
+@pytest.mark.parametrize('dtype', [torch.float32, torch.float64])
+def test_dense_composition_kernel_matches_eager(dtype):
+    """compose.dense_scene_flow, compiled and eager, on a scene with a failed object (its pixels
+    take the background's motion), an id the solution lacks, NaN and negative disparities, invalid
+    pixels, and points the motion sends behind the camera."""
+    from drisf_ros.core.compose import dense_scene_flow
+    from drisf_ros.core.solver import solve_frame
+
+    pair = make_pair(width=320, height=96, seed=4, n_cars=3, car_distance=(8.0, 20.0))
+    cues = cues_from_pair(pair, dtype=dtype, seed=1, flow_sigma=0.5, disparity_sigma=0.3, outlier_fraction=0.1)
+    sol = solve_frame(config=SolverConfig(), **cues)
+    failed, behind = [s.instance_id for s in sol.statuses if s.ok and s.instance_id != 0][:2]
+    statuses = [replace(s, ok=False) if s.instance_id == failed else s for s in sol.statuses]
+    motions = sol.motions.clone()
+    motions[sol.index_of(behind), 2, 3] = -1e4  # its points end up behind the camera
+    sol = replace(sol, statuses=statuses, motions=motions)
+    ids = cues['instance_map'].clone()
+    ids[:10, :40] = 99  # no such instance in the solution: the background's motion
+    d0 = cues['disparity0'].clone()
+    d0[20:30, 100:140] = float('nan')
+    d0[30:35, 100:140] = -3.0
+    valid0 = cues['valid0'].clone()
+    valid0[60:70, 200:260] = False
+    with torch.no_grad():
+        got = dense_scene_flow(pair.camera, sol, ids, d0, valid0, kernel='fused')
+        want = dense_scene_flow(pair.camera, sol, ids, d0, valid0, kernel='eager')
+    assert torch.equal(got.valid, want.valid) and torch.equal(got.motion_source, want.motion_source)
+    assert got.valid.float().mean() > 0.5 and not got.valid[20:35, 100:140].any()
+    assert (got.motion_source[ids == failed] == 0).all()
+    assert (ids == behind).sum() > 50 and (~got.valid[ids == behind]).all()
+    tol = dict(rtol=1e-5, atol=1e-4) if dtype == torch.float32 else dict(rtol=1e-12, atol=1e-10)
+    for name in ('disparity0', 'disparity_warp', 'flow_rigid', 'scene_flow'):
+        a, b = getattr(got, name), getattr(want, name)
+        assert a.dtype == b.dtype and a.shape == b.shape, name
+        torch.testing.assert_close(a, b, equal_nan=True, **tol, msg=name)
+    # With a gradient to record, the eager path runs (and keeps the graph).
+    leaf = d0.clone().requires_grad_(True)
+    traced = dense_scene_flow(pair.camera, sol, ids, leaf, valid0, kernel='auto')
+    assert traced.scene_flow.requires_grad

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import os
+import shutil
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
+from drisf_ros.core.fused import picture_kernel
 from drisf_ros.eval import colour
 from drisf_ros.viz import colour as maps
 
@@ -109,7 +112,20 @@ def test_disparity_colours() -> None:
     np.testing.assert_array_equal(maps.disparity_to_colour(d, valid)[0, 2], (255, 255, 255))
 
 
-def test_flow_wheel_directions() -> None:
+@pytest.fixture(params=['kernel', 'numpy'])
+def picture_path(request, monkeypatch) -> str:
+    """The wheel pictures by the compiled kernel (core/fused_pictures.c) and by numpy."""
+    if request.param == 'numpy':
+        monkeypatch.setenv('DRISF_KERNEL', 'eager')
+    else:
+        monkeypatch.delenv('DRISF_KERNEL', raising=False)
+        if shutil.which(os.environ.get('CC', 'cc')) is None:
+            pytest.skip('no C compiler on PATH: the pictures use numpy here')
+        assert picture_kernel() is not None
+    return request.param
+
+
+def test_flow_wheel_directions(picture_path) -> None:
     flow = np.array([[[0, 0], [4, 0], [-4, 0], [0, 4], [0, -4], [2, 0], [9, 9]]], np.float32)
     valid = np.ones((1, 7), bool)
     valid[0, 6] = False
@@ -127,7 +143,7 @@ def test_flow_wheel_directions() -> None:
     np.testing.assert_array_equal(kitti_img[0, 2], (0, 255, 255))
 
 
-def test_scene_flow_colours() -> None:
+def test_scene_flow_colours(picture_path) -> None:
     sf = np.array([[[0, 0, 0], [0, 0, 2], [2, 0, 0], [0, 0, -1], [0, 1, 0], [np.nan, 0, 0]]], np.float32)
     img = maps.scene_flow_to_colour(sf).astype(int)
     np.testing.assert_array_equal(img[0, 0], (255, 255, 255))  # still
@@ -136,6 +152,36 @@ def test_scene_flow_colours() -> None:
     assert img[0, 3, 1] > 200 and img[0, 3, 2] < 150           # backwards, half: light yellow-orange
     np.testing.assert_array_equal(img[0, 4], (127, 127, 127))  # purely vertical: grey by magnitude
     np.testing.assert_array_equal(img[0, 5], (0, 0, 0))        # invalid
+
+
+def test_the_picture_kernel_paints_what_numpy_paints(monkeypatch) -> None:
+    """The same colours from both paths on a full-size random field with NaN, inf, signed zeros,
+    zero and purely vertical vectors and a validity mask: at most one level apart (atan2f against
+    numpy's own arctan2), at no more than a few pixels in a million."""
+    if shutil.which(os.environ.get('CC', 'cc')) is None:
+        pytest.skip('no C compiler on PATH: nothing to compare')
+    rng = np.random.default_rng(3)
+    h, w = 370, 1226
+    sf = rng.normal(size=(h, w, 3)).astype(np.float32)
+    sf[rng.random((h, w)) < 0.2] = np.nan
+    sf[:5] = 0.0
+    sf[5:8, :, 0] = sf[5:8, :, 2] = 0.0      # purely vertical
+    sf[8:10, :, 0], sf[8:10, :, 2] = 1.0, -0.0
+    flow = (rng.normal(size=(h, w, 2)) * 10).astype(np.float32)
+    flow[:3] = 0.0
+    flow[3:6, :, 1] = -0.0
+    flow[rng.random((h, w)) < 0.1] = np.inf
+    valid = rng.random((h, w)) < 0.9
+    for draw, field in ((maps.scene_flow_to_colour, sf), (maps.flow_to_colour, flow)):
+        for mask, top in ((None, None), (valid, 2.0)):
+            monkeypatch.delenv('DRISF_KERNEL', raising=False)
+            fast = draw(field, mask, top)
+            monkeypatch.setenv('DRISF_KERNEL', 'eager')
+            slow = draw(field, mask, top)
+            diff = np.abs(fast.astype(int) - slow)
+            assert fast.dtype == np.uint8 and fast.shape == (h, w, 3)
+            assert diff.max() <= 1 and (diff > 0).mean() < 2e-5, (draw.__name__, diff.max(), (diff > 0).mean())
+            assert (fast[8:10] == slow[8:10]).all() and (fast[3:6] == slow[3:6]).all()  # the seam: signed zeros
 
 
 def test_write_png_uses_rgb_order(tmp_path: Path) -> None:
