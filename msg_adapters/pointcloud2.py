@@ -203,6 +203,8 @@ def _as_structured(points: np.ndarray | Mapping[str, np.ndarray]) -> np.ndarray:
         raise PointCloudError(msg)
     arr = arr.reshape(-1)
     descr = [(n, arr.dtype.fields[n][0].base.newbyteorder('<'), arr.dtype.fields[n][0].shape) for n in arr.dtype.names]
+    if arr.dtype == np.dtype(descr) and arr.flags.c_contiguous:
+        return arr  # packed and little-endian already (a cloud every pair: no copy)
     out = np.empty(arr.shape[0], dtype=descr)
     for n in arr.dtype.names:
         out[n] = arr[n]

@@ -200,9 +200,14 @@ def refine_instances(
     label = ids_np.copy()
     for k in objects:
         own = ids_np == k
-        grow = own.astype(np.uint8)
-        zone = (cv2.dilate(grow, kernel).astype(bool) & has_depth) | (cv2.dilate(grow, hole_kernel).astype(bool) & ~has_depth)
-        zone &= own | claimable
+        # The dilations on the box they can reach (the same pixels; the whole image cost ~13 ms).
+        around = bounding_box(own, max(reach, hole_reach))
+        assert around is not None  # every id of objects is in the map
+        grow = own[around].astype(np.uint8)
+        deep = has_depth[around]
+        zone = np.zeros((h, w), bool)
+        zone[around] = ((cv2.dilate(grow, kernel).astype(bool) & deep) | (cv2.dilate(grow, hole_kernel).astype(bool) & ~deep)) \
+            & (own[around] | claimable[around])
         box = bounding_box(zone, window)
         if box is None:
             continue

@@ -29,7 +29,7 @@ from drisf_ros.core.compose import DenseSceneFlow, dense_scene_flow, keep_raw_cu
 from drisf_ros.core.gauss_newton import STATIC
 from drisf_ros.core.geometry import StereoCamera, backproject
 from drisf_ros.core.problem import sample_image
-from drisf_ros.core.solver import FrameSolution, SolverConfig, background_grid, solve_frame
+from drisf_ros.core.solver import FrameSolution, SolverConfig, background_grid, pair_masks, solve_frame
 
 NOT_RIGID = 'not_rigid'
 EGO_INCONSISTENT = 'ego_inconsistent'
@@ -116,11 +116,15 @@ def solve_scene(
 ) -> SceneSolution:
     """Dense cues (tensors in ``cues``) and a first instance map -> the whole solve stage's result."""
 
+    # The occlusion mask and the smoothed t1 disparity, once for the first solve and the re-solve.
+    occluded, smoothed1 = pair_masks(cues.disparity0, cues.disparity1, cues.valid1, cues.flow, solver)
+
     def solve(ids: torch.Tensor, only: list[int] | None = None) -> FrameSolution:
         return solve_frame(
             camera=camera, instance_map=ids, disparity0=cues.disparity0, valid0=cues.valid0,
             disparity1=cues.disparity1, valid1=cues.valid1, flow=cues.flow, flow_valid=cues.flow_valid,
             grey0=cues.grey0, grey1=cues.grey1, config=solver, matches=matches, instance_ids=only,
+            occluded=occluded, smoothed_disparity1=smoothed1,
         )
 
     solution = _merge_static(camera, solve(instance_map), instance_map, cues, assign)

@@ -143,26 +143,31 @@ def solve_frame(
     config: SolverConfig,
     instance_ids: list[int] | None = None,
     matches: torch.Tensor | None = None,
+    occluded: torch.Tensor | None = None,
+    smoothed_disparity1: torch.Tensor | None = None,
 ) -> FrameSolution:
     """Dense (H, W) cues of one pair -> a motion, covariance and status per instance.
 
     All float tensors share dtype and device; gradients flow back to the disparities and
     flow. ``instance_ids`` defaults to the ids present in ``instance_map`` (0 always first).
     ``matches`` (N, 4) [u0, v0, u1, v1] are optional sparse correspondences (see build_problem).
+    ``occluded`` and ``smoothed_disparity1`` (:func:`pair_masks`) depend on the pair, not on the
+    instance map: a caller that solves one pair twice computes them once.
     """
     if instance_ids is None:
         # Runs first: a map's ids come in long runs, and sorting 450k ids took 23 ms (0.4 ms so).
         runs = torch.unique_consecutive(instance_map.flatten())
         present = sorted(int(i) for i in torch.unique(runs).tolist() if int(i) >= 0)
         instance_ids = [0] + [i for i in present if i != 0]
-    occluded = occlusion_mask(disparity0.detach(), disparity1.detach(), flow.detach(), config.occlusion_threshold)
+    if occluded is None or smoothed_disparity1 is None:
+        occluded, smoothed_disparity1 = pair_masks(disparity0, disparity1, valid1, flow, config)
     keep = ~occluded
     if config.background_points is not None:
         keep &= background_grid(instance_map == 0, valid0 & keep, config.background_points)
     visible_before = {i: int(((instance_map == i) & valid0).sum()) for i in instance_ids}
     kernel = config.gauss_newton.kernel
     d0 = smooth_disparity(disparity0, valid0, config.smooth_radius, config.smooth_tolerance_px, instance_map, kernel=kernel)
-    d1 = smooth_disparity(disparity1, valid1, config.smooth_radius, config.smooth_tolerance_px, kernel=kernel)
+    d1 = smoothed_disparity1
     problem = build_problem(
         camera=camera,
         instance_map=instance_map,
@@ -180,6 +185,15 @@ def solve_frame(
         matches=matches,
     )
     return solve_problem(problem, config, pixels_before_occlusion=visible_before)
+
+
+def pair_masks(disparity0: torch.Tensor, disparity1: torch.Tensor, valid1: torch.Tensor, flow: torch.Tensor,
+               config: SolverConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """What solve_frame takes from the pair alone: the occlusion mask and the smoothed t1 disparity."""
+    occluded = occlusion_mask(disparity0.detach(), disparity1.detach(), flow.detach(), config.occlusion_threshold)
+    smoothed = smooth_disparity(disparity1, valid1, config.smooth_radius, config.smooth_tolerance_px,
+                                kernel=config.gauss_newton.kernel)
+    return occluded, smoothed
 
 
 def solve_problem(
