@@ -10,7 +10,8 @@ OpenMP pool (the kernel links libgomp, which resolves to the copy torch has load
 ``fused_ransac.c`` does the same for RANSAC's hypothesis scoring and refinement passes
 (``ransac.py``), which are not differentiated and use it whenever it serves, and
 ``fused_problem.c`` for ``problem.smooth_disparity`` (when no gradient is recorded),
-``fused_compose.c`` for ``compose.dense_scene_flow`` (likewise), and
+``fused_compose.c`` for ``compose.dense_scene_flow`` (likewise), ``fused_residuals.c`` for the
+proposals' ego-motion residuals, and
 ``fused_pictures.c`` for the flow and scene-flow pictures of ``viz/colour.py``.
 
 Kernels: ``'auto'`` (default) uses it when it is available, the problem is on the CPU in
@@ -43,7 +44,7 @@ from drisf_ros.core.geometry import MIN_DEPTH
 from drisf_ros.core import problem as _problem  # a module import: problem.py imports this one
 
 KERNELS = ('auto', 'fused', 'eager')
-SOURCES = [Path(__file__).with_name(name) for name in ('fused_energies.c', 'fused_ransac.c', 'fused_problem.c', 'fused_compose.c', 'fused_pictures.c')]
+SOURCES = [Path(__file__).with_name(name) for name in ('fused_energies.c', 'fused_ransac.c', 'fused_problem.c', 'fused_compose.c', 'fused_residuals.c', 'fused_pictures.c')]
 ABI_VERSION = 5
 # 256-bit vectors where gcc's tuning would pick 128 (x86 only: other targets reject the flag).
 _X86 = platform.machine().lower() in ('x86_64', 'amd64', 'i686', 'i386')
@@ -194,6 +195,8 @@ def _load(double: bool) -> ctypes.CDLL:
     lib.drisf_dense_compose.argtypes = [i64, i64, ptr, ptr, ptr, ptr, ptr, dbl, dbl, dbl, dbl, dbl, dbl,
                                         ptr, ptr, ptr, ptr, ptr, ptr, cint]
     lib.drisf_dense_compose.restype = None
+    lib.drisf_ego_residuals.argtypes = [i64, i64, ptr, ptr, ptr, ptr, ptr, dbl, dbl, dbl, dbl, dbl, dbl, ptr, ptr, cint]
+    lib.drisf_ego_residuals.restype = None
     lib.drisf_max_norm.argtypes = [i64, i64, ptr, ptr]
     lib.drisf_max_norm.restype = ctypes.c_double
     lib.drisf_wheel_picture.argtypes = [i64, i64, ptr, ptr, cint, ctypes.c_double, ptr, i64, ptr, cint]
@@ -428,6 +431,22 @@ def dense_compose(camera, row: torch.Tensor, motions: torch.Tensor, ids: torch.T
         d0_out.data_ptr(), d_warp.data_ptr(), flow.data_ptr(), scene_flow.data_ptr(), valid.data_ptr(), source.data_ptr(),
         torch.get_num_threads())
     return d0_out, d_warp, flow, scene_flow, valid, source
+
+
+def ego_residuals(camera, ego: torch.Tensor, points0: torch.Tensor, flow: torch.Tensor, disparity1: torch.Tensor,
+                  valid1: torch.Tensor, hidden_px: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """The proposals' flow and t1-disparity residuals against the ego motion, compiled (float32
+    CPU tensors, no gradient): points0 (H, W, 3), flow (H, W, 2), ego (4, 4) -> two (H, W)."""
+    h, w = disparity1.shape
+    f32 = lambda t: t.detach().to(torch.float32).contiguous()  # noqa: E731
+    x0, fl, d1 = f32(points0), f32(flow), f32(disparity1)
+    flags = valid1.to(torch.bool).contiguous()
+    rt = f32(ego[:3, :].reshape(12))
+    flow_res, disp_res = torch.empty(h, w, dtype=torch.float32), torch.empty(h, w, dtype=torch.float32)
+    library(False).drisf_ego_residuals(h, w, x0.data_ptr(), fl.data_ptr(), d1.data_ptr(), flags.data_ptr(), rt.data_ptr(),
+                                       camera.fx, camera.fy, camera.cx, camera.cy, camera.fxb, float(hidden_px),
+                                       flow_res.data_ptr(), disp_res.data_ptr(), torch.get_num_threads())
+    return flow_res, disp_res
 
 
 def picture_kernel() -> ctypes.CDLL | None:

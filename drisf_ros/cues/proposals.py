@@ -27,6 +27,7 @@ import cv2
 import numpy as np
 import torch
 
+from drisf_ros.core import fused
 from drisf_ros.core.geometry import backproject, from_rotation_translation, pixel_grid
 from drisf_ros.core.problem import build_problem
 from drisf_ros.core.ransac import RansacConfig, ransac
@@ -199,8 +200,15 @@ class MotionProposals:
         return ground_y - x0[..., 1]
 
     @staticmethod
-    def _ego_residuals(cam, ego_inv, x0, u, v, flow, d1, v1):
-        """Flow (px) and t1-disparity (px) disagreement with the ego-motion prediction."""
+    def _ego_residuals(cam, ego_inv, x0, u, v, flow, d1, v1, kernel: str = 'auto'):
+        """Flow (px) and t1-disparity (px) disagreement with the ego-motion prediction; by the
+        compiled kernel (core/fused_residuals.c) where it serves, else eager torch."""
+        if fused.available(kernel, x0.dtype, x0.device) and x0.dtype == torch.float32:
+            return fused.ego_residuals(cam, ego_inv, x0, flow, d1, v1, HIDDEN_DISPARITY_PX)
+        return MotionProposals._ego_residuals_eager(cam, ego_inv, x0, u, v, flow, d1, v1)
+
+    @staticmethod
+    def _ego_residuals_eager(cam, ego_inv, x0, u, v, flow, d1, v1):
         xp = x0 @ ego_inv[:3, :3].T + ego_inv[:3, 3]
         z = xp[..., 2].clamp_min(0.1)
         pu = cam.fx * xp[..., 0] / z + cam.cx

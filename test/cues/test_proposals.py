@@ -86,3 +86,37 @@ def test_a_car_far_ahead_inside_a_segment_wider_than_any_car_is_found():
     assert result.classes[found] == 'moving'
     # Nothing static became an object.
     assert (pair.instances[result.ids > 0] > 0).mean() > 0.8
+
+
+def test_the_compiled_ego_residuals_match_eager_torch(pair, monkeypatch):
+    """core/fused_residuals.c against the eager code: residuals at noisy flow and disparity, points
+    the ego motion hides at t1, invalid t1 disparities and targets outside the image; and the
+    proposals they give are the same instances."""
+    import torch
+
+    from drisf_ros.core.geometry import backproject, from_rotation_translation, pixel_grid, se3_exp
+
+    rng = np.random.default_rng(0)
+    h, w = pair.instances.shape
+    cam = pair.camera
+    d0 = torch.as_tensor(pair.disparity0, dtype=torch.float32)
+    u, v = pixel_grid(h, w, torch.float32)
+    x0, _ = backproject(cam, u, v, d0)
+    flow = torch.as_tensor(np.nan_to_num(pair.flow) + rng.normal(0, 2.0, pair.flow.shape), dtype=torch.float32)
+    flow[:20, :40] = 500.0  # targets far outside the image
+    d1 = torch.as_tensor(pair.disparity1 + rng.normal(0, 0.5, pair.disparity1.shape), dtype=torch.float32)
+    v1 = torch.as_tensor(rng.random((h, w)) > 0.1)
+    d1[~v1] = float('nan')
+    ego = se3_exp(torch.tensor([[0.02, -0.01, 1.1, 0.002, 0.01, -0.003]], dtype=torch.float64))[0].to(torch.float32)
+    ego = from_rotation_translation(ego[:3, :3], ego[:3, 3])
+    fast = MotionProposals._ego_residuals(cam, ego, x0, u, v, flow, d1, v1, kernel='fused')
+    slow = MotionProposals._ego_residuals(cam, ego, x0, u, v, flow, d1, v1, kernel='eager')
+    for a, b in zip(fast, slow):
+        assert (b > 0).float().mean() > 0.5  # a real test: most pixels have residuals
+        close = torch.isclose(a, b, rtol=1e-4, atol=1e-3)
+        assert close.float().mean() > 0.9999, (~close).sum()  # rounding at a pixel boundary aside
+    monkeypatch.delenv('DRISF_KERNEL', raising=False)
+    compiled = MotionProposals().instances(context_from_pair(pair)).ids
+    monkeypatch.setenv('DRISF_KERNEL', 'eager')
+    eager = MotionProposals().instances(context_from_pair(pair)).ids
+    np.testing.assert_array_equal(compiled, eager)
