@@ -305,7 +305,10 @@ class SceneFlowPipeline:
     def _cue_process_lost(self, err: BaseException) -> None:
         """The child died (killed, out of memory): the cues compute in this process from now on."""
         LOG.error('the cue process ended unexpectedly (%s); computing cues in this process from now on', err)
-        self._close_worker()
+        if self._cue_worker is not None:
+            # Not waited for: joining a broken pool's threads can block for good.
+            self._cue_worker.shutdown(wait=False, cancel_futures=True)
+            self._cue_worker = None
         self.cue_worker_kind = 'thread'
 
     def _close_worker(self) -> None:
