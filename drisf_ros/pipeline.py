@@ -6,11 +6,9 @@ The node, the replay, the evaluation and the benchmarks all call ``SceneFlowPipe
 from __future__ import annotations
 
 import logging
-import multiprocessing
 import time
 import zlib
-from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor
-from concurrent.futures.process import BrokenProcessPool
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from collections.abc import Callable
 from typing import Any
@@ -20,6 +18,7 @@ import numpy as np
 import torch
 
 from drisf_ros.core import fused
+from drisf_ros.cue_process import CueProcess, CueProcessLost
 from drisf_ros.core.assign import AssignConfig, DenseCues
 from drisf_ros.core.compose import DenseSceneFlow, EgoMotion, ObjectMotion, motion_outputs
 from drisf_ros.core.scene import EgoAgreement, EgoCheck, SceneSolution, solve_scene
@@ -165,7 +164,7 @@ class SceneFlowPipeline:
         # The next pair's cues, computing on a second thread while this pair solves (step's
         # ``next_frame``): (frame0, frame1, future). One worker: the providers are not shared.
         self._prefetched: tuple[StereoFrame, StereoFrame, Future] | None = None
-        self._cue_worker: Executor | None = None
+        self._cue_worker: CueProcess | ThreadPoolExecutor | None = None
         if self.config.cue_worker not in CUE_WORKERS:
             msg = f"cue_worker must be one of {', '.join(CUE_WORKERS)}; got {self.config.cue_worker!r}"
             raise ValueError(msg)
@@ -272,7 +271,7 @@ class SceneFlowPipeline:
             if p0 is frame0 and p1 is frame1:
                 return future.result()  # a provider error surfaces here, as it would have sequentially
             future.result()
-        except BrokenProcessPool as err:
+        except CueProcessLost as err:
             self._cue_process_lost(err)  # this pair's cues are then computed here
         except Exception:  # noqa: BLE001 - another pair's cues: its error is not this pair's
             if p0 is frame0 and p1 is frame1:
@@ -283,9 +282,7 @@ class SceneFlowPipeline:
     def _prefetch(self, frame0: StereoFrame, frame1: StereoFrame) -> None:
         if self._cue_worker is None:
             if self.cue_worker_kind == 'process':
-                # spawn: a fresh interpreter (a fork would copy this one's OpenMP and DDS threads).
-                self._cue_worker = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context('spawn'),
-                                                       initializer=_start_cue_process, initargs=(self.config,))
+                self._cue_worker = CueProcess(self.config)
             else:
                 threads = self.config.torch_threads
 
@@ -293,27 +290,23 @@ class SceneFlowPipeline:
                     set_torch_threads(threads)
 
                 self._cue_worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix='drisf_cues', initializer=init)
-        work = _cues_in_process if self.cue_worker_kind == 'process' else self._resized_cues
-        try:
-            future = self._cue_worker.submit(work, frame0, frame1)
-        except BrokenProcessPool as err:
-            self._cue_process_lost(err)
-            self._prefetch(frame0, frame1)
-            return
+        if isinstance(self._cue_worker, CueProcess):
+            future = self._cue_worker.submit(frame0, frame1)
+        else:
+            future = self._cue_worker.submit(self._resized_cues, frame0, frame1)
         self._prefetched = (frame0, frame1, future)
 
     def _cue_process_lost(self, err: BaseException) -> None:
         """The child died (killed, out of memory): the cues compute in this process from now on."""
         LOG.error('the cue process ended unexpectedly (%s); computing cues in this process from now on', err)
         if self._cue_worker is not None:
-            # Not waited for: joining a broken pool's threads can block for good.
-            self._cue_worker.shutdown(wait=False, cancel_futures=True)
+            self._cue_worker.shutdown(wait=False)
             self._cue_worker = None
         self.cue_worker_kind = 'thread'
 
     def _close_worker(self) -> None:
         if self._cue_worker is not None:
-            self._cue_worker.shutdown(wait=True, cancel_futures=True)
+            self._cue_worker.shutdown(wait=True)
             self._cue_worker = None
 
     def close(self) -> None:
@@ -387,22 +380,6 @@ class SceneFlowPipeline:
                 LOG.debug('dropped prefetched cues whose computation raised', exc_info=True)
             self._prefetched = None
         self._stereo_cache = None
-
-
-# The cue stage of a 'process' cue worker: one pipeline per child process, built from the
-# parent's configuration (the same providers, so the same cues as computed in the parent).
-_PROCESS_PIPELINE: SceneFlowPipeline | None = None
-
-
-def _start_cue_process(config: PipelineConfig) -> None:
-    global _PROCESS_PIPELINE
-    cv2.setNumThreads(1)  # one core for this stage; the solve stage has the other
-    _PROCESS_PIPELINE = SceneFlowPipeline(replace(config, cue_worker='thread'))
-
-
-def _cues_in_process(frame0: StereoFrame, frame1: StereoFrame) -> Cues:
-    assert _PROCESS_PIPELINE is not None, 'the cue process was not initialised'
-    return _PROCESS_PIPELINE._resized_cues(frame0, frame1)
 
 
 def _to_cpu64(obj):

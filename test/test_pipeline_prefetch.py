@@ -5,11 +5,11 @@ from __future__ import annotations
 import logging
 import os
 import signal
-from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 import pytest
 
+from drisf_ros.cue_process import CueProcess
 from drisf_ros.pipeline import PipelineConfig, SceneFlowPipeline
 from drisf_ros.synthetic import make_sequence
 
@@ -64,7 +64,7 @@ def test_the_cue_process_gives_the_sequential_results_and_the_parent_computes_no
     assert pipe.cue_worker_kind == 'process'  # auto on the CPU
     try:
         pipe.step(f0, f1, next_frame=f2)
-        assert isinstance(pipe._cue_worker, ProcessPoolExecutor)
+        assert isinstance(pipe._cue_worker, CueProcess) and pipe._cue_worker.pid != os.getpid()
         in_parent = []
         real = pipe.compute_cues
         monkeypatch.setattr(pipe, 'compute_cues', lambda *a: in_parent.append(a) or real(*a))
@@ -83,16 +83,20 @@ def test_the_cue_process_gives_the_sequential_results_and_the_parent_computes_no
     assert pipe._cue_worker is None
 
 
-def test_a_cue_process_that_dies_costs_no_pair(frames, caplog):
+@pytest.mark.parametrize('when', ['idle', 'computing'])
+def test_a_cue_process_that_dies_costs_no_pair(frames, caplog, when):
     f0, f1, f2, f3 = frames
     pipe, fresh = _pipe('process'), _pipe()
     try:
         pipe.step(f0, f1, next_frame=f2)
-        pipe._prefetched[2].result()  # the child is up and idle
-        for pid in list(pipe._cue_worker._processes):
-            os.kill(pid, signal.SIGKILL)
+        pipe._prefetched[2].result()  # the child is up
         with caplog.at_level(logging.ERROR, logger='drisf_ros.pipeline'):
-            pipe._prefetch(f1, f2)  # work for a dead child (or, once the pool knows, a thread's)
+            if when == 'idle':
+                os.kill(pipe._cue_worker.pid, signal.SIGKILL)
+                pipe._prefetch(f1, f2)  # work for a dead child
+            else:
+                pipe._prefetch(f1, f2)
+                os.kill(pipe._cue_worker.pid, signal.SIGKILL)  # while it computes (or just after)
             got = pipe.step(f1, f2, next_frame=f3)
         assert 'the cue process ended unexpectedly' in caplog.text
         assert pipe.cue_worker_kind == 'thread' and pipe._prefetched is not None  # (f2, f3) on a thread now

@@ -1,0 +1,104 @@
+"""The cue stage in a child process: the next pair's cues computed on the other core while this
+pair solves (SceneFlowPipeline's ``cue_worker='process'``).
+
+One spawned child builds its own pipeline from the parent's configuration (the same providers,
+so the same cues) and answers one request at a time over one duplex pipe. A provider's error
+comes back and is raised by the future's ``result()``; a child that dies makes ``result()`` raise
+:class:`CueProcessLost`. Nothing in the parent can wait for a dead child for good: there is no
+queue feeder thread (``concurrent.futures.ProcessPoolExecutor`` has one, and on Python 3.11 its
+shutdown after a killed worker could block forever).
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import replace
+from typing import Any
+
+__all__ = ['CueProcess', 'CueProcessLost']
+
+
+class CueProcessLost(RuntimeError):
+    """The cue process ended (killed, out of memory) before it answered."""
+
+
+def _serve(conn: Any, config: Any) -> None:
+    """The child: build the pipeline, then answer (frame0, frame1) requests until None or EOF."""
+    import cv2
+
+    cv2.setNumThreads(1)  # one core for this stage; the solve stage has the other
+    from drisf_ros.pipeline import SceneFlowPipeline
+
+    pipeline, failure = None, None
+    try:
+        pipeline = SceneFlowPipeline(replace(config, cue_worker='thread'))
+    except Exception as err:  # noqa: BLE001 - every request gets it back
+        failure = err
+    while True:
+        try:
+            request = conn.recv()
+        except (EOFError, OSError):
+            return
+        if request is None:
+            return
+        try:
+            if pipeline is None:
+                raise failure  # type: ignore[misc]
+            reply: tuple[str, Any] = ('ok', pipeline._resized_cues(*request))
+        except Exception as err:  # noqa: BLE001 - raised in the parent, as it would be there
+            reply = ('error', err)
+        try:
+            conn.send(reply)
+        except (EOFError, OSError):
+            return
+        except Exception as err:  # noqa: BLE001 - an exception that does not pickle: its text
+            conn.send(('error', RuntimeError(f'{type(err).__name__} in the cue process: {reply[1]!r}')))
+
+
+class CueProcess:
+    """A child process computing cues; ``submit(frame0, frame1)`` returns a Future of the Cues."""
+
+    def __init__(self, config: Any) -> None:
+        # spawn: a fresh interpreter (a fork would copy this one's OpenMP and DDS threads).
+        context = multiprocessing.get_context('spawn')
+        self._conn, child_end = context.Pipe()
+        self._process = context.Process(target=_serve, args=(child_end, config), name='drisf_cues', daemon=True)
+        self._process.start()
+        child_end.close()
+        # Waits for the child's answer (in recv, without the interpreter lock).
+        self._waiter = ThreadPoolExecutor(max_workers=1, thread_name_prefix='drisf_cue_process')
+
+    @property
+    def pid(self) -> int | None:
+        return self._process.pid
+
+    def submit(self, frame0: Any, frame1: Any) -> Future:
+        return self._waiter.submit(self._call, frame0, frame1)
+
+    def _call(self, frame0: Any, frame1: Any) -> Any:
+        try:
+            self._conn.send((frame0, frame1))
+            kind, value = self._conn.recv()
+        except (EOFError, OSError) as err:
+            self._process.join(timeout=1.0)
+            msg = f'the cue process (pid {self.pid}) ended, exit code {self._process.exitcode}'
+            raise CueProcessLost(msg) from err
+        if kind == 'error':
+            raise value
+        return value
+
+    def shutdown(self, wait: bool = True) -> None:
+        """End the child; ``wait``: let a request in flight finish first."""
+        if wait:
+            self._waiter.shutdown(wait=True)
+        try:
+            self._conn.send(None)
+        except (EOFError, OSError):
+            pass
+        self._conn.close()  # a waiter still in recv gets an error, not a hang
+        self._waiter.shutdown(wait=False, cancel_futures=True)
+        self._process.join(timeout=5.0 if wait else 0.5)
+        if self._process.is_alive():
+            self._process.terminate()
+            self._process.join(timeout=5.0)
