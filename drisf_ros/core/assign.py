@@ -306,12 +306,14 @@ def _with_filled_holes(cues: DenseCues, disparity: np.ndarray, has_depth: np.nda
 def rigid_agreement(flow_rigid: torch.Tensor, flow: torch.Tensor, mask: torch.Tensor) -> tuple[float, int]:
     """(share, n): of the ``mask`` pixels where both flows are finite, the share whose rigid flow is
     within KITTI's outlier tolerance of the measured flow, and how many pixels were compared."""
-    ok = mask & torch.isfinite(flow_rigid).all(-1) & torch.isfinite(flow).all(-1)
+    # At the mask's pixels only (an object's few thousand, not the image's 450 000).
+    rigid, measured = flow_rigid[mask], flow[mask]
+    ok = torch.isfinite(rigid).all(-1) & torch.isfinite(measured).all(-1)
     n = int(ok.sum())
     if n == 0:
         return 0.0, 0
-    err = (flow_rigid[ok] - flow[ok]).norm(dim=-1)
-    mag = flow[ok].norm(dim=-1)
+    err = (rigid[ok] - measured[ok]).norm(dim=-1)
+    mag = measured[ok].norm(dim=-1)
     inlier = (err <= OUTLIER_PX) | (err <= OUTLIER_RELATIVE * mag)
     return float(inlier.to(torch.float64).mean()), n
 
