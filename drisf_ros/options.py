@@ -30,7 +30,7 @@ MATCH_CHOICES = ('none', 'sift', 'orb')
 INSTANCE_CHOICES = ('proposals', 'external', 'none')
 # drisf_ros.core.fused.KERNELS (spelled out: reading the options imports no torch).
 KERNEL_CHOICES = ('auto', 'fused', 'eager')
-# drisf_ros.pipeline.CUE_WORKERS.
+# SceneFlowPipeline's cue_worker values (pipeline.py takes them from here).
 CUE_WORKER_CHOICES = ('auto', 'process', 'thread')
 PROFILE_CHOICES = ('fast', 'balanced', 'accurate')
 

@@ -19,6 +19,7 @@ import torch
 
 from drisf_ros.core import fused
 from drisf_ros.cue_process import CueProcess, CueProcessLost
+from drisf_ros.options import CUE_WORKER_CHOICES as CUE_WORKERS
 from drisf_ros.core.assign import AssignConfig, DenseCues
 from drisf_ros.core.compose import DenseSceneFlow, EgoMotion, ObjectMotion, motion_outputs
 from drisf_ros.core.scene import EgoAgreement, EgoCheck, SceneSolution, solve_scene
@@ -119,9 +120,6 @@ def resize_frame(frame: StereoFrame, scale: float) -> StereoFrame:
     if frame.instances is not None:
         inst = cv2.resize(frame.instances.astype(np.int32), size, interpolation=cv2.INTER_NEAREST)
     return replace(frame, left=left, right=right, camera=cam, instances=inst)
-
-
-CUE_WORKERS = ('auto', 'process', 'thread')
 
 
 class SceneFlowPipeline:

@@ -118,8 +118,7 @@ def dense_scene_flow(
     if bg >= 0 and not bool(ok[bg]):
         has_motion = has_motion & (source_row != bg)
     motions = solution.motions.to(dtype)
-    needs_grad = torch.is_grad_enabled() and (disparity0.requires_grad or motions.requires_grad)
-    if not needs_grad and fused.available(kernel, dtype, disparity0.device):
+    if not fused.records_gradient(disparity0, motions) and fused.available(kernel, dtype, disparity0.device):
         d0, d_warp, flow, scene_flow, valid, source = fused.dense_compose(
             camera, torch.where(has_motion, source_row, torch.full_like(source_row, -1)), motions, ids, disparity0, valid0)
         return DenseSceneFlow(disparity0=d0, disparity_warp=d_warp, flow_rigid=flow, scene_flow=scene_flow, valid=valid,

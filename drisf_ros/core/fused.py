@@ -449,12 +449,35 @@ def ego_residuals(camera, ego: torch.Tensor, points0: torch.Tensor, flow: torch.
     return flow_res, disp_res
 
 
-def picture_kernel() -> ctypes.CDLL | None:
-    """The float32 library for ``viz/colour.py``'s wheel pictures, or None where it cannot serve
-    (``DRISF_KERNEL=eager``, or no compiler: the pictures then use numpy, same colours)."""
+def records_gradient(*tensors: torch.Tensor) -> bool:
+    """Whether autograd records through any of ``tensors`` here (the kernels record nothing)."""
+    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+
+
+def wheel_picture(vectors, valid, max_norm: float | None, wheel):
+    """viz/colour.py's flow (``vectors`` (..., 2)) or scene-flow ((..., 3)) picture on the colour
+    ``wheel`` ((n, 3) float32 in [0, 1]), compiled: (..., 3) uint8, or None where the kernel
+    cannot serve (``DRISF_KERNEL=eager``, no compiler; the pictures then use numpy). Arrays are
+    numpy; ``max_norm`` None or <= 0: the largest usable norm (1 when there is none)."""
+    import numpy as np
+
     if resolve_kernel('auto') == 'eager':
         return None
     try:
-        return library(False)
+        lib = library(False)
     except KernelUnavailable:
         return None
+    x = np.ascontiguousarray(vectors, dtype=np.float32)
+    components = x.shape[-1]
+    n = x.size // components
+    mask = None
+    if valid is not None:
+        mask = np.ascontiguousarray(np.broadcast_to(np.asarray(valid, dtype=bool), x.shape[:-1])).view(np.uint8)
+    mask_ptr = mask.ctypes.data if mask is not None else None
+    if max_norm is None or max_norm <= 0:
+        largest = lib.drisf_max_norm(n, components, x.ctypes.data, mask_ptr)
+        max_norm = largest if largest >= 0 else 1.0
+    out = np.empty((*x.shape[:-1], 3), np.uint8)
+    lib.drisf_wheel_picture(n, components, x.ctypes.data, mask_ptr, components - 2, max(float(max_norm), 1e-9),
+                            wheel.ctypes.data, len(wheel), out.ctypes.data, torch.get_num_threads())
+    return out

@@ -310,8 +310,7 @@ def smooth_disparity(
     """
     if radius <= 0:
         return disparity
-    recording = torch.is_grad_enabled() and disparity.requires_grad
-    if not recording and fused.available(kernel, disparity.dtype, disparity.device):
+    if not fused.records_gradient(disparity) and fused.available(kernel, disparity.dtype, disparity.device):
         return fused.smooth_disparity(disparity, valid, radius, tolerance, segments)
     h, w = disparity.shape
     d = torch.where(valid, disparity, torch.zeros_like(disparity))

@@ -12,7 +12,9 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import torch
 
+from drisf_ros.core.geometry import backproject
 from drisf_ros.core.odometry import OPTICAL_TO_BODY, OdometryState, adjoint_of, rotate_covariance
 from drisf_ros.ros.config import Topics
 from drisf_ros.viz.colour import disparity_to_colour, flow_to_colour, id_colours, instance_colours, scene_flow_to_colour
@@ -22,7 +24,7 @@ from msg_adapters.factory import RCLPY_TYPES, MsgTypes, is_rosbags_class, new, r
 from msg_adapters.image import array_to_image
 from msg_adapters.motion import marker_array_msg, multi_dof_trajectory_msg, odometry_msg, pose_array_msg
 from msg_adapters.objects import STATUS_OK, STATUS_STATIC, ObjectRecord, object_motion_array, status_for_reason
-from msg_adapters.pointcloud2 import SCENE_FLOW_DTYPE, create_cloud
+from msg_adapters.pointcloud2 import create_cloud, scene_flow_points
 from msg_adapters.stamps import stamp_to_ns
 from msg_adapters.tf import tf_message, transform_stamped
 
@@ -83,29 +85,17 @@ def _fmt(value: Any) -> str:
 
 def _points(result: Any, stride: int) -> np.ndarray:
     """Valid pixels (every ``stride``-th row and column) -> scene_flow_points records (cam0).
-
-    The points are core.geometry.backproject's, in float64, written column by column into the
-    records (a full-resolution cloud every pair: no (N, 3) temporaries, one gather per column)."""
-    cam = result.camera
+    Flat indices and one gather per input (a full-resolution cloud every pair)."""
     d = result.disparity0[::stride, ::stride]
     sf = result.scene_flow[::stride, ::stride]
-    width = d.shape[1]
-    with np.errstate(invalid='ignore'):
-        flat = np.flatnonzero((np.isfinite(sf).all(-1) & np.isfinite(d) & (d > 0)).reshape(-1))
-    disparity = d.reshape(-1)[flat].astype(np.float64)
-    flat = flat[disparity > cam.fxb / 1e4]  # backproject's validity
-    disparity = d.reshape(-1)[flat].astype(np.float64)
-    v, u = np.divmod(flat, width)
-    z = cam.fxb / disparity
-    out = np.empty(flat.size, dtype=SCENE_FLOW_DTYPE)
-    out['x'] = (u * float(stride) - cam.cx) * z / cam.fx
-    out['y'] = (v * float(stride) - cam.cy) * z / cam.fy
-    out['z'] = z
-    flows = sf.reshape(-1, 3)
-    for i, axis in enumerate(('dx', 'dy', 'dz')):
-        out[axis] = flows[flat, i]
-    out['instance'] = np.clip(result.instances[::stride, ::stride].reshape(-1)[flat], 0, None)
-    return out
+    flat = np.flatnonzero(np.isfinite(sf).all(-1) & np.isfinite(d) & (d > 0))
+    v, u = np.divmod(flat, d.shape[1])
+    xyz, ok = backproject(result.camera, torch.from_numpy(u * float(stride)), torch.from_numpy(v * float(stride)),
+                          torch.from_numpy(d.reshape(-1)[flat].astype(np.float64)))
+    keep = ok.numpy()
+    flat = flat[keep]
+    inst = np.clip(result.instances[::stride, ::stride].reshape(-1)[flat], 0, None).astype(np.uint32)
+    return scene_flow_points(xyz.numpy()[keep], sf.reshape(-1, 3)[flat], inst)
 
 
 def odom_tf_message(pose: Any, odom_frame: str, base_frame: str, stamp_ns: int, *, types: MsgTypes = RCLPY_TYPES) -> Any:

@@ -170,29 +170,9 @@ def _kernel_picture(vectors: np.ndarray, valid: np.ndarray | None, components: i
     x = np.asarray(vectors)
     if x.ndim < 1 or x.shape[-1] != components:
         return None
-    from drisf_ros.core.fused import picture_kernel  # torch: only when a picture is drawn
+    from drisf_ros.core.fused import wheel_picture  # torch: only when a picture is drawn
 
-    lib = picture_kernel()
-    if lib is None:
-        return None
-    import ctypes
-
-    from drisf_ros.core.threads import resolve_torch_threads
-
-    x = np.ascontiguousarray(x, dtype=np.float32)
-    n = x.size // components
-    mask = None
-    if valid is not None:
-        mask = np.ascontiguousarray(np.broadcast_to(np.asarray(valid, dtype=bool), x.shape[:-1])).view(np.uint8)
-    mask_ptr = mask.ctypes.data_as(ctypes.c_void_p) if mask is not None else None
-    if max_norm is None or max_norm <= 0:
-        largest = lib.drisf_max_norm(n, components, x.ctypes.data_as(ctypes.c_void_p), mask_ptr)
-        max_norm = largest if largest >= 0 else 1.0
-    out = np.empty((*x.shape[:-1], 3), np.uint8)
-    lib.drisf_wheel_picture(n, components, x.ctypes.data_as(ctypes.c_void_p), mask_ptr, components - 2,
-                            max(float(max_norm), 1e-9), _WHEEL01.ctypes.data_as(ctypes.c_void_p), len(_WHEEL01),
-                            out.ctypes.data_as(ctypes.c_void_p), resolve_torch_threads(None))
-    return out
+    return wheel_picture(x, valid, max_norm, _WHEEL01)
 
 
 def flow_to_colour(flow: np.ndarray, valid: np.ndarray | None = None, max_flow: float | None = None) -> np.ndarray:

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from drisf_ros.core.fused import picture_kernel
+from drisf_ros.core import fused
 from drisf_ros.eval import colour
 from drisf_ros.viz import colour as maps
 
@@ -121,7 +121,7 @@ def picture_path(request, monkeypatch) -> str:
         monkeypatch.delenv('DRISF_KERNEL', raising=False)
         if shutil.which(os.environ.get('CC', 'cc')) is None:
             pytest.skip('no C compiler on PATH: the pictures use numpy here')
-        assert picture_kernel() is not None
+        assert fused.library(False) is not None  # the kernel builds here: the pictures take it
     return request.param
 
 
