@@ -9,8 +9,10 @@ instance has a motion, the cues themselves say which motion explains each pixel:
   term truncated so one bad cue cannot dominate, averaged over a small window;
 - ``refine_instances``: every pixel near an object takes the cheapest of the background's
   motion and the nearby objects' motions; a pixel changes hands only when the other motion is
-  better by a margin (static structure is not claimed, a parked car keeps its mask), and an
-  object keeps only the connected parts that touch its first mask;
+  better by a margin (static structure is not claimed, a parked car keeps its mask), an
+  object keeps only the connected parts that touch its first mask, and it takes the pixels its
+  mask encloses (a vehicle's silhouette has no holes; stereo on a textureless panel matches the
+  wall behind it, which kept such pixels out);
 - ``rigid_agreement``: the share of an object's pixels whose rigid flow lands within the KITTI
   outlier tolerance of its own measured flow. An object whose single motion does not explain
   most of its pixels is mis-segmented or not rigid: the pipeline keeps its raw cues there.
@@ -50,7 +52,9 @@ class AssignConfig:
     points (median) less than this from the background's is static (core.scene); fill_without_depth: object
     pixels without depth take their object's motion at a depth filled from its own pixels;
     raw_flow_without_depth: the pixels still without a rigid flow keep the measured flow where it
-    passed the forward-backward check (core.scene).
+    passed the forward-backward check (core.scene); fill_enclosed: an object takes the background
+    pixels its mask encloses, and those whose stereo depth is not its own get a depth filled from
+    its pixels (``Assignment.depth_outliers``).
     """
 
     enabled: bool = True
@@ -69,6 +73,7 @@ class AssignConfig:
     depth_relative: float = 0.25
     fill_without_depth: bool = True
     raw_flow_without_depth: bool = True
+    fill_enclosed: bool = True
 
     def scaled(self, width: int) -> tuple[int, int]:
         """(window, reach) in px for an image ``width`` px wide (window odd, both >= 1)."""
@@ -168,6 +173,9 @@ class Assignment:
 
     instance_map: torch.Tensor
     counts: dict[int, int]
+    # Pixels an object took because it encloses them whose stereo depth is not the object's
+    # (a textureless panel matched to the wall behind): their depth is filled from the object's.
+    depth_outliers: torch.Tensor | None = None
 
 
 def refine_instances(
@@ -214,12 +222,7 @@ def refine_instances(
         rows, cols = box
         # A pixel with depth joins only at the object's own depth (filled from its pixels nearby):
         # the far wall beside a car never does, however its flow smears across the edge.
-        near, _ = _fill_from(d_np, own & has_depth, zone, box)
-        src = (own & has_depth)[rows, cols]
-        near = np.where(src, d_np[rows, cols], near)
-        sub_d = d_np[rows, cols]
-        same_depth = np.abs(sub_d - near) <= _depth_tolerance(sub_d, src, config) + config.depth_relative * near
-        same_depth |= own[rows, cols]
+        same_depth = _at_object_depth(d_np, own, has_depth, zone, box, config) | own[rows, cols]
         zone[rows, cols] &= ~has_depth[rows, cols] | same_depth
         # Each motion is tried at depths of its own: holes filled from its own pixels.
         c_bg = motion_costs(_with_filled_holes(cues, d_np, has_depth, label == 0, box), motions[0], rows, cols, config, window)
@@ -238,8 +241,11 @@ def refine_instances(
         sub_best[sub_zone] = np.minimum(sub_best[sub_zone], c_bg[sub_zone])
         sub_label[wins] = k
         sub_best[wins] = c_k[wins] + config.margin
-    # Each object keeps the connected parts that touch its first mask, if large enough.
+    # Each object keeps the connected parts that touch its first mask, if large enough, and
+    # takes the background pixels it encloses: a vehicle's silhouette has no holes (its windows
+    # are part of it), but stereo on a textureless panel can match the wall behind it.
     counts: dict[int, int] = {}
+    depth_outliers = np.zeros((h, w), bool)
     for k in objects:
         mine = label == k
         _, comp = cv2.connectedComponents(mine.astype(np.uint8), connectivity=8)
@@ -249,8 +255,48 @@ def refine_instances(
         if (keep & has_depth).sum() < config.min_pixels:
             label[keep] = 0
             keep[:] = False
+        elif config.fill_enclosed:
+            holes = _enclosed(keep) & (label == 0)
+            if holes.any():
+                box = bounding_box(holes, window)
+                assert box is not None
+                rows, cols = box
+                label[holes] = k
+                depth_outliers[rows, cols] |= holes[rows, cols] & has_depth[rows, cols] & \
+                    ~_at_object_depth(d_np, keep, has_depth, holes, box, config)
+                keep |= holes
         counts[k] = int(keep.sum())
-    return Assignment(torch.as_tensor(label, dtype=instance_map.dtype, device=instance_map.device), counts)
+    device = instance_map.device
+    return Assignment(torch.as_tensor(label, dtype=instance_map.dtype, device=device), counts,
+                      torch.as_tensor(depth_outliers, device=device))
+
+
+def _enclosed(mask: np.ndarray) -> np.ndarray:
+    """The pixels outside ``mask`` that it encloses (not 4-connected to the image border through
+    pixels outside it)."""
+    box = bounding_box(mask, 1)
+    out = np.zeros_like(mask)
+    if box is None:
+        return out
+    outside = (~mask[box]).astype(np.uint8)
+    # The box is padded by a pixel where the image allows; rows and columns at the image's
+    # border are padded here, so the region around the mask is one component.
+    padded = np.pad(outside, 1, constant_values=1)
+    _, comp = cv2.connectedComponents(padded, connectivity=4)
+    out[box] = (comp[1:-1, 1:-1] != comp[0, 0]) & (outside > 0)
+    return out
+
+
+def _at_object_depth(disparity: np.ndarray, own: np.ndarray, has_depth: np.ndarray, targets: np.ndarray,
+                     box: tuple[slice, slice], config: AssignConfig) -> np.ndarray:
+    """Over ``box``: whether each pixel's disparity is within the object's depth tolerance of the
+    object's own disparity there (filled from its ``own`` pixels nearby at the ``targets``)."""
+    rows, cols = box
+    near, _ = _fill_from(disparity, own & has_depth, targets, box)
+    src = (own & has_depth)[rows, cols]
+    near = np.where(src, disparity[rows, cols], near)
+    sub_d = disparity[rows, cols]
+    return np.abs(sub_d - near) <= _depth_tolerance(sub_d, src, config) + config.depth_relative * near
 
 
 def _depth_tolerance(disparity: np.ndarray, own: np.ndarray, config: AssignConfig) -> float:

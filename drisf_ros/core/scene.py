@@ -129,12 +129,15 @@ def solve_scene(
 
     solution = _merge_static(camera, solve(instance_map), instance_map, cues, assign)
     timings = {'refine': 0.0, 'resolve': 0.0}
+    depth_outliers = torch.zeros_like(cues.valid0)
     if assign.enabled:
         motions = _usable_motions(solution)
         if 0 in motions and len(motions) > 1:
             start = time.perf_counter()
             assignment = refine_instances(cues, instance_map, motions, assign)
             new_map = assignment.instance_map
+            if assignment.depth_outliers is not None:
+                depth_outliers = assignment.depth_outliers
             timings['refine'] = (time.perf_counter() - start) * 1e3
             if not torch.equal(new_map, instance_map):
                 start = time.perf_counter()
@@ -149,7 +152,7 @@ def solve_scene(
     # Object pixels without depth get their object's flow and D1-warp at a depth filled from the
     # object's own pixels (one composition for all pixels); their D0 and scene flow stay unknown.
     if assign.fill_without_depth:
-        fill, filled = fill_object_disparity(cues.disparity0, cues.valid0, instance_map)
+        fill, filled = fill_object_disparity(cues.disparity0, cues.valid0 & ~depth_outliers, instance_map)
         disparity0 = torch.where(filled, fill, cues.disparity0)  # measured values (and their gradients) kept
     else:
         disparity0, filled = cues.disparity0, torch.zeros_like(cues.valid0)

@@ -89,6 +89,40 @@ def test_static_structure_is_not_claimed_and_a_parked_object_keeps_its_mask(pair
     assert counts[99] == int(patch.sum())
 
 
+def test_pixels_a_car_encloses_join_it_even_with_the_walls_depth(pair) -> None:
+    """A hole in a car's mask whose stereo matched the wall behind (a textureless panel): the car
+    takes it back, the hole's depth is marked for filling, and the solve stage gives it the car's
+    flow; without ``fill_enclosed`` it keeps the background's motion at the wrong depth."""
+    cues, truth = _cues(pair)
+    car = _moving_car(pair)
+    exact = truth.numpy() == car
+    rows, cols = np.nonzero(exact)
+    r0, c0 = (rows.min() + rows.max()) // 2, (cols.min() + cols.max()) // 2
+    hole = np.zeros_like(exact)
+    hole[r0 - 4:r0 + 4, c0 - 6:c0 + 6] = True
+    assert (hole & exact).sum() == hole.sum(), 'the hole must lie inside the car'
+    hole_t = torch.as_tensor(hole)
+    far = float(cues.disparity0[truth == 0].quantile(0.05))
+    walled = DenseCues(**{**cues.__dict__, 'disparity0': torch.where(hole_t, far, cues.disparity0)})
+    start = torch.where(hole_t, 0, truth)
+    motions = {i: torch.as_tensor(m, dtype=torch.float64) for i, m in pair.instance_motions.items() if i in (0, car)}
+    result = refine_instances(walled, start, motions, AssignConfig())
+    assert bool((result.instance_map[hole_t] == car).all())
+    assert result.depth_outliers is not None and torch.equal(result.depth_outliers & hole_t, hole_t)
+    assert not bool(result.depth_outliers[~hole_t].any())
+    off = refine_instances(walled, start, motions, AssignConfig(fill_enclosed=False))
+    assert not bool((off.instance_map[hole_t] == car).any())
+
+    true_flow = torch.as_tensor(np.nan_to_num(pair.flow))[hole_t]
+    for config, close in ((AssignConfig(), True), (AssignConfig(fill_enclosed=False), False)):
+        dense = solve_scene(cues.camera, start, walled, SolverConfig(), config).dense
+        err = (dense.flow_rigid[hole_t] - true_flow).norm(dim=-1)
+        assert bool((err < 0.5).all()) == close, (config.fill_enclosed, float(err.max()))
+    # Its depth was not measured (the stereo was wrong there), so neither D0 nor a scene flow.
+    dense = solve_scene(cues.camera, start, walled, SolverConfig(), AssignConfig()).dense
+    assert bool(torch.isnan(dense.disparity0[hole_t]).all()) and not bool(dense.valid[hole_t].any())
+
+
 def test_refine_needs_the_background_motion(pair) -> None:
     cues, truth = _cues(pair)
     with pytest.raises(ValueError, match='background motion'):

@@ -23,7 +23,7 @@ METRICS = ('Fl-bg', 'Fl-fg', 'SF-bg', 'SF-fg', 'SF-all')
 # Measured at the commit that added the pins (drisf-eval kitti, this machine); see docs/results.md.
 PINS = {
     'psmnet': {'000002': (0.35, 4.33, 0.71, 4.34, 1.11), '000003': (2.05, 0.09, 2.87, 0.13, 2.62)},
-    'sgbm': {'000002': (2.50, 7.28, 10.04, 40.19, 13.38), '000003': (7.70, 4.63, 14.12, 20.68, 14.71)},
+    'sgbm': {'000002': (2.50, 6.47, 10.05, 40.02, 13.37), '000003': (7.72, 3.91, 14.13, 20.24, 14.68)},
 }
 RAW_PINS = {  # the raw cues' table of the moving-objects issue (DIS flow, D2 = D1 warped by it)
     'psmnet': {'Fl-bg': 11.30, 'Fl-fg': 5.26, 'SF-bg': 13.29, 'SF-fg': 5.66, 'SF-all': 12.52},
@@ -72,6 +72,7 @@ def test_sgbm_drisf_per_frame_figures_are_pinned(tmp_path: Path) -> None:
         assert frame['drisf']['SF-fg'] <= frame['raw']['SF-fg'] + 0.2, frame['frame_id']
     # Fl-fg is within the bar on 000002 only: on 000003 SGBM gives the van's roof edge the
     # facade's depth, so those pixels stay in the background (pinned below; docs/results.md).
+    # The pixels the van's mask encloses are its own whatever their stereo says (core.assign).
     frame2 = next(f for f in summary['frames'] if f['frame_id'] == '000002')
     assert frame2['drisf']['Fl-fg'] <= frame2['raw']['Fl-fg'] + 0.2
     _check_pins(summary, 'sgbm')
