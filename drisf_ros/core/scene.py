@@ -178,6 +178,11 @@ def solve_scene(
         no_rigid = (dense.motion_source >= 0) & ~torch.isfinite(dense.flow_rigid).all(-1)
         raw |= no_rigid & cues.flow_valid & torch.isfinite(cues.flow).all(-1)
     dense = keep_raw_cues(camera, dense, raw, cues.disparity1, cues.valid1, cues.flow)
+    if bool(depth_outliers.any()):
+        # D0 stays the stereo cue's everywhere it has one (the method's D0 is its input); only
+        # the motion was applied at the object's depth there, so their scene flow stays unknown.
+        measured = depth_outliers & cues.valid0
+        dense = replace(dense, disparity0=torch.where(measured, cues.disparity0.to(dense.disparity0.dtype), dense.disparity0))
     return SceneSolution(solution, dense, instance_map, explained, raw_objects, timings, ego)
 
 

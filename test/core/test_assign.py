@@ -118,9 +118,10 @@ def test_pixels_a_car_encloses_join_it_even_with_the_walls_depth(pair) -> None:
         dense = solve_scene(cues.camera, start, walled, SolverConfig(), config).dense
         err = (dense.flow_rigid[hole_t] - true_flow).norm(dim=-1)
         assert bool((err < 0.5).all()) == close, (config.fill_enclosed, float(err.max()))
-    # Its depth was not measured (the stereo was wrong there), so neither D0 nor a scene flow.
+    # D0 stays the stereo's (the method's input); the scene flow there is not known.
     dense = solve_scene(cues.camera, start, walled, SolverConfig(), AssignConfig()).dense
-    assert bool(torch.isnan(dense.disparity0[hole_t]).all()) and not bool(dense.valid[hole_t].any())
+    assert torch.equal(dense.disparity0[hole_t], walled.disparity0[hole_t].to(dense.disparity0.dtype))
+    assert not bool(dense.valid[hole_t].any()) and bool(torch.isnan(dense.scene_flow[hole_t]).all())
 
 
 def test_refine_needs_the_background_motion(pair) -> None:

@@ -23,7 +23,7 @@ METRICS = ('Fl-bg', 'Fl-fg', 'SF-bg', 'SF-fg', 'SF-all')
 # Measured at the commit that added the pins (drisf-eval kitti, this machine); see docs/results.md.
 PINS = {
     'psmnet': {'000002': (0.35, 4.33, 0.71, 4.34, 1.11), '000003': (2.05, 0.09, 2.87, 0.13, 2.62)},
-    'sgbm': {'000002': (2.50, 6.47, 10.05, 40.02, 13.37), '000003': (7.72, 3.91, 14.13, 20.24, 14.68)},
+    'sgbm': {'000002': (2.50, 6.47, 10.05, 40.02, 13.37), '000003': (7.72, 3.91, 14.13, 20.61, 14.71)},
 }
 RAW_PINS = {  # the raw cues' table of the moving-objects issue (DIS flow, D2 = D1 warped by it)
     'psmnet': {'Fl-bg': 11.30, 'Fl-fg': 5.26, 'SF-bg': 13.29, 'SF-fg': 5.66, 'SF-all': 12.52},
