@@ -37,6 +37,9 @@ drisf_node:
     # where the next pair's cues compute while a pair solves: process (its own interpreter: both
     # cores really work), thread, or auto (process on the CPU, thread on CUDA) (set at start)
     cue_worker: auto
+    # a pair that skipped sets (a node slower than its input) starts its flow search from the
+    # static world's flow under a constant-velocity ego prediction (DIS) (set at start)
+    motion_prior: true
     # SGBM's left-right consistency check (off: ~40 % faster, slightly more outliers) (set at start)
     stereo_lr_check: true
     # DIS preset: ultrafast, fast or medium ('' = the provider's default, medium) (set at start)

@@ -73,6 +73,8 @@ OPTIONS: tuple[Option, ...] = (
     Option('cue_worker', 'auto', "where the next pair's cues compute while a pair solves: process (its own "
            'interpreter: both cores really work), thread, or auto (process on the CPU, thread on CUDA)',
            choices=CUE_WORKER_CHOICES),
+    Option('motion_prior', True, 'a pair that skipped sets (a node slower than its input) starts its flow search from '
+           "the static world's flow under a constant-velocity ego prediction (DIS)"),
     Option('stereo_lr_check', True, "SGBM's left-right consistency check (off: ~40 % faster, slightly more outliers)"),
     Option('flow_preset', '', "DIS preset: ultrafast, fast or medium ('' = the provider's default, medium)",
            choices=('', 'ultrafast', 'fast', 'medium')),
@@ -175,7 +177,7 @@ def pipeline_config(values: Mapping[str, Any], *, torch_threads: int | None = No
         stereo=v['stereo'], flow=v['flow'], matches=v['matches'], instances=v['instances'],
         prefer_accuracy=bool(v['prefer_accuracy']), device=v['device'], dtype=v['dtype'],
         processing_scale=float(v['processing_scale']), stereo_options=stereo_options, flow_options=flow_options,
-        torch_threads=torch_threads, solver=solver, cue_worker=v['cue_worker'],
+        torch_threads=torch_threads, solver=solver, cue_worker=v['cue_worker'], motion_prior=bool(v['motion_prior']),
     )
 
 

@@ -22,6 +22,7 @@ from drisf_ros.cue_process import CueProcess, CueProcessLost
 from drisf_ros.options import CUE_WORKER_CHOICES as CUE_WORKERS
 from drisf_ros.core.assign import AssignConfig, DenseCues
 from drisf_ros.core.compose import DenseSceneFlow, EgoMotion, ObjectMotion, motion_outputs
+from drisf_ros.core.motion_prior import SolvedEgo, extrapolate, predicted_flows
 from drisf_ros.core.scene import EgoAgreement, EgoCheck, SceneSolution, solve_scene
 from drisf_ros.core.solver import FrameSolution, InstanceStatus, SolverConfig
 from drisf_ros.cues.base import InstanceContext, InstanceMap
@@ -29,6 +30,12 @@ from drisf_ros.core.stereo_set import Cues, StereoFrame, to_grey
 from drisf_ros.core.threads import set_torch_threads
 
 LOG = logging.getLogger('drisf_ros.pipeline')
+
+# The ego prior's source (SceneFlowPipeline.ego_prior): a solved ego motion ending at most this
+# long before the pair's t0 (s, or spans of the pair when that is longer), out of the last pairs.
+PRIOR_MAX_AGE_S = 2.0
+PRIOR_MAX_AGE_SPANS = 3.0
+SOLVED_KEPT = 8
 
 
 @dataclass(frozen=True)
@@ -66,6 +73,10 @@ class PipelineConfig:
     # so they really run on two cores), 'thread', or 'auto' (process on the CPU; thread on CUDA,
     # where a second process would hold a second copy of the networks on the GPU).
     cue_worker: str = 'auto'
+    # A pair that skipped sets (the stereo sets' ``sequence`` numbers say so) starts its flow
+    # search from the static world's flow under a constant-velocity ego prediction
+    # (core.motion_prior), where the flow provider can take one (DIS).
+    motion_prior: bool = True
 
 
 @dataclass
@@ -168,6 +179,8 @@ class SceneFlowPipeline:
             raise ValueError(msg)
         self.cue_worker_kind = (self.config.cue_worker if self.config.cue_worker != 'auto'
                                 else 'process' if torch.device(self.device).type == 'cpu' else 'thread')
+        # The last pairs solved, newest last (the ego prior's source; see ego_prior).
+        self._solved: list[SolvedEgo] = []
 
     def _disparity(self, frame: StereoFrame) -> tuple[np.ndarray, np.ndarray]:
         # Stamp, size and a checksum of a pixel subsample identify the set cheaply.
@@ -183,14 +196,49 @@ class SceneFlowPipeline:
         self._stereo_cache = (key, out)
         return out
 
-    def compute_cues(self, frame0: StereoFrame, frame1: StereoFrame) -> Cues:
+    def ego_prior(self, frame0: StereoFrame, frame1: StereoFrame, previous_t0: float | None = None) -> np.ndarray | None:
+        """The predicted ego motion E (4, 4) for the pair (frame0, frame1), or None.
+
+        Only for a pair that skipped sets (both ``sequence`` numbers known and more than one
+        apart): the constant-velocity extrapolation of the newest solved ego motion that ended
+        no later than the start of the pair ending at ``frame0``, and at most
+        ``PRIOR_MAX_AGE_SPANS`` of this pair's spans (or ``PRIOR_MAX_AGE_S``) before ``frame0``.
+        Those pairs are solved by the time this pair's cues start whether or not they compute
+        while the previous pair solves (step's ``next_frame``), so overlap and one set at a time
+        give the same results. ``previous_t0``: the start of the pair ending at ``frame0`` when
+        it is not solved yet (the prefetch); otherwise it is looked up.
+        """
+        if not self.config.motion_prior or frame0.sequence is None or frame1.sequence is None:
+            return None
+        if frame1.sequence - frame0.sequence <= 1:
+            return None
+        if previous_t0 is None:
+            previous = next((p for p in reversed(self._solved) if p.stamp1 == frame0.stamp), None)
+            if previous is None:
+                return None
+            previous_t0 = previous.stamp0
+        dt = frame1.stamp - frame0.stamp
+        oldest = frame0.stamp - max(PRIOR_MAX_AGE_S, PRIOR_MAX_AGE_SPANS * dt)
+        source = next((p for p in reversed(self._solved)
+                       if p.motion is not None and oldest <= p.stamp1 <= previous_t0), None)
+        return None if source is None else extrapolate(source, dt)
+
+    def compute_cues(self, frame0: StereoFrame, frame1: StereoFrame, ego_prior: np.ndarray | None = None) -> Cues:
+        """The cues of one pair; ``ego_prior`` (E, (4, 4)): start the flow search from the static
+        world's flow under that ego motion, where the flow provider can (``seeded_flow``)."""
         timings: dict[str, float] = {}
         t = time.perf_counter()
         d0, v0 = self._disparity(frame0)
         d1, v1 = self._disparity(frame1)
         timings['stereo'] = (time.perf_counter() - t) * 1e3
         t = time.perf_counter()
-        flow, flow_valid = self.flow.flow(frame0.left, frame1.left)
+        seeded = ego_prior is not None and hasattr(self.flow, 'seeded_flow')
+        if seeded:
+            forward, backward = predicted_flows(frame0.camera, ego_prior, d0, v0, d1, v1)
+            timings['flow_prior'] = (time.perf_counter() - t) * 1e3
+            flow, flow_valid = self.flow.seeded_flow(frame0.left, frame1.left, forward, backward)
+        else:
+            flow, flow_valid = self.flow.flow(frame0.left, frame1.left)
         timings['flow'] = (time.perf_counter() - t) * 1e3
         matches = None
         if self.matches is not None:
@@ -227,6 +275,7 @@ class SceneFlowPipeline:
             instance_scores=inst.scores,
             providers=dict(self.providers),
             timings_ms=timings,
+            flow_seeded=seeded,
         )
 
     def solve(self, camera, cues: Cues) -> tuple[FrameSolution, DenseSceneFlow]:
@@ -253,10 +302,10 @@ class SceneFlowPipeline:
         return solve_scene(camera, tens(cues.instances, torch.long), dense_cues, self.config.solver,
                            self.config.assign, matches=matches, ego_check=self.config.ego_check)
 
-    def _resized_cues(self, frame0: StereoFrame, frame1: StereoFrame) -> Cues:
+    def _resized_cues(self, frame0: StereoFrame, frame1: StereoFrame, ego_prior: np.ndarray | None = None) -> Cues:
         with torch.inference_mode():
             return self.compute_cues(resize_frame(frame0, self.config.processing_scale),
-                                     resize_frame(frame1, self.config.processing_scale))
+                                     resize_frame(frame1, self.config.processing_scale), ego_prior)
 
     def _take_prefetched(self, frame0: StereoFrame, frame1: StereoFrame) -> Cues | None:
         """The prefetched cues when they are this pair's; otherwise wait for the prefetch to end
@@ -277,7 +326,7 @@ class SceneFlowPipeline:
             LOG.debug('dropped prefetched cues whose computation raised', exc_info=True)
         return None
 
-    def _prefetch(self, frame0: StereoFrame, frame1: StereoFrame) -> None:
+    def _prefetch(self, frame0: StereoFrame, frame1: StereoFrame, ego_prior: np.ndarray | None = None) -> None:
         if self._cue_worker is None:
             if self.cue_worker_kind == 'process':
                 self._cue_worker = CueProcess(self.config)
@@ -289,9 +338,9 @@ class SceneFlowPipeline:
 
                 self._cue_worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix='drisf_cues', initializer=init)
         if isinstance(self._cue_worker, CueProcess):
-            future = self._cue_worker.submit(frame0, frame1)
+            future = self._cue_worker.submit(frame0, frame1, ego_prior)
         else:
-            future = self._cue_worker.submit(self._resized_cues, frame0, frame1)
+            future = self._cue_worker.submit(self._resized_cues, frame0, frame1, ego_prior)
         self._prefetched = (frame0, frame1, future)
 
     def _cue_process_lost(self, err: BaseException) -> None:
@@ -332,19 +381,32 @@ class SceneFlowPipeline:
         start = time.perf_counter()
         f0 = resize_frame(frame0, self.config.processing_scale)
         f1 = resize_frame(frame1, self.config.processing_scale)
-        cues = self._take_prefetched(frame0, frame1) or self.compute_cues(f0, f1)
+        cues = self._take_prefetched(frame0, frame1) or self.compute_cues(f0, f1, self.ego_prior(frame0, frame1))
         upcoming = next_frame() if callable(next_frame) else next_frame
         if upcoming is not None and upcoming.left.shape == frame1.left.shape and upcoming.stamp > frame1.stamp:
-            self._prefetch(frame1, upcoming)
+            self._prefetch(frame1, upcoming, self.ego_prior(frame1, upcoming, previous_t0=frame0.stamp))
         t = time.perf_counter()
         scene = self.solve_scene(f0.camera, cues)
+        ego, objects = motion_outputs(scene.solution, frame1.stamp - frame0.stamp)
+        unseeded_ms = 0.0
+        if cues.flow_seeded and not ego.ok:
+            # A seed from a poor earlier motion can lead the search astray: the pair gets the
+            # plain search's cues and solve too (only when the seeded one failed).
+            again = time.perf_counter()
+            cues = self.compute_cues(f0, f1)
+            scene = self.solve_scene(f0.camera, cues)
+            ego, objects = motion_outputs(scene.solution, frame1.stamp - frame0.stamp)
+            unseeded_ms = (time.perf_counter() - again) * 1e3
         solution, dense = scene.solution, scene.dense
         timings = dict(cues.timings_ms)
         timings['solver'] = (time.perf_counter() - t) * 1e3
+        if unseeded_ms:
+            timings['unseeded_retry'] = unseeded_ms  # inside 'solver' (and the plain cues' own times above)
         # Parts of 'solver': the instance work that needs the solved background.
         timings.update({f'solver_{k}': v for k, v in scene.timings_ms.items()})
-        ego, objects = motion_outputs(solution, frame1.stamp - frame0.stamp)
         timings['total'] = (time.perf_counter() - start) * 1e3
+        motion = ego.motion.detach().cpu().to(torch.float64).numpy() if ego.ok else None
+        self._solved = [*self._solved[1 - SOLVED_KEPT:], SolvedEgo(frame0.stamp, frame1.stamp, motion)]
 
         def arr(x: torch.Tensor) -> np.ndarray:
             return x.detach().cpu().numpy()
@@ -378,6 +440,7 @@ class SceneFlowPipeline:
                 LOG.debug('dropped prefetched cues whose computation raised', exc_info=True)
             self._prefetched = None
         self._stereo_cache = None
+        self._solved = []
 
 
 def _to_cpu64(obj):

@@ -20,6 +20,9 @@ class StereoFrame:
     ``stamp``: seconds (float), from the left image header.
     ``instances``: optional (H, W) integer ids on the left image (0 = background) from an
     external detector.
+    ``sequence``: the set's number in its input stream, every received set counted (the node's
+    and the replay's input assembler number them); a pair whose two numbers are more than one
+    apart skipped sets (None: not known).
     """
 
     left: np.ndarray
@@ -28,6 +31,7 @@ class StereoFrame:
     stamp: float = 0.0
     instances: np.ndarray | None = None
     frame_id: str = 'camera'
+    sequence: int | None = None
 
     def __post_init__(self) -> None:
         if self.left.shape[:2] != self.right.shape[:2]:
@@ -90,3 +94,5 @@ class Cues:
     instance_scores: dict[int, float] = field(default_factory=dict)
     providers: dict[str, str] = field(default_factory=dict)
     timings_ms: dict[str, float] = field(default_factory=dict)
+    # The flow search started from a predicted ego motion's flow (core.motion_prior).
+    flow_seeded: bool = False

@@ -38,6 +38,16 @@ class FlowProvider(Protocol):
         ...
 
 
+class SeededFlowProvider(FlowProvider, Protocol):
+    """A flow provider whose search can start from a predicted flow (core.motion_prior)."""
+
+    def seeded_flow(self, left0: np.ndarray, left1: np.ndarray, forward: np.ndarray,
+                    backward: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """As ``flow``, the search starting from ``forward`` (t0 -> t1) and ``backward`` (t1 -> t0),
+        (H, W, 2) float32 px each."""
+        ...
+
+
 class MatchProvider(Protocol):
     name: str
 

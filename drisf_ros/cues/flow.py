@@ -6,6 +6,7 @@ The fast CPU flow cue F_L (left t0 -> left t1) of paper §3.1.
 from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
+from typing import Any
 
 import cv2
 import numpy as np
@@ -85,31 +86,54 @@ class DISFlow:
         }
         # One DIS object per direction: OpenCV's DIS runs on one core, so the backward pass
         # runs in a second thread (the binding releases the GIL) and the check costs little wall time.
-        self._dis = [cv2.DISOpticalFlow_create(_PRESETS[preset]) for _ in range(2)]
-        for dis in self._dis:
-            for setter, value in overrides.items():
-                if value is not None:
-                    getattr(dis, setter)(int(value))
+        self._overrides = {k: int(v) for k, v in overrides.items() if v is not None}
+        self._dis = [self._new_dis() for _ in range(2)]
 
-    def _calc(self, direction: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    def _new_dis(self) -> Any:
+        dis = cv2.DISOpticalFlow_create(_PRESETS[self.preset])
+        for setter, value in self._overrides.items():
+            getattr(dis, setter)(value)
+        return dis
+
+    def _calc(self, direction: int, a: np.ndarray, b: np.ndarray, start: np.ndarray | None = None) -> np.ndarray:
         try:
-            return self._dis[direction].calc(a, b, None)
+            if start is None:
+                return self._dis[direction].calc(a, b, None)
+            # DIS takes a flow of the image's size as its start (at its coarsest scale) and
+            # writes the result into it: a copy, so the caller's prediction stays as it was. A
+            # seeded call changes what the same DIS object computes on its next plain call
+            # (OpenCV 4.x), so each seeded search gets a fresh one.
+            return self._new_dis().calc(a, b, np.array(start, np.float32, order='C'))
         except cv2.error as err:
             msg = f'OpenCV DIS flow failed on a {a.shape[1]}x{a.shape[0]} pair: {err}'
             raise CueError(msg) from err
 
     def flow(self, left0: np.ndarray, left1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Left t0, left t1 -> (flow (H, W, 2) float32 (du, dv) px on the t0 grid; valid (H, W) bool)."""
+        return self._flow(left0, left1, None, None)
+
+    def seeded_flow(self, left0: np.ndarray, left1: np.ndarray, forward: np.ndarray,
+                    backward: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """As ``flow``, each direction's search starting from a predicted flow (H, W, 2) instead of zero."""
+        h, w = left0.shape[:2]
+        for name, start in (('forward', forward), ('backward', backward)):
+            if start.shape != (h, w, 2):
+                msg = f'the predicted {name} flow is {start.shape}, the images need ({h}, {w}, 2)'
+                raise CueError(msg)
+        return self._flow(left0, left1, forward, backward)
+
+    def _flow(self, left0: np.ndarray, left1: np.ndarray, start_forward: np.ndarray | None,
+              start_backward: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         if left0.shape[:2] != left1.shape[:2]:
             msg = f'left t0 is {left0.shape[1]}x{left0.shape[0]} but left t1 is {left1.shape[1]}x{left1.shape[0]}'
             raise CueError(msg)
         g0, g1 = grey_uint8(left0), grey_uint8(left1)
         if self.fb_check:
             with ThreadPoolExecutor(max_workers=1) as pool:
-                pending = pool.submit(self._calc, 1, g1, g0)
-                forward = self._calc(0, g0, g1)
+                pending = pool.submit(self._calc, 1, g1, g0, start_backward)
+                forward = self._calc(0, g0, g1, start_forward)
                 backward = pending.result()
         else:
-            forward = backward = self._calc(0, g0, g1)
+            forward = backward = self._calc(0, g0, g1, start_forward)
         valid = forward_backward_valid(forward, backward, self.fb_tolerance if self.fb_check else None)
         return np.ascontiguousarray(forward, dtype=np.float32), valid

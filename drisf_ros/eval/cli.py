@@ -74,6 +74,8 @@ def build_parser() -> argparse.ArgumentParser:
     po.add_argument('sequence', help='sequence folder (image_0/, image_1/, calib.txt, poses.txt)')
     po.add_argument('--frames', type=int, default=None, help='use the first N frames (default: all)')
     po.add_argument('--segment', type=_positive, default=10.0, help='sub-trajectory length for the drift (m)')
+    po.add_argument('--stride', type=int, default=1,
+                    help='pair every N-th frame (a node N times slower than its camera: each pair skips N-1 sets)')
     _common(po, pictures=False)
     return parser
 
@@ -127,11 +129,14 @@ def main(argv: list[str] | None = None) -> int:
                   f"translation error {inst['moving_t_err_m']:.3f} m, rotation error {inst['moving_r_err_deg']:.3f} deg")
         else:
             drift = run.run_odometry(args.sequence, args.out, config, n_frames=args.frames,
-                                     progress=not args.quiet, segment_m=args.segment)
+                                     progress=not args.quiet, segment_m=args.segment, stride=args.stride)
             if 't_err_m' in drift:
                 print(f"drift over {drift['length_m']:g} m ({drift['segments']:.0f} sub-trajectories): "
                       f"{drift['t_err_m']:.3f} m ({drift['t_err_pct']:.2f} %), {drift['r_err_deg']:.3f} deg")
             print(f"failed pairs: {drift['failed_pairs']} of {drift['pairs']}")
+            if 'pair_t_err_m' in drift:
+                print(f"per-pair ego error: mean {drift['pair_t_err_m'] * 100:.2f} cm, {drift['pair_r_err_deg']:.4f} deg"
+                      f" (pairs {drift['stride']} frame(s) apart, {drift['seeded_pairs']} with a seeded flow search)")
             print(f'wrote {args.out}/poses.txt, {args.out}/drift.json, {args.out}/trajectory.png, {args.out}/report.md')
     except (EvalError, KittiError, OdometryError, MetricsError, CueError, ValueError) as err:
         print(f'drisf-eval: error: {err}', file=sys.stderr)

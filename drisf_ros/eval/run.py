@@ -296,15 +296,23 @@ def integrate_ego(motions: Sequence[np.ndarray | None]) -> tuple[np.ndarray, lis
 
 
 def run_odometry(sequence: str | Path, out_dir: str | Path, config: Any, *, n_frames: int | None = None,
-                 progress: bool = True, segment_m: float = odometry.DEFAULT_SEGMENT_M) -> dict[str, Any]:
-    """``drisf-eval odometry``: ego motion over consecutive pairs -> poses.txt, drift.json, trajectory.png, report.md."""
+                 progress: bool = True, segment_m: float = odometry.DEFAULT_SEGMENT_M, stride: int = 1) -> dict[str, Any]:
+    """``drisf-eval odometry``: ego motion over consecutive pairs -> poses.txt, drift.json, trajectory.png, report.md.
+
+    ``stride``: pair every stride-th frame (frames 0, s, 2s, ... of the first ``n_frames``), as a
+    node that slow would; the frames carry their sequence numbers, so each pair skips s - 1 sets
+    (and the pipeline's motion prior applies). Poses, drift and errors are on those frames."""
     from drisf_ros.eval import report
     from drisf_ros.pipeline import SceneFlowPipeline
 
     seq = odometry.load_sequence(sequence)
     n = len(seq) if n_frames is None else min(int(n_frames), len(seq))
-    if n < 2:
-        msg = f'{sequence}: need at least 2 frames for one pair, have {n}'
+    if stride < 1:
+        msg = f'stride must be at least 1, got {stride}'
+        raise EvalError(msg)
+    used = list(range(0, n, stride))
+    if len(used) < 2:
+        msg = f'{sequence}: need at least 2 frames for one pair, have {len(used)} (of {n} at stride {stride})'
         raise EvalError(msg)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -314,43 +322,45 @@ def run_odometry(sequence: str | Path, out_dir: str | Path, config: Any, *, n_fr
 
     def frame(k: int) -> StereoFrame:
         return StereoFrame(odometry.read_image(seq.left[k]), odometry.read_image(seq.right[k]), seq.camera,
-                           stamp=float(stamps[k]), frame_id='camera')
+                           stamp=float(stamps[k]), frame_id='camera', sequence=k)
 
-    bar = progress_bar(n - 1, f'odometry {seq.name}', enabled=progress)
+    bar = progress_bar(len(used) - 1, f'odometry {seq.name}', enabled=progress)
     motions: list[np.ndarray | None] = []
     pairs: list[dict[str, Any]] = []
     prev = frame(0)
-    for k in range(1, n):
+    for i, (j, k) in enumerate(zip(used, used[1:])):
         cur = frame(k)
         result = pipe.step(prev, cur)
         e = np.asarray(result.ego.motion, np.float64)
         motions.append(e if result.ego.ok else None)
-        rec = {'pair': k - 1, 'frames': [seq.left[k - 1].name, seq.left[k].name], 'ok': bool(result.ego.ok),
+        rec = {'pair': i, 'frames': [seq.left[j].name, seq.left[k].name], 'ok': bool(result.ego.ok),
                'reason': result.ego.status.reason, 'motion': e.tolist(), 'timings_ms': dict(result.timings_ms),
-               'objects': len(result.objects)}
+               'objects': len(result.objects), 'flow_seeded': bool(result.cues.flow_seeded)}
         if seq.poses is not None:
-            gt_rel = np.linalg.inv(seq.poses[k - 1]) @ seq.poses[k]
+            gt_rel = np.linalg.inv(seq.poses[j]) @ seq.poses[k]
             t_err, r_err = rigid_motion_errors(e, gt_rel)
             rec['t_err_m'], rec['r_err_deg'] = float(t_err), float(r_err)
         pairs.append(rec)
-        bar.set_postfix_str(f"pair {k - 1}->{k} {result.timings_ms.get('total', 0.0) / 1e3:.1f} s" + ('' if result.ego.ok else ' EGO FAILED'),
+        bar.set_postfix_str(f"pair {j}->{k} {result.timings_ms.get('total', 0.0) / 1e3:.1f} s" + ('' if result.ego.ok else ' EGO FAILED'),
                             refresh=False)
         bar.update()
         prev = cur
     bar.close()
     poses, failed = integrate_ego(motions)
     odometry.write_poses(out / 'poses.txt', poses)
-    gt = seq.poses[:n] if seq.poses is not None else None
-    drift: dict[str, Any] = {'sequence': str(seq.path), 'frames': n, 'pairs': n - 1, 'failed_pairs': len(failed),
+    gt = seq.poses[used] if seq.poses is not None else None
+    drift: dict[str, Any] = {'sequence': str(seq.path), 'frames': len(used), 'pairs': len(used) - 1, 'failed_pairs': len(failed),
                              'failed_indices': failed, 'providers': dict(pipe.providers),
-                             'processing_scale': config.processing_scale}
+                             'processing_scale': config.processing_scale, 'stride': stride,
+                             'seeded_pairs': sum(p['flow_seeded'] for p in pairs)}
     if gt is not None:
         drift.update(odometry.trajectory_drift(poses, gt, segment_m))
         steps = [p for p in pairs if 't_err_m' in p]
         drift['pair_t_err_m'] = float(np.mean([p['t_err_m'] for p in steps]))
         drift['pair_r_err_deg'] = float(np.mean([p['r_err_deg'] for p in steps]))
     drift['timings_ms'] = timing_summary(pairs)
-    odometry.plot_trajectory(poses, gt, out / 'trajectory.png', title=f'{seq.name}: DRISF ego odometry ({n} frames)')
+    odometry.plot_trajectory(poses, gt, out / 'trajectory.png', title=f'{seq.name}: DRISF ego odometry ({len(used)} frames'
+                             + (f', every {stride}th)' if stride > 1 else ')'))
     write_json(out / 'drift.json', drift)
     write_json(out / 'pairs.json', pairs)
     (out / 'report.md').write_text(report.odometry_report(drift))

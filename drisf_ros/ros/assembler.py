@@ -37,7 +37,7 @@ Sets come out in stamp order; the assembler is not thread-safe (the node holds a
 from __future__ import annotations
 
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 from drisf_ros.core.stereo_set import StereoFrame
@@ -274,4 +274,4 @@ class InputAssembler:
             return [Dropped(f'bad_input/{err.kind}', f'dropped a stereo set: {err}', stamp, input_stamps=stamps)]
         self._last_ns = stamp
         masked = None if not self.config.use_instances else mask is not None
-        return [Assembled(frame, stamp, received, masked, stamps, segment, sequence)]
+        return [Assembled(replace(frame, sequence=sequence), stamp, received, masked, stamps, segment, sequence)]

@@ -355,6 +355,8 @@ class StreamProcessor:
             'stamp1': _stamp_text(stamp1),
             'dt': dt,
             'skipped_sets': skipped,
+            # The flow search started from a predicted ego motion (core.motion_prior).
+            'flow_seeded': bool(getattr(result.cues, 'flow_seeded', False)),
             'ego_ok': result.ego.ok,
             'ego_reason': result.ego.status.reason,
             'ego_iterations': result.ego.status.iterations,

@@ -113,3 +113,28 @@ def test_kitti_flow_sanity(frame: str) -> None:
     assert fl < 0.2, f'Fl (valid only) {fl:.3f}'
     assert epe < 3.0, f'EPE (valid only) {epe:.2f} px'
     assert density > 0.5, f'density {density:.3f}'
+
+
+def test_a_seeded_search_finds_a_shift_the_plain_search_misses() -> None:
+    """DIS starts from zero at its coarsest scale; 40 px is beyond its reach on this image but
+    not from a start 20 % short of it (a constant-velocity prediction, core.motion_prior)."""
+    du, dv = 40.0, 3.0
+    img0, img1 = translated_pair(du, dv)
+    dis = DISFlow(preset='medium')
+    inner = (slice(16, -16), slice(16 + int(du), -16))
+    plain, _ = dis.flow(img0, img1)
+    assert float(np.median(np.abs(plain[inner][..., 0] - du))) > 10.0
+    start = np.zeros((H, W, 2), np.float32)
+    start[..., 0], start[..., 1] = 0.8 * du, 0.0
+    kept = start.copy()
+    seeded, valid = dis.seeded_flow(img0, img1, start, -start)
+    err = np.linalg.norm(seeded[inner] - np.array([du, dv], np.float32), axis=-1)
+    assert float(np.median(err)) < 0.1 and float(valid[inner].mean()) > 0.7
+    np.testing.assert_array_equal(start, kept)  # the caller's prediction is not overwritten
+    np.testing.assert_array_equal(dis.flow(img0, img1)[0], plain)  # nor the plain search changed
+
+
+def test_a_seed_of_the_wrong_size_is_refused_by_name() -> None:
+    img0, img1 = translated_pair(2.0, 0.0)
+    with pytest.raises(CueError, match=r'the predicted backward flow is \(4, 4, 2\), the images need \(128, 192, 2\)'):
+        DISFlow().seeded_flow(img0, img1, np.zeros((H, W, 2), np.float32), np.zeros((4, 4, 2), np.float32))

@@ -1,0 +1,91 @@
+"""A predicted ego motion for a pair that spans skipped sets, and the flow it predicts.
+
+When the node is slower than its input, t0 -> t1 spans several camera frames and the flow
+search (DIS starts from zero at its coarsest scale) misses the large displacements: on the
+shared odometry sequence, pairs five frames apart solved with a 0.2-0.9 m error of their 6 m
+and ten apart often not at all. A constant-velocity prediction from an earlier pair's ego
+motion, turned into the static world's flow through the t0 (and t1) disparities, gives the
+search a start near the answer; the solve itself is unchanged (the flow it gets is still
+measured). numpy + torch, no ROS.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import torch
+
+from drisf_ros.core.geometry import StereoCamera, se3_exp, se3_log
+
+# Normalised box averages of these sizes fill the disparity holes (the prediction needs a depth
+# at every pixel; a hole's neighbours are the best guess there is, however coarse).
+_FILL_SIZES = (15, 61, 241)
+
+
+@dataclass(frozen=True)
+class SolvedEgo:
+    """One solved pair's ego motion E (pose of cam1 in cam0, (4, 4)) between two stamps (s)."""
+
+    stamp0: float
+    stamp1: float
+    motion: np.ndarray | None  # None: the pair's ego solve failed
+
+
+def extrapolate(ego: SolvedEgo, dt: float) -> np.ndarray:
+    """E over ``dt`` seconds at the constant twist of ``ego`` (exp(dt / dt_ego * log E))."""
+    if ego.motion is None:
+        msg = 'cannot extrapolate a failed ego solve'
+        raise ValueError(msg)
+    span = ego.stamp1 - ego.stamp0
+    if not span > 0 or not dt > 0:
+        msg = f'need positive durations, got {span} s and {dt} s'
+        raise ValueError(msg)
+    xi = se3_log(torch.as_tensor(ego.motion, dtype=torch.float64))
+    return se3_exp(xi * (dt / span)).numpy()
+
+
+def _filled(disparity: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """``disparity`` with its holes (and values <= 0) filled from the valid pixels nearby."""
+    good = valid & np.isfinite(disparity) & (disparity > 0)
+    if good.all():
+        return disparity.astype(np.float64)
+    value = np.where(good, disparity, 0.0).astype(np.float32)
+    weight = good.astype(np.float32)
+    out = value.astype(np.float64)
+    need = ~good
+    for size in _FILL_SIZES:
+        num = cv2.blur(value, (size, size), borderType=cv2.BORDER_CONSTANT)
+        den = cv2.blur(weight, (size, size), borderType=cv2.BORDER_CONSTANT)
+        got = need & (den > 1e-3)
+        out[got] = num[got] / den[got]
+        need &= ~got
+    # No valid pixel anywhere near: far away (a small disparity moves least with the camera).
+    out[need] = float(np.median(disparity[good])) if good.any() else 1.0
+    return out
+
+
+def static_flow(camera: StereoCamera, disparity: np.ndarray, valid: np.ndarray, motion: np.ndarray) -> np.ndarray:
+    """(H, W, 2) float32 flow of the static world on ``disparity``'s grid under the point motion
+    ``motion`` (X' = T X, (4, 4)); depth holes take their neighbours' depth."""
+    h, w = disparity.shape
+    d = np.maximum(_filled(disparity, valid), camera.fxb / 1e4)
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    z = camera.fxb / d
+    points = np.stack([(u - camera.cx) * z / camera.fx, (v - camera.cy) * z / camera.fy, z], axis=-1)
+    moved = points @ motion[:3, :3].T + motion[:3, 3]
+    # A point the motion takes behind the camera: no prediction there (zero start, as without one).
+    front = moved[..., 2] > 0.1
+    zs = np.where(front, moved[..., 2], 1.0)
+    flow = np.stack([camera.fx * moved[..., 0] / zs + camera.cx - u, camera.fy * moved[..., 1] / zs + camera.cy - v], axis=-1)
+    return np.where(front[..., None], flow, 0.0).astype(np.float32)
+
+
+def predicted_flows(camera: StereoCamera, ego: np.ndarray, disparity0: np.ndarray, valid0: np.ndarray,
+                    disparity1: np.ndarray, valid1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The static world's forward (t0 -> t1, on D0) and backward (t1 -> t0, on D1) flows for the
+    ego motion ``ego`` (E: pose of cam1 in cam0; points move by E^-1)."""
+    forward = static_flow(camera, disparity0, valid0, np.linalg.inv(ego))
+    backward = static_flow(camera, disparity1, valid1, ego)
+    return forward, backward
