@@ -305,11 +305,11 @@ def run_odometry(sequence: str | Path, out_dir: str | Path, config: Any, *, n_fr
     from drisf_ros.eval import report
     from drisf_ros.pipeline import SceneFlowPipeline
 
-    seq = odometry.load_sequence(sequence)
-    n = len(seq) if n_frames is None else min(int(n_frames), len(seq))
     if stride < 1:
         msg = f'stride must be at least 1, got {stride}'
         raise EvalError(msg)
+    seq = odometry.load_sequence(sequence)
+    n = len(seq) if n_frames is None else min(int(n_frames), len(seq))
     used = list(range(0, n, stride))
     if len(used) < 2:
         msg = f'{sequence}: need at least 2 frames for one pair, have {len(used)} (of {n} at stride {stride})'

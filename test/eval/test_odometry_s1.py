@@ -29,3 +29,26 @@ def test_first_ten_pairs_of_s1_match_the_measured_ego_error(tmp_path):
     r_err = statistics.mean(p['r_err_deg'] for p in pairs)
     assert t_err == pytest.approx(PAIR_T_ERR_M, abs=0.002), t_err
     assert r_err == pytest.approx(PAIR_R_ERR_DEG, abs=0.02), r_err
+
+
+@pytest.mark.skipif(not (S1 / 'poses.txt').is_file(), reason=f'shared odometry sequence not found at {S1}')
+def test_pairs_three_frames_apart_are_seeded_once_an_earlier_motion_is_known(tmp_path):
+    """--stride 3 (a node three times slower than its camera): the first two pairs search from
+    zero (no motion ended by the previous pair's t0), the later ones from the prediction; the
+    prediction's pairs are more accurate than the same pairs searched from zero."""
+    errors = {}
+    for prior in (True, False):
+        config = options.pipeline_config(options.resolve({'stereo': 'sgbm', 'motion_prior': prior}))
+        drift = run.run_odometry(S1, tmp_path / str(prior), config, n_frames=16, stride=3, progress=False)
+        pairs = json.loads((tmp_path / str(prior) / 'pairs.json').read_text())
+        assert drift['stride'] == 3 and drift['pairs'] == 5 and drift['failed_pairs'] == 0
+        assert [p['frames'][0] for p in pairs] == ['000000.png', '000003.png', '000006.png', '000009.png', '000012.png']
+        assert [p['flow_seeded'] for p in pairs] == ([False, False, True, True, True] if prior else [False] * 5)
+        errors[prior] = [p['t_err_m'] for p in pairs]
+    assert errors[True][:2] == errors[False][:2]
+    assert statistics.mean(errors[True][2:]) < statistics.mean(errors[False][2:]), errors
+
+
+def test_a_stride_below_one_is_refused(tmp_path):
+    with pytest.raises(run.EvalError, match='stride must be at least 1, got 0'):
+        run.run_odometry(S1, tmp_path, options.pipeline_config(options.resolve({'stereo': 'sgbm'})), stride=0)
