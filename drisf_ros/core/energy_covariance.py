@@ -76,5 +76,7 @@ class _CovarianceSums:
         out.curvature = self.curvature
         if self.score is None:
             out.score_outer = torch.zeros_like(self.curvature)
+            out.pixel_scores = torch.zeros(self.shape, dtype=self.curvature.dtype, device=self.curvature.device)
         else:
             out.score_outer = segment_sum(torch.bmm(self.score, self.score.transpose(1, 2)), ev.chunk_instance, ev.n_instances)
+            out.pixel_scores = self.score

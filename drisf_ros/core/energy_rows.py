@@ -34,16 +34,20 @@ class InstanceSums:
     weighted_sq: torch.Tensor | None = None
     score_outer: torch.Tensor | None = None
     curvature: torch.Tensor | None = None
+    # (K, 6, C) g_p of every pixel in the problem's chunk layout (covariance mode): per chunk,
+    # not per instance, so ``where`` (which mixes two evaluations' instances) drops it.
+    pixel_scores: torch.Tensor | None = None
 
     def where(self, take: torch.Tensor, other: InstanceSums) -> InstanceSums:
-        """Per instance: these sums where ``take`` (B,) bool, ``other``'s elsewhere."""
+        """Per instance: these sums where ``take`` (B,) bool, ``other``'s elsewhere (no pixel scores)."""
 
         def pick(a, b):
             if a is None or b is None:
                 return None
             return torch.where(take.view(-1, *([1] * (a.dim() - 1))), a, b)
 
-        return InstanceSums(*(pick(getattr(self, f), getattr(other, f)) for f in self.__dataclass_fields__))
+        return InstanceSums(*(pick(getattr(self, f), getattr(other, f)) for f in self.__dataclass_fields__
+                              if f != 'pixel_scores'))
 
 
 class _Layout:

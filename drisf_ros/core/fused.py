@@ -71,7 +71,7 @@ class _Problem(ctypes.Structure):
         ('photo_scale', ctypes.c_void_p), ('intensity0', ctypes.c_void_p), ('image1', ctypes.c_void_p),
         ('rigid_scale', ctypes.c_void_p), ('points1', ctypes.c_void_p),
         ('flow_scale', ctypes.c_void_p), ('neg_target_u', ctypes.c_void_p), ('neg_target_v', ctypes.c_void_p),
-        ('floor', ctypes.c_void_p),
+        ('floor', ctypes.c_void_p), ('pixel_scores', ctypes.c_void_p),
     ]
 
 
@@ -254,6 +254,7 @@ class FusedSums:
         k, c = problem.valid.shape
         cam = problem.camera
         self.n_chunks = k
+        self.chunk = c
         self.dtype = dtype
         slots = {'photo': PHOTO, 'rigid': RIGID, 'flow': FLOW}
         term_row = torch.full((k, 3), -1, dtype=torch.int64)
@@ -312,9 +313,14 @@ class FusedSums:
             floor = (0.01 * per_instance[..., 0] / per_instance[..., 1].clamp_min(1))[self.chunk_instance].contiguous()
             self.problem.floor = floor.data_ptr()
         out = torch.zeros(self.n_chunks, OUT_COV if covariance else OUT_PLAIN, dtype=self.dtype)
+        pixel_scores = None
+        if covariance:
+            pixel_scores = torch.zeros(self.n_chunks, 6, self.chunk, dtype=self.dtype)
+            self.problem.pixel_scores = pixel_scores.data_ptr()
         _run(self.lib.drisf_covariance_sums if covariance else self.lib.drisf_sums, self.problem, self.bounds, out)
         self.problem.motion = None
         self.problem.floor = None
+        self.problem.pixel_scores = None
         del motion_rows, floor
         sums = _problem.segment_sum(out, self.chunk_instance, b)
         if bad is not None:
@@ -325,6 +331,7 @@ class FusedSums:
             result.weighted_sq = sums[:, 29]
             result.curvature = _symmetric(sums[:, 30:51])
             result.score_outer = _symmetric(sums[:, 51:72])
+            result.pixel_scores = pixel_scores
         return result
 
 

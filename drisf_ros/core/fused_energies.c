@@ -47,6 +47,7 @@ typedef struct {
     const real *flow_scale;  /* (K_t, C) */
     const real *neg_target_u, *neg_target_v; /* (K_t, C): cx - (u + F_u), cy - (v + F_v) */
     const real *floor;       /* (K, 3) floor of s per chunk and term (covariance mode) */
+    real *pixel_scores;      /* (K, 6, C) g_p per pixel out (covariance mode), or NULL */
 } Problem;
 
 /* Per-chunk output rows. Plain: H upper triangle (21), b (6), energy. Covariance adds the
@@ -306,6 +307,8 @@ INLINE int chunk_range(const Problem *p, int64_t k0, int64_t k1, int mode, real 
         if (rows[1] >= 0) rigid_chunk(p, kk, mode, o, st, gp);
         if (rows[2] >= 0) flow_chunk(p, kk, mode, o, st, gp);
         if (gp != NULL) score_outer(C, gp, o + OUT_SCORE);
+        if (gp != NULL && p->pixel_scores != NULL)
+            for (int64_t i = 0; i < 6 * C; ++i) p->pixel_scores[kk * 6 * C + i] = gp[i];
     }
     free(gp);
     return 0;

@@ -87,6 +87,16 @@ class GaussNewtonConfig:
     # (10 deg in 0.1 s is a 100 deg/s yaw rate). None: no such test.
     max_rotation_sigma_deg: float | None = 10.0
     covariance: str = 'sandwich'  # or 'gauss_newton': sigma^2 (J^T W J)^-1
+    # The reported sandwich covariance also sums the pixel scores over image blocks of this side
+    # (px at 1242 px image width, scaled with the width) before their outer products: the
+    # cluster-robust estimator, for errors that are correlated between neighbouring pixels (dense
+    # flow and stereo match patches: their errors come in regions, not one pixel at a time). An
+    # instance on fewer than MIN_COVARIANCE_BLOCKS blocks (too few for the estimator) keeps the
+    # per-pixel estimate. 0: per pixel only, as if every pixel's
+    # error were independent (docs/results.md has the calibration on the shared odometry
+    # sequence). The degenerate tests keep the per-pixel estimate: they ask whether the data
+    # determine the motion, not how well.
+    covariance_block_px: float = 64.0
     alpha_on_flow: bool = True
     # How the energies are evaluated (core/fused.py): 'auto' (the compiled CPU kernel where it
     # serves, eager torch elsewhere), 'fused' (the kernel or an error) or 'eager'.
@@ -270,9 +280,15 @@ def _solve_stage(
         ok = active & ~solve_failed & torch.isfinite(motion).all(-1).all(-1)
         unknown = (eye6 * 1e6).expand(b, 6, 6)
         return GaussNewtonResult(motion, unknown, energy, iterations, converged & ok, ok, [], torch.zeros_like(energy))
-    at_solution = _sums_at_solution(problem, alpha, motion, evaluator, evaluator_of, final_sums, final_from_loop)
+    clustered = config.covariance == 'sandwich' and config.covariance_block_px > 0
+    if clustered:
+        # One evaluation over every chunk: its per-pixel scores line up with the problem's layout.
+        at_solution = evaluator.evaluate(motion, covariance=True)
+    else:
+        at_solution = _sums_at_solution(problem, alpha, motion, evaluator, evaluator_of, final_sums, final_from_loop)
     count = at_solution.residual_count
-    cov, degenerate = _covariance(at_solution, config)
+    reported = block_score_outer(problem, at_solution.pixel_scores, config.covariance_block_px) if clustered else None
+    cov, degenerate = _covariance(at_solution, config, reported)
     ok = active & ~solve_failed & ~degenerate & torch.isfinite(motion).all(-1).all(-1)
     reasons = []
     for i in range(b):
@@ -329,9 +345,42 @@ def _sums_at_solution(problem, alpha, motion, evaluator, evaluator_of, final_sum
     return final_sums.where(final_from_loop, others)
 
 
-def _covariance(sums: InstanceSums, config: GaussNewtonConfig) -> tuple[torch.Tensor, torch.Tensor]:
+# The fewest image blocks the cluster-robust covariance is estimated from (twice the motion's
+# dimension); an instance on fewer keeps the per-pixel estimate.
+MIN_COVARIANCE_BLOCKS = 12
+
+
+def block_score_outer(problem: InstanceProblem, pixel_scores: torch.Tensor | None, block_px: float) -> torch.Tensor | None:
+    """(B, 6, 6) per instance: G / (G - 1) times the sum over its G image blocks of (sum of the
+    block's g_p)(...)^T, the cluster-robust middle of the sandwich (with its small-sample
+    factor); NaN for an instance on fewer than MIN_COVARIANCE_BLOCKS blocks. ``pixel_scores``
+    (K, 6, C) in the problem's layout; padding slots hold zero scores. None where there are no
+    pixel scores."""
+    if pixel_scores is None:
+        return None
+    cam = problem.camera
+    side = max(1.0, block_px * cam.width / 1242.0)
+    per_row = int(math.ceil(cam.width / side))
+    n_blocks = per_row * int(math.ceil(cam.height / side))
+    pix = problem.pixels.detach()
+    col = (pix[..., 0] / side).floor().clamp(0, per_row - 1).long()
+    row = (pix[..., 1] / side).floor().clamp(0, n_blocks // per_row - 1).long()
+    key = problem.chunk_instance[:, None] * n_blocks + row * per_row + col  # (K, C)
+    scores = pixel_scores.detach().transpose(1, 2).reshape(-1, 6)
+    b = problem.n_instances
+    summed = torch.zeros(b * n_blocks, 6, dtype=scores.dtype, device=scores.device).index_add_(0, key.reshape(-1), scores)
+    outer = summed[:, :, None] * summed[:, None, :]
+    blocks = (summed != 0).any(-1).view(b, n_blocks).sum(1).to(scores.dtype)
+    factor = torch.where(blocks >= MIN_COVARIANCE_BLOCKS, blocks / (blocks - 1).clamp_min(1), torch.full_like(blocks, float('nan')))
+    return outer.view(b, n_blocks, 6, 6).sum(1) * factor[:, None, None]
+
+
+def _covariance(sums: InstanceSums, config: GaussNewtonConfig,
+                reported_score: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Covariance of the left-tangent error of each motion, and a flag for motions the data do
     not determine: rank-deficient H, or a rotation standard deviation above max_rotation_sigma_deg.
+    ``reported_score``: the middle of the sandwich for the returned covariance (block sums,
+    :func:`block_score_outer`); the flag is judged on the per-pixel one either way.
 
     'gauss_newton': sigma^2 (J^T W J)^-1 with sigma^2 = sum w r^2 / (n - 6).
     'sandwich': A^-1 S A^-1 with S = sum_p g_p g_p^T, g_p = sum_terms w J^T r of pixel p, and A
@@ -369,5 +418,9 @@ def _covariance(sums: InstanceSums, config: GaussNewtonConfig) -> tuple[torch.Te
         # distant object whose depth the data barely fix); their covariance says so either way.
         rotation_var = cov.detach().diagonal(dim1=-2, dim2=-1)[:, 3:].amax(-1)
         degenerate = degenerate | ~(rotation_var <= math.radians(config.max_rotation_sigma_deg) ** 2)
+    if reported_score is not None and config.covariance == 'sandwich':
+        few = torch.isnan(reported_score).any(-1).any(-1)
+        middle = torch.where(few[:, None, None], s, reported_score.to(s.dtype))
+        cov = 0.5 * (a_inv @ middle @ a_inv + (a_inv @ middle @ a_inv).transpose(1, 2))
     return cov, degenerate
 

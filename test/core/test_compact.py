@@ -5,7 +5,7 @@ import torch
 
 from drisf_ros.bench.solver import random_problem
 from drisf_ros.core.energies import EnergyEvaluator
-from drisf_ros.core.gauss_newton import GaussNewtonConfig, _covariance, solve
+from drisf_ros.core.gauss_newton import block_score_outer, GaussNewtonConfig, _covariance, solve
 from drisf_ros.core.geometry import se3_exp
 from drisf_ros.core.problem import compact_problem
 from drisf_ros.core.robust import Charbonnier
@@ -56,7 +56,8 @@ def test_covariance_from_the_last_step_equals_a_fresh_evaluation_at_the_solution
     active = torch.ones(3, dtype=torch.bool)
     offset = torch.tensor([[0.0] * 6, [0.05, -0.04, 0.1, 0.01, -0.02, 0.01], [-0.08, 0.03, 0.2, -0.01, 0.015, 0.02]], dtype=DT)
     init = se3_exp(offset) @ truth
-    config = GaussNewtonConfig(max_iterations=3, continuation=None)
+    # Per-pixel covariance: the last step's sums are reused where that step was accepted.
+    config = GaussNewtonConfig(max_iterations=3, continuation=None, covariance_block_px=0.0)
     result = solve(prob, init, alpha, weights, active, config)
     assert int(result.iterations[0]) < 3 and result.iterations[1:].tolist() == [3, 3]
     at_solution = EnergyEvaluator(prob, alpha, weights, config.robust).evaluate(result.motion, covariance=True)
@@ -64,6 +65,12 @@ def test_covariance_from_the_last_step_equals_a_fresh_evaluation_at_the_solution
     assert torch.allclose(result.covariance, expected, rtol=1e-8, atol=0.0)
     assert torch.allclose(result.energy, at_solution.energy, rtol=1e-10)
     assert torch.equal(result.residual_count, at_solution.residual_count)
+    # Block sums (the default): the same motions, the covariance from one fresh evaluation.
+    blocked = solve(prob, init, alpha, weights, active, GaussNewtonConfig(max_iterations=3, continuation=None))
+    assert torch.equal(blocked.motion, result.motion)
+    fresh = EnergyEvaluator(prob, alpha, weights, config.robust).evaluate(blocked.motion, covariance=True)
+    want, _ = _covariance(fresh, config, block_score_outer(prob, fresh.pixel_scores, GaussNewtonConfig().covariance_block_px))
+    assert torch.allclose(blocked.covariance, want, rtol=1e-8, atol=0.0)
 
 
 def test_covariance_mode_reports_the_same_energy():
