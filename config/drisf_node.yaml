@@ -64,6 +64,10 @@ drisf_node:
       background_weights: [1.0, 0.0, 0.0]
       # occlusion test threshold (px) (set at start)
       occlusion_threshold: 30.0
+      # the reported covariance treats the errors of the pixels in one image block of this side
+      # (px at 1242 px width) as correlated (cluster-robust sandwich; 0 = every pixel independent)
+      # (set at start)
+      covariance_block_px: 64.0
       # report an instance degenerate when its rotation standard deviation exceeds this (deg; 0 = no
       # such test) (set at start)
       max_rotation_sigma_deg: 10.0

@@ -90,6 +90,9 @@ OPTIONS: tuple[Option, ...] = (
     Option('solver.foreground_weights', [1.0, 1.0, 1.0], 'energy weights [photometric, rigid, flow] of objects'),
     Option('solver.background_weights', [1.0, 0.0, 0.0], 'energy weights [photometric, rigid, flow] of the background'),
     Option('solver.occlusion_threshold', 30.0, 'occlusion test threshold (px)', low=0.0, high=10000.0),
+    Option('solver.covariance_block_px', 64.0, 'the reported covariance treats the errors of the pixels in one image '
+           'block of this side (px at 1242 px width) as correlated (cluster-robust sandwich; 0 = every pixel independent)',
+           low=0.0, high=10000.0),
     Option('solver.max_rotation_sigma_deg', 10.0, 'report an instance degenerate when its rotation standard '
            'deviation exceeds this (deg; 0 = no such test)', low=0.0, high=180.0),
     Option('solver.min_points', 50, 'fewest usable points to solve an instance', low=3, high=10_000_000),
@@ -169,7 +172,8 @@ def pipeline_config(values: Mapping[str, Any], *, torch_threads: int | None = No
                        kernel=v['solver.kernel']),
         gauss_newton=replace(base.gauss_newton, max_iterations=int(v['solver.max_iterations']),
                              extrapolate=bool(v['solver.extrapolate']), continuation=float(v['solver.continuation']) or None,
-                             kernel=v['solver.kernel'], max_rotation_sigma_deg=float(v['solver.max_rotation_sigma_deg']) or None),
+                             kernel=v['solver.kernel'], max_rotation_sigma_deg=float(v['solver.max_rotation_sigma_deg']) or None,
+                             covariance_block_px=float(v['solver.covariance_block_px'])),
     )
     flow_options = {'preset': v['flow_preset']} if v['flow_preset'] and v['flow'] in ('dis', 'auto') else {}
     stereo_options = {'lr_check': False} if v['stereo'] == 'sgbm' and not v['stereo_lr_check'] else {}

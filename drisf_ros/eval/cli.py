@@ -137,6 +137,9 @@ def main(argv: list[str] | None = None) -> int:
             if 'pair_t_err_m' in drift:
                 print(f"per-pair ego error: mean {drift['pair_t_err_m'] * 100:.2f} cm, {drift['pair_r_err_deg']:.4f} deg"
                       f" (pairs {drift['stride']} frame(s) apart, {drift['seeded_pairs']} with a seeded flow search)")
+            if 'ego_nees_median' in drift:
+                print(f"ego covariance: median NEES {drift['ego_nees_median']:.1f} (6 if right), median error / sigma "
+                      + ' '.join(f'{v:.1f}' for v in drift['ego_z_median']) + ' (0.67 if right)')
             print(f'wrote {args.out}/poses.txt, {args.out}/drift.json, {args.out}/trajectory.png, {args.out}/report.md')
     except (EvalError, KittiError, OdometryError, MetricsError, CueError, ValueError) as err:
         print(f'drisf-eval: error: {err}', file=sys.stderr)

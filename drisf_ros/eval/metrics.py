@@ -322,3 +322,22 @@ def rigid_motion_errors(t_est: np.ndarray, t_gt: np.ndarray) -> tuple[float, flo
     if np.ndim(t_err) == 0:
         return float(t_err), float(r_err)
     return t_err, r_err  # type: ignore[return-value]
+
+
+def normalised_error(t_est: np.ndarray, t_gt: np.ndarray, covariance: np.ndarray) -> tuple[float, np.ndarray]:
+    """How well a (6, 6) covariance in the right tangent [translation, rotation] of ``t_est``
+    describes its error: (NEES, the error squared normalised by the covariance, 6 on average
+    where the covariance is right; per axis |error| / standard deviation (6,), whose median is
+    0.67 where it is right). The error is log(T_gt^-1 T_est)."""
+    import torch
+
+    from drisf_ros.core.geometry import se3_log
+
+    t_est = np.asarray(t_est, dtype=np.float64)
+    t_gt = np.asarray(t_gt, dtype=np.float64)
+    cov = np.asarray(covariance, dtype=np.float64)
+    if t_est.shape != (4, 4) or t_gt.shape != (4, 4) or cov.shape != (6, 6):
+        msg = f'need (4, 4) transforms and a (6, 6) covariance, got {t_est.shape}, {t_gt.shape}, {cov.shape}'
+        raise MetricsError(msg)
+    err = se3_log(torch.as_tensor(np.linalg.inv(t_gt) @ t_est)).numpy()
+    return float(err @ np.linalg.solve(cov, err)), np.abs(err) / np.sqrt(np.clip(np.diag(cov), 1e-300, None))

@@ -392,7 +392,12 @@ def odometry_report(drift: Mapping[str, Any]) -> str:
                 f"| translation / rotation error, max [m / deg] | {fmt(drift.get('t_err_max_m'), 3)} / {fmt(drift.get('r_err_max_deg'), 3)} |",
                 f"| per-pair error, mean [m / deg] | {fmt(drift.get('pair_t_err_m'), 4)} / {fmt(drift.get('pair_r_err_deg'), 4)} |",
                 f"| ATE RMSE (no alignment) [m] | {fmt(drift.get('ate_rmse_m'), 3)} |",
-                f"| final position error [m] | {fmt(drift.get('final_t_err_m'), 3)} |", '']
+                f"| final position error [m] | {fmt(drift.get('final_t_err_m'), 3)} |"]
+        if 'ego_nees_median' in drift:
+            z = ' / '.join(fmt(v, 1) for v in drift['ego_z_median'])
+            out += [f"| ego covariance: median NEES (6 if right) | {fmt(drift['ego_nees_median'], 1)} |",
+                    f"| ego covariance: median error / sigma, x y z / roll pitch yaw (0.67 if right) | {z} |"]
+        out += ['']
         if not drift.get('segments'):
             out += [f'The GT path is shorter than {seg} m: no sub-trajectory, the drift is undefined.', '']
     else:

@@ -56,7 +56,7 @@ from drisf_ros.eval.instances import (
     summarise_instances,
 )
 from drisf_ros.eval.items import EvalItem, kitti2012_items, kitti_items, synthetic_ground_truth, synthetic_items
-from drisf_ros.eval.metrics import SceneFlowScores, frame_scores, rigid_motion_errors
+from drisf_ros.eval.metrics import SceneFlowScores, frame_scores, normalised_error, rigid_motion_errors
 from drisf_ros.eval.pictures import frame_pictures
 from drisf_ros.eval.records import (
     config_record,
@@ -340,6 +340,9 @@ def run_odometry(sequence: str | Path, out_dir: str | Path, config: Any, *, n_fr
             gt_rel = np.linalg.inv(seq.poses[j]) @ seq.poses[k]
             t_err, r_err = rigid_motion_errors(e, gt_rel)
             rec['t_err_m'], rec['r_err_deg'] = float(t_err), float(r_err)
+            if result.ego.ok:
+                nees, z = normalised_error(e, gt_rel, result.ego.covariance)
+                rec['nees'], rec['z'] = nees, z.tolist()
         pairs.append(rec)
         bar.set_postfix_str(f"pair {j}->{k} {result.timings_ms.get('total', 0.0) / 1e3:.1f} s" + ('' if result.ego.ok else ' EGO FAILED'),
                             refresh=False)
@@ -358,6 +361,12 @@ def run_odometry(sequence: str | Path, out_dir: str | Path, config: Any, *, n_fr
         steps = [p for p in pairs if 't_err_m' in p]
         drift['pair_t_err_m'] = float(np.mean([p['t_err_m'] for p in steps]))
         drift['pair_r_err_deg'] = float(np.mean([p['r_err_deg'] for p in steps]))
+        # How honest the reported ego covariance is (6 and 0.67 where it describes the errors;
+        # the poses' own errors count in it: docs/results.md).
+        judged = [p for p in steps if 'nees' in p]
+        if judged:
+            drift['ego_nees_median'] = float(np.median([p['nees'] for p in judged]))
+            drift['ego_z_median'] = np.median([p['z'] for p in judged], axis=0).tolist()
     drift['timings_ms'] = timing_summary(pairs)
     odometry.plot_trajectory(poses, gt, out / 'trajectory.png', title=f'{seq.name}: DRISF ego odometry ({len(used)} frames'
                              + (f', every {stride}th)' if stride > 1 else ')'))

@@ -446,3 +446,20 @@ def test_add_frame_uses_the_frames_ground_truth_and_obj_map() -> None:
     scores.add_frame(est, frame)
     s = scores.summary()
     assert s['D1-fg'] == 100.0 and s['D1-bg'] == 0.0 and s['D1-all'] == pytest.approx(10.0)
+
+
+def test_normalised_error_is_the_error_in_units_of_the_covariance():
+    import torch
+
+    from drisf_ros.core.geometry import se3_exp
+    from drisf_ros.eval.metrics import normalised_error
+
+    gt = se3_exp(torch.tensor([0.1, 0.0, 1.2, 0.0, 0.01, 0.0], dtype=torch.float64)).numpy()
+    err = np.array([0.02, -0.01, 0.03, 0.001, -0.002, 0.0005])
+    est = gt @ se3_exp(torch.as_tensor(err)).numpy()
+    sigma = np.array([0.01, 0.01, 0.01, 0.001, 0.001, 0.001])
+    nees, z = normalised_error(est, gt, np.diag(sigma**2))
+    np.testing.assert_allclose(z, np.abs(err) / sigma, rtol=1e-9)
+    assert nees == pytest.approx(float(((err / sigma) ** 2).sum()), rel=1e-9)
+    with pytest.raises(MetricsError, match=r'a \(6, 6\) covariance'):
+        normalised_error(est, gt, np.eye(3))

@@ -29,6 +29,10 @@ def test_first_ten_pairs_of_s1_match_the_measured_ego_error(tmp_path):
     r_err = statistics.mean(p['r_err_deg'] for p in pairs)
     assert t_err == pytest.approx(PAIR_T_ERR_M, abs=0.002), t_err
     assert r_err == pytest.approx(PAIR_R_ERR_DEG, abs=0.02), r_err
+    # The covariance's calibration is measured and reported (docs/results.md has the figures).
+    assert all(p['nees'] > 0 and len(p['z']) == 6 for p in pairs)
+    assert drift['ego_nees_median'] == pytest.approx(statistics.median(p['nees'] for p in pairs))
+    assert 'ego covariance: median NEES' in (tmp_path / 'report.md').read_text()
 
 
 @pytest.mark.skipif(not (S1 / 'poses.txt').is_file(), reason=f'shared odometry sequence not found at {S1}')
