@@ -133,6 +133,12 @@ def image_gradients(image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return gx, gy
 
 
+def photometric_image(grey1: torch.Tensor) -> torch.Tensor:
+    """(1, 3, H, W): the t1 grey image and its two gradients, as the photometric term samples them."""
+    gx, gy = image_gradients(grey1)
+    return torch.stack([grey1, gx, gy], dim=0)[None]
+
+
 def sample_image(image: torch.Tensor, pixels: torch.Tensor) -> torch.Tensor:
     """Bilinear sampling of (1, Ch, H, W) at (..., 2) pixel coordinates -> (..., Ch).
 
@@ -179,6 +185,7 @@ def build_problem(
     chunk: int = DEFAULT_CHUNK,
     d1_edge_px: float = D1_EDGE_PX,
     matches: torch.Tensor | None = None,
+    image1: torch.Tensor | None = None,
 ) -> InstanceProblem:
     """Gather each instance's pixels from dense (H, W) cues into the chunked layout.
 
@@ -188,6 +195,8 @@ def build_problem(
     (u1 - u0, v1 - v0) and whose D0 and L0 are sampled bilinearly at (u0, v0). They give RANSAC
     and the solver correct correspondences where large motions defeat the dense flow.
     Gradients flow from the returned points back to ``disparity0``, ``disparity1`` and ``flow``.
+    ``image1``: :func:`photometric_image` of ``grey1`` when the caller has it (it depends on the
+    pair only: a pair solved twice builds it once).
 
     Why one function (~125 lines): one gather from dense sources (pixels, then matches) into the
     chunked layout, every per-point quantity indexed by the same index lists; splitting it
@@ -198,11 +207,9 @@ def build_problem(
     usable = valid0 & torch.isfinite(disparity0) & (disparity0 > 0)
     if keep is not None:
         usable = usable & keep
-    # Source arrays: every dense pixel, then every match; the layout gathers from them.
+    # Source arrays: every dense pixel, then every match; the layout gathers from them. Pixel
+    # coordinates come from the gathered indices (a coordinate per image pixel cost more).
     n_dense = h * w
-    flat = torch.arange(n_dense, device=device)
-    src_u = (flat % w).to(dtype)
-    src_v = torch.div(flat, w, rounding_mode='floor').to(dtype)
     src_d0 = disparity0.reshape(-1)
     src_flow = flow.reshape(-1, 2)
     src_flow_ok = flow_valid.reshape(-1)
@@ -218,8 +225,7 @@ def build_problem(
         at = pix[:, 1].clamp(0, h - 1) * w + pix[:, 0].clamp(0, w - 1)
         sampled = sample_image(torch.stack([disparity0.nan_to_num(0.0), grey0, usable.to(dtype)])[None], m0)
         m_ok = inside0 & (sampled[:, 2] > 1 - 1e-6) & (sampled[:, 0] > 0)
-        src_u = torch.cat([src_u, m0[:, 0]])
-        src_v = torch.cat([src_v, m0[:, 1]])
+        match_uv = m0
         src_d0 = torch.cat([src_d0, sampled[:, 0]])
         src_flow = torch.cat([src_flow, torch.where(inside0[:, None], m[:, 2:] - m[:, :2], torch.zeros_like(m0))])
         src_flow_ok = torch.cat([src_flow_ok, m_ok])
@@ -245,8 +251,14 @@ def build_problem(
         start += n * chunk
     k = sum(n_chunks)
 
-    u = src_u[gather]
-    v = src_v[gather]
+    at_pixel = gather.clamp(max=n_dense - 1)
+    u = (at_pixel % w).to(dtype)
+    v = torch.div(at_pixel, w, rounding_mode='floor').to(dtype)
+    if matches is not None and matches.numel():
+        is_match = gather >= n_dense
+        which = (gather - n_dense).clamp(min=0)
+        u = torch.where(is_match, match_uv[which, 0], u)
+        v = torch.where(is_match, match_uv[which, 1], v)
     pixels = torch.stack([u, v], dim=-1)
     d0 = src_d0[gather]
     d0 = torch.where(real, d0, torch.ones_like(d0))
@@ -267,8 +279,8 @@ def build_problem(
     points1, ok1 = backproject(camera, q[:, 0], q[:, 1], torch.where(d1_ok, d1, torch.ones_like(d1)))
     i0 = src_i0[gather]
 
-    gx, gy = image_gradients(grey1)
-    image1 = torch.stack([grey1, gx, gy], dim=0)[None]
+    if image1 is None:
+        image1 = photometric_image(grey1)
 
     valid = real & ok0
     flow_ok = valid & fl_ok

@@ -28,7 +28,7 @@ from drisf_ros.core.assign import (AssignConfig, DenseCues, bounding_box, fill_o
 from drisf_ros.core.compose import DenseSceneFlow, dense_scene_flow, keep_raw_cues
 from drisf_ros.core.gauss_newton import STATIC
 from drisf_ros.core.geometry import StereoCamera, backproject
-from drisf_ros.core.problem import sample_image
+from drisf_ros.core.problem import photometric_image, sample_image
 from drisf_ros.core.solver import FrameSolution, SolverConfig, background_grid, pair_masks, solve_frame
 
 NOT_RIGID = 'not_rigid'
@@ -118,13 +118,14 @@ def solve_scene(
 
     # The occlusion mask and the smoothed t1 disparity, once for the first solve and the re-solve.
     occluded, smoothed1 = pair_masks(cues.disparity0, cues.disparity1, cues.valid1, cues.flow, solver)
+    image1 = photometric_image(cues.grey1)
 
     def solve(ids: torch.Tensor, only: list[int] | None = None) -> FrameSolution:
         return solve_frame(
             camera=camera, instance_map=ids, disparity0=cues.disparity0, valid0=cues.valid0,
             disparity1=cues.disparity1, valid1=cues.valid1, flow=cues.flow, flow_valid=cues.flow_valid,
             grey0=cues.grey0, grey1=cues.grey1, config=solver, matches=matches, instance_ids=only,
-            occluded=occluded, smoothed_disparity1=smoothed1,
+            occluded=occluded, smoothed_disparity1=smoothed1, image1=image1,
         )
 
     solution = _merge_static(camera, solve(instance_map), instance_map, cues, assign)

@@ -145,14 +145,16 @@ def solve_frame(
     matches: torch.Tensor | None = None,
     occluded: torch.Tensor | None = None,
     smoothed_disparity1: torch.Tensor | None = None,
+    image1: torch.Tensor | None = None,
 ) -> FrameSolution:
     """Dense (H, W) cues of one pair -> a motion, covariance and status per instance.
 
     All float tensors share dtype and device; gradients flow back to the disparities and
     flow. ``instance_ids`` defaults to the ids present in ``instance_map`` (0 always first).
     ``matches`` (N, 4) [u0, v0, u1, v1] are optional sparse correspondences (see build_problem).
-    ``occluded`` and ``smoothed_disparity1`` (:func:`pair_masks`) depend on the pair, not on the
-    instance map: a caller that solves one pair twice computes them once.
+    ``occluded`` and ``smoothed_disparity1`` (:func:`pair_masks`) and ``image1``
+    (problem.photometric_image of ``grey1``) depend on the pair, not on the instance map: a
+    caller that solves one pair twice computes them once.
     """
     if instance_ids is None:
         # Runs first: a map's ids come in long runs, and sorting 450k ids took 23 ms (0.4 ms so).
@@ -183,6 +185,7 @@ def solve_frame(
         keep=keep,
         chunk=config.chunk,
         matches=matches,
+        image1=image1,
     )
     return solve_problem(problem, config, pixels_before_occlusion=visible_before)
 

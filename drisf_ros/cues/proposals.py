@@ -102,7 +102,7 @@ class MotionProposals:
         # 3D-3D correspondences only (RANSAC needs no brightness): one cue set for both problems.
         no_grey = torch.zeros(h, w, dtype=dt)
         cues = dict(camera=cam, disparity0=d0, valid0=v0, disparity1=d1, valid1=v1, flow=flow, flow_valid=fv,
-                    grey0=no_grey, grey1=no_grey)
+                    grey0=no_grey, grey1=no_grey, image1=torch.zeros(1, 3, h, w, dtype=dt))
         bg_problem = build_problem(instance_map=torch.as_tensor(np.where(taken, -1, sparse)), instance_ids=[0], **cues)
         rs = ransac(bg_problem, bg_problem.rigid_valid, RansacConfig(seed=cfg.seed))
         if not bool(rs.ok[0]):
