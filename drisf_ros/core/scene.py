@@ -148,7 +148,10 @@ def solve_scene(
                 present = set(int(i) for i in torch.unique(new_map).tolist())
                 resolved = solve(new_map, [k for k in changed if k in present]) if any(k in present for k in changed) else None
                 instance_map = new_map
-                solution = _merge_static(camera, _splice(solution, resolved, present), instance_map, cues, assign)
+                # Only the re-solved objects can change their static verdict (the others kept
+                # their masks and motions, so the test would give what it gave).
+                solution = _merge_static(camera, _splice(solution, resolved, present), instance_map, cues, assign,
+                                         only=set(resolved.instance_ids) if resolved is not None else set())
                 timings['resolve'] = (time.perf_counter() - start) * 1e3
     # Object pixels without depth get their object's flow and D1-warp at a depth filled from the
     # object's own pixels (one composition for all pixels); their D0 and scene flow stay unknown.
@@ -233,11 +236,12 @@ def _unsupported(cues: DenseCues, own: torch.Tensor, background: torch.Tensor, m
 
 
 def _merge_static(camera: StereoCamera, solution: FrameSolution, instance_map: torch.Tensor, cues: DenseCues,
-                  assign: AssignConfig) -> FrameSolution:
+                  assign: AssignConfig, only: set[int] | None = None) -> FrameSolution:
     """Objects whose solved motion moves their own points within ``static_flow_px`` (median, in
     flow and t1 disparity) of where the background's motion moves them are static: they take
     the background's motion and covariance, reason 'static', as the solver's own test does. A
-    motion no image can tell from the background's is not evidence of a moving object."""
+    motion no image can tell from the background's is not evidence of a moving object.
+    ``only``: test just these ids (None: every object)."""
     if 0 not in solution.instance_ids or not solution.statuses[solution.index_of(0)].ok:
         return solution
     bg = solution.index_of(0)
@@ -246,6 +250,8 @@ def _merge_static(camera: StereoCamera, solution: FrameSolution, instance_map: t
     changed = False
     for index, status in enumerate(statuses):
         if status.instance_id <= 0 or not status.ok or status.reason == STATIC:
+            continue
+        if only is not None and status.instance_id not in only:
             continue
         sel = (instance_map == status.instance_id) & cues.valid0
         rows, cols = torch.nonzero(sel, as_tuple=True)
