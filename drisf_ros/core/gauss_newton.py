@@ -282,8 +282,11 @@ def _solve_stage(
         return GaussNewtonResult(motion, unknown, energy, iterations, converged & ok, ok, [], torch.zeros_like(energy))
     clustered = config.covariance == 'sandwich' and config.covariance_block_px > 0
     if clustered:
-        # One evaluation over every chunk: its per-pixel scores line up with the problem's layout.
-        at_solution = evaluator.evaluate(motion, covariance=True)
+        # Per-pixel scores in the problem's own layout: the last step's where it covered every
+        # chunk and every instance took it, else one evaluation over every chunk.
+        whole = stepper_chunks == problem.points0.shape[0]
+        reuse = final_sums is not None and whole and bool(final_from_loop.all())
+        at_solution = final_sums if reuse else evaluator.evaluate(motion, covariance=True)
     else:
         at_solution = _sums_at_solution(problem, alpha, motion, evaluator, evaluator_of, final_sums, final_from_loop)
     count = at_solution.residual_count
@@ -366,7 +369,9 @@ def block_score_outer(problem: InstanceProblem, pixel_scores: torch.Tensor | Non
     col = (pix[..., 0] / side).floor().clamp(0, per_row - 1).long()
     row = (pix[..., 1] / side).floor().clamp(0, n_blocks // per_row - 1).long()
     key = problem.chunk_instance[:, None] * n_blocks + row * per_row + col  # (K, C)
-    scores = pixel_scores.detach().transpose(1, 2).reshape(-1, 6)
+    # In float64: the block sums' order of summation depends on the thread count, and the
+    # covariance should not (a fleet worker with one thread gives the serial replay's figures).
+    scores = pixel_scores.detach().to(torch.float64).transpose(1, 2).reshape(-1, 6)
     b = problem.n_instances
     summed = torch.zeros(b * n_blocks, 6, dtype=scores.dtype, device=scores.device).index_add_(0, key.reshape(-1), scores)
     outer = summed[:, :, None] * summed[:, None, :]

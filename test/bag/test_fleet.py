@@ -176,7 +176,10 @@ def _assert_same_as_serial(got: Path, serial: Path) -> None:
         assert np.abs(x.pose[:3, 3] - y.pose[:3, 3]).max() < 1e-3  # 1 mm
         cos = (np.trace(x.pose[:3, :3].T @ y.pose[:3, :3]) - 1) / 2
         assert np.degrees(np.arccos(min(1.0, cos))) < 0.01
-        np.testing.assert_allclose(x.pose_covariance, y.pose_covariance, rtol=1e-6, atol=1e-12)
+        # To float32 rounding of the covariance's own scale (a near-zero off-diagonal term
+        # differs by that much between a one-thread worker and the serial run).
+        scale = float(np.abs(np.diag(y.pose_covariance)).max())
+        np.testing.assert_allclose(x.pose_covariance, y.pose_covariance, rtol=1e-6, atol=1e-7 * scale)
         np.testing.assert_array_equal(x.twist, y.twist)
         np.testing.assert_array_equal(x.twist_covariance, y.twist_covariance)
 
