@@ -292,7 +292,7 @@ def _at_object_depth(disparity: np.ndarray, own: np.ndarray, has_depth: np.ndarr
     """Over ``box``: whether each pixel's disparity is within the object's depth tolerance of the
     object's own disparity there (filled from its ``own`` pixels nearby at the ``targets``)."""
     rows, cols = box
-    near, _ = _fill_from(disparity, own & has_depth, targets, box)
+    near, _ = fill_from(disparity, own & has_depth, targets, box)
     src = (own & has_depth)[rows, cols]
     near = np.where(src, disparity[rows, cols], near)
     sub_d = disparity[rows, cols]
@@ -311,10 +311,11 @@ def _depth_tolerance(disparity: np.ndarray, own: np.ndarray, config: AssignConfi
     return config.depth_px + 3.0 * 1.4826 * float(np.median(resid))
 
 
-def _fill_from(disparity: np.ndarray, source: np.ndarray, targets: np.ndarray, box: tuple[slice, slice]) -> tuple[np.ndarray, np.ndarray]:
+def fill_from(disparity: np.ndarray, source: np.ndarray, targets: np.ndarray, box: tuple[slice, slice],
+              sizes: tuple[int, ...] = (9, 33, 129)) -> tuple[np.ndarray, np.ndarray]:
     """Disparity at the ``targets`` pixels of ``box`` from the ``source`` pixels' disparities nearby
-    (normalised box averages of growing size: the surfaces here are smooth). Returns the box's
-    (disparity, filled) with the source pixels unchanged."""
+    (normalised box averages of the growing ``sizes``: the surfaces here are smooth). Returns the
+    box's (disparity float32, filled) with the source pixels unchanged."""
     rows, cols = box
     src = source[rows, cols]
     val = np.where(src, disparity[rows, cols], 0.0).astype(np.float32)
@@ -322,7 +323,7 @@ def _fill_from(disparity: np.ndarray, source: np.ndarray, targets: np.ndarray, b
     out = val.copy()
     need = targets[rows, cols] & ~src
     filled = np.zeros_like(need)
-    for size in (9, 33, 129):
+    for size in sizes:
         if not need.any():
             break
         num = cv2.blur(val, (size, size), borderType=cv2.BORDER_CONSTANT)
@@ -338,7 +339,7 @@ def _with_filled_holes(cues: DenseCues, disparity: np.ndarray, has_depth: np.nda
                        box: tuple[slice, slice]) -> DenseCues:
     """``cues`` whose pixels without depth inside ``box`` get a disparity from ``source``'s."""
     rows, cols = box
-    sub, filled = _fill_from(disparity, source & has_depth, ~has_depth, box)
+    sub, filled = fill_from(disparity, source & has_depth, ~has_depth, box)
     if not filled.any():
         return cues
     d0 = cues.disparity0.clone()
@@ -377,7 +378,7 @@ def fill_object_disparity(
     for k in np.unique(ids[(ids > 0) & ~ok]):
         mine = ids == k
         box = bounding_box(mine, 0)
-        sub, got = _fill_from(d, mine & ok, mine & ~ok, box)
+        sub, got = fill_from(d, mine & ok, mine & ~ok, box)
         rows, cols = box
         out[rows, cols] = np.where(got, sub, out[rows, cols])
         filled[rows, cols] |= got

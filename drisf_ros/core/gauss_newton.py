@@ -290,7 +290,7 @@ def _solve_stage(
     else:
         at_solution = _sums_at_solution(problem, alpha, motion, evaluator, evaluator_of, final_sums, final_from_loop)
     count = at_solution.residual_count
-    reported = block_score_outer(problem, at_solution.pixel_scores, config.covariance_block_px) if clustered else None
+    reported = block_score_outer(problem, at_solution, config.covariance_block_px) if clustered else None
     cov, degenerate = _covariance(at_solution, config, reported)
     ok = active & ~solve_failed & ~degenerate & torch.isfinite(motion).all(-1).all(-1)
     reasons = []
@@ -353,13 +353,14 @@ def _sums_at_solution(problem, alpha, motion, evaluator, evaluator_of, final_sum
 MIN_COVARIANCE_BLOCKS = 12
 
 
-def block_score_outer(problem: InstanceProblem, pixel_scores: torch.Tensor | None, block_px: float) -> torch.Tensor | None:
+def block_score_outer(problem: InstanceProblem, sums: InstanceSums, block_px: float) -> torch.Tensor | None:
     """(B, 6, 6) per instance: G / (G - 1) times the sum over its G image blocks of (sum of the
     block's g_p)(...)^T, the cluster-robust middle of the sandwich (with its small-sample
-    factor); NaN for an instance on fewer than MIN_COVARIANCE_BLOCKS blocks. ``pixel_scores``
-    (K, 6, C) in the problem's layout; padding slots hold zero scores. None where there are no
-    pixel scores."""
-    if pixel_scores is None:
+    factor); for an instance on fewer than MIN_COVARIANCE_BLOCKS blocks the per-pixel middle
+    ``sums.score_outer``. The pixel scores (``sums.pixel_scores``, (K, 6, C)) are in the
+    problem's layout; padding slots hold zero scores. None where ``sums`` has none."""
+    pixel_scores = sums.pixel_scores
+    if pixel_scores is None or sums.score_outer is None:
         return None
     cam = problem.camera
     side = max(1.0, block_px * cam.width / 1242.0)
@@ -376,8 +377,10 @@ def block_score_outer(problem: InstanceProblem, pixel_scores: torch.Tensor | Non
     summed = torch.zeros(b * n_blocks, 6, dtype=scores.dtype, device=scores.device).index_add_(0, key.reshape(-1), scores)
     outer = summed[:, :, None] * summed[:, None, :]
     blocks = (summed != 0).any(-1).view(b, n_blocks).sum(1).to(scores.dtype)
-    factor = torch.where(blocks >= MIN_COVARIANCE_BLOCKS, blocks / (blocks - 1).clamp_min(1), torch.full_like(blocks, float('nan')))
-    return outer.view(b, n_blocks, 6, 6).sum(1) * factor[:, None, None]
+    clustered = outer.view(b, n_blocks, 6, 6).sum(1) * (blocks / (blocks - 1).clamp_min(1))[:, None, None]
+    enough = blocks >= MIN_COVARIANCE_BLOCKS
+    per_pixel = sums.score_outer
+    return torch.where(enough[:, None, None], clustered.to(per_pixel.dtype), per_pixel)
 
 
 def _covariance(sums: InstanceSums, config: GaussNewtonConfig,
@@ -424,8 +427,7 @@ def _covariance(sums: InstanceSums, config: GaussNewtonConfig,
         rotation_var = cov.detach().diagonal(dim1=-2, dim2=-1)[:, 3:].amax(-1)
         degenerate = degenerate | ~(rotation_var <= math.radians(config.max_rotation_sigma_deg) ** 2)
     if reported_score is not None and config.covariance == 'sandwich':
-        few = torch.isnan(reported_score).any(-1).any(-1)
-        middle = torch.where(few[:, None, None], s, reported_score.to(s.dtype))
-        cov = 0.5 * (a_inv @ middle @ a_inv + (a_inv @ middle @ a_inv).transpose(1, 2))
+        cov = a_inv @ reported_score.to(a_inv.dtype) @ a_inv
+        cov = 0.5 * (cov + cov.transpose(1, 2))
     return cov, degenerate
 

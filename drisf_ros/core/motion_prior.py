@@ -13,14 +13,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 import torch
 
+from drisf_ros.core.assign import fill_from
 from drisf_ros.core.geometry import StereoCamera, se3_exp, se3_log
 
-# Normalised box averages of these sizes fill the disparity holes (the prediction needs a depth
-# at every pixel; a hole's neighbours are the best guess there is, however coarse).
+# Normalised box averages of these sizes fill the disparity holes (assign.fill_from; the
+# prediction needs a depth at every pixel, and a hole's neighbours are the best guess there is,
+# however coarse).
 _FILL_SIZES = (15, 61, 241)
 
 
@@ -51,18 +52,11 @@ def _filled(disparity: np.ndarray, valid: np.ndarray) -> np.ndarray:
     good = valid & np.isfinite(disparity) & (disparity > 0)
     if good.all():
         return disparity.astype(np.float64)
-    value = np.where(good, disparity, 0.0).astype(np.float32)
-    weight = good.astype(np.float32)
-    out = value.astype(np.float64)
-    need = ~good
-    for size in _FILL_SIZES:
-        num = cv2.blur(value, (size, size), borderType=cv2.BORDER_CONSTANT)
-        den = cv2.blur(weight, (size, size), borderType=cv2.BORDER_CONSTANT)
-        got = need & (den > 1e-3)
-        out[got] = num[got] / den[got]
-        need &= ~got
+    whole = (slice(None), slice(None))
+    out, filled = fill_from(disparity, good, ~good, whole, _FILL_SIZES)
+    out = out.astype(np.float64)
     # No valid pixel anywhere near: far away (a small disparity moves least with the camera).
-    out[need] = float(np.median(disparity[good])) if good.any() else 1.0
+    out[~good & ~filled] = float(np.median(disparity[good])) if good.any() else 1.0
     return out
 
 

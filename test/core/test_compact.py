@@ -69,7 +69,7 @@ def test_covariance_from_the_last_step_equals_a_fresh_evaluation_at_the_solution
     blocked = solve(prob, init, alpha, weights, active, GaussNewtonConfig(max_iterations=3, continuation=None))
     assert torch.equal(blocked.motion, result.motion)
     fresh = EnergyEvaluator(prob, alpha, weights, config.robust).evaluate(blocked.motion, covariance=True)
-    want, _ = _covariance(fresh, config, block_score_outer(prob, fresh.pixel_scores, GaussNewtonConfig().covariance_block_px))
+    want, _ = _covariance(fresh, config, block_score_outer(prob, fresh, GaussNewtonConfig().covariance_block_px))
     assert torch.allclose(blocked.covariance, want, rtol=1e-8, atol=0.0)
 
 
