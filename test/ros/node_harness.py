@@ -148,9 +148,17 @@ class Harness:
         return predicate()
 
     def wait_connected(self, timeout: float = 10.0) -> None:
-        """Until every input publisher sees the node's subscription and every output subscription a publisher."""
+        """Until every input publisher sees the node's subscription and every output subscription a publisher,
+        and the node's own endpoints on those topics have matched back: a reader that has not yet matched a
+        writer the writer already matched discards what it is sent, so the first sets would be lost."""
+        input_topics = {p.topic_name for p in self.pubs}
+        output_topics = {s.topic_name for s in self.subs}
+
         def ready() -> bool:
-            return all(p.get_subscription_count() > 0 for p in self.pubs) and all(s.get_publisher_count() > 0 for s in self.subs)
+            node_subs = [s for s in self.node.subscriptions if s.topic_name in input_topics]
+            node_pubs = [p for p in self.node.publishers if p.topic_name in output_topics]
+            return (all(p.get_subscription_count() > 0 for p in self.pubs) and all(s.get_publisher_count() > 0 for s in self.subs)
+                    and all(s.get_publisher_count() > 0 for s in node_subs) and all(p.get_subscription_count() > 0 for p in node_pubs))
 
         assert self.spin_until(ready, timeout), 'node and test node did not discover each other'
 
