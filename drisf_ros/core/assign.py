@@ -158,12 +158,14 @@ def motion_costs(cues: DenseCues, motion: torch.Tensor, rows: slice, cols: slice
 
 def bounding_box(mask: np.ndarray, pad: int) -> tuple[slice, slice] | None:
     """(rows, cols) slices of the box around the True pixels of ``mask``, grown by ``pad``; None if none."""
-    ys, xs = np.nonzero(mask)
-    if ys.size == 0:
+    # Which rows and columns hold a pixel (two reductions; np.nonzero of a whole map cost ~1 ms).
+    rows, cols = mask.any(axis=1), mask.any(axis=0)
+    if not rows.any():
         return None
     h, w = mask.shape
-    return (slice(max(0, ys.min() - pad), min(h, ys.max() + pad + 1)),
-            slice(max(0, xs.min() - pad), min(w, xs.max() + pad + 1)))
+    y0, y1 = int(rows.argmax()), h - 1 - int(rows[::-1].argmax())
+    x0, x1 = int(cols.argmax()), w - 1 - int(cols[::-1].argmax())
+    return (slice(max(0, y0 - pad), min(h, y1 + pad + 1)), slice(max(0, x0 - pad), min(w, x1 + pad + 1)))
 
 
 @dataclass

@@ -29,7 +29,7 @@ from drisf_ros.core.compose import DenseSceneFlow, dense_scene_flow, keep_raw_cu
 from drisf_ros.core.gauss_newton import STATIC
 from drisf_ros.core.geometry import StereoCamera, backproject
 from drisf_ros.core.problem import photometric_image, sample_image
-from drisf_ros.core.solver import FrameSolution, SolverConfig, background_grid, pair_masks, solve_frame
+from drisf_ros.core.solver import FrameSolution, SolverConfig, background_grid, pair_masks, present_ids, solve_frame
 
 NOT_RIGID = 'not_rigid'
 EGO_INCONSISTENT = 'ego_inconsistent'
@@ -145,7 +145,7 @@ def solve_scene(
                 # Only the objects whose masks changed are solved again; the background (it
                 # gave or took a few pixels at object edges) and the others keep their motions.
                 changed = [k for k in motions if k > 0 and not torch.equal(new_map == k, instance_map == k)]
-                present = set(int(i) for i in torch.unique(new_map).tolist())
+                present = set(present_ids(new_map))
                 resolved = solve(new_map, [k for k in changed if k in present]) if any(k in present for k in changed) else None
                 instance_map = new_map
                 # Only the re-solved objects can change their static verdict (the others kept
@@ -219,17 +219,14 @@ def _not_rigid(solution: FrameSolution, dense: DenseSceneFlow, instance_map: tor
     return solution, raw, explained, raw_objects
 
 
-def _unsupported(cues: DenseCues, own: torch.Tensor, background: torch.Tensor, mask: torch.Tensor,
-                 assign: AssignConfig) -> bool:
+def _unsupported(cues: DenseCues, own: torch.Tensor, background: torch.Tensor, box: tuple[slice, slice],
+                 sub: torch.Tensor, assign: AssignConfig) -> bool:
     """True when the evidence that does not come from the flow (brightness and t1 disparity where
-    each motion sends the object's pixels) favours the background's motion: the object's own
-    motion then only follows a flow that is wrong there (smeared across an occlusion boundary)."""
-    box = bounding_box(mask.cpu().numpy(), 0)
-    if box is None:
-        return False
+    each motion sends the object's pixels, ``sub`` within ``box``) favours the background's
+    motion: the object's own motion then only follows a flow that is wrong there (smeared across
+    an occlusion boundary)."""
     rows, cols = box
     no_flow = replace(assign, weights=(0.0, assign.weights[1], assign.weights[2]))
-    sub = mask[rows, cols]
     c_own = motion_costs(cues, own, rows, cols, no_flow, 1)[sub].mean()
     c_bg = motion_costs(cues, background, rows, cols, no_flow, 1)[sub].mean()
     return bool(c_bg <= c_own)
@@ -248,15 +245,22 @@ def _merge_static(camera: StereoCamera, solution: FrameSolution, instance_map: t
     statuses = list(solution.statuses)
     motions, cov = solution.motions.clone(), solution.covariances.clone()
     changed = False
+    ids = instance_map.cpu().numpy()
     for index, status in enumerate(statuses):
         if status.instance_id <= 0 or not status.ok or status.reason == STATIC:
             continue
         if only is not None and status.instance_id not in only:
             continue
-        sel = (instance_map == status.instance_id) & cues.valid0
+        box = bounding_box(ids == status.instance_id, 0)
+        if box is None:
+            continue
+        # On the object's box: the same pixels in the same (row-major) order as on the whole map.
+        own = instance_map[box] == status.instance_id
+        sel = own & cues.valid0[box]
         rows, cols = torch.nonzero(sel, as_tuple=True)
+        rows, cols = rows + box[0].start, cols + box[1].start
         pu, pv = cols.to(cues.disparity0.dtype), rows.to(cues.disparity0.dtype)
-        pts, ok = backproject(camera, pu, pv, cues.disparity0[sel])
+        pts, ok = backproject(camera, pu, pv, cues.disparity0[box][sel])
         if not bool(ok.any()):
             continue
         pts, pu, pv = pts[ok], pu[ok], pv[ok]
@@ -264,7 +268,7 @@ def _merge_static(camera: StereoCamera, solution: FrameSolution, instance_map: t
         f_0, d_0, _ = rigid_flow(camera, solution.motions[bg], pts, pu, pv)
         apart = torch.maximum((f_k - f_0).norm(dim=-1), (d_k - d_0).abs())
         if float(apart.median()) < assign.static_flow_px or _unsupported(cues, solution.motions[index], solution.motions[bg],
-                                                                 instance_map == status.instance_id, assign):
+                                                                 box, own, assign):
             statuses[index] = replace(status, reason=STATIC)
             motions[index], cov[index] = solution.motions[bg], solution.covariances[bg]
             changed = True

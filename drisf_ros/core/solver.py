@@ -157,10 +157,7 @@ def solve_frame(
     caller that solves one pair twice computes them once.
     """
     if instance_ids is None:
-        # Runs first: a map's ids come in long runs, and sorting 450k ids took 23 ms (0.4 ms so).
-        runs = torch.unique_consecutive(instance_map.flatten())
-        present = sorted(int(i) for i in torch.unique(runs).tolist() if int(i) >= 0)
-        instance_ids = [0] + [i for i in present if i != 0]
+        instance_ids = [0] + [i for i in present_ids(instance_map) if i >= 0 and i != 0]
     if occluded is None or smoothed_disparity1 is None:
         occluded, smoothed_disparity1 = pair_masks(disparity0, disparity1, valid1, flow, config)
     keep = ~occluded
@@ -188,6 +185,13 @@ def solve_frame(
         image1=image1,
     )
     return solve_problem(problem, config, pixels_before_occlusion=visible_before)
+
+
+def present_ids(instance_map: torch.Tensor) -> list[int]:
+    """The ids in ``instance_map``, ascending. Runs first: a map's ids come in long runs, and
+    sorting 450k ids took 23 ms (0.4 ms so)."""
+    runs = torch.unique_consecutive(instance_map.flatten())
+    return [int(i) for i in torch.unique(runs).tolist()]
 
 
 def pair_masks(disparity0: torch.Tensor, disparity1: torch.Tensor, valid1: torch.Tensor, flow: torch.Tensor,
