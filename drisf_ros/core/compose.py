@@ -241,6 +241,25 @@ def _velocity_jacobian(point_t1: torch.Tensor, dt: float) -> torch.Tensor:
     return torch.cat([top, bottom], dim=0) / dt
 
 
+def ego_from_background(motion: torch.Tensor, covariance: torch.Tensor, dt: float, status: InstanceStatus) -> EgoMotion:
+    """The (successful) ego motion from the background's motion T_0 (X1 = T_0 X0) and its
+    left-tangent covariance over ``dt`` seconds."""
+    zero3 = torch.zeros(3, dtype=motion.dtype, device=motion.device)
+    ego_motion = se3_inverse(motion)
+    # E = T_0^-1; T_0 <- exp(d) T_0 gives E <- E exp(-d): the right-tangent covariance is T_0's.
+    # cam1's origin sits at t_E in cam0, i.e. -t_0 = R_E^T t_E in cam1 axes.
+    twist_jac = _velocity_jacobian(zero3, dt)
+    return EgoMotion(
+        ok=True,
+        motion=ego_motion,
+        covariance=covariance,
+        linear=-motion[:3, 3] / dt,
+        angular=so3_log(ego_motion[:3, :3]) / dt,
+        twist_covariance=twist_jac @ covariance @ twist_jac.T,
+        status=status,
+    )
+
+
 def motion_outputs(solution: FrameSolution, dt: float) -> tuple[EgoMotion, list[ObjectMotion]]:
     """Ego motion from the background (instance 0) and each object's world motion and twist.
 
@@ -262,21 +281,7 @@ def motion_outputs(solution: FrameSolution, dt: float) -> tuple[EgoMotion, list[
     if bg is not None and solution.statuses[bg].ok:
         t0 = solution.motions[bg]
         cov0 = solution.covariances[bg]
-        ego_motion = se3_inverse(t0)
-        # E = T_0^-1; T_0 <- exp(d) T_0 gives E <- E exp(-d): the right-tangent covariance is cov0.
-        # cam1's origin sits at t_E in cam0, i.e. -t_0 = R_E^T t_E in cam1 axes.
-        ego_linear = -t0[:3, 3] / dt
-        ego_angular = so3_log(ego_motion[:3, :3]) / dt
-        twist_jac = _velocity_jacobian(zero3, dt)
-        ego = EgoMotion(
-            ok=True,
-            motion=ego_motion,
-            covariance=cov0,
-            linear=ego_linear,
-            angular=ego_angular,
-            twist_covariance=twist_jac @ cov0 @ twist_jac.T,
-            status=solution.statuses[bg],
-        )
+        ego = ego_from_background(t0, cov0, dt, solution.statuses[bg])
         bg_ok = True
     else:
         t0, cov0 = eye4, unknown6
