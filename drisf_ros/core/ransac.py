@@ -267,3 +267,36 @@ def ransac(problem: InstanceProblem, usable: torch.Tensor, config: RansacConfig)
         cost=mean_cost[winner, ar],
         ok=ok,
     )
+
+
+def with_given_motions(problem: InstanceProblem, usable: torch.Tensor, result: RansacResult,
+                       given: dict[int, torch.Tensor], config: RansacConfig) -> RansacResult:
+    """``result`` with the instances of ``given`` (id -> (4, 4) motion, X1 = T X0) starting from
+    that motion instead of their own winner: their inliers are the ``usable`` points within its
+    thresholds (the same normalised error as above), ok when there are ``min_inliers``.
+
+    Why: a motion measured another way (sparse matches over a large span, core.sparse_ego) is
+    a better start than any hypothesis the dense flow offers where most of that flow is wrong;
+    scored by the same MSAC cost it would lose to the many wrong flows that agree with each other."""
+    rotation, translation = result.rotation.clone(), result.translation.clone()
+    inliers, count, cost, ok = result.inliers.clone(), result.inlier_count.clone(), result.cost.clone(), result.ok.clone()
+    for inst, motion in given.items():
+        hits = torch.nonzero(problem.instance_ids == inst)
+        if not hits.numel():
+            continue
+        index = int(hits[0, 0])
+        chunks = problem.chunk_instance == index
+        m = motion.detach().to(torch.float64)
+        src, dst = problem.points0[chunks].detach().to(torch.float64), problem.points1[chunks].detach().to(torch.float64)
+        a, b, ray = _error_weights(problem.camera, dst, config)
+        res = src @ m[:3, :3].T + m[:3, 3] - dst
+        err = a * (res * res).sum(-1) + b * (res * ray).sum(-1) ** 2
+        mine = usable[chunks]
+        inside = (err < 1.0) & mine
+        inliers[chunks] = inside
+        n_in = inside.sum().to(count.dtype)
+        rotation[index], translation[index] = m[:3, :3].to(rotation.dtype), m[:3, 3].to(translation.dtype)
+        count[index] = n_in
+        cost[index] = (err.clamp(max=1.0) * mine).sum().to(cost.dtype) / mine.sum().clamp_min(1).to(cost.dtype)
+        ok[index] = bool(n_in >= config.min_inliers) and bool(torch.isfinite(m).all())
+    return RansacResult(rotation, translation, inliers, count, cost, ok)

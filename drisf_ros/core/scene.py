@@ -113,22 +113,27 @@ def solve_scene(
     assign: AssignConfig,
     matches: torch.Tensor | None = None,
     ego_check: EgoCheck | None = None,
+    background_start: torch.Tensor | None = None,
 ) -> SceneSolution:
-    """Dense cues (tensors in ``cues``) and a first instance map -> the whole solve stage's result."""
+    """Dense cues (tensors in ``cues``) and a first instance map -> the whole solve stage's result.
+
+    ``background_start``: a (4, 4) motion of the background (X1 = T X0) measured another way
+    (core.sparse_ego); its solve starts from it instead of its RANSAC winner."""
 
     # The occlusion mask and the smoothed t1 disparity, once for the first solve and the re-solve.
     occluded, smoothed1 = pair_masks(cues.disparity0, cues.disparity1, cues.valid1, cues.flow, solver)
     image1 = photometric_image(cues.grey1)
 
-    def solve(ids: torch.Tensor, only: list[int] | None = None) -> FrameSolution:
+    def solve(ids: torch.Tensor, only: list[int] | None = None, given: dict[int, torch.Tensor] | None = None) -> FrameSolution:
         return solve_frame(
             camera=camera, instance_map=ids, disparity0=cues.disparity0, valid0=cues.valid0,
             disparity1=cues.disparity1, valid1=cues.valid1, flow=cues.flow, flow_valid=cues.flow_valid,
             grey0=cues.grey0, grey1=cues.grey1, config=solver, matches=matches, instance_ids=only,
-            occluded=occluded, smoothed_disparity1=smoothed1, image1=image1,
+            occluded=occluded, smoothed_disparity1=smoothed1, image1=image1, given=given,
         )
 
-    solution = _merge_static(camera, solve(instance_map), instance_map, cues, assign)
+    first = solve(instance_map, given=None if background_start is None else {0: background_start})
+    solution = _merge_static(camera, first, instance_map, cues, assign)
     timings = {'refine': 0.0, 'resolve': 0.0}
     depth_outliers = torch.zeros_like(cues.valid0)
     if assign.enabled:

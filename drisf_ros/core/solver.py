@@ -23,7 +23,7 @@ from drisf_ros.core.gauss_newton import (
 )
 from drisf_ros.core.geometry import StereoCamera, from_rotation_translation
 from drisf_ros.core.problem import DEFAULT_CHUNK, InstanceProblem, build_problem, smooth_disparity
-from drisf_ros.core.ransac import RansacConfig, occlusion_mask, ransac
+from drisf_ros.core.ransac import RansacConfig, occlusion_mask, ransac, with_given_motions
 
 
 @dataclass(frozen=True)
@@ -146,6 +146,7 @@ def solve_frame(
     occluded: torch.Tensor | None = None,
     smoothed_disparity1: torch.Tensor | None = None,
     image1: torch.Tensor | None = None,
+    given: dict[int, torch.Tensor] | None = None,
 ) -> FrameSolution:
     """Dense (H, W) cues of one pair -> a motion, covariance and status per instance.
 
@@ -154,7 +155,8 @@ def solve_frame(
     ``matches`` (N, 4) [u0, v0, u1, v1] are optional sparse correspondences (see build_problem).
     ``occluded`` and ``smoothed_disparity1`` (:func:`pair_masks`) and ``image1``
     (problem.photometric_image of ``grey1``) depend on the pair, not on the instance map: a
-    caller that solves one pair twice computes them once.
+    caller that solves one pair twice computes them once. ``given``: id -> (4, 4) motion the
+    instance starts from instead of its RANSAC winner (ransac.with_given_motions).
     """
     if instance_ids is None:
         instance_ids = [0] + [i for i in present_ids(instance_map) if i >= 0 and i != 0]
@@ -184,7 +186,7 @@ def solve_frame(
         matches=matches,
         image1=image1,
     )
-    return solve_problem(problem, config, pixels_before_occlusion=visible_before)
+    return solve_problem(problem, config, pixels_before_occlusion=visible_before, given=given)
 
 
 def present_ids(instance_map: torch.Tensor) -> list[int]:
@@ -204,13 +206,16 @@ def pair_masks(disparity0: torch.Tensor, disparity1: torch.Tensor, valid1: torch
 
 
 def solve_problem(
-    problem: InstanceProblem, config: SolverConfig, pixels_before_occlusion: dict[int, int] | None = None
+    problem: InstanceProblem, config: SolverConfig, pixels_before_occlusion: dict[int, int] | None = None,
+    given: dict[int, torch.Tensor] | None = None,
 ) -> FrameSolution:
     dtype, device = problem.points0.dtype, problem.points0.device
     b = problem.n_instances
     points = problem.counts(problem.valid).round().long()
     rigid_points = problem.counts(problem.rigid_valid).round().long()
     rs = ransac(problem, problem.rigid_valid, config.ransac)
+    if given:
+        rs = with_given_motions(problem, problem.rigid_valid, rs, given, config.ransac)
     init = from_rotation_translation(rs.rotation, rs.translation).detach()
     enough = rigid_points >= config.min_points
     active = enough & rs.ok
