@@ -40,6 +40,10 @@ drisf_node:
     # a pair that skipped sets (a node slower than its input) starts its flow search from the
     # static world's flow under a constant-velocity ego prediction (DIS) (set at start)
     motion_prior: true
+    # a pair that skipped sets also measures its ego motion from SIFT matches and the t0 depth
+    # (PnP): the flow search and the background's solve start from it, and it is the ego motion
+    # where the dense solve fails (set at start)
+    sparse_ego: true
     # SGBM's left-right consistency check (off: ~40 % faster, slightly more outliers) (set at start)
     stereo_lr_check: true
     # DIS preset: ultrafast, fast or medium ('' = the provider's default, medium) (set at start)

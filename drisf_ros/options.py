@@ -75,6 +75,9 @@ OPTIONS: tuple[Option, ...] = (
            choices=CUE_WORKER_CHOICES),
     Option('motion_prior', True, 'a pair that skipped sets (a node slower than its input) starts its flow search from '
            "the static world's flow under a constant-velocity ego prediction (DIS)"),
+    Option('sparse_ego', True, 'a pair that skipped sets also measures its ego motion from SIFT matches and the t0 '
+           "depth (PnP): the flow search and the background's solve start from it, and it is the ego motion where the "
+           'dense solve fails'),
     Option('stereo_lr_check', True, "SGBM's left-right consistency check (off: ~40 % faster, slightly more outliers)"),
     Option('flow_preset', '', "DIS preset: ultrafast, fast or medium ('' = the provider's default, medium)",
            choices=('', 'ultrafast', 'fast', 'medium')),
@@ -157,6 +160,7 @@ def profile_defaults(profile: str) -> dict[str, Any]:
 def pipeline_config(values: Mapping[str, Any], *, torch_threads: int | None = None) -> Any:
     """A PipelineConfig from resolved option values (see :func:`resolve`)."""
     from drisf_ros.core.solver import SolverConfig
+    from drisf_ros.core.sparse_ego import SparseEgoConfig
     from drisf_ros.pipeline import PipelineConfig
 
     v = values
@@ -182,6 +186,7 @@ def pipeline_config(values: Mapping[str, Any], *, torch_threads: int | None = No
         prefer_accuracy=bool(v['prefer_accuracy']), device=v['device'], dtype=v['dtype'],
         processing_scale=float(v['processing_scale']), stereo_options=stereo_options, flow_options=flow_options,
         torch_threads=torch_threads, solver=solver, cue_worker=v['cue_worker'], motion_prior=bool(v['motion_prior']),
+        sparse_ego=SparseEgoConfig(enabled=bool(v['sparse_ego'])),
     )
 
 

@@ -21,10 +21,11 @@ from drisf_ros.core import fused
 from drisf_ros.cue_process import CueProcess, CueProcessLost
 from drisf_ros.options import CUE_WORKER_CHOICES as CUE_WORKERS
 from drisf_ros.core.assign import AssignConfig, DenseCues
-from drisf_ros.core.compose import DenseSceneFlow, EgoMotion, ObjectMotion, motion_outputs
+from drisf_ros.core.compose import DenseSceneFlow, EgoMotion, ObjectMotion, ego_from_background, motion_outputs
 from drisf_ros.core.motion_prior import SolvedEgo, extrapolate, predicted_flows
 from drisf_ros.core.scene import EgoAgreement, EgoCheck, SceneSolution, solve_scene
 from drisf_ros.core.solver import FrameSolution, InstanceStatus, SolverConfig
+from drisf_ros.core.sparse_ego import SPARSE_EGO, SparseEgo, SparseEgoConfig, solve_sparse_ego
 from drisf_ros.cues.base import InstanceContext, InstanceMap
 from drisf_ros.core.stereo_set import Cues, StereoFrame, to_grey
 from drisf_ros.core.threads import set_torch_threads
@@ -77,6 +78,10 @@ class PipelineConfig:
     # search from the static world's flow under a constant-velocity ego prediction
     # (core.motion_prior), where the flow provider can take one (DIS).
     motion_prior: bool = True
+    # A pair that skipped sets measures its ego motion from sparse SIFT matches and the t0
+    # depth too (core.sparse_ego): the flow search starts from it, the background's solve starts
+    # from it, and where the dense solve still fails it is the pair's ego motion.
+    sparse_ego: SparseEgoConfig = field(default_factory=SparseEgoConfig)
 
 
 @dataclass
@@ -181,6 +186,8 @@ class SceneFlowPipeline:
                                 else 'process' if torch.device(self.device).type == 'cpu' else 'thread')
         # The last pairs solved, newest last (the ego prior's source; see ego_prior).
         self._solved: list[SolvedEgo] = []
+        # The sparse ego motion's matcher when no matches provider is configured (built on first use).
+        self._sparse_matcher: Any = None
 
     def _disparity(self, frame: StereoFrame) -> tuple[np.ndarray, np.ndarray]:
         # Stamp, size and a checksum of a pixel subsample identify the set cheaply.
@@ -223,14 +230,31 @@ class SceneFlowPipeline:
                        if p.motion is not None and oldest <= p.stamp1 <= previous_t0), None)
         return None if source is None else extrapolate(source, dt)
 
-    def compute_cues(self, frame0: StereoFrame, frame1: StereoFrame, ego_prior: np.ndarray | None = None) -> Cues:
+    def compute_cues(self, frame0: StereoFrame, frame1: StereoFrame, ego_prior: np.ndarray | None = None, *,
+                     sparse_ego: bool = True) -> Cues:
         """The cues of one pair; ``ego_prior`` (E, (4, 4)): start the flow search from the static
-        world's flow under that ego motion, where the flow provider can (``seeded_flow``)."""
+        world's flow under that ego motion, where the flow provider can (``seeded_flow``). A pair
+        that skipped sets measures its sparse ego motion first (PipelineConfig.sparse_ego); where
+        that succeeds it is the start instead (measured on this pair, not predicted);
+        ``sparse_ego=False`` skips that measurement."""
         timings: dict[str, float] = {}
         t = time.perf_counter()
         d0, v0 = self._disparity(frame0)
         d1, v1 = self._disparity(frame1)
         timings['stereo'] = (time.perf_counter() - t) * 1e3
+        matches = None
+        if self.matches is not None:
+            t = time.perf_counter()
+            matches = self.matches.matches(frame0.left, frame1.left)
+            timings['matches'] = (time.perf_counter() - t) * 1e3
+        sparse = None
+        if sparse_ego and self.config.sparse_ego.enabled and skips_sets(frame0, frame1):
+            t = time.perf_counter()
+            sparse = solve_sparse_ego(frame0.camera, matches if matches is not None else self._sparse_matches(frame0, frame1),
+                                      d0, v0, self.config.sparse_ego)
+            timings['sparse_ego'] = (time.perf_counter() - t) * 1e3
+            if sparse.ok:
+                ego_prior = np.linalg.inv(sparse.motion)
         t = time.perf_counter()
         seeded = ego_prior is not None and hasattr(self.flow, 'seeded_flow')
         if seeded:
@@ -240,11 +264,6 @@ class SceneFlowPipeline:
         else:
             flow, flow_valid = self.flow.flow(frame0.left, frame1.left)
         timings['flow'] = (time.perf_counter() - t) * 1e3
-        matches = None
-        if self.matches is not None:
-            t = time.perf_counter()
-            matches = self.matches.matches(frame0.left, frame1.left)
-            timings['matches'] = (time.perf_counter() - t) * 1e3
         t = time.perf_counter()
         context = InstanceContext(
             left0=frame0.left,
@@ -276,14 +295,22 @@ class SceneFlowPipeline:
             providers=dict(self.providers),
             timings_ms=timings,
             flow_seeded=seeded,
+            sparse_ego=sparse,
         )
+
+    def _sparse_matches(self, frame0: StereoFrame, frame1: StereoFrame) -> np.ndarray:
+        if self._sparse_matcher is None:
+            from drisf_ros.cues.matches import SiftMatches
+
+            self._sparse_matcher = SiftMatches()
+        return self._sparse_matcher.matches(frame0.left, frame1.left)
 
     def solve(self, camera, cues: Cues) -> tuple[FrameSolution, DenseSceneFlow]:
         """The solve stage (core.scene.solve_scene): motions, refined masks, dense outputs."""
         scene = self.solve_scene(camera, cues)
         return scene.solution, scene.dense
 
-    def solve_scene(self, camera, cues: Cues) -> SceneSolution:
+    def solve_scene(self, camera, cues: Cues, background_start: np.ndarray | None = None) -> SceneSolution:
         def tens(a: np.ndarray, dtype=None) -> torch.Tensor:
             return torch.as_tensor(np.ascontiguousarray(a), device=self.device, dtype=dtype)
 
@@ -299,8 +326,9 @@ class SceneFlowPipeline:
             grey1=tens(cues.grey1, self.dtype),
         )
         matches = tens(cues.matches, self.dtype) if cues.matches is not None else None
+        start = tens(background_start, self.dtype) if background_start is not None else None
         return solve_scene(camera, tens(cues.instances, torch.long), dense_cues, self.config.solver,
-                           self.config.assign, matches=matches, ego_check=self.config.ego_check)
+                           self.config.assign, matches=matches, ego_check=self.config.ego_check, background_start=start)
 
     def _resized_cues(self, frame0: StereoFrame, frame1: StereoFrame, ego_prior: np.ndarray | None = None) -> Cues:
         with torch.inference_mode():
@@ -386,14 +414,19 @@ class SceneFlowPipeline:
         if upcoming is not None and upcoming.left.shape == frame1.left.shape and upcoming.stamp > frame1.stamp:
             self._prefetch(frame1, upcoming, self.ego_prior(frame1, upcoming, previous_t0=frame0.stamp))
         t = time.perf_counter()
-        scene = self.solve_scene(f0.camera, cues)
+        sparse = cues.sparse_ego if cues.sparse_ego is not None and cues.sparse_ego.ok else None
+        scene = self.solve_scene(f0.camera, cues, None if sparse is None else sparse.motion)
         ego, objects = motion_outputs(scene.solution, frame1.stamp - frame0.stamp)
         unseeded_ms = 0.0
-        if cues.flow_seeded and not ego.ok:
+        if sparse is not None and not ego.ok:
+            # The dense solve could not confirm the measured motion (over a large span the images
+            # hold too little in common for the photometric check): the matches' motion it is.
+            ego = sparse_ego_motion(sparse, frame1.stamp - frame0.stamp, self.dtype)
+        elif cues.flow_seeded and not ego.ok:
             # A seed from a poor earlier motion can lead the search astray: the pair gets the
             # plain search's cues and solve too (only when the seeded one failed).
             again = time.perf_counter()
-            cues = self.compute_cues(f0, f1)
+            cues = self.compute_cues(f0, f1, sparse_ego=False)  # it was measured (and failed) already
             scene = self.solve_scene(f0.camera, cues)
             ego, objects = motion_outputs(scene.solution, frame1.stamp - frame0.stamp)
             unseeded_ms = (time.perf_counter() - again) * 1e3
@@ -441,6 +474,18 @@ class SceneFlowPipeline:
             self._prefetched = None
         self._stereo_cache = None
         self._solved = []
+
+
+def skips_sets(frame0: StereoFrame, frame1: StereoFrame) -> bool:
+    """The pair's sets are not consecutive in their input (both ``sequence`` numbers known)."""
+    return frame0.sequence is not None and frame1.sequence is not None and frame1.sequence - frame0.sequence > 1
+
+
+def sparse_ego_motion(sparse: SparseEgo, dt: float, dtype: torch.dtype) -> EgoMotion:
+    """The ego motion of a sparse solve (ok), status reason ``sparse_ego``."""
+    status = InstanceStatus(0, True, True, 0, 0.0, SPARSE_EGO, sparse.matches, sparse.inliers)
+    return ego_from_background(torch.as_tensor(sparse.motion, dtype=dtype), torch.as_tensor(sparse.covariance, dtype=dtype),
+                               dt, status)
 
 
 def _to_cpu64(obj):

@@ -1,5 +1,7 @@
 """SceneFlowPipeline's ego prior: a pair that skipped sets starts its flow search from a
-constant-velocity prediction (core.motion_prior), with or without overlap alike."""
+constant-velocity prediction (core.motion_prior), with or without overlap alike. The sparse ego
+motion, which takes the prediction's place where it succeeds, is off here
+(test_pipeline_sparse_ego.py tests it)."""
 
 from __future__ import annotations
 
@@ -9,12 +11,14 @@ import numpy as np
 import pytest
 
 from drisf_ros.core.motion_prior import SolvedEgo, extrapolate
+from drisf_ros.core.sparse_ego import SparseEgoConfig
 from drisf_ros.pipeline import PipelineConfig, SceneFlowPipeline
 from drisf_ros.synthetic import make_sequence
 
 
 def _pipe(**kw) -> SceneFlowPipeline:
-    return SceneFlowPipeline(PipelineConfig(stereo='sgbm', flow='dis', instances='none', device='cpu', cue_worker='thread', **kw))
+    return SceneFlowPipeline(PipelineConfig(stereo='sgbm', flow='dis', instances='none', device='cpu', cue_worker='thread',
+                                            sparse_ego=SparseEgoConfig(enabled=False), **kw))
 
 
 @pytest.fixture(scope='module')
@@ -69,9 +73,9 @@ def test_a_seed_that_leads_the_solve_astray_gives_way_to_the_plain_search(frames
     monkeypatch.setattr(pipe, 'ego_prior', lambda *a, **k: np.eye(4))
     real = pipe.solve_scene
 
-    def rejecting_seeded(camera, cues):
+    def rejecting_seeded(camera, cues, background_start=None):
         # The ego check rejects the solve of a seeded flow (as a seed from a poor motion can make it).
-        scene = real(camera, cues)
+        scene = real(camera, cues, background_start)
         if cues.flow_seeded:
             statuses = list(scene.solution.statuses)
             statuses[0] = replace(statuses[0], ok=False, converged=False, reason='ego_inconsistent')

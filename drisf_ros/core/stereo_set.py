@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from drisf_ros.core.geometry import StereoCamera
+from drisf_ros.core.sparse_ego import SparseEgo
 
 
 @dataclass
@@ -96,3 +97,5 @@ class Cues:
     timings_ms: dict[str, float] = field(default_factory=dict)
     # The flow search started from a predicted ego motion's flow (core.motion_prior).
     flow_seeded: bool = False
+    # A pair that skipped sets: its ego motion from sparse matches (core.sparse_ego), or None.
+    sparse_ego: SparseEgo | None = None

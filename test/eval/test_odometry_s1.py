@@ -39,10 +39,11 @@ def test_first_ten_pairs_of_s1_match_the_measured_ego_error(tmp_path):
 def test_pairs_three_frames_apart_are_seeded_once_an_earlier_motion_is_known(tmp_path):
     """--stride 3 (a node three times slower than its camera): the first two pairs search from
     zero (no motion ended by the previous pair's t0), the later ones from the prediction; the
-    prediction's pairs are more accurate than the same pairs searched from zero."""
+    prediction's pairs are more accurate than the same pairs searched from zero. (The sparse ego
+    motion, which would take the prediction's place, is off: the next test has it.)"""
     errors = {}
     for prior in (True, False):
-        config = options.pipeline_config(options.resolve({'stereo': 'sgbm', 'motion_prior': prior}))
+        config = options.pipeline_config(options.resolve({'stereo': 'sgbm', 'motion_prior': prior, 'sparse_ego': False}))
         drift = run.run_odometry(S1, tmp_path / str(prior), config, n_frames=16, stride=3, progress=False)
         pairs = json.loads((tmp_path / str(prior) / 'pairs.json').read_text())
         assert drift['stride'] == 3 and drift['pairs'] == 5 and drift['failed_pairs'] == 0
@@ -51,6 +52,23 @@ def test_pairs_three_frames_apart_are_seeded_once_an_earlier_motion_is_known(tmp
         errors[prior] = [p['t_err_m'] for p in pairs]
     assert errors[True][:2] == errors[False][:2]
     assert statistics.mean(errors[True][2:]) < statistics.mean(errors[False][2:]), errors
+
+
+@pytest.mark.skipif(not (S1 / 'poses.txt').is_file(), reason=f'shared odometry sequence not found at {S1}')
+def test_pairs_ten_frames_apart_keep_their_motion_with_the_sparse_ego_motion(tmp_path):
+    """--stride 10 (12 m a pair): the dense flow alone loses most of these pairs (the background
+    settles near standing still and the ego check rejects it); measured from SIFT matches first,
+    every pair gives its motion, within decimetres (docs/results.md has the figures)."""
+    results = {}
+    for sparse in (True, False):
+        config = options.pipeline_config(options.resolve({'stereo': 'sgbm', 'sparse_ego': sparse}))
+        drift = run.run_odometry(S1, tmp_path / str(sparse), config, n_frames=41, stride=10, progress=False)
+        results[sparse] = (drift, json.loads((tmp_path / str(sparse) / 'pairs.json').read_text()))
+    drift, pairs = results[True]
+    assert drift['pairs'] == 4 and drift['failed_pairs'] == 0
+    assert all(p['flow_seeded'] for p in pairs)
+    assert max(p['t_err_m'] for p in pairs) < 0.4 and max(p['r_err_deg'] for p in pairs) < 1.0, pairs
+    assert results[False][0]['failed_pairs'] >= 2
 
 
 def test_a_stride_below_one_is_refused(tmp_path):

@@ -1,0 +1,106 @@
+"""core.sparse_ego: the background's motion from sparse matches and the t0 depth (PnP), with a
+covariance in the solver's convention (left tangent of T, i.e. the ego motion's right tangent)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from drisf_ros.core.geometry import StereoCamera, se3_exp, se3_inverse, se3_log
+from drisf_ros.core.sparse_ego import (OK, PNP_FAILED, TOO_FEW_INLIERS, TOO_FEW_MATCHES, SparseEgoConfig,
+                                       match_points, solve_sparse_ego)
+
+CAM = StereoCamera(fx=720.0, fy=720.0, cx=620.0, cy=187.0, baseline=0.54, width=1240, height=375)
+# A car 12 m forward with a slight turn over the pair (ten KITTI frames): X1 = T X0.
+EGO = se3_exp(torch.tensor([0.1, -0.2, 12.0, 0.01, 0.02, -0.005], dtype=torch.float64))
+T = se3_inverse(EGO).numpy()
+
+
+def _scene(rng: np.random.Generator, n: int, *, pixel_noise: float = 0.0, disparity_noise: float = 0.0,
+           outliers: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """n matches of static points 15-60 m ahead that stay in view, the t0 disparity map under
+    their (integer) t0 pixels, and its validity; a share of them matched to random t1 pixels."""
+    disparity = np.zeros((CAM.height, CAM.width), np.float32)
+    rows = []
+    while len(rows) < n:
+        u0, v0 = rng.integers(100, CAM.width - 100), rng.integers(60, CAM.height - 60)
+        z = rng.uniform(15.0, 60.0)
+        x0 = np.array([(u0 - CAM.cx) * z / CAM.fx, (v0 - CAM.cy) * z / CAM.fy, z])
+        y = T[:3, :3] @ x0 + T[:3, 3]
+        u1, v1 = CAM.fx * y[0] / y[2] + CAM.cx, CAM.fy * y[1] / y[2] + CAM.cy
+        if y[2] <= 1 or not (0 <= u1 < CAM.width and 0 <= v1 < CAM.height) or disparity[v0, u0] > 0:
+            continue
+        disparity[v0, u0] = CAM.fxb / z + rng.normal(0.0, disparity_noise)
+        rows.append([u0, v0, u1 + rng.normal(0.0, pixel_noise), v1 + rng.normal(0.0, pixel_noise)])
+    matches = np.array(rows)
+    bad = rng.random(n) < outliers
+    matches[bad, 2] = rng.uniform(0, CAM.width, bad.sum())
+    matches[bad, 3] = rng.uniform(0, CAM.height, bad.sum())
+    return matches, disparity, disparity > 0
+
+
+def test_a_twelve_metre_motion_is_recovered_from_matches_with_a_third_wrong():
+    rng = np.random.default_rng(0)
+    matches, disparity, valid = _scene(rng, 300, pixel_noise=0.3, disparity_noise=0.1, outliers=0.33)
+    result = solve_sparse_ego(CAM, matches, disparity, valid)
+    assert result.ok and result.reason == OK
+    # The right ones (about two thirds; far points' depth noise puts some over the 2 px threshold).
+    assert result.matches == 300 and 120 <= result.inliers <= 215
+    np.testing.assert_allclose(result.motion[:3, 3], T[:3, 3], atol=0.1)
+    np.testing.assert_allclose(result.motion[:3, :3], T[:3, :3], atol=2e-3)
+    assert np.all(np.linalg.eigvalsh(result.covariance) > 0)
+
+
+def test_the_covariance_describes_the_errors_its_noise_model_makes():
+    """Pixel noise 0.5 px and disparity noise 0.5 px (the default model): over 40 draws the
+    normalised squared error of the motion averages the tangent's dimension, 6."""
+    rng = np.random.default_rng(1)
+    nees = []
+    for _ in range(40):
+        matches, disparity, valid = _scene(rng, 120, pixel_noise=0.5, disparity_noise=0.5)
+        result = solve_sparse_ego(CAM, matches, disparity, valid)
+        assert result.ok
+        # T_true = exp(d) T_est: d in the left tangent of T.
+        d = se3_log(torch.as_tensor(T @ np.linalg.inv(result.motion))).numpy()
+        nees.append(float(d @ np.linalg.solve(result.covariance, d)))
+    assert 3.0 < np.mean(nees) < 9.0, np.mean(nees)
+
+
+def test_larger_residuals_than_the_model_grow_the_covariance():
+    rng = np.random.default_rng(2)
+    matches, disparity, valid = _scene(rng, 150, pixel_noise=0.5, disparity_noise=0.5)
+    model = solve_sparse_ego(CAM, matches, disparity, valid)
+    noisy = solve_sparse_ego(CAM, matches + np.c_[np.zeros((150, 2)), rng.normal(0, 0.6, (150, 2))], disparity, valid)
+    assert model.ok and noisy.ok
+    assert np.trace(noisy.covariance) > 1.5 * np.trace(model.covariance)
+
+
+def test_matches_without_a_t0_depth_are_left_out():
+    rng = np.random.default_rng(3)
+    matches, disparity, valid = _scene(rng, 60)
+    valid[matches[:20, 1].astype(int), matches[:20, 0].astype(int)] = False
+    outside = np.array([[-5.0, 10.0, 3.0, 4.0], [np.nan, 1.0, 2.0, 3.0]])
+    points, pixels, disparities = match_points(CAM, np.vstack([matches, outside]), disparity, valid)
+    assert len(points) == len(pixels) == len(disparities) == 40
+    np.testing.assert_allclose(pixels, matches[20:, 2:])
+    np.testing.assert_allclose(points[:, 2], CAM.fxb / disparity[matches[20:, 1].astype(int), matches[20:, 0].astype(int)])
+
+
+def test_too_little_support_is_a_failure_with_its_reason():
+    rng = np.random.default_rng(4)
+    matches, disparity, valid = _scene(rng, 15)
+    few = solve_sparse_ego(CAM, matches, disparity, valid)
+    assert not few.ok and few.reason == TOO_FEW_MATCHES and few.matches == 15 and few.covariance is None
+    np.testing.assert_array_equal(few.motion, np.eye(4))
+    # Every match wrong: nothing agrees with any motion.
+    matches, disparity, valid = _scene(rng, 200, outliers=1.0)
+    wrong = solve_sparse_ego(CAM, matches, disparity, valid)
+    assert not wrong.ok and wrong.reason in (TOO_FEW_INLIERS, PNP_FAILED), wrong
+
+
+def test_a_bad_configuration_is_refused_with_what_is_wrong():
+    with pytest.raises(ValueError, match='reprojection_px and pixel_sigma_px must be > 0'):
+        SparseEgoConfig(reprojection_px=0.0)
+    with pytest.raises(ValueError, match='need min_inliers >= 4'):
+        SparseEgoConfig(min_inliers=3)

@@ -1,0 +1,92 @@
+"""SceneFlowPipeline and the sparse ego motion (core.sparse_ego): a pair that skipped sets
+measures it from SIFT matches and the t0 depth; the flow search and the background's solve start
+from it, and where the dense solve fails it is the pair's ego motion."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from drisf_ros.core.sparse_ego import SPARSE_EGO, SparseEgoConfig
+from drisf_ros.eval.metrics import rigid_motion_errors
+from drisf_ros.pipeline import PipelineConfig, SceneFlowPipeline, skips_sets
+from drisf_ros.synthetic import make_sequence
+
+
+def _pipe(**kw) -> SceneFlowPipeline:
+    return SceneFlowPipeline(PipelineConfig(stereo='sgbm', flow='dis', instances='none', device='cpu', cue_worker='thread', **kw))
+
+
+@pytest.fixture(scope='module')
+def sequence():
+    seq = make_sequence(6, width=320, height=128, seed=3, n_cars=1, n_parked=0, ego_speed=6.0)
+    return seq, [replace(f, sequence=k) for k, f in enumerate(seq.frames)]
+
+
+def _truth(seq, a: int, b: int) -> np.ndarray:
+    """The ego motion from set a to set b (pose of cam_b in cam_a)."""
+    return np.linalg.inv(np.asarray(seq.poses[a], np.float64)) @ np.asarray(seq.poses[b], np.float64)
+
+
+def test_a_pair_that_skipped_sets_starts_from_its_measured_motion(sequence):
+    seq, frames = sequence
+    result = _pipe().step(frames[0], frames[4])
+    sparse = result.cues.sparse_ego
+    assert sparse is not None and sparse.ok and sparse.inliers >= 100
+    t_err, r_err = rigid_motion_errors(np.linalg.inv(sparse.motion), _truth(seq, 0, 4))
+    assert t_err < 0.05 and r_err < 0.1, (t_err, r_err)  # of a 2.4 m motion
+    assert result.cues.flow_seeded and 'sparse_ego' in result.timings_ms
+    # The dense solve started from it and confirmed it.
+    assert result.ego.ok and result.ego.status.reason == 'ok'
+    t_err, r_err = rigid_motion_errors(np.asarray(result.ego.motion), _truth(seq, 0, 4))
+    assert t_err < 0.05 and r_err < 0.1, (t_err, r_err)
+
+
+def test_consecutive_sets_and_the_option_off_measure_nothing(sequence):
+    _, frames = sequence
+    assert skips_sets(frames[0], frames[2]) and not skips_sets(frames[0], frames[1])
+    assert not skips_sets(replace(frames[0], sequence=None), frames[3])
+    assert _pipe().step(frames[0], frames[1]).cues.sparse_ego is None
+    off = _pipe(sparse_ego=SparseEgoConfig(enabled=False)).step(frames[0], frames[4])
+    assert off.cues.sparse_ego is None and 'sparse_ego' not in off.timings_ms
+
+
+def test_where_the_dense_solve_fails_the_sparse_motion_is_the_ego_motion(sequence, monkeypatch):
+    seq, frames = sequence
+    pipe = _pipe()
+    real = pipe.solve_scene
+    starts = []
+
+    def failing_background(camera, cues, background_start=None):
+        # The ego check rejects the background (as it does over spans too large for its photometry).
+        starts.append(background_start)
+        scene = real(camera, cues, background_start)
+        statuses = list(scene.solution.statuses)
+        statuses[0] = replace(statuses[0], ok=False, converged=False, reason='ego_inconsistent')
+        return replace(scene, solution=replace(scene.solution, statuses=statuses))
+
+    monkeypatch.setattr(pipe, 'solve_scene', failing_background)
+    result = pipe.step(frames[0], frames[4])
+    sparse = result.cues.sparse_ego
+    assert len(starts) == 1 and np.array_equal(starts[0], sparse.motion)  # no unseeded retry: it was measured
+    assert result.ego.ok and result.ego.status.reason == SPARSE_EGO
+    assert (result.ego.status.points, result.ego.status.inliers) == (sparse.matches, sparse.inliers)
+    np.testing.assert_allclose(result.ego.motion, np.linalg.inv(sparse.motion), atol=1e-5)
+    np.testing.assert_allclose(result.ego.covariance, sparse.covariance, rtol=1e-5)
+    dt = frames[4].stamp - frames[0].stamp
+    np.testing.assert_allclose(result.ego.linear, -sparse.motion[:3, 3] / dt, rtol=1e-5)
+    # The next pair's prior comes from it (the motion was not lost).
+    assert pipe._solved[-1].motion is not None
+    np.testing.assert_allclose(pipe._solved[-1].motion, np.linalg.inv(sparse.motion), atol=1e-5)
+
+
+def test_a_failed_sparse_solve_leaves_the_pair_to_the_dense_one(sequence):
+    _, frames = sequence
+    pipe = _pipe(sparse_ego=SparseEgoConfig(min_inliers=10_000))  # no motion can have that support
+    result = pipe.step(frames[0], frames[4])
+    assert result.cues.sparse_ego is not None and not result.cues.sparse_ego.ok
+    assert result.cues.sparse_ego.reason == 'too_few_matches'
+    assert not result.cues.flow_seeded  # nothing solved before: no prediction either
+    assert result.ego.ok and result.ego.status.reason == 'ok'
