@@ -64,16 +64,24 @@ def static_flow(camera: StereoCamera, disparity: np.ndarray, valid: np.ndarray, 
     """(H, W, 2) float32 flow of the static world on ``disparity``'s grid under the point motion
     ``motion`` (X' = T X, (4, 4)); depth holes take their neighbours' depth."""
     h, w = disparity.shape
-    d = np.maximum(_filled(disparity, valid), camera.fxb / 1e4)
-    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
-    z = camera.fxb / d
-    points = np.stack([(u - camera.cx) * z / camera.fx, (v - camera.cy) * z / camera.fy, z], axis=-1)
-    moved = points @ motion[:3, :3].T + motion[:3, 3]
+    d = np.maximum(_filled(disparity, valid), camera.fxb / 1e4).astype(np.float32)
+    z = np.float32(camera.fxb) / d
+    # X = z * ray with ray = ((u - cx) / fx, (v - cy) / fy, 1): each moved coordinate is
+    # z * (R ray)_i + t_i, and R ray is a row term plus a column term plus a constant (float32:
+    # the prediction only starts a search, 1e-4 px does not matter; ~4x faster than (H, W, 3) float64).
+    ray_u = ((np.arange(w, dtype=np.float32) - camera.cx) / camera.fx)[None, :]
+    ray_v = ((np.arange(h, dtype=np.float32) - camera.cy) / camera.fy)[:, None]
+    rot, t = motion[:3, :3].astype(np.float32), motion[:3, 3].astype(np.float32)
+    mx, my, mz = (z * (rot[i, 0] * ray_u + rot[i, 1] * ray_v + rot[i, 2]) + t[i] for i in range(3))
     # A point the motion takes behind the camera: no prediction there (zero start, as without one).
-    front = moved[..., 2] > 0.1
-    zs = np.where(front, moved[..., 2], 1.0)
-    flow = np.stack([camera.fx * moved[..., 0] / zs + camera.cx - u, camera.fy * moved[..., 1] / zs + camera.cy - v], axis=-1)
-    return np.where(front[..., None], flow, 0.0).astype(np.float32)
+    front = mz > 0.1
+    inv_z = np.where(front, 1.0 / np.where(front, mz, 1.0), 0.0).astype(np.float32)
+    u = np.arange(w, dtype=np.float32)[None, :]
+    v = np.arange(h, dtype=np.float32)[:, None]
+    flow = np.empty((h, w, 2), np.float32)
+    flow[..., 0] = np.where(front, camera.fx * mx * inv_z + (camera.cx - u), 0.0)
+    flow[..., 1] = np.where(front, camera.fy * my * inv_z + (camera.cy - v), 0.0)
+    return flow
 
 
 def predicted_flows(camera: StereoCamera, ego: np.ndarray, disparity0: np.ndarray, valid0: np.ndarray,
