@@ -129,6 +129,7 @@ class NodeOutputs:
             'pairs': pc.get('pairs', 0),
             'resets': pc.get('resets', 0),
             'solver_failures.ego': pc.get('ego_failed', 0),
+            'ego_sparse': pc.get('ego_sparse', 0),
             'solver_failures.objects': pc.get('objects_failed', 0),
             'pipeline_errors': pc.get('failed', 0),
             **{f'provider.{k}': v for k, v in self.pipeline.providers.items()},

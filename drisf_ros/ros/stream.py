@@ -13,7 +13,7 @@
     out.result      SceneFlowResult or None; out.odometry OdometryState or None
     out.timings_ms  {'pipeline': ms, 'messages': ms} of a processed pair
     processor.counters   Counter: sets, pairs, skipped_sets, resets, reset/<reason>, failed,
-                         ego_failed, ego_failed/<reason>, odometry_gaps, odometry_gap/<why>,
+                         ego_failed, ego_failed/<reason>, ego_sparse, odometry_gaps, odometry_gap/<why>,
                          objects_failed, sets_without_instances, service_resets
     processor.reset()    forget t0 and restart odometry (the ~/reset service)
     processor.static_transform(frame_id, stamp_ns)   the /tf_static TFMessage base -> camera
@@ -54,6 +54,7 @@ import numpy as np
 
 from drisf_ros.core.odometry import OdometryIntegrator, OdometryState
 from drisf_ros.core.stereo_set import StereoFrame
+from drisf_ros.core.sparse_ego import SPARSE_EGO
 from drisf_ros.cues.base import CueError
 from drisf_ros.ros.config import StreamConfig, Topics
 from drisf_ros.ros.outputs import ERROR, OK, WARN, diagnostic_status, disparity_range, result_messages, static_tf_message
@@ -376,6 +377,11 @@ class StreamProcessor:
         if result.ego.ok:
             advance_t0()
             self._kept_t0 = False
+            if result.ego.status.reason == SPARSE_EGO:
+                # The dense solve failed; the odometry is the sparse matches' motion (core.sparse_ego).
+                self.counters['ego_sparse'] += 1
+                return WARN, ('ego motion from sparse matches only (the dense solve failed; the background has no '
+                              'scene flow)' + (f'; {len(failed_objects)} object solve(s) failed' if failed_objects else ''))
             return (WARN, f'{len(failed_objects)} object solve(s) failed') if failed_objects else (OK, 'ok')
         self.counters['ego_failed'] += 1
         self.counters[f'ego_failed/{result.ego.status.reason}'] += 1

@@ -298,15 +298,17 @@ def camera_pose(t: float, speed: float = 10.0, yaw_rate: float = 0.2) -> np.ndar
 
 class TrajectoryPipeline:
     """Pipeline double: the ego motion of ``camera_pose`` between the two stamps, after
-    ``delay`` seconds; ``fail_stamps`` (s) make the ego solve of a pair ending there fail."""
+    ``delay`` seconds; ``fail_stamps`` (s) make the ego solve of a pair ending there fail, and
+    ``sparse_stamps`` give that pair its (true) motion as the sparse fallback's (reason sparse_ego)."""
 
     def __init__(self, *, delay: float = 0.0, fail_stamps: set[float] = frozenset(), raise_stamps: set[float] = frozenset(),
-                 instances: str = 'none', **trajectory: float) -> None:
+                 sparse_stamps: set[float] = frozenset(), instances: str = 'none', **trajectory: float) -> None:
         from types import SimpleNamespace
 
         self.delay = delay
         self.fail_stamps = {round(s, 6) for s in fail_stamps}
         self.raise_stamps = {round(s, 6) for s in raise_stamps}
+        self.sparse_stamps = {round(s, 6) for s in sparse_stamps}
         self.trajectory = trajectory
         self.providers = {'stereo': 'double', 'flow': 'double', 'instances': instances, 'device': 'cpu'}
         self.stereo = SimpleNamespace(name='double', max_disparity=64, delta_d=0.25)
@@ -333,7 +335,8 @@ class TrajectoryPipeline:
         dt = frame1.stamp - frame0.stamp
         e = np.linalg.inv(camera_pose(frame0.stamp, **self.trajectory)) @ camera_pose(frame1.stamp, **self.trajectory)
         ok = round(frame1.stamp, 6) not in self.fail_stamps
-        status = InstanceStatus(0, ok, ok, 3, 0.1, 'ok' if ok else 'not_converged', 1000, 900)
+        reason = ('sparse_ego' if round(frame1.stamp, 6) in self.sparse_stamps else 'ok') if ok else 'not_converged'
+        status = InstanceStatus(0, ok, ok, 3, 0.1, reason, 1000, 900)
         rot = torch.from_numpy(e[:3, :3])
         from drisf_ros.core.geometry import so3_log
 

@@ -440,6 +440,18 @@ def test_processor_outputs_and_failure_status():
     assert pipe.calls[-1] == (0.4, 0.5)
 
 
+def test_a_pair_whose_odometry_is_the_sparse_motion_warns_and_is_counted():
+    pipe = TrajectoryPipeline(sparse_stamps={0.2})
+    proc = StreamProcessor(pipe, StreamConfig())
+    outs = [proc.process(tiny_frame(stamp)) for stamp in (0.0, 0.1, 0.2, 0.3)]
+    sparse = outs[2]
+    assert sparse.kind == 'processed' and '~/odom' in sparse.messages  # the motion was not lost
+    assert sparse.status.level == b'\x01' and 'ego motion from sparse matches only' in sparse.status.message
+    assert {kv.key: kv.value for kv in sparse.status.values}['ego_reason'] == 'sparse_ego'
+    assert outs[3].status.level == b'\x00' and pipe.calls[-1] == (0.2, 0.3)  # t0 moved on as after any ok pair
+    assert proc.counters['ego_sparse'] == 1 and proc.counters['ego_failed'] == 0
+
+
 def test_processor_without_external_instances_processes_without():
     pipe = TrajectoryPipeline(instances='external')
     seen = []
