@@ -22,6 +22,7 @@ from drisf_ros.core.gauss_newton import (
     solve,
 )
 from drisf_ros.core.geometry import StereoCamera, from_rotation_translation
+from drisf_ros.core.assign import bounding_box
 from drisf_ros.core.problem import DEFAULT_CHUNK, InstanceProblem, build_problem, smooth_disparity
 from drisf_ros.core.ransac import RansacConfig, occlusion_mask, ransac, with_given_motions
 
@@ -163,11 +164,10 @@ def solve_frame(
     if occluded is None or smoothed_disparity1 is None:
         occluded, smoothed_disparity1 = pair_masks(disparity0, disparity1, valid1, flow, config)
     keep = ~occluded
-    if config.background_points is not None:
+    if config.background_points is not None and 0 in instance_ids:
         keep &= background_grid(instance_map == 0, valid0 & keep, config.background_points)
     visible_before = {i: int(((instance_map == i) & valid0).sum()) for i in instance_ids}
-    kernel = config.gauss_newton.kernel
-    d0 = smooth_disparity(disparity0, valid0, config.smooth_radius, config.smooth_tolerance_px, instance_map, kernel=kernel)
+    d0 = _smoothed_disparity0(disparity0, valid0, instance_map, instance_ids, config)
     d1 = smoothed_disparity1
     problem = build_problem(
         camera=camera,
@@ -187,6 +187,25 @@ def solve_frame(
         image1=image1,
     )
     return solve_problem(problem, config, pixels_before_occlusion=visible_before, given=given)
+
+
+def _smoothed_disparity0(disparity0: torch.Tensor, valid0: torch.Tensor, instance_map: torch.Tensor,
+                         instance_ids: list[int], config: SolverConfig) -> torch.Tensor:
+    """D0 smoothed within each instance (problem.smooth_disparity). Only the pixels of
+    ``instance_ids`` are read afterwards: without the background (a re-solve of a few objects)
+    only their box, grown by the window's radius so each of their windows is whole, is smoothed
+    (the same values there; elsewhere D0 as it was)."""
+    r, kernel = config.smooth_radius, config.gauss_newton.kernel
+    if 0 in instance_ids or r <= 0:
+        return smooth_disparity(disparity0, valid0, r, config.smooth_tolerance_px, instance_map, kernel=kernel)
+    wanted = torch.isin(instance_map, torch.tensor(instance_ids, dtype=instance_map.dtype, device=instance_map.device))
+    box = bounding_box(wanted.cpu().numpy(), r)
+    if box is None:
+        return disparity0
+    out = disparity0.clone()
+    out[box] = smooth_disparity(disparity0[box].contiguous(), valid0[box].contiguous(), r, config.smooth_tolerance_px,
+                                instance_map[box].contiguous(), kernel=kernel)
+    return out
 
 
 def present_ids(instance_map: torch.Tensor) -> list[int]:
