@@ -21,11 +21,11 @@ from drisf_ros.core import fused
 from drisf_ros.cue_process import CueProcess, CueProcessLost
 from drisf_ros.options import CUE_WORKER_CHOICES as CUE_WORKERS
 from drisf_ros.core.assign import AssignConfig, DenseCues
-from drisf_ros.core.compose import DenseSceneFlow, EgoMotion, ObjectMotion, ego_from_background, motion_outputs
+from drisf_ros.core.compose import DenseSceneFlow, EgoMotion, ObjectMotion, motion_outputs
 from drisf_ros.core.motion_prior import SolvedEgo, extrapolate, predicted_flows
-from drisf_ros.core.scene import EgoAgreement, EgoCheck, SceneSolution, solve_scene
+from drisf_ros.core.scene import EgoAgreement, EgoCheck, MeasuredBackground, SceneSolution, solve_scene
 from drisf_ros.core.solver import FrameSolution, InstanceStatus, SolverConfig
-from drisf_ros.core.sparse_ego import SPARSE_EGO, SparseEgo, SparseEgoConfig, solve_sparse_ego
+from drisf_ros.core.sparse_ego import SparseEgoConfig, solve_sparse_ego
 from drisf_ros.cues.base import InstanceContext, InstanceMap
 from drisf_ros.core.stereo_set import Cues, StereoFrame, to_grey
 from drisf_ros.core.threads import set_torch_threads
@@ -310,7 +310,9 @@ class SceneFlowPipeline:
         scene = self.solve_scene(camera, cues)
         return scene.solution, scene.dense
 
-    def solve_scene(self, camera, cues: Cues, background_start: np.ndarray | None = None) -> SceneSolution:
+    def solve_scene(self, camera, cues: Cues) -> SceneSolution:
+        """The solve stage on ``cues``, with their sparse ego motion (where measured and ok) as
+        the background's measured motion (core.scene.MeasuredBackground)."""
         def tens(a: np.ndarray, dtype=None) -> torch.Tensor:
             return torch.as_tensor(np.ascontiguousarray(a), device=self.device, dtype=dtype)
 
@@ -326,9 +328,11 @@ class SceneFlowPipeline:
             grey1=tens(cues.grey1, self.dtype),
         )
         matches = tens(cues.matches, self.dtype) if cues.matches is not None else None
-        start = tens(background_start, self.dtype) if background_start is not None else None
+        sparse = cues.sparse_ego
+        measured = (MeasuredBackground(tens(sparse.motion, self.dtype), tens(sparse.covariance, self.dtype), sparse.matches,
+                                       sparse.inliers) if sparse is not None and sparse.ok else None)
         return solve_scene(camera, tens(cues.instances, torch.long), dense_cues, self.config.solver,
-                           self.config.assign, matches=matches, ego_check=self.config.ego_check, background_start=start)
+                           self.config.assign, matches=matches, ego_check=self.config.ego_check, measured_background=measured)
 
     def _resized_cues(self, frame0: StereoFrame, frame1: StereoFrame, ego_prior: np.ndarray | None = None) -> Cues:
         with torch.inference_mode():
@@ -414,15 +418,11 @@ class SceneFlowPipeline:
         if upcoming is not None and upcoming.left.shape == frame1.left.shape and upcoming.stamp > frame1.stamp:
             self._prefetch(frame1, upcoming, self.ego_prior(frame1, upcoming, previous_t0=frame0.stamp))
         t = time.perf_counter()
-        sparse = cues.sparse_ego if cues.sparse_ego is not None and cues.sparse_ego.ok else None
-        scene = self.solve_scene(f0.camera, cues, None if sparse is None else sparse.motion)
+        scene = self.solve_scene(f0.camera, cues)
         ego, objects = motion_outputs(scene.solution, frame1.stamp - frame0.stamp)
         unseeded_ms = 0.0
-        if sparse is not None and not ego.ok:
-            # The dense solve could not confirm the measured motion (over a large span the images
-            # hold too little in common for the photometric check): the matches' motion it is.
-            ego = sparse_ego_motion(sparse, frame1.stamp - frame0.stamp, self.dtype)
-        elif cues.flow_seeded and not ego.ok:
+        measured = cues.sparse_ego is not None and cues.sparse_ego.ok
+        if cues.flow_seeded and not ego.ok and not measured:
             # A seed from a poor earlier motion can lead the search astray: the pair gets the
             # plain search's cues and solve too (only when the seeded one failed).
             again = time.perf_counter()
@@ -479,13 +479,6 @@ class SceneFlowPipeline:
 def skips_sets(frame0: StereoFrame, frame1: StereoFrame) -> bool:
     """The pair's sets are not consecutive in their input (both ``sequence`` numbers known)."""
     return frame0.sequence is not None and frame1.sequence is not None and frame1.sequence - frame0.sequence > 1
-
-
-def sparse_ego_motion(sparse: SparseEgo, dt: float, dtype: torch.dtype) -> EgoMotion:
-    """The ego motion of a sparse solve (ok), status reason ``sparse_ego``."""
-    status = InstanceStatus(0, True, True, 0, 0.0, SPARSE_EGO, sparse.matches, sparse.inliers)
-    return ego_from_background(torch.as_tensor(sparse.motion, dtype=dtype), torch.as_tensor(sparse.covariance, dtype=dtype),
-                               dt, status)
 
 
 def _to_cpu64(obj):

@@ -73,9 +73,9 @@ def test_a_seed_that_leads_the_solve_astray_gives_way_to_the_plain_search(frames
     monkeypatch.setattr(pipe, 'ego_prior', lambda *a, **k: np.eye(4))
     real = pipe.solve_scene
 
-    def rejecting_seeded(camera, cues, background_start=None):
+    def rejecting_seeded(camera, cues):
         # The ego check rejects the solve of a seeded flow (as a seed from a poor motion can make it).
-        scene = real(camera, cues, background_start)
+        scene = real(camera, cues)
         if cues.flow_seeded:
             statuses = list(scene.solution.statuses)
             statuses[0] = replace(statuses[0], ok=False, converged=False, reason='ego_inconsistent')

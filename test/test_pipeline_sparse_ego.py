@@ -9,6 +9,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from drisf_ros.core import scene
+from drisf_ros.core.motion_prior import static_flow
+from drisf_ros.core.scene import EgoAgreement
 from drisf_ros.core.sparse_ego import SPARSE_EGO, SparseEgoConfig
 from drisf_ros.eval.metrics import rigid_motion_errors
 from drisf_ros.pipeline import PipelineConfig, SceneFlowPipeline, skips_sets
@@ -54,31 +57,28 @@ def test_consecutive_sets_and_the_option_off_measure_nothing(sequence):
 
 
 def test_where_the_dense_solve_fails_the_sparse_motion_is_the_ego_motion(sequence, monkeypatch):
-    seq, frames = sequence
+    _, frames = sequence
     pipe = _pipe()
+    # The ego check rejects the background's solve (as it does over spans too large for its photometry).
+    monkeypatch.setattr(scene, 'ego_agreement', lambda *a, **k: EgoAgreement(0.5, 0.5, 10_000))
+    solves = []
     real = pipe.solve_scene
-    starts = []
-
-    def failing_background(camera, cues, background_start=None):
-        # The ego check rejects the background (as it does over spans too large for its photometry).
-        starts.append(background_start)
-        scene = real(camera, cues, background_start)
-        statuses = list(scene.solution.statuses)
-        statuses[0] = replace(statuses[0], ok=False, converged=False, reason='ego_inconsistent')
-        return replace(scene, solution=replace(scene.solution, statuses=statuses))
-
-    monkeypatch.setattr(pipe, 'solve_scene', failing_background)
+    monkeypatch.setattr(pipe, 'solve_scene', lambda camera, cues: solves.append(1) or real(camera, cues))
     result = pipe.step(frames[0], frames[4])
     sparse = result.cues.sparse_ego
-    assert len(starts) == 1 and np.array_equal(starts[0], sparse.motion)  # no unseeded retry: it was measured
+    assert len(solves) == 1  # no unseeded retry: the motion was measured
     assert result.ego.ok and result.ego.status.reason == SPARSE_EGO
     assert (result.ego.status.points, result.ego.status.inliers) == (sparse.matches, sparse.inliers)
     np.testing.assert_allclose(result.ego.motion, np.linalg.inv(sparse.motion), atol=1e-5)
     np.testing.assert_allclose(result.ego.covariance, sparse.covariance, rtol=1e-5)
     dt = frames[4].stamp - frames[0].stamp
     np.testing.assert_allclose(result.ego.linear, -sparse.motion[:3, 3] / dt, rtol=1e-5)
+    # The background's dense outputs are composed with that motion (not left unknown).
+    background = (result.instances == 0) & np.isfinite(result.disparity0)
+    assert np.isfinite(result.flow_rigid[background]).all(-1).mean() > 0.95
+    want = static_flow(result.camera, np.nan_to_num(result.disparity0), background, sparse.motion)
+    np.testing.assert_allclose(result.flow_rigid[background], want[background], atol=0.05)
     # The next pair's prior comes from it (the motion was not lost).
-    assert pipe._solved[-1].motion is not None
     np.testing.assert_allclose(pipe._solved[-1].motion, np.linalg.inv(sparse.motion), atol=1e-5)
 
 

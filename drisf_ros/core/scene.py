@@ -30,6 +30,7 @@ from drisf_ros.core.gauss_newton import STATIC
 from drisf_ros.core.geometry import StereoCamera, backproject
 from drisf_ros.core.problem import photometric_image, sample_image
 from drisf_ros.core.solver import FrameSolution, SolverConfig, background_grid, pair_masks, present_ids, solve_frame
+from drisf_ros.core.sparse_ego import SPARSE_EGO
 
 NOT_RIGID = 'not_rigid'
 EGO_INCONSISTENT = 'ego_inconsistent'
@@ -87,6 +88,31 @@ def ego_agreement(grey0: torch.Tensor, grey1: torch.Tensor, flow_rigid: torch.Te
     return EgoAgreement(float(residual), float(still), n)
 
 
+@dataclass(frozen=True)
+class MeasuredBackground:
+    """The background's motion (X1 = T X0, (4, 4)) and its (6, 6) left-tangent covariance
+    measured another way (core.sparse_ego, from ``matches`` with ``inliers`` agreeing): the
+    background's solve starts from it, and where that solve fails or the ego check rejects it,
+    it is the background's motion (status reason ``sparse_ego``), the dense outputs composed
+    with it."""
+
+    motion: torch.Tensor
+    covariance: torch.Tensor
+    matches: int
+    inliers: int
+
+
+def _with_measured_background(solution: FrameSolution, measured: MeasuredBackground) -> FrameSolution:
+    bg = solution.index_of(0)
+    motions, cov = solution.motions.clone(), solution.covariances.clone()
+    motions[bg] = measured.motion.to(motions.dtype)
+    cov[bg] = measured.covariance.to(cov.dtype)
+    statuses = list(solution.statuses)
+    statuses[bg] = replace(statuses[bg], ok=True, converged=True, iterations=0, energy=0.0, reason=SPARSE_EGO,
+                           points=measured.matches, inliers=measured.inliers)
+    return replace(solution, motions=motions, covariances=cov, statuses=statuses)
+
+
 @dataclass
 class SceneSolution:
     """The final solution, its dense outputs, the map it was solved on and what the stage did.
@@ -113,12 +139,12 @@ def solve_scene(
     assign: AssignConfig,
     matches: torch.Tensor | None = None,
     ego_check: EgoCheck | None = None,
-    background_start: torch.Tensor | None = None,
+    measured_background: MeasuredBackground | None = None,
 ) -> SceneSolution:
     """Dense cues (tensors in ``cues``) and a first instance map -> the whole solve stage's result.
 
-    ``background_start``: a (4, 4) motion of the background (X1 = T X0) measured another way
-    (core.sparse_ego); its solve starts from it instead of its RANSAC winner."""
+    ``measured_background``: the background's motion measured another way; its solve starts from
+    it instead of its RANSAC winner, and it stands where that solve fails (MeasuredBackground)."""
 
     # The occlusion mask and the smoothed t1 disparity, once for the first solve and the re-solve.
     occluded, smoothed1 = pair_masks(cues.disparity0, cues.disparity1, cues.valid1, cues.flow, solver)
@@ -132,7 +158,9 @@ def solve_scene(
             occluded=occluded, smoothed_disparity1=smoothed1, image1=image1, given=given,
         )
 
-    first = solve(instance_map, given=None if background_start is None else {0: background_start})
+    first = solve(instance_map, given=None if measured_background is None else {0: measured_background.motion})
+    if measured_background is not None and not first.statuses[first.index_of(0)].ok:
+        first = _with_measured_background(first, measured_background)
     solution = _merge_static(camera, first, instance_map, cues, assign)
     timings = {'refine': 0.0, 'resolve': 0.0}
     depth_outliers = torch.zeros_like(cues.valid0)
@@ -170,12 +198,18 @@ def solve_scene(
     ego = None
     check = ego_check or EgoCheck()
     bg_index = solution.index_of(0) if 0 in solution.instance_ids else None
-    if check.enabled and bg_index is not None and solution.statuses[bg_index].ok:
+    # (A measured motion standing in for a failed solve is not checked: over the spans where the
+    # dense solve fails, the photometric check rejects the true motion too.)
+    if (check.enabled and bg_index is not None and solution.statuses[bg_index].ok
+            and solution.statuses[bg_index].reason != SPARSE_EGO):
         ego = ego_agreement(cues.grey0, cues.grey1, dense.flow_rigid, (instance_map == 0) & dense.valid, check.max_pixels)
         if not ego.consistent(check):
-            statuses = list(solution.statuses)
-            statuses[bg_index] = replace(statuses[bg_index], ok=False, converged=False, reason=EGO_INCONSISTENT)
-            solution = replace(solution, statuses=statuses)
+            if measured_background is not None:
+                solution = _with_measured_background(solution, measured_background)
+            else:
+                statuses = list(solution.statuses)
+                statuses[bg_index] = replace(statuses[bg_index], ok=False, converged=False, reason=EGO_INCONSISTENT)
+                solution = replace(solution, statuses=statuses)
             dense = _depth_unknown(dense_scene_flow(camera, solution, instance_map, disparity0, cues.valid0 | filled,
                                                    solver.gauss_newton.kernel), filled)
 

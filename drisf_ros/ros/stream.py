@@ -380,8 +380,8 @@ class StreamProcessor:
             if result.ego.status.reason == SPARSE_EGO:
                 # The dense solve failed; the odometry is the sparse matches' motion (core.sparse_ego).
                 self.counters['ego_sparse'] += 1
-                return WARN, ('ego motion from sparse matches only (the dense solve failed; the background has no '
-                              'scene flow)' + (f'; {len(failed_objects)} object solve(s) failed' if failed_objects else ''))
+                return WARN, ('ego motion from sparse matches only (the dense solve failed; the background is '
+                              'composed with that motion)' + (f'; {len(failed_objects)} object solve(s) failed' if failed_objects else ''))
             return (WARN, f'{len(failed_objects)} object solve(s) failed') if failed_objects else (OK, 'ok')
         self.counters['ego_failed'] += 1
         self.counters[f'ego_failed/{result.ego.status.reason}'] += 1

@@ -8,7 +8,9 @@ import torch
 
 from drisf_ros.core.assign import AssignConfig, DenseCues, fill_object_disparity, refine_instances, rigid_agreement
 from drisf_ros.core.compose import dense_scene_flow, keep_raw_cues, warp_disparity
-from drisf_ros.core.scene import EGO_INCONSISTENT, NOT_RIGID, EgoCheck, ego_agreement, solve_scene
+from drisf_ros.core.geometry import se3_exp
+from drisf_ros.core.scene import EGO_INCONSISTENT, NOT_RIGID, EgoCheck, MeasuredBackground, ego_agreement, solve_scene
+from drisf_ros.core.sparse_ego import SPARSE_EGO
 from drisf_ros.core.solver import SolverConfig
 from drisf_ros.synthetic import make_pair
 from solver_scenes import cues_from_pair
@@ -304,3 +306,44 @@ def test_background_pixels_without_depth_keep_their_measured_flow(pair) -> None:
     assert scene.raw_objects == []
     off = solve_scene(cues.camera, truth, holed, SolverConfig(), AssignConfig(raw_flow_without_depth=False)).dense
     assert bool(torch.isnan(off.flow_rigid[hole]).all()) and not bool(off.raw_kept[hole].any())
+
+
+def _measured(pair, offset: float = 0.0) -> MeasuredBackground:
+    """The background's true motion (or one ``offset`` m off sideways) as a measurement."""
+    truth = torch.as_tensor(np.linalg.inv(pair.ego_motion))
+    motion = se3_exp(torch.tensor([offset, 0, 0, 0, 0, 0], dtype=torch.float64)) @ truth
+    return MeasuredBackground(motion, torch.eye(6, dtype=torch.float64) * 1e-4, 300, 250)
+
+
+def test_a_measured_background_stands_in_where_the_ego_check_rejects_the_solve(pair) -> None:
+    cues, truth = _cues(pair)
+    unrelated = _cues(make_pair(width=416, height=128, seed=9, n_cars=2))[0].grey1
+    measured = _measured(pair, offset=0.02)
+    scene = solve_scene(cues.camera, truth, DenseCues(**{**cues.__dict__, 'grey1': unrelated}), SolverConfig(),
+                        AssignConfig(enabled=False), measured_background=measured)
+    bg = scene.solution.index_of(0)
+    status = scene.solution.statuses[bg]
+    assert (status.ok, status.reason, status.points, status.inliers) == (True, SPARSE_EGO, 300, 250)
+    torch.testing.assert_close(scene.solution.motions[bg], measured.motion)
+    torch.testing.assert_close(scene.solution.covariances[bg], measured.covariance)
+    # The background's dense outputs are that motion's.
+    assert bool(scene.dense.valid[truth == 0].any())
+
+
+def test_a_measured_background_stands_in_where_the_solve_has_no_points(pair) -> None:
+    cues, truth = _cues(pair)
+    no_flow = DenseCues(**{**cues.__dict__, 'flow_valid': cues.flow_valid & (truth != 0)})  # no background flow at all
+    plain = solve_scene(cues.camera, truth, no_flow, SolverConfig(), AssignConfig(enabled=False))
+    assert not plain.solution.statuses[plain.solution.index_of(0)].ok
+    scene = solve_scene(cues.camera, truth, no_flow, SolverConfig(), AssignConfig(enabled=False),
+                        measured_background=_measured(pair))
+    status = scene.solution.statuses[scene.solution.index_of(0)]
+    assert status.ok and status.reason == SPARSE_EGO and scene.ego is None  # not judged by the photometric check
+    # The cars are solved as without it; with the background known, the parked ones are found static.
+    for inst in scene.solution.instance_ids:
+        if inst > 0:
+            got, alone = scene.solution.statuses[scene.solution.index_of(inst)], plain.solution.statuses[plain.solution.index_of(inst)]
+            assert got.ok == alone.ok and got.reason in (alone.reason, 'static')
+            if got.reason != 'static':
+                torch.testing.assert_close(scene.solution.motions[scene.solution.index_of(inst)],
+                                           plain.solution.motions[plain.solution.index_of(inst)])
