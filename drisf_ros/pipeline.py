@@ -215,9 +215,7 @@ class SceneFlowPipeline:
         give the same results. ``previous_t0``: the start of the pair ending at ``frame0`` when
         it is not solved yet (the prefetch); otherwise it is looked up.
         """
-        if not self.config.motion_prior or frame0.sequence is None or frame1.sequence is None:
-            return None
-        if frame1.sequence - frame0.sequence <= 1:
+        if not self.config.motion_prior or not skips_sets(frame0, frame1):
             return None
         if previous_t0 is None:
             previous = next((p for p in reversed(self._solved) if p.stamp1 == frame0.stamp), None)

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from drisf_ros.core.assign import bounding_box
 from drisf_ros.core.energies import EnergyEvaluator
 from drisf_ros.core.gauss_newton import (
     ALL_OCCLUDED,
@@ -22,7 +23,6 @@ from drisf_ros.core.gauss_newton import (
     solve,
 )
 from drisf_ros.core.geometry import StereoCamera, from_rotation_translation
-from drisf_ros.core.assign import bounding_box
 from drisf_ros.core.problem import DEFAULT_CHUNK, InstanceProblem, build_problem, smooth_disparity
 from drisf_ros.core.ransac import RansacConfig, occlusion_mask, ransac, with_given_motions
 
