@@ -156,13 +156,18 @@ def solve_sparse_ego(camera: StereoCamera, matches: np.ndarray, disparity0: np.n
     if n < cfg.min_inliers:
         return SparseEgo(False, TOO_FEW_MATCHES, matches=n)
     k = np.array([[camera.fx, 0.0, camera.cx], [0.0, camera.fy, camera.cy], [0.0, 0.0, 1.0]])
-    found, rvec, tvec, inliers = cv2.solvePnPRansac(points, pixels, k, None, iterationsCount=cfg.iterations,
-                                                    reprojectionError=cfg.reprojection_px, confidence=cfg.confidence,
-                                                    flags=cv2.SOLVEPNP_EPNP)
-    if not found or inliers is None or len(inliers) < 4:
+    try:
+        found, rvec, tvec, inliers = cv2.solvePnPRansac(points, pixels, k, None, iterationsCount=cfg.iterations,
+                                                        reprojectionError=cfg.reprojection_px, confidence=cfg.confidence,
+                                                        flags=cv2.SOLVEPNP_EPNP)
+        if not found or inliers is None or len(inliers) < 4:
+            return SparseEgo(False, PNP_FAILED, matches=n)
+        first = inliers[:, 0]
+        rvec, tvec = cv2.solvePnPRefineLM(points[first], pixels[first], k, None, rvec, tvec)
+    except cv2.error:
+        # A degenerate configuration OpenCV refuses (e.g. every point on one line): no motion
+        # from the matches; the dense solve decides the pair alone.
         return SparseEgo(False, PNP_FAILED, matches=n)
-    first = inliers[:, 0]
-    rvec, tvec = cv2.solvePnPRefineLM(points[first], pixels[first], k, None, rvec, tvec)
     rot, _ = cv2.Rodrigues(rvec)
     motion = np.eye(4)
     motion[:3, :3], motion[:3, 3] = rot, tvec[:, 0]

@@ -3,6 +3,7 @@ covariance in the solver's convention (left tangent of T, i.e. the ego motion's 
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -97,6 +98,18 @@ def test_too_little_support_is_a_failure_with_its_reason():
     matches, disparity, valid = _scene(rng, 200, outliers=1.0)
     wrong = solve_sparse_ego(CAM, matches, disparity, valid)
     assert not wrong.ok and wrong.reason in (TOO_FEW_INLIERS, PNP_FAILED), wrong
+
+
+def test_an_opencv_refusal_is_a_failure_not_an_exception(monkeypatch):
+    rng = np.random.default_rng(5)
+    matches, disparity, valid = _scene(rng, 60)
+
+    def refuse(*args, **kwargs):
+        raise cv2.error('degenerate point configuration')
+
+    monkeypatch.setattr(cv2, 'solvePnPRansac', refuse)
+    result = solve_sparse_ego(CAM, matches, disparity, valid)
+    assert not result.ok and result.reason == PNP_FAILED and result.matches == 60
 
 
 def test_a_bad_configuration_is_refused_with_what_is_wrong():
