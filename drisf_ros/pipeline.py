@@ -26,7 +26,7 @@ from drisf_ros.core.motion_prior import SolvedEgo, extrapolate, predicted_flows
 from drisf_ros.core.scene import EgoAgreement, EgoCheck, MeasuredBackground, SceneSolution, solve_scene
 from drisf_ros.core.solver import FrameSolution, InstanceStatus, SolverConfig
 from drisf_ros.core.sparse_ego import SparseEgoConfig, solve_sparse_ego
-from drisf_ros.cues.base import InstanceContext, InstanceMap
+from drisf_ros.cues.base import CueError, InstanceContext, InstanceMap
 from drisf_ros.core.stereo_set import Cues, StereoFrame, to_grey
 from drisf_ros.core.threads import set_torch_threads
 
@@ -248,8 +248,13 @@ class SceneFlowPipeline:
         sparse = None
         if sparse_ego and self.config.sparse_ego.enabled and skips_sets(frame0, frame1):
             t = time.perf_counter()
-            sparse = solve_sparse_ego(frame0.camera, matches if matches is not None else self._sparse_matches(frame0, frame1),
-                                      d0, v0, self.config.sparse_ego)
+            try:
+                found = matches if matches is not None else self._sparse_matches(frame0, frame1)
+            except CueError as err:
+                # Only this pair's extra measurement is lost; its dense cues and solve go on.
+                LOG.warning('sparse ego motion: %s', err)
+                found = np.zeros((0, 4), np.float32)
+            sparse = solve_sparse_ego(frame0.camera, found, d0, v0, self.config.sparse_ego)
             timings['sparse_ego'] = (time.perf_counter() - t) * 1e3
             if sparse.ok:
                 ego_prior = np.linalg.inv(sparse.motion)

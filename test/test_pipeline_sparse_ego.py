@@ -13,6 +13,7 @@ from drisf_ros.core import scene
 from drisf_ros.core.motion_prior import static_flow
 from drisf_ros.core.scene import EgoAgreement
 from drisf_ros.core.sparse_ego import SPARSE_EGO, SparseEgoConfig
+from drisf_ros.cues.base import CueError
 from drisf_ros.eval.metrics import rigid_motion_errors
 from drisf_ros.pipeline import PipelineConfig, SceneFlowPipeline, skips_sets
 from drisf_ros.synthetic import make_sequence
@@ -90,3 +91,16 @@ def test_a_failed_sparse_solve_leaves_the_pair_to_the_dense_one(sequence):
     assert result.cues.sparse_ego.reason == 'too_few_matches'
     assert not result.cues.flow_seeded  # nothing solved before: no prediction either
     assert result.ego.ok and result.ego.status.reason == 'ok'
+
+
+def test_a_matcher_that_fails_costs_the_pair_only_its_sparse_motion(sequence, monkeypatch):
+    _, frames = sequence
+    pipe = _pipe()
+
+    def broken(frame0, frame1):
+        raise CueError('sift feature detection failed on a 320x128 image: (test)')
+
+    monkeypatch.setattr(pipe, '_sparse_matches', broken)
+    result = pipe.step(frames[0], frames[4])
+    assert result.cues.sparse_ego is not None and result.cues.sparse_ego.reason == 'too_few_matches'
+    assert result.ego.ok and result.ego.status.reason == 'ok'  # the dense solve alone
