@@ -186,8 +186,10 @@ class SceneFlowPipeline:
                                 else 'process' if torch.device(self.device).type == 'cpu' else 'thread')
         # The last pairs solved, newest last (the ego prior's source; see ego_prior).
         self._solved: list[SolvedEgo] = []
-        # The sparse ego motion's matcher when no matches provider is configured (built on first use).
+        # The sparse ego motion's matcher when no matches provider is configured, and the thread
+        # it detects on (both built on first use).
         self._sparse_matcher: Any = None
+        self._sparse_executor: ThreadPoolExecutor | None = None
 
     def _disparity(self, frame: StereoFrame) -> tuple[np.ndarray, np.ndarray]:
         # Stamp, size and a checksum of a pixel subsample identify the set cheaply.
@@ -236,6 +238,13 @@ class SceneFlowPipeline:
         that succeeds it is the start instead (measured on this pair, not predicted);
         ``sparse_ego=False`` skips that measurement."""
         timings: dict[str, float] = {}
+        measure_sparse = sparse_ego and self.config.sparse_ego.enabled and skips_sets(frame0, frame1)
+        pending: Future | None = None
+        if measure_sparse and self.matches is None:
+            # t1's features (t0's are the last pair's t1's) are detected beside the stereo
+            # matching: both release the interpreter lock, and a core is often idle meanwhile (the
+            # solve stage of the pair before takes less than this stage).
+            pending = self._sparse_pool().submit(self._sparse_matches, frame0, frame1)
         t = time.perf_counter()
         d0, v0 = self._disparity(frame0)
         d1, v1 = self._disparity(frame1)
@@ -246,10 +255,11 @@ class SceneFlowPipeline:
             matches = self.matches.matches(frame0.left, frame1.left)
             timings['matches'] = (time.perf_counter() - t) * 1e3
         sparse = None
-        if sparse_ego and self.config.sparse_ego.enabled and skips_sets(frame0, frame1):
+        if measure_sparse:
+            # (Its time: the wait for the matches after the stereo, and the PnP.)
             t = time.perf_counter()
             try:
-                found = matches if matches is not None else self._sparse_matches(frame0, frame1)
+                found = matches if pending is None else pending.result()
             except CueError as err:
                 # Only this pair's extra measurement is lost; its dense cues and solve go on.
                 LOG.warning('sparse ego motion: %s', err)
@@ -300,6 +310,11 @@ class SceneFlowPipeline:
             flow_seeded=seeded,
             sparse_ego=sparse,
         )
+
+    def _sparse_pool(self) -> ThreadPoolExecutor:
+        if self._sparse_executor is None:
+            self._sparse_executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix='drisf_sparse')
+        return self._sparse_executor
 
     def _sparse_matches(self, frame0: StereoFrame, frame1: StereoFrame) -> np.ndarray:
         if self._sparse_matcher is None:
@@ -392,9 +407,13 @@ class SceneFlowPipeline:
             self._cue_worker = None
 
     def close(self) -> None:
-        """End the cue worker (a child process on the CPU); a later step starts a new one."""
+        """End the cue worker (a child process on the CPU) and the sparse matcher's thread; a
+        later step starts new ones."""
         self.reset()
         self._close_worker()
+        if self._sparse_executor is not None:
+            self._sparse_executor.shutdown(wait=True)
+            self._sparse_executor = None
 
     @torch.inference_mode()
     def step(self, frame0: StereoFrame, frame1: StereoFrame,

@@ -66,10 +66,11 @@ def measure(sequence: Path, config: Any, *, pairs: int, repeats: int, stride: in
                            stamp=0.1 * k, frame_id='camera', sequence=k)
 
     frames = [frame(k) for k in used]
-    cues, cue_cpu = [], []
+    cues, cue_wall, cue_cpu = [], [], []
     for f0, f1 in zip(frames, frames[1:]):
-        cpu = time.process_time()
+        t, cpu = time.perf_counter(), time.process_time()
         cues.append(pipe.compute_cues(f0, f1, pipe.ego_prior(f0, f1)))
+        cue_wall.append((time.perf_counter() - t) * 1e3)
         cue_cpu.append((time.process_time() - cpu) * 1e3)
     pipe.solve_scene(seq.camera, cues[0])  # the first solve builds what later ones reuse
     wall: list[list[float]] = [[] for _ in cues]
@@ -92,7 +93,7 @@ def measure(sequence: Path, config: Any, *, pairs: int, repeats: int, stride: in
     return {
         'sequence': str(sequence), 'frames': [seq.left[k].name for k in used], 'pairs': len(cues), 'repeats': repeats,
         'stride': stride, 'providers': dict(pipe.providers), 'threads': 1,
-        'cue_ms': cue_stage | {'total_cpu': _median(cue_cpu)},
+        'cue_ms': cue_stage | {'total_wall': _median(cue_wall), 'total_cpu': _median(cue_cpu)},
         'solve_ms': solve,
         'per_pair': [{'cue_ms': dict(c.timings_ms), 'solve_wall_ms': w, 'solve_cpu_ms': p} for c, w, p in zip(cues, wall, cpu_ms)],
     }
@@ -102,8 +103,8 @@ def report(record: dict[str, Any]) -> str:
     cue, solve = record['cue_ms'], record['solve_ms']
     lines = [f"{record['sequence']}: {record['pairs']} pairs (stride {record['stride']}), {record['repeats']} solves each, "
              f"one thread; providers " + ', '.join(f'{k}={v}' for k, v in record['providers'].items()),
-             'cue stage, median ms a pair: ' + ' / '.join(f'{k} {v:.0f}' for k, v in cue.items() if k != 'total_cpu')
-             + f" (CPU {cue['total_cpu']:.0f})",
+             'cue stage, median ms a pair: ' + ' / '.join(f'{k} {v:.0f}' for k, v in cue.items() if not k.startswith('total'))
+             + f" (whole stage: wall {cue['total_wall']:.0f}, CPU {cue['total_cpu']:.0f})",
              f"solve stage, median ms a pair: wall {solve['wall']:.0f}, CPU {solve['cpu']:.0f}"
              + ''.join(f'; {k} {v:.0f}' for k, v in solve.items() if k not in ('wall', 'cpu'))]
     return '\n'.join(lines)

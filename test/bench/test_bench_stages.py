@@ -21,7 +21,7 @@ def test_stages_reports_each_stage_of_real_pairs(tmp_path, capsys):
     assert record['frames'] == ['000000.png', '000003.png', '000006.png'] and record['pairs'] == 2
     assert record['threads'] == 1 and record['providers']['stereo'] == 'sgbm'
     # Pairs three frames apart measure their sparse ego motion in the cue stage.
-    assert set(record['cue_ms']) >= {'stereo', 'sparse_ego', 'flow', 'instances', 'total_cpu'}
+    assert set(record['cue_ms']) >= {'stereo', 'sparse_ego', 'flow', 'instances', 'total_wall', 'total_cpu'}
     assert all(v > 0 for v in record['cue_ms'].values())
     solve = record['solve_ms']
     assert solve['wall'] > 0 and solve['cpu'] > 0 and {'refine', 'resolve'} <= set(solve)
