@@ -26,7 +26,7 @@ from drisf_ros.core.motion_prior import SolvedEgo, extrapolate, predicted_flows
 from drisf_ros.core.scene import EgoAgreement, EgoCheck, MeasuredBackground, SceneSolution, solve_scene
 from drisf_ros.core.solver import FrameSolution, InstanceStatus, SolverConfig
 from drisf_ros.core.sparse_ego import SparseEgoConfig, solve_sparse_ego
-from drisf_ros.cues.base import CueError, InstanceContext, InstanceMap
+from drisf_ros.cues.base import CueError, InstanceContext, InstanceMap, SeededFlowProvider
 from drisf_ros.core.stereo_set import Cues, StereoFrame, to_grey
 from drisf_ros.core.threads import set_torch_threads
 
@@ -269,7 +269,7 @@ class SceneFlowPipeline:
             if sparse.ok:
                 ego_prior = np.linalg.inv(sparse.motion)
         t = time.perf_counter()
-        seeded = ego_prior is not None and hasattr(self.flow, 'seeded_flow')
+        seeded = ego_prior is not None and isinstance(self.flow, SeededFlowProvider)
         if seeded:
             forward, backward = predicted_flows(frame0.camera, ego_prior, d0, v0, d1, v1)
             timings['flow_prior'] = (time.perf_counter() - t) * 1e3

@@ -21,7 +21,7 @@ from drisf_ros.bench.timing import synchronize
 from drisf_ros.core import fused
 from drisf_ros.core.gauss_newton import GaussNewtonConfig, solve
 from drisf_ros.core.geometry import StereoCamera, se3_exp, transform_points
-from drisf_ros.core.problem import InstanceProblem, image_gradients
+from drisf_ros.core.problem import InstanceProblem, photometric_image
 from drisf_ros.core.ransac import RansacConfig, ransac
 
 KITTI = StereoCamera(fx=721.5377, fy=721.5377, cx=609.5593, cy=172.854, baseline=0.5372, width=1242, height=375)
@@ -59,7 +59,6 @@ def random_problem(instances: int, points: int, *, chunk: int = 2048, device: st
     pixels = torch.stack([u, v], dim=-1)
     small = torch.rand(1, 1, cam.height // 8, cam.width // 8, generator=gen)
     grey1 = torch.nn.functional.interpolate(small, size=(cam.height, cam.width), mode='bicubic', align_corners=True)[0, 0]
-    gx, gy = image_gradients(grey1)
     prob = InstanceProblem(
         instance_ids=torch.arange(instances, device=device),
         chunk_instance=ci.to(device),
@@ -71,7 +70,7 @@ def random_problem(instances: int, points: int, *, chunk: int = 2048, device: st
         valid=valid.to(device),
         flow_valid=valid.to(device),
         rigid_valid=valid.to(device),
-        image1=torch.stack([grey1, gx, gy])[None].to(device, dtype),
+        image1=photometric_image(grey1).to(device, dtype),
         camera=cam,
     )
     return prob, motions.to(device, dtype)

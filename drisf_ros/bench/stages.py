@@ -47,7 +47,6 @@ def _median(values: list[float]) -> float:
 
 def measure(sequence: Path, config: Any, *, pairs: int, repeats: int, stride: int = 1) -> dict[str, Any]:
     """The record ``drisf-bench stages`` prints (see the module docstring)."""
-    from drisf_ros.core.stereo_set import StereoFrame
     from drisf_ros.eval import odometry
     from drisf_ros.pipeline import SceneFlowPipeline
 
@@ -61,11 +60,7 @@ def measure(sequence: Path, config: Any, *, pairs: int, repeats: int, stride: in
         raise ValueError(msg)
     pipe = SceneFlowPipeline(replace(config, cue_worker='thread', torch_threads=1))
 
-    def frame(k: int) -> StereoFrame:
-        return StereoFrame(odometry.read_image(seq.left[k]), odometry.read_image(seq.right[k]), seq.camera,
-                           stamp=0.1 * k, frame_id='camera', sequence=k)
-
-    frames = [frame(k) for k in used]
+    frames = [seq.frame(k) for k in used]
     cues, cue_wall, cue_cpu = [], [], []
     for f0, f1 in zip(frames, frames[1:]):
         t, cpu = time.perf_counter(), time.process_time()

@@ -7,7 +7,7 @@ Every provider has a ``name`` (the string the configuration selects it by) and r
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -38,6 +38,7 @@ class FlowProvider(Protocol):
         ...
 
 
+@runtime_checkable
 class SeededFlowProvider(FlowProvider, Protocol):
     """A flow provider whose search can start from a predicted flow (core.motion_prior)."""
 

@@ -18,7 +18,8 @@ import cv2
 import numpy as np
 
 from drisf_ros.core.geometry import StereoCamera
-from drisf_ros.eval.kitti import KittiError, read_key_values, stereo_camera_from_projections
+from drisf_ros.core.stereo_set import StereoFrame
+from drisf_ros.eval.kitti import FRAME_INTERVAL_S, KittiError, read_key_values, stereo_camera_from_projections
 from drisf_ros.eval.metrics import rigid_motion_errors
 
 DEFAULT_SEGMENT_M = 10.0
@@ -42,6 +43,13 @@ class OdometrySequence:
 
     def __len__(self) -> int:
         return len(self.left)
+
+    def frame(self, k: int) -> StereoFrame:
+        """Set k: its images, its stamp (times.txt, else k frame intervals), frame id 'camera'
+        and sequence number k (so pairs that skip sets know it)."""
+        stamp = float(self.times[k]) if self.times is not None else k * FRAME_INTERVAL_S
+        return StereoFrame(read_image(self.left[k]), read_image(self.right[k]), self.camera, stamp=stamp,
+                           frame_id='camera', sequence=k)
 
 
 def read_image(path: str | Path) -> np.ndarray:

@@ -32,7 +32,6 @@ from typing import Any
 
 import numpy as np
 
-from drisf_ros.core.stereo_set import StereoFrame
 from drisf_ros.eval import colour, kitti, odometry
 from drisf_ros.eval.errors import EvalError
 from drisf_ros.eval.estimates import (
@@ -318,18 +317,12 @@ def run_odometry(sequence: str | Path, out_dir: str | Path, config: Any, *, n_fr
     out.mkdir(parents=True, exist_ok=True)
     pipe = SceneFlowPipeline(config)
     print('drisf-eval odometry: providers ' + ', '.join(f'{k}={v}' for k, v in pipe.providers.items()), file=sys.stderr, flush=True)
-    stamps = seq.times[:n] if seq.times is not None else np.arange(n) * kitti.FRAME_INTERVAL_S
-
-    def frame(k: int) -> StereoFrame:
-        return StereoFrame(odometry.read_image(seq.left[k]), odometry.read_image(seq.right[k]), seq.camera,
-                           stamp=float(stamps[k]), frame_id='camera', sequence=k)
-
     bar = progress_bar(len(used) - 1, f'odometry {seq.name}', enabled=progress)
     motions: list[np.ndarray | None] = []
     pairs: list[dict[str, Any]] = []
-    prev = frame(0)
+    prev = seq.frame(0)
     for i, (j, k) in enumerate(zip(used, used[1:])):
-        cur = frame(k)
+        cur = seq.frame(k)
         result = pipe.step(prev, cur)
         e = np.asarray(result.ego.motion, np.float64)
         motions.append(e if result.ego.ok else None)
