@@ -262,3 +262,43 @@ def pixel_grid(height: int, width: int, dtype: torch.dtype = torch.float32, devi
         torch.arange(height, dtype=dtype, device=device), torch.arange(width, dtype=dtype, device=device), indexing='ij'
     )
     return u, v
+
+
+def fit_ground_plane(points: torch.Tensor, ok: torch.Tensor, tolerance_m: float,
+                     seed: int = 0) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """The road plane (unit normal n, offset: n . X = offset) of (H, W, 3) ``points`` where ``ok``:
+    the RANSAC plane through the lower image half's points with most points within
+    ``tolerance_m`` whose normal is close to the camera's y axis (the road is roughly level in
+    the camera frame). None: too few points or no such plane."""
+    h = points.shape[0]
+    lower = ok.clone()
+    lower[: h // 2] = False
+    pts = points[lower]
+    if pts.shape[0] < 50:
+        return None
+    gen = torch.Generator().manual_seed(seed)
+    idx = torch.randint(0, pts.shape[0], (200, 3), generator=gen)
+    tri = pts[idx]
+    normal = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], dim=-1)
+    norm = normal.norm(dim=-1, keepdim=True)
+    good = norm[:, 0] > 1e-6
+    normal = normal / norm.clamp_min(1e-12)
+    offset = (normal * tri[:, 0]).sum(-1)
+    sub = pts[torch.randint(0, pts.shape[0], (min(4000, pts.shape[0]),), generator=gen)]
+    counts = ((sub @ normal.T - offset).abs() < tolerance_m).sum(0)
+    upright = normal[:, 1].abs() > 0.8
+    counts = torch.where(good & upright, counts, torch.full_like(counts, -1))
+    best = int(counts.argmax())
+    if int(counts[best]) <= 0:
+        return None
+    return normal[best], offset[best]
+
+
+def ground_pixels(points: torch.Tensor, ok: torch.Tensor, tolerance_m: float, seed: int = 0) -> torch.Tensor:
+    """(H, W) bool: the ``ok`` pixels whose (H, W, 3) ``points`` lie within ``tolerance_m`` of the
+    road plane (``fit_ground_plane``); all False where there is none."""
+    plane = fit_ground_plane(points, ok, tolerance_m, seed)
+    if plane is None:
+        return torch.zeros_like(ok)
+    normal, offset = plane
+    return ok & ((points @ normal - offset).abs() < tolerance_m)

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from drisf_ros.core import fused
-from drisf_ros.core.geometry import backproject, from_rotation_translation, pixel_grid
+from drisf_ros.core.geometry import backproject, from_rotation_translation, ground_pixels, pixel_grid
 from drisf_ros.core.problem import build_problem
 from drisf_ros.core.ransac import RansacConfig, ransac
 from drisf_ros.cues.base import InstanceContext, InstanceMap
@@ -95,7 +95,7 @@ class MotionProposals:
             for i in np.unique(ids[taken]):
                 classes[int(i)] = 'external'
 
-        ground = self._ground(x0, ok0, cfg)
+        ground = ground_pixels(x0, ok0, cfg.ground_tolerance_m, cfg.seed)
         # The ego motion only seeds the motion test: every other pixel in each direction is plenty.
         sparse = np.full((h, w), -1, np.int64)
         sparse[:: cfg.ego_stride, :: cfg.ego_stride] = 0
@@ -159,36 +159,6 @@ class MotionProposals:
             classes[next_id] = 'moving'
             next_id += 1
         return InstanceMap(ids, classes)
-
-    @staticmethod
-    def _ground(x0: torch.Tensor, ok: torch.Tensor, cfg: ProposalConfig) -> torch.Tensor:
-        """Pixels within ``ground_tolerance_m`` of a RANSAC plane fitted to the lower half."""
-        h = x0.shape[0]
-        lower = ok.clone()
-        lower[: h // 2] = False
-        pts = x0[lower]
-        if pts.shape[0] < 50:
-            return torch.zeros_like(ok)
-        gen = torch.Generator().manual_seed(cfg.seed)
-        idx = torch.randint(0, pts.shape[0], (200, 3), generator=gen)
-        tri = pts[idx]
-        normal = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], dim=-1)
-        norm = normal.norm(dim=-1, keepdim=True)
-        good = norm[:, 0] > 1e-6
-        normal = normal / norm.clamp_min(1e-12)
-        offset = (normal * tri[:, 0]).sum(-1)
-        sub = pts[torch.randint(0, pts.shape[0], (min(4000, pts.shape[0]),), generator=gen)]
-        dist = (sub @ normal.T - offset).abs()
-        counts = (dist < cfg.ground_tolerance_m).sum(0)
-        # The road is roughly horizontal in the camera frame: normal close to the y axis.
-        upright = normal[:, 1].abs() > 0.8
-        counts = torch.where(good & upright, counts, torch.full_like(counts, -1))
-        best = int(counts.argmax())
-        best_count = int(counts[best])
-        if best_count <= 0:
-            return torch.zeros_like(ok)
-        n_vec, off = normal[best], offset[best]
-        return ok & ((x0 @ n_vec - off).abs() < cfg.ground_tolerance_m)
 
     @staticmethod
     def _height_above(x0: torch.Tensor, ground: torch.Tensor, ok: torch.Tensor) -> torch.Tensor:

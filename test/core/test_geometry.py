@@ -162,3 +162,26 @@ def test_se3_exp_matches_the_matrix_exponential_in_float32():
     xi = random_tangents(64, 12).float()
     expected = torch.linalg.matrix_exp(twist_matrix(xi.double())).float()
     assert torch.allclose(g.se3_exp(xi), expected, atol=2e-5)
+
+
+def test_ground_pixels_are_the_road_and_nothing_well_above_it():
+    """The synthetic road is the plane y = 1.65 m below the camera: the RANSAC plane finds its
+    pixels, and no pixel within 30 m that is half a metre or more above it (the cars' bodies, the
+    facades) is ground (the fitted plane's small tilt is worth tenths of a metre far out)."""
+    import numpy as np
+
+    from drisf_ros.synthetic import make_pair
+    from drisf_ros.synthetic.sequence import CAMERA_HEIGHT
+
+    pair = make_pair(width=416, height=128, seed=2, n_cars=4, car_distance=(10.0, 22.0))
+    u, v = g.pixel_grid(128, 416, torch.float32)
+    points, ok = g.backproject(pair.camera, u, v, torch.as_tensor(pair.disparity0, dtype=torch.float32))
+    ground = g.ground_pixels(points, ok, tolerance_m=0.25).numpy()
+    height = CAMERA_HEIGHT - points[..., 1].numpy()
+    on_road = ok.numpy() & (np.abs(height) < 0.2)
+    above = ok.numpy() & (height > 0.5) & (points[..., 2].numpy() < 30.0)
+    assert on_road.sum() > 10_000 and above.sum() > 10_000
+    assert (ground & on_road).sum() / on_road.sum() > 0.98
+    assert not (ground & above).any()
+    # Too few points in the lower half: no plane, no ground.
+    assert not g.ground_pixels(points, torch.zeros_like(ok), tolerance_m=0.25).any()
