@@ -13,6 +13,12 @@ instance has a motion, the cues themselves say which motion explains each pixel:
   object keeps only the connected parts that touch its first mask, and it takes the pixels its
   mask encloses (a vehicle's silhouette has no holes; stereo on a textureless panel matches the
   wall behind it, which kept such pixels out);
+- at each object's edge the window average can put the boundary up to half a window off the
+  silhouette, so a thin band there is decided again with a small window; and an object takes the
+  pixels in the narrow notches of its silhouette (a roof edge whose stereo matched the facade
+  behind) unless they are in front of it or on the road. No object takes road pixels from the
+  background at its edge: the road under a car is at the car's depth and explained by neither
+  motion better where its flow was rejected;
 - ``rigid_agreement``: the share of an object's pixels whose rigid flow lands within the KITTI
   outlier tolerance of its own measured flow. An object whose single motion does not explain
   most of its pixels is mis-segmented or not rigid: the pipeline keeps its raw cues there.
@@ -29,7 +35,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from drisf_ros.core.geometry import StereoCamera, backproject, project
+from drisf_ros.core.geometry import StereoCamera, backproject, fit_ground_plane, pixel_grid, project
 from drisf_ros.core.problem import sample_image
 
 # KITTI's outlier rule for flow: an end point error above 3 px and above 5 % of the flow.
@@ -54,7 +60,11 @@ class AssignConfig:
     raw_flow_without_depth: the pixels still without a rigid flow keep the measured flow where it
     passed the forward-backward check (core.scene); fill_enclosed: an object takes the background
     pixels its mask encloses, and those whose stereo depth is not its own get a depth filled from
-    its pixels (``Assignment.depth_outliers``).
+    its pixels (``Assignment.depth_outliers``); edge_px: the band (px each side of each object's
+    edge) decided again with an edge_window_px window; notch_fraction: an object takes the
+    background pixels its silhouette's closing with a disc of notch_fraction x sqrt(its area)
+    adds (0: none), but not those in front of it; ground_tolerance_m: pixels this near the road
+    plane are never taken from the background by the edge band or the notches.
     """
 
     enabled: bool = True
@@ -74,12 +84,27 @@ class AssignConfig:
     fill_without_depth: bool = True
     raw_flow_without_depth: bool = True
     fill_enclosed: bool = True
+    edge_px: int = 3
+    edge_window_px: int = 3
+    notch_fraction: float = 0.1
+    ground_tolerance_m: float = 0.25
 
     def scaled(self, width: int) -> tuple[int, int]:
         """(window, reach) in px for an image ``width`` px wide (window odd, both >= 1)."""
-        s = width / 1242.0
-        window = max(1, int(round(self.window_px * s)) | 1)
-        return window, max(1, int(round(self.reach_px * s)))
+        return _odd_window(self.window_px, width), _length(self.reach_px, width)
+
+    def edge_scaled(self, width: int) -> tuple[int, int]:
+        """(band, window) of the edge pass in px for an image ``width`` px wide (band 0: off)."""
+        band = 0 if self.edge_px <= 0 else _length(self.edge_px, width)
+        return band, _odd_window(self.edge_window_px, width)
+
+
+def _length(px: float, width: int) -> int:
+    return max(1, int(round(px * width / 1242.0)))
+
+
+def _odd_window(px: float, width: int) -> int:
+    return max(1, int(round(px * width / 1242.0)) | 1)
 
 
 @dataclass
@@ -202,8 +227,7 @@ def refine_instances(
     objects = [i for i in motions if i > 0 and (ids_np == i).any()]
     if not objects:
         return Assignment(instance_map, {})
-    disc = lambda r: cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))  # noqa: E731
-    kernel, hole_kernel = disc(reach), disc(hole_reach)
+    kernel, hole_kernel = _disc(reach), _disc(hole_reach)
     # Pixels an object may claim: its own, and the background's within reach; never another object's mask.
     claimable = (ids_np == 0) | ~np.isin(ids_np, list(motions))
     best = np.full((h, w), np.inf, np.float32)
@@ -243,6 +267,10 @@ def refine_instances(
         sub_best[sub_zone] = np.minimum(sub_best[sub_zone], c_bg[sub_zone])
         sub_label[wins] = k
         sub_best[wins] = c_k[wins] + config.margin
+    uses_ground = config.edge_px > 0 or config.notch_fraction > 0
+    ground = _road(cues.camera, d_np, has_depth, config) if uses_ground else np.zeros((h, w), bool)
+    if config.edge_px > 0:
+        _decide_edges(cues, d_np, has_depth, ground, label, motions, objects, config)
     # Each object keeps the connected parts that touch its first mask, if large enough, and
     # takes the background pixels it encloses: a vehicle's silhouette has no holes (its windows
     # are part of it), but stereo on a textureless panel can match the wall behind it.
@@ -259,6 +287,8 @@ def refine_instances(
             keep[:] = False
         elif config.fill_enclosed:
             holes = _enclosed(keep) & (label == 0)
+            if config.notch_fraction > 0:
+                holes |= _notches(keep, (label == 0) & ~ground, d_np, has_depth, window, config)
             if holes.any():
                 box = bounding_box(holes, window)
                 assert box is not None
@@ -293,12 +323,94 @@ def _at_object_depth(disparity: np.ndarray, own: np.ndarray, has_depth: np.ndarr
                      box: tuple[slice, slice], config: AssignConfig) -> np.ndarray:
     """Over ``box``: whether each pixel's disparity is within the object's depth tolerance of the
     object's own disparity there (filled from its ``own`` pixels nearby at the ``targets``)."""
+    offset, tolerance = _object_depth_offset(disparity, own, has_depth, targets, box, config)
+    return np.abs(offset) <= tolerance
+
+
+def _object_depth_offset(disparity: np.ndarray, own: np.ndarray, has_depth: np.ndarray, targets: np.ndarray,
+                         box: tuple[slice, slice], config: AssignConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Over ``box``: (each pixel's disparity minus the object's own there, filled from its ``own``
+    pixels nearby at the ``targets``; the object's depth tolerance there). Positive: in front."""
     rows, cols = box
     near, _ = fill_from(disparity, own & has_depth, targets, box)
     src = (own & has_depth)[rows, cols]
     near = np.where(src, disparity[rows, cols], near)
     sub_d = disparity[rows, cols]
-    return np.abs(sub_d - near) <= _depth_tolerance(sub_d, src, config) + config.depth_relative * near
+    return sub_d - near, _depth_tolerance(sub_d, src, config) + config.depth_relative * near
+
+
+def _disc(radius: int) -> np.ndarray:
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+
+
+def _road(camera: StereoCamera, disparity: np.ndarray, has_depth: np.ndarray, config: AssignConfig) -> np.ndarray:
+    """(H, W) bool: the pixels with depth on the road plane (within ground_tolerance_m). The plane
+    is fitted to every other pixel in each direction (core.geometry.fit_ground_plane; a quarter
+    of the points is plenty for one plane), and each pixel's distance to it is its depth times
+    its ray's, so no whole-image points are made: ~8 ms instead of ~25 ms on one thread."""
+    h, w = disparity.shape
+    u, v = pixel_grid(h, w, torch.float32)
+    sub = (slice(None, None, 2), slice(None, None, 2))
+    d = torch.as_tensor(disparity)
+    points, ok = backproject(camera, u[sub], v[sub], d[sub])
+    plane = fit_ground_plane(points, ok & torch.as_tensor(has_depth[sub]), config.ground_tolerance_m)
+    if plane is None:
+        return np.zeros((h, w), bool)
+    normal, offset = (x.numpy() for x in plane)
+    # n . X for X = z * ((u - cx) / fx, (v - cy) / fy, 1).
+    ray = (normal[0] * (np.arange(w, dtype=np.float32) - camera.cx) / camera.fx)[None, :] \
+        + (normal[1] * (np.arange(h, dtype=np.float32) - camera.cy) / camera.fy)[:, None] + normal[2]
+    with np.errstate(divide='ignore', invalid='ignore'):
+        z = np.float32(camera.fxb) / disparity
+    return has_depth & (np.abs(z * ray - offset) < config.ground_tolerance_m)
+
+
+def _decide_edges(cues: DenseCues, disparity: np.ndarray, has_depth: np.ndarray, ground: np.ndarray,
+                  label: np.ndarray, motions: dict[int, torch.Tensor], objects: list[int], config: AssignConfig) -> None:
+    """Decide each object's edge band again with the small edge window (in place on ``label``):
+    the band's pixels take whichever of the object's and the background's motion explains them
+    better. Background pixels may join only at the object's depth (or without depth) and off the
+    road; another object's pixels are never taken."""
+    h, w = label.shape
+    band_px, window = config.edge_scaled(w)
+    for k in objects:
+        mine = label == k
+        box = bounding_box(mine, band_px + window)
+        if box is None:  # lost all its pixels to the other objects
+            continue
+        rows, cols = box
+        sub_mine = mine[rows, cols]
+        inside = cv2.distanceTransform(sub_mine.astype(np.uint8), cv2.DIST_L2, 3) <= band_px
+        outside = cv2.distanceTransform((~sub_mine).astype(np.uint8), cv2.DIST_L2, 3) <= band_px
+        band = np.zeros((h, w), bool)
+        band[rows, cols] = (sub_mine & inside) | ((label[rows, cols] == 0) & outside & ~ground[rows, cols])
+        at_depth = _at_object_depth(disparity, mine, has_depth, band, box, config) | sub_mine
+        band[rows, cols] &= ~has_depth[rows, cols] | at_depth
+        c_bg = motion_costs(_with_filled_holes(cues, disparity, has_depth, label == 0, box), motions[0], rows, cols, config, window)
+        c_k = motion_costs(_with_filled_holes(cues, disparity, has_depth, mine, box), motions[k], rows, cols, config, window)
+        c_bg, c_k = c_bg.cpu().numpy(), c_k.cpu().numpy()
+        sub_band, sub_label = band[rows, cols], label[rows, cols]
+        sub_label[sub_band & (c_k < c_bg)] = k
+        sub_label[sub_band & (c_bg < c_k)] = 0
+
+
+def _notches(mask: np.ndarray, free: np.ndarray, disparity: np.ndarray, has_depth: np.ndarray, window: int,
+             config: AssignConfig) -> np.ndarray:
+    """The ``free`` pixels in the notches of ``mask``'s silhouette: those its closing with a disc of
+    notch_fraction x sqrt(its area) adds (a notch small against the object is a stereo failure on
+    it, not its shape), but not those in front of it (a pole before a car is not the car's)."""
+    radius = max(1, int(round(config.notch_fraction * np.sqrt(mask.sum()))))
+    box = bounding_box(mask, radius + 1)
+    assert box is not None  # callers pass a non-empty mask
+    closed = np.zeros_like(mask)
+    closed[box] = cv2.morphologyEx(mask[box].astype(np.uint8), cv2.MORPH_CLOSE, _disc(radius)).astype(bool)
+    notch = closed & ~mask & free
+    around = bounding_box(notch, window)
+    if around is None:
+        return notch
+    offset, tolerance = _object_depth_offset(disparity, mask, has_depth, notch, around, config)
+    notch[around] &= ~(has_depth[around] & (offset > tolerance))
+    return notch
 
 
 def _depth_tolerance(disparity: np.ndarray, own: np.ndarray, config: AssignConfig) -> float:

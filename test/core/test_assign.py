@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -124,6 +125,63 @@ def test_pixels_a_car_encloses_join_it_even_with_the_walls_depth(pair) -> None:
     dense = solve_scene(cues.camera, start, walled, SolverConfig(), AssignConfig()).dense
     assert torch.equal(dense.disparity0[hole_t], walled.disparity0[hole_t].to(dense.disparity0.dtype))
     assert not bool(dense.valid[hole_t].any()) and bool(torch.isnan(dense.scene_flow[hole_t]).all())
+
+
+def test_a_mask_two_pixels_too_wide_is_trimmed_at_its_edge(pair) -> None:
+    """The regional window puts an edge up to half its side off the silhouette; the edge band,
+    decided again pixel by pixel, takes the mask back to the car's outline."""
+    cues, truth = _cues(pair)
+    car = _moving_car(pair)
+    exact = truth.numpy() == car
+    wide = cv2.dilate(exact.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    start = torch.as_tensor(np.where(wide, car, np.where(exact, 0, truth.numpy())))
+    motions = {i: torch.as_tensor(m, dtype=torch.float64) for i, m in pair.instance_motions.items() if i in (0, car)}
+    extra = {}
+    for edge_px in (0, 3):
+        got = refine_instances(cues, start, motions, AssignConfig(edge_px=edge_px)).instance_map.numpy() == car
+        assert not (exact & ~got).any(), edge_px  # nothing of the car lost either way
+        extra[edge_px] = int((got & ~exact).sum())
+    assert extra[3] <= 0.4 * extra[0], extra
+
+
+def _notched(pair, notch_disparity: str) -> tuple[DenseCues, torch.Tensor, torch.Tensor, int]:
+    """(cues, start map, notch, car): a 6 x 3 px notch cut into the car's roof edge, its stereo
+    a facade's 2.5 times as far as the car (a textureless roof matched behind it) or, ``'front'``,
+    at 60 % of the car's distance (a pole before it)."""
+    cues, truth = _cues(pair)
+    car = _moving_car(pair)
+    exact = truth.numpy() == car
+    rows, cols = np.nonzero(exact)
+    top, mid = rows.min(), (cols.min() + cols.max()) // 2
+    notch = np.zeros_like(exact)
+    notch[top:top + 3, mid - 3:mid + 3] = True
+    notch &= exact
+    notch_t = torch.as_tensor(notch)
+    car_disparity = cues.disparity0[torch.as_tensor(exact)].median()
+    value = 0.4 * car_disparity if notch_disparity == 'wall' else 1.6 * car_disparity
+    cues = DenseCues(**{**cues.__dict__, 'disparity0': torch.where(notch_t, value, cues.disparity0),
+                        'flow_valid': cues.flow_valid & ~notch_t})
+    return cues, torch.where(notch_t, 0, truth), notch_t, car
+
+
+def test_a_notch_with_the_walls_depth_joins_the_car_but_one_in_front_does_not(pair) -> None:
+    """A car's silhouette has no narrow notches: where its roof's stereo matched the wall behind,
+    the car takes the notch back (its depth marked for filling); with notch_fraction 0 it does
+    not. A notch in front of the car (a pole) is not the car's."""
+    cues, start, notch, car = _notched(pair, 'wall')
+    motions = {i: torch.as_tensor(m, dtype=torch.float64) for i, m in pair.instance_motions.items() if i in (0, car)}
+    assert int(notch.sum()) == 18
+    result = refine_instances(cues, start, motions, AssignConfig())
+    taken = notch & (result.instance_map == car)
+    # The closing rounds the notch's two top corners off (a disc of radius 4 px here): 12 of 18.
+    assert int(taken.sum()) >= 12, int(taken.sum())
+    assert result.depth_outliers is not None and torch.equal(result.depth_outliers & notch, taken)
+    off = refine_instances(cues, start, motions, AssignConfig(notch_fraction=0.0))
+    assert not bool((off.instance_map[notch] == car).any())
+
+    cues, start, notch, car = _notched(pair, 'front')
+    result = refine_instances(cues, start, motions, AssignConfig())
+    assert not bool((result.instance_map[notch] == car).any())
 
 
 def test_refine_needs_the_background_motion(pair) -> None:

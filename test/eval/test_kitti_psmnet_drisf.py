@@ -22,8 +22,8 @@ PIN_TOLERANCE = 0.3
 METRICS = ('Fl-bg', 'Fl-fg', 'SF-bg', 'SF-fg', 'SF-all')
 # Measured at the commit that added the pins (drisf-eval kitti, this machine); see docs/results.md.
 PINS = {
-    'psmnet': {'000002': (0.35, 4.33, 0.71, 4.34, 1.11), '000003': (2.05, 0.09, 2.87, 0.13, 2.62)},
-    'sgbm': {'000002': (2.50, 6.47, 10.05, 40.02, 13.37), '000003': (7.72, 3.91, 14.13, 20.61, 14.71)},
+    'psmnet': {'000002': (0.39, 3.49, 0.74, 3.50, 1.04), '000003': (2.07, 0.21, 2.89, 0.25, 2.65)},
+    'sgbm': {'000002': (2.74, 2.26, 10.18, 36.59, 13.11), '000003': (7.86, 2.37, 14.18, 20.52, 14.75)},
 }
 RAW_PINS = {  # the raw cues' table of the moving-objects issue (DIS flow, D2 = D1 warped by it)
     'psmnet': {'Fl-bg': 11.30, 'Fl-fg': 5.26, 'SF-bg': 13.29, 'SF-fg': 5.66, 'SF-all': 12.52},
@@ -67,12 +67,11 @@ def test_psmnet_drisf_fixes_the_background_and_the_moving_cars(tmp_path: Path) -
 def test_sgbm_drisf_per_frame_figures_are_pinned(tmp_path: Path) -> None:
     summary = _run('sgbm', tmp_path)
     assert summary['drisf']['SF-all'] < summary['raw']['SF-all']
-    assert summary['drisf']['SF-bg'] <= 12.44, summary['drisf']  # the figure before the moving-objects rework; 12.04 measured
+    assert summary['drisf']['SF-bg'] <= 12.44, summary['drisf']  # the figure before the moving-objects rework; 12.14 measured
+    # The moving-objects bar on every frame. On 000003 SGBM gives the van's roof edge the
+    # facade's depth: the notches of its silhouette are the van's whatever their stereo says,
+    # as are the pixels its mask encloses (core.assign).
     for frame in summary['frames']:
-        assert frame['drisf']['SF-fg'] <= frame['raw']['SF-fg'] + 0.2, frame['frame_id']
-    # Fl-fg is within the bar on 000002 only: on 000003 SGBM gives the van's roof edge the
-    # facade's depth, so those pixels stay in the background (pinned below; docs/results.md).
-    # The pixels the van's mask encloses are its own whatever their stereo says (core.assign).
-    frame2 = next(f for f in summary['frames'] if f['frame_id'] == '000002')
-    assert frame2['drisf']['Fl-fg'] <= frame2['raw']['Fl-fg'] + 0.2
+        for metric in ('Fl-fg', 'SF-fg'):
+            assert frame['drisf'][metric] <= frame['raw'][metric] + 0.2, (frame['frame_id'], metric)
     _check_pins(summary, 'sgbm')
