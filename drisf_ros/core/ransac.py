@@ -38,6 +38,8 @@ class RansacConfig:
     threshold_pixel_px: float = 3.0
     min_inliers: int = 10
     seed: int = 0
+    # Each object also tests the hypothesis that it does not turn in the world (with_unturned_objects).
+    unturned_objects: bool = True
     # The scoring and refinement passes: 'auto' (the compiled CPU kernel of fused.py where it
     # serves, eager torch elsewhere), 'fused' or 'eager'. Same results either way.
     kernel: str = 'auto'
@@ -269,6 +271,38 @@ def ransac(problem: InstanceProblem, usable: torch.Tensor, config: RansacConfig)
     )
 
 
+def _scored(problem: InstanceProblem, usable: torch.Tensor, index: int, motion: torch.Tensor,
+            config: RansacConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One motion (X1 = T X0) scored on instance ``index``'s ``usable`` points as ``ransac``
+    scores a hypothesis: (chunk mask, inliers on those chunks, mean MSAC cost, normalised errors)."""
+    chunks = problem.chunk_instance == index
+    m = motion.detach().to(torch.float64)
+    src, dst = problem.points0[chunks].detach().to(torch.float64), problem.points1[chunks].detach().to(torch.float64)
+    a, b, ray = _error_weights(problem.camera, dst, config)
+    res = src @ m[:3, :3].T + m[:3, 3] - dst
+    err = a * (res * res).sum(-1) + b * (res * ray).sum(-1) ** 2
+    mine = usable[chunks]
+    cost = (err.clamp(max=1.0) * mine).sum() / mine.sum().clamp_min(1)
+    return chunks, (err < 1.0) & mine, cost, err
+
+
+def _with_start(result: RansacResult, index: int, motion: torch.Tensor, chunks: torch.Tensor, inside: torch.Tensor,
+                cost: torch.Tensor, config: RansacConfig) -> None:
+    """Make ``motion`` instance ``index``'s winner in ``result`` (in place)."""
+    n_in = inside.sum()
+    result.rotation[index] = motion[:3, :3].to(result.rotation.dtype)
+    result.translation[index] = motion[:3, 3].to(result.translation.dtype)
+    result.inliers[chunks] = inside
+    result.inlier_count[index] = n_in.to(result.inlier_count.dtype)
+    result.cost[index] = cost.to(result.cost.dtype)
+    result.ok[index] = bool(n_in >= config.min_inliers) and bool(torch.isfinite(motion).all())
+
+
+def _copy(result: RansacResult) -> RansacResult:
+    return RansacResult(result.rotation.clone(), result.translation.clone(), result.inliers.clone(),
+                        result.inlier_count.clone(), result.cost.clone(), result.ok.clone())
+
+
 def with_given_motions(problem: InstanceProblem, usable: torch.Tensor, result: RansacResult,
                        given: dict[int, torch.Tensor], config: RansacConfig) -> RansacResult:
     """``result`` with the instances of ``given`` (id -> (4, 4) motion, X1 = T X0) starting from
@@ -278,25 +312,55 @@ def with_given_motions(problem: InstanceProblem, usable: torch.Tensor, result: R
     Why: a motion measured another way (sparse matches over a large span, core.sparse_ego) is
     a better start than any hypothesis the dense flow offers where most of that flow is wrong;
     scored by the same MSAC cost it would lose to the many wrong flows that agree with each other."""
-    rotation, translation = result.rotation.clone(), result.translation.clone()
-    inliers, count, cost, ok = result.inliers.clone(), result.inlier_count.clone(), result.cost.clone(), result.ok.clone()
+    out = _copy(result)
     for inst, motion in given.items():
         hits = torch.nonzero(problem.instance_ids == inst)
         if not hits.numel():
             continue
         index = int(hits[0, 0])
-        chunks = problem.chunk_instance == index
         m = motion.detach().to(torch.float64)
-        src, dst = problem.points0[chunks].detach().to(torch.float64), problem.points1[chunks].detach().to(torch.float64)
-        a, b, ray = _error_weights(problem.camera, dst, config)
-        res = src @ m[:3, :3].T + m[:3, 3] - dst
-        err = a * (res * res).sum(-1) + b * (res * ray).sum(-1) ** 2
+        chunks, inside, cost, _ = _scored(problem, usable, index, m, config)
+        _with_start(out, index, m, chunks, inside, cost, config)
+    return out
+
+
+def with_unturned_objects(problem: InstanceProblem, usable: torch.Tensor, result: RansacResult,
+                          config: RansacConfig, refits: int = 2) -> RansacResult:
+    """``result`` where each object (id > 0) whose "no turn of its own" hypothesis scores a lower
+    MSAC cost than its winner starts from that hypothesis instead: the background winner's
+    rotation (the object does not turn in the world) and the translation that aligns the
+    object's points under it (their median, then the precision-weighted mean of its inliers,
+    ``refits`` times).
+
+    Why: a small, far object's points are nearly a plane facing the camera, and its minimal
+    samples cannot tell a turn about the vertical from a sideways shift; a winner turned by tens
+    of degrees can then score as well as the truth. A vehicle turns a few degrees between frames
+    at most, so the hypothesis without a turn is always worth a test, under the same cost; the
+    Gauss-Newton solve refines whichever wins (and finds any turn the object does make)."""
+    background = torch.nonzero(problem.instance_ids == 0)
+    if not background.numel() or not bool(result.ok[int(background[0, 0])]):
+        return result
+    rot = result.rotation[int(background[0, 0])].detach().to(torch.float64)
+    out = _copy(result)
+    for index in range(problem.n_instances):
+        if int(problem.instance_ids[index]) == 0:
+            continue
+        chunks = problem.chunk_instance == index
         mine = usable[chunks]
-        inside = (err < 1.0) & mine
-        inliers[chunks] = inside
-        n_in = inside.sum().to(count.dtype)
-        rotation[index], translation[index] = m[:3, :3].to(rotation.dtype), m[:3, 3].to(translation.dtype)
-        count[index] = n_in
-        cost[index] = (err.clamp(max=1.0) * mine).sum().to(cost.dtype) / mine.sum().clamp_min(1).to(cost.dtype)
-        ok[index] = bool(n_in >= config.min_inliers) and bool(torch.isfinite(m).all())
-    return RansacResult(rotation, translation, inliers, count, cost, ok)
+        if int(mine.sum()) < max(3, config.min_inliers):
+            continue
+        src, dst = problem.points0[chunks].detach().to(torch.float64), problem.points1[chunks].detach().to(torch.float64)
+        shift = dst - src @ rot.T
+        motion = torch.eye(4, dtype=torch.float64, device=rot.device)
+        motion[:3, :3] = rot
+        motion[:3, 3] = shift[mine].median(dim=0).values
+        a, b, _ = _error_weights(problem.camera, dst, config)
+        for step in range(refits + 1):
+            chunks, inside, cost, _ = _scored(problem, usable, index, motion, config)
+            if step == refits or int(inside.sum()) < 3:
+                break
+            weight = (a + b) * inside  # the inverse square depth tolerance, as ransac's refits weigh
+            motion[:3, 3] = (weight[..., None] * shift).sum((0, 1)) / weight.sum()
+        if bool(cost < out.cost[index]):
+            _with_start(out, index, motion, chunks, inside, cost, config)
+    return out

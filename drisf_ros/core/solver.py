@@ -24,7 +24,7 @@ from drisf_ros.core.gauss_newton import (
 )
 from drisf_ros.core.geometry import StereoCamera, from_rotation_translation
 from drisf_ros.core.problem import DEFAULT_CHUNK, InstanceProblem, build_problem, smooth_disparity
-from drisf_ros.core.ransac import RansacConfig, occlusion_mask, ransac, with_given_motions
+from drisf_ros.core.ransac import RansacConfig, occlusion_mask, ransac, with_given_motions, with_unturned_objects
 
 
 @dataclass(frozen=True)
@@ -233,6 +233,8 @@ def solve_problem(
     points = problem.counts(problem.valid).round().long()
     rigid_points = problem.counts(problem.rigid_valid).round().long()
     rs = ransac(problem, problem.rigid_valid, config.ransac)
+    if config.ransac.unturned_objects:
+        rs = with_unturned_objects(problem, problem.rigid_valid, rs, config.ransac)
     if given:
         rs = with_given_motions(problem, problem.rigid_valid, rs, given, config.ransac)
     init = from_rotation_translation(rs.rotation, rs.translation).detach()

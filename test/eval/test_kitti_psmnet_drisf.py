@@ -22,8 +22,8 @@ PIN_TOLERANCE = 0.3
 METRICS = ('Fl-bg', 'Fl-fg', 'SF-bg', 'SF-fg', 'SF-all')
 # Measured at the commit that added the pins (drisf-eval kitti, this machine); see docs/results.md.
 PINS = {
-    'psmnet': {'000002': (0.39, 3.49, 0.74, 3.50, 1.04), '000003': (2.07, 0.21, 2.89, 0.25, 2.65)},
-    'sgbm': {'000002': (2.74, 2.26, 10.18, 36.59, 13.11), '000003': (7.86, 2.37, 14.18, 20.52, 14.75)},
+    'psmnet': {'000002': (0.40, 3.48, 0.75, 3.49, 1.05), '000003': (2.07, 0.21, 2.90, 0.25, 2.66)},
+    'sgbm': {'000002': (2.71, 2.26, 10.15, 36.59, 13.08), '000003': (7.86, 2.37, 14.18, 20.52, 14.75)},
 }
 RAW_PINS = {  # the raw cues' table of the moving-objects issue (DIS flow, D2 = D1 warped by it)
     'psmnet': {'Fl-bg': 11.30, 'Fl-fg': 5.26, 'SF-bg': 13.29, 'SF-fg': 5.66, 'SF-all': 12.52},
@@ -67,7 +67,7 @@ def test_psmnet_drisf_fixes_the_background_and_the_moving_cars(tmp_path: Path) -
 def test_sgbm_drisf_per_frame_figures_are_pinned(tmp_path: Path) -> None:
     summary = _run('sgbm', tmp_path)
     assert summary['drisf']['SF-all'] < summary['raw']['SF-all']
-    assert summary['drisf']['SF-bg'] <= 12.44, summary['drisf']  # the figure before the moving-objects rework; 12.14 measured
+    assert summary['drisf']['SF-bg'] <= 12.44, summary['drisf']  # the figure before the moving-objects rework; 12.13 measured
     # The moving-objects bar on every frame. On 000003 SGBM gives the van's roof edge the
     # facade's depth: the notches of its silhouette are the van's whatever their stereo says,
     # as are the pixels its mask encloses (core.assign).
