@@ -289,6 +289,7 @@ class SceneFlowPipeline:
             flow=flow,
             flow_valid=flow_valid,
             external=frame0.instances,
+            static_motion=sparse.motion if sparse is not None and sparse.ok else None,
         )
         inst: InstanceMap = self.instance_provider.instances(context)
         timings['instances'] = (time.perf_counter() - t) * 1e3

@@ -57,6 +57,23 @@ def test_consecutive_sets_and_the_option_off_measure_nothing(sequence):
     assert off.cues.sparse_ego is None and 'sparse_ego' not in off.timings_ms
 
 
+def test_the_instance_provider_is_given_the_measured_static_motion(sequence):
+    """The proposals take the static world's motion from the sparse solve (InstanceContext.
+    static_motion) instead of a RANSAC over a dense flow that is mostly wrong at such spans;
+    consecutive sets give them none."""
+    _, frames = sequence
+    seen = []
+    pipe = _pipe()
+    real = pipe.instance_provider.instances
+    pipe.instance_provider.instances = lambda context: seen.append(context.static_motion) or real(context)
+    skipped = pipe.step(frames[0], frames[4])
+    assert skipped.cues.sparse_ego is not None and skipped.cues.sparse_ego.ok
+    np.testing.assert_array_equal(seen[-1], skipped.cues.sparse_ego.motion)
+    pipe.reset()
+    pipe.step(frames[0], frames[1])
+    assert seen[-1] is None
+
+
 def test_where_the_dense_solve_fails_the_sparse_motion_is_the_ego_motion(sequence, monkeypatch):
     _, frames = sequence
     pipe = _pipe()

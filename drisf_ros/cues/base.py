@@ -80,6 +80,9 @@ class InstanceContext:
     flow: np.ndarray
     flow_valid: np.ndarray
     external: np.ndarray | None = None
+    # (4, 4) the static world's point motion (X1 = T X0) measured another way, if any: the sparse
+    # ego motion of a pair that skipped sets (core.sparse_ego).
+    static_motion: np.ndarray | None = None
 
 
 class InstanceProvider(Protocol):

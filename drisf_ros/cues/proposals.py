@@ -3,7 +3,8 @@
 Steps, all from D0, D1 and the flow of one pair:
 1. ground plane: RANSAC plane through the 3D points of the lower image half;
 2. ego motion: the dominant rigid motion of all 3D-3D correspondences (core RANSAC, one
-   instance covering the whole image) — the static world;
+   instance covering the whole image) — the static world; or, where the pair has one, the
+   static world's motion measured another way (``InstanceContext.static_motion``);
 3. motion evidence: the residual between the measured flow / t1 disparity and what the ego
    motion predicts for each pixel; pixels above ground with a large residual move on their own;
 4. candidates: connected components of moving, non-ground pixels, cut at depth discontinuities,
@@ -103,11 +104,16 @@ class MotionProposals:
         no_grey = torch.zeros(h, w, dtype=dt)
         cues = dict(camera=cam, disparity0=d0, valid0=v0, disparity1=d1, valid1=v1, flow=flow, flow_valid=fv,
                     grey0=no_grey, grey1=no_grey, image1=torch.zeros(1, 3, h, w, dtype=dt))
-        bg_problem = build_problem(instance_map=torch.as_tensor(np.where(taken, -1, sparse)), instance_ids=[0], **cues)
-        rs = ransac(bg_problem, bg_problem.rigid_valid, RansacConfig(seed=cfg.seed))
-        if not bool(rs.ok[0]):
-            return InstanceMap(ids, classes)
-        ego_inv = from_rotation_translation(rs.rotation[0], rs.translation[0])
+        if context.static_motion is not None:
+            # Measured another way (the sparse ego motion of a pair that skipped sets): over such
+            # spans most of the dense flow is wrong and a RANSAC on it settles near standing still.
+            ego_inv = torch.as_tensor(np.asarray(context.static_motion), dtype=dt)
+        else:
+            bg_problem = build_problem(instance_map=torch.as_tensor(np.where(taken, -1, sparse)), instance_ids=[0], **cues)
+            rs = ransac(bg_problem, bg_problem.rigid_valid, RansacConfig(seed=cfg.seed))
+            if not bool(rs.ok[0]):
+                return InstanceMap(ids, classes)
+            ego_inv = from_rotation_translation(rs.rotation[0], rs.translation[0])
 
         flow_res, disp_res = self._ego_residuals(cam, ego_inv, x0, u, v, flow, d1, v1)
         above = ok0 & ~ground & (self._height_above(x0, ground, ok0) < cfg.max_object_height_m)

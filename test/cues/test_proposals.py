@@ -120,3 +120,33 @@ def test_the_compiled_ego_residuals_match_eager_torch(pair, monkeypatch):
     monkeypatch.setenv('DRISF_KERNEL', 'eager')
     eager = MotionProposals().instances(context_from_pair(pair)).ids
     np.testing.assert_array_equal(compiled, eager)
+
+
+def test_a_measured_static_motion_replaces_the_proposals_own_ego_ransac(pair, monkeypatch):
+    """A pair that skipped sets brings its sparse ego motion: the proposals take the static world's
+    motion from it (one RANSAC fewer, the candidates' own) and find the same moving cars; a
+    wrong one (the camera 1 m further) makes the whole static world move."""
+    import drisf_ros.cues.proposals as proposals
+
+    calls: list[int] = []
+    real = proposals.ransac
+    monkeypatch.setattr(proposals, 'ransac', lambda problem, *a, **k: calls.append(problem.n_instances) or real(problem, *a, **k))
+    static = np.asarray(pair.instance_motions[0])
+    context = context_from_pair(pair)
+    context.static_motion = static
+    result = MotionProposals().instances(context)
+    measured_calls, calls[:] = list(calls), []
+    own = MotionProposals().instances(context_from_pair(pair))
+    # Without it: the ego RANSAC (one instance), then the candidates'; with it: the candidates' only.
+    assert len(calls) == 2 and calls[0] == 1, calls
+    assert measured_calls == calls[1:], (measured_calls, calls)
+    for car in moving_cars(pair):
+        iou, _ = best_iou(result.ids, pair.instances == car)
+        assert iou > 0.5, (car, iou)
+    np.testing.assert_array_equal(result.ids > 0, own.ids > 0)
+
+    wrong = static.copy()
+    wrong[2, 3] -= 1.0
+    context.static_motion = wrong
+    moved = MotionProposals().instances(context)
+    assert (moved.ids > 0).mean() > 3 * (own.ids > 0).mean()
