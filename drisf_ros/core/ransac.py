@@ -272,9 +272,9 @@ def ransac(problem: InstanceProblem, usable: torch.Tensor, config: RansacConfig)
 
 
 def _scored(problem: InstanceProblem, usable: torch.Tensor, index: int, motion: torch.Tensor,
-            config: RansacConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+            config: RansacConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """One motion (X1 = T X0) scored on instance ``index``'s ``usable`` points as ``ransac``
-    scores a hypothesis: (chunk mask, inliers on those chunks, mean MSAC cost, normalised errors)."""
+    scores a hypothesis: (chunk mask, inliers on those chunks, mean MSAC cost)."""
     chunks = problem.chunk_instance == index
     m = motion.detach().to(torch.float64)
     src, dst = problem.points0[chunks].detach().to(torch.float64), problem.points1[chunks].detach().to(torch.float64)
@@ -283,7 +283,7 @@ def _scored(problem: InstanceProblem, usable: torch.Tensor, index: int, motion: 
     err = a * (res * res).sum(-1) + b * (res * ray).sum(-1) ** 2
     mine = usable[chunks]
     cost = (err.clamp(max=1.0) * mine).sum() / mine.sum().clamp_min(1)
-    return chunks, (err < 1.0) & mine, cost, err
+    return chunks, (err < 1.0) & mine, cost
 
 
 def _with_start(result: RansacResult, index: int, motion: torch.Tensor, chunks: torch.Tensor, inside: torch.Tensor,
@@ -319,7 +319,7 @@ def with_given_motions(problem: InstanceProblem, usable: torch.Tensor, result: R
             continue
         index = int(hits[0, 0])
         m = motion.detach().to(torch.float64)
-        chunks, inside, cost, _ = _scored(problem, usable, index, m, config)
+        chunks, inside, cost = _scored(problem, usable, index, m, config)
         _with_start(out, index, m, chunks, inside, cost, config)
     return out
 
@@ -356,7 +356,7 @@ def with_unturned_objects(problem: InstanceProblem, usable: torch.Tensor, result
         motion[:3, 3] = shift[mine].median(dim=0).values
         a, b, _ = _error_weights(problem.camera, dst, config)
         for step in range(refits + 1):
-            chunks, inside, cost, _ = _scored(problem, usable, index, motion, config)
+            chunks, inside, cost = _scored(problem, usable, index, motion, config)
             if step == refits or int(inside.sum()) < 3:
                 break
             weight = (a + b) * inside  # the inverse square depth tolerance, as ransac's refits weigh
