@@ -34,7 +34,9 @@ import argparse
 import json
 import os
 import shutil
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -49,6 +51,31 @@ from drisf_ros.progress import progress_bar
 __all__ = ['main', 'run']
 
 DEFAULT_CHUNK_PAIRS = 300
+# How often (s) the wait for the tasks looks for a Ctrl-C.
+POLL_S = 0.2
+
+
+class _CtrlC:
+    """While the tasks run, SIGINT only sets ``requested``; the wait loop checks it between Ray
+    calls. (A KeyboardInterrupt raised inside ``ray.get`` can come out as a failed task, which
+    would mark its bag failed and the run as finished with errors instead of interrupted.) The
+    handler it replaced is restored on exit; off the main thread it installs nothing."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._previous: Any = None
+
+    def __enter__(self) -> '_CtrlC':
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        self.requested = True
+
+    def __exit__(self, *exc: object) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -153,16 +180,23 @@ class _Run:
             ref = tasks['plan'].remote(str(job.input), self.settings['replay']['topic_map'])
             self.pending[ref] = ('plan', job.rel, -1)
 
-    def wait(self, ray: Any, tasks: dict[str, Any]) -> None:
+    def wait(self, ray: Any, tasks: dict[str, Any], ctrl_c: _CtrlC) -> None:
+        """Collect the tasks' results as they come; KeyboardInterrupt once ``ctrl_c`` is requested."""
         by_rel = {j.rel: j for j in self.jobs}
         bar = progress_bar(0, 'fleet', enabled=False if self.args.quiet else self.args.progress)
         try:
             while self.pending:
-                ready, _ = ray.wait(list(self.pending), num_returns=1)
+                if ctrl_c.requested:
+                    raise KeyboardInterrupt
+                ready, _ = ray.wait(list(self.pending), num_returns=1, timeout=POLL_S)
+                if not ready:
+                    continue
                 kind, rel, index = self.pending.pop(ready[0])
                 try:
                     result = ray.get(ready[0])
                 except Exception as err:  # noqa: BLE001 - a task error (or retries spent) fails its bag, not the run
+                    if ctrl_c.requested:  # the interrupt's doing, not the bag's
+                        raise KeyboardInterrupt from err
                     self.fail(by_rel[rel], f'{kind} task failed: {type(err).__name__}: {_first_line(err)}',
                               kind=f'{kind} task failed ({type(err).__name__})')
                     continue
@@ -354,9 +388,10 @@ def run(args: argparse.Namespace) -> int:
     if todo:  # else nothing to do: no cluster needed
         ray = _start_ray(args)
         try:
-            tasks = _tasks(ray, args)
-            r.submit(todo, tasks)
-            r.wait(ray, tasks)
+            with _CtrlC() as ctrl_c:
+                tasks = _tasks(ray, args)
+                r.submit(todo, tasks)
+                r.wait(ray, tasks, ctrl_c)
         except KeyboardInterrupt:
             interrupted = True  # the finished chunks and bags are kept: a rerun resumes from them
         finally:

@@ -381,3 +381,53 @@ def test_the_local_cluster_listens_on_the_loopback_address_only():
         assert all(a in loopback for a in addresses), addresses
     finally:
         ray.shutdown()
+
+
+def test_a_task_error_that_ctrl_c_caused_is_an_interrupt_not_a_failed_bag(tmp_path):
+    """SIGINT lands while ray.get collects a result: Ray may then report the task as failed. The
+    wait loop sees the pending Ctrl-C and stops as interrupted, writing no error.json."""
+    from drisf_ros.bag import fleet
+    from drisf_ros.bag.fleet_plan import BagJob
+
+    args = fleet._parser().parse_args([str(tmp_path / 'bag'), '--out', str(tmp_path / 'out'), '-q'])
+    job = BagJob(tmp_path / 'bag', 'bag', tmp_path / 'out')
+    run = fleet._Run(args, fleet._settings(args), [job])
+    run.pending = {'ref': ('chunk', 'bag', 0)}
+    ctrl_c = fleet._CtrlC()
+
+    class InterruptedRay:
+        @staticmethod
+        def wait(refs, num_returns, timeout):
+            return list(refs)[:num_returns], []
+
+        @staticmethod
+        def get(ref):
+            ctrl_c.requested = True  # what the handler does when the signal arrives now
+            raise RuntimeError('task cancelled')
+
+    with pytest.raises(KeyboardInterrupt):
+        run.wait(InterruptedRay(), {}, ctrl_c)
+    assert not run.failed and not (tmp_path / 'out' / 'bag' / 'error.json').exists()
+
+    # Without a Ctrl-C the same error fails the bag (and the loop goes on to the end).
+    run.pending = {'ref': ('chunk', 'bag', 0)}
+    calm = fleet._CtrlC()
+
+    class FailingRay(InterruptedRay):
+        @staticmethod
+        def get(ref):
+            raise RuntimeError('worker died')
+
+    run.wait(FailingRay(), {}, calm)
+    assert run.failed == {'bag'} and 'worker died' in (tmp_path / 'out' / 'bag' / 'error.json').read_text()
+
+
+def test_ctrl_c_only_sets_the_flag_and_the_handler_is_restored():
+    from drisf_ros.bag import fleet
+
+    before = signal.getsignal(signal.SIGINT)
+    with fleet._CtrlC() as ctrl_c:
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.05)  # the handler runs at the next bytecode boundary
+        assert ctrl_c.requested
+    assert signal.getsignal(signal.SIGINT) is before
