@@ -232,6 +232,7 @@ def refine_instances(
     claimable = (ids_np == 0) | ~np.isin(ids_np, list(motions))
     best = np.full((h, w), np.inf, np.float32)
     label = ids_np.copy()
+    pixel_costs: dict[int, tuple[tuple[slice, slice], torch.Tensor, torch.Tensor]] = {}
     for k in objects:
         own = ids_np == k
         # The dilations on the box they can reach (the same pixels; the whole image cost ~13 ms).
@@ -250,10 +251,12 @@ def refine_instances(
         # the far wall beside a car never does, however its flow smears across the edge.
         same_depth = _at_object_depth(d_np, own, has_depth, zone, box, config) | own[rows, cols]
         zone[rows, cols] &= ~has_depth[rows, cols] | same_depth
-        # Each motion is tried at depths of its own: holes filled from its own pixels.
-        c_bg = motion_costs(_with_filled_holes(cues, d_np, has_depth, label == 0, box), motions[0], rows, cols, config, window)
-        c_k = motion_costs(_with_filled_holes(cues, d_np, has_depth, own, box), motions[k], rows, cols, config, window)
-        c_bg, c_k = c_bg.cpu().numpy(), c_k.cpu().numpy()
+        # Each motion is tried at depths of its own: holes filled from its own pixels. The
+        # per-pixel costs are kept for the edge band's second, finer decision.
+        pixel_bg = motion_costs(_with_filled_holes(cues, d_np, has_depth, label == 0, box), motions[0], rows, cols, config, 1)
+        pixel_k = motion_costs(_with_filled_holes(cues, d_np, has_depth, own, box), motions[k], rows, cols, config, 1)
+        pixel_costs[k] = (box, pixel_bg, pixel_k)
+        c_bg, c_k = _box_mean(pixel_bg, window).cpu().numpy(), _box_mean(pixel_k, window).cpu().numpy()
         sub_zone = zone[rows, cols]
         sub_best = best[rows, cols]
         sub_label = label[rows, cols]
@@ -270,7 +273,7 @@ def refine_instances(
     uses_ground = config.edge_px > 0 or config.notch_fraction > 0
     ground = _road(cues.camera, d_np, has_depth, config) if uses_ground else np.zeros((h, w), bool)
     if config.edge_px > 0:
-        _decide_edges(cues, d_np, has_depth, ground, label, motions, objects, config)
+        _decide_edges(d_np, has_depth, ground, label, pixel_costs, config)
     # Each object keeps the connected parts that touch its first mask, if large enough, and
     # takes the background pixels it encloses: a vehicle's silhouette has no holes (its windows
     # are part of it), but stereo on a textureless panel can match the wall behind it.
@@ -365,30 +368,29 @@ def _road(camera: StereoCamera, disparity: np.ndarray, has_depth: np.ndarray, co
     return has_depth & (np.abs(z * ray - offset) < config.ground_tolerance_m)
 
 
-def _decide_edges(cues: DenseCues, disparity: np.ndarray, has_depth: np.ndarray, ground: np.ndarray,
-                  label: np.ndarray, motions: dict[int, torch.Tensor], objects: list[int], config: AssignConfig) -> None:
+def _decide_edges(disparity: np.ndarray, has_depth: np.ndarray, ground: np.ndarray, label: np.ndarray,
+                  pixel_costs: dict[int, tuple[tuple[slice, slice], torch.Tensor, torch.Tensor]],
+                  config: AssignConfig) -> None:
     """Decide each object's edge band again with the small edge window (in place on ``label``):
     the band's pixels take whichever of the object's and the background's motion explains them
-    better. Background pixels may join only at the object's depth (or without depth) and off the
-    road; another object's pixels are never taken."""
-    h, w = label.shape
-    band_px, window = config.edge_scaled(w)
-    for k in objects:
-        mine = label == k
-        box = bounding_box(mine, band_px + window)
-        if box is None:  # lost all its pixels to the other objects
-            continue
+    better, by the per-pixel costs of the first pass (``pixel_costs``: id -> (box, background's,
+    object's); the box holds the band, as an object only claims pixels within it). Background
+    pixels may join only at the object's depth (or without depth) and off the road; another
+    object's pixels are never taken."""
+    band_px, window = config.edge_scaled(label.shape[1])
+    for k, (box, pixel_bg, pixel_k) in pixel_costs.items():
         rows, cols = box
+        mine = label == k
         sub_mine = mine[rows, cols]
+        if not sub_mine.any():  # lost all its pixels to the other objects
+            continue
         inside = cv2.distanceTransform(sub_mine.astype(np.uint8), cv2.DIST_L2, 3) <= band_px
         outside = cv2.distanceTransform((~sub_mine).astype(np.uint8), cv2.DIST_L2, 3) <= band_px
-        band = np.zeros((h, w), bool)
+        band = np.zeros_like(mine)
         band[rows, cols] = (sub_mine & inside) | ((label[rows, cols] == 0) & outside & ~ground[rows, cols])
         at_depth = _at_object_depth(disparity, mine, has_depth, band, box, config) | sub_mine
         band[rows, cols] &= ~has_depth[rows, cols] | at_depth
-        c_bg = motion_costs(_with_filled_holes(cues, disparity, has_depth, label == 0, box), motions[0], rows, cols, config, window)
-        c_k = motion_costs(_with_filled_holes(cues, disparity, has_depth, mine, box), motions[k], rows, cols, config, window)
-        c_bg, c_k = c_bg.cpu().numpy(), c_k.cpu().numpy()
+        c_bg, c_k = _box_mean(pixel_bg, window).cpu().numpy(), _box_mean(pixel_k, window).cpu().numpy()
         sub_band, sub_label = band[rows, cols], label[rows, cols]
         sub_label[sub_band & (c_k < c_bg)] = k
         sub_label[sub_band & (c_bg < c_k)] = 0
