@@ -20,6 +20,8 @@ What a run records (``--json`` / ``--out DIR/live.json``; the node logs go to ``
   the input to the newest set being paired (``newest_paired_s``; None if it never was);
 - per-pair ego error against the sequence's poses (translation m, rotation deg: p50 / p95 /
   max) and stamp-to-publish latency of the odometry (p50 / p95, this machine's clock);
+- the three worst odometry messages (``worst_odometry``): the frames and stamps each spans, its
+  error, how far it says the car moved and how far it did;
 - the node's exit code after SIGINT.
 A run ``passes`` when it had no pair reset, odometry for every processed set after the first,
 and the newest set paired within ``--settle`` s.
@@ -151,7 +153,7 @@ def _outcome(statuses: list[dict[str, str]], received: list[tuple[float, Any]], 
             ego_failures[s.get('ego_reason', '?')] = ego_failures.get(s.get('ego_reason', '?'), 0) + 1
     # Each odometry message's own pair (its status: stamp0, dt) against the frames it spans.
     by_stamp1 = {int(round(float(s['stamp1']) * 1e6)): s for s in processed}  # by microsecond
-    motions, frame_pairs = [], []
+    motions, frame_pairs, spans = [], [], []
     for _, o in received:
         s = by_stamp1.get(int(round(o.stamp_ns / 1e3)))
         if s is None:
@@ -160,7 +162,10 @@ def _outcome(statuses: list[dict[str, str]], received: list[tuple[float, Any]], 
         if k0 is not None and k1 is not None:
             motions.append(motion_from_twist(o.twist, float(s['dt'])))
             frame_pairs.append((k0, k1))
+            spans.append((float(s['stamp0']), ns_to_sec(o.stamp_ns)))
     errors = pair_errors(motions, frame_pairs, gt_poses, OPTICAL_TO_BODY)
+    # The worst odometry messages, to look at: their frames, stamps, and how far each says it moved.
+    worst = sorted(range(len(errors)), key=lambda i: -errors[i][0])[:3]
     latencies = [(t - publish_wall[o.stamp_ns]) * 1e3 for t, o in received if o.stamp_ns in publish_wall]
     return {
         'sets_received': int(final.get('sets_received', -1)),
@@ -175,6 +180,11 @@ def _outcome(statuses: list[dict[str, str]], received: list[tuple[float, Any]], 
         'error_translation_m': _quantiles([e[0] for e in errors]),
         'error_rotation_deg': _quantiles([e[1] for e in errors]),
         'latency_ms': _quantiles(latencies),
+        'worst_odometry': [{'frames': list(frame_pairs[i]), 'stamps': list(spans[i]),
+                            'error_m': errors[i][0], 'error_deg': errors[i][1],
+                            'moved_m': float(np.linalg.norm(motions[i][:3, 3])),
+                            'truth_m': float(np.linalg.norm((np.linalg.inv(gt_poses[frame_pairs[i][0]])
+                                                             @ gt_poses[frame_pairs[i][1]])[:3, 3]))} for i in worst],
     }
 
 

@@ -88,3 +88,6 @@ def test_outcome_counts_pairs_failures_and_errors_from_the_statuses():
     assert not out['odometry_for_every_processed_set']
     assert out['error_translation_m']['max'] == pytest.approx(0.0, abs=1e-9)
     assert out['skipped_sets']['max'] == 1.0 and out['latency_ms']['p50'] == pytest.approx(250.0)
+    [worst] = out['worst_odometry']  # the one message, with what it spans and how far it moved
+    assert worst['frames'] == [1, 3] and worst['stamps'] == pytest.approx([stamp(1), stamp(3)])
+    assert worst['moved_m'] == pytest.approx(2.4) and worst['truth_m'] == pytest.approx(2.4)
