@@ -350,8 +350,11 @@ class SceneFlowPipeline:
         sparse = cues.sparse_ego
         measured = (MeasuredBackground(tens(sparse.motion, self.dtype), tens(sparse.covariance, self.dtype), sparse.matches,
                                        sparse.inliers) if sparse is not None and sparse.ok else None)
+        # Where the sparse matches found no motion the two views share little: the dense motion
+        # must pass the stricter photometric check (EgoCheck.for_unmatched).
+        check = self.config.ego_check if sparse is None or sparse.ok else self.config.ego_check.for_unmatched()
         return solve_scene(camera, tens(cues.instances, torch.long), dense_cues, self.config.solver,
-                           self.config.assign, matches=matches, ego_check=self.config.ego_check, measured_background=measured)
+                           self.config.assign, matches=matches, ego_check=check, measured_background=measured)
 
     def _resized_cues(self, frame0: StereoFrame, frame1: StereoFrame, ego_prior: np.ndarray | None = None) -> Cues:
         with torch.inference_mode():

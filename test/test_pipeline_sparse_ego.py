@@ -110,6 +110,28 @@ def test_a_failed_sparse_solve_leaves_the_pair_to_the_dense_one(sequence):
     assert result.ego.ok and result.ego.status.reason == 'ok'
 
 
+def test_a_pair_whose_sparse_motion_failed_gets_the_stricter_ego_check(sequence, monkeypatch):
+    """Where the sparse matches found no motion the views share little: the dense motion must
+    explain the images clearly better (EgoCheck.for_unmatched); a measured pair and consecutive
+    sets keep the usual ratio. A motion at 0.7 of the still residual passes one, not the other."""
+    import drisf_ros.pipeline as pipeline_module
+
+    _, frames = sequence
+    ratios = []
+    real = pipeline_module.solve_scene
+    monkeypatch.setattr(pipeline_module, 'solve_scene',
+                        lambda *a, ego_check, **k: ratios.append(ego_check.still_ratio) or real(*a, ego_check=ego_check, **k))
+    failed = _pipe(sparse_ego=SparseEgoConfig(min_inliers=10_000)).step(frames[0], frames[4])
+    assert not failed.cues.sparse_ego.ok and ratios == [0.6]
+    measured = _pipe().step(frames[0], frames[4])
+    assert measured.cues.sparse_ego.ok and ratios[1:] == [0.75]
+    _pipe().step(frames[0], frames[1])
+    assert ratios[2:] == [0.75]
+    borderline = EgoAgreement(residual=0.07, still_residual=0.1, pixels=10_000)
+    check = scene.EgoCheck()
+    assert borderline.consistent(check) and not borderline.consistent(check.for_unmatched())
+
+
 def test_a_matcher_that_fails_costs_the_pair_only_its_sparse_motion(sequence, monkeypatch):
     _, frames = sequence
     pipe = _pipe()

@@ -43,13 +43,24 @@ class EgoCheck:
     times the same median with no motion (L1(p)), unless it is under ``residual_floor`` (noise
     and illumination change: a car standing still passes). On the shared odometry sequence
     (docs/node.md) solved spans of up to 18 frames had ratios <= 0.57 and the failed ones,
-    whose motions were metres off, >= 0.78; consecutive frames ~0.2."""
+    whose motions were metres off, >= 0.78; consecutive frames ~0.2.
+
+    ``unmatched_still_ratio``: the ratio for a pair that skipped sets whose sparse matches gave
+    no motion (core.sparse_ego: too few matches or inliers, PnP failed), i.e. whose two views
+    share little: there a dense motion must explain the images clearly better than no motion.
+    Under a 30 Hz live input a pair 34 frames (40 m) apart on that sequence was accepted with
+    a ratio just under 0.75 and a motion of 1 m (``for_unmatched``)."""
 
     enabled: bool = True
     still_ratio: float = 0.75
     residual_floor: float = 0.05
     min_pixels: int = 500
     max_pixels: int | None = 20_000  # measured on a regular grid of about this many (None: all)
+    unmatched_still_ratio: float = 0.6
+
+    def for_unmatched(self) -> EgoCheck:
+        """This check for a pair whose sparse ego motion failed (the stricter ratio)."""
+        return replace(self, still_ratio=min(self.still_ratio, self.unmatched_still_ratio))
 
 
 @dataclass(frozen=True)
