@@ -347,12 +347,13 @@ class SceneFlowPipeline:
             grey1=tens(cues.grey1, self.dtype),
         )
         matches = tens(cues.matches, self.dtype) if cues.matches is not None else None
-        sparse = cues.sparse_ego
+        sparse = cues.measured_ego
         measured = (MeasuredBackground(tens(sparse.motion, self.dtype), tens(sparse.covariance, self.dtype), sparse.matches,
-                                       sparse.inliers) if sparse is not None and sparse.ok else None)
+                                       sparse.inliers) if sparse is not None else None)
         # Where the sparse matches found no motion the two views share little: the dense motion
         # must pass the stricter photometric check (EgoCheck.for_unmatched).
-        check = self.config.ego_check if sparse is None or sparse.ok else self.config.ego_check.for_unmatched()
+        unmatched = cues.sparse_ego is not None and sparse is None
+        check = self.config.ego_check.for_unmatched() if unmatched else self.config.ego_check
         return solve_scene(camera, tens(cues.instances, torch.long), dense_cues, self.config.solver,
                            self.config.assign, matches=matches, ego_check=check, measured_background=measured)
 
@@ -447,8 +448,7 @@ class SceneFlowPipeline:
         scene = self.solve_scene(f0.camera, cues)
         ego, objects = motion_outputs(scene.solution, frame1.stamp - frame0.stamp)
         unseeded_ms = 0.0
-        measured = cues.sparse_ego is not None and cues.sparse_ego.ok
-        if cues.flow_seeded and not ego.ok and not measured:
+        if cues.flow_seeded and not ego.ok and cues.measured_ego is None:
             # A seed from a poor earlier motion can lead the search astray: the pair gets the
             # plain search's cues and solve too (only when the seeded one failed).
             again = time.perf_counter()

@@ -271,19 +271,33 @@ def ransac(problem: InstanceProblem, usable: torch.Tensor, config: RansacConfig)
     )
 
 
-def _scored(problem: InstanceProblem, usable: torch.Tensor, index: int, motion: torch.Tensor,
-            config: RansacConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """One motion (X1 = T X0) scored on instance ``index``'s ``usable`` points as ``ransac``
-    scores a hypothesis: (chunk mask, inliers on those chunks, mean MSAC cost)."""
-    chunks = problem.chunk_instance == index
-    m = motion.detach().to(torch.float64)
-    src, dst = problem.points0[chunks].detach().to(torch.float64), problem.points1[chunks].detach().to(torch.float64)
-    a, b, ray = _error_weights(problem.camera, dst, config)
-    res = src @ m[:3, :3].T + m[:3, 3] - dst
-    err = a * (res * res).sum(-1) + b * (res * ray).sum(-1) ** 2
-    mine = usable[chunks]
-    cost = (err.clamp(max=1.0) * mine).sum() / mine.sum().clamp_min(1)
-    return chunks, (err < 1.0) & mine, cost
+@dataclass
+class _InstancePoints:
+    """Instance ``index``'s correspondences in float64 with their error weights (as ``ransac``
+    has them): ``chunks`` its chunk mask, ``mine`` which of its points are usable."""
+
+    chunks: torch.Tensor
+    src: torch.Tensor
+    dst: torch.Tensor
+    a: torch.Tensor
+    b: torch.Tensor
+    ray: torch.Tensor
+    mine: torch.Tensor
+
+    @staticmethod
+    def of(problem: InstanceProblem, usable: torch.Tensor, index: int, config: RansacConfig) -> _InstancePoints:
+        chunks = problem.chunk_instance == index
+        src, dst = problem.points0[chunks].detach().to(torch.float64), problem.points1[chunks].detach().to(torch.float64)
+        a, b, ray = _error_weights(problem.camera, dst, config)
+        return _InstancePoints(chunks, src, dst, a, b, ray, usable[chunks])
+
+    def scored(self, motion: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """One motion (X1 = T X0, float64) scored as ``ransac`` scores a hypothesis: (inliers on
+        these chunks, mean MSAC cost over the usable points)."""
+        res = self.src @ motion[:3, :3].T + motion[:3, 3] - self.dst
+        err = self.a * (res * res).sum(-1) + self.b * (res * self.ray).sum(-1) ** 2
+        cost = (err.clamp(max=1.0) * self.mine).sum() / self.mine.sum().clamp_min(1)
+        return (err < 1.0) & self.mine, cost
 
 
 def _with_start(result: RansacResult, index: int, motion: torch.Tensor, chunks: torch.Tensor, inside: torch.Tensor,
@@ -319,8 +333,9 @@ def with_given_motions(problem: InstanceProblem, usable: torch.Tensor, result: R
             continue
         index = int(hits[0, 0])
         m = motion.detach().to(torch.float64)
-        chunks, inside, cost = _scored(problem, usable, index, m, config)
-        _with_start(out, index, m, chunks, inside, cost, config)
+        points = _InstancePoints.of(problem, usable, index, config)
+        inside, cost = points.scored(m)
+        _with_start(out, index, m, points.chunks, inside, cost, config)
     return out
 
 
@@ -345,22 +360,19 @@ def with_unturned_objects(problem: InstanceProblem, usable: torch.Tensor, result
     for index in range(problem.n_instances):
         if int(problem.instance_ids[index]) == 0:
             continue
-        chunks = problem.chunk_instance == index
-        mine = usable[chunks]
-        if int(mine.sum()) < max(3, config.min_inliers):
+        points = _InstancePoints.of(problem, usable, index, config)
+        if int(points.mine.sum()) < max(3, config.min_inliers):
             continue
-        src, dst = problem.points0[chunks].detach().to(torch.float64), problem.points1[chunks].detach().to(torch.float64)
-        shift = dst - src @ rot.T
+        shift = points.dst - points.src @ rot.T
         motion = torch.eye(4, dtype=torch.float64, device=rot.device)
         motion[:3, :3] = rot
-        motion[:3, 3] = shift[mine].median(dim=0).values
-        a, b, _ = _error_weights(problem.camera, dst, config)
+        motion[:3, 3] = shift[points.mine].median(dim=0).values
         for step in range(refits + 1):
-            chunks, inside, cost = _scored(problem, usable, index, motion, config)
+            inside, cost = points.scored(motion)
             if step == refits or int(inside.sum()) < 3:
                 break
-            weight = (a + b) * inside  # the inverse square depth tolerance, as ransac's refits weigh
+            weight = (points.a + points.b) * inside  # the inverse square depth tolerance, as ransac's refits weigh
             motion[:3, 3] = (weight[..., None] * shift).sum((0, 1)) / weight.sum()
         if bool(cost < out.cost[index]):
-            _with_start(out, index, motion, chunks, inside, cost, config)
+            _with_start(out, index, motion, points.chunks, inside, cost, config)
     return out

@@ -99,3 +99,8 @@ class Cues:
     flow_seeded: bool = False
     # A pair that skipped sets: its ego motion from sparse matches (core.sparse_ego), or None.
     sparse_ego: SparseEgo | None = None
+
+    @property
+    def measured_ego(self) -> SparseEgo | None:
+        """The sparse ego motion where it was measured and succeeded, else None."""
+        return self.sparse_ego if self.sparse_ego is not None and self.sparse_ego.ok else None
