@@ -134,32 +134,56 @@ def _box_mean(cost: torch.Tensor, window: int) -> torch.Tensor:
     return F.avg_pool2d(cost[None, None], window, stride=1, padding=window // 2, count_include_pad=False)[0, 0]
 
 
-def motion_costs(cues: DenseCues, motion: torch.Tensor, rows: slice, cols: slice, config: AssignConfig, window: int) -> torch.Tensor:
-    """Cost in [0, 1] of explaining each pixel of the box ``rows`` x ``cols`` by ``motion``.
+@dataclass
+class _Pixels:
+    """The t0 side of some pixels, gathered once for every motion they are costed under: pixel
+    coordinates (u, v), their points, where those are usable, measured flow and brightness."""
 
-    Terms without data (no depth, no flow, target outside the image) cost 0.5, the same for every
-    motion, so they do not decide. The window average makes the choice regionally consistent.
-    """
+    u: torch.Tensor
+    v: torch.Tensor
+    x0: torch.Tensor
+    ok0: torch.Tensor
+    flow: torch.Tensor
+    flow_valid: torch.Tensor
+    grey0: torch.Tensor
+
+    @staticmethod
+    def of_box(cues: DenseCues, rows: slice, cols: slice) -> _Pixels:
+        h, w = cues.disparity0.shape
+        dtype, device = cues.disparity0.dtype, cues.disparity0.device
+        r0, r1, _ = rows.indices(h)
+        c0, c1, _ = cols.indices(w)
+        # The box's own pixel coordinates (a whole-image grid per call cost more than the costs).
+        v, u = torch.meshgrid(torch.arange(r0, r1, dtype=dtype, device=device),
+                              torch.arange(c0, c1, dtype=dtype, device=device), indexing='ij')
+        return _Pixels._gathered(cues, u, v, lambda t: t[rows, cols])
+
+    @staticmethod
+    def at(cues: DenseCues, rows: torch.Tensor, cols: torch.Tensor) -> _Pixels:
+        """The pixels (rows[i], cols[i]), long index tensors."""
+        dtype = cues.disparity0.dtype
+        return _Pixels._gathered(cues, cols.to(dtype), rows.to(dtype), lambda t: t[rows, cols])
+
+    @staticmethod
+    def _gathered(cues: DenseCues, u: torch.Tensor, v: torch.Tensor, take) -> _Pixels:
+        x0, ok0 = backproject(cues.camera, u, v, take(cues.disparity0))
+        return _Pixels(u, v, x0, ok0 & take(cues.valid0), take(cues.flow), take(cues.flow_valid), take(cues.grey0))
+
+
+def _costs(cues: DenseCues, px: _Pixels, motion: torch.Tensor, config: AssignConfig) -> torch.Tensor:
+    """Per pixel of ``px``, the cost in [0, 1] of explaining it by ``motion`` (motion_costs)."""
     cam = cues.camera
     h, w = cues.disparity0.shape
-    dtype, device = cues.disparity0.dtype, cues.disparity0.device
-    r0, r1, _ = rows.indices(h)
-    c0, c1, _ = cols.indices(w)
-    # The box's own pixel coordinates (a whole-image grid per call cost more than the costs).
-    v, u = torch.meshgrid(torch.arange(r0, r1, dtype=dtype, device=device),
-                          torch.arange(c0, c1, dtype=dtype, device=device), indexing='ij')
-    d0 = cues.disparity0[rows, cols]
-    x0, ok0 = backproject(cam, u, v, d0)
-    ok0 = ok0 & cues.valid0[rows, cols]
-    pred, pred_disp, front = rigid_flow(cam, motion, x0, u, v)
+    u, v = px.u, px.v
+    pred, pred_disp, front = rigid_flow(cam, motion, px.x0, u, v)
     target = torch.stack([u, v], dim=-1) + pred
     inside = front & (target[..., 0] >= 0) & (target[..., 0] <= w - 1) & (target[..., 1] >= 0) & (target[..., 1] <= h - 1)
-    usable = ok0 & inside
-    half = torch.full_like(d0, 0.5)
+    usable = px.ok0 & inside
+    half = torch.full_like(u, 0.5)
     wf, wd, wb = config.weights
 
-    meas = cues.flow[rows, cols]
-    flow_ok = usable & cues.flow_valid[rows, cols] & torch.isfinite(meas).all(-1)
+    meas = px.flow
+    flow_ok = usable & px.flow_valid & torch.isfinite(meas).all(-1)
     flow_err = (pred - meas.nan_to_num(0.0)).norm(dim=-1)
     c_flow = torch.where(flow_ok, (flow_err / config.flow_px).clamp(max=1.0), half)
 
@@ -175,10 +199,25 @@ def motion_costs(cues: DenseCues, motion: torch.Tensor, rows: slice, cols: slice
     c_disp = torch.where(disp_ok & seen, ((pred_disp - d1.nan_to_num(0.0)).abs() / config.disparity_px).clamp(max=1.0), half)
 
     g1 = sample_image(cues.grey1[None, None], target.nan_to_num(0.0))[..., 0]
-    c_bright = torch.where(seen, ((g1 - cues.grey0[rows, cols]).abs() / config.brightness).clamp(max=1.0), half)
+    c_bright = torch.where(seen, ((g1 - px.grey0).abs() / config.brightness).clamp(max=1.0), half)
+    return (wf * c_flow + wd * c_disp + wb * c_bright) / (wf + wd + wb)
 
-    cost = (wf * c_flow + wd * c_disp + wb * c_bright) / (wf + wd + wb)
-    return _box_mean(cost, window)
+
+def motion_costs(cues: DenseCues, motion: torch.Tensor, rows: slice, cols: slice, config: AssignConfig, window: int) -> torch.Tensor:
+    """Cost in [0, 1] of explaining each pixel of the box ``rows`` x ``cols`` by ``motion``.
+
+    Terms without data (no depth, no flow, target outside the image) cost 0.5, the same for every
+    motion, so they do not decide. The window average makes the choice regionally consistent.
+    """
+    return _box_mean(_costs(cues, _Pixels.of_box(cues, rows, cols), motion, config), window)
+
+
+def mean_costs_at(cues: DenseCues, motions: list[torch.Tensor], rows: torch.Tensor, cols: torch.Tensor,
+                  config: AssignConfig) -> list[torch.Tensor]:
+    """Per motion, the mean per-pixel cost (motion_costs without the window) over the pixels
+    (rows[i], cols[i]); their cues are gathered once for all motions."""
+    px = _Pixels.at(cues, rows, cols)
+    return [_costs(cues, px, motion, config).mean() for motion in motions]
 
 
 def bounding_box(mask: np.ndarray, pad: int) -> tuple[slice, slice] | None:

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field, replace
 
 import torch
 
-from drisf_ros.core.assign import (AssignConfig, DenseCues, bounding_box, fill_object_disparity, motion_costs, refine_instances,
+from drisf_ros.core.assign import (AssignConfig, DenseCues, bounding_box, fill_object_disparity, mean_costs_at, refine_instances,
                                    rigid_agreement, rigid_flow)
 from drisf_ros.core.compose import DenseSceneFlow, dense_scene_flow, keep_raw_cues
 from drisf_ros.core.gauss_newton import STATIC
@@ -269,17 +269,21 @@ def _not_rigid(solution: FrameSolution, dense: DenseSceneFlow, instance_map: tor
     return solution, raw, explained, raw_objects
 
 
-def _unsupported(cues: DenseCues, own: torch.Tensor, background: torch.Tensor, box: tuple[slice, slice],
-                 sub: torch.Tensor, assign: AssignConfig) -> bool:
+def _unsupported(cues: DenseCues, own: torch.Tensor, background: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor,
+                 assign: AssignConfig) -> bool:
     """True when the evidence that does not come from the flow (brightness and t1 disparity where
-    each motion sends the object's pixels, ``sub`` within ``box``) favours the background's
-    motion: the object's own motion then only follows a flow that is wrong there (smeared across
-    an occlusion boundary)."""
-    rows, cols = box
+    each motion sends the object's pixels (rows[i], cols[i])) favours the background's motion:
+    the object's own motion then only follows a flow that is wrong there (smeared across an
+    occlusion boundary)."""
     no_flow = replace(assign, weights=(0.0, assign.weights[1], assign.weights[2]))
-    c_own = motion_costs(cues, own, rows, cols, no_flow, 1)[sub].mean()
-    c_bg = motion_costs(cues, background, rows, cols, no_flow, 1)[sub].mean()
+    c_own, c_bg = mean_costs_at(cues, [own, background], rows, cols, no_flow)
     return bool(c_bg <= c_own)
+
+
+def _pixels_of(mask: torch.Tensor, box: tuple[slice, slice]) -> tuple[torch.Tensor, torch.Tensor]:
+    """(rows, cols) in the whole image of the True pixels of ``mask`` (on ``box``), row-major."""
+    rows, cols = torch.nonzero(mask, as_tuple=True)
+    return rows + box[0].start, cols + box[1].start
 
 
 def _merge_static(camera: StereoCamera, solution: FrameSolution, instance_map: torch.Tensor, cues: DenseCues,
@@ -307,8 +311,7 @@ def _merge_static(camera: StereoCamera, solution: FrameSolution, instance_map: t
         # On the object's box: the same pixels in the same (row-major) order as on the whole map.
         own = instance_map[box] == status.instance_id
         sel = own & cues.valid0[box]
-        rows, cols = torch.nonzero(sel, as_tuple=True)
-        rows, cols = rows + box[0].start, cols + box[1].start
+        rows, cols = _pixels_of(sel, box)
         pu, pv = cols.to(cues.disparity0.dtype), rows.to(cues.disparity0.dtype)
         pts, ok = backproject(camera, pu, pv, cues.disparity0[box][sel])
         if not bool(ok.any()):
@@ -317,8 +320,8 @@ def _merge_static(camera: StereoCamera, solution: FrameSolution, instance_map: t
         f_k, d_k, _ = rigid_flow(camera, solution.motions[index], pts, pu, pv)
         f_0, d_0, _ = rigid_flow(camera, solution.motions[bg], pts, pu, pv)
         apart = torch.maximum((f_k - f_0).norm(dim=-1), (d_k - d_0).abs())
-        if float(apart.median()) < assign.static_flow_px or _unsupported(cues, solution.motions[index], solution.motions[bg],
-                                                                 box, own, assign):
+        if float(apart.median()) < assign.static_flow_px or _unsupported(
+                cues, solution.motions[index], solution.motions[bg], *_pixels_of(own, box), assign):
             statuses[index] = replace(status, reason=STATIC)
             motions[index], cov[index] = solution.motions[bg], solution.covariances[bg]
             changed = True
