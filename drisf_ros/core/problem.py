@@ -168,6 +168,15 @@ def inside_image(pixels: torch.Tensor, width: int, height: int) -> torch.Tensor:
     return (u >= 0) & (u <= width - 1) & (v >= 0) & (v <= height - 1)
 
 
+def _is_one_of(ids: torch.Tensor, wanted: list[int]) -> torch.Tensor:
+    """``ids`` (integer) -> bool, True where the id is in ``wanted`` (a few instance ids: one
+    comparison each; torch.isin sorts and took several times as long)."""
+    out = torch.zeros_like(ids, dtype=torch.bool)
+    for i in wanted:
+        out |= ids == i
+    return out
+
+
 def build_problem(
     *,
     camera: StereoCamera,
@@ -232,10 +241,12 @@ def build_problem(
         src_i0 = torch.cat([src_i0, sampled[:, 1]])
         flat_ids = torch.cat([flat_ids, flat_ids[at]])
         flat_usable = torch.cat([flat_usable, m_ok])
-    index_lists = []
-    for inst in instance_ids:
-        idx = torch.nonzero((flat_ids == inst) & flat_usable, as_tuple=False)[:, 0]
-        index_lists.append(idx)
+    # The usable points of any wanted instance, once; then each instance's among them (ascending,
+    # as a scan of the whole map per instance gave them, at a fraction of its cost when the
+    # instances cover a small part of the image).
+    candidates = torch.nonzero(_is_one_of(flat_ids, instance_ids) & flat_usable, as_tuple=False)[:, 0]
+    candidate_ids = flat_ids[candidates]
+    index_lists = [candidates[candidate_ids == inst] for inst in instance_ids]
     # Pad each instance to a whole number of chunks (at least one, so empty instances keep a slot).
     n_chunks = [max(1, -(-int(idx.numel()) // chunk)) for idx in index_lists]
     total = sum(n_chunks) * chunk
