@@ -104,11 +104,16 @@ OPTIONS: tuple[Option, ...] = (
 )
 BY_NAME = {o.name: o for o in OPTIONS}
 
-# What each profile changes from the defaults (docs/results.md, "Profiles", has the measurements).
+# What each profile changes from the defaults (docs/results.md, "Profiles" and "Continuation in
+# the fast profile", has the measurements). The fast profile's 20 Gauss-Newton steps start at
+# Charbonnier epsilon 0.01 (continuation, gauss_newton.py): 20 plain IRLS steps stop while the
+# background still crawls (s1 per-pair error 1.58 cm, 0.060 deg), 20 continued ones reach 1.19 cm,
+# 0.039 deg. 'balanced' keeps plain IRLS: with continuation its odometry and PSM-Net background
+# improved too, but the demo's car 2 of pair 14 went 57 deg off (docs/results.md).
 PROFILES: dict[str, dict[str, Any]] = {
     'balanced': {'solver.background_points': 40_000},
     'fast': {'stereo': 'sgbm', 'stereo_lr_check': False, 'flow': 'dis', 'flow_preset': 'fast', 'solver.background_points': 10_000,
-             'solver.max_iterations': 20, 'solver.ransac_restarts': 2},
+             'solver.max_iterations': 20, 'solver.ransac_restarts': 2, 'solver.continuation': 0.01},
     'accurate': {'prefer_accuracy': True, 'flow': 'raft'},
 }
 

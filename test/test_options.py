@@ -59,6 +59,9 @@ def test_profiles_set_cues_and_budget_and_explicit_values_win():
     assert balanced['profile'] == 'balanced' and balanced['stereo'] == 'auto' and balanced['solver.max_iterations'] == 50
     fast = options.resolve({'profile': 'fast'})
     assert fast['flow_preset'] == 'fast' and fast['solver.max_iterations'] == 20
+    assert fast['solver.continuation'] == 0.01 and options.resolve({})['solver.continuation'] == 0.0
+    assert options.pipeline_config(fast).solver.gauss_newton.continuation == 0.01
+    assert options.pipeline_config(options.resolve({})).solver.gauss_newton.continuation is None
     assert fast['solver.background_points'] < balanced['solver.background_points']
     assert options.resolve({'profile': 'fast', 'solver.max_iterations': 33})['solver.max_iterations'] == 33
     assert options.resolve({'profile': 'accurate'})['prefer_accuracy'] is True

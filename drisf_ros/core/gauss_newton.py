@@ -30,9 +30,12 @@ frames). ``continuation`` (e.g. 0.01; off by default) is the standard cure for I
 penalties (Chartrand & Yin, ICASSP 2008): solve first with a large epsilon, then reuse the
 result as the start for epsilon / 10, and so on down to ``robust.eps``. Only the path changes:
 the last stage minimises the paper's energy, and its covariance is the reported one. It is off
-by default because on the two KITTI scene-flow frames it did not help (PSM-Net SF-all 3.01 ->
-3.21 %, one small object solved where it had failed before); on odometry pairs with a large
-motion it helps a lot (see docs/results.md).
+by default (the paper's plain IRLS): on the two KITTI scene-flow frames it once did not help
+(PSM-Net SF-all 3.01 -> 3.21 %), and with it the demo's car 2 of pair 14 (35 m ahead, ~250 px)
+goes 57 deg off. The
+fast profile (options.PROFILES) turns it on: within its 20 steps the plain crawl stops short,
+the continued solve does not (docs/results.md, "Continuation in the fast profile"); on odometry
+pairs with a large motion it helps a lot too.
 """
 
 from __future__ import annotations
