@@ -108,8 +108,8 @@ BY_NAME = {o.name: o for o in OPTIONS}
 # the fast profile", has the measurements). The fast profile's 20 Gauss-Newton steps start at
 # Charbonnier epsilon 0.01 (continuation, gauss_newton.py): 20 plain IRLS steps stop while the
 # background still crawls (s1 per-pair error 1.58 cm, 0.060 deg), 20 continued ones reach 1.19 cm,
-# 0.039 deg. 'balanced' keeps plain IRLS: with continuation its odometry and PSM-Net background
-# improved too, but the demo's car 2 of pair 14 went 57 deg off (docs/results.md).
+# 0.039 deg. 'balanced' keeps plain IRLS: with continuation its s1 odometry improved too, but
+# the demo's car 2 of pair 14 went 57 deg off (docs/results.md).
 PROFILES: dict[str, dict[str, Any]] = {
     'balanced': {'solver.background_points': 40_000},
     'fast': {'stereo': 'sgbm', 'stereo_lr_check': False, 'flow': 'dis', 'flow_preset': 'fast', 'solver.background_points': 10_000,

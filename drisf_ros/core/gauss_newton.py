@@ -32,10 +32,9 @@ result as the start for epsilon / 10, and so on down to ``robust.eps``. Only the
 the last stage minimises the paper's energy, and its covariance is the reported one. It is off
 by default (the paper's plain IRLS): on the two KITTI scene-flow frames it once did not help
 (PSM-Net SF-all 3.01 -> 3.21 %), and with it the demo's car 2 of pair 14 (35 m ahead, ~250 px)
-goes 57 deg off. The
-fast profile (options.PROFILES) turns it on: within its 20 steps the plain crawl stops short,
-the continued solve does not (docs/results.md, "Continuation in the fast profile"); on odometry
-pairs with a large motion it helps a lot too.
+goes 57 deg off. The fast profile (options.PROFILES) turns it on: within its 20 steps the plain
+crawl stops short, the continued solve does not (docs/results.md, "Continuation in the fast
+profile"); on odometry pairs with a large motion it helps a lot too.
 """
 
 from __future__ import annotations
