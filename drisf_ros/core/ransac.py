@@ -340,7 +340,7 @@ def with_given_motions(problem: InstanceProblem, usable: torch.Tensor, result: R
 
 
 def with_unturned_objects(problem: InstanceProblem, usable: torch.Tensor, result: RansacResult,
-                          config: RansacConfig, refits: int = 2) -> RansacResult:
+                          config: RansacConfig, refits: int = 2, rotation: torch.Tensor | None = None) -> RansacResult:
     """``result`` where each object (id > 0) whose "no turn of its own" hypothesis scores a lower
     MSAC cost than its winner starts from that hypothesis instead: the background winner's
     rotation (the object does not turn in the world) and the translation that aligns the
@@ -351,11 +351,17 @@ def with_unturned_objects(problem: InstanceProblem, usable: torch.Tensor, result
     samples cannot tell a turn about the vertical from a sideways shift; a winner turned by tens
     of degrees can then score as well as the truth. A vehicle turns a few degrees between frames
     at most, so the hypothesis without a turn is always worth a test, under the same cost; the
-    Gauss-Newton solve refines whichever wins (and finds any turn the object does make)."""
-    background = torch.nonzero(problem.instance_ids == 0)
-    if not background.numel() or not bool(result.ok[int(background[0, 0])]):
-        return result
-    rot = result.rotation[int(background[0, 0])].detach().to(torch.float64)
+    Gauss-Newton solve refines whichever wins (and finds any turn the object does make).
+
+    ``rotation`` (3, 3): the background's rotation where the problem has no background (a
+    re-solve of objects whose masks changed: the background was solved before); else the
+    background's winner in ``result`` gives it."""
+    if rotation is None:
+        background = torch.nonzero(problem.instance_ids == 0)
+        if not background.numel() or not bool(result.ok[int(background[0, 0])]):
+            return result
+        rotation = result.rotation[int(background[0, 0])]
+    rot = rotation.detach().to(torch.float64)
     out = _copy(result)
     for index in range(problem.n_instances):
         if int(problem.instance_ids[index]) == 0:

@@ -161,12 +161,14 @@ def solve_scene(
     occluded, smoothed1 = pair_masks(cues.disparity0, cues.disparity1, cues.valid1, cues.flow, solver)
     image1 = photometric_image(cues.grey1)
 
-    def solve(ids: torch.Tensor, only: list[int] | None = None, given: dict[int, torch.Tensor] | None = None) -> FrameSolution:
+    def solve(ids: torch.Tensor, only: list[int] | None = None, given: dict[int, torch.Tensor] | None = None,
+              background_rotation: torch.Tensor | None = None) -> FrameSolution:
         return solve_frame(
             camera=camera, instance_map=ids, disparity0=cues.disparity0, valid0=cues.valid0,
             disparity1=cues.disparity1, valid1=cues.valid1, flow=cues.flow, flow_valid=cues.flow_valid,
             grey0=cues.grey0, grey1=cues.grey1, config=solver, matches=matches, instance_ids=only,
             occluded=occluded, smoothed_disparity1=smoothed1, image1=image1, given=given,
+            background_rotation=background_rotation,
         )
 
     first = solve(instance_map, given=None if measured_background is None else {0: measured_background.motion})
@@ -190,7 +192,9 @@ def solve_scene(
                 # gave or took a few pixels at object edges) and the others keep their motions.
                 changed = [k for k in motions if k > 0 and not torch.equal(new_map == k, instance_map == k)]
                 present = set(present_ids(new_map))
-                resolved = solve(new_map, [k for k in changed if k in present]) if any(k in present for k in changed) else None
+                # Their unturned hypotheses take the solved background's rotation.
+                resolve = [k for k in changed if k in present]
+                resolved = solve(new_map, resolve, background_rotation=motions[0][:3, :3]) if resolve else None
                 instance_map = new_map
                 # Only the re-solved objects can change their static verdict (the others kept
                 # their masks and motions, so the test would give what it gave).

@@ -148,6 +148,7 @@ def solve_frame(
     smoothed_disparity1: torch.Tensor | None = None,
     image1: torch.Tensor | None = None,
     given: dict[int, torch.Tensor] | None = None,
+    background_rotation: torch.Tensor | None = None,
 ) -> FrameSolution:
     """Dense (H, W) cues of one pair -> a motion, covariance and status per instance.
 
@@ -158,6 +159,8 @@ def solve_frame(
     (problem.photometric_image of ``grey1``) depend on the pair, not on the instance map: a
     caller that solves one pair twice computes them once. ``given``: id -> (4, 4) motion the
     instance starts from instead of its RANSAC winner (ransac.with_given_motions).
+    ``background_rotation`` (3, 3): the solved background's rotation, for the objects' unturned
+    hypotheses when the background is not among ``instance_ids`` (a re-solve).
     """
     if instance_ids is None:
         instance_ids = [0] + [i for i in present_ids(instance_map) if i >= 0 and i != 0]
@@ -186,7 +189,8 @@ def solve_frame(
         matches=matches,
         image1=image1,
     )
-    return solve_problem(problem, config, pixels_before_occlusion=visible_before, given=given)
+    return solve_problem(problem, config, pixels_before_occlusion=visible_before, given=given,
+                         background_rotation=background_rotation)
 
 
 def _smoothed_disparity0(disparity0: torch.Tensor, valid0: torch.Tensor, instance_map: torch.Tensor,
@@ -226,7 +230,7 @@ def pair_masks(disparity0: torch.Tensor, disparity1: torch.Tensor, valid1: torch
 
 def solve_problem(
     problem: InstanceProblem, config: SolverConfig, pixels_before_occlusion: dict[int, int] | None = None,
-    given: dict[int, torch.Tensor] | None = None,
+    given: dict[int, torch.Tensor] | None = None, background_rotation: torch.Tensor | None = None,
 ) -> FrameSolution:
     dtype, device = problem.points0.dtype, problem.points0.device
     b = problem.n_instances
@@ -234,7 +238,7 @@ def solve_problem(
     rigid_points = problem.counts(problem.rigid_valid).round().long()
     rs = ransac(problem, problem.rigid_valid, config.ransac)
     if config.ransac.unturned_objects:
-        rs = with_unturned_objects(problem, problem.rigid_valid, rs, config.ransac)
+        rs = with_unturned_objects(problem, problem.rigid_valid, rs, config.ransac, rotation=background_rotation)
     if given:
         rs = with_given_motions(problem, problem.rigid_valid, rs, given, config.ransac)
     init = from_rotation_translation(rs.rotation, rs.translation).detach()

@@ -324,7 +324,8 @@ def test_an_object_that_only_follows_a_wrong_flow_is_static(pair) -> None:
     assert torch.equal(scene.solution.motions[scene.solution.index_of(42)], scene.solution.motions[bg])
 
 
-def test_the_resolve_solves_again_only_the_objects_whose_masks_changed(pair) -> None:
+def test_the_resolve_solves_again_only_the_objects_whose_masks_changed(pair, monkeypatch) -> None:
+    from drisf_ros.core import scene as scene_module
     from drisf_ros.core.solver import solve_frame
 
     cues, truth = _cues(pair)
@@ -332,9 +333,21 @@ def test_the_resolve_solves_again_only_the_objects_whose_masks_changed(pair) -> 
     start = torch.as_tensor(_leaked_mask(truth, car, shrink=False)[0])  # leaks to its left
     kwargs = {k: getattr(cues, k) for k in ('disparity0', 'valid0', 'disparity1', 'valid1', 'flow', 'flow_valid', 'grey0', 'grey1')}
     first = solve_frame(camera=cues.camera, instance_map=start, config=SolverConfig(), **kwargs)
+    calls: list[dict] = []
+
+    def spy(**kw):
+        calls.append(kw)
+        return solve_frame(**kw)
+
+    monkeypatch.setattr(scene_module, 'solve_frame', spy)
     scene = solve_scene(cues.camera, start, cues, SolverConfig(), AssignConfig())
     assert scene.timings_ms['resolve'] > 0 and not torch.equal(scene.instance_map, start)
     sol = scene.solution
+    # The re-solve has no background of its own: its objects' unturned hypotheses get the solved
+    # background's rotation.
+    assert len(calls) == 2 and calls[0]['instance_ids'] is None and car in calls[1]['instance_ids']
+    assert calls[0]['background_rotation'] is None
+    torch.testing.assert_close(calls[1]['background_rotation'], first.motions[first.index_of(0)][:3, :3])
     # The background kept its first solution exactly; the leaked car was solved again.
     assert torch.equal(sol.motions[sol.index_of(0)], first.motions[first.index_of(0)])
     assert not torch.equal(sol.motions[sol.index_of(car)], first.motions[first.index_of(car)])

@@ -81,3 +81,31 @@ def test_no_background_winner_no_hypothesis():
     failed = RansacResult(rs.rotation, rs.translation, rs.inliers, rs.inlier_count, rs.cost, rs.ok.clone())
     failed.ok[bg] = False
     assert with_unturned_objects(problem, problem.rigid_valid, failed, cfg) is failed
+
+
+def test_a_re_solve_without_the_background_tests_the_hypothesis_under_the_rotation_it_is_given():
+    # A re-solve (objects whose masks changed) has no background in its problem: the solved
+    # background's rotation comes from the caller, and the turned winner loses to it as above.
+    pair = make_pair(width=320, height=128, seed=5, n_cars=2, car_yaw_rate=0.0)
+    car = _moving_car(pair)
+    cues = cues_from_pair(pair, flow_sigma=0.3)
+    full = solve_frame(config=SolverConfig(), **cues)
+    background_rotation = full.motions[full.index_of(0)][:3, :3]
+    problem = solve_frame(config=SolverConfig(), instance_ids=[car], **cues).problem
+    assert problem.instance_ids.tolist() == [car]
+    cfg = RansacConfig()
+    rs = ransac(problem, problem.rigid_valid, cfg)
+    turn = se3_exp(torch.tensor([0.0, 0.0, 0.0, 0.0, np.radians(30.0), 0.0], dtype=torch.float64))
+    wrong = RansacResult(rs.rotation.clone(), rs.translation.clone(), rs.inliers.clone(), rs.inlier_count.clone(),
+                         torch.full_like(rs.cost, 0.9), rs.ok.clone())
+    wrong.rotation[0] = turn[:3, :3].to(wrong.rotation.dtype) @ wrong.rotation[0]
+
+    assert with_unturned_objects(problem, problem.rigid_valid, wrong, cfg) is wrong  # no background, no rotation
+    out = with_unturned_objects(problem, problem.rigid_valid, wrong, cfg, rotation=background_rotation)
+    torch.testing.assert_close(out.rotation[0], background_rotation.to(out.rotation.dtype))
+    assert float(out.cost[0]) < 0.5 and bool(out.ok[0])
+    truth = torch.as_tensor(pair.instance_motions[car])
+    centre_h = torch.cat([torch.as_tensor(object_centroid(pair, car)), torch.ones(1, dtype=torch.float64)])
+    start = torch.eye(4, dtype=torch.float64)
+    start[:3, :3], start[:3, 3] = out.rotation[0], out.translation[0]
+    assert float((start @ centre_h - truth @ centre_h)[:3].norm()) < 0.05
