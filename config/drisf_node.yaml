@@ -50,12 +50,12 @@ drisf_node:
     flow_preset: ''
     solver:
       # Gauss-Newton steps per instance (set at start)
-      max_iterations: 50
+      max_iterations: 20
       # extrapolate the slow IRLS crawl (SQUAREM); false = plain IRLS as in the paper (set at start)
       extrapolate: true
-      # start the IRLS at this Charbonnier epsilon, /10 per stage down to 1e-5 (e.g. 0.01; 0 = off);
-      # helps large inter-frame motion (set at start)
-      continuation: 0.0
+      # start the IRLS at this Charbonnier epsilon, /10 per stage down to 1e-5 (0 = off); the
+      # stages share max_iterations; helps large inter-frame motion (set at start)
+      continuation: 0.01
       # energies and RANSAC passes: auto (compiled CPU kernel where it serves, else eager torch),
       # fused or eager (set at start)
       kernel: auto

@@ -105,13 +105,13 @@ OPTIONS: tuple[Option, ...] = (
 BY_NAME = {o.name: o for o in OPTIONS}
 
 # What each profile changes from the defaults (docs/results.md, "Profiles" and "Continuation in
-# the fast profile", has the measurements). The fast profile's 20 Gauss-Newton steps start at
-# Charbonnier epsilon 0.01 (continuation, gauss_newton.py): 20 plain IRLS steps stop while the
-# background still crawls (s1 per-pair error 1.58 cm, 0.060 deg), 20 continued ones reach 1.19 cm,
-# 0.039 deg. 'balanced' keeps plain IRLS: with continuation its s1 odometry improved too, but
-# the demo's car 2 of pair 14 went 57 deg off (docs/results.md).
+# the fast profile" / "... in the balanced profile", has the measurements). The fast and balanced
+# profiles' 20 Gauss-Newton steps start at Charbonnier epsilon 0.01 (continuation,
+# gauss_newton.py): plain IRLS crawls on the photometric background (fast, 20 plain steps: s1
+# per-pair error 1.58 cm, 0.060 deg; 20 continued: 1.19 cm, 0.039 deg), and 20 continued steps
+# do what the balanced profile's 50 plain ones did, in ~130 ms less a pair.
 PROFILES: dict[str, dict[str, Any]] = {
-    'balanced': {'solver.background_points': 40_000},
+    'balanced': {'solver.background_points': 40_000, 'solver.max_iterations': 20, 'solver.continuation': 0.01},
     'fast': {'stereo': 'sgbm', 'stereo_lr_check': False, 'flow': 'dis', 'flow_preset': 'fast', 'solver.background_points': 10_000,
              'solver.max_iterations': 20, 'solver.ransac_restarts': 2, 'solver.continuation': 0.01},
     'accurate': {'prefer_accuracy': True, 'flow': 'raft'},

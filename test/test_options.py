@@ -56,12 +56,16 @@ def test_old_spellings_stay_as_aliases():
 
 def test_profiles_set_cues_and_budget_and_explicit_values_win():
     balanced = options.resolve({})
-    assert balanced['profile'] == 'balanced' and balanced['stereo'] == 'auto' and balanced['solver.max_iterations'] == 50
+    assert balanced['profile'] == 'balanced' and balanced['stereo'] == 'auto' and balanced['solver.max_iterations'] == 20
     fast = options.resolve({'profile': 'fast'})
     assert fast['flow_preset'] == 'fast' and fast['solver.max_iterations'] == 20
-    assert fast['solver.continuation'] == 0.01 and options.resolve({})['solver.continuation'] == 0.0
+    assert fast['solver.continuation'] == 0.01 and balanced['solver.continuation'] == 0.01
     assert options.pipeline_config(fast).solver.gauss_newton.continuation == 0.01
-    assert options.pipeline_config(options.resolve({})).solver.gauss_newton.continuation is None
+    assert options.pipeline_config(balanced).solver.gauss_newton.continuation == 0.01
+    # The option's own default (and the accurate profile) is the paper's plain IRLS, 50 steps.
+    accurate = options.resolve({'profile': 'accurate'})
+    assert accurate['solver.continuation'] == 0.0 and accurate['solver.max_iterations'] == 50
+    assert options.pipeline_config(accurate).solver.gauss_newton.continuation is None
     assert fast['solver.background_points'] < balanced['solver.background_points']
     assert options.resolve({'profile': 'fast', 'solver.max_iterations': 33})['solver.max_iterations'] == 33
     assert options.resolve({'profile': 'accurate'})['prefer_accuracy'] is True
@@ -83,7 +87,8 @@ def test_the_node_declares_every_option_with_its_range():
 
     assert set(options.BY_NAME) <= set(PARAMETERS)
     default, opts = PARAMETERS['solver.max_iterations']
-    assert default == 50 and (opts['imin'], opts['imax']) == (1, 1000) and opts['read_only']
+    assert default == 20 and (opts['imin'], opts['imax']) == (1, 1000) and opts['read_only']
+    assert declared_parameters('accurate')['solver.max_iterations'][0] == 50
     assert PARAMETERS['processing_scale'][1]['fmax'] == 1.0
     assert declared_parameters('fast')['solver.max_iterations'][0] == 20
     assert declared_parameters('fast')['max_gap'] == PARAMETERS['max_gap']  # node-only ones do not change

@@ -24,15 +24,14 @@ from drisf_ros.bag.fleet_plan import chunk_ranges, chunks_of, find_bags, jobs_fo
 from drisf_ros.bag.io import open_bag
 from drisf_ros.bag.replay import ReplayOptions, replay
 from drisf_ros.core.odometry import OPTICAL_TO_BODY, OdometryIntegrator
-from drisf_ros.core.solver import SolverConfig
-from drisf_ros.core.gauss_newton import GaussNewtonConfig
-from drisf_ros.pipeline import PipelineConfig
+from drisf_ros import options as pipeline_options
 from msg_adapters.motion import read_odometry
 from test_replay import _read  # every message of a bag: {topic: [(log time, bytes)]}
 
 # The fastest settings (as test_replay's): SGBM, no instances, 5 Gauss-Newton steps.
 FAST = ['--stereo', 'sgbm', '--device', 'cpu', '--instances', 'none', '--gn-iterations', '5']
-SERIAL = PipelineConfig(stereo='sgbm', device='cpu', instances='none', solver=SolverConfig(gauss_newton=GaussNewtonConfig(max_iterations=5)))
+# The serial reference runs what FAST asks drisf-fleet for (the default profile under those options).
+SERIAL = pipeline_options.pipeline_config(pipeline_options.resolve({'stereo': 'sgbm', 'device': 'cpu', 'instances': 'none', 'solver.max_iterations': 5}))
 REPO = Path(__file__).resolve().parents[2]
 os.environ['RAY_USAGE_STATS_ENABLED'] = '0'  # no usage statistics from these tests' clusters (drisf-fleet sets it too)
 # Topics a merge rewrites (the odometry re-composed across the joins): compared to 1 mm / 0.01 deg.

@@ -91,7 +91,7 @@ def test_committed_sample_is_small_long_enough_and_regenerates_exactly(tmp_path)
 def test_make_demo_meets_the_moving_objects_bar(tmp_path, capsys):
     # What `make demo` runs (the default pipeline on the committed sample), with the moving-objects
     # issue's bar: more than 16 moving cars matched, more than 15 with a motion, mean error below
-    # 0.21 m / 2.65 deg (measured: 23, 21, 0.201 m / 2.11 deg), and the ego odometry as before.
+    # 0.21 m / 2.65 deg (measured: 23, 21, 0.188 m / 1.74 deg), and the ego odometry as before.
     assert demo_main(['--out', str(tmp_path / 'demo'), '--pictures', '', '--no-progress']) == 0
     capsys.readouterr()
     doc = json.loads((tmp_path / 'demo' / 'summary.json').read_text())

@@ -20,10 +20,11 @@ needs_frames = pytest.mark.skipif(not (SF15 / 'training' / 'obj_map').is_dir(),
 ONE_MOTION = {'Fl-all': 13.32, 'SF-all': 13.58}
 PIN_TOLERANCE = 0.3
 METRICS = ('Fl-bg', 'Fl-fg', 'SF-bg', 'SF-fg', 'SF-all')
-# Measured at the commit that added the pins (drisf-eval kitti, this machine); see docs/results.md.
+# Measured with the default profile (drisf-eval kitti, this machine; last moved when the balanced
+# profile took continuation: docs/results.md, "Re-solves test the unturned hypothesis").
 PINS = {
-    'psmnet': {'000002': (0.40, 3.48, 0.75, 3.49, 1.05), '000003': (2.07, 0.21, 2.90, 0.25, 2.66)},
-    'sgbm': {'000002': (2.71, 2.26, 10.14, 36.59, 13.07), '000003': (7.88, 2.39, 14.19, 20.52, 14.76)},
+    'psmnet': {'000002': (0.39, 3.48, 0.74, 3.49, 1.04), '000003': (1.61, 0.22, 2.44, 0.26, 2.24)},
+    'sgbm': {'000002': (2.71, 2.36, 10.14, 36.70, 13.08), '000003': (7.86, 2.39, 14.19, 20.52, 14.76)},
 }
 RAW_PINS = {  # the raw cues' table of the moving-objects issue (DIS flow, D2 = D1 warped by it)
     'psmnet': {'Fl-bg': 11.30, 'Fl-fg': 5.26, 'SF-bg': 13.29, 'SF-fg': 5.66, 'SF-all': 12.52},

@@ -40,15 +40,17 @@ def test_pairs_three_frames_apart_are_seeded_once_an_earlier_motion_is_known(tmp
     """--stride 3 (a node three times slower than its camera): the first two pairs search from
     zero (no motion ended by the previous pair's t0), the later ones from the prediction; the
     prediction's pairs are more accurate than the same pairs searched from zero. (The sparse ego
-    motion, which would take the prediction's place, is off: the next test has it.)"""
+    motion, which would take the prediction's place, is off: the next test has it.) Ten pairs:
+    over the first five the two differ by less than one pair's noise (0.056 against 0.047 m on
+    one of them); over these ten the searches from zero lose one pair by 0.38 m."""
     errors = {}
     for prior in (True, False):
         config = options.pipeline_config(options.resolve({'stereo': 'sgbm', 'motion_prior': prior, 'sparse_ego': False}))
-        drift = run.run_odometry(S1, tmp_path / str(prior), config, n_frames=16, stride=3, progress=False)
+        drift = run.run_odometry(S1, tmp_path / str(prior), config, n_frames=31, stride=3, progress=False)
         pairs = json.loads((tmp_path / str(prior) / 'pairs.json').read_text())
-        assert drift['stride'] == 3 and drift['pairs'] == 5 and drift['failed_pairs'] == 0
-        assert [p['frames'][0] for p in pairs] == ['000000.png', '000003.png', '000006.png', '000009.png', '000012.png']
-        assert [p['flow_seeded'] for p in pairs] == ([False, False, True, True, True] if prior else [False] * 5)
+        assert drift['stride'] == 3 and drift['pairs'] == 10 and drift['failed_pairs'] == 0
+        assert [p['frames'][0] for p in pairs] == [f'{3 * k:06d}.png' for k in range(10)]
+        assert [p['flow_seeded'] for p in pairs] == ([False, False] + [True] * 8 if prior else [False] * 10)
         errors[prior] = [p['t_err_m'] for p in pairs]
     assert errors[True][:2] == errors[False][:2]
     assert statistics.mean(errors[True][2:]) < statistics.mean(errors[False][2:]), errors
