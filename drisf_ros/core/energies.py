@@ -203,6 +203,12 @@ class EnergyEvaluator:
 
     # -- evaluation ---------------------------------------------------------------------------
 
+    def runs_fused(self, motion: torch.Tensor) -> bool:
+        """Whether ``evaluate`` at this motion runs in the compiled kernel (it does where it is
+        available and no gradient is recorded)."""
+        recording = torch.is_grad_enabled() and (self._inputs_need_grad or motion.requires_grad)
+        return self._use_fused and not recording
+
     def evaluate(self, motion: torch.Tensor, *, covariance: bool = False) -> InstanceSums:
         """motion (B, 4, 4) -> per-instance sums. ``covariance`` adds the quantities the
         sandwich covariance needs (their weights floor s, see ``_sqrt_weight``; the energy is
@@ -211,7 +217,7 @@ class EnergyEvaluator:
         dtype = self.problem.points0.dtype
         device = self.problem.points0.device
         recording = torch.is_grad_enabled() and (self._inputs_need_grad or motion.requires_grad)
-        if self._use_fused and not recording:
+        if self.runs_fused(motion):
             if self._fused is None:
                 self._fused = fused.FusedSums(self)
             return self._fused.evaluate(motion, covariance)

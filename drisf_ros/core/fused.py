@@ -11,7 +11,9 @@ OpenMP pool (the kernel links libgomp, which resolves to the copy torch has load
 (``ransac.py``), which are not differentiated and use it whenever it serves, and
 ``fused_problem.c`` for ``problem.smooth_disparity`` (when no gradient is recorded),
 ``fused_compose.c`` for ``compose.dense_scene_flow`` (likewise), ``fused_residuals.c`` for the
-proposals' ego-motion residuals, and
+proposals' ego-motion residuals, ``fused_gn.c`` for the per-instance control of the Gauss-Newton
+loop (the damped step, the SQUAREM jump, acceptance and damping: ``GaussNewtonControl``) where
+the energies run in the kernel, and
 ``fused_pictures.c`` for the flow and scene-flow pictures of ``viz/colour.py``.
 
 Kernels: ``'auto'`` (default) uses it when it is available, the problem is on the CPU in
@@ -44,8 +46,9 @@ from drisf_ros.core.geometry import MIN_DEPTH
 from drisf_ros.core import problem as _problem  # a module import: problem.py imports this one
 
 KERNELS = ('auto', 'fused', 'eager')
-SOURCES = [Path(__file__).with_name(name) for name in ('fused_energies.c', 'fused_ransac.c', 'fused_problem.c', 'fused_compose.c', 'fused_residuals.c', 'fused_pictures.c')]
-ABI_VERSION = 5
+SOURCES = [Path(__file__).with_name(name) for name in ('fused_energies.c', 'fused_ransac.c', 'fused_problem.c', 'fused_compose.c',
+                                                       'fused_residuals.c', 'fused_pictures.c', 'fused_gn.c')]
+ABI_VERSION = 6
 # 256-bit vectors where gcc's tuning would pick 128 (x86 only: other targets reject the flag).
 _X86 = platform.machine().lower() in ('x86_64', 'amd64', 'i686', 'i386')
 FLAGS = ['-O3', '-march=native', *(['-mprefer-vector-width=256'] if _X86 else []), '-ffast-math', '-fopenmp', '-fPIC',
@@ -72,6 +75,18 @@ class _Problem(ctypes.Structure):
         ('rigid_scale', ctypes.c_void_p), ('points1', ctypes.c_void_p),
         ('flow_scale', ctypes.c_void_p), ('neg_target_u', ctypes.c_void_p), ('neg_target_v', ctypes.c_void_p),
         ('floor', ctypes.c_void_p), ('pixel_scores', ctypes.c_void_p),
+    ]
+
+
+class _GNState(ctypes.Structure):
+    _fields_ = [
+        ('n', ctypes.c_int64),
+        ('epsilon', ctypes.c_double), ('max_extrapolation', ctypes.c_double), ('damping0', ctypes.c_double),
+        ('rejected_damping', ctypes.c_double), ('max_damping', ctypes.c_double), ('plateau', ctypes.c_double),
+        ('extrapolate', ctypes.c_int64), ('fixed_iterations', ctypes.c_int64),
+        *((name, ctypes.c_void_p) for name in ('motion', 'energy', 'hess', 'grad', 'damping', 'older', 'newer', 'in_a_row',
+                                                'iterations', 'running', 'solve_failed', 'candidate', 'delta', 'good',
+                                                'jump', 'accept')),
     ]
 
 
@@ -202,6 +217,9 @@ def _load(double: bool) -> ctypes.CDLL:
     lib.drisf_wheel_picture.argtypes = [i64, i64, ptr, ptr, cint, ctypes.c_double, ptr, i64, ptr, cint]
     lib.drisf_wheel_picture.restype = None
     lib.drisf_ransac_score.restype = lib.drisf_ransac_refine.restype = lib.drisf_rigid_fit3.restype = cint
+    lib.drisf_gn_propose.argtypes = [ctypes.POINTER(_GNState)]
+    lib.drisf_gn_update.argtypes = [ctypes.POINTER(_GNState), ptr, ptr, ptr]
+    lib.drisf_gn_propose.restype = lib.drisf_gn_update.restype = None
     return lib
 
 
@@ -338,6 +356,46 @@ class FusedSums:
 def _symmetric(upper: torch.Tensor) -> torch.Tensor:
     """(B, 21) row-major upper triangles -> (B, 6, 6) symmetric matrices (one gather)."""
     return upper.index_select(1, _FULL_FROM_UPPER).view(-1, 6, 6)
+
+
+class GaussNewtonControl:
+    """The per-instance state of one Gauss-Newton stage (gauss_newton._solve_stage) and its two
+    compiled steps: ``propose`` (the damped step or SQUAREM jump, ``candidate``) and ``update``
+    (acceptance, extrapolation history, damping, stopping). The tensors are the kernel's own,
+    changed in place; the loop reads them (``running`` after each update, the rest at the end).
+    For CPU float32/float64 problems whose energies run in the kernel (no gradient recorded)."""
+
+    def __init__(self, init: torch.Tensor, active: torch.Tensor, energy: torch.Tensor, hess: torch.Tensor,
+                 grad: torch.Tensor, config) -> None:
+        dtype = hess.dtype
+        b = init.shape[0]
+        own = lambda t, dt=dtype: t.detach().to(dt).contiguous().clone()  # noqa: E731
+        self.motion, self.energy, self.hess, self.grad = own(init), own(energy), own(hess), own(grad)
+        self.damping = torch.full((b,), config.damping, dtype=dtype)
+        self.older, self.newer = torch.zeros(b, 6, dtype=dtype), torch.zeros(b, 6, dtype=dtype)
+        self.in_a_row, self.iterations = torch.zeros(b, dtype=torch.int64), torch.zeros(b, dtype=torch.int64)
+        self.running, self.solve_failed = own(active, torch.bool), torch.zeros(b, dtype=torch.bool)
+        self.candidate, self.delta = torch.empty(b, 4, 4, dtype=dtype), torch.empty(b, 6, dtype=dtype)
+        self.good, self.jump, self.accept = (torch.zeros(b, dtype=torch.bool) for _ in range(3))
+        self._lib = library(dtype == torch.float64)
+        fields = {entry[0]: getattr(self, entry[0]).data_ptr() for entry in _GNState._fields_[9:]}
+        self._state = _GNState(n=b, epsilon=config.epsilon, max_extrapolation=config.max_extrapolation,
+                               damping0=config.damping, rejected_damping=config.rejected_damping,
+                               max_damping=config.max_damping, plateau=config.plateau,
+                               extrapolate=int(config.extrapolate and not config.fixed_iterations),
+                               fixed_iterations=int(config.fixed_iterations), **fields)
+
+    def propose(self) -> torch.Tensor:
+        """This step's candidate motions (B, 4, 4)."""
+        self._lib.drisf_gn_propose(ctypes.byref(self._state))
+        return self.candidate
+
+    def update(self, energy: torch.Tensor, hess: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
+        """Take the sums at the candidates; the accepted instances (B,) bool."""
+        dtype = self.hess.dtype
+        e, h, g = (t.detach().to(dtype).contiguous() for t in (energy, hess, grad))
+        self._lib.drisf_gn_update(ctypes.byref(self._state), e.data_ptr(), h.data_ptr(), g.data_ptr())
+        return self.accept
 
 
 def _f32(t: torch.Tensor) -> torch.Tensor:

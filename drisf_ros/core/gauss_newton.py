@@ -11,7 +11,9 @@ crawls). A step that raises an instance's energy is undone and that instance's d
 max(10 x damping, ``rejected_damping``) (Levenberg-Marquardt); an accepted step divides it by
 ten, down to the configured value. An instance stops when its
 relative energy decrease falls below ``plateau`` (the paper's early stop) or its damping
-exceeds ``max_damping``. The loop is plain tensor code, so it is differentiable end to end.
+exceeds ``max_damping``. In eager torch the loop is plain tensor code, so it is differentiable
+end to end; where the energies run in the compiled kernel (no gradient), so does this per-instance
+control (fused.GaussNewtonControl, the same steps).
 
 IRLS is a majorise-minimise iteration and converges linearly: on real frames the photometric
 background crawls along an almost straight line with steps that shrink by only ~5 % each
@@ -44,6 +46,7 @@ from dataclasses import dataclass, field, replace
 
 import torch
 
+from drisf_ros.core import fused
 from drisf_ros.core.energies import EnergyEvaluator
 from drisf_ros.core.energy_rows import InstanceSums
 from drisf_ros.core.geometry import se3_exp
@@ -190,10 +193,10 @@ def _solve_stage(
     ``final=False`` skips the covariance (a continuation stage: only the motions, ok and
     iterations are used).
 
-    Why one function (~130 lines): the damped step, the SQUAREM jump, acceptance, damping
-    update, plateau test and chunk compaction update the same per-instance state (motion,
-    energy, H, g, damping, running, the extrapolation history) every iteration; the loop reads
-    as the algorithm it implements only when that state stays in view."""
+    The per-instance steps (the damped step or SQUAREM jump, acceptance, damping, the stopping
+    tests) are the control's (:class:`_EagerControl`, or fused.GaussNewtonControl where the
+    energies run in the compiled kernel); this loop evaluates the candidates, shrinks the
+    evaluated chunks as instances stop, and ends with the covariance."""
     dtype = problem.points0.dtype
     device = problem.points0.device
     b = problem.n_instances
@@ -207,73 +210,34 @@ def _solve_stage(
     stepper, stepper_chunks = evaluator, problem.points0.shape[0]
     eye6 = torch.eye(6, dtype=dtype, device=device)
 
-    motion = init
-    damping = torch.full((b,), config.damping, dtype=dtype, device=device)
-    running = active.clone()
-    iterations = torch.zeros(b, dtype=torch.long, device=device)
-    solve_failed = torch.zeros(b, dtype=torch.bool, device=device)
-    sums = evaluator.evaluate(motion)
-    energy, hess, grad = sums.energy, sums.hessian, sums.gradient
+    sums = evaluator.evaluate(init)
+    # The per-instance control in the compiled kernel where the energies run there (no
+    # gradient to record), else in eager torch (differentiable end to end): same steps.
+    control_class = fused.GaussNewtonControl if evaluator.runs_fused(init) else _EagerControl
+    control = control_class(init, active, sums.energy, sums.hessian, sums.gradient, config)
 
     # The last possible step is evaluated with the covariance sums, so instances whose final
     # motion is that step's candidate need no separate evaluation at the solution.
     final_sums: InstanceSums | None = None
     final_from_loop = torch.zeros(b, dtype=torch.bool, device=device)
-    extrapolate = config.extrapolate and not config.fixed_iterations
-    # The last two accepted plain steps (older, newer) and how many of them there are in a row.
-    older = torch.zeros(b, 6, dtype=dtype, device=device)
-    newer = torch.zeros(b, 6, dtype=dtype, device=device)
-    in_a_row = torch.zeros(b, dtype=torch.long, device=device)
     for it in range(config.max_iterations):
-        if not config.fixed_iterations and not bool(running.any()):
+        if not config.fixed_iterations and not bool(control.running.any()):
             break
         last = final and it == config.max_iterations - 1
-        a = hess + damping[:, None, None] * torch.diag_embed(hess.diagonal(dim1=-2, dim2=-1)) + config.epsilon * eye6
-        chol, info = torch.linalg.cholesky_ex(a)
-        good = info == 0
-        chol = torch.where(good[:, None, None], chol, eye6.expand_as(chol))
-        delta = -torch.cholesky_solve(grad[..., None], chol)[..., 0]
-        delta = torch.where((good & running)[:, None], delta, torch.zeros_like(delta))
-        jump = torch.zeros(b, dtype=torch.bool, device=device)
-        if extrapolate:
-            step, worth = _squarem_jump(older, newer, config.max_extrapolation)
-            jump = running & good & (in_a_row >= 2) & worth
-            delta = torch.where(jump[:, None], step, delta)
-        solve_failed = solve_failed | (running & ~good)
-        candidate = se3_exp(delta) @ motion
+        candidate = control.propose()
         sums = stepper.evaluate(candidate, covariance=last)
-        e_new, h_new, g_new = sums.energy, sums.hessian, sums.gradient
-        finite = torch.isfinite(e_new) & torch.isfinite(candidate).all(-1).all(-1)
-        accept = running & good & finite & (e_new <= energy)
-        if config.fixed_iterations:
-            accept = accept | (running & good & finite)
-        rel = (energy - e_new) / energy.abs().clamp_min(1e-30)
-        iterations = iterations + running.long()
-        motion = torch.where(accept[:, None, None], candidate, motion)
-        energy = torch.where(accept, e_new, energy)
-        hess = torch.where(accept[:, None, None], h_new, hess)
-        grad = torch.where(accept[:, None], g_new, grad)
+        accept = control.update(sums.energy, sums.hessian, sums.gradient)
         if last:
-            final_sums, final_from_loop = sums, accept
-        if extrapolate:
-            plain_ok = accept & ~jump
-            older = torch.where(plain_ok[:, None], newer, older)
-            newer = torch.where(plain_ok[:, None], delta, newer)
-            in_a_row = torch.where(plain_ok, in_a_row + 1, torch.zeros_like(in_a_row))
-        # A rejected jump leaves the damping alone: the next step is the plain one.
-        shrunk = torch.where(damping / 10 < config.rejected_damping, torch.full_like(damping, config.damping), damping / 10)
-        damping = torch.where(jump, damping, torch.where(accept, shrunk, torch.clamp_min(damping * 10, config.rejected_damping)))
+            final_sums, final_from_loop = sums, accept.clone()
         if not config.fixed_iterations:
-            # Only a plain step can show the plateau (a jump that gains little says nothing).
-            plateau = accept & ~jump & (rel < config.plateau)
-            stuck = ~accept & (damping > config.max_damping)
-            running = running & good & ~plateau & ~stuck
-            keep = running[problem.chunk_instance]
+            keep = control.running[problem.chunk_instance]
             n_keep = int(keep.sum())
             if 0 < n_keep <= 0.75 * stepper_chunks:
                 stepper = evaluator_of(problem.select_chunks(keep), alpha[keep])
                 stepper_chunks = n_keep
 
+    motion, energy, iterations = control.motion, control.energy, control.iterations
+    running, solve_failed = control.running, control.solve_failed
     converged = active & ~running & ~solve_failed
     if config.fixed_iterations:
         converged = active & ~solve_failed
@@ -313,6 +277,75 @@ def _solve_stage(
     motion = torch.where(torch.isfinite(motion), motion, torch.eye(4, dtype=dtype, device=device).expand_as(motion))
     cov = torch.where(ok[:, None, None], cov, eye6 * 1e6)
     return GaussNewtonResult(motion, cov, energy, iterations, converged & ok, ok, reasons, count)
+
+
+class _EagerControl:
+    """The per-instance control of one Gauss-Newton stage in eager torch (gradients flow through
+    the motions); fused.GaussNewtonControl is the same in the compiled kernel. ``propose``: the
+    damped step, or the SQUAREM jump, and the candidate motions; ``update``: acceptance, the
+    extrapolation history, the damping and the stopping tests."""
+
+    def __init__(self, init: torch.Tensor, active: torch.Tensor, energy: torch.Tensor, hess: torch.Tensor,
+                 grad: torch.Tensor, config: GaussNewtonConfig) -> None:
+        b, dtype, device = init.shape[0], hess.dtype, hess.device
+        self.config = config
+        self.motion, self.energy, self.hess, self.grad = init, energy, hess, grad
+        self.damping = torch.full((b,), config.damping, dtype=dtype, device=device)
+        self.running = active.clone()
+        self.iterations = torch.zeros(b, dtype=torch.long, device=device)
+        self.solve_failed = torch.zeros(b, dtype=torch.bool, device=device)
+        self.extrapolate = config.extrapolate and not config.fixed_iterations
+        # The last two accepted plain steps (older, newer) and how many of them there are in a row.
+        self.older = torch.zeros(b, 6, dtype=dtype, device=device)
+        self.newer = torch.zeros(b, 6, dtype=dtype, device=device)
+        self.in_a_row = torch.zeros(b, dtype=torch.long, device=device)
+        self.eye6 = torch.eye(6, dtype=dtype, device=device)
+
+    def propose(self) -> torch.Tensor:
+        config, hess, running = self.config, self.hess, self.running
+        a = hess + self.damping[:, None, None] * torch.diag_embed(hess.diagonal(dim1=-2, dim2=-1)) + config.epsilon * self.eye6
+        chol, info = torch.linalg.cholesky_ex(a)
+        good = info == 0
+        chol = torch.where(good[:, None, None], chol, self.eye6.expand_as(chol))
+        delta = -torch.cholesky_solve(self.grad[..., None], chol)[..., 0]
+        delta = torch.where((good & running)[:, None], delta, torch.zeros_like(delta))
+        jump = torch.zeros_like(good)
+        if self.extrapolate:
+            step, worth = _squarem_jump(self.older, self.newer, config.max_extrapolation)
+            jump = running & good & (self.in_a_row >= 2) & worth
+            delta = torch.where(jump[:, None], step, delta)
+        self.solve_failed = self.solve_failed | (running & ~good)
+        self.good, self.jump, self.delta = good, jump, delta
+        self.candidate = se3_exp(delta) @ self.motion
+        return self.candidate
+
+    def update(self, e_new: torch.Tensor, h_new: torch.Tensor, g_new: torch.Tensor) -> torch.Tensor:
+        config, running, good, jump, candidate = self.config, self.running, self.good, self.jump, self.candidate
+        energy, damping = self.energy, self.damping
+        finite = torch.isfinite(e_new) & torch.isfinite(candidate).all(-1).all(-1)
+        accept = running & good & finite & (e_new <= energy)
+        if config.fixed_iterations:
+            accept = accept | (running & good & finite)
+        rel = (energy - e_new) / energy.abs().clamp_min(1e-30)
+        self.iterations = self.iterations + running.long()
+        self.motion = torch.where(accept[:, None, None], candidate, self.motion)
+        self.energy = torch.where(accept, e_new, energy)
+        self.hess = torch.where(accept[:, None, None], h_new, self.hess)
+        self.grad = torch.where(accept[:, None], g_new, self.grad)
+        if self.extrapolate:
+            plain_ok = accept & ~jump
+            self.older = torch.where(plain_ok[:, None], self.newer, self.older)
+            self.newer = torch.where(plain_ok[:, None], self.delta, self.newer)
+            self.in_a_row = torch.where(plain_ok, self.in_a_row + 1, torch.zeros_like(self.in_a_row))
+        # A rejected jump leaves the damping alone: the next step is the plain one.
+        shrunk = torch.where(damping / 10 < config.rejected_damping, torch.full_like(damping, config.damping), damping / 10)
+        self.damping = torch.where(jump, damping, torch.where(accept, shrunk, torch.clamp_min(damping * 10, config.rejected_damping)))
+        if not config.fixed_iterations:
+            # Only a plain step can show the plateau (a jump that gains little says nothing).
+            plateau = accept & ~jump & (rel < config.plateau)
+            stuck = ~accept & (self.damping > config.max_damping)
+            self.running = running & good & ~plateau & ~stuck
+        return accept
 
 
 def _squarem_jump(older: torch.Tensor, newer: torch.Tensor, max_scale: float) -> tuple[torch.Tensor, torch.Tensor]:

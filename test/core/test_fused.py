@@ -451,3 +451,58 @@ def test_dense_composition_kernel_matches_eager(dtype):
     leaf = d0.clone().requires_grad_(True)
     traced = dense_scene_flow(pair.camera, sol, ids, leaf, valid0, kernel='auto')
     assert traced.scene_flow.requires_grad
+
+
+@pytest.mark.parametrize('dtype', [torch.float64, torch.float32])
+@pytest.mark.parametrize('fixed', [False, True])
+def test_compiled_gauss_newton_control_takes_the_eager_steps(fixed, dtype):
+    """fused.GaussNewtonControl against gauss_newton._EagerControl, step by step, on scripted
+    sums that exercise every branch: a system that is not positive definite (its step fails), an
+    inactive instance, steps that shrink along one line (the SQUAREM jump), a rejected step (the
+    damping grows), a plateau, and a non-finite energy."""
+    from drisf_ros.core.gauss_newton import _EagerControl
+
+    b = 6
+    gen = torch.Generator().manual_seed(3)
+    m = torch.randn(b, 6, 6, generator=gen, dtype=dtype)
+    hess = m @ m.transpose(1, 2) + 0.5 * torch.eye(6, dtype=dtype)
+    hess[2] = -torch.eye(6, dtype=dtype)
+    grad = 0.05 * torch.randn(b, 6, generator=gen, dtype=dtype)
+    energy = torch.rand(b, generator=gen, dtype=dtype) + 1.0
+    init = se3_exp(0.1 * torch.randn(b, 6, generator=gen, dtype=dtype))
+    active = torch.tensor([True, True, True, False, True, True])
+    config = GaussNewtonConfig(fixed_iterations=fixed)
+    # float64: to rounding; float32: the compiled Cholesky and exponential run in double.
+    tol = 1e-12 if dtype == torch.float64 else 2e-5
+    controls = [cls(init.to(dtype), active, energy, hess, grad, config) for cls in (_EagerControl, fused.GaussNewtonControl)]
+    factor = torch.tensor([0.9, 0.9, 0.9, 0.9, 1.5, 1.0 - 1e-9], dtype=dtype)
+    jumped = False
+    for step in range(6):
+        proposed = [c.propose().clone() for c in controls]
+        torch.testing.assert_close(proposed[0], proposed[1], rtol=0, atol=tol)
+        for name in ('good', 'jump', 'delta'):
+            torch.testing.assert_close(getattr(controls[0], name), getattr(controls[1], name), rtol=0, atol=tol)
+        jumped |= bool(controls[0].jump.any())
+        accepted = []
+        for c in controls:
+            e_new = c.energy * factor
+            if step == 2:
+                e_new[1] = float('nan')
+            accepted.append(c.update(e_new, c.hess, 0.8 * c.grad).clone())
+        assert torch.equal(accepted[0], accepted[1]), step
+        if step == 2:
+            assert not bool(accepted[0][1])  # the non-finite energy
+        for name in ('motion', 'energy', 'hess', 'grad', 'damping', 'iterations', 'running', 'solve_failed', 'older',
+                     'newer', 'in_a_row'):
+            torch.testing.assert_close(getattr(controls[0], name), getattr(controls[1], name), rtol=0, atol=tol,
+                                       msg=lambda text, name=name, step=step: f'{name} after step {step}: {text}')
+    eager = controls[0]
+    assert bool(eager.solve_failed[2]) and not bool(eager.solve_failed[0])  # not positive definite
+    assert int(eager.iterations[3]) == 0  # inactive
+    if not fixed:
+        assert float(eager.damping[4]) >= 1e3 * config.rejected_damping  # its steps are all rejected
+        assert jumped  # the 0.8-shrinking steps along one line
+        assert not bool(eager.running[2]) and int(eager.iterations[2]) == 1
+        assert not bool(eager.running[5]) and int(eager.iterations[5]) == 1  # the plateau
+    else:
+        assert eager.iterations.tolist() == [6, 6, 6, 0, 6, 6] and torch.equal(eager.running, active)
