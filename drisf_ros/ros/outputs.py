@@ -12,9 +12,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import torch
 
-from drisf_ros.core.geometry import backproject
 from drisf_ros.core.odometry import OPTICAL_TO_BODY, OdometryState, adjoint_of, rotate_covariance
 from drisf_ros.ros.config import Topics
 from drisf_ros.viz.colour import disparity_to_colour, flow_to_colour, id_colours, instance_colours, scene_flow_to_colour
@@ -85,17 +83,20 @@ def _fmt(value: Any) -> str:
 
 def _points(result: Any, stride: int) -> np.ndarray:
     """Valid pixels (every ``stride``-th row and column) -> scene_flow_points records (cam0).
-    Flat indices and one gather per input (a full-resolution cloud every pair)."""
+    Flat indices, one gather per input and core.geometry.backproject's arithmetic in float64
+    numpy on the kept pixels only (a full-resolution cloud every pair)."""
+    cam = result.camera
     d = result.disparity0[::stride, ::stride]
     sf = result.scene_flow[::stride, ::stride]
-    flat = np.flatnonzero(np.isfinite(sf).all(-1) & np.isfinite(d) & (d > 0))
+    # backproject's own test (finite, beyond 1e4 x the baseline) besides the scene flow's.
+    flat = np.flatnonzero(np.isfinite(sf).all(-1) & np.isfinite(d) & (d > 0) & (d > cam.fxb / 1e4))
     v, u = np.divmod(flat, d.shape[1])
-    xyz, ok = backproject(result.camera, torch.from_numpy(u * float(stride)), torch.from_numpy(v * float(stride)),
-                          torch.from_numpy(d.reshape(-1)[flat].astype(np.float64)))
-    keep = ok.numpy()
-    flat = flat[keep]
+    xyz = np.empty((flat.size, 3))
+    xyz[:, 2] = cam.fxb / d.reshape(-1)[flat].astype(np.float64)
+    xyz[:, 0] = (u * float(stride) - cam.cx) * xyz[:, 2] / cam.fx
+    xyz[:, 1] = (v * float(stride) - cam.cy) * xyz[:, 2] / cam.fy
     inst = np.clip(result.instances[::stride, ::stride].reshape(-1)[flat], 0, None).astype(np.uint32)
-    return scene_flow_points(xyz.numpy()[keep], sf.reshape(-1, 3)[flat], inst)
+    return scene_flow_points(xyz, sf.reshape(-1, 3)[flat], inst)
 
 
 def odom_tf_message(pose: Any, odom_frame: str, base_frame: str, stamp_ns: int, *, types: MsgTypes = RCLPY_TYPES) -> Any:
