@@ -452,7 +452,9 @@ class SceneFlowPipeline:
             # A seed from a poor earlier motion can lead the search astray: the pair gets the
             # plain search's cues and solve too (only when the seeded one failed).
             again = time.perf_counter()
-            cues = self.compute_cues(f0, f1, sparse_ego=False)  # it was measured (and failed) already
+            # The sparse motion was measured (and failed) already: the plain cues keep that
+            # result, so their solve faces the same stricter ego check (EgoCheck.for_unmatched).
+            cues = replace(self.compute_cues(f0, f1, sparse_ego=False), sparse_ego=cues.sparse_ego)
             scene = self.solve_scene(f0.camera, cues)
             ego, objects = motion_outputs(scene.solution, frame1.stamp - frame0.stamp)
             unseeded_ms = (time.perf_counter() - again) * 1e3

@@ -132,6 +132,30 @@ def test_a_pair_whose_sparse_motion_failed_gets_the_stricter_ego_check(sequence,
     assert borderline.consistent(check) and not borderline.consistent(check.for_unmatched())
 
 
+def test_the_unseeded_retry_of_a_pair_whose_sparse_motion_failed_keeps_the_stricter_check(sequence, monkeypatch):
+    """A pair that skipped sets, whose sparse matches found no motion and whose seeded solve
+    failed, is searched and solved again from zero; that solve must face the same stricter ego
+    check. (It did not: under a 30 Hz live input a pair 31 frames apart on s1 came out of the
+    retry 29 m and 87 deg off, at 0.71 of the still residual.)"""
+    import drisf_ros.pipeline as pipeline_module
+
+    _, frames = sequence
+    pipe = _pipe(sparse_ego=SparseEgoConfig(min_inliers=10_000))  # every sparse solve fails
+    pipe.step(frames[0], frames[1])
+    pipe.step(frames[1], frames[2])  # the prediction for the next pair comes from these
+    ratios = []
+    real = pipeline_module.solve_scene
+    monkeypatch.setattr(pipeline_module, 'solve_scene',
+                        lambda *a, ego_check, **k: ratios.append(ego_check.still_ratio) or real(*a, ego_check=ego_check, **k))
+    # Every solve explains the images at 0.7 of the still residual: enough for the usual check, not the stricter one.
+    monkeypatch.setattr(scene, 'ego_agreement', lambda *a, **k: EgoAgreement(0.07, 0.1, 10_000))
+    result = pipe.step(frames[2], frames[5])
+    assert not result.cues.sparse_ego.ok and 'unseeded_retry' in result.timings_ms
+    assert not result.cues.flow_seeded  # the retry's plain search
+    assert ratios == [0.6, 0.6]
+    assert not result.ego.ok and result.ego.status.reason == scene.EGO_INCONSISTENT
+
+
 def test_a_matcher_that_fails_costs_the_pair_only_its_sparse_motion(sequence, monkeypatch):
     _, frames = sequence
     pipe = _pipe()
