@@ -88,7 +88,7 @@ def _points(result: Any, stride: int) -> np.ndarray:
     cam = result.camera
     d = result.disparity0[::stride, ::stride]
     sf = result.scene_flow[::stride, ::stride]
-    # backproject's own test (finite, beyond 1e4 x the baseline) besides the scene flow's.
+    # backproject's own test (finite, depth under 1e4 m) besides the scene flow's.
     flat = np.flatnonzero(np.isfinite(sf).all(-1) & np.isfinite(d) & (d > 0) & (d > cam.fxb / 1e4))
     v, u = np.divmod(flat, d.shape[1])
     xyz = np.empty((flat.size, 3))
