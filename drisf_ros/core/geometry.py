@@ -21,6 +21,8 @@ import torch
 SMALL_ANGLE = 1e-4
 # Points closer than this (m) to the camera plane project to nothing.
 MIN_DEPTH = 0.1
+# Disparities of points farther than this (m) have no finite depth (backproject).
+MAX_DEPTH = 1e4
 
 
 @functools.lru_cache(maxsize=32)
@@ -234,7 +236,7 @@ def backproject(
     camera: StereoCamera, u: torch.Tensor, v: torch.Tensor, disparity: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Pixel (u, v) with disparity d -> (..., 3) point in the left optical frame, and validity (d > 0)."""
-    valid = torch.isfinite(disparity) & (disparity > camera.fxb / 1e4)
+    valid = torch.isfinite(disparity) & (disparity > camera.fxb / MAX_DEPTH)
     d = torch.where(valid, disparity, torch.ones_like(disparity))
     z = camera.fxb / d
     x = (u - camera.cx) * z / camera.fx

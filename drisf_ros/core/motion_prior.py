@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from drisf_ros.core.assign import fill_from
-from drisf_ros.core.geometry import StereoCamera, se3_exp, se3_log
+from drisf_ros.core.geometry import MAX_DEPTH, StereoCamera, se3_exp, se3_log
 
 # Normalised box averages of these sizes fill the disparity holes (assign.fill_from; the
 # prediction needs a depth at every pixel, and a hole's neighbours are the best guess there is,
@@ -64,7 +64,7 @@ def static_flow(camera: StereoCamera, disparity: np.ndarray, valid: np.ndarray, 
     """(H, W, 2) float32 flow of the static world on ``disparity``'s grid under the point motion
     ``motion`` (X' = T X, (4, 4)); depth holes take their neighbours' depth."""
     h, w = disparity.shape
-    d = np.maximum(_filled(disparity, valid), camera.fxb / 1e4).astype(np.float32)
+    d = np.maximum(_filled(disparity, valid), camera.fxb / MAX_DEPTH).astype(np.float32)
     z = np.float32(camera.fxb) / d
     # X = z * ray with ray = ((u - cx) / fx, (v - cy) / fy, 1): each moved coordinate is
     # z * (R ray)_i + t_i, and R ray is a row term plus a column term plus a constant (float32:

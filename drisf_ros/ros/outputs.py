@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from drisf_ros.core.geometry import MAX_DEPTH
 from drisf_ros.core.odometry import OPTICAL_TO_BODY, OdometryState, adjoint_of, rotate_covariance
 from drisf_ros.ros.config import Topics
 from drisf_ros.viz.colour import disparity_to_colour, flow_to_colour, id_colours, instance_colours, scene_flow_to_colour
@@ -88,8 +89,8 @@ def _points(result: Any, stride: int) -> np.ndarray:
     cam = result.camera
     d = result.disparity0[::stride, ::stride]
     sf = result.scene_flow[::stride, ::stride]
-    # backproject's own test (finite, depth under 1e4 m) besides the scene flow's.
-    flat = np.flatnonzero(np.isfinite(sf).all(-1) & np.isfinite(d) & (d > 0) & (d > cam.fxb / 1e4))
+    # backproject's own test (finite, depth under MAX_DEPTH) besides the scene flow's.
+    flat = np.flatnonzero(np.isfinite(sf).all(-1) & np.isfinite(d) & (d > 0) & (d > cam.fxb / MAX_DEPTH))
     v, u = np.divmod(flat, d.shape[1])
     xyz = np.empty((flat.size, 3))
     xyz[:, 2] = cam.fxb / d.reshape(-1)[flat].astype(np.float64)
