@@ -203,11 +203,14 @@ class EnergyEvaluator:
 
     # -- evaluation ---------------------------------------------------------------------------
 
+    def _recording(self, motion: torch.Tensor) -> bool:
+        """Whether autograd records an evaluation at this motion."""
+        return torch.is_grad_enabled() and (self._inputs_need_grad or motion.requires_grad)
+
     def runs_fused(self, motion: torch.Tensor) -> bool:
         """Whether ``evaluate`` at this motion runs in the compiled kernel (it does where it is
         available and no gradient is recorded)."""
-        recording = torch.is_grad_enabled() and (self._inputs_need_grad or motion.requires_grad)
-        return self._use_fused and not recording
+        return self._use_fused and not self._recording(motion)
 
     def evaluate(self, motion: torch.Tensor, *, covariance: bool = False) -> InstanceSums:
         """motion (B, 4, 4) -> per-instance sums. ``covariance`` adds the quantities the
@@ -216,11 +219,11 @@ class EnergyEvaluator:
         b = self.n_instances
         dtype = self.problem.points0.dtype
         device = self.problem.points0.device
-        recording = torch.is_grad_enabled() and (self._inputs_need_grad or motion.requires_grad)
         if self.runs_fused(motion):
             if self._fused is None:
                 self._fused = fused.FusedSums(self)
             return self._fused.evaluate(motion, covariance)
+        recording = self._recording(motion)
         mc = motion.to(dtype)[self.chunk_instance]
         xp = torch.baddbmm(mc[:, :3, 3:4], mc[:, :3, :3], self.points0)  # (K, 3, C)
         projection = None

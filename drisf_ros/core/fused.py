@@ -78,15 +78,18 @@ class _Problem(ctypes.Structure):
     ]
 
 
+# GNState's arrays (fused_gn.c), in its order: each is the GaussNewtonControl tensor of that name.
+_GN_ARRAYS = ('motion', 'energy', 'hess', 'grad', 'damping', 'older', 'newer', 'in_a_row', 'iterations', 'running',
+              'solve_failed', 'candidate', 'delta', 'good', 'jump', 'accept')
+
+
 class _GNState(ctypes.Structure):
     _fields_ = [
         ('n', ctypes.c_int64),
         ('epsilon', ctypes.c_double), ('max_extrapolation', ctypes.c_double), ('damping0', ctypes.c_double),
         ('rejected_damping', ctypes.c_double), ('max_damping', ctypes.c_double), ('plateau', ctypes.c_double),
         ('extrapolate', ctypes.c_int64), ('fixed_iterations', ctypes.c_int64),
-        *((name, ctypes.c_void_p) for name in ('motion', 'energy', 'hess', 'grad', 'damping', 'older', 'newer', 'in_a_row',
-                                                'iterations', 'running', 'solve_failed', 'candidate', 'delta', 'good',
-                                                'jump', 'accept')),
+        *((name, ctypes.c_void_p) for name in _GN_ARRAYS),
     ]
 
 
@@ -378,7 +381,7 @@ class GaussNewtonControl:
         self.candidate, self.delta = torch.empty(b, 4, 4, dtype=dtype), torch.empty(b, 6, dtype=dtype)
         self.good, self.jump, self.accept = (torch.zeros(b, dtype=torch.bool) for _ in range(3))
         self._lib = library(dtype == torch.float64)
-        fields = {entry[0]: getattr(self, entry[0]).data_ptr() for entry in _GNState._fields_[9:]}
+        fields = {name: getattr(self, name).data_ptr() for name in _GN_ARRAYS}
         self._state = _GNState(n=b, epsilon=config.epsilon, max_extrapolation=config.max_extrapolation,
                                damping0=config.damping, rejected_damping=config.rejected_damping,
                                max_damping=config.max_damping, plateau=config.plateau,
