@@ -168,7 +168,7 @@ def inside_image(pixels: torch.Tensor, width: int, height: int) -> torch.Tensor:
     return (u >= 0) & (u <= width - 1) & (v >= 0) & (v <= height - 1)
 
 
-def _is_one_of(ids: torch.Tensor, wanted: list[int]) -> torch.Tensor:
+def is_one_of(ids: torch.Tensor, wanted: list[int]) -> torch.Tensor:
     """``ids`` (integer) -> bool, True where the id is in ``wanted`` (a few instance ids: one
     comparison each; torch.isin sorts and took several times as long)."""
     out = torch.zeros_like(ids, dtype=torch.bool)
@@ -244,7 +244,7 @@ def build_problem(
     # The usable points of any wanted instance, once; then each instance's among them (ascending,
     # as a scan of the whole map per instance gave them, at a fraction of its cost when the
     # instances cover a small part of the image).
-    candidates = torch.nonzero(_is_one_of(flat_ids, instance_ids) & flat_usable, as_tuple=False)[:, 0]
+    candidates = torch.nonzero(is_one_of(flat_ids, instance_ids) & flat_usable, as_tuple=False)[:, 0]
     candidate_ids = flat_ids[candidates]
     index_lists = [candidates[candidate_ids == inst] for inst in instance_ids]
     # Pad each instance to a whole number of chunks (at least one, so empty instances keep a slot).

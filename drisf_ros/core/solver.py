@@ -23,7 +23,7 @@ from drisf_ros.core.gauss_newton import (
     solve,
 )
 from drisf_ros.core.geometry import StereoCamera, from_rotation_translation
-from drisf_ros.core.problem import DEFAULT_CHUNK, InstanceProblem, build_problem, smooth_disparity
+from drisf_ros.core.problem import DEFAULT_CHUNK, InstanceProblem, build_problem, is_one_of, smooth_disparity
 from drisf_ros.core.ransac import RansacConfig, occlusion_mask, ransac, with_given_motions, with_unturned_objects
 
 
@@ -211,7 +211,7 @@ def _smoothed_disparity0(disparity0: torch.Tensor, valid0: torch.Tensor, instanc
     r, kernel = config.smooth_radius, config.gauss_newton.kernel
     if 0 in instance_ids or r <= 0:
         return smooth_disparity(disparity0, valid0, r, config.smooth_tolerance_px, instance_map, kernel=kernel)
-    wanted = torch.isin(instance_map, torch.tensor(instance_ids, dtype=instance_map.dtype, device=instance_map.device))
+    wanted = is_one_of(instance_map, instance_ids)
     box = bounding_box(wanted.cpu().numpy(), r)
     if box is None:
         return disparity0
