@@ -264,7 +264,7 @@ class SceneFlowPipeline:
                 # Only this pair's extra measurement is lost; its dense cues and solve go on.
                 LOG.warning('sparse ego motion: %s', err)
                 found = np.zeros((0, 4), np.float32)
-            sparse = solve_sparse_ego(frame0.camera, found, d0, v0, self.config.sparse_ego)
+            sparse = solve_sparse_ego(frame0.camera, found, d0, v0, self.config.sparse_ego, d1, v1)
             timings['sparse_ego'] = (time.perf_counter() - t) * 1e3
             if sparse.ok:
                 ego_prior = np.linalg.inv(sparse.motion)

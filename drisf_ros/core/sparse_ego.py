@@ -7,7 +7,10 @@ without a predicted start) and the background's RANSAC settles near standing sti
 odometry sequence, three of five pairs ten frames (12 m) apart failed. Scale-invariant feature
 matches still relate the two views there; with the t0 depth under each match, a perspective-n-point
 RANSAC (OpenCV's EPnP, then Levenberg-Marquardt on the inliers) recovers the motion to a few per
-cent of it. This is the fallback the pipeline takes for such a pair (pipeline.SceneFlowPipeline):
+cent of it. Where the t1 depth is known too, the reverse problem (t1 points, t0 pixels) is solved
+as well and the better-supported of the two kept: a car driving forward sees the world nearer at
+t1, where stereo depth is several times more precise, and a far t0 point's depth error moves its
+t1 reprojection by many pixels (docs/results.md has the measurement). This is the fallback the pipeline takes for such a pair (pipeline.SceneFlowPipeline):
 the motion, with a covariance from the inliers' reprojection geometry, so the odometry keeps the
 car's motion instead of a gap.
 
@@ -22,8 +25,9 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+import torch
 
-from drisf_ros.core.geometry import StereoCamera
+from drisf_ros.core.geometry import StereoCamera, adjoint
 
 OK = 'ok'
 # The ego status reason of a pair whose ego motion is the sparse one (the dense solve failed).
@@ -73,8 +77,9 @@ class SparseEgo:
     reason: str
     motion: np.ndarray = field(default_factory=lambda: np.eye(4))
     covariance: np.ndarray | None = None
-    matches: int = 0  # matches with a t0 depth
+    matches: int = 0  # matches with a depth in the view the motion was solved from
     inliers: int = 0
+    reverse: bool = False  # solved from the t1 depth (t1 points, t0 pixels)
 
 
 def match_points(camera: StereoCamera, matches: np.ndarray, disparity0: np.ndarray,
@@ -146,11 +151,40 @@ def reprojection_covariance(camera: StereoCamera, motion: np.ndarray, points: np
 
 
 def solve_sparse_ego(camera: StereoCamera, matches: np.ndarray, disparity0: np.ndarray, valid0: np.ndarray,
-                     config: SparseEgoConfig | None = None) -> SparseEgo:
+                     config: SparseEgoConfig | None = None, disparity1: np.ndarray | None = None,
+                     valid1: np.ndarray | None = None) -> SparseEgo:
     """The background's motion T from matches (N, 4) [u0, v0, u1, v1] (left t0 -> left t1) and
     the t0 disparity (H, W) with its validity: PnP RANSAC on the matches with a depth, refined
-    on the inliers; ``ok`` when enough of them support it (SparseEgoConfig)."""
+    on the inliers; ``ok`` when enough of them support it (SparseEgoConfig). With the t1
+    disparity and validity too, the reverse problem is solved as well and the result with more
+    inliers kept (``reverse`` says which; a failure reports the one that got further)."""
     cfg = config or SparseEgoConfig()
+    forward = _pnp_motion(camera, matches, disparity0, valid0, cfg)
+    if disparity1 is None or valid1 is None:
+        return forward
+    m = np.asarray(matches, dtype=np.float64).reshape(-1, 4)
+    backward = _pnp_motion(camera, m[:, [2, 3, 0, 1]], disparity1, valid1, cfg)
+    if (backward.ok, backward.inliers) > (forward.ok, forward.inliers):
+        return _inverted(backward)
+    return forward
+
+
+def _inverted(result: SparseEgo) -> SparseEgo:
+    """The reverse problem's result (S = T^-1: t1 points to t0 pixels) as T and its covariance.
+
+    exp(e) S inverted is T exp(-e) = exp(-Ad_T e) T: T's left-tangent covariance is
+    Ad_T Sigma_S Ad_T^T."""
+    if not result.ok:
+        return SparseEgo(False, result.reason, matches=result.matches, inliers=result.inliers, reverse=True)
+    motion = np.linalg.inv(result.motion)
+    ad = adjoint(torch.from_numpy(motion)).numpy()
+    cov = ad @ result.covariance @ ad.T
+    return SparseEgo(True, result.reason, motion, 0.5 * (cov + cov.T), result.matches, result.inliers, reverse=True)
+
+
+def _pnp_motion(camera: StereoCamera, matches: np.ndarray, disparity0: np.ndarray, valid0: np.ndarray,
+                cfg: SparseEgoConfig) -> SparseEgo:
+    """T from the matches with a t0 depth: PnP RANSAC, refined on its inliers (solve_sparse_ego)."""
     points, pixels, disparities = match_points(camera, matches, disparity0, valid0)
     n = len(points)
     if n < cfg.min_inliers:

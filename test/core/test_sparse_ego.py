@@ -19,16 +19,17 @@ T = se3_inverse(EGO).numpy()
 
 
 def _scene(rng: np.random.Generator, n: int, *, pixel_noise: float = 0.0, disparity_noise: float = 0.0,
-           outliers: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """n matches of static points 15-60 m ahead that stay in view, the t0 disparity map under
-    their (integer) t0 pixels, and its validity; a share of them matched to random t1 pixels."""
+           outliers: float = 0.0, motion: np.ndarray = T) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """n matches of static points 15-60 m ahead that stay in view under ``motion``, the first
+    view's disparity map under their (integer) pixels there, and its validity; a share of them
+    matched to random pixels in the second view."""
     disparity = np.zeros((CAM.height, CAM.width), np.float32)
     rows = []
     while len(rows) < n:
         u0, v0 = rng.integers(100, CAM.width - 100), rng.integers(60, CAM.height - 60)
         z = rng.uniform(15.0, 60.0)
         x0 = np.array([(u0 - CAM.cx) * z / CAM.fx, (v0 - CAM.cy) * z / CAM.fy, z])
-        y = T[:3, :3] @ x0 + T[:3, 3]
+        y = motion[:3, :3] @ x0 + motion[:3, 3]
         u1, v1 = CAM.fx * y[0] / y[2] + CAM.cx, CAM.fy * y[1] / y[2] + CAM.cy
         if y[2] <= 1 or not (0 <= u1 < CAM.width and 0 <= v1 < CAM.height) or disparity[v0, u0] > 0:
             continue
@@ -75,6 +76,54 @@ def test_larger_residuals_than_the_model_grow_the_covariance():
     noisy = solve_sparse_ego(CAM, matches + np.c_[np.zeros((150, 2)), rng.normal(0, 0.6, (150, 2))], disparity, valid)
     assert model.ok and noisy.ok
     assert np.trace(noisy.covariance) > 1.5 * np.trace(model.covariance)
+
+
+def _nees(truth: np.ndarray, result) -> float:
+    # T_true = exp(d) T_est: d in the left tangent of T.
+    d = se3_log(torch.as_tensor(truth @ np.linalg.inv(result.motion))).numpy()
+    return float(d @ np.linalg.solve(result.covariance, d))
+
+
+def test_the_reverse_problem_gives_t_and_its_covariance_where_only_t1_has_a_depth():
+    """Matches whose depth is known at t1 only: the t1 points and t0 pixels give T^-1, returned
+    as T with its covariance carried over (the same error test as the forward one above)."""
+    rng = np.random.default_rng(6)
+    no_depth = np.zeros((CAM.height, CAM.width), np.float32)
+    nees = []
+    for _ in range(40):
+        reverse, disparity1, valid1 = _scene(rng, 120, pixel_noise=0.5, disparity_noise=0.5, motion=np.linalg.inv(T))
+        matches = reverse[:, [2, 3, 0, 1]]
+        assert solve_sparse_ego(CAM, matches, no_depth, no_depth > 0).reason == TOO_FEW_MATCHES
+        result = solve_sparse_ego(CAM, matches, no_depth, no_depth > 0, None, disparity1, valid1)
+        assert result.ok and result.reverse and result.matches == 120
+        nees.append(_nees(T, result))
+    np.testing.assert_allclose(result.motion[:3, 3], T[:3, 3], atol=0.2)
+    assert 3.0 < np.mean(nees) < 9.0, np.mean(nees)
+
+
+def test_with_both_depths_the_better_supported_direction_is_kept():
+    """Far t0 points with noisy depth (1 px) reproject pixels off at t1 after 12 m forward: too
+    few agree for the forward problem. Their t1 depth (nearer, precise here) gives the reverse
+    problem the support it needs, and the motion."""
+    rng = np.random.default_rng(7)
+    matches, clean0, valid0 = _scene(rng, 200, pixel_noise=0.3)
+    points0 = match_points(CAM, matches, clean0, valid0)[0]
+    z1 = (points0 @ T[:3, :3].T + T[:3, 3])[:, 2]
+    disparity1 = np.zeros_like(clean0)
+    disparity1[np.rint(matches[:, 3]).astype(int), np.rint(matches[:, 2]).astype(int)] = CAM.fxb / z1
+    disparity0 = np.where(valid0, clean0 + rng.normal(0.0, 1.0, clean0.shape), 0.0).astype(np.float32)
+    forward = solve_sparse_ego(CAM, matches, disparity0, valid0)
+    assert not forward.ok and forward.reason == TOO_FEW_INLIERS and not forward.reverse
+    both = solve_sparse_ego(CAM, matches, disparity0, valid0, None, disparity1, disparity1 > 0)
+    assert both.ok and both.reverse and both.inliers > 2 * forward.inliers
+    np.testing.assert_allclose(both.motion[:3, 3], T[:3, 3], atol=0.05)
+    np.testing.assert_allclose(both.motion[:3, :3], T[:3, :3], atol=1e-3)
+    # No t1 depth at all: the forward result, unchanged; a clean t0 depth: the forward problem
+    # has every match and is kept.
+    none = solve_sparse_ego(CAM, matches, disparity0, valid0, None, np.zeros_like(disparity0), np.zeros_like(valid0))
+    assert (none.ok, none.reason, none.inliers, none.reverse) == (forward.ok, forward.reason, forward.inliers, False)
+    clean = solve_sparse_ego(CAM, matches, clean0, valid0, None, disparity1, disparity1 > 0)
+    assert clean.ok and not clean.reverse and clean.inliers == 200
 
 
 def test_matches_without_a_t0_depth_are_left_out():
