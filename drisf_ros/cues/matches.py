@@ -135,16 +135,32 @@ class _FeatureMatches:
         return np.concatenate([p0[idx[:, 0]], p1[idx[:, 1]]], axis=1).astype(np.float32)
 
 
+def root_sift(desc: np.ndarray) -> np.ndarray:
+    """RootSIFT (Arandjelovic & Zisserman, CVPR 2012): the square root of the L1-normalised SIFT
+    descriptor, whose Euclidean distance is the Hellinger distance between the originals."""
+    d = desc.astype(np.float32)
+    return np.sqrt(d / np.maximum(d.sum(axis=1, keepdims=True), 1e-7)).astype(np.float32)
+
+
 class SiftMatches(_FeatureMatches):
-    """SIFT keypoints, exhaustive L2 nearest neighbours, Lowe ratio test, optional mutual check."""
+    """SIFT keypoints, exhaustive L2 nearest neighbours, Lowe ratio test, optional mutual check.
+
+    ``root``: compare RootSIFT descriptors, which keep more right matches across wide baselines
+    (a pair many frames apart: docs/results.md, "the sparse ego motion both ways").
+    """
 
     name = 'sift'
 
-    def __init__(self, *, max_features: int = 4000, ratio: float = 0.75, cross_check: bool = True) -> None:
+    def __init__(self, *, max_features: int = 4000, ratio: float = 0.75, cross_check: bool = True, root: bool = True) -> None:
         if max_features < 1:
             msg = f'max_features must be >= 1, got {max_features}'
             raise ValueError(msg)
         super().__init__(cv2.SIFT_create(nfeatures=max_features), cv2.NORM_L2, ratio, cross_check)
+        self.root = root
+
+    def _detect(self, grey: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        points, desc = super()._detect(grey)
+        return points, (root_sift(desc) if self.root and desc is not None else desc)
 
 
 class OrbMatches(_FeatureMatches):

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from drisf_ros.cues import matches as matches_module
-from drisf_ros.cues.matches import OrbMatches, SiftMatches, ratio_cross_matches
+from drisf_ros.cues.matches import OrbMatches, SiftMatches, ratio_cross_matches, root_sift
 
 H, W = 240, 320
 SHIFT = np.array([20.0, 5.0], dtype=np.float32)
@@ -24,7 +24,8 @@ def shifted_pair(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return np.ascontiguousarray(img0), np.ascontiguousarray(img1)
 
 
-@pytest.mark.parametrize(('provider', 'median_tol'), [(SiftMatches(), 0.5), (OrbMatches(), 1.0)], ids=['sift', 'orb'])
+@pytest.mark.parametrize(('provider', 'median_tol'), [(SiftMatches(), 0.5), (SiftMatches(root=False, ratio=0.75), 0.5),
+                                                   (OrbMatches(), 1.0)], ids=['rootsift', 'sift', 'orb'])
 def test_shift_recovered(provider: SiftMatches | OrbMatches, median_tol: float) -> None:
     img0, img1 = shifted_pair()
     m = provider.matches(img0, img1)
@@ -33,6 +34,28 @@ def test_shift_recovered(provider: SiftMatches | OrbMatches, median_tol: float) 
     err = np.linalg.norm(m[:, 2:] - m[:, :2] - SHIFT, axis=1)
     assert np.median(err) < median_tol
     assert (err < 2.0).mean() > 0.9
+
+
+def test_root_sift_distances_are_hellinger_distances() -> None:
+    """|sqrt(p) - sqrt(q)|^2 = 2 - 2 sum sqrt(p q) for the L1-normalised descriptors p, q; an
+    all-zero descriptor stays zero (no NaN)."""
+    rng = np.random.default_rng(0)
+    desc = rng.integers(0, 256, (3, 128)).astype(np.float32)
+    desc[2] = 0.0
+    root = root_sift(desc)
+    p, q = desc[0] / desc[0].sum(), desc[1] / desc[1].sum()
+    np.testing.assert_allclose(np.sum((root[0] - root[1]) ** 2), 2.0 - 2.0 * np.sum(np.sqrt(p * q)), rtol=1e-5)
+    np.testing.assert_allclose(np.linalg.norm(root[:2], axis=1), 1.0, rtol=1e-6)
+    assert root.dtype == np.float32 and np.array_equal(root[2], np.zeros(128, np.float32))
+
+
+def test_root_sift_compares_the_same_keypoints_in_another_geometry() -> None:
+    img0, img1 = shifted_pair(seed=2)
+    plain, root = SiftMatches(root=False), SiftMatches(root=True)
+    (p0, d0), _ = plain._features(img0, img1)
+    (r0, e0), _ = root._features(img0, img1)
+    np.testing.assert_array_equal(p0, r0)
+    np.testing.assert_allclose(e0, root_sift(d0))
 
 
 def test_cross_check_keeps_only_mutual_matches() -> None:
