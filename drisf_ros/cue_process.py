@@ -24,7 +24,7 @@ class CueProcessLost(RuntimeError):
 
 
 def _serve(conn: Any, config: Any) -> None:
-    """The child: build the pipeline, then answer (frame0, frame1, ego_prior) requests until None or EOF."""
+    """The child: build the pipeline, then answer (frame0, frame1, ego_prior, sparse_ego) requests until None or EOF."""
     import cv2
 
     cv2.setNumThreads(1)  # one core for this stage; the solve stage has the other
@@ -57,7 +57,7 @@ def _serve(conn: Any, config: Any) -> None:
 
 
 class CueProcess:
-    """A child process computing cues; ``submit(frame0, frame1, ego_prior)`` returns a Future of the Cues."""
+    """A child process computing cues; ``submit(frame0, frame1, ego_prior, sparse_ego)`` returns a Future of the Cues."""
 
     def __init__(self, config: Any) -> None:
         # spawn: a fresh interpreter (a fork would copy this one's OpenMP and DDS threads).
@@ -73,12 +73,12 @@ class CueProcess:
     def pid(self) -> int | None:
         return self._process.pid
 
-    def submit(self, frame0: Any, frame1: Any, ego_prior: Any = None) -> Future:
-        return self._waiter.submit(self._call, frame0, frame1, ego_prior)
+    def submit(self, frame0: Any, frame1: Any, ego_prior: Any = None, sparse_ego: bool = True) -> Future:
+        return self._waiter.submit(self._call, frame0, frame1, ego_prior, sparse_ego)
 
-    def _call(self, frame0: Any, frame1: Any, ego_prior: Any) -> Any:
+    def _call(self, frame0: Any, frame1: Any, ego_prior: Any, sparse_ego: bool) -> Any:
         try:
-            self._conn.send((frame0, frame1, ego_prior))
+            self._conn.send((frame0, frame1, ego_prior, sparse_ego))
             kind, value = self._conn.recv()
         except (EOFError, OSError) as err:
             self._process.join(timeout=1.0)

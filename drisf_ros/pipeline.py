@@ -37,6 +37,9 @@ LOG = logging.getLogger('drisf_ros.pipeline')
 PRIOR_MAX_AGE_S = 2.0
 PRIOR_MAX_AGE_SPANS = 3.0
 SOLVED_KEPT = 8
+# Stereo maps (and, in the sparse matcher, features) kept for the last sets: t1, the newest set a
+# prefetch paired it with, and the t0 a failed pair keeps, whose next pair then reuses all three.
+RECENT_SETS = 3
 
 
 @dataclass(frozen=True)
@@ -174,7 +177,7 @@ class SceneFlowPipeline:
                                                         torch.device(self.device)) else 'eager',
         }
         LOG.info('cue providers: %s', ', '.join(f'{k}={v}' for k, v in self.providers.items()))
-        self._stereo_cache: tuple[tuple, tuple[np.ndarray, np.ndarray]] | None = None
+        self._stereo_cache: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}  # RECENT_SETS maps, oldest first
         # The next pair's cues, computing on a second thread while this pair solves (step's
         # ``next_frame``): (frame0, frame1, future). One worker: the providers are not shared.
         self._prefetched: tuple[StereoFrame, StereoFrame, Future] | None = None
@@ -199,10 +202,12 @@ class SceneFlowPipeline:
             zlib.crc32(np.ascontiguousarray(frame.left[::7, ::5]).tobytes()),
             zlib.crc32(np.ascontiguousarray(frame.right[::7, ::5]).tobytes()),
         )
-        if self._stereo_cache is not None and self._stereo_cache[0] == key:
-            return self._stereo_cache[1]
-        out = self.stereo.disparity(frame.left, frame.right, frame.camera)
-        self._stereo_cache = (key, out)
+        out = self._stereo_cache.pop(key, None)
+        if out is None:
+            out = self.stereo.disparity(frame.left, frame.right, frame.camera)
+        self._stereo_cache[key] = out
+        while len(self._stereo_cache) > RECENT_SETS:
+            del self._stereo_cache[next(iter(self._stereo_cache))]
         return out
 
     def ego_prior(self, frame0: StereoFrame, frame1: StereoFrame, previous_t0: float | None = None) -> np.ndarray | None:
@@ -357,10 +362,25 @@ class SceneFlowPipeline:
         return solve_scene(camera, tens(cues.instances, torch.long), dense_cues, self.config.solver,
                            self.config.assign, matches=matches, ego_check=check, measured_background=measured)
 
-    def _resized_cues(self, frame0: StereoFrame, frame1: StereoFrame, ego_prior: np.ndarray | None = None) -> Cues:
+    def _resized_cues(self, frame0: StereoFrame, frame1: StereoFrame, ego_prior: np.ndarray | None = None,
+                      sparse_ego: bool = True) -> Cues:
         with torch.inference_mode():
             return self.compute_cues(resize_frame(frame0, self.config.processing_scale),
-                                     resize_frame(frame1, self.config.processing_scale), ego_prior)
+                                     resize_frame(frame1, self.config.processing_scale), ego_prior, sparse_ego=sparse_ego)
+
+    def _cues_now(self, frame0: StereoFrame, frame1: StereoFrame, ego_prior: np.ndarray | None = None, *,
+                  sparse_ego: bool = True) -> Cues:
+        """This pair's cues, now: by the cue worker once there is one (the recent sets' stereo maps
+        and features are cached there, and its providers serve one thread at a time), else here."""
+        worker = self._cue_worker
+        if worker is not None:
+            try:
+                if isinstance(worker, CueProcess):
+                    return worker.submit(frame0, frame1, ego_prior, sparse_ego).result()
+                return worker.submit(self._resized_cues, frame0, frame1, ego_prior, sparse_ego).result()
+            except CueProcessLost as err:
+                self._cue_process_lost(err)  # then computed here
+        return self._resized_cues(frame0, frame1, ego_prior, sparse_ego)
 
     def _take_prefetched(self, frame0: StereoFrame, frame1: StereoFrame) -> Cues | None:
         """The prefetched cues when they are this pair's; otherwise wait for the prefetch to end
@@ -439,8 +459,7 @@ class SceneFlowPipeline:
             raise ValueError(msg)
         start = time.perf_counter()
         f0 = resize_frame(frame0, self.config.processing_scale)
-        f1 = resize_frame(frame1, self.config.processing_scale)
-        cues = self._take_prefetched(frame0, frame1) or self.compute_cues(f0, f1, self.ego_prior(frame0, frame1))
+        cues = self._take_prefetched(frame0, frame1) or self._cues_now(frame0, frame1, self.ego_prior(frame0, frame1))
         upcoming = next_frame() if callable(next_frame) else next_frame
         if upcoming is not None and upcoming.left.shape == frame1.left.shape and upcoming.stamp > frame1.stamp:
             self._prefetch(frame1, upcoming, self.ego_prior(frame1, upcoming, previous_t0=frame0.stamp))
@@ -454,7 +473,7 @@ class SceneFlowPipeline:
             again = time.perf_counter()
             # The sparse motion was measured (and failed) already: the plain cues keep that
             # result, so their solve faces the same stricter ego check (EgoCheck.for_unmatched).
-            cues = replace(self.compute_cues(f0, f1, sparse_ego=False), sparse_ego=cues.sparse_ego)
+            cues = replace(self._cues_now(frame0, frame1, sparse_ego=False), sparse_ego=cues.sparse_ego)
             scene = self.solve_scene(f0.camera, cues)
             ego, objects = motion_outputs(scene.solution, frame1.stamp - frame0.stamp)
             unseeded_ms = (time.perf_counter() - again) * 1e3
@@ -500,7 +519,7 @@ class SceneFlowPipeline:
             except Exception:  # noqa: BLE001 - the dropped prefetch's own error is no one's
                 LOG.debug('dropped prefetched cues whose computation raised', exc_info=True)
             self._prefetched = None
-        self._stereo_cache = None
+        self._stereo_cache = {}
         self._solved = []
 
 

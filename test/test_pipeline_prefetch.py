@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import os
 import signal
+import threading
 
 import numpy as np
 import pytest
@@ -35,12 +36,30 @@ def test_prefetched_cues_are_used_only_for_their_own_pair(frames):
     np.testing.assert_array_equal(miss.cues.flow, fresh.step(f1, f3).cues.flow)
     assert pipe._prefetched is None
 
+
+def test_cues_outside_the_prefetch_are_computed_by_the_worker_from_its_cached_maps(frames, monkeypatch):
+    """A kept t0 (the pair after a failed one) and a failed seeded pair's plain retry compute their
+    cues on the worker, never beside a prefetch still running there (the providers serve one
+    thread); the three recent sets' stereo maps are cached, so the kept-t0 pair matches no stereo."""
+    f0, f1, f2, f3 = frames
+    pipe = _pipe()
+    pipe.step(f0, f1, next_frame=f2)
+    pipe.step(f1, f2, next_frame=f3)  # the worker now holds the maps of f1, f2 and f3
+    threads, stereo = [], []
+    real_cues, real_stereo = pipe.compute_cues, pipe.stereo.disparity
+    monkeypatch.setattr(pipe, 'compute_cues', lambda *a, **k: threads.append(threading.current_thread().name) or real_cues(*a, **k))
+    monkeypatch.setattr(pipe.stereo, 'disparity', lambda *a: stereo.append(1) or real_stereo(*a))
+    pipe.step(f1, f3)  # t0 kept: not the prefetched (f2, f3)
+    assert len(threads) == 1 and threads[0].startswith('drisf_cues') and stereo == []
+    plain = pipe._cues_now(f1, f3, sparse_ego=False)
+    assert len(threads) == 2 and threads[1].startswith('drisf_cues') and not plain.flow_seeded
+
 def test_reset_waits_for_a_prefetch_and_drops_it(frames):
     f0, f1, f2, _ = frames
     pipe = _pipe()
     pipe.step(f0, f1, next_frame=f2)
     pipe.reset()
-    assert pipe._prefetched is None and pipe._stereo_cache is None
+    assert pipe._prefetched is None and pipe._stereo_cache == {}
 
 
 def test_next_frame_may_be_asked_for_once_the_cues_are_done(frames):
@@ -70,9 +89,10 @@ def test_the_cue_process_gives_the_sequential_results_and_the_parent_computes_no
         monkeypatch.setattr(pipe, 'compute_cues', lambda *a: in_parent.append(a) or real(*a))
         second = pipe.step(f1, f2, next_frame=f3)
         third = pipe.step(f2, f3)
-        assert in_parent == []  # both pairs' cues came from the child
+        kept_t0 = pipe.step(f1, f3)  # not prefetched: computed in the child too
+        assert in_parent == []  # every pair's cues came from the child
         fresh.step(f0, f1)
-        for got, pair in ((second, (f1, f2)), (third, (f2, f3))):
+        for got, pair in ((second, (f1, f2)), (third, (f2, f3)), (kept_t0, (f1, f3))):
             want = fresh.step(*pair)
             np.testing.assert_array_equal(got.cues.disparity0, want.cues.disparity0)
             np.testing.assert_array_equal(got.cues.flow, want.cues.flow)

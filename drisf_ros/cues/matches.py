@@ -17,6 +17,9 @@ from drisf_ros.cues.stereo import grey_uint8
 
 # Rows of desc0 per distance block: bounds memory at CHUNK x N1 float32.
 CHUNK = 2048
+# Images whose features are kept: t1, the newest set a prefetch paired it with, and the t0 that a
+# failed pair keeps (the pipeline keeps as many stereo maps, RECENT_SETS).
+RECENT_IMAGES = 3
 
 
 def descriptor_vectors(desc: np.ndarray, norm: int) -> np.ndarray:
@@ -95,8 +98,8 @@ class _FeatureMatches:
         self.cross_check = cross_check
         self._detector = detector
         self._norm = norm
-        # Features of the last two images by content digest: in a stream, this pair's t1 image
-        # is the next pair's t0 image, so each image is detected once.
+        # Features of the last RECENT_IMAGES images by content digest, oldest first: in a stream
+        # this pair's t1 image is the next pair's t0 image, so each image is detected once.
         self._cache: dict[bytes, tuple[np.ndarray, np.ndarray | None]] = {}
 
     @staticmethod
@@ -118,10 +121,15 @@ class _FeatureMatches:
     def _features(
         self, grey0: np.ndarray, grey1: np.ndarray
     ) -> tuple[tuple[np.ndarray, np.ndarray | None], tuple[np.ndarray, np.ndarray | None]]:
-        """Features of both images, each detected only if it is not one of the last call's two."""
-        keys = [self._key(grey0), self._key(grey1)]
-        found = [self._cache[k] if k in self._cache else self._detect(g) for k, g in zip(keys, (grey0, grey1))]
-        self._cache = dict(zip(keys, found))
+        """Features of both images, each detected only if it is not one of the recent ones."""
+        found = []
+        for grey in (grey0, grey1):
+            key = self._key(grey)
+            features = self._cache.pop(key, None)
+            self._cache[key] = features if features is not None else self._detect(grey)
+            found.append(self._cache[key])
+        while len(self._cache) > RECENT_IMAGES:
+            del self._cache[next(iter(self._cache))]
         return found[0], found[1]
 
     def matches(self, left0: np.ndarray, left1: np.ndarray) -> np.ndarray:

@@ -138,9 +138,15 @@ def test_stream_detects_each_image_once(monkeypatch: pytest.MonkeyPatch) -> None
     assert len(calls) == 3  # img1 detected once for both pairs
     np.testing.assert_array_equal(first, SiftMatches(max_features=500).matches(img0, img1))
     np.testing.assert_array_equal(second, SiftMatches(max_features=500).matches(img1, img2))
-    # A changed image with the same shape is detected afresh.
-    provider.matches(img1, img2[::-1].copy())
+    # A changed image with the same shape is detected afresh; t0 kept (as after a failed pair)
+    # pairs with it from the cache, which holds the last three images (img1, img2 and it).
+    img3 = img2[::-1].copy()
+    provider.matches(img1, img3)
     assert len(calls) == 4
+    provider.matches(img1, img2)
+    assert len(calls) == 4
+    provider.matches(img0, img3)  # img0 was the fourth most recent: gone
+    assert len(calls) == 5
 
 
 def test_textureless_images_give_no_matches() -> None:
