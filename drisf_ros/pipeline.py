@@ -25,7 +25,7 @@ from drisf_ros.core.compose import DenseSceneFlow, EgoMotion, ObjectMotion, moti
 from drisf_ros.core.motion_prior import SolvedEgo, extrapolate, predicted_flows
 from drisf_ros.core.scene import EgoAgreement, EgoCheck, MeasuredBackground, SceneSolution, solve_scene
 from drisf_ros.core.solver import FrameSolution, InstanceStatus, SolverConfig
-from drisf_ros.core.sparse_ego import SparseEgoConfig, solve_sparse_ego
+from drisf_ros.core.sparse_ego import SparseEgo, SparseEgoConfig, predicted_pixels, solve_sparse_ego
 from drisf_ros.cues.base import CueError, InstanceContext, InstanceMap, SeededFlowProvider
 from drisf_ros.core.stereo_set import Cues, StereoFrame, to_grey
 from drisf_ros.core.threads import set_torch_threads
@@ -270,6 +270,8 @@ class SceneFlowPipeline:
                 LOG.warning('sparse ego motion: %s', err)
                 found = np.zeros((0, 4), np.float32)
             sparse = solve_sparse_ego(frame0.camera, found, d0, v0, self.config.sparse_ego, d1, v1)
+            if not sparse.ok:
+                sparse = self._guided_sparse_ego(frame0, frame1, found, (d0, v0), (d1, v1), sparse)
             timings['sparse_ego'] = (time.perf_counter() - t) * 1e3
             if sparse.ok:
                 ego_prior = np.linalg.inv(sparse.motion)
@@ -316,6 +318,29 @@ class SceneFlowPipeline:
             flow_seeded=seeded,
             sparse_ego=sparse,
         )
+
+    def _guided_sparse_ego(self, frame0: StereoFrame, frame1: StereoFrame, found: np.ndarray,
+                           depth0: tuple[np.ndarray, np.ndarray], depth1: tuple[np.ndarray, np.ndarray],
+                           failed: SparseEgo) -> SparseEgo:
+        """The sparse ego motion from guided matches where the plain ones gave none
+        (SparseEgoConfig): a rough motion from fewer of them predicts where every keypoint lands."""
+        cfg = self.config.sparse_ego
+        matcher = self.matches if self.matches is not None else self._sparse_matcher
+        if cfg.guided_radius_px <= 0 or not hasattr(matcher, 'guided'):
+            return failed
+        camera = frame0.camera
+        rough = solve_sparse_ego(camera, found, *depth0, cfg.for_hypothesis(), *depth1)
+        if not rough.ok:
+            return failed
+        # Predicted from the view that sees the scene farther (driving forward: t0) into the nearer
+        # one, where the radius spans less of the scene and so holds fewer wrong candidates.
+        from_t1 = bool(rough.motion[2, 3] > 0)  # X1 = T X0 further away: the camera moved back
+        motion, (disparity, valid) = (np.linalg.inv(rough.motion), depth1) if from_t1 else (rough.motion, depth0)
+        guided = matcher.guided(frame0.left, frame1.left,
+                                lambda pixels: predicted_pixels(camera, motion, pixels, disparity, valid),
+                                cfg.guided_radius_px, cfg.guided_ratio, from_t1=from_t1)
+        result = solve_sparse_ego(camera, guided, *depth0, cfg, *depth1)
+        return replace(result, guided=True) if result.ok else failed
 
     def _sparse_pool(self) -> ThreadPoolExecutor:
         if self._sparse_executor is None:

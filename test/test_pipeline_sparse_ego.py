@@ -9,12 +9,15 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from drisf_ros import options
 from drisf_ros.core import scene
 from drisf_ros.core.motion_prior import static_flow
 from drisf_ros.core.scene import EgoAgreement
 from drisf_ros.core.sparse_ego import SPARSE_EGO, SparseEgoConfig
 from drisf_ros.cues.base import CueError
+from drisf_ros.eval import odometry
 from drisf_ros.eval.metrics import rigid_motion_errors
+from drisf_ros.paths import shared_data
 from drisf_ros.pipeline import PipelineConfig, SceneFlowPipeline, skips_sets
 from drisf_ros.synthetic import make_sequence
 
@@ -167,3 +170,25 @@ def test_a_matcher_that_fails_costs_the_pair_only_its_sparse_motion(sequence, mo
     result = pipe.step(frames[0], frames[4])
     assert result.cues.sparse_ego is not None and result.cues.sparse_ego.reason == 'too_few_matches'
     assert result.ego.ok and result.ego.status.reason == 'ok'  # the dense solve alone
+
+
+S1 = shared_data() / 'kitti_odometry' / 'sequences' / 's1'
+
+
+@pytest.mark.skipif(not (S1 / 'poses.txt').is_file(), reason=f'shared odometry sequence not found at {S1}')
+def test_twenty_three_frames_apart_guided_matches_give_the_motion_the_plain_ones_cannot():
+    """Frames 0 and 23 of the shared sequence, 27 m apart: the mutual ratio-test matches leave 18
+    inliers either way, under the 20 needed. A rough motion from them guides the matching, and the
+    motion solved on the guided matches is within 1 m and 1 deg of the poses (of a 27 m motion);
+    with guidance off the pair has no sparse motion."""
+    seq = odometry.load_sequence(S1)
+    f0, f1 = replace(seq.frame(0), sequence=0), replace(seq.frame(23), sequence=23)
+    config = replace(options.pipeline_config(options.resolve({'profile': 'fast'})), cue_worker='thread')
+    sparse = SceneFlowPipeline(config).compute_cues(f0, f1).sparse_ego
+    assert sparse is not None and sparse.ok and sparse.guided and sparse.inliers >= 20, sparse
+    truth = np.linalg.inv(seq.poses[0]) @ seq.poses[23]
+    t_err, r_err = rigid_motion_errors(np.linalg.inv(sparse.motion), truth)
+    assert np.linalg.norm(truth[:3, 3]) > 25 and t_err < 1.0 and r_err < 1.0, (t_err, r_err)
+    unguided = replace(config, sparse_ego=replace(config.sparse_ego, guided_radius_px=0.0))
+    plain = SceneFlowPipeline(unguided).compute_cues(f0, f1).sparse_ego
+    assert plain is not None and not plain.ok and not plain.guided and plain.inliers < 20

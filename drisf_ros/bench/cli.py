@@ -5,7 +5,7 @@
     drisf-bench node [--sets N] [--scales 1.0 0.5]   (end-to-end latency and throughput)
     drisf-bench stages [--pairs 10] [--repeats 3] [--profile P]   (per-stage wall and CPU ms, one thread, real frames)
     drisf-bench live [--rate 30] [--duration 45] [--runs 5]   (the node as its own process, live input)
-    drisf-bench spans [--span 14 17 20] [--sets 600]   (the node's pairing at a fixed span of sets, offline)
+    drisf-bench spans [--span 13 17 21] [--sets 600]   (the node's pairing at a fixed span of sets, offline)
     drisf-bench gpu-kit [--out gpu_kit]              (fp16 weights + two KITTI frames for a GPU machine)
     drisf-bench gpu [--kit gpu_kit] [--device cpu --small]   (the GPU profile's check, one JSON; docs/gpu.md)
 """

@@ -8,14 +8,16 @@ KITTI-odometry-layout sequence as the live client does (``pingpong`` or ``loop``
 (``ros/stream.py``: its pairing, its keep-t0-once rule after a failed ego solve, its odometry),
 and compares each pair's ego motion with the sequence's poses.
 
-    drisf-bench spans [--sequence SEQ] [--span 14 17 20] [--sets 600] [--rate 30] [--playback pingpong]
+    drisf-bench spans [--sequence SEQ] [--span 13 17 21] [--sets 600] [--rate 30] [--playback pingpong]
                       [--profile fast] [pipeline options] [--json F]
 
 Per span: processed pairs, those with odometry, ego failures by reason, odometry gaps (a second
 failure in a row moves t0 on), how many pairs had a sparse ego motion (and how many solved from the
-t1 depth), the per-pair ego error (p50 / p95 / max, m and deg) and the mean ms a pair (one
+t1 depth, and from guided matches), the per-pair ego error (p50 / p95 / max, m and deg) and the mean ms a pair (one
 process, cues and solve in turn). Pairs whose two sets show the same frame (a ping-pong span
-symmetric about the turn) are counted but left out of the errors.
+symmetric about the turn) are counted but left out of the errors. A span that shares a factor with
+the ping-pong period (2 (frames - 1): 100 sets for s1) revisits the same few pairs: the default
+spans are prime to it.
 """
 
 from __future__ import annotations
@@ -41,7 +43,7 @@ def add_parsers(sub: Any) -> None:
     sp = sub.add_parser(COMMAND, help="the node's pairing at a fixed span of sets (a node slower than its input), offline")
     sp.add_argument('--sequence', type=Path, default=None,
                     help='KITTI odometry layout folder (default: the shared s1, <repo>/../shared/data/kitti_odometry/sequences/s1)')
-    sp.add_argument('--span', type=int, nargs='+', default=[14, 17, 20], help='sets from one processed set to the next')
+    sp.add_argument('--span', type=int, nargs='+', default=[13, 17, 21], help='sets from one processed set to the next')
     sp.add_argument('--sets', type=int, default=600, help='sets of input played (the pairs are sets // span)')
     sp.add_argument('--rate', type=float, default=30.0, help='input rate (Hz of stamps)')
     sp.add_argument('--playback', choices=('pingpong', 'loop'), default='pingpong', help='as drisf-bench live plays it')
@@ -95,7 +97,7 @@ def measure(sequence: Path, config: Any, *, span: int, sets: int, rate: float = 
                                       'reason': result.ego.status.reason if result is not None else out.reason,
                                       'sparse': None if sparse is None else {'ok': sparse.ok, 'reason': sparse.reason,
                                                                              'inliers': sparse.inliers,
-                                                                             'reverse': sparse.reverse}}
+                                                                             'reverse': sparse.reverse, 'guided': sparse.guided}}
             if record['odometry'] and k0 != k1:
                 truth = np.linalg.inv(seq.poses[k0]) @ seq.poses[k1]
                 t_err, r_err = rigid_motion_errors(np.asarray(result.ego.motion), truth)
@@ -111,6 +113,7 @@ def measure(sequence: Path, config: Any, *, span: int, sets: int, rate: float = 
         'pairs': len(pairs), 'with_odometry': sum(p['odometry'] for p in pairs), 'ego_failures': dict(failures),
         'odometry_gaps': int(processor.counters['odometry_gaps']),
         'sparse_ok': sum(s['ok'] for s in with_sparse), 'sparse_reverse': sum(s['ok'] and s['reverse'] for s in with_sparse),
+        'sparse_guided': sum(s['ok'] and s['guided'] for s in with_sparse),
         'error_m': _quantiles([p['error_m'] for p in pairs if 'error_m' in p]),
         'error_deg': _quantiles([p['error_deg'] for p in pairs if 'error_deg' in p]),
         'ms_per_pair': float(1e3 * np.mean(elapsed)) if elapsed else float('nan'),
@@ -123,7 +126,7 @@ def report(record: dict[str, Any]) -> str:
     e, d = record['error_m'], record['error_deg']
     return (f"span {record['span']}: {record['with_odometry']} of {record['pairs']} pairs with odometry "
             f"(failures: {fails}; gaps {record['odometry_gaps']}); sparse ego {record['sparse_ok']} "
-            f"({record['sparse_reverse']} from the t1 depth); error p50 {e['p50']:.3f} / p95 {e['p95']:.3f} / max {e['max']:.3f} m, "
+            f"({record['sparse_reverse']} from the t1 depth, {record['sparse_guided']} from guided matches); error p50 {e['p50']:.3f} / p95 {e['p95']:.3f} / max {e['max']:.3f} m, "
             f"{d['p50']:.3f} / {d['p95']:.3f} / {d['max']:.3f} deg; {record['ms_per_pair']:.0f} ms a pair")
 
 

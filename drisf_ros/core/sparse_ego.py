@@ -21,7 +21,7 @@ tangent [tau, phi], i.e. the ego motion's right tangent. numpy + OpenCV, no ROS.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -46,7 +46,17 @@ class SparseEgoConfig:
     majority, wins). ``pixel_sigma_px`` (a keypoint's localisation) and ``disparity_sigma_px``
     (the stereo noise each match's 3D point carries) model one match's reprojection error for the
     covariance; where the inliers' residuals are larger than that model says, the covariance grows
-    with them (the variance factor), never shrinks below it."""
+    with them (the variance factor), never shrinks below it.
+
+    Guided matching, where the matches give no motion: a motion with at least
+    ``hypothesis_min_inliers`` of them (any share) predicts where each keypoint of the view with
+    the better-supported depth lands in the other; the keypoints there within
+    ``guided_radius_px`` are its candidates, the nearest in descriptor space among them passes
+    the ratio test ``guided_ratio`` against the second (a lone candidate passes), and the motion is
+    solved again on those matches with the thresholds above. ``guided_radius_px`` 0 turns it
+    off. Far apart views keep few mutual ratio-test matches out of thousands of keypoints (~50
+    of 4000, 20 frames apart on the shared sequence), while a rough motion tells which of the
+    rest can be right."""
 
     enabled: bool = True
     reprojection_px: float = 2.0
@@ -56,6 +66,9 @@ class SparseEgoConfig:
     min_inlier_share: float = 0.2
     pixel_sigma_px: float = 0.5
     disparity_sigma_px: float = 0.5
+    hypothesis_min_inliers: int = 8
+    guided_radius_px: float = 20.0
+    guided_ratio: float = 0.8
 
     def __post_init__(self) -> None:
         if not self.reprojection_px > 0 or not self.pixel_sigma_px > 0 or self.disparity_sigma_px < 0:
@@ -66,6 +79,14 @@ class SparseEgoConfig:
             msg = (f'need min_inliers >= 4, iterations >= 1 and min_inlier_share in [0, 1], got '
                    f'{self.min_inliers}, {self.iterations}, {self.min_inlier_share}')
             raise ValueError(msg)
+        if self.hypothesis_min_inliers < 4 or self.guided_radius_px < 0 or not 0 < self.guided_ratio <= 1:
+            msg = (f'need hypothesis_min_inliers >= 4, guided_radius_px >= 0 and guided_ratio in (0, 1], got '
+                   f'{self.hypothesis_min_inliers}, {self.guided_radius_px}, {self.guided_ratio}')
+            raise ValueError(msg)
+
+    def for_hypothesis(self) -> SparseEgoConfig:
+        """The thresholds of the guided matching's rough motion (hypothesis_min_inliers, any share)."""
+        return replace(self, min_inliers=self.hypothesis_min_inliers, min_inlier_share=0.0)
 
 
 @dataclass(frozen=True)
@@ -80,6 +101,42 @@ class SparseEgo:
     matches: int = 0  # matches with a depth in the view the motion was solved from
     inliers: int = 0
     reverse: bool = False  # solved from the t1 depth (t1 points, t0 pixels)
+    guided: bool = False  # solved on guided matches (SparseEgoConfig)
+
+
+def points_at(camera: StereoCamera, pixels: np.ndarray, disparity: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """(N, 2) pixels [u, v] -> (N, 3) camera points from the disparity at each pixel's nearest
+    grid pixel (the ray through the pixel itself); NaN rows where there is no valid, positive
+    disparity (or the pixel is outside the image or not finite)."""
+    return _points_and_disparities(camera, pixels, disparity, valid)[0]
+
+
+def _points_and_disparities(camera: StereoCamera, pixels: np.ndarray, disparity: np.ndarray,
+                            valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """points_at, and the disparity under each pixel (NaN where none)."""
+    px = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
+    h, w = disparity.shape
+    finite = np.isfinite(px).all(axis=1)
+    col = np.rint(np.where(finite, px[:, 0], -1)).astype(np.int64)
+    row = np.rint(np.where(finite, px[:, 1], -1)).astype(np.int64)
+    inside = finite & (col >= 0) & (col < w) & (row >= 0) & (row < h)
+    d = np.full(len(px), np.nan)
+    d[inside] = np.where(valid[row[inside], col[inside]], disparity[row[inside], col[inside]], np.nan)
+    d[~(d > 0)] = np.nan
+    z = camera.fxb / d
+    points = np.stack([(px[:, 0] - camera.cx) * z / camera.fx, (px[:, 1] - camera.cy) * z / camera.fy, z], axis=1)
+    return points, d
+
+
+def predicted_pixels(camera: StereoCamera, motion: np.ndarray, pixels: np.ndarray, disparity: np.ndarray,
+                     valid: np.ndarray) -> np.ndarray:
+    """Where ``pixels`` (N, 2) of one view land in the other under ``motion`` (X_other = motion X),
+    from this view's disparity; NaN rows where there is no depth or the point ends behind the camera."""
+    y = points_at(camera, pixels, disparity, valid) @ motion[:3, :3].T + motion[:3, 3]
+    with np.errstate(invalid='ignore', divide='ignore'):
+        out = _project(camera, y)
+        out[~(y[:, 2] > 1e-3)] = np.nan
+    return out
 
 
 def match_points(camera: StereoCamera, matches: np.ndarray, disparity0: np.ndarray,
@@ -87,18 +144,10 @@ def match_points(camera: StereoCamera, matches: np.ndarray, disparity0: np.ndarr
     """(N, 4) matches [u0, v0, u1, v1] -> (3D t0 points (M, 3), their t1 pixels (M, 2), their t0
     disparities (M,)) for the matches whose t0 pixel (nearest) has a valid, positive disparity."""
     m = np.asarray(matches, dtype=np.float64).reshape(-1, 4)
-    h, w = disparity0.shape
-    finite = np.isfinite(m).all(axis=1)
-    m = m[finite]
-    col, row = np.rint(m[:, 0]).astype(np.int64), np.rint(m[:, 1]).astype(np.int64)
-    inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
-    m, col, row = m[inside], col[inside], row[inside]
-    d = disparity0[row, col].astype(np.float64)
-    good = valid0[row, col] & np.isfinite(d) & (d > 0)
-    m, d = m[good], d[good]
-    z = camera.fxb / d
-    points = np.stack([(m[:, 0] - camera.cx) * z / camera.fx, (m[:, 1] - camera.cy) * z / camera.fy, z], axis=1)
-    return points, m[:, 2:4].copy(), d
+    m = m[np.isfinite(m).all(axis=1)]
+    points, d = _points_and_disparities(camera, m[:, :2], disparity0, valid0)
+    good = np.isfinite(d)
+    return points[good], m[good, 2:4].copy(), d[good]
 
 
 def _projection_jacobian(camera: StereoCamera, y: np.ndarray) -> np.ndarray:

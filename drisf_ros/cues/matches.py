@@ -7,6 +7,7 @@ flow. Rows are ``[u0, v0, u1, v1]`` in pixels (float32).
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Callable
 
 import cv2
 import numpy as np
@@ -48,8 +49,7 @@ def ratio_cross_matches(desc0: np.ndarray, desc1: np.ndarray, norm: int, ratio: 
     if len(desc0) < 1 or len(desc1) < 2:
         return np.zeros((0, 2), dtype=np.int64)
     a, b = descriptor_vectors(desc0, norm), descriptor_vectors(desc1, norm)
-    # One squared-distance matrix serves both directions: |a|^2 + |b|^2 - 2 a.b (a BLAS product,
-    # several times faster here than OpenCV's brute-force kNN matcher run both ways).
+    # One squared-distance matrix serves both directions.
     b_sq = np.einsum('ij,ij->i', b, b)
     best = np.empty(len(a), dtype=np.int64)
     d_best = np.empty(len(a), dtype=np.float32)
@@ -59,8 +59,7 @@ def ratio_cross_matches(desc0: np.ndarray, desc1: np.ndarray, norm: int, ratio: 
     for start in range(0, len(a), CHUNK):
         block = a[start : start + CHUNK]
         rows = np.arange(len(block))
-        dist = np.einsum('ij,ij->i', block, block)[:, None] + b_sq[None, :] - 2.0 * (block @ b.T)
-        np.maximum(dist, 0.0, out=dist)
+        dist = _squared_distances(block, b, b_sq)
         # Column minima and how many rows reach them (reductions along axis 0 stay vectorised).
         low = dist.min(axis=0)
         count = (dist == low[None, :]).sum(axis=0)
@@ -81,6 +80,50 @@ def ratio_cross_matches(desc0: np.ndarray, desc1: np.ndarray, norm: int, ratio: 
         keep &= (d_best == col_min[best]) & (col_ties[best] == 1)
     i0 = np.flatnonzero(keep)
     return np.stack([i0, best[i0]], axis=1).astype(np.int64)
+
+
+def _squared_distances(a: np.ndarray, b: np.ndarray, b_sq: np.ndarray) -> np.ndarray:
+    """(Na, Nb) squared Euclidean distances of the rows of a and b (b_sq: b's squared norms)."""
+    # |a|^2 + |b|^2 - 2 a.b: one BLAS product (several times faster here than OpenCV's brute-force
+    # kNN matcher run both ways).
+    dist = np.einsum('ij,ij->i', a, a)[:, None] + b_sq[None, :] - 2.0 * (a @ b.T)
+    return np.maximum(dist, 0.0, out=dist)
+
+
+def guided_matches(desc0: np.ndarray, desc1: np.ndarray, predicted: np.ndarray, points1: np.ndarray, norm: int,
+                   radius: float, ratio: float) -> np.ndarray:
+    """Matches of the rows of ``desc0`` among the rows of ``desc1`` near where each is predicted.
+
+    ``predicted`` (N0, 2): where keypoint i0 should be in the second image (NaN: unknown, no
+    match); ``points1`` (N1, 2) the second image's keypoints. The candidates of i0 are the
+    keypoints within ``radius`` px of its prediction; the nearest of them in descriptor space
+    (as in :func:`ratio_cross_matches`) is its match when it passes the ratio test against the
+    second nearest of them (a lone candidate passes). Returns (M, 2) int64 [i0, i1], i0 ascending.
+    """
+    pred = np.asarray(predicted, dtype=np.float32).reshape(-1, 2)
+    rows_ok = np.flatnonzero(np.isfinite(pred).all(axis=1))
+    if len(rows_ok) == 0 or len(desc1) == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    a, b = descriptor_vectors(desc0[rows_ok], norm), descriptor_vectors(desc1, norm)
+    b_sq = np.einsum('ij,ij->i', b, b)
+    u1, v1 = np.asarray(points1, dtype=np.float32)[:, 0], np.asarray(points1, dtype=np.float32)[:, 1]
+    out = []
+    for start in range(0, len(a), CHUNK):
+        index = rows_ok[start : start + CHUNK]
+        rows = np.arange(len(index))
+        dist = _squared_distances(a[start : start + CHUNK], b, b_sq)
+        du = pred[index, 0][:, None] - u1[None, :]
+        dv = pred[index, 1][:, None] - v1[None, :]
+        dist[du * du + dv * dv > radius * radius] = np.inf
+        first = np.argmin(dist, axis=1)
+        d_best = dist[rows, first].copy()
+        dist[rows, first] = np.inf
+        d_second = dist.min(axis=1)
+        if norm == cv2.NORM_L2:
+            d_best, d_second = np.sqrt(d_best), np.sqrt(d_second)
+        keep = np.isfinite(d_best) & (d_best < ratio * d_second)
+        out.append(np.stack([index[keep], first[keep]], axis=1))
+    return np.concatenate(out).astype(np.int64)
 
 
 def _empty() -> np.ndarray:
@@ -131,6 +174,21 @@ class _FeatureMatches:
         while len(self._cache) > RECENT_IMAGES:
             del self._cache[next(iter(self._cache))]
         return found[0], found[1]
+
+    def guided(self, left0: np.ndarray, left1: np.ndarray, predict: Callable[[np.ndarray], np.ndarray], radius: float,
+               ratio: float, *, from_t1: bool = False) -> np.ndarray:
+        """Left t0, left t1 -> (N, 4) float32 rows [u0, v0, u1, v1] guided by a prediction
+        (:func:`guided_matches`): ``predict`` maps the (K, 2) keypoints of one image (t0, or t1
+        with ``from_t1``) to where they should be in the other (NaN rows: unknown)."""
+        (p0, d0), (p1, d1) = self._features(grey_uint8(left0), grey_uint8(left1))
+        if d0 is None or d1 is None:
+            return _empty()
+        src, src_desc, dst, dst_desc = (p1, d1, p0, d0) if from_t1 else (p0, d0, p1, d1)
+        idx = guided_matches(src_desc, dst_desc, predict(src), dst, self._norm, radius, ratio)
+        if len(idx) == 0:
+            return _empty()
+        found, target = src[idx[:, 0]], dst[idx[:, 1]]
+        return np.concatenate([target, found] if from_t1 else [found, target], axis=1).astype(np.float32)
 
     def matches(self, left0: np.ndarray, left1: np.ndarray) -> np.ndarray:
         """Left t0, left t1 -> (N, 4) float32 rows [u0, v0, u1, v1] (N may be 0)."""

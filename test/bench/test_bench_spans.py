@@ -23,7 +23,7 @@ def test_spans_pairs_every_span_th_set_and_scores_its_odometry(tmp_path, capsys)
     assert [p['frames'] for p in record['per_pair']] == [[0, 3], [3, 6], [6, 9]]
     # Three frames (~3.6 m) a pair: each skipped two sets, measured its sparse ego motion and gave odometry.
     assert record['with_odometry'] == 3 and record['ego_failures'] == {} and record['odometry_gaps'] == 0
-    assert record['sparse_ok'] == 3
+    assert record['sparse_ok'] == 3 and record['sparse_guided'] == 0  # (plain matches suffice at three frames)
     for pair in record['per_pair']:
         assert 3.0 < pair['moved_m'] < 4.2 and pair['error_m'] < 0.15 and pair['error_deg'] < 0.6, pair
     assert record['error_m']['max'] == max(p['error_m'] for p in record['per_pair'])

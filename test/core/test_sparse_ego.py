@@ -10,7 +10,7 @@ import torch
 
 from drisf_ros.core.geometry import StereoCamera, se3_exp, se3_inverse, se3_log
 from drisf_ros.core.sparse_ego import (OK, PNP_FAILED, TOO_FEW_INLIERS, TOO_FEW_MATCHES, SparseEgoConfig,
-                                       match_points, solve_sparse_ego)
+                                       match_points, points_at, predicted_pixels, solve_sparse_ego)
 
 CAM = StereoCamera(fx=720.0, fy=720.0, cx=620.0, cy=187.0, baseline=0.54, width=1240, height=375)
 # A car 12 m forward with a slight turn over the pair (ten KITTI frames): X1 = T X0.
@@ -137,6 +137,22 @@ def test_matches_without_a_t0_depth_are_left_out():
     np.testing.assert_allclose(points[:, 2], CAM.fxb / disparity[matches[20:, 1].astype(int), matches[20:, 0].astype(int)])
 
 
+def test_predicted_pixels_follow_the_motion_where_there_is_a_depth():
+    rng = np.random.default_rng(8)
+    matches, disparity, valid = _scene(rng, 30)
+    pixels = np.vstack([matches[:, :2], [[5.0, 5.0], [np.nan, 3.0], [-40.0, 10.0]]])  # no depth, NaN, outside
+    predicted = predicted_pixels(CAM, T, pixels, disparity, valid)
+    np.testing.assert_allclose(predicted[:30], matches[:, 2:], atol=1e-3)  # (the map holds float32)
+    assert np.isnan(predicted[30:]).all()
+    points = points_at(CAM, pixels, disparity, valid)
+    np.testing.assert_allclose(points[:30, 2], CAM.fxb / disparity[matches[:, 1].astype(int), matches[:, 0].astype(int)])
+    assert np.isnan(points[30:]).all()
+    # A motion that puts the point behind the camera predicts nothing.
+    back = np.eye(4)
+    back[2, 3] = -100.0
+    assert np.isnan(predicted_pixels(CAM, back, pixels[:30], disparity, valid)).all()
+
+
 def test_too_little_support_is_a_failure_with_its_reason():
     rng = np.random.default_rng(4)
     matches, disparity, valid = _scene(rng, 15)
@@ -166,3 +182,7 @@ def test_a_bad_configuration_is_refused_with_what_is_wrong():
         SparseEgoConfig(reprojection_px=0.0)
     with pytest.raises(ValueError, match='need min_inliers >= 4'):
         SparseEgoConfig(min_inliers=3)
+    with pytest.raises(ValueError, match='need hypothesis_min_inliers >= 4, guided_radius_px >= 0 and guided_ratio in'):
+        SparseEgoConfig(guided_ratio=1.5)
+    rough = SparseEgoConfig().for_hypothesis()
+    assert (rough.min_inliers, rough.min_inlier_share) == (8, 0.0)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from drisf_ros.cues import matches as matches_module
-from drisf_ros.cues.matches import OrbMatches, SiftMatches, ratio_cross_matches, root_sift
+from drisf_ros.cues.matches import OrbMatches, SiftMatches, guided_matches, ratio_cross_matches, root_sift
 
 H, W = 240, 320
 SHIFT = np.array([20.0, 5.0], dtype=np.float32)
@@ -119,6 +119,38 @@ def test_ratio_cross_matches_equals_the_definition(monkeypatch: pytest.MonkeyPat
     expected = reference_matches(desc0, desc1, norm, 0.8, cross_check)
     assert len(expected) > 50
     np.testing.assert_array_equal(got, expected)
+
+
+def test_guided_matches_pick_the_nearest_descriptor_among_the_keypoints_near_the_prediction() -> None:
+    desc1 = np.array([[0.0, 0.0], [1.0, 0.0], [5.0, 5.0], [5.2, 5.0], [9.0, 9.0]], np.float32)
+    points1 = np.array([[10, 10], [100, 100], [200, 50], [205, 50], [300, 10]], np.float32)
+    desc0 = np.array([[0.1, 0.0],    # globally nearest: row 0 at (10, 10), but predicted near (100, 100) -> 1
+                      [5.1, 5.0],    # near (200, 50): rows 2 and 3 are equally close -> fails the ratio test
+                      [9.0, 8.0],    # near (300, 10): one candidate (row 4), far in descriptor space -> passes
+                      [0.0, 0.0],    # predicted where no keypoint is -> none
+                      [0.0, 0.0]], np.float32)  # no prediction (NaN) -> none
+    predicted = np.array([[105, 98], [202, 51], [290, 12], [500, 300], [np.nan, np.nan]], np.float32)
+    got = guided_matches(desc0, desc1, predicted, points1, cv2.NORM_L2, radius=15.0, ratio=0.8)
+    np.testing.assert_array_equal(got, [[0, 1], [2, 4]])
+    # A wider radius brings row 0 of desc1 into the first keypoint's candidates: it wins there.
+    wide = guided_matches(desc0[:1], desc1, np.array([[50, 50]], np.float32), points1, cv2.NORM_L2, radius=80.0, ratio=0.8)
+    np.testing.assert_array_equal(wide, [[0, 0]])
+    assert guided_matches(desc0, desc1[:0], predicted, points1[:0], cv2.NORM_L2, 15.0, 0.8).shape == (0, 2)
+
+
+@pytest.mark.parametrize('from_t1', [False, True])
+def test_guided_matching_under_the_right_motion_recovers_the_shift(from_t1: bool) -> None:
+    img0, img1 = shifted_pair(seed=3)
+    provider = SiftMatches()
+    shift = -SHIFT if from_t1 else SHIFT
+    m = provider.guided(img0, img1, lambda px: px + shift, radius=4.0, ratio=0.8, from_t1=from_t1)
+    assert m.dtype == np.float32 and m.shape[1] == 4 and len(m) > 50
+    err = np.linalg.norm(m[:, 2:] - m[:, :2] - SHIFT, axis=1)
+    assert (err < 1.0).mean() > 0.95
+    # Under a wrong motion the candidates are whatever lies there: matches, but not the shift (the
+    # motion solved on them must find its support, core.sparse_ego).
+    wrong = provider.guided(img0, img1, lambda px: px - 3 * shift, radius=4.0, ratio=0.8, from_t1=from_t1)
+    assert (np.linalg.norm(wrong[:, 2:] - wrong[:, :2] - SHIFT, axis=1) < 1.0).mean() < 0.05
 
 
 def test_stream_detects_each_image_once(monkeypatch: pytest.MonkeyPatch) -> None:
