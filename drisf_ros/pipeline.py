@@ -271,7 +271,7 @@ class SceneFlowPipeline:
                 found = np.zeros((0, 4), np.float32)
             sparse = solve_sparse_ego(frame0.camera, found, d0, v0, self.config.sparse_ego, d1, v1)
             if not sparse.ok:
-                sparse = self._guided_sparse_ego(frame0, frame1, found, (d0, v0), (d1, v1), sparse)
+                sparse = self._guided_sparse_ego(frame0, frame1, found, (d0, v0), (d1, v1), sparse, ego_prior)
             timings['sparse_ego'] = (time.perf_counter() - t) * 1e3
             if sparse.ok:
                 ego_prior = np.linalg.inv(sparse.motion)
@@ -321,26 +321,30 @@ class SceneFlowPipeline:
 
     def _guided_sparse_ego(self, frame0: StereoFrame, frame1: StereoFrame, found: np.ndarray,
                            depth0: tuple[np.ndarray, np.ndarray], depth1: tuple[np.ndarray, np.ndarray],
-                           failed: SparseEgo) -> SparseEgo:
+                           failed: SparseEgo, ego_prior: np.ndarray | None = None) -> SparseEgo:
         """The sparse ego motion from guided matches where the plain ones gave none
-        (SparseEgoConfig): a rough motion from fewer of them predicts where every keypoint lands."""
+        (SparseEgoConfig): a rough motion predicts where every keypoint lands. The rough motions
+        tried: one from fewer of the plain matches, then the ego prior (the constant-velocity
+        prediction), where there is one."""
         cfg = self.config.sparse_ego
         matcher = self.matches if self.matches is not None else self._sparse_matcher
         if cfg.guided_radius_px <= 0 or not hasattr(matcher, 'guided'):
             return failed
         camera = frame0.camera
         rough = solve_sparse_ego(camera, found, *depth0, cfg.for_hypothesis(), *depth1)
-        if not rough.ok:
-            return failed
-        # Predicted from the view that sees the scene farther (driving forward: t0) into the nearer
-        # one, where the radius spans less of the scene and so holds fewer wrong candidates.
-        from_t1 = bool(rough.motion[2, 3] > 0)  # X1 = T X0 further away: the camera moved back
-        motion, (disparity, valid) = (np.linalg.inv(rough.motion), depth1) if from_t1 else (rough.motion, depth0)
-        guided = matcher.guided(frame0.left, frame1.left,
-                                lambda pixels: predicted_pixels(camera, motion, pixels, disparity, valid),
-                                cfg.guided_radius_px, cfg.guided_ratio, from_t1=from_t1)
-        result = solve_sparse_ego(camera, guided, *depth0, cfg, *depth1)
-        return replace(result, guided=True) if result.ok else failed
+        hypotheses = ([rough.motion] if rough.ok else []) + ([np.linalg.inv(ego_prior)] if ego_prior is not None else [])
+        for motion in hypotheses:
+            # Predicted from the view that sees the scene farther (driving forward: t0) into the
+            # nearer one, where the radius spans less of the scene and so holds fewer wrong candidates.
+            from_t1 = bool(motion[2, 3] > 0)  # X1 = T X0 further away: the camera moved back
+            towards, (disparity, valid) = (np.linalg.inv(motion), depth1) if from_t1 else (motion, depth0)
+            guided = matcher.guided(frame0.left, frame1.left,
+                                    lambda pixels, m=towards, d=disparity, v=valid: predicted_pixels(camera, m, pixels, d, v),
+                                    cfg.guided_radius_px, cfg.guided_ratio, from_t1=from_t1)
+            result = solve_sparse_ego(camera, guided, *depth0, cfg, *depth1)
+            if result.ok:
+                return replace(result, guided=True)
+        return failed
 
     def _sparse_pool(self) -> ThreadPoolExecutor:
         if self._sparse_executor is None:

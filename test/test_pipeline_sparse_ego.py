@@ -192,3 +192,22 @@ def test_twenty_three_frames_apart_guided_matches_give_the_motion_the_plain_ones
     unguided = replace(config, sparse_ego=replace(config.sparse_ego, guided_radius_px=0.0))
     plain = SceneFlowPipeline(unguided).compute_cues(f0, f1).sparse_ego
     assert plain is not None and not plain.ok and not plain.guided and plain.inliers < 20
+
+
+@pytest.mark.skipif(not (S1 / 'poses.txt').is_file(), reason=f'shared odometry sequence not found at {S1}')
+def test_where_the_matches_give_no_rough_motion_the_ego_prior_guides_the_matching():
+    """Frames 2 and 26 (29 m): 5 of the plain matches agree, too few even for a rough motion. The
+    constant-velocity prediction (here the true motion 5 % long) guides the matching instead;
+    without a prediction the pair has no sparse motion."""
+    seq = odometry.load_sequence(S1)
+    f0, f1 = replace(seq.frame(2), sequence=2), replace(seq.frame(26), sequence=26)
+    config = replace(options.pipeline_config(options.resolve({'profile': 'fast'})), cue_worker='thread')
+    truth = np.linalg.inv(seq.poses[2]) @ seq.poses[26]
+    prior = truth.copy()
+    prior[:3, 3] *= 1.05
+    pipe = SceneFlowPipeline(config)
+    assert not pipe.compute_cues(f0, f1).sparse_ego.ok
+    sparse = pipe.compute_cues(f0, f1, prior).sparse_ego
+    assert sparse.ok and sparse.guided, sparse
+    t_err, r_err = rigid_motion_errors(np.linalg.inv(sparse.motion), truth)
+    assert t_err < 1.0 and r_err < 1.0, (t_err, r_err)

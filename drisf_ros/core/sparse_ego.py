@@ -48,9 +48,10 @@ class SparseEgoConfig:
     covariance; where the inliers' residuals are larger than that model says, the covariance grows
     with them (the variance factor), never shrinks below it.
 
-    Guided matching, where the matches give no motion: a motion with at least
-    ``hypothesis_min_inliers`` of them (any share) predicts where each keypoint of the view with
-    the better-supported depth lands in the other; the keypoints there within
+    Guided matching, where the matches give no motion: a rough motion (one with at least
+    ``hypothesis_min_inliers`` of them, any share; or else the pipeline's constant-velocity
+    prediction) predicts where each keypoint of the view that sees the scene farther lands in the
+    other; the keypoints there within
     ``guided_radius_px`` are its candidates, the nearest in descriptor space among them passes
     the ratio test ``guided_ratio`` against the second (a lone candidate passes), and the motion is
     solved again on those matches with the thresholds above. ``guided_radius_px`` 0 turns it
