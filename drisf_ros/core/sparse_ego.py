@@ -6,8 +6,10 @@ set), the dense flow finds a few per cent of its pixels (DIS at 100+ px displace
 without a predicted start) and the background's RANSAC settles near standing still: on the shared
 odometry sequence, three of five pairs ten frames (12 m) apart failed. Scale-invariant feature
 matches still relate the two views there; with the t0 depth under each match, a perspective-n-point
-RANSAC (OpenCV's EPnP, then Levenberg-Marquardt on the inliers) recovers the motion to a few per
-cent of it. Where the t1 depth is known too, the reverse problem (t1 points, t0 pixels) is solved
+RANSAC (OpenCV's AP3P on four-point samples, then Levenberg-Marquardt on the inliers) recovers the
+motion to a few per cent of it. (EPnP's five-point samples, at the 20-25 % inliers of such pairs,
+were all-inlier too rarely for 500 iterations: a motion 28 m off won where the true one had 13
+inliers.) Where the t1 depth is known too, the reverse problem (t1 points, t0 pixels) is solved
 as well and the better-supported of the two kept: a car driving forward sees the world nearer at
 t1, where stereo depth is several times more precise, and a far t0 point's depth error moves its
 t1 reprojection by many pixels (docs/results.md has the measurement). This is the fallback the pipeline takes for such a pair (pipeline.SceneFlowPipeline):
@@ -40,7 +42,8 @@ DEGENERATE = 'degenerate'
 
 @dataclass(frozen=True)
 class SparseEgoConfig:
-    """``reprojection_px``: RANSAC's inlier threshold at t1. ``min_inliers`` and
+    """``reprojection_px``: RANSAC's inlier threshold at t1, ``iterations`` its most samples (it
+    stops once ``confidence`` says an all-inlier sample was drawn). ``min_inliers`` and
     ``min_inlier_share`` (of the matches with a t0 depth): the support a motion needs (a moving
     vehicle that fills the view can hold a few dozen matches of its own; the static world, in the
     majority, wins). ``pixel_sigma_px`` (a keypoint's localisation) and ``disparity_sigma_px``
@@ -61,7 +64,7 @@ class SparseEgoConfig:
 
     enabled: bool = True
     reprojection_px: float = 2.0
-    iterations: int = 500
+    iterations: int = 2000
     confidence: float = 0.999
     min_inliers: int = 20
     min_inlier_share: float = 0.2
@@ -243,7 +246,7 @@ def _pnp_motion(camera: StereoCamera, matches: np.ndarray, disparity0: np.ndarra
     try:
         found, rvec, tvec, inliers = cv2.solvePnPRansac(points, pixels, k, None, iterationsCount=cfg.iterations,
                                                         reprojectionError=cfg.reprojection_px, confidence=cfg.confidence,
-                                                        flags=cv2.SOLVEPNP_EPNP)
+                                                        flags=cv2.SOLVEPNP_AP3P)
         if not found or inliers is None or len(inliers) < 4:
             return SparseEgo(False, PNP_FAILED, matches=n)
         first = inliers[:, 0]

@@ -70,11 +70,14 @@ def test_the_covariance_describes_the_errors_its_noise_model_makes():
 
 
 def test_larger_residuals_than_the_model_grow_the_covariance():
+    """Pixel noise 0.5 px (the model's) and a precise depth: nearly every match is an inlier, and
+    most still are after 1 px more noise at t1, so the two covariances differ by the variance
+    factor, not by which matches the threshold kept."""
     rng = np.random.default_rng(2)
-    matches, disparity, valid = _scene(rng, 150, pixel_noise=0.5, disparity_noise=0.5)
+    matches, disparity, valid = _scene(rng, 150, pixel_noise=0.5, disparity_noise=0.05)
     model = solve_sparse_ego(CAM, matches, disparity, valid)
-    noisy = solve_sparse_ego(CAM, matches + np.c_[np.zeros((150, 2)), rng.normal(0, 0.6, (150, 2))], disparity, valid)
-    assert model.ok and noisy.ok
+    noisy = solve_sparse_ego(CAM, matches + np.c_[np.zeros((150, 2)), rng.normal(0, 1.0, (150, 2))], disparity, valid)
+    assert model.ok and noisy.ok and model.inliers > 130 and noisy.inliers > 100, (model.inliers, noisy.inliers)
     assert np.trace(noisy.covariance) > 1.5 * np.trace(model.covariance)
 
 
