@@ -114,7 +114,9 @@ def test_recomposed_odometry_equals_one_integration_gaps_included():
         rec.end_chunk(gaps)
     for (p, c, _), (mp, mc) in zip(serial, merged):
         np.testing.assert_allclose(mp, p, atol=1e-9)
-        np.testing.assert_allclose(mc, c, rtol=1e-9, atol=1e-9)
+        # Entries span 1e-7 to 1e7 (gaps inflate some): equal to 1e-12 of the largest, in
+        # whatever order the BLAS kernels of this machine sum them.
+        np.testing.assert_allclose(mc, c, rtol=1e-9, atol=1e-12 * np.abs(c).max())
 
 
 # ---------------------------------------------------------------- on a local Ray cluster

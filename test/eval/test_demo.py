@@ -65,6 +65,22 @@ def _size(path):
     return sum(f.stat().st_size for f in path.rglob('*') if f.is_file())
 
 
+def _assert_same_document(got, want, where: str = 'gt.json') -> None:
+    """The same JSON document: same keys, lengths, strings and integers; floats equal to 1e-9."""
+    if isinstance(want, dict):
+        assert isinstance(got, dict) and got.keys() == want.keys(), where
+        for key in want:
+            _assert_same_document(got[key], want[key], f'{where}.{key}')
+    elif isinstance(want, list):
+        assert isinstance(got, list) and len(got) == len(want), where
+        for k, (g, w) in enumerate(zip(got, want)):
+            _assert_same_document(g, w, f'{where}[{k}]')
+    elif isinstance(want, float):
+        assert isinstance(got, (int, float)) and abs(got - want) <= 1e-9 * max(1.0, abs(want)), (where, got, want)
+    else:
+        assert got == want, (where, got, want)
+
+
 def test_committed_sample_is_small_long_enough_and_regenerates_exactly(tmp_path):
     assert SAMPLE_BAG.is_dir() and (SAMPLE_GT / 'gt.json').is_file()
     assert _size(SAMPLE_BAG) + _size(SAMPLE_GT) <= 10_000_000
@@ -76,9 +92,11 @@ def test_committed_sample_is_small_long_enough_and_regenerates_exactly(tmp_path)
     gt = load_ground_truth(SAMPLE_GT)
     assert len(gt['pairs']) == SAMPLE_OPTIONS['n_frames'] - 1
     assert any(not o['parked'] for p in gt['pairs'] for o in p['objects'])
-    # `drisf-bags sample` reproduces the committed files (the renderer is deterministic).
+    # `drisf-bags sample` reproduces the committed files (the renderer is deterministic; its
+    # ground-truth floats to the last bits only on the BLAS kernels that wrote them).
     write_synthetic(tmp_path / 'sample', tmp_path / 'sample_gt', **SAMPLE_OPTIONS)
-    assert json.loads((tmp_path / 'sample_gt' / 'gt.json').read_text()) == json.loads((SAMPLE_GT / 'gt.json').read_text())
+    _assert_same_document(json.loads((tmp_path / 'sample_gt' / 'gt.json').read_text()),
+                          json.loads((SAMPLE_GT / 'gt.json').read_text()))
     with open_bag(SAMPLE_BAG) as a, open_bag(tmp_path / 'sample') as b:
         assert [(m.topic, m.timestamp, bytes(m.data)) for m in a.messages()] == \
             [(m.topic, m.timestamp, bytes(m.data)) for m in b.messages()]

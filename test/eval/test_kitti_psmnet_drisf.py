@@ -1,6 +1,6 @@
 """The moving-objects bar on the shared real frames (KITTI Scene Flow 2015 *training* 000002 and
 000003, one vehicle each in obj_map): DRISF's foreground never worse than its own cues, and the
-per-frame bg/fg figures pinned (+-0.3 points) so a regression fails. Full resolution, default
+per-frame bg/fg figures pinned (no more than 0.3 points worse) so a regression fails. Full resolution, default
 solver. PSM-Net at full resolution makes its test the slowest of the suite (~3 min)."""
 
 from __future__ import annotations
@@ -20,10 +20,13 @@ needs_frames = pytest.mark.skipif(not (SF15 / 'training' / 'obj_map').is_dir(),
 ONE_MOTION = {'Fl-all': 13.32, 'SF-all': 13.58}
 PIN_TOLERANCE = 0.3
 METRICS = ('Fl-bg', 'Fl-fg', 'SF-bg', 'SF-fg', 'SF-all')
-# Measured with the default profile (drisf-eval kitti, this machine; last moved when the balanced
-# profile took continuation: docs/results.md, "Re-solves test the unturned hypothesis").
+# Measured with the default profile (drisf-eval kitti; last moved when the balanced profile took
+# continuation: docs/results.md, "Re-solves test the unturned hypothesis"). The last bits of the
+# cues move them more than the tolerance: under 0.001 px of disparity noise (5 draws) PSM-Net's
+# 000003 Fl-bg is 1.61, 1.87 or 2.07 (another CPU's kernels: 1.61 or 2.07) and 000002's Fl-fg 3.48
+# or 1.70. So each pin is the worse figure seen and bounds from above: a better figure passes.
 PINS = {
-    'psmnet': {'000002': (0.39, 3.48, 0.74, 3.49, 1.04), '000003': (1.61, 0.22, 2.44, 0.26, 2.24)},
+    'psmnet': {'000002': (0.56, 3.48, 0.91, 3.49, 1.04), '000003': (2.07, 0.22, 2.90, 0.26, 2.66)},
     'sgbm': {'000002': (2.71, 2.36, 10.14, 36.70, 13.08), '000003': (7.86, 2.39, 14.19, 20.52, 14.76)},
 }
 RAW_PINS = {  # the raw cues' table of the moving-objects issue (DIS flow, D2 = D1 warped by it)
@@ -43,7 +46,7 @@ def _check_pins(summary: dict, stereo: str) -> None:
         got = tuple(round(frame['drisf'][m], 2) for m in METRICS)
         want = PINS[stereo][frame['frame_id']]
         for metric, g, w in zip(METRICS, got, want):
-            assert abs(g - w) <= PIN_TOLERANCE, f"{stereo} frame {frame['frame_id']} {metric}: {g} (pinned {w})"
+            assert g <= w + PIN_TOLERANCE, f"{stereo} frame {frame['frame_id']} {metric}: {g} (pinned at most {w})"
     for metric, want in RAW_PINS[stereo].items():
         assert summary['raw'][metric] == pytest.approx(want, abs=0.05), metric
 
