@@ -212,3 +212,17 @@ def test_where_the_matches_give_no_rough_motion_the_ego_prior_guides_the_matchin
     assert sparse.ok and sparse.guided, sparse
     t_err, r_err = rigid_motion_errors(np.linalg.inv(sparse.motion), truth)
     assert t_err < 1.0 and r_err < 1.5, (t_err, r_err)
+
+
+@pytest.mark.skipif(not (S1 / 'poses.txt').is_file(), reason=f'shared odometry sequence not found at {S1}')
+def test_a_prediction_the_wrong_way_does_not_confirm_itself():
+    """Frames 0 and 36 (43 m) guided only by a prediction 43 m the wrong way (the pair before it,
+    36 -> 0, as a ping-pong playback turns): no motion comes of it, or the right one. (Taking
+    any keypoint near a predicted place as a candidate, 23 strangers there gave one 55 m off.)"""
+    seq = odometry.load_sequence(S1)
+    f0, f1 = replace(seq.frame(0), sequence=0), replace(seq.frame(36), sequence=36)
+    config = replace(options.pipeline_config(options.resolve({'profile': 'fast'})), cue_worker='thread')
+    wrong_way = np.linalg.inv(seq.poses[36]) @ seq.poses[0]
+    sparse = SceneFlowPipeline(config).compute_cues(f0, f1, wrong_way).sparse_ego
+    truth = np.linalg.inv(seq.poses[0]) @ seq.poses[36]
+    assert not sparse.ok or rigid_motion_errors(np.linalg.inv(sparse.motion), truth)[0] < 1.5, sparse

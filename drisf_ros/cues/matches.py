@@ -21,6 +21,11 @@ CHUNK = 2048
 # Images whose features are kept: t1, the newest set a prefetch paired it with, and the t0 that a
 # failed pair keeps (the pipeline keeps as many stereo maps, RECENT_SETS).
 RECENT_IMAGES = 3
+# Nearest descriptors kept per keypoint for guided matching (its candidates): every rough motion
+# tried on a pair reuses them, and a keypoint farther than these in descriptor space is a stranger.
+GUIDED_NEIGHBOURS = 16
+# Image pairs whose neighbour tables are kept (each direction of a pair is one).
+RECENT_TABLES = 2
 
 
 def descriptor_vectors(desc: np.ndarray, norm: int) -> np.ndarray:
@@ -90,40 +95,66 @@ def _squared_distances(a: np.ndarray, b: np.ndarray, b_sq: np.ndarray) -> np.nda
     return np.maximum(dist, 0.0, out=dist)
 
 
-def guided_matches(desc0: np.ndarray, desc1: np.ndarray, predicted: np.ndarray, points1: np.ndarray, norm: int,
-                   radius: float, ratio: float) -> np.ndarray:
-    """Matches of the rows of ``desc0`` among the rows of ``desc1`` near where each is predicted.
+def nearest_descriptors(desc0: np.ndarray, desc1: np.ndarray, norm: int, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The ``k`` nearest rows of ``desc1`` to each row of ``desc0`` (fewer where desc1 has fewer).
 
-    ``predicted`` (N0, 2): where keypoint i0 should be in the second image (NaN: unknown, no
-    match); ``points1`` (N1, 2) the second image's keypoints. The candidates of i0 are the
-    keypoints within ``radius`` px of its prediction; the nearest of them in descriptor space
-    (as in :func:`ratio_cross_matches`) is its match when it passes the ratio test against the
-    second nearest of them (a lone candidate passes). Returns (M, 2) int64 [i0, i1], i0 ascending.
+    Returns (N0, k') int64 indices into desc1 and (N0, k') float32 distances (L2: Euclidean;
+    Hamming: bit count), nearest first; k' = min(k, N1).
+    """
+    k = min(int(k), len(desc1))
+    if len(desc0) == 0 or k < 1:
+        return np.zeros((len(desc0), 0), np.int64), np.zeros((len(desc0), 0), np.float32)
+    a, b = descriptor_vectors(desc0, norm), descriptor_vectors(desc1, norm)
+    b_sq = np.einsum('ij,ij->i', b, b)
+    index = np.empty((len(a), k), np.int64)
+    distance = np.empty((len(a), k), np.float32)
+    for start in range(0, len(a), CHUNK):
+        dist = _squared_distances(a[start : start + CHUNK], b, b_sq)
+        part = np.argpartition(dist, k - 1, axis=1)[:, :k] if k < dist.shape[1] else np.argsort(dist, axis=1)
+        d = np.take_along_axis(dist, part, axis=1)
+        order = np.argsort(d, axis=1, kind='stable')
+        sl = slice(start, start + len(dist))
+        index[sl] = np.take_along_axis(part, order, axis=1)
+        distance[sl] = np.take_along_axis(d, order, axis=1)
+    if norm == cv2.NORM_L2:
+        np.sqrt(distance, out=distance)
+    return index, distance
+
+
+def guided_matches(index: np.ndarray, distance: np.ndarray, predicted: np.ndarray, points1: np.ndarray,
+                   radius: float, ratio: float) -> np.ndarray:
+    """Matches of the first image's keypoints near where each is predicted in the second.
+
+    ``index``, ``distance`` (N0, k): each keypoint's k nearest descriptors of the second image
+    (:func:`nearest_descriptors`); ``predicted`` (N0, 2): where keypoint i0 should be in the
+    second image (NaN: unknown, no match); ``points1`` (N1, 2) the second image's keypoints. The
+    candidates of i0 are those of its k nearest within ``radius`` px of its prediction; the
+    nearest candidate is its match when it passes the ratio test against the next one (a lone
+    candidate passes).
+
+    A keypoint farther in descriptor space than the k nearest is no candidate: near a wrong
+    prediction it would be a stranger that passes as a lone candidate, and with thousands of
+    keypoints a wrong prediction finds enough of those to confirm itself (a prediction 43 m the
+    wrong way gave a motion 55 m off). Under a wrong prediction the candidates left are look-alikes
+    that agree with no one motion, so the motion solved on them lacks the share of inliers it
+    needs (core.sparse_ego). Returns (M, 2) int64 [i0, i1], i0 ascending.
     """
     pred = np.asarray(predicted, dtype=np.float32).reshape(-1, 2)
-    rows_ok = np.flatnonzero(np.isfinite(pred).all(axis=1))
-    if len(rows_ok) == 0 or len(desc1) == 0:
+    k = index.shape[1]
+    if k == 0 or len(pred) == 0:
         return np.zeros((0, 2), dtype=np.int64)
-    a, b = descriptor_vectors(desc0[rows_ok], norm), descriptor_vectors(desc1, norm)
-    b_sq = np.einsum('ij,ij->i', b, b)
-    u1, v1 = np.asarray(points1, dtype=np.float32)[:, 0], np.asarray(points1, dtype=np.float32)[:, 1]
-    out = []
-    for start in range(0, len(a), CHUNK):
-        index = rows_ok[start : start + CHUNK]
-        rows = np.arange(len(index))
-        dist = _squared_distances(a[start : start + CHUNK], b, b_sq)
-        du = pred[index, 0][:, None] - u1[None, :]
-        dv = pred[index, 1][:, None] - v1[None, :]
-        dist[du * du + dv * dv > radius * radius] = np.inf
-        first = np.argmin(dist, axis=1)
-        d_best = dist[rows, first].copy()
-        dist[rows, first] = np.inf
-        d_second = dist.min(axis=1)
-        if norm == cv2.NORM_L2:
-            d_best, d_second = np.sqrt(d_best), np.sqrt(d_second)
-        keep = np.isfinite(d_best) & (d_best < ratio * d_second)
-        out.append(np.stack([index[keep], first[keep]], axis=1))
-    return np.concatenate(out).astype(np.int64)
+    pts = np.asarray(points1, dtype=np.float32)
+    near = pts[index]  # (N0, k, 2)
+    with np.errstate(invalid='ignore'):
+        inside = ((near - pred[:, None, :]) ** 2).sum(axis=2) <= radius * radius  # NaN prediction: False
+    first = np.argmax(inside, axis=1)
+    rows = np.arange(len(pred))
+    found = inside[rows, first]
+    later = inside & (np.arange(k)[None, :] > first[:, None])
+    bound = np.where(later.any(axis=1), distance[rows, np.argmax(later, axis=1)], np.float32(np.inf))
+    keep = found & (distance[rows, first] < ratio * bound)
+    i0 = np.flatnonzero(keep)
+    return np.stack([i0, index[i0, first[i0]]], axis=1).astype(np.int64)
 
 
 def _empty() -> np.ndarray:
@@ -144,6 +175,8 @@ class _FeatureMatches:
         # Features of the last RECENT_IMAGES images by content digest, oldest first: in a stream
         # this pair's t1 image is the next pair's t0 image, so each image is detected once.
         self._cache: dict[bytes, tuple[np.ndarray, np.ndarray | None]] = {}
+        # Guided matching's nearest-descriptor tables by (t0 digest, t1 digest, from_t1), oldest first.
+        self._tables: dict[tuple[bytes, bytes, bool], tuple[np.ndarray, np.ndarray]] = {}
 
     @staticmethod
     def _key(grey: np.ndarray) -> bytes:
@@ -180,11 +213,19 @@ class _FeatureMatches:
         """Left t0, left t1 -> (N, 4) float32 rows [u0, v0, u1, v1] guided by a prediction
         (:func:`guided_matches`): ``predict`` maps the (K, 2) keypoints of one image (t0, or t1
         with ``from_t1``) to where they should be in the other (NaN rows: unknown)."""
-        (p0, d0), (p1, d1) = self._features(grey_uint8(left0), grey_uint8(left1))
+        grey0, grey1 = grey_uint8(left0), grey_uint8(left1)
+        (p0, d0), (p1, d1) = self._features(grey0, grey1)
         if d0 is None or d1 is None:
             return _empty()
         src, src_desc, dst, dst_desc = (p1, d1, p0, d0) if from_t1 else (p0, d0, p1, d1)
-        idx = guided_matches(src_desc, dst_desc, predict(src), dst, self._norm, radius, ratio)
+        key = (self._key(grey0), self._key(grey1), from_t1)
+        table = self._tables.pop(key, None)
+        self._tables[key] = table if table is not None else nearest_descriptors(src_desc, dst_desc, self._norm,
+                                                                               GUIDED_NEIGHBOURS)
+        while len(self._tables) > RECENT_TABLES:
+            del self._tables[next(iter(self._tables))]
+        index, distance = self._tables[key]
+        idx = guided_matches(index, distance, predict(src), dst, radius, ratio)
         if len(idx) == 0:
             return _empty()
         found, target = src[idx[:, 0]], dst[idx[:, 1]]

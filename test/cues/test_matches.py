@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from drisf_ros.cues import matches as matches_module
-from drisf_ros.cues.matches import OrbMatches, SiftMatches, guided_matches, ratio_cross_matches, root_sift
+from drisf_ros.cues.matches import OrbMatches, SiftMatches, guided_matches, nearest_descriptors, ratio_cross_matches, root_sift
 
 H, W = 240, 320
 SHIFT = np.array([20.0, 5.0], dtype=np.float32)
@@ -121,21 +121,39 @@ def test_ratio_cross_matches_equals_the_definition(monkeypatch: pytest.MonkeyPat
     np.testing.assert_array_equal(got, expected)
 
 
+def test_nearest_descriptors_are_sorted_and_exact() -> None:
+    rng = np.random.default_rng(4)
+    desc0, desc1 = rng.random((300, 8), np.float32), rng.random((50, 8), np.float32)
+    index, distance = nearest_descriptors(desc0, desc1, cv2.NORM_L2, 5)
+    full = np.linalg.norm(desc0[:, None, :] - desc1[None, :, :], axis=2)
+    np.testing.assert_array_equal(index, np.argsort(full, axis=1)[:, :5])
+    np.testing.assert_allclose(distance, np.sort(full, axis=1)[:, :5], rtol=1e-4, atol=1e-4)
+    assert nearest_descriptors(desc0, desc1[:3], cv2.NORM_L2, 5)[0].shape == (300, 3)  # all there is
+
+
+def _guided(desc0, desc1, predicted, points1, radius, k=16):
+    index, distance = nearest_descriptors(desc0, desc1, cv2.NORM_L2, k)
+    return guided_matches(index, distance, predicted, points1, radius, 0.8)
+
+
 def test_guided_matches_pick_the_nearest_descriptor_among_the_keypoints_near_the_prediction() -> None:
     desc1 = np.array([[0.0, 0.0], [1.0, 0.0], [5.0, 5.0], [5.2, 5.0], [9.0, 9.0]], np.float32)
     points1 = np.array([[10, 10], [100, 100], [200, 50], [205, 50], [300, 10]], np.float32)
     desc0 = np.array([[0.1, 0.0],    # globally nearest: row 0 at (10, 10), but predicted near (100, 100) -> 1
                       [5.1, 5.0],    # near (200, 50): rows 2 and 3 are equally close -> fails the ratio test
-                      [9.0, 8.0],    # near (300, 10): one candidate (row 4), far in descriptor space -> passes
+                      [9.0, 8.0],    # near (300, 10): one candidate (row 4), its nearest of all -> passes
                       [0.0, 0.0],    # predicted where no keypoint is -> none
-                      [0.0, 0.0]], np.float32)  # no prediction (NaN) -> none
-    predicted = np.array([[105, 98], [202, 51], [290, 12], [500, 300], [np.nan, np.nan]], np.float32)
-    got = guided_matches(desc0, desc1, predicted, points1, cv2.NORM_L2, radius=15.0, ratio=0.8)
-    np.testing.assert_array_equal(got, [[0, 1], [2, 4]])
+                      [0.0, 0.0],    # no prediction (NaN) -> none
+                      [0.5, 0.0]],   # near (300, 10): a lone candidate (row 4), the farthest of all
+                     np.float32)
+    predicted = np.array([[105, 98], [202, 51], [290, 12], [500, 300], [np.nan, np.nan], [300, 12]], np.float32)
+    # All five kept: the lone candidate passes, however far.
+    np.testing.assert_array_equal(_guided(desc0, desc1, predicted, points1, 15.0), [[0, 1], [2, 4], [5, 4]])
+    # Three kept: row 4 is no candidate of the last keypoint (a stranger), still the third's nearest.
+    np.testing.assert_array_equal(_guided(desc0, desc1, predicted, points1, 15.0, k=3), [[0, 1], [2, 4]])
     # A wider radius brings row 0 of desc1 into the first keypoint's candidates: it wins there.
-    wide = guided_matches(desc0[:1], desc1, np.array([[50, 50]], np.float32), points1, cv2.NORM_L2, radius=80.0, ratio=0.8)
-    np.testing.assert_array_equal(wide, [[0, 0]])
-    assert guided_matches(desc0, desc1[:0], predicted, points1[:0], cv2.NORM_L2, 15.0, 0.8).shape == (0, 2)
+    np.testing.assert_array_equal(_guided(desc0[:1], desc1, np.array([[50, 50]], np.float32), points1, 80.0), [[0, 0]])
+    assert _guided(desc0, desc1[:0], predicted, points1[:0], 15.0).shape == (0, 2)
 
 
 @pytest.mark.parametrize('from_t1', [False, True])
@@ -147,10 +165,27 @@ def test_guided_matching_under_the_right_motion_recovers_the_shift(from_t1: bool
     assert m.dtype == np.float32 and m.shape[1] == 4 and len(m) > 50
     err = np.linalg.norm(m[:, 2:] - m[:, :2] - SHIFT, axis=1)
     assert (err < 1.0).mean() > 0.95
-    # Under a wrong motion the candidates are whatever lies there: matches, but not the shift (the
-    # motion solved on them must find its support, core.sparse_ego).
+    # Under a wrong motion the candidates are whatever look-alikes lie there: fewer matches, and
+    # hardly any of them the shift (the motion solved on them must find its support, core.sparse_ego).
     wrong = provider.guided(img0, img1, lambda px: px - 3 * shift, radius=4.0, ratio=0.8, from_t1=from_t1)
-    assert (np.linalg.norm(wrong[:, 2:] - wrong[:, :2] - SHIFT, axis=1) < 1.0).mean() < 0.05
+    assert len(wrong) < 0.5 * len(m), (len(wrong), len(m))
+    assert (np.linalg.norm(wrong[:, 2:] - wrong[:, :2] - SHIFT, axis=1) < 1.0).sum() <= 0.05 * len(m)
+
+
+def test_guided_matching_reuses_the_pairs_neighbour_table(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every rough motion tried on a pair shares one table of nearest descriptors per direction."""
+    img0, img1 = shifted_pair(seed=5)
+    provider = SiftMatches(max_features=500)
+    calls: list[int] = []
+    real = matches_module.nearest_descriptors
+    monkeypatch.setattr(matches_module, 'nearest_descriptors', lambda *a: calls.append(1) or real(*a))
+    first = provider.guided(img0, img1, lambda px: px + SHIFT, radius=4.0, ratio=0.8)
+    provider.guided(img0, img1, lambda px: px + 2 * SHIFT, radius=4.0, ratio=0.8)
+    assert len(calls) == 1
+    provider.guided(img0, img1, lambda px: px - SHIFT, radius=4.0, ratio=0.8, from_t1=True)
+    assert len(calls) == 2  # the other direction
+    np.testing.assert_array_equal(provider.guided(img0, img1, lambda px: px + SHIFT, radius=4.0, ratio=0.8), first)
+    assert len(calls) == 2
 
 
 def test_stream_detects_each_image_once(monkeypatch: pytest.MonkeyPatch) -> None:
