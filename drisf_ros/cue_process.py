@@ -35,6 +35,10 @@ def _serve(conn: Any, config: Any) -> None:
         pipeline = SceneFlowPipeline(replace(config, cue_worker='thread'))
     except Exception as err:  # noqa: BLE001 - every request gets it back
         failure = err
+    try:
+        conn.send(('ready', None))  # (a failure to build is every request's answer)
+    except (EOFError, OSError):
+        return
     while True:
         try:
             request = conn.recv()
@@ -66,8 +70,26 @@ class CueProcess:
         self._process = context.Process(target=_serve, args=(child_end, config), name='drisf_cues', daemon=True)
         self._process.start()
         child_end.close()
-        # Waits for the child's answer (in recv, without the interpreter lock).
+        # Waits for the child's answer (in recv, without the interpreter lock). Its first task
+        # takes the child's word that its pipeline is built, so every request queues behind it.
         self._waiter = ThreadPoolExecutor(max_workers=1, thread_name_prefix='drisf_cue_process')
+        self._ready = self._waiter.submit(self._receive_ready)
+
+    def _receive_ready(self) -> None:
+        try:
+            kind, _ = self._conn.recv()
+        except (EOFError, OSError) as err:
+            self._process.join(timeout=1.0)
+            msg = f'the cue process (pid {self.pid}) ended while starting, exit code {self._process.exitcode}'
+            raise CueProcessLost(msg) from err
+        if kind != 'ready':
+            msg = f'the cue process (pid {self.pid}) answered {kind!r} before it was ready'
+            raise CueProcessLost(msg)
+
+    def wait_ready(self, timeout: float | None = None) -> None:
+        """Block until the child has started and built its pipeline (imports, models); raises
+        :class:`CueProcessLost` if it ended first, TimeoutError after ``timeout`` s."""
+        self._ready.result(timeout)
 
     @property
     def pid(self) -> int | None:
@@ -77,6 +99,7 @@ class CueProcess:
         return self._waiter.submit(self._call, frame0, frame1, ego_prior, sparse_ego)
 
     def _call(self, frame0: Any, frame1: Any, ego_prior: Any, sparse_ego: bool) -> Any:
+        self._ready.result()  # done (this thread ran it first); a child lost while starting raises here
         try:
             self._conn.send((frame0, frame1, ego_prior, sparse_ego))
             kind, value = self._conn.recv()

@@ -430,7 +430,21 @@ class SceneFlowPipeline:
             LOG.debug('dropped prefetched cues whose computation raised', exc_info=True)
         return None
 
-    def _prefetch(self, frame0: StereoFrame, frame1: StereoFrame, ego_prior: np.ndarray | None = None) -> None:
+    def start_workers(self, timeout: float | None = 120.0) -> None:
+        """Start the cue worker now and wait until it is ready, rather than with the first
+        prefetch: a child process takes ~1-2 s to import and build its providers, which a live
+        node's first pair would otherwise span (40 sets of a 30 Hz camera). A child that cannot
+        start is logged and the cues compute in this process."""
+        worker = self._started_worker()
+        if isinstance(worker, CueProcess):
+            try:
+                worker.wait_ready(timeout)
+            except CueProcessLost as err:
+                self._cue_process_lost(err)
+            except TimeoutError:
+                LOG.warning('the cue process is not ready after %.0f s; the first pairs wait for it', timeout)
+
+    def _started_worker(self) -> CueProcess | ThreadPoolExecutor:
         if self._cue_worker is None:
             if self.cue_worker_kind == 'process':
                 self._cue_worker = CueProcess(self.config)
@@ -441,6 +455,10 @@ class SceneFlowPipeline:
                     set_torch_threads(threads)
 
                 self._cue_worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix='drisf_cues', initializer=init)
+        return self._cue_worker
+
+    def _prefetch(self, frame0: StereoFrame, frame1: StereoFrame, ego_prior: np.ndarray | None = None) -> None:
+        self._started_worker()
         if isinstance(self._cue_worker, CueProcess):
             future = self._cue_worker.submit(frame0, frame1, ego_prior)
         else:

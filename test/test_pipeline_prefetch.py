@@ -127,6 +127,42 @@ def test_a_cue_process_that_dies_costs_no_pair(frames, caplog, when):
         pipe.close()
 
 
+def test_start_workers_has_the_cue_process_ready_before_the_first_pair(frames):
+    """The node starts the child at configure time: it has imported and built its providers
+    before the first set arrives, and the first prefetch goes to that same child."""
+    f0, f1, f2, _ = frames
+    pipe = _pipe('process')
+    try:
+        pipe.start_workers()
+        worker = pipe._cue_worker
+        assert isinstance(worker, CueProcess) and worker._ready.done() and worker._ready.exception() is None
+        pipe.step(f0, f1, next_frame=f2)
+        assert pipe._cue_worker is worker
+        np.testing.assert_array_equal(pipe.step(f1, f2).flow_rigid, _pipe().step(f1, f2).flow_rigid)
+    finally:
+        pipe.close()
+
+
+def test_a_cue_process_that_dies_while_starting_leaves_the_cues_to_this_process(frames, caplog, monkeypatch):
+    f0, f1, _, _ = frames
+    pipe = _pipe('process')
+    real = CueProcess.__init__
+
+    def killed_at_birth(self, config):
+        real(self, config)
+        os.kill(self.pid, signal.SIGKILL)
+
+    monkeypatch.setattr(CueProcess, '__init__', killed_at_birth)
+    try:
+        with caplog.at_level(logging.ERROR, logger='drisf_ros.pipeline'):
+            pipe.start_workers()
+        assert 'the cue process ended unexpectedly' in caplog.text and 'while starting' in caplog.text
+        assert pipe.cue_worker_kind == 'thread' and pipe._cue_worker is None
+        assert pipe.step(f0, f1).ego.ok
+    finally:
+        pipe.close()
+
+
 def test_an_unknown_cue_worker_is_refused_by_name():
     with pytest.raises(ValueError, match="cue_worker must be one of auto, process, thread; got 'fork'"):
         _pipe('fork')

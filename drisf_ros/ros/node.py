@@ -120,6 +120,8 @@ class DrisfNode(NodeInputs, NodeOutputs, Node):
         self.torch_threads = set_torch_threads(p('torch_threads'))
         pipeline = self._given_pipeline if self._given_pipeline is not None else self._build_pipeline()
         self.pipeline = pipeline
+        if hasattr(pipeline, 'start_workers'):
+            pipeline.start_workers()  # the cue process ready before the first set arrives
         self.processor = StreamProcessor(pipeline, self._stream_config(), topics=Topics('~'), types=RCLPY_TYPES,
                                          status_name=f'{self.diagnostic_name}: scene flow pair',
                                          logger=_LogAdapter(self))

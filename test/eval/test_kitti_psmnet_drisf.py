@@ -23,8 +23,8 @@ METRICS = ('Fl-bg', 'Fl-fg', 'SF-bg', 'SF-fg', 'SF-all')
 # Measured with the default profile (drisf-eval kitti; last moved when the balanced profile took
 # continuation: docs/results.md, "Re-solves test the unturned hypothesis"). The last bits of the
 # cues move them more than the tolerance: under 0.001 px of disparity noise (5 draws) PSM-Net's
-# 000003 Fl-bg is 1.61, 1.87 or 2.07 (another CPU's kernels: 1.61 or 2.07) and 000002's Fl-fg 3.48
-# or 1.70. So each pin is the worse figure seen and bounds from above: a better figure passes.
+# 000003 Fl-bg is 1.61, 1.87 or 2.07 and 000002's Fl-fg 3.48 or 1.70 (docs/results.md, "How far
+# the last bits move"). So each pin is the worse figure seen and bounds from above.
 PINS = {
     'psmnet': {'000002': (0.56, 3.48, 0.91, 3.49, 1.04), '000003': (2.07, 0.22, 2.90, 0.26, 2.66)},
     'sgbm': {'000002': (2.71, 2.36, 10.14, 36.70, 13.08), '000003': (7.86, 2.39, 14.19, 20.52, 14.76)},
