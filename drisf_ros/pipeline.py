@@ -177,6 +177,9 @@ class SceneFlowPipeline:
                                                         torch.device(self.device)) else 'eager',
         }
         LOG.info('cue providers: %s', ', '.join(f'{k}={v}' for k, v in self.providers.items()))
+        # The providers the configuration built: a child process builds the same ones, so it can
+        # stand in for this pipeline only while these are still the ones in use (_started_worker).
+        self._configured_providers = self._provider_objects()  # (the objects: kept alive, compared by identity)
         self._stereo_cache: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}  # RECENT_SETS maps, oldest first
         # The next pair's cues, computing on a second thread while this pair solves (step's
         # ``next_frame``): (frame0, frame1, future). One worker: the providers are not shared.
@@ -444,8 +447,19 @@ class SceneFlowPipeline:
             except TimeoutError:
                 LOG.warning('the cue process is not ready after %.0f s; the first pairs wait for it', timeout)
 
+    def _provider_objects(self) -> tuple[Any, ...]:
+        return (self.stereo, self.flow, self.matches, self.instance_provider)
+
+    def _providers_replaced(self) -> bool:
+        return any(a is not b for a, b in zip(self._provider_objects(), self._configured_providers))
+
     def _started_worker(self) -> CueProcess | ThreadPoolExecutor:
         if self._cue_worker is None:
+            if self.cue_worker_kind == 'process' and self._providers_replaced():
+                # Providers set on this object after it was built (a test double, a model loaded
+                # by hand): a child built from the configuration would compute other cues.
+                LOG.info('cue providers replaced after construction: the cues compute on a thread, not in a child process')
+                self.cue_worker_kind = 'thread'
             if self.cue_worker_kind == 'process':
                 self._cue_worker = CueProcess(self.config)
             else:

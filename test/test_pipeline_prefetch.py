@@ -163,6 +163,26 @@ def test_a_cue_process_that_dies_while_starting_leaves_the_cues_to_this_process(
         pipe.close()
 
 
+def test_a_pipeline_whose_providers_were_replaced_computes_its_cues_on_a_thread(frames, caplog):
+    """A child builds its providers from the configuration; with a provider set by hand (a test
+    double, a model loaded another way) it would compute other cues than this pipeline's."""
+    f0, f1, f2, _ = frames
+    pipe = _pipe('process')
+    seen = []
+    real = pipe.flow.flow
+    pipe.flow = type('Counting', (), {'name': 'counting', 'flow': lambda self, a, b: seen.append(1) or real(a, b)})()
+    try:
+        with caplog.at_level(logging.INFO, logger='drisf_ros.pipeline'):
+            pipe.start_workers()
+            pipe.step(f0, f1, next_frame=f2)
+            pipe.step(f1, f2)
+        assert pipe.cue_worker_kind == 'thread' and not isinstance(pipe._cue_worker, CueProcess)
+        assert 'cue providers replaced after construction' in caplog.text
+        assert len(seen) == 2  # both pairs' flow came from the replacement
+    finally:
+        pipe.close()
+
+
 def test_an_unknown_cue_worker_is_refused_by_name():
     with pytest.raises(ValueError, match="cue_worker must be one of auto, process, thread; got 'fork'"):
         _pipe('fork')
