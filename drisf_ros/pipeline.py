@@ -85,6 +85,14 @@ class PipelineConfig:
     # depth too (core.sparse_ego): the flow search starts from it, the background's solve starts
     # from it, and where the dense solve still fails it is the pair's ego motion.
     sparse_ego: SparseEgoConfig = field(default_factory=SparseEgoConfig)
+    # The ego motion's covariance also holds the errors no residual shows, which grow with the
+    # step (core.compose.systematic_covariance): a standard deviation per axis of this fraction
+    # of the step's length, and these degrees per metre of it. Stereo odometry on KITTI-like
+    # cameras errs by ~1-2 % and ~0.01-0.03 deg/m a step; without this term the covariance
+    # claimed 3-6x too little on consecutive pairs of the shared sequence, 5-15x on pairs ten
+    # sets apart (docs/results.md, "The ego covariance's systematic term"). (0, 0): the
+    # residuals' covariance alone.
+    ego_systematic: tuple[float, float] = (0.01, 0.01)
 
 
 @dataclass
@@ -526,7 +534,7 @@ class SceneFlowPipeline:
             self._prefetch(frame1, upcoming, self.ego_prior(frame1, upcoming, previous_t0=frame0.stamp))
         t = time.perf_counter()
         scene = self.solve_scene(f0.camera, cues)
-        ego, objects = motion_outputs(scene.solution, frame1.stamp - frame0.stamp)
+        ego, objects = motion_outputs(scene.solution, frame1.stamp - frame0.stamp, self.config.ego_systematic)
         unseeded_ms = 0.0
         if cues.flow_seeded and not ego.ok and cues.measured_ego is None:
             # A seed from a poor earlier motion can lead the search astray: the pair gets the
@@ -536,7 +544,7 @@ class SceneFlowPipeline:
             # result, so their solve faces the same stricter ego check (EgoCheck.for_unmatched).
             cues = replace(self._cues_now(frame0, frame1, sparse_ego=False), sparse_ego=cues.sparse_ego)
             scene = self.solve_scene(f0.camera, cues)
-            ego, objects = motion_outputs(scene.solution, frame1.stamp - frame0.stamp)
+            ego, objects = motion_outputs(scene.solution, frame1.stamp - frame0.stamp, self.config.ego_systematic)
             unseeded_ms = (time.perf_counter() - again) * 1e3
         solution, dense = scene.solution, scene.dense
         timings = dict(cues.timings_ms)

@@ -8,9 +8,11 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+import torch
 
 from drisf_ros import options
 from drisf_ros.core import scene
+from drisf_ros.core.compose import systematic_covariance
 from drisf_ros.core.motion_prior import static_flow
 from drisf_ros.core.scene import EgoAgreement
 from drisf_ros.core.sparse_ego import SPARSE_EGO, SparseEgoConfig
@@ -91,7 +93,9 @@ def test_where_the_dense_solve_fails_the_sparse_motion_is_the_ego_motion(sequenc
     assert result.ego.ok and result.ego.status.reason == SPARSE_EGO
     assert (result.ego.status.points, result.ego.status.inliers) == (sparse.matches, sparse.inliers)
     np.testing.assert_allclose(result.ego.motion, np.linalg.inv(sparse.motion), atol=1e-5)
-    np.testing.assert_allclose(result.ego.covariance, sparse.covariance, rtol=1e-5)
+    # Its covariance, with the systematic term every published ego motion carries.
+    systematic = systematic_covariance(torch.as_tensor(sparse.motion), *pipe.config.ego_systematic).numpy()
+    np.testing.assert_allclose(result.ego.covariance, sparse.covariance + systematic, rtol=1e-5)
     dt = frames[4].stamp - frames[0].stamp
     np.testing.assert_allclose(result.ego.linear, -sparse.motion[:3, 3] / dt, rtol=1e-5)
     # The background's dense outputs are composed with that motion (not left unknown).

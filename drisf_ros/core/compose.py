@@ -7,6 +7,7 @@ T_i^world = E T_i. Dense outputs live on the t0 left grid.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -260,8 +261,22 @@ def ego_from_background(motion: torch.Tensor, covariance: torch.Tensor, dt: floa
     )
 
 
-def motion_outputs(solution: FrameSolution, dt: float) -> tuple[EgoMotion, list[ObjectMotion]]:
+def systematic_covariance(motion: torch.Tensor, fraction: float, deg_per_m: float) -> torch.Tensor:
+    """(6, 6) covariance [tau, phi] of the errors that grow with the step and that no residual
+    shows: calibration and rectification, a depth bias shared by every pixel, the flow's drift.
+    Per axis, a standard deviation of ``fraction`` of the step's length in translation and
+    ``deg_per_m`` degrees per metre of it in rotation."""
+    step = torch.linalg.vector_norm(motion[:3, 3])
+    sd = torch.cat([(fraction * step).expand(3), (math.radians(deg_per_m) * step).expand(3)])
+    return torch.diag(sd * sd)
+
+
+def motion_outputs(solution: FrameSolution, dt: float,
+                   systematic: tuple[float, float] = (0.0, 0.0)) -> tuple[EgoMotion, list[ObjectMotion]]:
     """Ego motion from the background (instance 0) and each object's world motion and twist.
+
+    ``systematic`` (fraction of the step, degrees per metre): added to the ego motion's
+    covariance (:func:`systematic_covariance`); (0, 0) adds nothing.
 
     Twist about the centroid c (docs/conventions.md): with c0 the centroid at t0 (cam0), the object's
     centroid at t1 is c1 = T_i c0, and where a static point at c0 would appear is T_0 c0, so
@@ -281,6 +296,8 @@ def motion_outputs(solution: FrameSolution, dt: float) -> tuple[EgoMotion, list[
     if bg is not None and solution.statuses[bg].ok:
         t0 = solution.motions[bg]
         cov0 = solution.covariances[bg]
+        if any(systematic):
+            cov0 = cov0 + systematic_covariance(t0, *systematic).to(cov0)
         ego = ego_from_background(t0, cov0, dt, solution.statuses[bg])
         bg_ok = True
     else:
