@@ -15,3 +15,9 @@ def shared_data() -> Path:
     if env:
         return Path(env)
     return Path(__file__).resolve().parents[1] / '..' / 'shared' / 'data'
+
+
+def shared_sequence(data: Path | None = None) -> Path:
+    """The shared KITTI odometry sequence (``kitti_odometry/sequences/s1``) under ``data``
+    (default :func:`shared_data`)."""
+    return (data if data is not None else shared_data()) / 'kitti_odometry' / 'sequences' / 's1'

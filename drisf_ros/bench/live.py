@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 
 from drisf_ros.eval.metrics import rigid_motion_errors
-from drisf_ros.paths import shared_data
+from drisf_ros.paths import shared_sequence
 
 __all__ = ['add_parsers', 'run', 'playback_order', 'pair_errors', 'motion_from_twist', 'interrupt', 'node_command']
 
@@ -355,7 +355,7 @@ def run(args: argparse.Namespace) -> int:
     """Run the ``live`` subcommand: prints one line per run, a summary and the JSON records."""
     from drisf_ros.eval.odometry import load_sequence
 
-    seq_dir = (args.data or shared_data()) / 'kitti_odometry' / 'sequences' / 's1'
+    seq_dir = shared_sequence(args.data)
     if not seq_dir.is_dir():
         print(f'drisf-bench live: the odometry sequence {seq_dir} is not there (the shared data)', file=sys.stderr)
         return 1

@@ -34,7 +34,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from drisf_ros.paths import shared_data
+from drisf_ros.paths import shared_data, shared_sequence
 
 __all__ = ['add_parsers', 'run', 'bench_node']
 
@@ -62,7 +62,7 @@ def _frames(data: Path, n: int) -> tuple[list[Any], str]:
     """n StereoFrames at KITTI resolution and a description of where they came from."""
     from drisf_ros.core.stereo_set import StereoFrame
 
-    seq_dir = data / 'kitti_odometry' / 'sequences' / 's1'
+    seq_dir = shared_sequence(data)
     if seq_dir.is_dir():
         from drisf_ros.eval.odometry import load_sequence, read_image
 

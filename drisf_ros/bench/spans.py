@@ -33,6 +33,8 @@ from typing import Any
 
 import numpy as np
 
+from drisf_ros.bench import sequence_folder
+
 COMMAND = 'spans'
 
 
@@ -133,11 +135,9 @@ def report(record: dict[str, Any]) -> str:
 def run(args: argparse.Namespace) -> int:
     from drisf_ros import options
     from drisf_ros.eval.odometry import OdometryError
-    from drisf_ros.paths import shared_data
 
-    sequence = args.sequence or shared_data() / 'kitti_odometry' / 'sequences' / 's1'
-    if not sequence.is_dir():
-        print(f'drisf-bench spans: no sequence folder at {sequence} (give --sequence)', file=sys.stderr)
+    sequence = sequence_folder(args.sequence, COMMAND)
+    if sequence is None:
         return 2
     config = options.pipeline_config(options.resolve(options.given_values(args)))
     records = []

@@ -22,6 +22,8 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from drisf_ros.bench import sequence_folder
+
 COMMAND = 'stages'
 # The cue stage's parts as the pipeline times them (Cues.timings_ms), in the order they run.
 CUE_PARTS = ('stereo', 'matches', 'sparse_ego', 'flow_prior', 'flow', 'instances')
@@ -107,11 +109,9 @@ def report(record: dict[str, Any]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from drisf_ros import options
-    from drisf_ros.paths import shared_data
 
-    sequence = args.sequence or shared_data() / 'kitti_odometry' / 'sequences' / 's1'
-    if not sequence.is_dir():
-        print(f'drisf-bench stages: no sequence folder at {sequence} (give --sequence)', file=sys.stderr)
+    sequence = sequence_folder(args.sequence, COMMAND)
+    if sequence is None:
         return 2
     from drisf_ros.eval.odometry import OdometryError
 
