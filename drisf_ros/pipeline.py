@@ -26,7 +26,7 @@ from drisf_ros.core.motion_prior import SolvedEgo, extrapolate, predicted_flows
 from drisf_ros.core.scene import EgoAgreement, EgoCheck, MeasuredBackground, SceneSolution, solve_scene
 from drisf_ros.core.solver import FrameSolution, InstanceStatus, SolverConfig
 from drisf_ros.core.sparse_ego import SparseEgo, SparseEgoConfig, predicted_pixels, solve_sparse_ego
-from drisf_ros.cues.base import CueError, InstanceContext, InstanceMap, SeededFlowProvider
+from drisf_ros.cues.base import CueError, InstanceContext, InstanceMap, RecentCache, SeededFlowProvider
 from drisf_ros.core.stereo_set import Cues, StereoFrame, to_grey
 from drisf_ros.core.threads import set_torch_threads
 
@@ -188,7 +188,7 @@ class SceneFlowPipeline:
         # The providers the configuration built: a child process builds the same ones, so it can
         # stand in for this pipeline only while these are still the ones in use (_started_worker).
         self._configured_providers = self._provider_objects()  # (the objects: kept alive, compared by identity)
-        self._stereo_cache: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}  # RECENT_SETS maps, oldest first
+        self._stereo_cache: RecentCache[tuple[np.ndarray, np.ndarray]] = RecentCache(RECENT_SETS)
         # The next pair's cues, computing on a second thread while this pair solves (step's
         # ``next_frame``): (frame0, frame1, future). One worker: the providers are not shared.
         self._prefetched: tuple[StereoFrame, StereoFrame, Future] | None = None
@@ -213,13 +213,7 @@ class SceneFlowPipeline:
             zlib.crc32(np.ascontiguousarray(frame.left[::7, ::5]).tobytes()),
             zlib.crc32(np.ascontiguousarray(frame.right[::7, ::5]).tobytes()),
         )
-        out = self._stereo_cache.pop(key, None)
-        if out is None:
-            out = self.stereo.disparity(frame.left, frame.right, frame.camera)
-        self._stereo_cache[key] = out
-        while len(self._stereo_cache) > RECENT_SETS:
-            del self._stereo_cache[next(iter(self._stereo_cache))]
-        return out
+        return self._stereo_cache.recall(key, lambda: self.stereo.disparity(frame.left, frame.right, frame.camera))
 
     def ego_prior(self, frame0: StereoFrame, frame1: StereoFrame, previous_t0: float | None = None) -> np.ndarray | None:
         """The predicted ego motion E (4, 4) for the pair (frame0, frame1), or None.
@@ -588,7 +582,7 @@ class SceneFlowPipeline:
             except Exception:  # noqa: BLE001 - the dropped prefetch's own error is no one's
                 LOG.debug('dropped prefetched cues whose computation raised', exc_info=True)
             self._prefetched = None
-        self._stereo_cache = {}
+        self._stereo_cache.clear()
         self._solved = []
 
 

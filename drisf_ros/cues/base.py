@@ -6,8 +6,9 @@ Every provider has a ``name`` (the string the configuration selects it by) and r
 
 from __future__ import annotations
 
+from collections.abc import Callable, Hashable
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import Generic, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
 
@@ -90,3 +91,32 @@ class InstanceProvider(Protocol):
 
     def instances(self, context: InstanceContext) -> InstanceMap:
         ...
+
+
+V = TypeVar('V')
+
+
+class RecentCache(dict, Generic[V]):
+    """The values of the last ``size`` keys asked for, oldest first (a dict, so it compares and
+    clears as one): in a stream each set is t1 of one pair and t0 of the next, so what was computed
+    for it is asked for again soon."""
+
+    def __init__(self, size: int) -> None:
+        super().__init__()
+        self.size = int(size)
+
+    def recall(self, key: Hashable, compute: Callable[[], V], *, trim: bool = True) -> V:
+        """The value kept for ``key``, else ``compute()`` kept; then, with ``trim``, the oldest
+        keys beyond ``size`` dropped (a caller that needs several keys at once trims after the last)."""
+        value = self.pop(key, None)
+        if value is None:
+            value = compute()
+        self[key] = value
+        if trim:
+            self.trim()
+        return value
+
+    def trim(self) -> None:
+        """Drop the oldest keys beyond ``size``."""
+        while len(self) > self.size:
+            del self[next(iter(self))]

@@ -12,7 +12,7 @@ from collections.abc import Callable
 import cv2
 import numpy as np
 
-from drisf_ros.cues.base import CueError
+from drisf_ros.cues.base import CueError, RecentCache
 from drisf_ros.cues.stereo import grey_uint8
 
 
@@ -174,9 +174,9 @@ class _FeatureMatches:
         self._norm = norm
         # Features of the last RECENT_IMAGES images by content digest, oldest first: in a stream
         # this pair's t1 image is the next pair's t0 image, so each image is detected once.
-        self._cache: dict[bytes, tuple[np.ndarray, np.ndarray | None]] = {}
-        # Guided matching's nearest-descriptor tables by (t0 digest, t1 digest, from_t1), oldest first.
-        self._tables: dict[tuple[bytes, bytes, bool], tuple[np.ndarray, np.ndarray]] = {}
+        self._cache: RecentCache[tuple[np.ndarray, np.ndarray | None]] = RecentCache(RECENT_IMAGES)
+        # Guided matching's nearest-descriptor tables by (t0 digest, t1 digest, from_t1).
+        self._tables: RecentCache[tuple[np.ndarray, np.ndarray]] = RecentCache(RECENT_TABLES)
 
     @staticmethod
     def _key(grey: np.ndarray) -> bytes:
@@ -198,33 +198,29 @@ class _FeatureMatches:
         self, grey0: np.ndarray, grey1: np.ndarray
     ) -> tuple[tuple[np.ndarray, np.ndarray | None], tuple[np.ndarray, np.ndarray | None]]:
         """Features of both images, each detected only if it is not one of the recent ones."""
-        found = []
-        for grey in (grey0, grey1):
-            key = self._key(grey)
-            features = self._cache.pop(key, None)
-            self._cache[key] = features if features is not None else self._detect(grey)
-            found.append(self._cache[key])
-        while len(self._cache) > RECENT_IMAGES:
-            del self._cache[next(iter(self._cache))]
-        return found[0], found[1]
+        return self._keyed_features(grey0, grey1)[0]
+
+    def _keyed_features(
+        self, grey0: np.ndarray, grey1: np.ndarray
+    ) -> tuple[tuple[tuple[np.ndarray, np.ndarray | None], tuple[np.ndarray, np.ndarray | None]], tuple[bytes, bytes]]:
+        """(:meth:`_features`, the two images' digests)."""
+        k0, k1 = self._key(grey0), self._key(grey1)
+        features = (self._cache.recall(k0, lambda: self._detect(grey0), trim=False),
+                    self._cache.recall(k1, lambda: self._detect(grey1), trim=False))
+        self._cache.trim()  # after both: neither of this pair's images is dropped for the other
+        return features, (k0, k1)
 
     def guided(self, left0: np.ndarray, left1: np.ndarray, predict: Callable[[np.ndarray], np.ndarray], radius: float,
                ratio: float, *, from_t1: bool = False) -> np.ndarray:
         """Left t0, left t1 -> (N, 4) float32 rows [u0, v0, u1, v1] guided by a prediction
         (:func:`guided_matches`): ``predict`` maps the (K, 2) keypoints of one image (t0, or t1
         with ``from_t1``) to where they should be in the other (NaN rows: unknown)."""
-        grey0, grey1 = grey_uint8(left0), grey_uint8(left1)
-        (p0, d0), (p1, d1) = self._features(grey0, grey1)
+        ((p0, d0), (p1, d1)), (k0, k1) = self._keyed_features(grey_uint8(left0), grey_uint8(left1))
         if d0 is None or d1 is None:
             return _empty()
         src, src_desc, dst, dst_desc = (p1, d1, p0, d0) if from_t1 else (p0, d0, p1, d1)
-        key = (self._key(grey0), self._key(grey1), from_t1)
-        table = self._tables.pop(key, None)
-        self._tables[key] = table if table is not None else nearest_descriptors(src_desc, dst_desc, self._norm,
-                                                                               GUIDED_NEIGHBOURS)
-        while len(self._tables) > RECENT_TABLES:
-            del self._tables[next(iter(self._tables))]
-        index, distance = self._tables[key]
+        index, distance = self._tables.recall((k0, k1, from_t1),
+                                              lambda: nearest_descriptors(src_desc, dst_desc, self._norm, GUIDED_NEIGHBOURS))
         idx = guided_matches(index, distance, predict(src), dst, radius, ratio)
         if len(idx) == 0:
             return _empty()
