@@ -54,10 +54,10 @@ class SparseEgoConfig:
     Guided matching, where the matches give no motion: a rough motion (one with at least
     ``hypothesis_min_inliers`` of them, any share; or else the pipeline's constant-velocity
     prediction) predicts where each keypoint of the view that sees the scene farther lands in the
-    other; the keypoints there within
-    ``guided_radius_px`` are its candidates, the nearest in descriptor space among them passes
-    the ratio test ``guided_ratio`` against the second (a lone candidate passes), and the motion is
-    solved again on those matches with the thresholds above. ``guided_radius_px`` 0 turns it
+    other; those of its 16 nearest descriptors in the other image that lie within
+    ``guided_radius_px`` there are its candidates (cues.matches.guided_matches), the nearest of
+    them passes the ratio test ``guided_ratio`` against the next (a lone candidate passes), and
+    the motion is solved again on those matches with the thresholds above. ``guided_radius_px`` 0 turns it
     off. Far apart views keep few mutual ratio-test matches out of thousands of keypoints (~50
     of 4000, 20 frames apart on the shared sequence), while a rough motion tells which of the
     rest can be right."""
