@@ -68,6 +68,8 @@ def test_replay_after_a_jump_back_restarts_and_matches_the_node(tmp_path):
             for k, f in enumerate(frames):
                 h.publish(image_msgs(f, sec_to_ns(f.stamp), encoding='mono8'))
                 assert h.wait_sets(k + 1, timeout=10.0)
+            # The last pair's odometry is another topic than its status: it may arrive a moment later.
+            h.spin_until(lambda: len(h.received['odom']) >= 4, 5.0)
             node_odom = [(o.header.stamp.sec * 10**9 + o.header.stamp.nanosec, o) for o in h.received['odom']]
             assert node.counter('time_jumps') == 1
         finally:
