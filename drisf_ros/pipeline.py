@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 import torch
 
+from drisf_ros.allocator import keep_freed_memory
 from drisf_ros.core import fused
 from drisf_ros.cue_process import CueProcess, CueProcessLost
 from drisf_ros.options import CUE_WORKER_CHOICES as CUE_WORKERS
@@ -160,6 +161,7 @@ class SceneFlowPipeline:
 
         self.config = config or PipelineConfig()
         set_torch_threads(self.config.torch_threads)
+        keep_freed_memory()  # per process: a pair's arrays reuse the last pair's memory (allocator.py)
         self.device = resolve_device(self.config.device)
         self.dtype = {'float32': torch.float32, 'float64': torch.float64}[self.config.dtype]
         stereo_name = self.config.stereo

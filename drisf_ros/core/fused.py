@@ -219,6 +219,10 @@ def _load(double: bool) -> ctypes.CDLL:
     lib.drisf_max_norm.restype = ctypes.c_double
     lib.drisf_wheel_picture.argtypes = [i64, i64, ptr, ptr, cint, ctypes.c_double, ptr, i64, ptr, cint]
     lib.drisf_wheel_picture.restype = None
+    lib.drisf_disparity_picture.argtypes = [i64, ptr, ptr, ctypes.c_float, ptr, ptr, ptr, ptr, ptr, cint]
+    lib.drisf_disparity_picture.restype = None
+    lib.drisf_table_picture.argtypes = [i64, ptr, i64, ptr, ptr, cint]
+    lib.drisf_table_picture.restype = None
     lib.drisf_ransac_score.restype = lib.drisf_ransac_refine.restype = lib.drisf_rigid_fit3.restype = cint
     lib.drisf_gn_propose.argtypes = [ctypes.POINTER(_GNState)]
     lib.drisf_gn_update.argtypes = [ctypes.POINTER(_GNState), ptr, ptr, ptr]
@@ -517,9 +521,63 @@ def ego_residuals(camera, ego: torch.Tensor, points0: torch.Tensor, flow: torch.
     return flow_res, disp_res
 
 
+def disparity_picture(disparity, valid, max_disp: float, tables):
+    """viz/colour.py's disparity picture of (H, W) ``disparity`` at saturation ``max_disp`` (> 0),
+    compiled: (H, W, 3) uint8, or None where the kernel cannot serve. ``tables``: the float64 upper
+    bin edges (7), float32 bin starts (8) and reciprocal widths (7), and float32 knots (8, 3)."""
+    import numpy as np
+
+    lib = _picture_library()
+    if lib is None:
+        return None
+    d = np.ascontiguousarray(disparity, dtype=np.float32)
+    mask = _picture_mask(valid, d.shape)
+    edges, starts, scales, knots = (np.ascontiguousarray(t) for t in tables)
+    out = np.empty((*d.shape, 3), np.uint8)
+    lib.drisf_disparity_picture(d.size, d.ctypes.data, mask.ctypes.data if mask is not None else None, float(max_disp),
+                                edges.ctypes.data, starts.ctypes.data, scales.ctypes.data, knots.ctypes.data,
+                                out.ctypes.data, torch.get_num_threads())
+    return out
+
+
+def table_picture(ids, lo: int, table):
+    """``table[ids - lo]`` for int64 ``ids`` (all in [lo, lo + len(table))) and an (n, 3) uint8
+    ``table``, compiled: (..., 3) uint8, or None where the kernel cannot serve."""
+    import numpy as np
+
+    lib = _picture_library()
+    if lib is None:
+        return None
+    ids = np.ascontiguousarray(ids, dtype=np.int64)
+    table = np.ascontiguousarray(table, dtype=np.uint8)
+    out = np.empty((*ids.shape, 3), np.uint8)
+    lib.drisf_table_picture(ids.size, ids.ctypes.data, int(lo), table.ctypes.data, out.ctypes.data, torch.get_num_threads())
+    return out
+
+
 def records_gradient(*tensors: torch.Tensor) -> bool:
     """Whether autograd records through any of ``tensors`` here (the kernels record nothing)."""
     return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+
+
+def _picture_library() -> ctypes.CDLL | None:
+    """The float32 library for viz/colour.py's pictures, or None where it cannot serve
+    (``DRISF_KERNEL=eager``, no compiler: the pictures then use numpy)."""
+    if resolve_kernel('auto') == 'eager':
+        return None
+    try:
+        return library(False)
+    except KernelUnavailable:
+        return None
+
+
+def _picture_mask(valid, shape):
+    """``valid`` broadcast to ``shape`` as contiguous uint8 (kept alive by the caller), or None."""
+    import numpy as np
+
+    if valid is None:
+        return None
+    return np.ascontiguousarray(np.broadcast_to(np.asarray(valid, dtype=bool), shape)).view(np.uint8)
 
 
 def wheel_picture(vectors, valid, max_norm: float | None, wheel):
@@ -529,18 +587,13 @@ def wheel_picture(vectors, valid, max_norm: float | None, wheel):
     numpy; ``max_norm`` None or <= 0: the largest usable norm (1 when there is none)."""
     import numpy as np
 
-    if resolve_kernel('auto') == 'eager':
-        return None
-    try:
-        lib = library(False)
-    except KernelUnavailable:
+    lib = _picture_library()
+    if lib is None:
         return None
     x = np.ascontiguousarray(vectors, dtype=np.float32)
     components = x.shape[-1]
     n = x.size // components
-    mask = None
-    if valid is not None:
-        mask = np.ascontiguousarray(np.broadcast_to(np.asarray(valid, dtype=bool), x.shape[:-1])).view(np.uint8)
+    mask = _picture_mask(valid, x.shape[:-1])
     mask_ptr = mask.ctypes.data if mask is not None else None
     if max_norm is None or max_norm <= 0:
         largest = lib.drisf_max_norm(n, components, x.ctypes.data, mask_ptr)

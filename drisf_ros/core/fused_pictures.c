@@ -1,5 +1,6 @@
 /* The Middlebury-wheel pictures of drisf_ros/viz/colour.py (flow_to_colour, scene_flow_to_colour)
- * in one pass over the pixels (CPU, float32 vectors, uint8 RGB out).
+ * in one pass over the pixels (CPU, float32 vectors, uint8 RGB out); its disparity and instance
+ * pictures likewise (the replay writes all four every pair).
  *
  * numpy builds a full-resolution picture from ~25 full-size temporaries (~100 ms at 1226 x 370);
  * the replay writes two of them every pair. Here each pixel's colour is formed in registers, with
@@ -12,6 +13,8 @@
  */
 
 #pragma GCC optimize("no-fast-math")
+/* Nor contracted multiply-adds: the disparity picture rounds as numpy does, one operation at a time. */
+#pragma GCC optimize("fp-contract=off")
 
 #include <math.h>
 #include <stddef.h>
@@ -88,5 +91,49 @@ void drisf_wheel_picture(int64_t n, int64_t c, const float *x, const uint8_t *va
         }
         const float scale = ground > 0.0f ? mag / (ground * scale_norm) : 0.0f;
         wheel_colour(p[0] * scale, -p[2] * scale, wheel, ncols, rgb);
+    }
+}
+
+/* colour.py disparity_to_colour for n float32 disparities d (valid 0/1 or NULL): the devkit's
+ * piecewise-linear false colours with the same float32 arithmetic in the same order as numpy
+ * (the bin is found by comparing in double, as numpy's searchsorted against float64 edges does).
+ * edges: the 7 upper bin edges (float64), starts: the 8 bin starts and scales: the 7 bin widths'
+ * reciprocals (float32), knots: 8 x 3 float32 colours. Unusable pixels are black. */
+void drisf_disparity_picture(int64_t n, const float *d, const uint8_t *valid, float max_disp, const double *edges,
+                             const float *starts, const float *scales, const float *knots, uint8_t *out, int n_threads) {
+#pragma omp parallel for num_threads(n_threads) schedule(static)
+    for (int64_t i = 0; i < n; ++i) {
+        uint8_t *rgb = out + i * 3;
+        const float x = d[i];
+        if (!isfinite(x) || (valid != NULL && valid[i] == 0)) {
+            rgb[0] = rgb[1] = rgb[2] = 0;
+            continue;
+        }
+        float val = x / max_disp;
+        val = val < 0.0f ? 0.0f : (val > 1.0f ? 1.0f : val);
+        int k = 0;
+        /* numpy counts all 7 edges and clips to 6: counting the first 6 is the same. */
+        for (int j = 0; j < 6; ++j) k += edges[j] <= (double)val;
+        const float w = 1.0f - (val - starts[k]) * scales[k];
+        const float rest = 1.0f - w;
+        for (int c = 0; c < 3; ++c) {
+            const float a = w * knots[k * 3 + c];
+            const float b = rest * knots[(k + 1) * 3 + c];
+            float col = (a + b) * 255.0f;
+            col = col < 0.0f ? 0.0f : (col > 255.0f ? 255.0f : col);
+            rgb[c] = (uint8_t)col;
+        }
+    }
+}
+
+/* colour.py instance_colours: out[i] = table[ids[i] - lo] (n ids, int64, all in [lo, lo + count)). */
+void drisf_table_picture(int64_t n, const int64_t *ids, int64_t lo, const uint8_t *table, uint8_t *out, int n_threads) {
+#pragma omp parallel for num_threads(n_threads) schedule(static)
+    for (int64_t i = 0; i < n; ++i) {
+        const uint8_t *src = table + (ids[i] - lo) * 3;
+        uint8_t *rgb = out + i * 3;
+        rgb[0] = src[0];
+        rgb[1] = src[1];
+        rgb[2] = src[2];
     }
 }

@@ -39,6 +39,11 @@ from drisf_ros.cues.base import InstanceContext, InstanceMap
 HIDDEN_DISPARITY_PX = 2.0
 
 
+def _part_window(width: int) -> int:
+    """The odd blur window of ``MotionProposals._moving_parts``: ~15 px at KITTI's 1242 px width."""
+    return max(3, int(round(15 * width / 1242.0)) | 1)
+
+
 @dataclass(frozen=True)
 class ProposalConfig:
     ground_tolerance_m: float = 0.25
@@ -229,32 +234,40 @@ class MotionProposals:
         h, w = allowed.shape
         n_seg, seg_labels, seg_stats, _ = cv2.connectedComponentsWithStats(allowed.astype(np.uint8), connectivity=4)
         max_area = cfg.max_segment_fraction * h * w
+        # Each segment is examined inside its bounding box, grown by the parts' blur window so
+        # the window sums match the whole image's (a full-size mask per segment cost ~5 ms a pair).
+        margin = _part_window(w) // 2 + 1
         found = []
         for label in range(1, n_seg):
             area = seg_stats[label, cv2.CC_STAT_AREA]
             if area < min_area:
                 continue
-            region = seg_labels == label
+            x0, y0 = seg_stats[label, cv2.CC_STAT_LEFT], seg_stats[label, cv2.CC_STAT_TOP]
+            x1, y1 = x0 + seg_stats[label, cv2.CC_STAT_WIDTH], y0 + seg_stats[label, cv2.CC_STAT_HEIGHT]
+            box = np.s_[max(y0 - margin, 0):min(y1 + margin, h), max(x0 - margin, 0):min(x1 + margin, w)]
+            region = seg_labels[box] == label
+            fres, dres, fvalid = flow_res[box], disp_res[box], flow_valid[box]
             # A car far ahead joins the facades beside it into one wide segment: look inside
             # for compact parts whose residual stands out locally.
-            parts = self._moving_parts(region, flow_res, flow_valid, min_area, max_area, cfg) if area > max_area else [region]
+            parts = self._moving_parts(region, fres, fvalid, min_area, max_area, cfg, width=w) if area > max_area else [region]
             for part in parts:
-                sel = part & flow_valid
+                sel = part & fvalid
                 if sel.sum() < min_area // 2:
                     continue
-                if (np.median(flow_res[sel]) > cfg.segment_flow_residual_px
-                        or np.median(disp_res[sel]) > cfg.segment_disparity_residual_px):
-                    found.append(part)
+                if (np.median(fres[sel]) > cfg.segment_flow_residual_px
+                        or np.median(dres[sel]) > cfg.segment_disparity_residual_px):
+                    whole = np.zeros((h, w), bool)
+                    whole[box] = part
+                    found.append(whole)
         return found
 
     @staticmethod
     def _moving_parts(region: np.ndarray, flow_res: np.ndarray, flow_valid: np.ndarray, min_area: int, max_area: float,
-                      cfg: ProposalConfig) -> list[np.ndarray]:
+                      cfg: ProposalConfig, *, width: int) -> list[np.ndarray]:
         """Connected parts of a too-large segment where the local mean flow residual (a window
-        ~15 px wide at 1242 px, residuals clipped so one bad match cannot make a part) is above
-        ``segment_flow_residual_px``; each part between ``min_area`` and ``max_area``."""
-        h, w = region.shape
-        window = max(3, int(round(15 * w / 1242.0)) | 1)
+        ~15 px wide at 1242 px of image ``width``, residuals clipped so one bad match cannot make
+        a part) is above ``segment_flow_residual_px``; each part between ``min_area`` and ``max_area``."""
+        window = _part_window(width)
         sel = (region & flow_valid).astype(np.float32)
         clipped = np.minimum(flow_res, 3.0 * cfg.segment_flow_residual_px).astype(np.float32) * sel
         count = cv2.blur(sel, (window, window))

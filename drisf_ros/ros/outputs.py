@@ -89,8 +89,10 @@ def _points(result: Any, stride: int) -> np.ndarray:
     cam = result.camera
     d = result.disparity0[::stride, ::stride]
     sf = result.scene_flow[::stride, ::stride]
-    # backproject's own test (finite, depth under MAX_DEPTH) besides the scene flow's.
-    flat = np.flatnonzero(np.isfinite(sf).all(-1) & np.isfinite(d) & (d > 0) & (d > cam.fxb / MAX_DEPTH))
+    # backproject's own test (finite, depth under MAX_DEPTH) besides the scene flow's; a test per
+    # component (isfinite(sf).all(-1) reduces over a short axis at ~20x the cost).
+    finite_sf = np.isfinite(sf[..., 0]) & np.isfinite(sf[..., 1]) & np.isfinite(sf[..., 2])
+    flat = np.flatnonzero(finite_sf & np.isfinite(d) & (d > 0) & (d > cam.fxb / MAX_DEPTH))
     v, u = np.divmod(flat, d.shape[1])
     xyz = np.empty((flat.size, 3))
     xyz[:, 2] = cam.fxb / d.reshape(-1)[flat].astype(np.float64)

@@ -69,7 +69,10 @@ def instance_colours(ids: np.ndarray) -> np.ndarray:
     lo, hi = int(ids.min()), int(ids.max())
     if hi - lo < 1 << 16:  # the usual few small ids: one table row per id in range, no sort
         table = np.rint(id_colours(np.arange(lo, hi + 1)) * 255.0).astype(np.uint8)
-        return table[ids - lo]
+        from drisf_ros.core.fused import table_picture  # torch: only when a picture is drawn
+
+        fast = table_picture(ids, lo, table)
+        return fast if fast is not None else table[ids - lo]
     uniq, inverse = np.unique(ids, return_inverse=True)
     table = np.rint(id_colours(uniq) * 255.0).astype(np.uint8)
     return table[inverse.reshape(ids.shape)]
@@ -103,18 +106,35 @@ def disparity_to_colour(disp: np.ndarray, valid: np.ndarray | None = None, max_d
     ok = np.isfinite(d) if valid is None else (np.asarray(valid, dtype=bool) & np.isfinite(d))
     if max_disp is None or max_disp <= 1.0:
         max_disp = max(float(d[ok].max()) if ok.any() else 0.0, 1.0)
+    cum, starts, scales, knots = _DISP_TABLES
+    # The compiled kernel (core/fused_pictures.c) paints the same colours in one pass.
+    from drisf_ros.core.fused import disparity_picture  # torch: only when a picture is drawn
+
+    fast = disparity_picture(d, ok, max_disp, (cum[1:], starts, scales, knots))
+    if fast is not None:
+        return fast
     val = np.clip(np.where(ok, d, np.float32(0.0)) / np.float32(max_disp), 0.0, 1.0)
-    weights_raw = _DISP_MAP[:-1, 3]
-    total = _DISP_MAP[:, 3].sum()
-    cum = np.concatenate([[0.0], np.cumsum(weights_raw / total)])  # 8 bin edges
     i = np.clip(np.searchsorted(cum[1:], val, side='right'), 0, 6)
-    w = 1 - (val - cum[i].astype(np.float32)) * (total / weights_raw[i]).astype(np.float32)
+    w = 1 - (val - starts[i]) * scales[i]
     out = np.empty((*d.shape, 3), np.uint8)
     for c in range(3):
-        knots = _DISP_MAP[:, c].astype(np.float32)
-        out[..., c] = np.clip((w * knots[i] + (1 - w) * knots[i + 1]) * 255, 0, 255).astype(np.uint8)
+        out[..., c] = np.clip((w * knots[i, c] + (1 - w) * knots[i + 1, c]) * 255, 0, 255).astype(np.uint8)
     out[~ok] = 0
     return out
+
+
+def _disparity_tables() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """_DISP_MAP as disparity_to_colour uses it: the 8 float64 bin edges, the float32 bin starts
+    and reciprocal widths (times the weights' total) and the (8, 3) float32 knot colours."""
+    weights_raw = _DISP_MAP[:-1, 3]
+    total = _DISP_MAP[:, 3].sum()
+    cum = np.concatenate([[0.0], np.cumsum(weights_raw / total)])
+    starts = cum.astype(np.float32)
+    scales = (total / weights_raw).astype(np.float32)
+    return cum, starts, scales, np.ascontiguousarray(_DISP_MAP[:, :3], dtype=np.float32)
+
+
+_DISP_TABLES = _disparity_tables()
 
 
 def _middlebury_wheel() -> np.ndarray:

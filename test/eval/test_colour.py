@@ -184,6 +184,38 @@ def test_the_picture_kernel_paints_what_numpy_paints(monkeypatch) -> None:
             assert (fast[8:10] == slow[8:10]).all() and (fast[3:6] == slow[3:6]).all()  # the seam: signed zeros
 
 
+def test_the_disparity_and_instance_kernels_paint_exactly_what_numpy_paints(monkeypatch) -> None:
+    """Every pixel the same from both paths: disparities on every bin edge, past both ends, NaN,
+    +-inf, under a validity mask or not, a given or a measured saturation; and instance ids."""
+    if shutil.which(os.environ.get('CC', 'cc')) is None:
+        pytest.skip('no C compiler on PATH: nothing to compare')
+    rng = np.random.default_rng(5)
+    h, w = 370, 1226
+    d = rng.uniform(-5.0, 200.0, (h, w)).astype(np.float32)
+    d[rng.random((h, w)) < 0.05] = np.nan
+    d[0, :6] = [np.inf, -np.inf, 0.0, 192.0, 1e30, -0.0]
+    edges = maps._DISP_TABLES[0]
+    d[1, : len(edges)] = (edges * 192.0).astype(np.float32)            # exactly on the bin edges
+    d[2, : len(edges)] = np.nextafter((edges * 192.0).astype(np.float32), np.float32(0.0))
+    valid = rng.random((h, w)) < 0.9
+    ids = rng.integers(-3, 40, (h, w))
+
+    def both(draw, *args, **kw):
+        monkeypatch.delenv('DRISF_KERNEL', raising=False)
+        fast = draw(*args, **kw)
+        monkeypatch.setenv('DRISF_KERNEL', 'eager')
+        return fast, draw(*args, **kw)
+
+    for mask in (None, valid):
+        for top in (192.0, 80.0, None):
+            fast, slow = both(maps.disparity_to_colour, d, mask, max_disp=top)
+            assert fast.dtype == np.uint8 and fast.shape == (h, w, 3)
+            np.testing.assert_array_equal(fast, slow)
+    fast, slow = both(maps.instance_colours, ids)
+    np.testing.assert_array_equal(fast, slow)
+    assert tuple(fast[ids <= 0][0]) == maps.BACKGROUND_RGB
+
+
 def test_write_png_uses_rgb_order(tmp_path: Path) -> None:
     rgb = np.zeros((2, 2, 3), np.uint8)
     rgb[..., 0] = 255
