@@ -217,8 +217,10 @@ def _load(double: bool) -> ctypes.CDLL:
     lib.drisf_ego_residuals.restype = None
     lib.drisf_max_norm.argtypes = [i64, i64, ptr, ptr]
     lib.drisf_max_norm.restype = ctypes.c_double
-    lib.drisf_wheel_picture.argtypes = [i64, i64, ptr, ptr, cint, ctypes.c_double, ptr, i64, ptr, cint]
-    lib.drisf_wheel_picture.restype = None
+    lib.drisf_wheel_vectors.argtypes = [i64, i64, ptr, ptr, cint, ctypes.c_double, ptr, ptr, ptr, cint]
+    lib.drisf_wheel_vectors.restype = None
+    lib.drisf_wheel_colours.argtypes = [i64, ptr, ptr, ptr, ptr, i64, ptr, cint]
+    lib.drisf_wheel_colours.restype = None
     lib.drisf_disparity_picture.argtypes = [i64, ptr, ptr, ctypes.c_float, ptr, ptr, ptr, ptr, ptr, cint]
     lib.drisf_disparity_picture.restype = None
     lib.drisf_table_picture.argtypes = [i64, ptr, i64, ptr, ptr, cint]
@@ -599,6 +601,14 @@ def wheel_picture(vectors, valid, max_norm: float | None, wheel):
         largest = lib.drisf_max_norm(n, components, x.ctypes.data, mask_ptr)
         max_norm = largest if largest >= 0 else 1.0
     out = np.empty((*x.shape[:-1], 3), np.uint8)
-    lib.drisf_wheel_picture(n, components, x.ctypes.data, mask_ptr, components - 2, max(float(max_norm), 1e-9),
-                            wheel.ctypes.data, len(wheel), out.ctypes.data, torch.get_num_threads())
+    uv = np.empty((n, 2), np.float32)
+    need = np.empty(n, np.uint8)
+    threads = torch.get_num_threads()
+    lib.drisf_wheel_vectors(n, components, x.ctypes.data, mask_ptr, components - 2, max(float(max_norm), 1e-9),
+                            uv.ctypes.data, need.ctypes.data, out.ctypes.data, threads)
+    # The wheel angle by numpy's vectorised arctan2, as colour.py's _wheel_colour computes it.
+    u, v = uv[:, 0], uv[:, 1]
+    angle = np.ascontiguousarray(np.arctan2(-(v + np.float32(0.0)), -u) / np.float32(np.pi), dtype=np.float32)
+    lib.drisf_wheel_colours(n, uv.ctypes.data, angle.ctypes.data, need.ctypes.data, wheel.ctypes.data, len(wheel),
+                            out.ctypes.data, threads)
     return out

@@ -1,26 +1,23 @@
-/* The Middlebury-wheel pictures of drisf_ros/viz/colour.py (flow_to_colour, scene_flow_to_colour)
- * in one pass over the pixels (CPU, float32 vectors, uint8 RGB out); its disparity and instance
- * pictures likewise (the replay writes all four every pair).
+/* The pictures of drisf_ros/viz/colour.py: the Middlebury-wheel flow and scene-flow pictures (two
+ * passes around numpy's arctan2, see drisf_wheel_vectors), the disparity and the instance
+ * pictures (CPU, uint8 RGB out; the replay writes all four every pair).
  *
- * numpy builds a full-resolution picture from ~25 full-size temporaries (~100 ms at 1226 x 370);
- * the replay writes two of them every pair. Here each pixel's colour is formed in registers, with
- * the same float32 arithmetic in the same order as colour.py; only atan2f and numpy's arctan2
- * may round differently, which moves a few pixels in a million by one level. This file is
- * compiled without -ffast-math (below): the wheel's seam depends on the sign of a zero, which
- * fast-math may drop.
+ * numpy builds a full-resolution picture from ~25 full-size temporaries (~100 ms at 1226 x 370).
+ * Here each pixel's colour is formed in registers, with the same arithmetic in the same order as
+ * colour.py (float32, and double where numpy's promotion makes it so): the colours are exactly
+ * numpy's. This file is compiled without -ffast-math and without contracted multiply-adds
+ * (below): the wheel's seam depends on the sign of a zero, which fast-math may drop, and a fused
+ * multiply-add rounds once where numpy rounds twice.
  *
  * Compiled into one library with fused_energies.c by drisf_ros/core/fused.py.
  */
 
 #pragma GCC optimize("no-fast-math")
-/* Nor contracted multiply-adds: the disparity picture rounds as numpy does, one operation at a time. */
 #pragma GCC optimize("fp-contract=off")
 
 #include <math.h>
 #include <stddef.h>
 #include <stdint.h>
-
-#define PI_F 3.14159265358979323846f
 
 enum { FLOW_PICTURE = 0, SCENE_FLOW_PICTURE = 1 };
 
@@ -46,40 +43,33 @@ double drisf_max_norm(int64_t n, int64_t c, const float *x, const uint8_t *valid
     return (double)best;
 }
 
-/* colour.py _wheel_colour for one unit-normalised (u, v): rgb[0..2]. */
-static void wheel_colour(float u, float v, const float *wheel, int64_t ncols, uint8_t *rgb) {
-    const float rad = sqrtf(u * u + v * v);
-    /* -(v + 0): a zero v of either sign gives -0, so exact rightward motion is wheel entry 0. */
-    const float a = atan2f(-(v + 0.0f), -u) / PI_F;
-    const float fk = (a + 1.0f) * (float)((ncols - 1) / 2.0);
-    const int64_t k0 = (int64_t)fk;
-    const float f = fk - (float)k0;
-    const int64_t k1 = k0 + 1 == ncols ? 0 : k0 + 1;
-    for (int c = 0; c < 3; ++c) {
-        float col = wheel[k0 * 3 + c] * (1.0f - f) + wheel[k1 * 3 + c] * f;
-        col = rad <= 1.0f ? 1.0f - rad * (1.0f - col) : col * 0.75f;
-        col = col < 0.0f ? 0.0f : (col > 1.0f ? 1.0f : col);
-        rgb[c] = (uint8_t)(col * 255.0f);
-    }
-}
-
-/* The picture of x (n vectors of c float32; c = 2 for FLOW_PICTURE, 3 for SCENE_FLOW_PICTURE) with
- * saturation at max_norm, into out (n x 3 uint8); wheel (ncols x 3) in [0, 1]. Unusable pixels
- * are black; a scene-flow vector with no ground-plane part is grey by its magnitude. */
-void drisf_wheel_picture(int64_t n, int64_t c, const float *x, const uint8_t *valid, int mode, double max_norm,
-                         const float *wheel, int64_t ncols, uint8_t *out, int n_threads) {
+/* The wheel pictures in two passes around numpy's arctan2 (fused.wheel_picture): numpy's float32
+ * arctan2 is vectorised and ~10x faster than a call to atan2f per pixel, and with its angles the
+ * colours are exactly colour.py's.
+ *
+ * Pass 1: the unit-normalised (u, v) of every pixel that takes a wheel colour (need[i] = 1) into
+ * uv (n x 2); the others are painted here: unusable pixels black, a scene-flow vector with no
+ * ground-plane part grey by its magnitude (and u = v = 0). x: n vectors of c float32 (c = 2 for
+ * FLOW_PICTURE, 3 for SCENE_FLOW_PICTURE), saturation at max_norm. */
+void drisf_wheel_vectors(int64_t n, int64_t c, const float *x, const uint8_t *valid, int mode, double max_norm,
+                         float *uv, uint8_t *need, uint8_t *out, int n_threads) {
     const float scale_norm = (float)max_norm;
 #pragma omp parallel for num_threads(n_threads) schedule(static)
     for (int64_t i = 0; i < n; ++i) {
         uint8_t *rgb = out + i * 3;
+        float *q = uv + i * 2;
         float mag;
+        q[0] = q[1] = 0.0f;
+        need[i] = 0;
         if (!usable(x, c, valid, i, &mag)) {
             rgb[0] = rgb[1] = rgb[2] = 0;
             continue;
         }
         const float *p = x + i * c;
         if (mode == FLOW_PICTURE) {
-            wheel_colour(p[0] / scale_norm, p[1] / scale_norm, wheel, ncols, rgb);
+            q[0] = p[0] / scale_norm;
+            q[1] = p[1] / scale_norm;
+            need[i] = 1;
             continue;
         }
         const float ground = sqrtf(p[0] * p[0] + p[2] * p[2]);
@@ -90,7 +80,36 @@ void drisf_wheel_picture(int64_t n, int64_t c, const float *x, const uint8_t *va
             continue;
         }
         const float scale = ground > 0.0f ? mag / (ground * scale_norm) : 0.0f;
-        wheel_colour(p[0] * scale, -p[2] * scale, wheel, ncols, rgb);
+        /* Wheel direction from (dx, -dz): the wheel's "v" points down the picture, towards the camera. */
+        q[0] = p[0] * scale;
+        q[1] = -p[2] * scale;
+        need[i] = 1;
+    }
+}
+
+/* Pass 2, colour.py _wheel_colour for the pixels with need[i]: angle[i] = arctan2(-(v + 0), -u) / pi
+ * (numpy, float32); radius > 1 darkened by 0.75. Like numpy, the interpolation weight and the
+ * colour are double (fk - k0 mixes float32 with an integer there). */
+void drisf_wheel_colours(int64_t n, const float *uv, const float *angle, const uint8_t *need, const float *wheel,
+                         int64_t ncols, uint8_t *out, int n_threads) {
+    const float half = (float)((ncols - 1) / 2.0);
+#pragma omp parallel for num_threads(n_threads) schedule(static)
+    for (int64_t i = 0; i < n; ++i) {
+        if (!need[i]) continue;
+        const float u = uv[i * 2], v = uv[i * 2 + 1];
+        const float rad = sqrtf(u * u + v * v);
+        const float fk = (angle[i] + 1.0f) * half;
+        int64_t k0 = (int64_t)fk; /* fk >= 0: truncation is the floor */
+        if (k0 > ncols - 1) k0 = ncols - 1;
+        const double f = (double)fk - (double)k0;
+        const int64_t k1 = k0 + 1 == ncols ? 0 : k0 + 1;
+        uint8_t *rgb = out + i * 3;
+        for (int ch = 0; ch < 3; ++ch) {
+            double col = (double)wheel[k0 * 3 + ch] * (1.0 - f) + (double)wheel[k1 * 3 + ch] * f;
+            col = rad <= 1.0f ? 1.0 - (double)rad * (1.0 - col) : col * 0.75;
+            col = col < 0.0 ? 0.0 : (col > 1.0 ? 1.0 : col);
+            rgb[ch] = (uint8_t)(col * 255.0);
+        }
     }
 }
 

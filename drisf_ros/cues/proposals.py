@@ -163,9 +163,12 @@ class MotionProposals:
             if not bool(crs.ok[k]):
                 continue
             motion = from_rotation_translation(crs.rotation[k], crs.translation[k])
-            region = cand_map == k + 1
-            if self._same_as_ego(cam, motion, ego_inv, x0[torch.as_tensor(region) & ok0], cfg):
+            # The candidate's back-projected points are its problem's valid points (x0 under
+            # region & ok0, in the same order), without another full-image mask.
+            chunks = cand_problem.chunk_instance == k
+            if self._same_as_ego(cam, motion, ego_inv, cand_problem.points0[chunks][cand_problem.valid[chunks]], cfg):
                 continue
+            region = cand_map == k + 1
             ids[region] = next_id
             classes[next_id] = 'moving'
             next_id += 1

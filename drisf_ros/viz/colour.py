@@ -183,10 +183,9 @@ def _wheel_colour(u: np.ndarray, v: np.ndarray) -> np.ndarray:
 def _kernel_picture(vectors: np.ndarray, valid: np.ndarray | None, components: int,
                     max_norm: float | None) -> np.ndarray | None:
     """flow_to_colour (``components`` 2) or scene_flow_to_colour (3) by the compiled kernel
-    (``core/fused_pictures.c``: one pass instead of ~25 full-size numpy temporaries, ~5x
-    faster), or None where the kernel cannot serve (no compiler, ``DRISF_KERNEL=eager``, an
-    unusual shape): the numpy code below is then used, for the same colours (a few pixels in a
-    million one level apart, where atan2f and numpy's arctan2 round differently)."""
+    (``core/fused_pictures.c``: two passes around numpy's arctan2 instead of ~25 full-size numpy
+    temporaries), or None where the kernel cannot serve (no compiler, ``DRISF_KERNEL=eager``, an
+    unusual shape): the numpy code below is then used, for exactly the same colours."""
     x = np.asarray(vectors)
     if x.ndim < 1 or x.shape[-1] != components:
         return None

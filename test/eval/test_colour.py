@@ -155,9 +155,9 @@ def test_scene_flow_colours(picture_path) -> None:
 
 
 def test_the_picture_kernel_paints_what_numpy_paints(monkeypatch) -> None:
-    """The same colours from both paths on a full-size random field with NaN, inf, signed zeros,
-    zero and purely vertical vectors and a validity mask: at most one level apart (atan2f against
-    numpy's own arctan2), at no more than a few pixels in a million."""
+    """The same colours from both paths, pixel for pixel, on a full-size random field with NaN,
+    inf, signed zeros, zero and purely vertical vectors and a validity mask (the kernel takes its
+    angles from numpy's arctan2)."""
     if shutil.which(os.environ.get('CC', 'cc')) is None:
         pytest.skip('no C compiler on PATH: nothing to compare')
     rng = np.random.default_rng(3)
@@ -178,10 +178,8 @@ def test_the_picture_kernel_paints_what_numpy_paints(monkeypatch) -> None:
             fast = draw(field, mask, top)
             monkeypatch.setenv('DRISF_KERNEL', 'eager')
             slow = draw(field, mask, top)
-            diff = np.abs(fast.astype(int) - slow)
             assert fast.dtype == np.uint8 and fast.shape == (h, w, 3)
-            assert diff.max() <= 1 and (diff > 0).mean() < 2e-5, (draw.__name__, diff.max(), (diff > 0).mean())
-            assert (fast[8:10] == slow[8:10]).all() and (fast[3:6] == slow[3:6]).all()  # the seam: signed zeros
+            np.testing.assert_array_equal(fast, slow, err_msg=draw.__name__)  # the seam's signed zeros included
 
 
 def test_the_disparity_and_instance_kernels_paint_exactly_what_numpy_paints(monkeypatch) -> None:
