@@ -2,7 +2,8 @@
 pair solves (SceneFlowPipeline's ``cue_worker='process'``).
 
 One spawned child builds its own pipeline from the parent's configuration (the same providers,
-so the same cues) and answers one request at a time over one duplex pipe. A provider's error
+so the same cues) and answers one request at a time over one duplex pipe, the arrays of both
+ways in shared memory (:mod:`drisf_ros.shared_channel`). A provider's error
 comes back and is raised by the future's ``result()``; a child that dies makes ``result()`` raise
 :class:`CueProcessLost`. Nothing in the parent can wait for a dead child for good: there is no
 queue feeder thread (``concurrent.futures.ProcessPoolExecutor`` has one, and on Python 3.11 its
@@ -16,6 +17,8 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import replace
 from typing import Any
 
+from drisf_ros.shared_channel import SharedChannel
+
 __all__ = ['CueProcess', 'CueProcessLost']
 
 
@@ -23,9 +26,11 @@ class CueProcessLost(RuntimeError):
     """The cue process ended (killed, out of memory) before it answered."""
 
 
-def _serve(conn: Any, config: Any) -> None:
+def _serve(conn: Any, config: Any, to_child: Any = None, to_parent: Any = None) -> None:
     """The child: build the pipeline, then answer (frame0, frame1, ego_prior, sparse_ego) requests until None or EOF."""
     import cv2
+
+    conn = SharedChannel.attach(conn, to_child, to_parent)
 
     cv2.setNumThreads(1)  # one core for this stage; the solve stage has the other
     from drisf_ros.pipeline import SceneFlowPipeline
@@ -66,8 +71,10 @@ class CueProcess:
     def __init__(self, config: Any) -> None:
         # spawn: a fresh interpreter (a fork would copy this one's OpenMP and DDS threads).
         context = multiprocessing.get_context('spawn')
-        self._conn, child_end = context.Pipe()
-        self._process = context.Process(target=_serve, args=(child_end, config), name='drisf_cues', daemon=True)
+        parent_end, child_end = context.Pipe()
+        self._conn = SharedChannel.create(parent_end)
+        self._process = context.Process(target=_serve, args=(child_end, config, *self._conn.child_arguments()),
+                                        name='drisf_cues', daemon=True)
         self._process.start()
         child_end.close()
         # Waits for the child's answer (in recv, without the interpreter lock). Its first task
@@ -125,3 +132,4 @@ class CueProcess:
         if self._process.is_alive():
             self._process.terminate()
             self._process.join(timeout=5.0)
+        self._conn.release()
