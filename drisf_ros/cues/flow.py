@@ -39,7 +39,10 @@ def forward_backward_valid(forward: np.ndarray, backward: np.ndarray, tolerance:
     valid = np.isfinite(u) & np.isfinite(v) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
     if tolerance is not None:
         round_trip = forward + sample_flow(backward, u, v)
-        valid &= np.linalg.norm(round_trip, axis=-1) <= tolerance
+        # np.linalg.norm(round_trip, axis=-1) to the bit, without its slow reduction over a
+        # two-element axis (~3 ms of the pair's ~5 here).
+        du, dv = round_trip[..., 0], round_trip[..., 1]
+        valid &= np.sqrt(du * du + dv * dv) <= tolerance
     return valid
 
 
