@@ -232,6 +232,18 @@ class StereoCamera:
         )
 
 
+def finite_vectors(x: torch.Tensor) -> torch.Tensor:
+    """(..., C) -> (...,) bool: every component finite; ``torch.isfinite(x).all(-1)``, one
+    component at a time for the short vectors of dense maps (a reduction over a 2- or 3-long
+    last axis costs about twice as much at full resolution)."""
+    if x.shape[-1] > 3 or x.shape[-1] == 0:
+        return torch.isfinite(x).all(-1)
+    out = torch.isfinite(x[..., 0])
+    for k in range(1, x.shape[-1]):
+        out &= torch.isfinite(x[..., k])
+    return out
+
+
 def backproject(
     camera: StereoCamera, u: torch.Tensor, v: torch.Tensor, disparity: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:

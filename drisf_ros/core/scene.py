@@ -27,7 +27,7 @@ from drisf_ros.core.assign import (AssignConfig, DenseCues, bounding_box, fill_o
                                    rigid_agreement, rigid_flow)
 from drisf_ros.core.compose import DenseSceneFlow, dense_scene_flow, keep_raw_cues
 from drisf_ros.core.gauss_newton import STATIC
-from drisf_ros.core.geometry import StereoCamera, backproject
+from drisf_ros.core.geometry import StereoCamera, backproject, finite_vectors
 from drisf_ros.core.problem import photometric_image, sample_image
 from drisf_ros.core.solver import FrameSolution, SolverConfig, background_grid, pair_masks, present_ids, solve_frame
 from drisf_ros.core.sparse_ego import SPARSE_EGO
@@ -233,8 +233,8 @@ def solve_scene(
         # A pixel without depth has no rigid flow although its instance has a motion; its
         # measured flow, where it passed the forward-backward check, is the best estimate there
         # is (and D1 warped by it). A rejected motion's pixels stay without output.
-        no_rigid = (dense.motion_source >= 0) & ~torch.isfinite(dense.flow_rigid).all(-1)
-        raw |= no_rigid & cues.flow_valid & torch.isfinite(cues.flow).all(-1)
+        no_rigid = (dense.motion_source >= 0) & ~finite_vectors(dense.flow_rigid)
+        raw |= no_rigid & cues.flow_valid & finite_vectors(cues.flow)
     dense = keep_raw_cues(camera, dense, raw, cues.disparity1, cues.valid1, cues.flow)
     if bool(depth_outliers.any()):
         # D0 stays the stereo cue's everywhere it has one (the method's D0 is its input); only

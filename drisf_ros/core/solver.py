@@ -169,7 +169,7 @@ def solve_frame(
     keep = ~occluded
     if config.background_points is not None and 0 in instance_ids:
         keep &= background_grid(instance_map == 0, valid0 & keep, config.background_points)
-    visible_before = _pixel_counts(instance_map[valid0], instance_ids)
+    visible_before = _pixel_counts(instance_map, instance_ids, valid0)
     d0 = _smoothed_disparity0(disparity0, valid0, instance_map, instance_ids, config)
     d1 = smoothed_disparity1
     problem = build_problem(
@@ -193,13 +193,14 @@ def solve_frame(
                          background_rotation=background_rotation)
 
 
-def _pixel_counts(ids: torch.Tensor, wanted: list[int]) -> dict[int, int]:
-    """How many of ``ids`` (1-D) equal each of ``wanted``: one bincount, not a pass per id."""
+def _pixel_counts(ids: torch.Tensor, wanted: list[int], where: torch.Tensor) -> dict[int, int]:
+    """How many of the ``where`` pixels of ``ids`` equal each of ``wanted``: one bincount, not a
+    pass per id (the other pixels go to a bin of their own, which costs less than gathering)."""
     if not ids.numel():
         return dict.fromkeys(wanted, 0)
     low = int(ids.min())
-    counts = torch.bincount(ids - low).tolist()
-    return {i: counts[i - low] if 0 <= i - low < len(counts) else 0 for i in wanted}
+    counts = torch.bincount(torch.where(where, ids - (low - 1), 0).reshape(-1)).tolist()
+    return {i: counts[i - low + 1] if 0 <= i - low < len(counts) - 1 else 0 for i in wanted}
 
 
 def _smoothed_disparity0(disparity0: torch.Tensor, valid0: torch.Tensor, instance_map: torch.Tensor,
