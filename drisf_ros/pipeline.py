@@ -25,7 +25,7 @@ from drisf_ros.core.assign import AssignConfig, DenseCues
 from drisf_ros.core.compose import DenseSceneFlow, EgoMotion, ObjectMotion, motion_outputs
 from drisf_ros.core.motion_prior import SolvedEgo, extrapolate, predicted_flows
 from drisf_ros.core.scene import EgoAgreement, EgoCheck, MeasuredBackground, SceneSolution, solve_scene
-from drisf_ros.core.solver import FrameSolution, InstanceStatus, SolverConfig
+from drisf_ros.core.solver import FrameSolution, InstanceStatus, SolverConfig, pair_masks
 from drisf_ros.core.sparse_ego import SparseEgo, SparseEgoConfig, predicted_pixels, solve_sparse_ego
 from drisf_ros.cues.base import CueError, InstanceContext, InstanceMap, RecentCache, SeededFlowProvider
 from drisf_ros.core.stereo_set import Cues, StereoFrame, to_grey
@@ -307,6 +307,13 @@ class SceneFlowPipeline:
         )
         inst: InstanceMap = self.instance_provider.instances(context)
         timings['instances'] = (time.perf_counter() - t) * 1e3
+        occluded = smoothed1 = None
+        if self.device == 'cpu':
+            # The solve's pair-only inputs, here beside the previous pair's solve (on a GPU the
+            # solve computes them there, faster than here plus the copy).
+            t = time.perf_counter()
+            occluded, smoothed1 = self._pair_masks(d0, d1, v1, flow)
+            timings['solve_inputs'] = (time.perf_counter() - t) * 1e3
         return Cues(
             disparity0=d0,
             valid0=v0,
@@ -324,7 +331,18 @@ class SceneFlowPipeline:
             timings_ms=timings,
             flow_seeded=seeded,
             sparse_ego=sparse,
+            occluded=occluded,
+            smoothed_disparity1=smoothed1,
         )
+
+    @torch.no_grad()
+    def _pair_masks(self, d0: np.ndarray, d1: np.ndarray, v1: np.ndarray, flow: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """core.solver.pair_masks on the cues as the solve will see them (this pipeline's dtype)."""
+        def tens(a: np.ndarray) -> torch.Tensor:
+            return torch.as_tensor(np.ascontiguousarray(a), dtype=self.dtype if a.dtype.kind == 'f' else None)
+
+        occluded, smoothed = pair_masks(tens(d0), tens(d1), tens(v1), tens(flow), self.config.solver)
+        return occluded.numpy(), smoothed.numpy()
 
     def _guided_sparse_ego(self, frame0: StereoFrame, frame1: StereoFrame, found: np.ndarray,
                            depth0: tuple[np.ndarray, np.ndarray], depth1: tuple[np.ndarray, np.ndarray],
@@ -386,6 +404,8 @@ class SceneFlowPipeline:
             flow_valid=tens(cues.flow_valid),
             grey0=tens(cues.grey0, self.dtype),
             grey1=tens(cues.grey1, self.dtype),
+            occluded=tens(cues.occluded) if cues.occluded is not None else None,
+            smoothed_disparity1=tens(cues.smoothed_disparity1, self.dtype) if cues.smoothed_disparity1 is not None else None,
         )
         matches = tens(cues.matches, self.dtype) if cues.matches is not None else None
         sparse = cues.measured_ego

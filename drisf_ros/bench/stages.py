@@ -26,7 +26,7 @@ from drisf_ros.bench import sequence_folder
 
 COMMAND = 'stages'
 # The cue stage's parts as the pipeline times them (Cues.timings_ms), in the order they run.
-CUE_PARTS = ('stereo', 'matches', 'sparse_ego', 'flow_prior', 'flow', 'instances')
+CUE_PARTS = ('stereo', 'matches', 'sparse_ego', 'flow_prior', 'flow', 'instances', 'solve_inputs')
 
 
 def add_parsers(sub: Any) -> None:

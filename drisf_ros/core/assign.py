@@ -109,7 +109,9 @@ def _odd_window(px: float, width: int) -> int:
 
 @dataclass
 class DenseCues:
-    """The dense cues of one pair as tensors on one device (H, W[, 2]); grey in [0, 1]."""
+    """The dense cues of one pair as tensors on one device (H, W[, 2]); grey in [0, 1].
+    ``occluded`` and ``smoothed_disparity1``: solver.pair_masks of these cues where the caller
+    computed them already (None: the solve does)."""
 
     camera: StereoCamera
     disparity0: torch.Tensor
@@ -120,6 +122,8 @@ class DenseCues:
     flow_valid: torch.Tensor
     grey0: torch.Tensor
     grey1: torch.Tensor
+    occluded: torch.Tensor | None = None
+    smoothed_disparity1: torch.Tensor | None = None
 
 
 def rigid_flow(camera: StereoCamera, motion: torch.Tensor, points: torch.Tensor, u: torch.Tensor, v: torch.Tensor):

@@ -158,7 +158,10 @@ def solve_scene(
     it instead of its RANSAC winner, and it stands where that solve fails (MeasuredBackground)."""
 
     # The occlusion mask and the smoothed t1 disparity, once for the first solve and the re-solve.
-    occluded, smoothed1 = pair_masks(cues.disparity0, cues.disparity1, cues.valid1, cues.flow, solver)
+    if cues.occluded is not None and cues.smoothed_disparity1 is not None:
+        occluded, smoothed1 = cues.occluded, cues.smoothed_disparity1
+    else:
+        occluded, smoothed1 = pair_masks(cues.disparity0, cues.disparity1, cues.valid1, cues.flow, solver)
     image1 = photometric_image(cues.grey1)
 
     def solve(ids: torch.Tensor, only: list[int] | None = None, given: dict[int, torch.Tensor] | None = None,

@@ -99,6 +99,11 @@ class Cues:
     flow_seeded: bool = False
     # A pair that skipped sets: its ego motion from sparse matches (core.sparse_ego), or None.
     sparse_ego: SparseEgo | None = None
+    # What the solve takes from the pair alone (core.solver.pair_masks: the occlusion mask and the
+    # smoothed D1), computed with the cues so that it runs beside the previous pair's solve; None:
+    # the solve computes them.
+    occluded: np.ndarray | None = None
+    smoothed_disparity1: np.ndarray | None = None
 
     @property
     def measured_ego(self) -> SparseEgo | None:
