@@ -44,6 +44,9 @@ drisf_node:
     # (PnP): the flow search and the background's solve start from it, and it is the ego motion
     # where the dense solve fails (set at start)
     sparse_ego: true
+    # the sparse ego motion's SIFT keypoints are detected on the images scaled by this (the fast
+    # profile: 0.5, about a quarter of the cost; longer spans then lose accuracy) (set at start)
+    sparse_ego_scale: 1.0
     # SGBM's left-right consistency check (off: ~40 % faster, slightly more outliers) (set at start)
     stereo_lr_check: true
     # DIS preset: ultrafast, fast or medium ('' = the provider's default, medium) (set at start)

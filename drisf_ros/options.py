@@ -78,6 +78,8 @@ OPTIONS: tuple[Option, ...] = (
     Option('sparse_ego', True, 'a pair that skipped sets also measures its ego motion from SIFT matches and the t0 '
            "depth (PnP): the flow search and the background's solve start from it, and it is the ego motion where the "
            'dense solve fails'),
+    Option('sparse_ego_scale', 1.0, "the sparse ego motion's SIFT keypoints are detected on the images scaled by this "
+           '(the fast profile: 0.5, about a quarter of the cost; longer spans then lose accuracy)', low=0.1, high=1.0),
     Option('stereo_lr_check', True, "SGBM's left-right consistency check (off: ~40 % faster, slightly more outliers)"),
     Option('flow_preset', '', "DIS preset: ultrafast, fast or medium ('' = the provider's default, medium)",
            choices=('', 'ultrafast', 'fast', 'medium')),
@@ -113,7 +115,7 @@ BY_NAME = {o.name: o for o in OPTIONS}
 PROFILES: dict[str, dict[str, Any]] = {
     'balanced': {'solver.background_points': 40_000, 'solver.max_iterations': 20, 'solver.continuation': 0.01},
     'fast': {'stereo': 'sgbm', 'stereo_lr_check': False, 'flow': 'dis', 'flow_preset': 'fast', 'solver.background_points': 10_000,
-             'solver.max_iterations': 20, 'solver.ransac_restarts': 2, 'solver.continuation': 0.01},
+             'solver.max_iterations': 20, 'solver.ransac_restarts': 2, 'solver.continuation': 0.01, 'sparse_ego_scale': 0.5},
     'accurate': {'prefer_accuracy': True, 'flow': 'raft'},
 }
 
@@ -191,7 +193,7 @@ def pipeline_config(values: Mapping[str, Any], *, torch_threads: int | None = No
         prefer_accuracy=bool(v['prefer_accuracy']), device=v['device'], dtype=v['dtype'],
         processing_scale=float(v['processing_scale']), stereo_options=stereo_options, flow_options=flow_options,
         torch_threads=torch_threads, solver=solver, cue_worker=v['cue_worker'], motion_prior=bool(v['motion_prior']),
-        sparse_ego=SparseEgoConfig(enabled=bool(v['sparse_ego'])),
+        sparse_ego=SparseEgoConfig(enabled=bool(v['sparse_ego']), feature_scale=float(v['sparse_ego_scale'])),
     )
 
 

@@ -380,7 +380,7 @@ class SceneFlowPipeline:
         if self._sparse_matcher is None:
             from drisf_ros.cues.matches import SiftMatches
 
-            self._sparse_matcher = SiftMatches()
+            self._sparse_matcher = SiftMatches(detect_scale=self.config.sparse_ego.feature_scale)
         return self._sparse_matcher.matches(frame0.left, frame1.left)
 
     def solve(self, camera, cues: Cues) -> tuple[FrameSolution, DenseSceneFlow]:

@@ -4,7 +4,7 @@ wall time.
 The replay's and the node's pairs/s vary by +-20 % between back-to-back runs on a shared 2-core
 machine (two stages, two processes, bag I/O): a change worth 5 % of a stage cannot be seen there.
 This command computes the cues of ``--pairs`` pairs of a KITTI-odometry-layout sequence one at a
-time on one thread, then solves each pair ``--repeats`` times (rounds over all pairs, so a slow
+time on one thread (torch and OpenCV, as in the cue process), then solves each pair ``--repeats`` times (rounds over all pairs, so a slow
 moment of the machine hits every pair alike), and reports per stage the median over the pairs of
 the median over the repeats, wall and process CPU milliseconds.
 
@@ -60,28 +60,37 @@ def measure(sequence: Path, config: Any, *, pairs: int, repeats: int, stride: in
     if len(used) < 2:
         msg = f'{sequence}: {len(seq)} frames give no pair at stride {stride}'
         raise ValueError(msg)
-    pipe = SceneFlowPipeline(replace(config, cue_worker='thread', torch_threads=1))
+    import cv2
 
-    frames = [seq.frame(k) for k in used]
-    cues, cue_wall, cue_cpu = [], [], []
-    for f0, f1 in zip(frames, frames[1:]):
-        t, cpu = time.perf_counter(), time.process_time()
-        cues.append(pipe.compute_cues(f0, f1, pipe.ego_prior(f0, f1)))
-        cue_wall.append((time.perf_counter() - t) * 1e3)
-        cue_cpu.append((time.process_time() - cpu) * 1e3)
-    pipe.solve_scene(seq.camera, cues[0])  # the first solve builds what later ones reuse
-    wall: list[list[float]] = [[] for _ in cues]
-    cpu_ms: list[list[float]] = [[] for _ in cues]
-    parts: list[dict[str, list[float]]] = [{} for _ in cues]
-    for _ in range(repeats):
-        for i, c in enumerate(cues):
+    pipe = SceneFlowPipeline(replace(config, cue_worker='thread', torch_threads=1))
+    # OpenCV on one thread too, as in the cue process (its SGBM would otherwise split each map
+    # over the cores: half the wall time, the same CPU). The CPU column counts what still runs
+    # beside the stage's thread: DIS's backward pass, and the sparse matcher of a pair that skips sets.
+    cv2_threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        frames = [seq.frame(k) for k in used]
+        cues, cue_wall, cue_cpu = [], [], []
+        for f0, f1 in zip(frames, frames[1:]):
             t, cpu = time.perf_counter(), time.process_time()
-            scene = pipe.solve_scene(seq.camera, c)
-            wall[i].append((time.perf_counter() - t) * 1e3)
-            cpu_ms[i].append((time.process_time() - cpu) * 1e3)
-            for k, v in scene.timings_ms.items():
-                parts[i].setdefault(k, []).append(v)
-    pipe.close()
+            cues.append(pipe.compute_cues(f0, f1, pipe.ego_prior(f0, f1)))
+            cue_wall.append((time.perf_counter() - t) * 1e3)
+            cue_cpu.append((time.process_time() - cpu) * 1e3)
+        pipe.solve_scene(seq.camera, cues[0])  # the first solve builds what later ones reuse
+        wall: list[list[float]] = [[] for _ in cues]
+        cpu_ms: list[list[float]] = [[] for _ in cues]
+        parts: list[dict[str, list[float]]] = [{} for _ in cues]
+        for _ in range(repeats):
+            for i, c in enumerate(cues):
+                t, cpu = time.perf_counter(), time.process_time()
+                scene = pipe.solve_scene(seq.camera, c)
+                wall[i].append((time.perf_counter() - t) * 1e3)
+                cpu_ms[i].append((time.process_time() - cpu) * 1e3)
+                for k, v in scene.timings_ms.items():
+                    parts[i].setdefault(k, []).append(v)
+    finally:
+        pipe.close()
+        cv2.setNumThreads(cv2_threads)
     cue_stage = {k: _median([c.timings_ms[k] for c in cues if k in c.timings_ms]) for k in CUE_PARTS
                  if any(k in c.timings_ms for c in cues)}
     solve = {'wall': _median([_median(w) for w in wall]), 'cpu': _median([_median(c) for c in cpu_ms])}

@@ -60,7 +60,11 @@ class SparseEgoConfig:
     the motion is solved again on those matches with the thresholds above. ``guided_radius_px`` 0 turns it
     off. Far apart views keep few mutual ratio-test matches out of thousands of keypoints (~50
     of 4000, 20 frames apart on the shared sequence), while a rough motion tells which of the
-    rest can be right."""
+    rest can be right.
+
+    ``feature_scale``: the SIFT keypoints are detected on the images scaled by this (the fast
+    profile: 0.5, ~4x cheaper; docs/results.md, "SIFT at half scale in the fast profile"); their
+    localisation is then ``pixel_sigma_px / feature_scale`` of the full image's pixels."""
 
     enabled: bool = True
     reprojection_px: float = 2.0
@@ -73,8 +77,12 @@ class SparseEgoConfig:
     hypothesis_min_inliers: int = 8
     guided_radius_px: float = 20.0
     guided_ratio: float = 0.8
+    feature_scale: float = 1.0
 
     def __post_init__(self) -> None:
+        if not 0 < self.feature_scale <= 1:
+            msg = f'feature_scale must be in (0, 1], got {self.feature_scale}'
+            raise ValueError(msg)
         if not self.reprojection_px > 0 or not self.pixel_sigma_px > 0 or self.disparity_sigma_px < 0:
             msg = (f'reprojection_px and pixel_sigma_px must be > 0 and disparity_sigma_px >= 0, got '
                    f'{self.reprojection_px}, {self.pixel_sigma_px}, {self.disparity_sigma_px}')
@@ -190,7 +198,8 @@ def reprojection_covariance(camera: StereoCamera, motion: np.ndarray, points: np
     j_pose = np.concatenate([p_jac, -p_jac @ skew], axis=2)  # (M, 2, 6)
     # X0 = fxb / d * ray: dX0/dd = -X0 / d.
     g = (p_jac @ (rot @ (-points / disparities[:, None]).T).T[:, :, None])[:, :, 0]  # (M, 2)
-    s = config.pixel_sigma_px**2 * np.eye(2)[None] + config.disparity_sigma_px**2 * g[:, :, None] * g[:, None, :]
+    pixel_sigma = config.pixel_sigma_px / config.feature_scale
+    s = pixel_sigma**2 * np.eye(2)[None] + config.disparity_sigma_px**2 * g[:, :, None] * g[:, None, :]
     bread = np.einsum('mai,maj->ij', j_pose, j_pose)
     if not np.isfinite(bread).all() or np.linalg.cond(bread) > 1e12:
         return None

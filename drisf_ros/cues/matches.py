@@ -250,19 +250,32 @@ class SiftMatches(_FeatureMatches):
 
     ``root``: compare RootSIFT descriptors, which keep more right matches across wide baselines
     (a pair many frames apart: docs/results.md, "the sparse ego motion both ways").
+    ``detect_scale`` (0, 1]: detect on the image scaled by this (area-averaged), keypoints given
+    in the full image's pixels; 0.5 costs about a quarter of full scale.
     """
 
     name = 'sift'
 
-    def __init__(self, *, max_features: int = 4000, ratio: float = 0.75, cross_check: bool = True, root: bool = True) -> None:
+    def __init__(self, *, max_features: int = 4000, ratio: float = 0.75, cross_check: bool = True, root: bool = True,
+                 detect_scale: float = 1.0) -> None:
         if max_features < 1:
             msg = f'max_features must be >= 1, got {max_features}'
             raise ValueError(msg)
+        if not 0 < detect_scale <= 1:
+            msg = f'detect_scale must be in (0, 1], got {detect_scale}'
+            raise ValueError(msg)
         super().__init__(cv2.SIFT_create(nfeatures=max_features), cv2.NORM_L2, ratio, cross_check)
         self.root = root
+        self.detect_scale = float(detect_scale)
 
     def _detect(self, grey: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        points, desc = super()._detect(grey)
+        scale = self.detect_scale
+        if scale == 1.0:
+            points, desc = super()._detect(grey)
+        else:
+            small = cv2.resize(grey, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+            points, desc = super()._detect(small)
+            points = (points + 0.5) / np.float32(scale) - 0.5  # pixel centres at integers in both images
         return points, (root_sift(desc) if self.root and desc is not None else desc)
 
 

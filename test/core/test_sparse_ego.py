@@ -81,6 +81,29 @@ def test_larger_residuals_than_the_model_grow_the_covariance():
     assert np.trace(noisy.covariance) > 1.5 * np.trace(model.covariance)
 
 
+def test_keypoints_found_at_half_scale_count_as_twice_as_uncertain():
+    """feature_scale 0.5 makes the model's pixel sigma 1 px: with keypoints that good (1 px noise)
+    the motion's NEES over 40 draws averages ~6; and on precise matches, whose residuals leave the
+    model as it is, the covariance is the larger (its pixel term four times the full scale's, the rest the same)."""
+    rng = np.random.default_rng(5)
+    half_scale = SparseEgoConfig(feature_scale=0.5, reprojection_px=4.0)
+    nees = []
+    for _ in range(40):
+        matches, disparity, valid = _scene(rng, 120, pixel_noise=1.0, disparity_noise=0.5)
+        result = solve_sparse_ego(CAM, matches, disparity, valid, half_scale)
+        assert result.ok
+        nees.append(_nees(T, result))
+    assert 3.0 < np.mean(nees) < 9.0, np.mean(nees)
+    matches, disparity, valid = _scene(rng, 150, pixel_noise=0.2, disparity_noise=0.02)
+    # (A model of precise depths too, so that the pixel term is most of the covariance.)
+    full = solve_sparse_ego(CAM, matches, disparity, valid, SparseEgoConfig(disparity_sigma_px=0.02))
+    half = solve_sparse_ego(CAM, matches, disparity, valid, SparseEgoConfig(disparity_sigma_px=0.02, feature_scale=0.5))
+    assert full.ok and half.ok and full.inliers == half.inliers
+    assert 2.0 * np.trace(full.covariance) < np.trace(half.covariance) < 4.01 * np.trace(full.covariance)
+    with pytest.raises(ValueError, match='feature_scale must be in'):
+        SparseEgoConfig(feature_scale=1.5)
+
+
 def _nees(truth: np.ndarray, result) -> float:
     # T_true = exp(d) T_est: d in the left tangent of T.
     d = se3_log(torch.as_tensor(truth @ np.linalg.inv(result.motion))).numpy()

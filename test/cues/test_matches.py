@@ -36,6 +36,20 @@ def test_shift_recovered(provider: SiftMatches | OrbMatches, median_tol: float) 
     assert (err < 2.0).mean() > 0.9
 
 
+def test_half_scale_detection_gives_keypoints_in_the_full_images_pixels() -> None:
+    """SiftMatches(detect_scale=0.5) detects on half-size images and maps the keypoints back: the
+    whole-pixel shift comes out (not half of it), the keypoints span the full image, and the
+    texture gives fewer of them than at full scale."""
+    img0, img1 = shifted_pair(seed=4)
+    half, full = SiftMatches(detect_scale=0.5).matches(img0, img1), SiftMatches().matches(img0, img1)
+    assert len(half) > 20 and len(half) < len(full)
+    err = np.linalg.norm(half[:, 2:] - half[:, :2] - SHIFT, axis=1)
+    assert np.median(err) < 1.0 and (err < 3.0).mean() > 0.9
+    assert half[:, 0].max() > 0.8 * W and half[:, 1].max() > 0.8 * H and half[:, :2].min() >= -0.5
+    with pytest.raises(ValueError, match='detect_scale must be in'):
+        SiftMatches(detect_scale=0.0)
+
+
 def test_root_sift_distances_are_hellinger_distances() -> None:
     """|sqrt(p) - sqrt(q)|^2 = 2 - 2 sum sqrt(p q) for the L1-normalised descriptors p, q; an
     all-zero descriptor stays zero (no NaN)."""
