@@ -204,7 +204,8 @@ class SceneFlowPipeline:
         self._solved: list[SolvedEgo] = []
         # The sparse ego motion's matcher when no matches provider is configured, and the thread
         # it detects on (both built on first use).
-        self._sparse_matcher: Any = None
+        # The sparse ego motion's own SIFT matchers by detection scale (SparseEgoConfig.feature_scale).
+        self._sparse_matchers: dict[float, Any] = {}
         self._sparse_executor: ThreadPoolExecutor | None = None
 
     def _disparity(self, frame: StereoFrame) -> tuple[np.ndarray, np.ndarray]:
@@ -252,11 +253,12 @@ class SceneFlowPipeline:
         timings: dict[str, float] = {}
         measure_sparse = sparse_ego and self.config.sparse_ego.enabled and skips_sets(frame0, frame1)
         pending: Future | None = None
+        scale = self.config.sparse_ego.feature_scale if self.matches is None else 1.0
         if measure_sparse and self.matches is None:
             # t1's features (t0's are the last pair's t1's) are detected beside the stereo
             # matching: both release the interpreter lock, and a core is often idle meanwhile (the
             # solve stage of the pair before takes less than this stage).
-            pending = self._sparse_pool().submit(self._sparse_matches, frame0, frame1)
+            pending = self._sparse_pool().submit(self._sparse_matches, frame0, frame1, scale)
         t = time.perf_counter()
         d0, v0 = self._disparity(frame0)
         d1, v1 = self._disparity(frame1)
@@ -270,15 +272,13 @@ class SceneFlowPipeline:
         if measure_sparse:
             # (Its time: the wait for the matches after the stereo, and the PnP.)
             t = time.perf_counter()
-            try:
-                found = matches if pending is None else pending.result()
-            except CueError as err:
-                # Only this pair's extra measurement is lost; its dense cues and solve go on.
-                LOG.warning('sparse ego motion: %s', err)
-                found = np.zeros((0, 4), np.float32)
-            sparse = solve_sparse_ego(frame0.camera, found, d0, v0, self.config.sparse_ego, d1, v1)
-            if not sparse.ok:
-                sparse = self._guided_sparse_ego(frame0, frame1, found, (d0, v0), (d1, v1), sparse, ego_prior)
+            found = _matches_or_none(lambda: matches if pending is None else pending.result())
+            sparse = self._sparse_ego(frame0, frame1, found, (d0, v0), (d1, v1), ego_prior, scale)
+            if not sparse.ok and scale < 1.0:
+                # Keypoints found at a reduced scale serve short spans; a pair they cannot place
+                # (most often a long span) is measured again at full scale.
+                full = _matches_or_none(lambda: self._sparse_matches(frame0, frame1, 1.0))
+                sparse = self._sparse_ego(frame0, frame1, full, (d0, v0), (d1, v1), ego_prior, 1.0)
             timings['sparse_ego'] = (time.perf_counter() - t) * 1e3
             if sparse.ok:
                 ego_prior = np.linalg.inv(sparse.motion)
@@ -344,15 +344,26 @@ class SceneFlowPipeline:
         occluded, smoothed = pair_masks(tens(d0), tens(d1), tens(v1), tens(flow), self.config.solver)
         return occluded.numpy(), smoothed.numpy()
 
+    def _sparse_ego(self, frame0: StereoFrame, frame1: StereoFrame, found: np.ndarray,
+                    depth0: tuple[np.ndarray, np.ndarray], depth1: tuple[np.ndarray, np.ndarray],
+                    ego_prior: np.ndarray | None, scale: float) -> SparseEgo:
+        """The sparse ego motion from the matches ``found`` (keypoints detected at ``scale``), or
+        else from guided matches of the same matcher."""
+        cfg = replace(self.config.sparse_ego, feature_scale=scale)
+        sparse = solve_sparse_ego(frame0.camera, found, *depth0, cfg, *depth1)
+        if not sparse.ok:
+            sparse = self._guided_sparse_ego(frame0, frame1, found, depth0, depth1, sparse, ego_prior, scale)
+        return sparse
+
     def _guided_sparse_ego(self, frame0: StereoFrame, frame1: StereoFrame, found: np.ndarray,
                            depth0: tuple[np.ndarray, np.ndarray], depth1: tuple[np.ndarray, np.ndarray],
-                           failed: SparseEgo, ego_prior: np.ndarray | None = None) -> SparseEgo:
+                           failed: SparseEgo, ego_prior: np.ndarray | None = None, scale: float = 1.0) -> SparseEgo:
         """The sparse ego motion from guided matches where the plain ones gave none
         (SparseEgoConfig): a rough motion predicts where every keypoint lands. The rough motions
         tried: one from fewer of the plain matches, then the ego prior (the constant-velocity
         prediction), where there is one."""
-        cfg = self.config.sparse_ego
-        matcher = self.matches if self.matches is not None else self._sparse_matcher
+        cfg = replace(self.config.sparse_ego, feature_scale=scale)
+        matcher = self.matches if self.matches is not None else self._sparse_matchers.get(scale)
         if cfg.guided_radius_px <= 0 or not hasattr(matcher, 'guided'):
             return failed
         camera = frame0.camera
@@ -376,12 +387,13 @@ class SceneFlowPipeline:
             self._sparse_executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix='drisf_sparse')
         return self._sparse_executor
 
-    def _sparse_matches(self, frame0: StereoFrame, frame1: StereoFrame) -> np.ndarray:
-        if self._sparse_matcher is None:
+    def _sparse_matches(self, frame0: StereoFrame, frame1: StereoFrame, scale: float = 1.0) -> np.ndarray:
+        matcher = self._sparse_matchers.get(scale)
+        if matcher is None:
             from drisf_ros.cues.matches import SiftMatches
 
-            self._sparse_matcher = SiftMatches(detect_scale=self.config.sparse_ego.feature_scale)
-        return self._sparse_matcher.matches(frame0.left, frame1.left)
+            matcher = self._sparse_matchers[scale] = SiftMatches(detect_scale=scale)
+        return matcher.matches(frame0.left, frame1.left)
 
     def solve(self, camera, cues: Cues) -> tuple[FrameSolution, DenseSceneFlow]:
         """The solve stage (core.scene.solve_scene): motions, refined masks, dense outputs."""
@@ -606,6 +618,16 @@ class SceneFlowPipeline:
             self._prefetched = None
         self._stereo_cache.clear()
         self._solved = []
+
+
+def _matches_or_none(find: Callable[[], np.ndarray]) -> np.ndarray:
+    """The sparse ego motion's matches, or none where the matcher fails: only the pair's extra
+    measurement is lost, its dense cues and solve go on."""
+    try:
+        return find()
+    except CueError as err:
+        LOG.warning('sparse ego motion: %s', err)
+        return np.zeros((0, 4), np.float32)
 
 
 def skips_sets(frame0: StereoFrame, frame1: StereoFrame) -> bool:

@@ -164,16 +164,21 @@ def test_the_unseeded_retry_of_a_pair_whose_sparse_motion_failed_keeps_the_stric
 
 
 def test_a_matcher_that_fails_costs_the_pair_only_its_sparse_motion(sequence, monkeypatch):
+    """At half scale, then again at full scale (the fast profile's fallback), the matcher fails."""
     _, frames = sequence
-    pipe = _pipe()
+    pipe = _pipe(sparse_ego=SparseEgoConfig(feature_scale=0.5))
 
-    def broken(frame0, frame1):
+    calls = []
+
+    def broken(frame0, frame1, scale=1.0):
+        calls.append(scale)
         raise CueError('sift feature detection failed on a 320x128 image: (test)')
 
     monkeypatch.setattr(pipe, '_sparse_matches', broken)
     result = pipe.step(frames[0], frames[4])
     assert result.cues.sparse_ego is not None and result.cues.sparse_ego.reason == 'too_few_matches'
     assert result.ego.ok and result.ego.status.reason == 'ok'  # the dense solve alone
+    assert calls == [0.5, 1.0]
 
 
 S1 = shared_data() / 'kitti_odometry' / 'sequences' / 's1'
