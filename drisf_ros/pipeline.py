@@ -202,9 +202,9 @@ class SceneFlowPipeline:
                                 else 'process' if torch.device(self.device).type == 'cpu' else 'thread')
         # The last pairs solved, newest last (the ego prior's source; see ego_prior).
         self._solved: list[SolvedEgo] = []
-        # The sparse ego motion's matcher when no matches provider is configured, and the thread
-        # it detects on (both built on first use).
-        # The sparse ego motion's own SIFT matchers by detection scale (SparseEgoConfig.feature_scale).
+        # The sparse ego motion's own SIFT matchers when no matches provider is configured, by
+        # detection scale (SparseEgoConfig.feature_scale), and the thread they detect on (all
+        # built on first use).
         self._sparse_matchers: dict[float, Any] = {}
         self._sparse_executor: ThreadPoolExecutor | None = None
 
