@@ -76,7 +76,7 @@ class Cues:
     ``disparity0``: D0, (H, W) float32 px, on the t0 left grid.
     ``disparity1``: D1, (H, W) float32 px, on the **t1** left grid (sampled at p + F_L(p) by the solver).
     ``flow``: F_L, (H, W, 2) float32 (du, dv) px, left t0 -> left t1.
-    ``instances``: (H, W) int32, 0 = background, object ids > 0.
+    ``instances``: (H, W) int64, 0 = background, object ids > 0.
     ``grey0``/``grey1``: left images as float32 grey in [0, 1] for the photometric term.
     ``matches``: optional sparse correspondences (N, 4) float32 [u0, v0, u1, v1] (left t0 -> left t1).
     """
