@@ -335,13 +335,16 @@ class SceneFlowPipeline:
             smoothed_disparity1=smoothed1,
         )
 
+    def _tensor(self, a: np.ndarray, dtype: torch.dtype | None = None) -> torch.Tensor:
+        """A cue array as the solve takes it: contiguous, on this pipeline's device."""
+        return torch.as_tensor(np.ascontiguousarray(a), device=self.device, dtype=dtype)
+
     @torch.no_grad()
     def _pair_masks(self, d0: np.ndarray, d1: np.ndarray, v1: np.ndarray, flow: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """core.solver.pair_masks on the cues as the solve will see them (this pipeline's dtype)."""
-        def tens(a: np.ndarray) -> torch.Tensor:
-            return torch.as_tensor(np.ascontiguousarray(a), dtype=self.dtype if a.dtype.kind == 'f' else None)
-
-        occluded, smoothed = pair_masks(tens(d0), tens(d1), tens(v1), tens(flow), self.config.solver)
+        """core.solver.pair_masks on the cues as the solve will see them (this pipeline's dtype;
+        a CPU pipeline only: the results come back as numpy)."""
+        occluded, smoothed = pair_masks(self._tensor(d0, self.dtype), self._tensor(d1, self.dtype), self._tensor(v1),
+                                        self._tensor(flow, self.dtype), self.config.solver)
         return occluded.numpy(), smoothed.numpy()
 
     def _sparse_ego(self, frame0: StereoFrame, frame1: StereoFrame, found: np.ndarray,
@@ -352,18 +355,17 @@ class SceneFlowPipeline:
         cfg = replace(self.config.sparse_ego, feature_scale=scale)
         sparse = solve_sparse_ego(frame0.camera, found, *depth0, cfg, *depth1)
         if not sparse.ok:
-            sparse = self._guided_sparse_ego(frame0, frame1, found, depth0, depth1, sparse, ego_prior, scale)
+            matcher = self.matches if self.matches is not None else self._sparse_matchers.get(scale)
+            sparse = self._guided_sparse_ego(frame0, frame1, found, depth0, depth1, sparse, ego_prior, cfg, matcher)
         return sparse
 
     def _guided_sparse_ego(self, frame0: StereoFrame, frame1: StereoFrame, found: np.ndarray,
                            depth0: tuple[np.ndarray, np.ndarray], depth1: tuple[np.ndarray, np.ndarray],
-                           failed: SparseEgo, ego_prior: np.ndarray | None = None, scale: float = 1.0) -> SparseEgo:
-        """The sparse ego motion from guided matches where the plain ones gave none
+                           failed: SparseEgo, ego_prior: np.ndarray | None, cfg: SparseEgoConfig, matcher: Any) -> SparseEgo:
+        """The sparse ego motion from guided matches of ``matcher`` where the plain ones gave none
         (SparseEgoConfig): a rough motion predicts where every keypoint lands. The rough motions
         tried: one from fewer of the plain matches, then the ego prior (the constant-velocity
         prediction), where there is one."""
-        cfg = replace(self.config.sparse_ego, feature_scale=scale)
-        matcher = self.matches if self.matches is not None else self._sparse_matchers.get(scale)
         if cfg.guided_radius_px <= 0 or not hasattr(matcher, 'guided'):
             return failed
         camera = frame0.camera
@@ -403,9 +405,7 @@ class SceneFlowPipeline:
     def solve_scene(self, camera, cues: Cues) -> SceneSolution:
         """The solve stage on ``cues``, with their sparse ego motion (where measured and ok) as
         the background's measured motion (core.scene.MeasuredBackground)."""
-        def tens(a: np.ndarray, dtype=None) -> torch.Tensor:
-            return torch.as_tensor(np.ascontiguousarray(a), device=self.device, dtype=dtype)
-
+        tens = self._tensor
         dense_cues = DenseCues(
             camera=camera,
             disparity0=tens(cues.disparity0, self.dtype),
