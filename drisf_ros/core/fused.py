@@ -13,8 +13,10 @@ OpenMP pool (the kernel links libgomp, which resolves to the copy torch has load
 ``fused_compose.c`` for ``compose.dense_scene_flow`` (likewise), ``fused_residuals.c`` for the
 proposals' ego-motion residuals, ``fused_gn.c`` for the per-instance control of the Gauss-Newton
 loop (the damped step, the SQUAREM jump, acceptance and damping: ``GaussNewtonControl``) where
-the energies run in the kernel, and
-``fused_pictures.c`` for the flow and scene-flow pictures of ``viz/colour.py``.
+the energies run in the kernel,
+``fused_pictures.c`` for the flow and scene-flow pictures of ``viz/colour.py``, and
+``fused_layout.c`` for the per-point layouts of ``problem.build_problem`` (dense pixels),
+``ransac.ransac`` and ``geometry.backproject`` (float32, no gradient; to the bit the eager ones).
 
 Kernels: ``'auto'`` (default) uses it when it is available, the problem is on the CPU in
 float32/float64 and no gradient is recorded, and falls back to eager torch otherwise (with one
@@ -47,8 +49,9 @@ from drisf_ros.core import problem as _problem  # a module import: problem.py im
 
 KERNELS = ('auto', 'fused', 'eager')
 SOURCES = [Path(__file__).with_name(name) for name in ('fused_energies.c', 'fused_ransac.c', 'fused_problem.c', 'fused_compose.c',
-                                                       'fused_residuals.c', 'fused_pictures.c', 'fused_gn.c')]
-ABI_VERSION = 6
+                                                       'fused_residuals.c', 'fused_pictures.c', 'fused_gn.c',
+                                                       'fused_layout.c')]
+ABI_VERSION = 7
 # 256-bit vectors where gcc's tuning would pick 128 (x86 only: other targets reject the flag).
 _X86 = platform.machine().lower() in ('x86_64', 'amd64', 'i686', 'i386')
 FLAGS = ['-O3', '-march=native', *(['-mprefer-vector-width=256'] if _X86 else []), '-ffast-math', '-fopenmp', '-fPIC',
@@ -215,6 +218,12 @@ def _load(double: bool) -> ctypes.CDLL:
     lib.drisf_dense_compose.restype = None
     lib.drisf_ego_residuals.argtypes = [i64, i64, ptr, ptr, ptr, ptr, ptr, dbl, dbl, dbl, dbl, dbl, dbl, ptr, ptr, cint]
     lib.drisf_ego_residuals.restype = None
+    lib.drisf_gather_pixels.argtypes = [i64, i64, i64, *[ptr] * 8, *[dbl] * 7, *[ptr] * 8, cint]
+    lib.drisf_gather_pixels.restype = None
+    lib.drisf_ransac_layout.argtypes = [i64, i64, *[ptr] * 4, ptr, *[dbl] * 5, *[ptr] * 7, cint]
+    lib.drisf_ransac_layout.restype = None
+    lib.drisf_backproject.argtypes = [i64, ptr, ptr, ptr, *[dbl] * 6, ptr, ptr, cint]
+    lib.drisf_backproject.restype = None
     lib.drisf_max_norm.argtypes = [i64, i64, ptr, ptr]
     lib.drisf_max_norm.restype = ctypes.c_double
     lib.drisf_wheel_vectors.argtypes = [i64, i64, ptr, ptr, cint, ctypes.c_double, ptr, ptr, ptr, cint]
@@ -452,6 +461,37 @@ def ransac_refine(motion: torch.Tensor, points: torch.Tensor, a: torch.Tensor, b
     return out, (flags.bool() if flags is not None else None)
 
 
+def backproject(camera, u: torch.Tensor, v: torch.Tensor, disparity: torch.Tensor,
+                min_disparity: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """geometry.backproject, compiled (float32 CPU tensors of one shape, no gradient; the eager
+    result to the bit) -> points (..., 3), valid (...)."""
+    inputs = [t.detach().contiguous() for t in (u, v, disparity)]
+    points = torch.empty(*disparity.shape, 3, dtype=torch.float32)
+    ok = torch.empty(disparity.shape, dtype=torch.bool)
+    library(False).drisf_backproject(disparity.numel(), *(t.data_ptr() for t in inputs), camera.fx, camera.fy, camera.cx,
+                                     camera.cy, camera.fxb, float(min_disparity), points.data_ptr(), ok.data_ptr(),
+                                     torch.get_num_threads())
+    return points, ok
+
+
+def ransac_layout(points0: torch.Tensor, points1: torch.Tensor, chunk_instance: torch.Tensor, ref0: torch.Tensor,
+                  ref1: torch.Tensor, camera, threshold_m: float, threshold_disparity_px: float,
+                  threshold_pixel_px: float) -> tuple[torch.Tensor, ...]:
+    """ransac.py's per-point layout, compiled (the eager one to the bit): points0/points1 (K, C, 3)
+    (as float64, as the eager layout centres them), chunk_instance (K,), ref0/ref1 (B, 3) float64
+    centres -> points (K, 7, C) and flat (K * C, 7) [X0c; 1; X1c], ray_t (K, 3, C) and ray
+    (K * C, 3), and the error weights a, b and precision (K, C), all float32."""
+    k, c = points0.shape[:2]
+    f64 = lambda t: t.detach().to(torch.float64).contiguous()  # noqa: E731
+    inputs = [f64(points0), f64(points1), chunk_instance.to(torch.int64).contiguous(), f64(ref0), f64(ref1)]
+    shapes = [(k, 7, c), (k * c, 7), (k, 3, c), (k * c, 3), (k, c), (k, c), (k, c)]
+    outputs = [torch.empty(shape, dtype=torch.float32) for shape in shapes]
+    library(False).drisf_ransac_layout(k, c, *(t.data_ptr() for t in inputs), camera.fx, camera.fxb, float(threshold_m),
+                                       float(threshold_disparity_px), float(threshold_pixel_px),
+                                       *(t.data_ptr() for t in outputs), torch.get_num_threads())
+    return tuple(outputs)
+
+
 def rigid_fit3(src: torch.Tensor, dst: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Least-squares rigid fits dst ~ R src + t of point triples: (..., 3, 3) float64 point-major
     -> R (..., 3, 3), t (..., 3); the result of ransac.kabsch, by Horn's closed form."""
@@ -521,6 +561,28 @@ def ego_residuals(camera, ego: torch.Tensor, points0: torch.Tensor, flow: torch.
                                        camera.fx, camera.fy, camera.cx, camera.cy, camera.fxb, float(hidden_px),
                                        flow_res.data_ptr(), disp_res.data_ptr(), torch.get_num_threads())
     return flow_res, disp_res
+
+
+def gather_pixels(camera, index: torch.Tensor, real: torch.Tensor, disparity0: torch.Tensor, grey0: torch.Tensor,
+                  flow: torch.Tensor, flow_valid: torch.Tensor, disparity1: torch.Tensor, valid1: torch.Tensor,
+                  min_disparity: float, d1_edge_px: float) -> tuple[torch.Tensor, ...]:
+    """problem.build_problem's per-point quantities for dense pixels, compiled (float32 CPU
+    tensors, no gradient; the eager ones to the bit): index (N,) pixel of each slot, real (N,)
+    whether the slot holds one; dense (H, W) inputs (flow (H, W, 2)) -> pixels (N, 2), points0
+    (N, 3), points1 (N, 3), flow (N, 2), intensity0 (N,) and the bool flags valid, flow_valid and
+    rigid_valid (N,)."""
+    h, w = disparity1.shape
+    n = int(index.numel())
+    f32 = lambda t: t.detach().to(torch.float32).contiguous()  # noqa: E731
+    flag = lambda t: t.to(torch.bool).contiguous()  # noqa: E731
+    inputs = [index.to(torch.int64).contiguous(), flag(real), f32(disparity0), f32(grey0), f32(flow), flag(flow_valid),
+              f32(disparity1), flag(valid1)]
+    floats = [torch.empty(n, k, dtype=torch.float32) for k in (2, 3, 3, 2)] + [torch.empty(n, dtype=torch.float32)]
+    flags = [torch.empty(n, dtype=torch.bool) for _ in range(3)]
+    library(False).drisf_gather_pixels(n, h, w, *(t.data_ptr() for t in inputs), camera.fx, camera.fy, camera.cx,
+                                       camera.cy, camera.fxb, float(min_disparity), float(d1_edge_px),
+                                       *(t.data_ptr() for t in floats + flags), torch.get_num_threads())
+    return (*floats, *flags)
 
 
 def disparity_picture(disparity, valid, max_disp: float, tables):

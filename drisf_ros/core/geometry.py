@@ -247,13 +247,34 @@ def finite_vectors(x: torch.Tensor) -> torch.Tensor:
 def backproject(
     camera: StereoCamera, u: torch.Tensor, v: torch.Tensor, disparity: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Pixel (u, v) with disparity d -> (..., 3) point in the left optical frame, and validity (d > 0)."""
+    """Pixel (u, v) with disparity d -> (..., 3) point in the left optical frame, and validity (d > 0).
+
+    Many points (a whole image) in float32 on the CPU without a recorded gradient go through the
+    compiled kernel of fused.py (the same points to the bit; ``DRISF_KERNEL=eager`` turns it off)."""
+    if _compiled_backproject(u, v, disparity):
+        from drisf_ros.core import fused  # here: fused imports this module
+
+        return fused.backproject(camera, u, v, disparity, camera.fxb / MAX_DEPTH)
     valid = torch.isfinite(disparity) & (disparity > camera.fxb / MAX_DEPTH)
     d = torch.where(valid, disparity, torch.ones_like(disparity))
     z = camera.fxb / d
     x = (u - camera.cx) * z / camera.fx
     y = (v - camera.cy) * z / camera.fy
     return torch.stack([x, y, z], dim=-1), valid
+
+
+# Below this many points the eager version's few passes cost less than the call.
+_COMPILED_BACKPROJECT_MIN = 16384
+
+
+def _compiled_backproject(u: torch.Tensor, v: torch.Tensor, disparity: torch.Tensor) -> bool:
+    if disparity.numel() < _COMPILED_BACKPROJECT_MIN or not (u.shape == v.shape == disparity.shape):
+        return False
+    if any(t.dtype != torch.float32 or t.device.type != 'cpu' for t in (u, v, disparity)):
+        return False
+    from drisf_ros.core import fused
+
+    return not fused.records_gradient(u, v, disparity) and fused.available('auto', torch.float32, disparity.device)
 
 
 def project(
@@ -284,21 +305,22 @@ def fit_ground_plane(points: torch.Tensor, ok: torch.Tensor, tolerance_m: float,
     the RANSAC plane through the lower image half's points with most points within
     ``tolerance_m`` whose normal is close to the camera's y axis (the road is roughly level in
     the camera frame). None: too few points or no such plane."""
-    h = points.shape[0]
-    lower = ok.clone()
-    lower[: h // 2] = False
-    pts = points[lower]
-    if pts.shape[0] < 50:
+    h, w = points.shape[:2]
+    # The lower half's usable pixels by index: only ~4000 of their points are ever read.
+    lower = torch.nonzero(ok[h // 2:].reshape(-1), as_tuple=False)[:, 0] + (h // 2) * w
+    n = int(lower.numel())
+    if n < 50:
         return None
+    flat = points.reshape(-1, 3)
     gen = torch.Generator().manual_seed(seed)
-    idx = torch.randint(0, pts.shape[0], (200, 3), generator=gen)
-    tri = pts[idx]
+    idx = torch.randint(0, n, (200, 3), generator=gen)
+    tri = flat[lower[idx]]
     normal = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], dim=-1)
     norm = normal.norm(dim=-1, keepdim=True)
     good = norm[:, 0] > 1e-6
     normal = normal / norm.clamp_min(1e-12)
     offset = (normal * tri[:, 0]).sum(-1)
-    sub = pts[torch.randint(0, pts.shape[0], (min(4000, pts.shape[0]),), generator=gen)]
+    sub = flat[lower[torch.randint(0, n, (min(4000, n),), generator=gen)]]
     counts = ((sub @ normal.T - offset).abs() < tolerance_m).sum(0)
     upright = normal[:, 1].abs() > 0.8
     counts = torch.where(good & upright, counts, torch.full_like(counts, -1))

@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 
 from drisf_ros.core import fused
-from drisf_ros.core.geometry import StereoCamera, backproject
+from drisf_ros.core.geometry import MAX_DEPTH, StereoCamera, backproject
 
 # Points per chunk: large enough for efficient bmm, small enough that padding waste stays low.
 DEFAULT_CHUNK = 2048
@@ -195,6 +195,7 @@ def build_problem(
     d1_edge_px: float = D1_EDGE_PX,
     matches: torch.Tensor | None = None,
     image1: torch.Tensor | None = None,
+    kernel: str = 'auto',
 ) -> InstanceProblem:
     """Gather each instance's pixels from dense (H, W) cues into the chunked layout.
 
@@ -206,6 +207,9 @@ def build_problem(
     Gradients flow from the returned points back to ``disparity0``, ``disparity1`` and ``flow``.
     ``image1``: :func:`photometric_image` of ``grey1`` when the caller has it (it depends on the
     pair only: a pair solved twice builds it once).
+    ``kernel``: the dense pixels' per-point quantities by the compiled kernel of fused.py where it
+    serves ('auto': float32 on the CPU, no matches, no gradient recorded; the same points to the
+    bit), or eager torch ('eager'), as in fused.py.
 
     Why one function (~125 lines): one gather from dense sources (pixels, then matches) into the
     chunked layout, every per-point quantity indexed by the same index lists; splitting it
@@ -261,6 +265,16 @@ def build_problem(
         real[start : start + idx.numel()] = True
         start += n * chunk
     k = sum(n_chunks)
+    if image1 is None:
+        image1 = photometric_image(grey1)
+
+    dense_only = matches is None or not matches.numel()
+    if (dense_only and dtype == torch.float32 and not fused.records_gradient(disparity0, disparity1, flow)
+            and fused.available(kernel, dtype, device)):
+        pixels, points0, points1, fl, i0, valid, flow_ok, rigid_valid = fused.gather_pixels(
+            camera, gather, real, disparity0, grey0, flow, flow_valid, disparity1, valid1, camera.fxb / MAX_DEPTH, d1_edge_px)
+        return _problem(instance_ids, chunk_instance, k, chunk, pixels, points0, points1, fl, i0, valid, flow_ok,
+                        rigid_valid, image1, camera)
 
     at_pixel = gather.clamp(max=n_dense - 1)
     u = (at_pixel % w).to(dtype)
@@ -290,22 +304,28 @@ def build_problem(
     points1, ok1 = backproject(camera, q[:, 0], q[:, 1], torch.where(d1_ok, d1, torch.ones_like(d1)))
     i0 = src_i0[gather]
 
-    if image1 is None:
-        image1 = photometric_image(grey1)
-
     valid = real & ok0
     flow_ok = valid & fl_ok
     rigid_valid = flow_ok & d1_ok & ok1
+    return _problem(instance_ids, chunk_instance, k, chunk, pixels, points0, points1, fl, i0, valid, flow_ok, rigid_valid,
+                    image1, camera)
+
+
+def _problem(instance_ids: list[int], chunk_instance: torch.Tensor, k: int, chunk: int, pixels: torch.Tensor,
+             points0: torch.Tensor, points1: torch.Tensor, flow: torch.Tensor, intensity0: torch.Tensor,
+             valid: torch.Tensor, flow_valid: torch.Tensor, rigid_valid: torch.Tensor, image1: torch.Tensor,
+             camera: StereoCamera) -> InstanceProblem:
+    """The InstanceProblem of flat per-point tensors (K * C, ...) laid out as K chunks of C."""
     return InstanceProblem(
-        instance_ids=torch.tensor(instance_ids, dtype=torch.long, device=device),
+        instance_ids=torch.tensor(instance_ids, dtype=torch.long, device=chunk_instance.device),
         chunk_instance=chunk_instance,
         pixels=pixels.reshape(k, chunk, 2),
         points0=points0.reshape(k, chunk, 3),
         points1=points1.reshape(k, chunk, 3),
-        flow=fl.reshape(k, chunk, 2),
-        intensity0=i0.reshape(k, chunk),
+        flow=flow.reshape(k, chunk, 2),
+        intensity0=intensity0.reshape(k, chunk),
         valid=valid.reshape(k, chunk),
-        flow_valid=flow_ok.reshape(k, chunk),
+        flow_valid=flow_valid.reshape(k, chunk),
         rigid_valid=rigid_valid.reshape(k, chunk),
         image1=image1,
         camera=camera,

@@ -115,6 +115,27 @@ def _error_weights(camera, dst: torch.Tensor, config: RansacConfig) -> tuple[tor
     return a, 1.0 / (tau_d * tau_d) - a, ray
 
 
+def layout_points(points0: torch.Tensor, points1: torch.Tensor, chunk_instance: torch.Tensor, ref0: torch.Tensor,
+                  ref1: torch.Tensor, camera, threshold_m: float, threshold_disparity_px: float,
+                  threshold_pixel_px: float) -> tuple[torch.Tensor, ...]:
+    """RANSAC's per-point layout in float32: (K, C, 3) correspondences centred on their instance's
+    ref0/ref1 (B, 3, float64) -> points (K, 7, C) and flat (K * C, 7) [X0c; 1; X1c], rays
+    (K, 3, C) and (K * C, 3), and the error weights a, b and precision = a + b (K, C) of
+    _error_weights. (fused.ransac_layout computes the same, to the bit.)"""
+    f32, f64 = torch.float32, torch.float64
+    dst_all = points1.detach().to(f64)
+    src_c = (points0.detach().to(f64) - ref0[chunk_instance][:, None]).to(f32)
+    dst_c = (dst_all - ref1[chunk_instance][:, None]).to(f32)
+    config = RansacConfig(threshold_m=threshold_m, threshold_disparity_px=threshold_disparity_px,
+                          threshold_pixel_px=threshold_pixel_px)
+    ea, eb, ray = _error_weights(camera, dst_all, config)
+    precision = (ea + eb).to(f32)
+    ea, eb, ray = ea.to(f32), eb.to(f32), ray.to(f32)
+    points = torch.cat([src_c, torch.ones_like(src_c[..., :1]), dst_c], dim=-1).transpose(1, 2).contiguous()
+    return (points, points.transpose(1, 2).reshape(-1, 7), ray.transpose(1, 2).contiguous(), ray.reshape(-1, 3), ea, eb,
+            precision)
+
+
 def _residuals(motion: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     """motion (..., M, 3, 4): M motions [R | t] in centred coordinates; points (..., 7, n)
     [X0c; 1; X1c] -> r = R X0c + t - X1c as (..., M, 3, n), in one matmul whose rows are all
@@ -176,22 +197,18 @@ def ransac(problem: InstanceProblem, usable: torch.Tensor, config: RansacConfig)
     n_use = counts.clamp_min(1).to(f64)[:, None]
     ref0 = segment_sum((mask[..., None] * src_all).sum(1), ci, b) / n_use
     ref1 = segment_sum((mask[..., None] * dst_all).sum(1), ci, b) / n_use
-    src_c = (src_all - ref0[ci][:, None]).to(f32)
-    dst_c = (dst_all - ref1[ci][:, None]).to(f32)
-    ea, eb, ray = _error_weights(problem.camera, dst_all, config)
-    # Refits weight inliers by the inverse square of their depth tolerance, 1 / tau_d^2 = a + b:
-    # a point 80 m away has metres of depth noise and must not outvote the near ones.
-    precision = (ea + eb).to(f32)
-    ea, eb, ray = ea.to(f32), eb.to(f32), ray.to(f32)
-    # Per chunk: (K, 7, C) point matrix [X0c; 1; X1c], error weights (K, C) and rays (K, 3, C).
-    points = torch.cat([src_c, torch.ones_like(src_c[..., :1]), dst_c], dim=-1).transpose(1, 2).contiguous()
-    ray_t = ray.transpose(1, 2).contiguous()
-
-    flat_points = points.transpose(1, 2).reshape(-1, 7)
+    # Per chunk: (K, 7, C) point matrix [X0c; 1; X1c], error weights (K, C) and rays (K, 3, C);
+    # the same per point (K * C, ...) for the subsets. Refits weight inliers by the inverse square
+    # of their depth tolerance, 1 / tau_d^2 = a + b: a point 80 m away has metres of depth noise
+    # and must not outvote the near ones.
+    layout = fused.ransac_layout if compiled else layout_points
+    points, flat_points, ray_t, flat_ray, ea, eb, precision = layout(
+        src_all, dst_all, ci, ref0, ref1, problem.camera, config.threshold_m,
+        config.threshold_disparity_px, config.threshold_pixel_px)
 
     # Minimal samples -> hypotheses (R, B, H), fitted in centred float64 coordinates.
     idx = sample((hh, 3))
-    s3, d3 = src_c.reshape(-1, 3)[idx].to(f64), dst_c.reshape(-1, 3)[idx].to(f64)
+    s3, d3 = flat_points[idx][..., :3].to(f64), flat_points[idx][..., 4:].to(f64)
     area = torch.linalg.cross(s3[..., 1, :] - s3[..., 0, :], s3[..., 2, :] - s3[..., 0, :], dim=-1).norm(dim=-1)
     rot_h, t_h = fused.rigid_fit3(s3, d3) if compiled else kabsch(s3, d3)
     # Score on a random subset of each instance's points (preemptive scoring), shared by the
@@ -199,7 +216,7 @@ def ransac(problem: InstanceProblem, usable: torch.Tensor, config: RansacConfig)
     sub = sample((m,))  # (R, B, m)
     sub_points = flat_points[sub].transpose(-1, -2)  # (R, B, 7, m)
     sub_a, sub_b = ea.reshape(-1)[sub], eb.reshape(-1)[sub]
-    sub_ray = ray.reshape(-1, 3)[sub].transpose(-1, -2)  # (R, B, 3, m)
+    sub_ray = flat_ray[sub].transpose(-1, -2)  # (R, B, 3, m)
     hyp = torch.cat([rot_h, t_h[..., None]], dim=-1).to(f32)  # (R, B, H, 3, 4)
     if compiled:
         flat = lambda t: t.reshape(r * b, *t.shape[2:]).contiguous()  # noqa: E731

@@ -1,0 +1,177 @@
+/* Per-point layouts in one pass each (CPU, float32): problem.build_problem's gather of dense
+ * pixels, and ransac.ransac's centred point matrix with its error weights.
+ *
+ * The eager versions make ~40 (gather) and ~15 (RANSAC) passes over the points, each writing a
+ * new tensor (with a 100 000-point background that is ~10 and ~4 ms a problem on one core); here
+ * each point's quantities are formed in registers. The arithmetic is torch's, operation by
+ * operation and in the same order (backproject's reciprocal-then-multiply, grid_sample's
+ * normalise-unnormalise round trip and its bilinear sum, a chain of fused multiply-adds in
+ * torch's vectorised kernel, as is its norm of a 3-vector), so the results are the eager ones to
+ * the bit. That is why this file is compiled without -ffast-math
+ * and without contracted multiply-adds (below) other than the explicit fmaf.
+ *
+ * Compiled into one library with fused_energies.c by drisf_ros/core/fused.py.
+ */
+
+#pragma GCC optimize("no-fast-math")
+#pragma GCC optimize("fp-contract=off")
+
+#include <float.h>
+#include <math.h>
+#include <stdint.h>
+
+/* torch.nan_to_num(x, 0.0): NaN -> 0, +-inf -> +-the largest float. */
+static float clean(float x) {
+    if (isnan(x)) return 0.0f;
+    if (isinf(x)) return x > 0 ? FLT_MAX : -FLT_MAX;
+    return x;
+}
+
+/* backproject(): X = ((u - cx) z / fx, (v - cy) z / fy, z) with z = (1 / d) fxb, where d is
+ * finite and above min_disparity; elsewhere d is taken as 1 and the point is invalid. */
+static int backproject(float u, float v, float d, float fx, float fy, float cx, float cy, float fxb,
+                       float min_disparity, float *out) {
+    const int ok = isfinite(d) && d > min_disparity;
+    const float dd = ok ? d : 1.0f;
+    const float z = (1.0f / dd) * fxb;
+    out[0] = (u - cx) * z / fx;
+    out[1] = (v - cy) * z / fy;
+    out[2] = z;
+    return ok;
+}
+
+/* grid_sample's coordinate (align_corners, border padding): normalised by sample_image, then
+ * unnormalised and clipped inside the image as the CPU kernel does. */
+static float sample_coordinate(float q, int64_t n) {
+    const float norm = 2.0f * q / (float)(n > 1 ? n - 1 : 1) - 1.0f;
+    const float scale = (float)(n - 1) / 2.0f;
+    float x = (norm + 1.0f) * scale;
+    x = x > 0.0f ? x : 0.0f;
+    return x < (float)(n - 1) ? x : (float)(n - 1);
+}
+
+/* For each of n slots: ``index`` the pixel (row-major, < h * w) and ``real`` 0/1 whether the slot
+ * holds one (padding slots read pixel ``index`` too, with D0 taken as 1, as the eager code does).
+ * Inputs per pixel: d0, grey0, d1 (h * w), flow (h * w, 2), flow_ok and valid1 (0/1).
+ * Outputs per slot: pixels (2), points0 (3), points1 (3), flow (2), intensity0, and the 0/1 flags
+ * valid (real, D0 usable), flow_valid (also a finite valid flow) and rigid_valid (also a usable
+ * D1 at q = p + flow: inside the image, its four bilinear neighbours valid and within
+ * d1_edge_px of each other). */
+void drisf_gather_pixels(int64_t n, int64_t h, int64_t w, const int64_t *index, const uint8_t *real, const float *d0,
+                         const float *grey0, const float *flow, const uint8_t *flow_ok, const float *d1,
+                         const uint8_t *valid1, double fx_, double fy_, double cx_, double cy_, double fxb_,
+                         double min_disparity_, double d1_edge_px_, float *pixels, float *points0, float *points1,
+                         float *flow_out, float *intensity0, uint8_t *valid, uint8_t *flow_valid, uint8_t *rigid_valid,
+                         int n_threads) {
+    const float fx = (float)fx_, fy = (float)fy_, cx = (float)cx_, cy = (float)cy_, fxb = (float)fxb_;
+    const float min_disparity = (float)min_disparity_, d1_edge_px = (float)d1_edge_px_;
+    const float full_weight = (float)(1 - 1e-6);
+#pragma omp parallel for num_threads(n_threads) schedule(static)
+    for (int64_t i = 0; i < n; ++i) {
+        const int64_t p = index[i];
+        const float u = (float)(p % w), v = (float)(p / w);
+        pixels[2 * i] = u;
+        pixels[2 * i + 1] = v;
+        const int ok0 = backproject(u, v, real[i] ? d0[p] : 1.0f, fx, fy, cx, cy, fxb, min_disparity, points0 + 3 * i);
+        float fu = flow[2 * p], fv = flow[2 * p + 1];
+        const int fl_ok = flow_ok[p] && isfinite(fu) && isfinite(fv);
+        if (!fl_ok) fu = fv = 0.0f;
+        flow_out[2 * i] = fu;
+        flow_out[2 * i + 1] = fv;
+        intensity0[i] = grey0[p];
+        const float qu = u + fu, qv = v + fv;
+        const int inside = qu >= 0.0f && qu <= (float)(w - 1) && qv >= 0.0f && qv <= (float)(h - 1);
+        /* Bilinear D1 and its validity weight at q (grid_sample: border padding, so the east and
+         * south neighbours beyond the last column or row read 0 with weight 0). */
+        const float x = sample_coordinate(qu, w), y = sample_coordinate(qv, h);
+        const float xw = floorf(x), yn = floorf(y);
+        const float tx = x - xw, e = 1.0f - tx, ty = y - yn, s = 1.0f - ty;
+        const float nw = s * e, ne = s * tx, sw = ty * e, se = ty * tx;
+        const int64_t ix = (int64_t)xw, iy = (int64_t)yn;
+        const int has_e = ix + 1 < w, has_s = iy + 1 < h;
+        const int64_t at = iy * w + ix;
+        const float d_nw = clean(d1[at]), d_ne = has_e ? clean(d1[at + 1]) : 0.0f;
+        const float d_sw = has_s ? clean(d1[at + w]) : 0.0f, d_se = has_e && has_s ? clean(d1[at + w + 1]) : 0.0f;
+        const float v_nw = valid1[at] ? 1.0f : 0.0f, v_ne = has_e && valid1[at + 1] ? 1.0f : 0.0f;
+        const float v_sw = has_s && valid1[at + w] ? 1.0f : 0.0f, v_se = has_e && has_s && valid1[at + w + 1] ? 1.0f : 0.0f;
+        /* torch's kernel sums the four products as a chain of fused multiply-adds. */
+        const float d1q = fmaf(d_se, se, fmaf(d_sw, sw, fmaf(d_ne, ne, d_nw * nw)));
+        const float weight = fmaf(v_se, se, fmaf(v_sw, sw, fmaf(v_ne, ne, v_nw * nw)));
+        /* The 2 x 2 block at floor(q) clamped into the image, border replicated (problem._neighbour_spread). */
+        float rf = floorf(qv), cf = floorf(qu);
+        rf = rf < 0.0f ? 0.0f : (rf > (float)(h - 1) ? (float)(h - 1) : rf);
+        cf = cf < 0.0f ? 0.0f : (cf > (float)(w - 1) ? (float)(w - 1) : cf);
+        const int64_t r0 = (int64_t)rf, c0 = (int64_t)cf;
+        const int64_t r1 = r0 + 1 < h ? r0 + 1 : h - 1, c1 = c0 + 1 < w ? c0 + 1 : w - 1;
+        const float b0 = clean(d1[r0 * w + c0]), b1 = clean(d1[r0 * w + c1]);
+        const float b2 = clean(d1[r1 * w + c0]), b3 = clean(d1[r1 * w + c1]);
+        const float hi = fmaxf(fmaxf(b0, b1), fmaxf(b2, b3)), lo = fminf(fminf(b0, b1), fminf(b2, b3));
+        const int d1_ok = weight > full_weight && inside && d1q > 0.0f && hi - lo <= d1_edge_px;
+        const int ok1 = backproject(qu, qv, d1_ok ? d1q : 1.0f, fx, fy, cx, cy, fxb, min_disparity, points1 + 3 * i);
+        const int is_valid = real[i] && ok0;
+        valid[i] = (uint8_t)is_valid;
+        flow_valid[i] = (uint8_t)(is_valid && fl_ok);
+        rigid_valid[i] = (uint8_t)(is_valid && fl_ok && d1_ok && ok1);
+    }
+}
+
+/* ransac()'s per-point layout, for k chunks of c points (points0/points1 (k, c, 3) float64) whose
+ * instances ``chunk_instance`` (k) are centred on ref0/ref1 (b, 3, float64):
+ *   points (k, 7, c) and flat (k * c, 7): [X0 - ref0; 1; X1 - ref1] in float32 (centred in float64);
+ *   ray_t (k, 3, c) and ray (k * c, 3): X1 / max(|X1|, 1e-9);
+ *   a, b, precision (k * c): the error weights of ransac._error_weights and their sum,
+ *   from z = max(z1, 1e-3), tau_d = threshold_m + z z (threshold_disparity_px / fxb) and
+ *   tau_l = threshold_m + z (threshold_pixel_px / fx): a = 1 / tau_l^2, b = 1 / tau_d^2 - a. */
+void drisf_ransac_layout(int64_t k, int64_t c, const double *points0, const double *points1, const int64_t *chunk_instance,
+                         const double *ref0, const double *ref1, double fx, double fxb, double threshold_m,
+                         double threshold_disparity_px, double threshold_pixel_px, float *points, float *flat,
+                         float *ray_t, float *ray, float *a, float *b, float *precision, int n_threads) {
+    const double depth_scale = threshold_disparity_px / fxb, lateral_scale = threshold_pixel_px / fx;
+#pragma omp parallel for num_threads(n_threads) schedule(static)
+    for (int64_t chunk = 0; chunk < k; ++chunk) {
+        const double *r0 = ref0 + 3 * chunk_instance[chunk], *r1 = ref1 + 3 * chunk_instance[chunk];
+        float *rows = points + chunk * 7 * c, *rays = ray_t + chunk * 3 * c;
+        for (int64_t j = 0; j < c; ++j) {
+            const int64_t i = chunk * c + j;
+            const double *s = points0 + 3 * i, *d = points1 + 3 * i;
+            const double dx = d[0], dy = d[1], dz = d[2];
+            float row[7];
+            row[0] = (float)(s[0] - r0[0]);
+            row[1] = (float)(s[1] - r0[1]);
+            row[2] = (float)(s[2] - r0[2]);
+            row[3] = 1.0f;
+            row[4] = (float)(dx - r1[0]);
+            row[5] = (float)(dy - r1[1]);
+            row[6] = (float)(dz - r1[2]);
+            for (int q = 0; q < 7; ++q) {
+                rows[q * c + j] = row[q];
+                flat[7 * i + q] = row[q];
+            }
+            double norm = sqrt(fma(dz, dz, fma(dy, dy, dx * dx)));
+            norm = norm > 1e-9 ? norm : 1e-9;
+            const float ray3[3] = {(float)(dx / norm), (float)(dy / norm), (float)(dz / norm)};
+            for (int q = 0; q < 3; ++q) {
+                rays[q * c + j] = ray3[q];
+                ray[3 * i + q] = ray3[q];
+            }
+            const double z = dz > 1e-3 ? dz : 1e-3;
+            const double tau_d = z * z * depth_scale + threshold_m;
+            const double tau_l = z * lateral_scale + threshold_m;
+            const double wa = 1.0 / (tau_l * tau_l);
+            const double wb = 1.0 / (tau_d * tau_d) - wa;
+            a[i] = (float)wa;
+            b[i] = (float)wb;
+            precision[i] = (float)(wa + wb);
+        }
+    }
+}
+
+/* geometry.backproject for n pixels (u, v) with disparity d: points (n, 3) and ok (n) 0/1. */
+void drisf_backproject(int64_t n, const float *u, const float *v, const float *d, double fx_, double fy_, double cx_,
+                       double cy_, double fxb_, double min_disparity_, float *points, uint8_t *ok, int n_threads) {
+    const float fx = (float)fx_, fy = (float)fy_, cx = (float)cx_, cy = (float)cy_, fxb = (float)fxb_;
+    const float min_disparity = (float)min_disparity_;
+#pragma omp parallel for num_threads(n_threads) schedule(static)
+    for (int64_t i = 0; i < n; ++i)
+        ok[i] = (uint8_t)backproject(u[i], v[i], d[i], fx, fy, cx, cy, fxb, min_disparity, points + 3 * i);
+}

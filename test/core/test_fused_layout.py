@@ -1,0 +1,129 @@
+"""The compiled per-point layouts (core/fused_layout.c) against the eager torch code they replace:
+build_problem's gather of dense pixels, RANSAC's centred point matrix and backproject."""
+
+import numpy as np
+import pytest
+import torch
+
+from drisf_ros.core import fused
+from drisf_ros.core.geometry import MAX_DEPTH, StereoCamera, backproject, pixel_grid
+from drisf_ros.core.problem import POINT_FIELDS, build_problem
+from drisf_ros.core.ransac import RansacConfig, layout_points, ransac
+
+CAM = StereoCamera(fx=400.0, fy=410.0, cx=159.3, cy=47.8, baseline=0.54, width=320, height=96)
+# torch's vectorised grid_sample sums its bilinear products with fused multiply-adds, as the
+# kernel does; its scalar fallback (CPUs without AVX2) rounds each product, a last bit apart.
+VECTORISED = torch.backends.cpu.get_cpu_capability() in ('AVX2', 'AVX512')
+
+
+def dense_cues(seed: int, dtype=torch.float32) -> dict:
+    """A pair's dense cues with every case the gather tells apart: invalid and non-finite D0, D1
+    holes, NaN and infinite D1, depth edges, flows off the image, invalid and non-finite flows."""
+    gen = torch.Generator().manual_seed(seed)
+    h, w = CAM.height, CAM.width
+    u, v = pixel_grid(h, w, dtype)
+    smooth = 5 + 50 * v / h + 3 * torch.sin(u / 20)
+    d0 = smooth + 0.3 * torch.randn(h, w, generator=gen, dtype=dtype)
+    d0[torch.rand(h, w, generator=gen) < 0.05] = float('nan')
+    d0[torch.rand(h, w, generator=gen) < 0.02] = 0.0
+    d1 = smooth + 0.3 * torch.randn(h, w, generator=gen, dtype=dtype)
+    d1[:, 100:104] += 9.0  # a depth edge: blocks spread more than 2 px
+    d1[torch.rand(h, w, generator=gen) < 0.03] = float('nan')
+    d1[torch.rand(h, w, generator=gen) < 0.01] = float('inf')
+    flow = 3 * torch.randn(h, w, 2, generator=gen, dtype=dtype)
+    far = torch.rand(h, w, generator=gen) < 0.1
+    flow[far] *= 30  # these mostly land outside the image
+    flow[torch.rand(h, w, generator=gen) < 0.02] = float('nan')
+    ids = torch.zeros(h, w, dtype=torch.long)
+    ids[::3] = 2
+    ids[40:80, 50:200] = 5
+    ids[0, 0] = 9  # an instance of one pixel: a chunk that is mostly padding
+    return dict(camera=CAM, instance_map=ids, instance_ids=[0, 2, 5, 9, 11], disparity0=d0,
+                valid0=torch.rand(h, w, generator=gen) > 0.1, disparity1=d1,
+                valid1=torch.isfinite(d1) & (torch.rand(h, w, generator=gen) > 0.05),
+                flow=flow, flow_valid=torch.rand(h, w, generator=gen) > 0.1,
+                grey0=torch.rand(h, w, generator=gen, dtype=dtype), grey1=torch.rand(h, w, generator=gen, dtype=dtype))
+
+
+def assert_same(eager, got, name):
+    if VECTORISED or not got.is_floating_point():
+        assert torch.equal(eager, got), (name, int((eager != got).sum()))
+    else:
+        assert torch.allclose(eager, got, rtol=1e-6, atol=1e-6), name
+
+
+@pytest.mark.parametrize('seed', [0, 1])
+def test_gather_kernel_gives_the_eager_problem(seed):
+    cues = dense_cues(seed)
+    eager = build_problem(kernel='eager', chunk=256, **cues)
+    got = build_problem(kernel='fused', chunk=256, **cues)
+    assert torch.equal(eager.chunk_instance, got.chunk_instance)
+    for name in POINT_FIELDS:
+        assert_same(getattr(eager, name), getattr(got, name), name)
+    # The cases exist: points without D1 at q, and ones without a usable flow.
+    assert 0 < int(got.rigid_valid.sum()) < int(got.flow_valid.sum()) < int(got.valid.sum())
+    assert int(got.valid[got.chunk_instance == 3].sum()) <= 1 and int(got.valid[got.chunk_instance == 4].sum()) == 0
+
+
+def test_gather_kernel_serves_only_what_it_computes():
+    cues = dense_cues(2)
+    # A recorded gradient, float64 and sparse matches stay eager (the kernel would cut the graph).
+    d0 = cues['disparity0'].nan_to_num(10.0).requires_grad_()
+    with_grad = build_problem(kernel='auto', chunk=256, **{**cues, 'disparity0': d0})
+    assert with_grad.points0.grad_fn is not None
+    as64 = build_problem(kernel='auto', chunk=256, **{**cues, **{k: cues[k].double() for k in
+                                                               ('disparity0', 'disparity1', 'flow', 'grey0', 'grey1')}})
+    assert as64.points0.dtype == torch.float64
+    matches = torch.tensor([[10.0, 10.0, 12.5, 11.0], [200.0, 60.0, 190.0, 61.0]])
+    with_matches = build_problem(kernel='auto', chunk=256, matches=matches, **cues)
+    eager = build_problem(kernel='eager', chunk=256, matches=matches, **cues)
+    for name in POINT_FIELDS:
+        assert torch.equal(getattr(eager, name), getattr(with_matches, name)), name
+
+
+@pytest.mark.parametrize('dtype', [torch.float32, torch.float64])
+def test_ransac_layout_kernel_gives_the_eager_layout(dtype):
+    problem = build_problem(kernel='eager', chunk=256, **dense_cues(3, dtype))
+    usable = problem.rigid_valid
+    ci = problem.chunk_instance
+    src, dst = problem.points0.to(torch.float64), problem.points1.to(torch.float64)
+    counts = problem.counts(usable).clamp_min(1)[:, None]
+    ref0 = torch.zeros(problem.n_instances, 3, dtype=torch.float64).index_add(0, ci, (usable[..., None] * src).sum(1)) / counts
+    ref1 = torch.zeros(problem.n_instances, 3, dtype=torch.float64).index_add(0, ci, (usable[..., None] * dst).sum(1)) / counts
+    cfg = RansacConfig()
+    args = (src, dst, ci, ref0, ref1, CAM, cfg.threshold_m, cfg.threshold_disparity_px, cfg.threshold_pixel_px)
+    names = ('points', 'flat', 'ray_t', 'ray', 'a', 'b', 'precision')
+    for name, want, got in zip(names, layout_points(*args), fused.ransac_layout(*args)):
+        assert want.shape == got.shape and got.dtype == torch.float32, name
+        assert torch.equal(want, got), (name, int((want != got).sum()))
+
+
+def test_ransac_finds_the_same_motion_with_either_layout(monkeypatch):
+    """A whole RANSAC run: the compiled layout changes nothing (the scoring kernels stay on)."""
+    problem = build_problem(kernel='eager', chunk=256, **dense_cues(4))
+    cfg = RansacConfig(seed=2)
+    compiled = ransac(problem, problem.rigid_valid, cfg)
+    monkeypatch.setattr(fused, 'ransac_layout', layout_points)
+    eager = ransac(problem, problem.rigid_valid, cfg)
+    for name in ('rotation', 'translation', 'inliers', 'inlier_count', 'cost', 'ok'):
+        assert torch.equal(getattr(compiled, name), getattr(eager, name)), name
+
+
+def test_backproject_kernel_gives_the_eager_points(monkeypatch):
+    u, v = pixel_grid(CAM.height, CAM.width)
+    d = dense_cues(5)['disparity0']
+    d[0, :5] = torch.tensor([float('inf'), -1.0, CAM.fxb / MAX_DEPTH, np.nextafter(np.float32(CAM.fxb / MAX_DEPTH), 1e9), 1e-30])
+    calls = []
+    compiled = fused.backproject
+    monkeypatch.setattr(fused, 'backproject', lambda *a: calls.append(1) or compiled(*a))
+    got_points, got_ok = backproject(CAM, u, v, d)
+    monkeypatch.setenv('DRISF_KERNEL', 'eager')
+    want_points, want_ok = backproject(CAM, u, v, d)
+    assert len(calls) == 1  # the first call only
+    assert torch.equal(want_ok, got_ok) and torch.equal(want_points, got_points)
+    # A few points, or a recorded gradient, stay eager.
+    monkeypatch.delenv('DRISF_KERNEL')
+    backproject(CAM, u[:2], v[:2], d[:2])
+    backproject(CAM, u, v, d.nan_to_num(1.0).requires_grad_())
+    assert len(calls) == 1
+    assert got_ok[0, :5].tolist() == [False, False, False, True, False]
