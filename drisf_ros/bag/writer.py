@@ -1,5 +1,6 @@
 """Writing bags (:class:`BagWriter`): rosbag2 mcap (default) or sqlite3, or ROS 1 (see
-``drisf_ros.bag.io`` for the chunking and overwrite rules)."""
+``drisf_ros.bag.io`` for the chunking and overwrite rules). An mcap file is written around the
+page cache (``direct_file.DirectFile``)."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from rosbags.rosbag1 import Writer as Writer1
 from rosbags.rosbag2 import StoragePlugin, Writer as Writer2
 
 from drisf_ros.bag.base import STORAGES, BagWriteError, default_typestore, msgtype_of, remove_bag
+from drisf_ros.bag.direct_file import DirectFile
 
 __all__ = ['BagWriter', 'offered_qos']
 
@@ -24,6 +26,18 @@ def offered_qos(depth: int, *, transient_local: bool = False) -> Qos:
     return Qos(QosHistory.KEEP_LAST, int(depth), QosReliability.RELIABLE,
                QosDurability.TRANSIENT_LOCAL if transient_local else QosDurability.VOLATILE,
                _INFINITE, _INFINITE, QosLiveliness.AUTOMATIC, _INFINITE, False)
+
+
+def _write_around_the_page_cache(storage: Any) -> None:
+    """Give rosbags' mcap storage a DirectFile in place of its buffered file, after the header it
+    has written (the mcap writer only appends, with ``write`` and ``tell``)."""
+    buffered = storage.bio
+    buffered.flush()
+    written = buffered.tell()
+    buffered.close()
+    with open(storage.path, 'rb') as file:
+        header = file.read(written)
+    storage.bio = DirectFile(storage.path, header)
 
 
 class BagWriter:
@@ -66,6 +80,8 @@ class BagWriter:
                 plugin = StoragePlugin.MCAP if self.storage == 'mcap' else StoragePlugin.SQLITE3
                 self._writer = Writer2(self.path, version=self.version, storage_plugin=plugin)
             self._writer.open()
+            if self.storage == 'mcap':
+                _write_around_the_page_cache(self._writer.storage)
         except Exception as err:  # noqa: BLE001 - rosbags WriterError, OSError
             msg = f'cannot create bag {self.path}: {err}'
             raise BagWriteError(msg) from err
