@@ -112,7 +112,8 @@ class DirectFile:
         done = 0
         while done < length:
             try:
-                done += os.pwrite(self._fd, self._view[done:length], self._start + done)
+                with self._view[done:length] as rest:  # released even on errors: close releases the buffer
+                    done += os.pwrite(self._fd, rest, self._start + done)
             except OSError as err:
                 if err.errno != errno.EINVAL or not self.direct:
                     raise

@@ -181,3 +181,19 @@ def test_a_record_is_on_disk_before_close_but_for_its_last_partial_block(tmp_pat
     assert len(on_disk) == whole and on_disk == (b'op' + data)[:whole]
     out.close()
     assert path.read_bytes() == b'op' + data
+
+
+def test_a_failed_write_raises_where_it_fails_and_the_file_still_closes(tmp_path, monkeypatch):
+    def full_disk(fd, data, offset):
+        raise OSError(errno.ENOSPC, 'No space left on device')
+
+    monkeypatch.setattr(direct_file.os, 'pwrite', full_disk)
+    path = tmp_path / 'out.bin'
+    path.write_bytes(b'')
+    out = DirectFile(path, buffer_bytes=4 * BLOCK)
+    with pytest.raises(OSError, match='No space left'):
+        out.write(bytes(3 * BLOCK))
+    with pytest.raises(OSError, match='No space left'):  # the rest cannot be written either
+        out.close()
+    assert out.closed  # and the file and buffer are released all the same
+    out.close()
