@@ -50,7 +50,7 @@ from drisf_ros.core import problem as _problem  # a module import: problem.py im
 KERNELS = ('auto', 'fused', 'eager')
 SOURCES = [Path(__file__).with_name(name) for name in ('fused_energies.c', 'fused_ransac.c', 'fused_problem.c', 'fused_compose.c',
                                                        'fused_residuals.c', 'fused_pictures.c', 'fused_gn.c',
-                                                       'fused_layout.c')]
+                                                       'fused_layout.c', 'fused_cloud.c')]
 ABI_VERSION = 7
 # 256-bit vectors where gcc's tuning would pick 128 (x86 only: other targets reject the flag).
 _X86 = platform.machine().lower() in ('x86_64', 'amd64', 'i686', 'i386')
@@ -224,6 +224,8 @@ def _load(double: bool) -> ctypes.CDLL:
     lib.drisf_ransac_layout.restype = None
     lib.drisf_backproject.argtypes = [i64, ptr, ptr, ptr, *[dbl] * 6, ptr, ptr, cint]
     lib.drisf_backproject.restype = None
+    lib.drisf_cloud_records.argtypes = [i64, i64, i64, ptr, ptr, ptr, *[dbl] * 6, ptr]
+    lib.drisf_cloud_records.restype = i64
     lib.drisf_max_norm.argtypes = [i64, i64, ptr, ptr]
     lib.drisf_max_norm.restype = ctypes.c_double
     lib.drisf_wheel_vectors.argtypes = [i64, i64, ptr, ptr, cint, ctypes.c_double, ptr, ptr, ptr, cint]
@@ -583,6 +585,26 @@ def gather_pixels(camera, index: torch.Tensor, real: torch.Tensor, disparity0: t
                                        camera.cy, camera.fxb, float(min_disparity), float(d1_edge_px),
                                        *(t.data_ptr() for t in floats + flags), torch.get_num_threads())
     return (*floats, *flags)
+
+
+def cloud_records(camera, disparity, scene_flow, instances, stride: int, min_disparity: float, dtype):
+    """ros/outputs.py's scene-flow cloud records, compiled (numpy's to the bit): (H, W) float32
+    disparity, (H, W, 3) float32 scene flow and (H, W) int32 instances at every ``stride``-th
+    row and column -> (N,) records of the 28-byte structured ``dtype`` (x y z dx dy dz float32,
+    instance uint32), or None where the kernel cannot serve."""
+    import numpy as np
+
+    lib = _picture_library()
+    if lib is None:
+        return None
+    d = np.ascontiguousarray(disparity, dtype=np.float32)
+    sf = np.ascontiguousarray(scene_flow, dtype=np.float32)
+    ids = np.ascontiguousarray(instances, dtype=np.int32)
+    h, w = d.shape
+    out = np.empty(len(range(0, h, stride)) * len(range(0, w, stride)), dtype)
+    n = lib.drisf_cloud_records(h, w, stride, d.ctypes.data, sf.ctypes.data, ids.ctypes.data, camera.fx, camera.fy,
+                                camera.cx, camera.cy, camera.fxb, float(min_disparity), out.ctypes.data)
+    return out[:n]
 
 
 def disparity_picture(disparity, valid, max_disp: float, tables):

@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from drisf_ros.core import fused
 from drisf_ros.core.geometry import MAX_DEPTH
 from drisf_ros.core.odometry import OPTICAL_TO_BODY, OdometryState, adjoint_of, rotate_covariance
 from drisf_ros.ros.config import Topics
@@ -23,7 +24,7 @@ from msg_adapters.factory import RCLPY_TYPES, MsgTypes, is_rosbags_class, new, r
 from msg_adapters.image import array_to_image
 from msg_adapters.motion import marker_array_msg, multi_dof_trajectory_msg, odometry_msg, pose_array_msg
 from msg_adapters.objects import STATUS_OK, STATUS_STATIC, ObjectRecord, object_motion_array, status_for_reason
-from msg_adapters.pointcloud2 import create_cloud, scene_flow_points
+from msg_adapters.pointcloud2 import SCENE_FLOW_DTYPE, create_cloud, scene_flow_points
 from msg_adapters.stamps import stamp_to_ns
 from msg_adapters.tf import tf_message, transform_stamped
 
@@ -84,9 +85,14 @@ def _fmt(value: Any) -> str:
 
 def _points(result: Any, stride: int) -> np.ndarray:
     """Valid pixels (every ``stride``-th row and column) -> scene_flow_points records (cam0).
-    Flat indices, one gather per input and core.geometry.backproject's arithmetic in float64
-    numpy on the kept pixels only (a full-resolution cloud every pair)."""
+    By the compiled kernel (core/fused_cloud.c) where it serves; else flat indices, one gather
+    per input and core.geometry.backproject's arithmetic in float64 numpy on the kept pixels only
+    (a full-resolution cloud every pair). Both give the same records to the bit."""
     cam = result.camera
+    records = fused.cloud_records(cam, result.disparity0, result.scene_flow, result.instances, stride,
+                                  cam.fxb / MAX_DEPTH, SCENE_FLOW_DTYPE)
+    if records is not None:
+        return records
     d = result.disparity0[::stride, ::stride]
     sf = result.scene_flow[::stride, ::stride]
     # backproject's own test (finite, depth under MAX_DEPTH) besides the scene flow's; a test per
