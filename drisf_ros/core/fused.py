@@ -224,6 +224,10 @@ def _load(double: bool) -> ctypes.CDLL:
     lib.drisf_ransac_layout.restype = None
     lib.drisf_backproject.argtypes = [i64, ptr, ptr, ptr, *[dbl] * 6, ptr, ptr, cint]
     lib.drisf_backproject.restype = None
+    lib.drisf_select_pixels.argtypes = [i64, ptr, ptr, ptr, ptr, i64, i64, ptr, i64, ptr, ptr, ptr, ptr]
+    lib.drisf_select_pixels.restype = None
+    lib.drisf_interleave_image.argtypes = [i64, ptr, dbl, dbl, ptr, cint]
+    lib.drisf_interleave_image.restype = None
     lib.drisf_cloud_records.argtypes = [i64, i64, i64, ptr, ptr, ptr, *[dbl] * 6, ptr]
     lib.drisf_cloud_records.restype = i64
     lib.drisf_max_norm.argtypes = [i64, i64, ptr, ptr]
@@ -563,6 +567,53 @@ def ego_residuals(camera, ego: torch.Tensor, points0: torch.Tensor, flow: torch.
                                        camera.fx, camera.fy, camera.cx, camera.cy, camera.fxb, float(hidden_px),
                                        flow_res.data_ptr(), disp_res.data_ptr(), torch.get_num_threads())
     return flow_res, disp_res
+
+
+# Wanted instance ids spanning more than this take the eager selection (the kernel maps ids by a table).
+_SELECT_MAX_SPAN = 1 << 16
+
+
+def select_pixels(instance_map: torch.Tensor, instance_ids: list[int], valid0: torch.Tensor, disparity0: torch.Tensor,
+                  keep: torch.Tensor | None, chunk: int) -> tuple[torch.Tensor, torch.Tensor, list[int]] | None:
+    """problem.build_problem's pixels, compiled: the usable pixels of each wanted instance in scan
+    order, each instance padded to whole chunks of ``chunk`` -> (gather (K * chunk,) pixel index,
+    real (K * chunk,) bool, chunks per instance), the eager layout exactly; None where it cannot
+    serve (ids repeated or spread too widely, not int64, float32 and bool)."""
+    if (len(set(instance_ids)) != len(instance_ids) or instance_map.dtype != torch.int64
+            or disparity0.dtype != torch.float32 or valid0.dtype != torch.bool or (keep is not None and keep.dtype != torch.bool)):
+        return None
+    lo = min(instance_ids) if instance_ids else 0
+    span = (max(instance_ids) - lo + 1) if instance_ids else 1
+    if span > _SELECT_MAX_SPAN:
+        return None
+    slot_of = torch.full((span,), -1, dtype=torch.int64)
+    for slot, inst in enumerate(instance_ids):
+        slot_of[inst - lo] = slot
+    ids, v0, d0 = instance_map.contiguous(), valid0.contiguous(), disparity0.detach().contiguous()
+    kp = keep.contiguous() if keep is not None else None
+    n_slots = len(instance_ids)
+    counts = torch.empty(n_slots, dtype=torch.int64)
+    lib = library(False)
+    args = [ids.numel(), ids.data_ptr(), v0.data_ptr(), d0.data_ptr(), kp.data_ptr() if kp is not None else None, lo, span,
+            slot_of.data_ptr(), n_slots, counts.data_ptr()]
+    lib.drisf_select_pixels(*args, None, None, None)
+    n_chunks = [max(1, -(-int(c) // chunk)) for c in counts.tolist()]
+    starts = torch.tensor([0, *n_chunks[:-1]], dtype=torch.int64).cumsum(0) * chunk
+    gather = torch.zeros(sum(n_chunks) * chunk, dtype=torch.int64)
+    real = torch.zeros(gather.shape, dtype=torch.bool)
+    lib.drisf_select_pixels(*args, starts.data_ptr(), gather.data_ptr(), real.data_ptr())
+    return gather, real, n_chunks
+
+
+def interleave_image(image1: torch.Tensor, fx: float, fy: float) -> torch.Tensor:
+    """energy_rows.scaled_image(interleaved=True), compiled (float32 CPU, no gradient; the same
+    values): (1, 3, H, W) [L1, Ix, Iy] -> (H, W, 4) [L1, fx Ix, fy Iy, 0]."""
+    planes = image1.detach().contiguous()
+    h, w = planes.shape[-2:]
+    out = torch.empty(h, w, 4, dtype=torch.float32)
+    library(False).drisf_interleave_image(h * w, planes.data_ptr(), float(fx), float(fy), out.data_ptr(),
+                                          torch.get_num_threads())
+    return out
 
 
 def gather_pixels(camera, index: torch.Tensor, real: torch.Tensor, disparity0: torch.Tensor, grey0: torch.Tensor,

@@ -18,6 +18,7 @@
 
 #include <float.h>
 #include <math.h>
+#include <stddef.h>
 #include <stdint.h>
 
 /* torch.nan_to_num(x, 0.0): NaN -> 0, +-inf -> +-the largest float. */
@@ -174,4 +175,47 @@ void drisf_backproject(int64_t n, const float *u, const float *v, const float *d
 #pragma omp parallel for num_threads(n_threads) schedule(static)
     for (int64_t i = 0; i < n; ++i)
         ok[i] = (uint8_t)backproject(u[i], v[i], d[i], fx, fy, cx, cy, fxb, min_disparity, points + 3 * i);
+}
+
+/* build_problem's choice of pixels: the usable ones (valid0, a finite disparity above 0, and
+ * keep where given) of the wanted instances, in scan order. ``slot_of`` (span) maps id - lo to
+ * the instance's index among the wanted (-1: not wanted). With starts == NULL, counts (n_slots)
+ * the pixels per instance; else writes each instance's pixels from its start in ``gather``, with
+ * real = 1 (the rest of gather/real is left as it is: the padding). */
+void drisf_select_pixels(int64_t n, const int64_t *ids, const uint8_t *valid0, const float *d0, const uint8_t *keep,
+                         int64_t lo, int64_t span, const int64_t *slot_of, int64_t n_slots, int64_t *counts,
+                         const int64_t *starts, int64_t *gather, uint8_t *real) {
+    if (starts == NULL) {
+        for (int64_t s = 0; s < n_slots; ++s) counts[s] = 0;
+    } else {
+        for (int64_t s = 0; s < n_slots; ++s) counts[s] = starts[s];
+    }
+    for (int64_t p = 0; p < n; ++p) {
+        const int64_t at = ids[p] - lo;
+        if (at < 0 || at >= span) continue;
+        const int64_t slot = slot_of[at];
+        if (slot < 0) continue;
+        const float d = d0[p];
+        if (!(valid0[p] && d > 0.0f && isfinite(d) && (keep == NULL || keep[p]))) continue;
+        if (starts == NULL) {
+            ++counts[slot];
+        } else {
+            gather[counts[slot]] = p;
+            real[counts[slot]] = 1;
+            ++counts[slot];
+        }
+    }
+}
+
+/* energy_rows.scaled_image's interleaved layout: from the (3, h, w) planes L1, Ix, Iy (float32),
+ * the (h, w, 4) rows [L1, fx Ix, fy Iy, 0] the energy kernel reads per pixel. */
+void drisf_interleave_image(int64_t n, const float *planes, double fx_, double fy_, float *out, int n_threads) {
+    const float fx = (float)fx_, fy = (float)fy_;
+#pragma omp parallel for num_threads(n_threads) schedule(static)
+    for (int64_t p = 0; p < n; ++p) {
+        out[4 * p] = planes[p];
+        out[4 * p + 1] = planes[n + p] * fx;
+        out[4 * p + 2] = planes[2 * n + p] * fy;
+        out[4 * p + 3] = 0.0f;
+    }
 }

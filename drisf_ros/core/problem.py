@@ -217,6 +217,20 @@ def build_problem(
     """
     h, w = instance_map.shape
     dtype, device = disparity0.dtype, disparity0.device
+    if image1 is None:
+        image1 = photometric_image(grey1)
+    dense_only = matches is None or not matches.numel()
+    if (dense_only and dtype == torch.float32 and not fused.records_gradient(disparity0, disparity1, flow)
+            and fused.available(kernel, dtype, device)):
+        selected = fused.select_pixels(instance_map, instance_ids, valid0, disparity0, keep, chunk)
+        if selected is not None:
+            gather, real, n_chunks = selected
+            chunk_instance = torch.repeat_interleave(torch.arange(len(instance_ids)), torch.tensor(n_chunks))
+            pixels, points0, points1, fl, i0, valid, flow_ok, rigid_valid = fused.gather_pixels(
+                camera, gather, real, disparity0, grey0, flow, flow_valid, disparity1, valid1, camera.fxb / MAX_DEPTH,
+                d1_edge_px)
+            return _problem(instance_ids, chunk_instance, sum(n_chunks), chunk, pixels, points0, points1, fl, i0, valid,
+                            flow_ok, rigid_valid, image1, camera)
     usable = valid0 & torch.isfinite(disparity0) & (disparity0 > 0)
     if keep is not None:
         usable = usable & keep
@@ -265,16 +279,6 @@ def build_problem(
         real[start : start + idx.numel()] = True
         start += n * chunk
     k = sum(n_chunks)
-    if image1 is None:
-        image1 = photometric_image(grey1)
-
-    dense_only = matches is None or not matches.numel()
-    if (dense_only and dtype == torch.float32 and not fused.records_gradient(disparity0, disparity1, flow)
-            and fused.available(kernel, dtype, device)):
-        pixels, points0, points1, fl, i0, valid, flow_ok, rigid_valid = fused.gather_pixels(
-            camera, gather, real, disparity0, grey0, flow, flow_valid, disparity1, valid1, camera.fxb / MAX_DEPTH, d1_edge_px)
-        return _problem(instance_ids, chunk_instance, k, chunk, pixels, points0, points1, fl, i0, valid, flow_ok,
-                        rigid_valid, image1, camera)
 
     at_pixel = gather.clamp(max=n_dense - 1)
     u = (at_pixel % w).to(dtype)

@@ -371,10 +371,9 @@ def _depth_unknown(dense: DenseSceneFlow, filled: torch.Tensor) -> DenseSceneFlo
     depth was filled in, not measured); their flow and D1-warp stay."""
     if not bool(filled.any()):
         return dense
-    nan = torch.tensor(float('nan'), dtype=dense.disparity0.dtype, device=filled.device)
-    return replace(
-        dense,
-        disparity0=torch.where(filled, nan, dense.disparity0),
-        scene_flow=torch.where(filled[..., None], nan, dense.scene_flow),
-        valid=dense.valid & ~filled,
-    )
+    # Written at the filled pixels only (a where over the (H, W, 3) scene flow broadcasts the mask, ~3 ms).
+    rows, cols = torch.nonzero(filled, as_tuple=True)
+    disparity0, scene_flow = dense.disparity0.clone(), dense.scene_flow.clone()
+    disparity0[rows, cols] = float('nan')
+    scene_flow[rows, cols] = float('nan')
+    return replace(dense, disparity0=disparity0, scene_flow=scene_flow, valid=dense.valid & ~filled)

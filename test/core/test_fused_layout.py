@@ -52,9 +52,16 @@ def assert_same(eager, got, name):
         assert torch.allclose(eager, got, rtol=1e-6, atol=1e-6), name
 
 
-@pytest.mark.parametrize('seed', [0, 1])
-def test_gather_kernel_gives_the_eager_problem(seed):
+@pytest.mark.parametrize('seed, case', [(0, 'plain'), (1, 'plain'), (2, 'keep'), (3, 'wide ids'), (4, 'negative ids')])
+def test_gather_kernel_gives_the_eager_problem(seed, case):
     cues = dense_cues(seed)
+    if case == 'keep':  # e.g. the occlusion test's pixels removed
+        cues['keep'] = torch.rand(CAM.height, CAM.width, generator=torch.Generator().manual_seed(9)) > 0.3
+    elif case == 'wide ids':  # spread too widely for the kernel's id table: the eager selection
+        cues['instance_map'] = torch.where(cues['instance_map'] == 5, 100_000, cues['instance_map'])
+        cues['instance_ids'] = [0, 2, 100_000, 9, 11]
+    elif case == 'negative ids':  # the proposals exclude pixels with -1
+        cues['instance_map'] = torch.where(cues['instance_map'] == 2, -1, cues['instance_map'])
     eager = build_problem(kernel='eager', chunk=256, **cues)
     got = build_problem(kernel='fused', chunk=256, **cues)
     assert torch.equal(eager.chunk_instance, got.chunk_instance)
@@ -127,3 +134,16 @@ def test_backproject_kernel_gives_the_eager_points(monkeypatch):
     backproject(CAM, u, v, d.nan_to_num(1.0).requires_grad_())
     assert len(calls) == 1
     assert got_ok[0, :5].tolist() == [False, False, False, True, False]
+
+
+def test_interleaved_image_kernel_gives_the_eager_rows(monkeypatch):
+    from drisf_ros.core import energy_rows
+    from drisf_ros.core.problem import photometric_image
+
+    image1 = photometric_image(dense_cues(6)['grey1'])
+    got = energy_rows.scaled_image(image1, CAM.fx, CAM.fy, interleaved=True)
+    monkeypatch.setenv('DRISF_KERNEL', 'eager')
+    energy_rows._image_cache.clear()
+    want = energy_rows.scaled_image(image1, CAM.fx, CAM.fy, interleaved=True)
+    assert got.shape == (CAM.height, CAM.width, 4) and got is not want
+    assert torch.equal(got, want) and float(got[..., 1].abs().max()) > 0
