@@ -585,20 +585,22 @@ class SceneFlowPipeline:
         motion = ego.motion.detach().cpu().to(torch.float64).numpy() if ego.ok else None
         self._solved = [*self._solved[1 - SOLVED_KEPT:], SolvedEgo(frame0.stamp, frame1.stamp, motion)]
 
-        def arr(x: torch.Tensor) -> np.ndarray:
-            return x.detach().cpu().numpy()
+        def arr(x: torch.Tensor, dtype: type | None = None) -> np.ndarray:
+            # No copy where the tensor has the type already: the composed maps are this pair's own.
+            a = x.detach().cpu().numpy()
+            return a if dtype is None else a.astype(dtype, copy=False)
 
         return SceneFlowResult(
             stamp0=frame0.stamp,
             stamp1=frame1.stamp,
             camera=f0.camera,
-            disparity0=arr(dense.disparity0).astype(np.float32),
-            disparity_warp=arr(dense.disparity_warp).astype(np.float32),
-            flow_rigid=arr(dense.flow_rigid).astype(np.float32),
-            scene_flow=arr(dense.scene_flow).astype(np.float32),
+            disparity0=arr(dense.disparity0, np.float32),
+            disparity_warp=arr(dense.disparity_warp, np.float32),
+            flow_rigid=arr(dense.flow_rigid, np.float32),
+            scene_flow=arr(dense.scene_flow, np.float32),
             valid=arr(dense.valid),
-            instances=arr(dense.instances).astype(np.int32),
-            motion_source=arr(dense.motion_source).astype(np.int32),
+            instances=arr(dense.instances, np.int32),
+            motion_source=arr(dense.motion_source, np.int32),
             raw_kept=arr(dense.raw_kept),
             ego=_to_cpu64(ego),
             objects=[_to_cpu64(o) for o in objects],

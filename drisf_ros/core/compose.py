@@ -183,11 +183,14 @@ def keep_raw_cues(
     disparity1: torch.Tensor,
     valid1: torch.Tensor,
     flow: torch.Tensor,
+    *,
+    in_place: bool = False,
 ) -> DenseSceneFlow:
     """``dense`` with the raw cues at the ``raw`` (H, W) pixels: the measured flow wherever it is
     finite, D1 warped by it, and the scene flow between the two back-projected points where both
     disparities exist (each output NaN where its own cues are missing). Computed at the ``raw``
-    pixels only: every pair has some (pixels without depth)."""
+    pixels only: every pair has some (pixels without depth). ``in_place``: written into
+    ``dense``'s own maps (a caller that replaces its ``dense``, recording no gradient), not copies."""
     if not bool(raw.any()):
         return dense
     dtype = dense.disparity0.dtype
@@ -202,8 +205,9 @@ def keep_raw_cues(
     warp_ok = flow_ok & torch.isfinite(d_warp)
     sf_ok = warp_ok & torch.isfinite(d0) & ok0 & ok1
     nan = torch.tensor(float('nan'), dtype=dtype, device=raw.device)
-    disparity_warp, flow_rigid, scene_flow = dense.disparity_warp.clone(), dense.flow_rigid.clone(), dense.scene_flow.clone()
-    valid, source = dense.valid.clone(), dense.motion_source.clone()
+    own = (lambda t: t) if in_place else (lambda t: t.clone())  # noqa: E731
+    disparity_warp, flow_rigid, scene_flow = own(dense.disparity_warp), own(dense.flow_rigid), own(dense.scene_flow)
+    valid, source = own(dense.valid), own(dense.motion_source)
     disparity_warp[rows, cols] = torch.where(warp_ok, d_warp, nan)
     flow_rigid[rows, cols] = torch.where(flow_ok[:, None], f, nan)
     scene_flow[rows, cols] = torch.where(sf_ok[:, None], x1 - x0, nan)

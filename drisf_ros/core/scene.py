@@ -23,6 +23,7 @@ from dataclasses import dataclass, field, replace
 
 import torch
 
+from drisf_ros.core import fused
 from drisf_ros.core.assign import (AssignConfig, DenseCues, bounding_box, fill_object_disparity, mean_costs_at, refine_instances,
                                    rigid_agreement, rigid_flow)
 from drisf_ros.core.compose import DenseSceneFlow, dense_scene_flow, keep_raw_cues
@@ -238,7 +239,9 @@ def solve_scene(
         # is (and D1 warped by it). A rejected motion's pixels stay without output.
         no_rigid = (dense.motion_source >= 0) & ~finite_vectors(dense.flow_rigid)
         raw |= no_rigid & cues.flow_valid & finite_vectors(cues.flow)
-    dense = keep_raw_cues(camera, dense, raw, cues.disparity1, cues.valid1, cues.flow)
+    # (This pair's dense maps are composed above for it alone.)
+    dense = keep_raw_cues(camera, dense, raw, cues.disparity1, cues.valid1, cues.flow,
+                          in_place=not fused.records_gradient(dense.scene_flow, dense.flow_rigid, dense.disparity_warp))
     if bool(depth_outliers.any()):
         # D0 stays the stereo cue's everywhere it has one (the method's D0 is its input); only
         # the motion was applied at the object's depth there, so their scene flow stays unknown.

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 import pytest
@@ -223,6 +225,13 @@ def test_keep_raw_cues_gives_the_measured_flow_and_warped_d1(pair) -> None:
     ok = raw & torch.isfinite(warped)
     assert torch.allclose(out.disparity_warp[ok], warped[ok])
     assert bool((out.motion_source[raw] == -1).all())
+    # In place: the same maps, written into dense's own (which the copy above left as they were).
+    assert not bool((dense.motion_source[raw] == -1).any())
+    mine = replace(dense)
+    in_place = keep_raw_cues(cues.camera, mine, raw, cues.disparity1, cues.valid1, fake_flow, in_place=True)
+    assert in_place.scene_flow is mine.scene_flow and in_place.motion_source is mine.motion_source
+    for name in ('disparity_warp', 'flow_rigid', 'scene_flow', 'valid', 'motion_source', 'raw_kept'):
+        assert torch.equal(getattr(in_place, name).nan_to_num(-9), getattr(out, name).nan_to_num(-9)), name
 
 
 def test_object_holes_get_depth_from_the_object_only() -> None:
