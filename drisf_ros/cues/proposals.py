@@ -114,7 +114,8 @@ class MotionProposals:
             # spans most of the dense flow is wrong and a RANSAC on it settles near standing still.
             ego_inv = torch.as_tensor(np.asarray(context.static_motion), dtype=dt)
         else:
-            bg_problem = build_problem(instance_map=torch.as_tensor(np.where(taken, -1, sparse)), instance_ids=[0], **cues)
+            grid = np.where(taken, -1, sparse) if context.external is not None else sparse
+            bg_problem = build_problem(instance_map=torch.as_tensor(grid), instance_ids=[0], **cues)
             rs = ransac(bg_problem, bg_problem.rigid_valid, RansacConfig(seed=cfg.seed))
             if not bool(rs.ok[0]):
                 return InstanceMap(ids, classes)
@@ -159,13 +160,17 @@ class MotionProposals:
         cand_problem = build_problem(instance_map=torch.as_tensor(cand_map), instance_ids=list(range(1, len(candidates) + 1)),
                                      **cues)
         crs = ransac(cand_problem, cand_problem.rigid_valid, RansacConfig(seed=cfg.seed + 1))
+        chunk_count = torch.bincount(cand_problem.chunk_instance, minlength=len(candidates))
+        chunk_start = torch.cumsum(chunk_count, 0) - chunk_count
         for k in range(len(candidates)):
             if not bool(crs.ok[k]):
                 continue
             motion = from_rotation_translation(crs.rotation[k], crs.translation[k])
             # The candidate's back-projected points are its problem's valid points (x0 under
-            # region & ok0, in the same order), without another full-image mask.
-            chunks = cand_problem.chunk_instance == k
+            # region & ok0, in the same order), without another full-image mask; its chunks are
+            # one contiguous run.
+            first = int(chunk_start[k])
+            chunks = slice(first, first + int(chunk_count[k]))
             if self._same_as_ego(cam, motion, ego_inv, cand_problem.points0[chunks][cand_problem.valid[chunks]], cfg):
                 continue
             region = cand_map == k + 1
