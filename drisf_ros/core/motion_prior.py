@@ -56,7 +56,10 @@ def _filled(disparity: np.ndarray, valid: np.ndarray) -> np.ndarray:
     out, filled = fill_from(disparity, good, ~good, whole, _FILL_SIZES)
     out = out.astype(np.float64)
     # No valid pixel anywhere near: far away (a small disparity moves least with the camera).
-    out[~good & ~filled] = float(np.median(disparity[good])) if good.any() else 1.0
+    # (The median of ~400 000 disparities is ~9 ms: only where such pixels exist.)
+    left = ~good & ~filled
+    if left.any():
+        out[left] = float(np.median(disparity[good])) if good.any() else 1.0
     return out
 
 

@@ -42,6 +42,21 @@ def test_the_static_flow_of_a_sideways_motion_is_disparity_times_the_shift_over_
     np.testing.assert_allclose(flow[20:30, 40:50, 0], 5.0, atol=1e-4)
 
 
+def test_pixels_with_no_depth_anywhere_near_take_the_median_depth() -> None:
+    # 300 px without depth (more than the largest fill window): the far part gets the image's median.
+    camera = StereoCamera(fx=200.0, fy=200.0, cx=199.5, cy=31.5, baseline=0.5, width=400, height=64)
+    disparity = np.full((64, 400), 10.0, np.float32)
+    disparity[:, :30] = 20.0
+    disparity[:, 100:] = 50.0  # not valid: never used
+    valid = np.zeros_like(disparity, dtype=bool)
+    valid[:, :100] = True
+    motion = np.eye(4)
+    motion[0, 3] = 0.25
+    flow = static_flow(camera, disparity, valid, motion)
+    np.testing.assert_allclose(flow[:, 380:, 0], 10.0 * 0.25 / 0.5, atol=1e-4)  # the valid pixels' median is 10 px
+    np.testing.assert_allclose(flow[:, :20, 0], 20.0 * 0.25 / 0.5, atol=1e-4)
+
+
 def test_forward_is_the_static_worlds_flow_as_the_camera_moves_and_backward_its_return() -> None:
     ego = np.eye(4)
     ego[2, 3] = 1.0  # the camera moves 1 m forward: the world comes 1 m closer, then goes back
