@@ -50,7 +50,7 @@ from drisf_ros.core import problem as _problem  # a module import: problem.py im
 KERNELS = ('auto', 'fused', 'eager')
 SOURCES = [Path(__file__).with_name(name) for name in ('fused_energies.c', 'fused_ransac.c', 'fused_problem.c', 'fused_compose.c',
                                                        'fused_residuals.c', 'fused_pictures.c', 'fused_gn.c',
-                                                       'fused_layout.c', 'fused_cloud.c')]
+                                                       'fused_layout.c', 'fused_cloud.c', 'fused_prior.c')]
 ABI_VERSION = 7
 # 256-bit vectors where gcc's tuning would pick 128 (x86 only: other targets reject the flag).
 _X86 = platform.machine().lower() in ('x86_64', 'amd64', 'i686', 'i386')
@@ -228,6 +228,8 @@ def _load(double: bool) -> ctypes.CDLL:
     lib.drisf_select_pixels.restype = None
     lib.drisf_interleave_image.argtypes = [i64, ptr, dbl, dbl, ptr, cint]
     lib.drisf_interleave_image.restype = None
+    lib.drisf_static_flow.argtypes = [i64, i64, ptr, ptr, ptr, ptr, *[dbl] * 5, ptr, cint]
+    lib.drisf_static_flow.restype = None
     lib.drisf_cloud_records.argtypes = [i64, i64, i64, ptr, ptr, ptr, *[dbl] * 6, ptr]
     lib.drisf_cloud_records.restype = i64
     lib.drisf_max_norm.argtypes = [i64, i64, ptr, ptr]
@@ -636,6 +638,25 @@ def gather_pixels(camera, index: torch.Tensor, real: torch.Tensor, disparity0: t
                                        camera.cy, camera.fxb, float(min_disparity), float(d1_edge_px),
                                        *(t.data_ptr() for t in floats + flags), torch.get_num_threads())
     return (*floats, *flags)
+
+
+def static_flow(camera, disparity, ray_u, ray_v, motion):
+    """motion_prior.static_flow's per-pixel part, compiled (numpy's flow to the bit): (H, W)
+    float32 disparity (> 0), the float32 ray components ray_u (W,) and ray_v (H,), and the point
+    motion (4, 4) as float32 -> (H, W, 2) float32 flow, or None where the kernel cannot serve."""
+    import numpy as np
+
+    lib = _picture_library()
+    if lib is None:
+        return None
+    d = np.ascontiguousarray(disparity, dtype=np.float32)
+    ru, rv = (np.ascontiguousarray(r, dtype=np.float32).reshape(-1) for r in (ray_u, ray_v))
+    rt = np.ascontiguousarray(np.asarray(motion)[:3, :4], dtype=np.float32)
+    h, w = d.shape
+    flow = np.empty((h, w, 2), np.float32)
+    lib.drisf_static_flow(h, w, d.ctypes.data, ru.ctypes.data, rv.ctypes.data, rt.ctypes.data, camera.fx, camera.fy,
+                          camera.cx, camera.cy, camera.fxb, flow.ctypes.data, torch.get_num_threads())
+    return flow
 
 
 def cloud_records(camera, disparity, scene_flow, instances, stride: int, min_disparity: float, dtype):

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from drisf_ros.core import fused
 from drisf_ros.core.assign import fill_from
 from drisf_ros.core.geometry import MAX_DEPTH, StereoCamera, se3_exp, se3_log
 
@@ -68,12 +69,15 @@ def static_flow(camera: StereoCamera, disparity: np.ndarray, valid: np.ndarray, 
     ``motion`` (X' = T X, (4, 4)); depth holes take their neighbours' depth."""
     h, w = disparity.shape
     d = np.maximum(_filled(disparity, valid), camera.fxb / MAX_DEPTH).astype(np.float32)
-    z = np.float32(camera.fxb) / d
     # X = z * ray with ray = ((u - cx) / fx, (v - cy) / fy, 1): each moved coordinate is
     # z * (R ray)_i + t_i, and R ray is a row term plus a column term plus a constant (float32:
     # the prediction only starts a search, 1e-4 px does not matter; ~4x faster than (H, W, 3) float64).
     ray_u = ((np.arange(w, dtype=np.float32) - camera.cx) / camera.fx)[None, :]
     ray_v = ((np.arange(h, dtype=np.float32) - camera.cy) / camera.fy)[:, None]
+    compiled = fused.static_flow(camera, d, ray_u, ray_v, motion)  # the same flow, in one pass
+    if compiled is not None:
+        return compiled
+    z = np.float32(camera.fxb) / d
     rot, t = motion[:3, :3].astype(np.float32), motion[:3, 3].astype(np.float32)
     mx, my, mz = (z * (rot[i, 0] * ray_u + rot[i, 1] * ray_v + rot[i, 2]) + t[i] for i in range(3))
     # A point the motion takes behind the camera: no prediction there (zero start, as without one).

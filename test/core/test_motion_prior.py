@@ -66,3 +66,18 @@ def test_forward_is_the_static_worlds_flow_as_the_camera_moves_and_backward_its_
     z, x_off = 100.0 / 12.0, 120 - CAMERA.cx
     np.testing.assert_allclose(forward[32, 120, 0], x_off / (z - 1.0), rtol=1e-4)  # expands from the centre
     np.testing.assert_allclose(backward[32, 120, 0], -x_off / (z + 1.0), rtol=1e-4)  # contracts towards it
+
+
+def test_the_compiled_static_flow_is_numpy_s(monkeypatch) -> None:
+    rng = np.random.default_rng(3)
+    disparity = (rng.random((64, 160)) * 40 + 0.5).astype(np.float32)
+    valid = rng.random((64, 160)) > 0.1
+    motion = _ego([0.3, -0.05, 2.5, 0.01, 0.08, -0.02])  # far enough forward that some points pass behind
+    disparity[:5, :5] = 1e-6  # depth beyond MAX_DEPTH: clamped
+    got = static_flow(CAMERA, disparity, valid, motion)
+    monkeypatch.setenv('DRISF_KERNEL', 'eager')
+    want = static_flow(CAMERA, disparity, valid, motion)
+    assert got.dtype == want.dtype == np.float32 and got.shape == (64, 160, 2)
+    assert got.tobytes() == want.tobytes()
+    behind = _ego([0.0, 0.0, -2e4, 0.0, 0.0, 0.0])  # everything (to MAX_DEPTH) behind the camera: no prediction
+    assert not static_flow(CAMERA, disparity, valid, behind).any()
