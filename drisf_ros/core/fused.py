@@ -228,6 +228,8 @@ def _load(double: bool) -> ctypes.CDLL:
     lib.drisf_select_pixels.restype = None
     lib.drisf_interleave_image.argtypes = [i64, ptr, dbl, dbl, ptr, cint]
     lib.drisf_interleave_image.restype = None
+    lib.drisf_occlusion_mask.argtypes = [i64, i64, ptr, ptr, ptr, dbl, ptr, cint]
+    lib.drisf_occlusion_mask.restype = None
     lib.drisf_static_flow.argtypes = [i64, i64, ptr, ptr, ptr, ptr, *[dbl] * 5, ptr, cint]
     lib.drisf_static_flow.restype = None
     lib.drisf_cloud_records.argtypes = [i64, i64, i64, ptr, ptr, ptr, *[dbl] * 6, ptr]
@@ -605,6 +607,17 @@ def select_pixels(instance_map: torch.Tensor, instance_ids: list[int], valid0: t
     real = torch.zeros(gather.shape, dtype=torch.bool)
     lib.drisf_select_pixels(*args, starts.data_ptr(), gather.data_ptr(), real.data_ptr())
     return gather, real, n_chunks
+
+
+def occlusion_mask(disparity0: torch.Tensor, disparity1: torch.Tensor, flow: torch.Tensor, threshold: float) -> torch.Tensor:
+    """ransac.occlusion_mask, compiled (float32 CPU tensors; the same mask): (H, W) D0 and D1,
+    (H, W, 2) flow -> (H, W) bool."""
+    h, w = disparity0.shape
+    d0, d1, fl = (t.detach().contiguous() for t in (disparity0, disparity1, flow))
+    out = torch.empty(h, w, dtype=torch.bool)
+    library(False).drisf_occlusion_mask(h, w, d0.data_ptr(), d1.data_ptr(), fl.data_ptr(), float(threshold), out.data_ptr(),
+                                        torch.get_num_threads())
+    return out
 
 
 def interleave_image(image1: torch.Tensor, fx: float, fy: float) -> torch.Tensor:

@@ -65,7 +65,11 @@ def occlusion_mask(
 
     D1 is warped to the t0 grid with the flow (nearest sample at q = p + F_L(p)); a pixel whose
     warped D1 differs from D0 by more than ``threshold``, or whose q leaves the image, is occluded.
+    (float32 CPU tensors go through the compiled kernel of fused.py: the same mask.)
     """
+    if (all(t.dtype == torch.float32 and t.device.type == 'cpu' for t in (disparity0, disparity1, flow))
+            and fused.available('auto', torch.float32, disparity0.device)):
+        return fused.occlusion_mask(disparity0, disparity1, flow, threshold)
     h, w = disparity0.shape
     v, u = torch.meshgrid(
         torch.arange(h, device=flow.device, dtype=flow.dtype), torch.arange(w, device=flow.device, dtype=flow.dtype), indexing='ij'

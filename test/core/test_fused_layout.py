@@ -147,3 +147,16 @@ def test_interleaved_image_kernel_gives_the_eager_rows(monkeypatch):
     want = energy_rows.scaled_image(image1, CAM.fx, CAM.fy, interleaved=True)
     assert got.shape == (CAM.height, CAM.width, 4) and got is not want
     assert torch.equal(got, want) and float(got[..., 1].abs().max()) > 0
+
+
+def test_occlusion_mask_kernel_gives_the_eager_mask(monkeypatch):
+    from drisf_ros.core.ransac import occlusion_mask
+
+    cues = dense_cues(7)
+    flow = cues['flow'].clone()
+    flow[0, :3] = torch.tensor([[float('inf'), 0.0], [0.5, 2.5], [-float('inf'), float('nan')]])  # and rounding halves
+    d0, d1 = cues['disparity0'], cues['disparity1']
+    got = occlusion_mask(d0, d1, flow, 2.0)
+    monkeypatch.setenv('DRISF_KERNEL', 'eager')
+    want = occlusion_mask(d0, d1, flow, 2.0)
+    assert torch.equal(got, want) and 0 < int(want.sum()) < want.numel()
