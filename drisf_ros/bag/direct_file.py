@@ -10,8 +10,9 @@ and the cache keeps what it held.
 and go out in whole blocks at the end of every write of a block or more (an mcap chunk) and when
 the buffer is full; only the last partial block waits, and ``close`` writes it padded to a block
 and truncates the file to its true length. So a process that dies loses at most that block, as a
-buffered file loses its buffer. Where the file system refuses ``O_DIRECT`` (tmpfs, some network and FUSE
-file systems, platforms without it) the same writes go through an ordinary descriptor.
+buffered file loses its buffer. Where the file system refuses ``O_DIRECT`` (older kernels' tmpfs,
+some network and FUSE file systems, platforms without it) the same writes go through an ordinary
+descriptor.
 """
 
 from __future__ import annotations
