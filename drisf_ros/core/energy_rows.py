@@ -219,7 +219,7 @@ def scaled_image(image1: torch.Tensor, fx: float, fy: float, *, interleaved: boo
         if ref() is image1 and ver == version and (cfx, cfy, inter) == (fx, fy, interleaved):
             return result
     img = image1.detach() if not image1.requires_grad else image1
-    if interleaved and _interleaves_compiled(img):
+    if interleaved and fused.serves_cpu_float32(image1):
         scaled = fused.interleave_image(img, fx, fy)
     else:
         scaled = torch.cat([img[:, :1], img[:, 1:2] * fx, img[:, 2:3] * fy], dim=1)
@@ -230,13 +230,6 @@ def scaled_image(image1: torch.Tensor, fx: float, fy: float, *, interleaved: boo
     _image_cache.insert(0, (weakref.ref(image1), version, fx, fy, interleaved, scaled))
     del _image_cache[4:]
     return scaled
-
-
-def _interleaves_compiled(image1: torch.Tensor) -> bool:
-    """Whether the compiled kernel forms the interleaved image (float32 CPU, nothing recorded)."""
-    if image1.dtype != torch.float32 or image1.device.type != 'cpu' or (image1.requires_grad and torch.is_grad_enabled()):
-        return False
-    return fused.available('auto', torch.float32, image1.device)
 
 
 def _shared_layout(factory):

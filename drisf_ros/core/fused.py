@@ -14,9 +14,12 @@ OpenMP pool (the kernel links libgomp, which resolves to the copy torch has load
 proposals' ego-motion residuals, ``fused_gn.c`` for the per-instance control of the Gauss-Newton
 loop (the damped step, the SQUAREM jump, acceptance and damping: ``GaussNewtonControl``) where
 the energies run in the kernel,
-``fused_pictures.c`` for the flow and scene-flow pictures of ``viz/colour.py``, and
-``fused_layout.c`` for the per-point layouts of ``problem.build_problem`` (dense pixels),
-``ransac.ransac`` and ``geometry.backproject`` (float32, no gradient; to the bit the eager ones).
+``fused_pictures.c`` for the flow and scene-flow pictures of ``viz/colour.py``,
+``fused_layout.c`` for the per-pixel and per-point passes of ``problem.build_problem`` (dense
+pixels), ``ransac.ransac``, ``ransac.occlusion_mask``, ``geometry.backproject`` and the energy
+kernel's interleaved image, ``fused_cloud.c`` for the point cloud of ``ros/outputs.py`` and
+``fused_prior.c`` for the static-world flow of ``motion_prior.py`` (float32, no gradient; these
+last give the eager or numpy results to the bit).
 
 Kernels: ``'auto'`` (default) uses it when it is available, the problem is on the CPU in
 float32/float64 and no gradient is recorded, and falls back to eager torch otherwise (with one
@@ -276,6 +279,15 @@ def available(kernel: str, dtype: torch.dtype, device: torch.device) -> bool:
     return True
 
 
+def serves_cpu_float32(*tensors: torch.Tensor) -> bool:
+    """Whether the compiled kernel takes over a helper that has no kernel setting of its own
+    (``'auto'``: ``DRISF_KERNEL`` decides): all ``tensors`` float32 on the CPU, no gradient
+    recorded through them, and the kernel available."""
+    if any(t.dtype != torch.float32 or t.device.type != 'cpu' for t in tensors):
+        return False
+    return not records_gradient(*tensors) and available('auto', torch.float32, torch.device('cpu'))
+
+
 def _run(fn, problem: ctypes.Structure, bounds: torch.Tensor, out: torch.Tensor) -> None:
     with torch.profiler.record_function('drisf_kernel'):  # named in profiles (drisf-bench solver --breakdown)
         code = fn(ctypes.byref(problem), bounds.data_ptr(), bounds.numel() - 1, out.data_ptr())
@@ -485,20 +497,21 @@ def backproject(camera, u: torch.Tensor, v: torch.Tensor, disparity: torch.Tenso
 
 
 def ransac_layout(points0: torch.Tensor, points1: torch.Tensor, chunk_instance: torch.Tensor, ref0: torch.Tensor,
-                  ref1: torch.Tensor, camera, threshold_m: float, threshold_disparity_px: float,
-                  threshold_pixel_px: float) -> tuple[torch.Tensor, ...]:
-    """ransac.py's per-point layout, compiled (the eager one to the bit): points0/points1 (K, C, 3)
+                  ref1: torch.Tensor, camera, config) -> tuple[torch.Tensor, ...]:
+    """ransac.layout_points, compiled (the eager layout to the bit): points0/points1 (K, C, 3)
     (as float64, as the eager layout centres them), chunk_instance (K,), ref0/ref1 (B, 3) float64
-    centres -> points (K, 7, C) and flat (K * C, 7) [X0c; 1; X1c], ray_t (K, 3, C) and ray
-    (K * C, 3), and the error weights a, b and precision (K, C), all float32."""
+    centres, the thresholds of ``config`` (RansacConfig) -> points (K, 7, C) and flat (K * C, 7)
+    [X0c; 1; X1c], ray_t (K, 3, C) and ray (K * C, 3), and the error weights a, b and precision
+    (K, C), all float32."""
     k, c = points0.shape[:2]
     f64 = lambda t: t.detach().to(torch.float64).contiguous()  # noqa: E731
     inputs = [f64(points0), f64(points1), chunk_instance.to(torch.int64).contiguous(), f64(ref0), f64(ref1)]
     shapes = [(k, 7, c), (k * c, 7), (k, 3, c), (k * c, 3), (k, c), (k, c), (k, c)]
     outputs = [torch.empty(shape, dtype=torch.float32) for shape in shapes]
-    library(False).drisf_ransac_layout(k, c, *(t.data_ptr() for t in inputs), camera.fx, camera.fxb, float(threshold_m),
-                                       float(threshold_disparity_px), float(threshold_pixel_px),
-                                       *(t.data_ptr() for t in outputs), torch.get_num_threads())
+    library(False).drisf_ransac_layout(k, c, *(t.data_ptr() for t in inputs), camera.fx, camera.fxb,
+                                       float(config.threshold_m), float(config.threshold_disparity_px),
+                                       float(config.threshold_pixel_px), *(t.data_ptr() for t in outputs),
+                                       torch.get_num_threads())
     return tuple(outputs)
 
 
@@ -659,7 +672,7 @@ def static_flow(camera, disparity, ray_u, ray_v, motion):
     motion (4, 4) as float32 -> (H, W, 2) float32 flow, or None where the kernel cannot serve."""
     import numpy as np
 
-    lib = _picture_library()
+    lib = _numpy_library()
     if lib is None:
         return None
     d = np.ascontiguousarray(disparity, dtype=np.float32)
@@ -679,7 +692,10 @@ def cloud_records(camera, disparity, scene_flow, instances, stride: int, min_dis
     instance uint32), or None where the kernel cannot serve."""
     import numpy as np
 
-    lib = _picture_library()
+    if np.dtype(dtype).itemsize != 28:
+        msg = f'the cloud kernel writes 28-byte records (x y z dx dy dz float32, instance uint32), not {np.dtype(dtype)}'
+        raise ValueError(msg)
+    lib = _numpy_library()
     if lib is None:
         return None
     d = np.ascontiguousarray(disparity, dtype=np.float32)
@@ -698,7 +714,7 @@ def disparity_picture(disparity, valid, max_disp: float, tables):
     bin edges (7), float32 bin starts (8) and reciprocal widths (7), and float32 knots (8, 3)."""
     import numpy as np
 
-    lib = _picture_library()
+    lib = _numpy_library()
     if lib is None:
         return None
     d = np.ascontiguousarray(disparity, dtype=np.float32)
@@ -716,7 +732,7 @@ def table_picture(ids, lo: int, table):
     ``table``, compiled: (..., 3) uint8, or None where the kernel cannot serve."""
     import numpy as np
 
-    lib = _picture_library()
+    lib = _numpy_library()
     if lib is None:
         return None
     ids = np.ascontiguousarray(ids, dtype=np.int64)
@@ -731,9 +747,10 @@ def records_gradient(*tensors: torch.Tensor) -> bool:
     return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
 
 
-def _picture_library() -> ctypes.CDLL | None:
-    """The float32 library for viz/colour.py's pictures, or None where it cannot serve
-    (``DRISF_KERNEL=eager``, no compiler: the pictures then use numpy)."""
+def _numpy_library() -> ctypes.CDLL | None:
+    """The float32 library for the numpy callers (viz/colour.py's pictures, the point cloud, the
+    motion prior's flow), or None where it cannot serve (``DRISF_KERNEL=eager``, no compiler: they
+    then use numpy)."""
     if resolve_kernel('auto') == 'eager':
         return None
     try:
@@ -758,7 +775,7 @@ def wheel_picture(vectors, valid, max_norm: float | None, wheel):
     numpy; ``max_norm`` None or <= 0: the largest usable norm (1 when there is none)."""
     import numpy as np
 
-    lib = _picture_library()
+    lib = _numpy_library()
     if lib is None:
         return None
     x = np.ascontiguousarray(vectors, dtype=np.float32)

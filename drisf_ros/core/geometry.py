@@ -270,11 +270,9 @@ _COMPILED_BACKPROJECT_MIN = 16384
 def _compiled_backproject(u: torch.Tensor, v: torch.Tensor, disparity: torch.Tensor) -> bool:
     if disparity.numel() < _COMPILED_BACKPROJECT_MIN or not (u.shape == v.shape == disparity.shape):
         return False
-    if any(t.dtype != torch.float32 or t.device.type != 'cpu' for t in (u, v, disparity)):
-        return False
     from drisf_ros.core import fused
 
-    return not fused.records_gradient(u, v, disparity) and fused.available('auto', torch.float32, disparity.device)
+    return fused.serves_cpu_float32(u, v, disparity)
 
 
 def project(

@@ -67,8 +67,7 @@ def occlusion_mask(
     warped D1 differs from D0 by more than ``threshold``, or whose q leaves the image, is occluded.
     (float32 CPU tensors go through the compiled kernel of fused.py: the same mask.)
     """
-    if (all(t.dtype == torch.float32 and t.device.type == 'cpu' for t in (disparity0, disparity1, flow))
-            and fused.available('auto', torch.float32, disparity0.device)):
+    if fused.serves_cpu_float32(disparity0, disparity1, flow):
         return fused.occlusion_mask(disparity0, disparity1, flow, threshold)
     h, w = disparity0.shape
     v, u = torch.meshgrid(
@@ -120,18 +119,15 @@ def _error_weights(camera, dst: torch.Tensor, config: RansacConfig) -> tuple[tor
 
 
 def layout_points(points0: torch.Tensor, points1: torch.Tensor, chunk_instance: torch.Tensor, ref0: torch.Tensor,
-                  ref1: torch.Tensor, camera, threshold_m: float, threshold_disparity_px: float,
-                  threshold_pixel_px: float) -> tuple[torch.Tensor, ...]:
+                  ref1: torch.Tensor, camera, config: RansacConfig) -> tuple[torch.Tensor, ...]:
     """RANSAC's per-point layout in float32: (K, C, 3) correspondences centred on their instance's
     ref0/ref1 (B, 3, float64) -> points (K, 7, C) and flat (K * C, 7) [X0c; 1; X1c], rays
     (K, 3, C) and (K * C, 3), and the error weights a, b and precision = a + b (K, C) of
-    _error_weights. (fused.ransac_layout computes the same, to the bit.)"""
+    _error_weights under ``config``'s thresholds. (fused.ransac_layout computes the same, to the bit.)"""
     f32, f64 = torch.float32, torch.float64
     dst_all = points1.detach().to(f64)
     src_c = (points0.detach().to(f64) - ref0[chunk_instance][:, None]).to(f32)
     dst_c = (dst_all - ref1[chunk_instance][:, None]).to(f32)
-    config = RansacConfig(threshold_m=threshold_m, threshold_disparity_px=threshold_disparity_px,
-                          threshold_pixel_px=threshold_pixel_px)
     ea, eb, ray = _error_weights(camera, dst_all, config)
     precision = (ea + eb).to(f32)
     ea, eb, ray = ea.to(f32), eb.to(f32), ray.to(f32)
@@ -206,9 +202,8 @@ def ransac(problem: InstanceProblem, usable: torch.Tensor, config: RansacConfig)
     # of their depth tolerance, 1 / tau_d^2 = a + b: a point 80 m away has metres of depth noise
     # and must not outvote the near ones.
     layout = fused.ransac_layout if compiled else layout_points
-    points, flat_points, ray_t, flat_ray, ea, eb, precision = layout(
-        src_all, dst_all, ci, ref0, ref1, problem.camera, config.threshold_m,
-        config.threshold_disparity_px, config.threshold_pixel_px)
+    points, flat_points, ray_t, flat_ray, ea, eb, precision = layout(src_all, dst_all, ci, ref0, ref1, problem.camera,
+                                                                     config)
 
     # Minimal samples -> hypotheses (R, B, H), fitted in centred float64 coordinates.
     idx = sample((hh, 3))

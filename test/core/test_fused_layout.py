@@ -98,7 +98,7 @@ def test_ransac_layout_kernel_gives_the_eager_layout(dtype):
     ref0 = torch.zeros(problem.n_instances, 3, dtype=torch.float64).index_add(0, ci, (usable[..., None] * src).sum(1)) / counts
     ref1 = torch.zeros(problem.n_instances, 3, dtype=torch.float64).index_add(0, ci, (usable[..., None] * dst).sum(1)) / counts
     cfg = RansacConfig()
-    args = (src, dst, ci, ref0, ref1, CAM, cfg.threshold_m, cfg.threshold_disparity_px, cfg.threshold_pixel_px)
+    args = (src, dst, ci, ref0, ref1, CAM, cfg)
     names = ('points', 'flat', 'ray_t', 'ray', 'a', 'b', 'precision')
     for name, want, got in zip(names, layout_points(*args), fused.ransac_layout(*args)):
         assert want.shape == got.shape and got.dtype == torch.float32, name
