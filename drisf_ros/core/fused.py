@@ -19,7 +19,8 @@ the energies run in the kernel,
 pixels), ``ransac.ransac``, ``ransac.occlusion_mask``, ``geometry.backproject`` and the energy
 kernel's interleaved image, ``fused_cloud.c`` for the point cloud of ``ros/outputs.py`` and
 ``fused_prior.c`` for the static-world flow of ``motion_prior.py`` (float32, no gradient; these
-last give the eager or numpy results to the bit).
+last give the eager or numpy results to the bit), and ``fused_sgbm.c`` for OpenCV's three-way
+semi-global matching in ``cues/stereo.py`` (OpenCV's disparities to the bit, on twice the lanes).
 
 Kernels: ``'auto'`` (default) uses it when it is available, the problem is on the CPU in
 float32/float64 and no gradient is recorded, and falls back to eager torch otherwise (with one
@@ -53,8 +54,8 @@ from drisf_ros.core import problem as _problem  # a module import: problem.py im
 KERNELS = ('auto', 'fused', 'eager')
 SOURCES = [Path(__file__).with_name(name) for name in ('fused_energies.c', 'fused_ransac.c', 'fused_problem.c', 'fused_compose.c',
                                                        'fused_residuals.c', 'fused_pictures.c', 'fused_gn.c',
-                                                       'fused_layout.c', 'fused_cloud.c', 'fused_prior.c')]
-ABI_VERSION = 7
+                                                       'fused_layout.c', 'fused_cloud.c', 'fused_prior.c', 'fused_sgbm.c')]
+ABI_VERSION = 8
 # 256-bit vectors where gcc's tuning would pick 128 (x86 only: other targets reject the flag).
 _X86 = platform.machine().lower() in ('x86_64', 'amd64', 'i686', 'i386')
 FLAGS = ['-O3', '-march=native', *(['-mprefer-vector-width=256'] if _X86 else []), '-ffast-math', '-fopenmp', '-fPIC',
@@ -235,6 +236,8 @@ def _load(double: bool) -> ctypes.CDLL:
     lib.drisf_occlusion_mask.restype = None
     lib.drisf_static_flow.argtypes = [i64, i64, ptr, ptr, ptr, ptr, *[dbl] * 5, ptr, cint]
     lib.drisf_static_flow.restype = None
+    lib.drisf_sgbm_3way.argtypes = [i64, i64, ptr, ptr, *[cint] * 8, ptr, cint]
+    lib.drisf_sgbm_3way.restype = cint
     lib.drisf_cloud_records.argtypes = [i64, i64, i64, ptr, ptr, ptr, *[dbl] * 6, ptr]
     lib.drisf_cloud_records.restype = i64
     lib.drisf_max_norm.argtypes = [i64, i64, ptr, ptr]
@@ -683,6 +686,34 @@ def static_flow(camera, disparity, ray_u, ray_v, motion):
     lib.drisf_static_flow(h, w, d.ctypes.data, ru.ctypes.data, rv.ctypes.data, rt.ctypes.data, camera.fx, camera.fy,
                           camera.cx, camera.cy, camera.fxb, flow.ctypes.data, torch.get_num_threads())
     return flow
+
+
+def sgbm_3way(left, right, *, min_disparity: int, num_disparities: int, block_size: int, p1: int, p2: int,
+              pre_filter_cap: int, uniqueness: int, disp12_max_diff: int, threads: int):
+    """OpenCV's StereoSGBM matching in MODE_SGBM_3WAY before its median and speckle filters,
+    compiled (core/fused_sgbm.c; OpenCV's to the bit): two (H, W) uint8 grey images and the
+    matcher's parameters as cv2.StereoSGBM_create takes them -> (H, W) int16 disparities in 1/16
+    px, (min_disparity - 1) * 16 where there is none; or None where the kernel cannot serve
+    (``DRISF_KERNEL=eager``, no compiler, a CPU without AVX2, a number of disparities that is no
+    multiple of 16, an image no wider than the search range and half the block)."""
+    import numpy as np
+
+    left = np.ascontiguousarray(left, dtype=np.uint8)
+    right = np.ascontiguousarray(right, dtype=np.uint8)
+    if left.ndim != 2 or left.shape != right.shape:
+        msg = f'sgbm_3way takes two grey images of one size, not {left.shape} and {right.shape}'
+        raise ValueError(msg)
+    lib = _numpy_library()
+    if lib is None:
+        return None
+    h, w = left.shape
+    out = np.empty((h, w), np.int16)
+    code = lib.drisf_sgbm_3way(h, w, left.ctypes.data, right.ctypes.data, int(min_disparity), int(num_disparities),
+                               int(block_size), int(p1), int(p2), int(pre_filter_cap), int(uniqueness),
+                               int(disp12_max_diff), out.ctypes.data, max(int(threads), 1))
+    if code == 2:
+        raise MemoryError('the SGBM kernel could not allocate its row buffers')
+    return out if code == 0 else None
 
 
 def cloud_records(camera, disparity, scene_flow, instances, stride: int, min_disparity: float, dtype):

@@ -12,6 +12,7 @@ import math
 import cv2
 import numpy as np
 
+from drisf_ros.core import fused
 from drisf_ros.core.geometry import StereoCamera
 from drisf_ros.cues.base import CueError
 from drisf_ros.core.stereo_set import to_grey, to_uint8
@@ -122,6 +123,11 @@ class SGBMStereo:
         self.pad_border = pad_border
         # Resolution of the output, for stereo_msgs/DisparityImage.delta_d.
         self.delta_d = 1.0 / SGBM_SCALE
+        # What the compiled three-way kernel (core/fused_sgbm.c) needs besides the min disparity.
+        self._kernel_args = dict(num_disparities=max_disparity, block_size=block_size, p1=p1, p2=p2,
+                                 pre_filter_cap=pre_filter_cap, uniqueness=uniqueness,
+                                 disp12_max_diff=_DISP12_OFF if opencv_disp12_max_diff is None else opencv_disp12_max_diff)
+        self._speckle = (speckle_window, speckle_range)
         self._matcher = cv2.StereoSGBM_create(
             minDisparity=0,
             numDisparities=max_disparity,
@@ -148,13 +154,29 @@ class SGBMStereo:
         if self.pad_border and (pad_l or pad_r):
             left = cv2.copyMakeBorder(left, 0, 0, pad_l, pad_r, cv2.BORDER_REPLICATE)
             right = cv2.copyMakeBorder(right, 0, 0, pad_l, pad_r, cv2.BORDER_REPLICATE)
-            fixed = self._matcher.compute(left, right)[:, pad_l : pad_l + w]
+            fixed = self._compute(left, right, min_disparity)[:, pad_l : pad_l + w]
         else:
-            fixed = self._matcher.compute(left, right)
+            fixed = self._compute(left, right, min_disparity)
         disp = fixed.astype(np.float32) / SGBM_SCALE
         # OpenCV marks invalid pixels with (minDisparity - 1) * 16.
         disp[fixed < min_disparity * SGBM_SCALE] = np.nan
         return disp
+
+    def _compute(self, left: np.ndarray, right: np.ndarray, min_disparity: int) -> np.ndarray:
+        """``StereoSGBM.compute``: OpenCV's fixed-point disparities. In the three-way mode the
+        matching runs in the compiled kernel where it serves (the same disparities to the bit in
+        about half the time: OpenCV's wheels build it for 128-bit vectors only), then OpenCV's own
+        median and speckle filters, as compute applies them."""
+        if self.mode == 'sgbm_3way':
+            fixed = fused.sgbm_3way(left, right, min_disparity=min_disparity, threads=cv2.getNumThreads(),
+                                    **self._kernel_args)
+            if fixed is not None:
+                fixed = cv2.medianBlur(fixed, 3)
+                window, spread = self._speckle
+                if window > 0:
+                    fixed, _ = cv2.filterSpeckles(fixed, (min_disparity - 1) * SGBM_SCALE, window, int(SGBM_SCALE) * spread)
+                return fixed
+        return self._matcher.compute(left, right)
 
     def disparity(self, left: np.ndarray, right: np.ndarray, camera: StereoCamera) -> tuple[np.ndarray, np.ndarray]:
         """Rectified pair -> (disparity (H, W) float32 px corrected by doffs, 0 where invalid; valid (H, W) bool)."""
