@@ -172,52 +172,49 @@ static inline int16_t *hsum_row(const Buffers *b, const Params *p, int y) {
     return b->hsum + (int64_t)(y % b->hsum_rows) * p->width1 * p->d;
 }
 
-/* getRawMatchingCost: the block-summed costs of row y into b->cost (incremental over rows). */
+/* Row k's horizontal block sums (of b->pix) into add, a running sum over the columns, and the
+ * block costs updated by them: C + h - sub (sub given) or C + h * scale, saturating. */
+static void add_row(const Params *p, const Buffers *b, int16_t *add, const int16_t *sub, int scale) {
+    const int D = p->d, width1 = p->width1, sw2 = p->sw2;
+    int16_t *C = b->cost;
+    const int16_t *pix = b->pix;
+    for (int x = 0; x < width1 * D; x += D) {
+        const int16_t *pa = pix + (x + sw2 * D < (width1 - 1) * D ? x + sw2 * D : (width1 - 1) * D);
+        const int16_t *ps = pix + (x - (sw2 + 1) * D > 0 ? x - (sw2 + 1) * D : 0);
+        for (int d = 0; d < D; d += LANES) {
+            vec h;
+            if (x == 0) { /* the left border's pixel counted sw2 + 1 times */
+                h = mul_sat(ld(pix + d), sw2 + 1);
+                for (int c = D; c <= sw2 * D; c += D) h = _mm256_adds_epi16(h, ld(pix + c + d));
+            } else {
+                h = _mm256_subs_epi16(_mm256_adds_epi16(ld(add + x - D + d), ld(pa + d)), ld(ps + d));
+            }
+            st(add + x + d, h);
+            const vec c = ld(C + x + d);
+            st(C + x + d, sub ? _mm256_subs_epi16(_mm256_adds_epi16(c, h), ld(sub + x + d))
+                              : _mm256_adds_epi16(c, mul_sat(h, scale)));
+        }
+    }
+}
+
+/* getRawMatchingCost: the block-summed costs of row y into b->cost (incremental over rows; rows
+ * past the image repeat its last row's sums). */
 static void block_costs(const Params *p, const Buffers *b, int y, int start) {
-    const int D = p->d, width1 = p->width1, sw2 = p->sw2, sh2 = p->sh2, height = p->height;
-    int16_t *C = b->cost, *pix = b->pix;
+    const int64_t line = (int64_t)p->width1 * p->d;
+    const int sh2 = p->sh2, height = p->height;
+    int16_t *C = b->cost;
     const int dy1 = y == start ? start : y + sh2, dy2 = y == start ? start + sh2 : dy1;
+    const int16_t *sub = y > start ? hsum_row(b, p, y - sh2 - 1 > start ? y - sh2 - 1 : start) : NULL;
     for (int k = dy1; k <= dy2; ++k) {
         int16_t *add = hsum_row(b, p, k < height - 1 ? k : height - 1);
         if (k < height) {
             pixel_costs(p, b, k);
-            for (int d = 0; d < D; d += LANES) {
-                vec h = mul_sat(ld(pix + d), sw2 + 1);
-                for (int x = D; x <= sw2 * D; x += D) h = _mm256_adds_epi16(h, ld(pix + x + d));
-                st(add + d, h);
-            }
-            if (y > start) {
-                const int16_t *sub = hsum_row(b, p, y - sh2 - 1 > start ? y - sh2 - 1 : start);
-                for (int d = 0; d < D; d += LANES)
-                    st(C + d, _mm256_subs_epi16(_mm256_adds_epi16(ld(C + d), ld(add + d)), ld(sub + d)));
-                for (int x = D; x < width1 * D; x += D) {
-                    const int16_t *pa = pix + (x + sw2 * D < (width1 - 1) * D ? x + sw2 * D : (width1 - 1) * D);
-                    const int16_t *ps = pix + (x - (sw2 + 1) * D > 0 ? x - (sw2 + 1) * D : 0);
-                    for (int d = 0; d < D; d += LANES) {
-                        vec h = _mm256_subs_epi16(_mm256_adds_epi16(ld(add + x - D + d), ld(pa + d)), ld(ps + d));
-                        st(add + x + d, h);
-                        st(C + x + d, _mm256_subs_epi16(_mm256_adds_epi16(ld(C + x + d), h), ld(sub + x + d)));
-                    }
-                }
-            } else {
-                const int scale = k == start ? sh2 + 1 : 1;
-                for (int d = 0; d < D; d += LANES) st(C + d, _mm256_adds_epi16(ld(C + d), mul_sat(ld(add + d), scale)));
-                for (int x = D; x < width1 * D; x += D) {
-                    const int16_t *pa = pix + (x + sw2 * D < (width1 - 1) * D ? x + sw2 * D : (width1 - 1) * D);
-                    const int16_t *ps = pix + (x - (sw2 + 1) * D > 0 ? x - (sw2 + 1) * D : 0);
-                    for (int d = 0; d < D; d += LANES) {
-                        vec h = _mm256_subs_epi16(_mm256_adds_epi16(ld(add + x - D + d), ld(pa + d)), ld(ps + d));
-                        st(add + x + d, h);
-                        st(C + x + d, _mm256_adds_epi16(ld(C + x + d), mul_sat(h, scale)));
-                    }
-                }
-            }
-        } else if (y > start) {
-            const int16_t *sub = hsum_row(b, p, y - sh2 - 1 > start ? y - sh2 - 1 : start);
-            for (int x = 0; x < width1 * D; x += LANES)
+            add_row(p, b, add, sub, k == start ? sh2 + 1 : 1);
+        } else if (sub) {
+            for (int64_t x = 0; x < line; x += LANES)
                 st(C + x, _mm256_subs_epi16(_mm256_adds_epi16(ld(C + x), ld(add + x)), ld(sub + x)));
         } else {
-            for (int x = 0; x < width1 * D; x += LANES) st(C + x, _mm256_adds_epi16(ld(C + x), ld(add + x)));
+            for (int64_t x = 0; x < line; x += LANES) st(C + x, _mm256_adds_epi16(ld(C + x), ld(add + x)));
         }
     }
 }
