@@ -237,7 +237,8 @@ def _load(double: bool) -> ctypes.CDLL:
     lib.drisf_static_flow.argtypes = [i64, i64, ptr, ptr, ptr, ptr, *[dbl] * 5, ptr, cint]
     lib.drisf_static_flow.restype = None
     lib.drisf_sgbm_3way.argtypes = [i64, i64, ptr, ptr, *[cint] * 8, ptr, cint]
-    lib.drisf_sgbm_3way.restype = cint
+    lib.drisf_sgbm_3way.restype = lib.drisf_sgbm_lanes.restype = cint
+    lib.drisf_sgbm_lanes.argtypes = []
     lib.drisf_cloud_records.argtypes = [i64, i64, i64, ptr, ptr, ptr, *[dbl] * 6, ptr]
     lib.drisf_cloud_records.restype = i64
     lib.drisf_max_norm.argtypes = [i64, i64, ptr, ptr]
@@ -695,7 +696,8 @@ def sgbm_3way(left, right, *, min_disparity: int, num_disparities: int, block_si
     matcher's parameters as cv2.StereoSGBM_create takes them -> (H, W) int16 disparities in 1/16
     px, (min_disparity - 1) * 16 where there is none; or None where the kernel cannot serve
     (``DRISF_KERNEL=eager``, no compiler, a CPU without AVX2, a number of disparities that is no
-    multiple of 16, an image no wider than the search range and half the block)."""
+    multiple of ``sgbm_lanes()``, P2 past int16, an image no wider than the search range and half
+    the block)."""
     import numpy as np
 
     left = np.ascontiguousarray(left, dtype=np.uint8)
@@ -714,6 +716,13 @@ def sgbm_3way(left, right, *, min_disparity: int, num_disparities: int, block_si
     if code == 2:
         raise MemoryError('the SGBM kernel could not allocate its row buffers')
     return out if code == 0 else None
+
+
+def sgbm_lanes() -> int:
+    """The int16 lanes of the SGBM kernel's vectors here (32 with AVX-512BW, 16 with AVX2), or 0
+    where it cannot serve."""
+    lib = _numpy_library()
+    return 0 if lib is None else int(lib.drisf_sgbm_lanes())
 
 
 def cloud_records(camera, disparity, scene_flow, instances, stride: int, min_disparity: float, dtype):

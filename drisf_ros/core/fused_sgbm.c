@@ -1,9 +1,10 @@
 /* OpenCV's semi-global block matching in its three-way mode (StereoSGBM, MODE_SGBM_3WAY), on
- * 256-bit vectors, for drisf_ros/cues/stereo.py (SGBMStereo).
+ * 512- or 256-bit vectors, for drisf_ros/cues/stereo.py (SGBMStereo).
  *
  * The OpenCV wheels build their stereo module for the baseline SSE3 only, so StereoSGBM runs on
  * 8 int16 lanes (~65 ms for one 1226 x 370 map with 128 disparities on this project's CPU). This
- * is the same algorithm, operation by operation, on 16 lanes: the Birchfield-Tomasi costs of the
+ * is the same algorithm, operation by operation, on 32 lanes (AVX-512BW; ~38 ms) or 16 (AVX2;
+ * ~41 ms with AVX-512VL's 32 registers, ~45 without): the Birchfield-Tomasi costs of the
  * clipped horizontal Sobel image and of the raw image, the block sums, the left-to-right,
  * top-to-bottom and right-to-left paths with saturating int16 arithmetic, the uniqueness test,
  * the parabola's sub-pixel step, the one-map left-right check, the four fixed row stripes (each
@@ -12,8 +13,9 @@
  * median filter and the speckle filter that StereoSGBM::compute applies after it stay OpenCV's.
  *
  * Stripes are independent, so they run on up to n_threads OpenMP threads with the same result.
- * Without AVX2 (other CPUs, or a compiler without -march=native support for it) the entry point
- * refuses and stereo.py calls OpenCV.
+ * Without AVX2 (other CPUs, or a compiler without -march=native support for it), for a number of
+ * disparities that is no multiple of the lanes, or P2 past int16, the entry point refuses and
+ * stereo.py calls OpenCV.
  *
  * Compiled into one library with fused_energies.c by drisf_ros/core/fused.py.
  */
@@ -26,49 +28,129 @@
 #if defined(__AVX2__)
 #include <immintrin.h>
 
-#define LANES 16
 #define SGBM_SHIFT 4
 #define SGBM_SCALE (1 << SGBM_SHIFT)
 #define STRIPES 4
 #define TAB_OFS (256 * 4)
 
-typedef __m256i vec;
+static inline int16_t sat16(int x) { return (int16_t)(x > SHRT_MAX ? SHRT_MAX : x < SHRT_MIN ? SHRT_MIN : x); }
 
+/* The vector layer: int16 lanes (vec) and twice as many bytes (bytes), on AVX-512BW's 512 bits
+ * where the compiler targets it, else AVX2's 256. The algorithm below is the same on both. */
+#if defined(__AVX512BW__)
+#define LANES 32
+typedef __m512i vec;
+typedef __m512i bytes;
+static inline vec ld(const int16_t *p) { return _mm512_loadu_si512((const void *)p); }
+static inline void st(int16_t *p, vec v) { _mm512_storeu_si512((void *)p, v); }
+static inline vec all(int x) { return _mm512_set1_epi16((short)x); }
+static inline vec zero(void) { return _mm512_setzero_si512(); }
+static inline vec adds(vec a, vec b) { return _mm512_adds_epi16(a, b); }
+static inline vec subs(vec a, vec b) { return _mm512_subs_epi16(a, b); }
+static inline vec vmin(vec a, vec b) { return _mm512_min_epi16(a, b); }
+static const int16_t LANE_INDEX[2 * LANES] = {
+    0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31,
+    32, 33, 34, 35, 36, 37, 38, 39, 40, 41, 42, 43, 44, 45, 46, 47, 48, 49, 50, 51, 52, 53, 54, 55, 56, 57, 58, 59, 60, 61, 62, 63};
+static inline vec iota(void) { return ld(LANE_INDEX); }
+/* Lane i of the result is cur[i - 1], with prev's last lane first (the cost one disparity lower). */
+static inline vec lower(vec cur, vec prev) {
+    return _mm512_permutex2var_epi16(prev, ld(LANE_INDEX + LANES - 1), cur);
+}
+/* Lane i of the result is cur[i + 1], with next's first lane last (the cost one disparity higher). */
+static inline vec higher(vec cur, vec next) { return _mm512_permutex2var_epi16(cur, ld(LANE_INDEX + 1), next); }
+static inline __m256i halves_min(vec v) {
+    return _mm256_min_epi16(_mm512_castsi512_si256(v), _mm512_extracti64x4_epi64(v, 1));
+}
+/* The lanes where a == b, one bit each. */
+static inline uint32_t eq_lanes(vec a, vec b) { return (uint32_t)_mm512_cmpeq_epi16_mask(a, b); }
+static inline int first_lane(uint32_t mask) { return __builtin_ctz(mask); }
+static inline int one_lane(uint32_t mask) { return (mask & (mask - 1)) == 0; }
+/* keep where a != b, take v where a == b */
+static inline vec take_where_eq(vec keep, vec v, vec a, vec b) { return _mm512_mask_mov_epi16(keep, _mm512_cmpeq_epi16_mask(a, b), v); }
+/* Whether some lane has x < limit and d outside [below, above]. */
+static inline int any_below_outside(vec limit, vec x, vec d, vec below, vec above) {
+    return (_mm512_cmpgt_epi16_mask(limit, x) & (_mm512_cmpgt_epi16_mask(below, d) | _mm512_cmpgt_epi16_mask(d, above))) != 0;
+}
+static inline vec mul_sat(vec v, int k) {
+    const __m512i kk = _mm512_set1_epi32(k);
+    const __m256i lo = _mm512_cvtsepi32_epi16(_mm512_mullo_epi32(_mm512_cvtepi16_epi32(_mm512_castsi512_si256(v)), kk));
+    const __m256i hi = _mm512_cvtsepi32_epi16(_mm512_mullo_epi32(_mm512_cvtepi16_epi32(_mm512_extracti64x4_epi64(v, 1)), kk));
+    return _mm512_inserti64x4(_mm512_castsi256_si512(lo), hi, 1);
+}
+static inline bytes bld(const uint8_t *p) { return _mm512_loadu_si512((const void *)p); }
+static inline bytes ball(int x) { return _mm512_set1_epi8((char)x); }
+static inline bytes bsubs(bytes a, bytes b) { return _mm512_subs_epu8(a, b); }
+static inline bytes bmax(bytes a, bytes b) { return _mm512_max_epu8(a, b); }
+static inline bytes bmin(bytes a, bytes b) { return _mm512_min_epu8(a, b); }
+static inline vec widen_lo(bytes b) { return _mm512_cvtepu8_epi16(_mm512_castsi512_si256(b)); }
+static inline vec widen_hi(bytes b) { return _mm512_cvtepu8_epi16(_mm512_extracti64x4_epi64(b, 1)); }
+static inline vec shr2(vec v) { return _mm512_srli_epi16(v, 2); }
+#else
+#define LANES 16
+typedef __m256i vec;
+typedef __m256i bytes;
 static inline vec ld(const int16_t *p) { return _mm256_loadu_si256((const __m256i *)p); }
 static inline void st(int16_t *p, vec v) { _mm256_storeu_si256((__m256i *)p, v); }
 static inline vec all(int x) { return _mm256_set1_epi16((short)x); }
-static inline int16_t sat16(int x) { return (int16_t)(x > SHRT_MAX ? SHRT_MAX : x < SHRT_MIN ? SHRT_MIN : x); }
-
-/* Lane i of the result is cur[i - 1], with prev's last lane first (the cost one disparity lower). */
+static inline vec zero(void) { return _mm256_setzero_si256(); }
+static inline vec adds(vec a, vec b) { return _mm256_adds_epi16(a, b); }
+static inline vec subs(vec a, vec b) { return _mm256_subs_epi16(a, b); }
+static inline vec vmin(vec a, vec b) { return _mm256_min_epi16(a, b); }
+static inline vec iota(void) { return _mm256_setr_epi16(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15); }
 static inline vec lower(vec cur, vec prev) {
     return _mm256_alignr_epi8(cur, _mm256_permute2x128_si256(prev, cur, 0x21), 14);
 }
-
-/* Lane i of the result is cur[i + 1], with next's first lane last (the cost one disparity higher). */
 static inline vec higher(vec cur, vec next) {
     return _mm256_alignr_epi8(_mm256_permute2x128_si256(cur, next, 0x21), cur, 2);
 }
-
-static inline int hmin(vec v) {
-    __m128i m = _mm_min_epi16(_mm256_castsi256_si128(v), _mm256_extracti128_si256(v, 1));
-    m = _mm_minpos_epu16(_mm_xor_si128(m, _mm_set1_epi16((short)0x8000)));
-    return (int16_t)(_mm_extract_epi16(m, 0) ^ 0x8000);
+static inline __m256i halves_min(vec v) { return v; }
+/* movemask: two bits per int16 lane */
+static inline uint32_t eq_lanes(vec a, vec b) { return (uint32_t)_mm256_movemask_epi8(_mm256_cmpeq_epi16(a, b)); }
+static inline int first_lane(uint32_t mask) { return __builtin_ctz(mask) / 2; }
+static inline int one_lane(uint32_t mask) { return (mask & ~(0x3u << (2 * first_lane(mask)))) == 0; }
+static inline vec take_where_eq(vec keep, vec v, vec a, vec b) { return _mm256_blendv_epi8(keep, v, _mm256_cmpeq_epi16(a, b)); }
+static inline int any_below_outside(vec limit, vec x, vec d, vec below, vec above) {
+    return !_mm256_testz_si256(_mm256_cmpgt_epi16(limit, x), _mm256_or_si256(_mm256_cmpgt_epi16(below, d), _mm256_cmpgt_epi16(d, above)));
 }
-
-/* The lowest lane in every lane: no trip through a general register on the paths' serial chain. */
-static inline vec min_all(vec v) {
-    v = _mm256_min_epi16(v, _mm256_permute2x128_si256(v, v, 0x01));
-    v = _mm256_min_epi16(v, _mm256_shuffle_epi32(v, 0x4E));
-    v = _mm256_min_epi16(v, _mm256_shuffle_epi32(v, 0xB1));
-    return _mm256_min_epi16(v, _mm256_shufflehi_epi16(_mm256_shufflelo_epi16(v, 0xB1), 0xB1));
-}
-
 /* OpenCV's v_mul on int16: the product saturated to int16. */
 static inline vec mul_sat(vec v, int k) {
     const __m256i kk = _mm256_set1_epi32(k);
     __m256i lo = _mm256_mullo_epi32(_mm256_cvtepi16_epi32(_mm256_castsi256_si128(v)), kk);
     __m256i hi = _mm256_mullo_epi32(_mm256_cvtepi16_epi32(_mm256_extracti128_si256(v, 1)), kk);
     return _mm256_permute4x64_epi64(_mm256_packs_epi32(lo, hi), 0xD8);
+}
+static inline bytes bld(const uint8_t *p) { return _mm256_loadu_si256((const __m256i *)p); }
+static inline bytes ball(int x) { return _mm256_set1_epi8((char)x); }
+static inline bytes bsubs(bytes a, bytes b) { return _mm256_subs_epu8(a, b); }
+static inline bytes bmax(bytes a, bytes b) { return _mm256_max_epu8(a, b); }
+static inline bytes bmin(bytes a, bytes b) { return _mm256_min_epu8(a, b); }
+static inline vec widen_lo(bytes b) { return _mm256_cvtepu8_epi16(_mm256_castsi256_si128(b)); }
+static inline vec widen_hi(bytes b) { return _mm256_cvtepu8_epi16(_mm256_extracti128_si256(b, 1)); }
+static inline vec shr2(vec v) { return _mm256_srli_epi16(v, 2); }
+#endif
+
+/* The lowest lane (as int16), by SSE4.1's minpos on a 128-bit fold. */
+static inline int hmin(vec v) {
+    const __m256i h = halves_min(v);
+    __m128i m = _mm_min_epi16(_mm256_castsi256_si128(h), _mm256_extracti128_si256(h, 1));
+    m = _mm_minpos_epu16(_mm_xor_si128(m, _mm_set1_epi16((short)0x8000)));
+    return (int16_t)(_mm_extract_epi16(m, 0) ^ 0x8000);
+}
+
+/* The lowest lane in every lane: no trip through a general register on the paths' serial chain. */
+static inline vec min_all(vec v) {
+#if LANES == 32
+    v = vmin(v, _mm512_shuffle_i64x2(v, v, 0x4E));
+    v = vmin(v, _mm512_shuffle_i64x2(v, v, 0xB1));
+    v = vmin(v, _mm512_shuffle_epi32(v, (_MM_PERM_ENUM)0x4E));
+    v = vmin(v, _mm512_shuffle_epi32(v, (_MM_PERM_ENUM)0xB1));
+    return vmin(v, _mm512_shufflehi_epi16(_mm512_shufflelo_epi16(v, 0xB1), 0xB1));
+#else
+    v = vmin(v, _mm256_permute2x128_si256(v, v, 0x01));
+    v = vmin(v, _mm256_shuffle_epi32(v, 0x4E));
+    v = vmin(v, _mm256_shuffle_epi32(v, 0xB1));
+    return vmin(v, _mm256_shufflehi_epi16(_mm256_shufflelo_epi16(v, 0xB1), 0xB1));
+#endif
 }
 
 typedef struct {
@@ -130,7 +212,7 @@ static void pixel_costs(const Params *p, const Buffers *b, int y) {
     /* The bounds of left pixel x in both channels, as bytes for the vector compares. */
     for (int x = min_x1; x < max_x1; ++x) {
         int16_t *cost = b->pix + (int64_t)(x - min_x1) * d_count;
-        __m256i vu[2], vu0[2], vu1[2];
+        bytes vu[2], vu0[2], vu1[2];
         for (int c = 0; c < 2; ++c) {
             const uint8_t *row1 = b->row1 + c * width;
             const int u = row1[x];
@@ -139,31 +221,24 @@ static void pixel_costs(const Params *p, const Buffers *b, int y) {
             int u0 = ul < ur ? ul : ur, u1 = ul > ur ? ul : ur;
             u0 = u0 < u ? u0 : u;
             u1 = u1 > u ? u1 : u;
-            vu[c] = _mm256_set1_epi8((char)u);
-            vu0[c] = _mm256_set1_epi8((char)u0);
-            vu1[c] = _mm256_set1_epi8((char)u1);
+            vu[c] = ball(u);
+            vu0[c] = ball(u0);
+            vu1[c] = ball(u1);
         }
         const int base = width - x - 1 + min_d;
         /* Sobel's cost in full, the raw image's over 4, as OpenCV adds them (no sum saturates:
-         * both are bytes). 32 disparities a step; the rows have room for the last step's overrun. */
+         * both are bytes). 2 LANES disparities a step; the rows have room for the last step's
+         * overrun. */
         for (int k = 0; k < d_count; k += 2 * LANES) {
-            __m256i diff[2];
+            bytes diff[2];
             for (int c = 0; c < 2; ++c) {
-                const __m256i v = _mm256_loadu_si256((const __m256i *)(b->row2 + c * width + base + k));
-                const __m256i v0 = _mm256_loadu_si256((const __m256i *)(b->lo2 + c * width + base + k));
-                const __m256i v1 = _mm256_loadu_si256((const __m256i *)(b->hi2 + c * width + base + k));
-                const __m256i c0 = _mm256_max_epu8(_mm256_subs_epu8(vu[c], v1), _mm256_subs_epu8(v0, vu[c]));
-                const __m256i c1 = _mm256_max_epu8(_mm256_subs_epu8(v, vu1[c]), _mm256_subs_epu8(vu0[c], v));
-                diff[c] = _mm256_min_epu8(c0, c1);
+                const bytes v = bld(b->row2 + c * width + base + k);
+                const bytes v0 = bld(b->lo2 + c * width + base + k);
+                const bytes v1 = bld(b->hi2 + c * width + base + k);
+                diff[c] = bmin(bmax(bsubs(vu[c], v1), bsubs(v0, vu[c])), bmax(bsubs(v, vu1[c]), bsubs(vu0[c], v)));
             }
-            const __m256i s_lo = _mm256_cvtepu8_epi16(_mm256_castsi256_si128(diff[0]));
-            const __m256i r_lo = _mm256_srli_epi16(_mm256_cvtepu8_epi16(_mm256_castsi256_si128(diff[1])), 2);
-            st(cost + k, _mm256_adds_epi16(s_lo, r_lo));
-            if (k + LANES < d_count) {
-                const __m256i s_hi = _mm256_cvtepu8_epi16(_mm256_extracti128_si256(diff[0], 1));
-                const __m256i r_hi = _mm256_srli_epi16(_mm256_cvtepu8_epi16(_mm256_extracti128_si256(diff[1], 1)), 2);
-                st(cost + k + LANES, _mm256_adds_epi16(s_hi, r_hi));
-            }
+            st(cost + k, adds(widen_lo(diff[0]), shr2(widen_lo(diff[1]))));
+            if (k + LANES < d_count) st(cost + k + LANES, adds(widen_hi(diff[0]), shr2(widen_hi(diff[1]))));
         }
     }
 }
@@ -185,14 +260,14 @@ static void add_row(const Params *p, const Buffers *b, int16_t *add, const int16
             vec h;
             if (x == 0) { /* the left border's pixel counted sw2 + 1 times */
                 h = mul_sat(ld(pix + d), sw2 + 1);
-                for (int c = D; c <= sw2 * D; c += D) h = _mm256_adds_epi16(h, ld(pix + c + d));
+                for (int c = D; c <= sw2 * D; c += D) h = adds(h, ld(pix + c + d));
             } else {
-                h = _mm256_subs_epi16(_mm256_adds_epi16(ld(add + x - D + d), ld(pa + d)), ld(ps + d));
+                h = subs(adds(ld(add + x - D + d), ld(pa + d)), ld(ps + d));
             }
             st(add + x + d, h);
             const vec c = ld(C + x + d);
-            st(C + x + d, sub ? _mm256_subs_epi16(_mm256_adds_epi16(c, h), ld(sub + x + d))
-                              : _mm256_adds_epi16(c, mul_sat(h, scale)));
+            st(C + x + d, sub ? subs(adds(c, h), ld(sub + x + d))
+                              : adds(c, mul_sat(h, scale)));
         }
     }
 }
@@ -212,9 +287,9 @@ static void block_costs(const Params *p, const Buffers *b, int y, int start) {
             add_row(p, b, add, sub, k == start ? sh2 + 1 : 1);
         } else if (sub) {
             for (int64_t x = 0; x < line; x += LANES)
-                st(C + x, _mm256_subs_epi16(_mm256_adds_epi16(ld(C + x), ld(add + x)), ld(sub + x)));
+                st(C + x, subs(adds(ld(C + x), ld(add + x)), ld(sub + x)));
         } else {
-            for (int64_t x = 0; x < line; x += LANES) st(C + x, _mm256_adds_epi16(ld(C + x), ld(add + x)));
+            for (int64_t x = 0; x < line; x += LANES) st(C + x, adds(ld(C + x), ld(add + x)));
         }
     }
 }
@@ -222,9 +297,9 @@ static void block_costs(const Params *p, const Buffers *b, int y, int start) {
 /* One path step: cost + min(L[d], L[d -+ 1] + P1, minL + P2) - (minL + P2), saturating, in
  * OpenCV's order; prev holds the path's previous values and is read before res is written. */
 #define PATH_STEP(res, cost_v, l0, l1, l2, p1v, mp2)                                                      \
-    res = _mm256_adds_epi16(cost_v, _mm256_subs_epi16(_mm256_min_epi16(_mm256_adds_epi16(                  \
-                                        _mm256_min_epi16(lower(l1, l0), higher(l1, l2)), p1v),              \
-                                        _mm256_min_epi16(l1, mp2)), mp2))
+    res = adds(cost_v, subs(vmin(adds(                  \
+                                        vmin(lower(l1, l0), higher(l1, l2)), p1v),              \
+                                        vmin(l1, mp2)), mp2))
 
 /* accumulateCostsLeftTop at column j: the left path from column j - 1, the top path in place. */
 static void left_top(const Params *p, const Buffers *b, int j, vec *left_min) {
@@ -233,19 +308,19 @@ static void left_top(const Params *p, const Buffers *b, int j, vec *left_min) {
     int16_t *left = b->left + (int64_t)(j + 1) * D, *top = b->top + (int64_t)(j + 1) * D;
     int16_t *top_min = b->top_min + j + 1;
     const vec p1v = all(sat16(p->p1)), p2v = all(p->p2), big = all(SHRT_MAX);
-    const vec lmp2 = _mm256_adds_epi16(*left_min, p2v), tmp2 = all(sat16(*top_min + p->p2));
+    const vec lmp2 = adds(*left_min, p2v), tmp2 = all(sat16(*top_min + p->p2));
     vec lnew = big, tnew = big, l0 = big, l1 = ld(left_prev), t0 = big, t1 = ld(top), res;
     for (int i = 0; i < D; i += LANES) {
         const vec c = ld(costs + i);
         const vec l2 = i + LANES < D ? ld(left_prev + i + LANES) : big;
         PATH_STEP(res, c, l0, l1, l2, p1v, lmp2);
-        lnew = _mm256_min_epi16(lnew, res);
+        lnew = vmin(lnew, res);
         st(left + i, res);
         l0 = l1;
         l1 = l2;
         const vec t2 = i + LANES < D ? ld(top + i + LANES) : big;
         PATH_STEP(res, c, t0, t1, t2, p1v, tmp2);
-        tnew = _mm256_min_epi16(tnew, res);
+        tnew = vmin(tnew, res);
         st(top + i, res);
         t0 = t1;
         t1 = t2;
@@ -255,7 +330,7 @@ static void left_top(const Params *p, const Buffers *b, int j, vec *left_min) {
 }
 
 /* The disparity OpenCV's 8-lane min_pos picks among ties: per lane (d mod 8) the last d with
- * the lowest total, then the lowest of those. mins/pos: per 16-lane slot, its lowest total and
+ * the lowest total, then the lowest of those. mins/pos: per lane of ours, its lowest total and
  * the block offset of its last occurrence. */
 static int tied_best(vec mins, vec pos, int best_cost) {
     int16_t m[LANES], at[LANES];
@@ -281,29 +356,27 @@ static void right_total(const Params *p, const Buffers *b, int j, vec *right_min
     const int16_t *costs = b->cost + (int64_t)j * D, *top = b->top + (int64_t)(j + 1) * D;
     int16_t *total = b->left + (int64_t)(j + 1) * D, *right = b->right;
     const vec p1v = all(sat16(p->p1)), big = all(SHRT_MAX);
-    const vec rmp2 = _mm256_adds_epi16(*right_min, all(p->p2));
-    vec rnew = big, r0 = big, r1 = ld(right), res, mins = big, pos = _mm256_setzero_si256();
+    const vec rmp2 = adds(*right_min, all(p->p2));
+    vec rnew = big, r0 = big, r1 = ld(right), res, mins = big, pos = zero();
     for (int i = 0; i < D; i += LANES) {
         const vec r2 = i + LANES < D ? ld(right + i + LANES) : big;
         PATH_STEP(res, ld(costs + i), r0, r1, r2, p1v, rmp2);
-        rnew = _mm256_min_epi16(rnew, res);
+        rnew = vmin(rnew, res);
         st(right + i, res);
-        res = _mm256_adds_epi16(_mm256_adds_epi16(res, ld(total + i)), ld(top + i));
+        res = adds(adds(res, ld(total + i)), ld(top + i));
         st(total + i, res);
-        mins = _mm256_min_epi16(mins, res);
-        pos = _mm256_blendv_epi8(pos, all(i), _mm256_cmpeq_epi16(mins, res));
+        mins = vmin(mins, res);
+        pos = take_where_eq(pos, all(i), mins, res);
         r0 = r1;
         r1 = r2;
     }
     *right_min = min_all(rnew);
     const int m = hmin(mins);
-    /* movemask: two bits per 16-bit slot */
-    const unsigned eq = (unsigned)_mm256_movemask_epi8(_mm256_cmpeq_epi16(mins, all(m)));
-    const int first = __builtin_ctz(eq) / 2;
-    if ((eq & ~(0x3u << (2 * first))) == 0) { /* one slot holds the minimum: its last occurrence */
+    const uint32_t eq = eq_lanes(mins, all(m));
+    if (one_lane(eq)) { /* one slot holds the minimum: its last occurrence */
         int16_t at[LANES];
         st(at, pos);
-        *best_d = at[first] + first;
+        *best_d = at[first_lane(eq)] + first_lane(eq);
     } else {
         *best_d = tied_best(mins, pos, m);
     }
@@ -315,13 +388,11 @@ static void right_total(const Params *p, const Buffers *b, int j, vec *right_min
 static int not_unique(const Params *p, const int16_t *total, int best_d, int min_cost) {
     const int thresh = (100 * min_cost) / (100 - p->uniqueness);
     const vec limit = all(thresh + 1), below = all(best_d - 1), above = all(best_d + 1);
-    vec d = _mm256_setr_epi16(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+    vec d = iota();
     const vec step = all(LANES);
     for (int i = 0; i < p->d; i += LANES) {
-        const vec low = _mm256_cmpgt_epi16(limit, ld(total + i));
-        const vec away = _mm256_or_si256(_mm256_cmpgt_epi16(below, d), _mm256_cmpgt_epi16(d, above));
-        if (!_mm256_testz_si256(low, away)) return 1;
-        d = _mm256_add_epi16(d, step);
+        if (any_below_outside(limit, ld(total + i), d, below, above)) return 1;
+        d = adds(d, step);
     }
     return 0;
 }
@@ -357,10 +428,10 @@ static int run_stripe(const Params *p, Buffers *b, int stripe) {
             b->disp2[x] = (int16_t)invalid;
             b->disp2_cost[x] = SHRT_MAX;
         }
-        vec left_min = _mm256_setzero_si256();
+        vec left_min = zero();
         for (int j = 0; j < width1; ++j) left_top(p, b, j, &left_min);
         memset(b->right, 0, sizeof(int16_t) * D);
-        vec right_min = _mm256_setzero_si256();
+        vec right_min = zero();
         for (int j = width1 - 1; j >= 0; --j) {
             int best_d = 0, min_cost = 0;
             right_total(p, b, j, &right_min, &best_d, &min_cost);
@@ -396,6 +467,9 @@ static int run_stripe(const Params *p, Buffers *b, int stripe) {
 }
 
 /* Room past the end for the last vector loads. */
+/* The int16 lanes of this build's vectors (the number of disparities must be a multiple). */
+int drisf_sgbm_lanes(void) { return LANES; }
+
 static void *take(size_t count, size_t size) { return malloc(count * size + 64); }
 
 int drisf_sgbm_3way(int64_t height, int64_t width, const uint8_t *left, const uint8_t *right, int min_d, int num_d,
@@ -471,6 +545,8 @@ int drisf_sgbm_3way(int64_t height, int64_t width, const uint8_t *left, const ui
 }
 
 #else
+
+int drisf_sgbm_lanes(void) { return 0; }
 
 int drisf_sgbm_3way(int64_t height, int64_t width, const uint8_t *left, const uint8_t *right, int min_d, int num_d,
                     int block, int p1, int p2, int prefilter_cap, int uniqueness, int disp12, int16_t *out,

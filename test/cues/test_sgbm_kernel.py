@@ -1,6 +1,12 @@
 """The compiled three-way SGBM (core/fused_sgbm.c) against OpenCV's StereoSGBM: the same
 disparities to the bit, for every parameter the stereo cue passes, on textured, real-looking
-and flat (all ties) images, and the cases where it hands the work back to OpenCV."""
+and flat (all ties) images, in both of its vector widths, and the cases where it hands the work
+back to OpenCV."""
+
+import ctypes
+import os
+import shutil
+import subprocess
 
 import cv2
 import numpy as np
@@ -10,9 +16,8 @@ from drisf_ros.core import fused
 from drisf_ros.core.geometry import StereoCamera
 from drisf_ros.cues.stereo import SGBMStereo
 
-KERNEL = fused.sgbm_3way(np.zeros((8, 64), np.uint8), np.zeros((8, 64), np.uint8), min_disparity=0, num_disparities=16,
-                         block_size=3, p1=8, p2=32, pre_filter_cap=63, uniqueness=10, disp12_max_diff=1, threads=1)
-needs_kernel = pytest.mark.skipif(KERNEL is None, reason='the SGBM kernel needs a C compiler and an AVX2 CPU')
+LANES = fused.sgbm_lanes()
+needs_kernel = pytest.mark.skipif(LANES == 0, reason='the SGBM kernel needs a C compiler and an AVX2 CPU')
 
 
 def scene(seed: int, h: int, w: int, kind: str) -> tuple[np.ndarray, np.ndarray]:
@@ -50,14 +55,27 @@ def kernel(left, right, min_d, num_d, block, p1, p2, cap, uniqueness, disp12, th
     return None if got is None else cv2.medianBlur(got, 3)
 
 
+def kernel_of(lib):
+    """``kernel`` on another build of fused_sgbm.c (a ctypes library)."""
+
+    def run(left, right, min_d, num_d, block, p1, p2, cap, uniqueness, disp12):
+        out = np.empty(left.shape, np.int16)
+        code = lib.drisf_sgbm_3way(left.shape[0], left.shape[1], left.ctypes.data, right.ctypes.data, min_d, num_d,
+                                   block, p1, p2, cap, uniqueness, disp12, out.ctypes.data, 1)
+        assert code == 0
+        return cv2.medianBlur(out, 3)
+
+    return run
+
+
 # (h, w, kind, min_d, num_d, block, p1, p2, pre-filter cap, uniqueness, disp12 max diff)
 CASES = [
     (60, 200, 'texture', 0, 64, 5, 200, 800, 63, 10, 1),  # the stereo cue's settings, smaller
     (60, 200, 'blocks', 0, 64, 5, 200, 800, 63, 10, 1 << 20),  # disp12 "off", as stereo.py writes it
-    (41, 180, 'blocks', -3, 48, 3, 72, 288, 31, 15, 2),  # negative min disparity
+    (41, 180, 'blocks', -3, 96, 3, 72, 288, 31, 15, 2),  # negative min disparity
     (33, 150, 'texture', 4, 32, 7, 8, 32, 5, 0, 1),  # uniqueness off, a low cap
     (47, 220, 'blocks', 0, 128, 9, 8, 3000, 63, 5, 1),  # P2 large
-    (50, 170, 'blocks', 0, 16, 1, 0, 0, 63, 10, 1),  # block 1, OpenCV's default penalties
+    (50, 170, 'blocks', 0, 32, 1, 0, 0, 63, 10, 1),  # block 1, OpenCV's default penalties
     (9, 120, 'texture', 0, 32, 5, 200, 800, 63, 10, 1),  # so short that the stripes' warm-up rows wrap
     (40, 160, 'flat', 0, 32, 5, 200, 800, 63, 10, 1),  # ties: OpenCV's 8-lane choice among them
     (40, 160, 'flat', 2, 64, 3, 8, 32, 63, 0, 1 << 20),
@@ -102,15 +120,35 @@ def test_stereo_cue_is_unchanged_by_the_kernel(monkeypatch, lr_check):
 
 
 @needs_kernel
-@pytest.mark.parametrize('change', [dict(num_disparities=24), dict(p2=40_000), dict(block_size=9, num_disparities=48)],
-                         ids=['disparities-not-16s', 'p2-past-int16', 'no-wider-than-range-and-half-block'])
+@pytest.mark.parametrize('change', [dict(num_disparities=LANES * 3 // 2), dict(p2=40_000), dict(block_size=9)],
+                         ids=['disparities-not-in-lanes', 'p2-past-int16', 'no-wider-than-range-and-half-block'])
 def test_kernel_hands_back_what_it_cannot_match(change):
     """None (stereo.py then calls OpenCV) where the vectors cannot hold the search range, P2
     overflows int16, or OpenCV's own first block sum reads past a row this narrow."""
-    left, right = scene(5, 20, 52, 'texture')
+    left, right = scene(5, 20, 36 if 'block_size' in change else 200, 'texture')  # 36 = 32 disparities + 9 // 2
     args = dict(min_disparity=0, num_disparities=32, block_size=5, p1=8, p2=32, pre_filter_cap=63, uniqueness=10,
                 disp12_max_diff=1, threads=1) | change
     assert fused.sgbm_3way(left, right, **args) is None
+
+
+@pytest.mark.skipif(LANES != 32, reason='the kernel here is already the AVX2 build (or there is none)')
+def test_avx2_build_gives_opencvs_disparities(tmp_path):
+    """The 16-lane build that AVX2-only CPUs get, compiled here without AVX-512, on every case."""
+    compiler = os.environ.get('CC', 'cc')
+    if shutil.which(compiler) is None:
+        pytest.skip(f'no C compiler {compiler!r}')
+    source = fused.SOURCES[0].with_name('fused_sgbm.c')
+    target = tmp_path / 'sgbm_avx2.so'
+    flags = [f for f in fused.FLAGS if f != '-shared'] + ['-shared', '-mno-avx512f']
+    subprocess.run([compiler, *flags, '-o', str(target), str(source)], check=True, capture_output=True, timeout=300)
+    lib = ctypes.CDLL(str(target))
+    lib.drisf_sgbm_3way.argtypes = [ctypes.c_int64, ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p,
+                                    *[ctypes.c_int] * 8, ctypes.c_void_p, ctypes.c_int]
+    assert lib.drisf_sgbm_lanes() == 16
+    run = kernel_of(lib)
+    for h, w, kind, *params in CASES + [(30, 150, 'blocks', 0, 48, 5, 200, 800, 63, 10, 1)]:
+        left, right = scene(h * 1000 + w, h, w, kind)
+        np.testing.assert_array_equal(run(left, right, *params), opencv(left, right, *params), err_msg=f'{kind} {params}')
 
 
 def test_kernel_refuses_images_of_two_sizes():
