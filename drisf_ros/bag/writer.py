@@ -1,6 +1,7 @@
 """Writing bags (:class:`BagWriter`): rosbag2 mcap (default) or sqlite3, or ROS 1 (see
 ``drisf_ros.bag.io`` for the chunking and overwrite rules). An mcap file is written around the
-page cache (``direct_file.DirectFile``)."""
+page cache (``direct_file.DirectFile``), its chunks without rosbags' intermediate copies
+(``mcap_chunks``)."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer as Writer2
 
 from drisf_ros.bag.base import STORAGES, BagWriteError, default_typestore, msgtype_of, remove_bag
 from drisf_ros.bag.direct_file import DirectFile
+from drisf_ros.bag.mcap_chunks import stream_chunks
 
 __all__ = ['BagWriter', 'offered_qos']
 
@@ -65,6 +67,7 @@ class BagWriter:
         self.largest_message = 0
         self._connections: dict[str, Any] = {}
         self._writer: Any = None
+        self._streaming = False  # mcap_chunks installed (mcap without compression)
 
     def open(self) -> BagWriter:
         if self.path.exists() or self.path.is_symlink():
@@ -82,6 +85,7 @@ class BagWriter:
             self._writer.open()
             if self.storage == 'mcap':
                 _write_around_the_page_cache(self._writer.storage)
+                self._streaming = stream_chunks(self._writer.storage)
         except Exception as err:  # noqa: BLE001 - rosbags WriterError, OSError
             msg = f'cannot create bag {self.path}: {err}'
             raise BagWriteError(msg) from err
@@ -115,14 +119,21 @@ class BagWriter:
     def write(self, topic: str, msg: Any, timestamp: int, *, msgtype: str | None = None) -> int:
         """Serialize and store ``msg`` at log time ``timestamp`` (ns); returns its size in bytes."""
         msgtype = msgtype or msgtype_of(msg)
-        return self.write_raw(topic, msgtype, timestamp, self.serialize(msg, msgtype))
+        return self._store(topic, msgtype, timestamp, self.serialize(msg, msgtype), owned=True)
 
     def write_raw(self, topic: str, msgtype: str, timestamp: int, data: bytes | memoryview) -> int:
-        """Store already serialized bytes."""
+        """Store already serialized bytes (copied: the caller may reuse its buffer)."""
+        return self._store(topic, msgtype, timestamp, data, owned=False)
+
+    def _store(self, topic: str, msgtype: str, timestamp: int, data: bytes | memoryview, *, owned: bool) -> int:
+        """``owned``: ``data`` is this writer's own serialization, which the mcap chunk may keep
+        by reference until it is written."""
         if self._writer is None:
             msg = f'bag {self.path} is not open for writing'
             raise BagWriteError(msg)
         conn = self._connection(topic, msgtype)
+        if owned and self._streaming:
+            self._writer.storage.owned = data
         self._writer.write(conn, int(timestamp), data)
         self.counts[topic] += 1
         self.largest_message = max(self.largest_message, len(data))
