@@ -14,6 +14,10 @@
 
 #pragma GCC optimize("no-fast-math")
 #pragma GCC optimize("fp-contract=off")
+/* No errno from sqrtf (of a sum of squares) and no floating-point traps: the same results, and
+ * gcc may then form both sides of the colour loop's selects, so the loop vectorises. */
+#pragma GCC optimize("no-math-errno")
+#pragma GCC optimize("no-trapping-math")
 
 #include <math.h>
 #include <stddef.h>
@@ -89,26 +93,48 @@ void drisf_wheel_vectors(int64_t n, int64_t c, const float *x, const uint8_t *va
 
 /* Pass 2, colour.py _wheel_colour for the pixels with need[i]: angle[i] = arctan2(-(v + 0), -u) / pi
  * (numpy, float32); radius > 1 darkened by 0.75. Like numpy, the interpolation weight and the
- * colour are double (fk - k0 mixes float32 with an integer there). */
+ * colour are double (fk - k0 mixes float32 with an integer there). Each block's colours are
+ * formed for every pixel without a branch (the compiler vectorises that loop; the others' uv and
+ * angles are finite, their colours unused), then copied out where needed. */
+#define WHEEL_BLOCK 1024
+
+/* One channel of a wheel colour: between wheel entries w0 and w1 by f, whitened inside the unit
+ * radius or darkened outside it, clipped to [0, 1], times 255 truncated. */
+static inline uint8_t wheel_channel(float w0, float w1, double f, int inside, float rad) {
+    double c = (double)w0 * (1.0 - f) + (double)w1 * f;
+    c = inside ? 1.0 - (double)rad * (1.0 - c) : c * 0.75;
+    c = c < 0.0 ? 0.0 : (c > 1.0 ? 1.0 : c);
+    return (uint8_t)(int)(c * 255.0);
+}
 void drisf_wheel_colours(int64_t n, const float *uv, const float *angle, const uint8_t *need, const float *wheel,
                          int64_t ncols, uint8_t *out, int n_threads) {
     const float half = (float)((ncols - 1) / 2.0);
+    const int last = (int)ncols - 1;
 #pragma omp parallel for num_threads(n_threads) schedule(static)
-    for (int64_t i = 0; i < n; ++i) {
-        if (!need[i]) continue;
-        const float u = uv[i * 2], v = uv[i * 2 + 1];
-        const float rad = sqrtf(u * u + v * v);
-        const float fk = (angle[i] + 1.0f) * half;
-        int64_t k0 = (int64_t)fk; /* fk >= 0: truncation is the floor */
-        if (k0 > ncols - 1) k0 = ncols - 1;
-        const double f = (double)fk - (double)k0;
-        const int64_t k1 = k0 + 1 == ncols ? 0 : k0 + 1;
-        uint8_t *rgb = out + i * 3;
-        for (int ch = 0; ch < 3; ++ch) {
-            double col = (double)wheel[k0 * 3 + ch] * (1.0 - f) + (double)wheel[k1 * 3 + ch] * f;
-            col = rad <= 1.0f ? 1.0 - (double)rad * (1.0 - col) : col * 0.75;
-            col = col < 0.0 ? 0.0 : (col > 1.0 ? 1.0 : col);
-            rgb[ch] = (uint8_t)(col * 255.0);
+    for (int64_t start = 0; start < n; start += WHEEL_BLOCK) {
+        const int count = (int)(n - start < WHEEL_BLOCK ? n - start : WHEEL_BLOCK);
+        const float *q = uv + 2 * start, *a = angle + start;
+        uint8_t red[WHEEL_BLOCK], green[WHEEL_BLOCK], blue[WHEEL_BLOCK];
+        for (int i = 0; i < count; ++i) {
+            const float u = q[2 * i], v = q[2 * i + 1];
+            const float rad = sqrtf(u * u + v * v);
+            const float fk = (a[i] + 1.0f) * half;
+            int k0 = (int)fk; /* fk >= 0: truncation is the floor */
+            k0 = k0 > last ? last : k0;
+            const double f = (double)fk - (double)k0;
+            const int k1 = k0 == last ? 0 : k0 + 1;
+            const int inside = rad <= 1.0f;
+            red[i] = wheel_channel(wheel[k0 * 3], wheel[k1 * 3], f, inside, rad);
+            green[i] = wheel_channel(wheel[k0 * 3 + 1], wheel[k1 * 3 + 1], f, inside, rad);
+            blue[i] = wheel_channel(wheel[k0 * 3 + 2], wheel[k1 * 3 + 2], f, inside, rad);
+        }
+        const uint8_t *wanted = need + start;
+        uint8_t *rgb = out + 3 * start;
+        for (int i = 0; i < count; ++i) {
+            if (!wanted[i]) continue;
+            rgb[3 * i] = red[i];
+            rgb[3 * i + 1] = green[i];
+            rgb[3 * i + 2] = blue[i];
         }
     }
 }
