@@ -25,7 +25,7 @@ from drisf_ros.core.assign import AssignConfig, DenseCues
 from drisf_ros.core.compose import DenseSceneFlow, EgoMotion, ObjectMotion, motion_outputs
 from drisf_ros.core.motion_prior import SolvedEgo, extrapolate, predicted_flows
 from drisf_ros.core.scene import EgoAgreement, EgoCheck, MeasuredBackground, SceneSolution, solve_scene
-from drisf_ros.core.solver import FrameSolution, InstanceStatus, SolverConfig, pair_masks
+from drisf_ros.core.solver import FrameSolution, InstanceStatus, SolverConfig, pair_masks, smoothed_disparity0
 from drisf_ros.core.sparse_ego import SparseEgo, SparseEgoConfig, predicted_pixels, solve_sparse_ego
 from drisf_ros.cues.base import CueError, InstanceContext, InstanceMap, RecentCache, SeededFlowProvider
 from drisf_ros.core.stereo_set import Cues, StereoFrame, to_grey
@@ -307,12 +307,15 @@ class SceneFlowPipeline:
         )
         inst: InstanceMap = self.instance_provider.instances(context)
         timings['instances'] = (time.perf_counter() - t) * 1e3
-        occluded = smoothed1 = None
+        instances = inst.ids.astype(np.int64)
+        occluded = smoothed1 = smoothed0 = None
         if self.device == 'cpu':
-            # The solve's pair-only inputs, here beside the previous pair's solve (on a GPU the
-            # solve computes them there, faster than here plus the copy).
+            # The solve's inputs from the pair and its first instance map, here beside the
+            # previous pair's solve (on a GPU the solve computes them there, faster than here
+            # plus the copy).
             t = time.perf_counter()
             occluded, smoothed1 = self._pair_masks(d0, d1, v1, flow)
+            smoothed0 = self._smoothed0(d0, v0, instances)
             timings['solve_inputs'] = (time.perf_counter() - t) * 1e3
         return Cues(
             disparity0=d0,
@@ -321,7 +324,7 @@ class SceneFlowPipeline:
             valid1=v1,
             flow=flow,
             flow_valid=flow_valid,
-            instances=inst.ids.astype(np.int64),
+            instances=instances,
             grey0=to_grey(frame0.left),
             grey1=to_grey(frame1.left),
             matches=matches,
@@ -333,11 +336,19 @@ class SceneFlowPipeline:
             sparse_ego=sparse,
             occluded=occluded,
             smoothed_disparity1=smoothed1,
+            smoothed_disparity0=smoothed0,
         )
 
     def _tensor(self, a: np.ndarray, dtype: torch.dtype | None = None) -> torch.Tensor:
         """A cue array as the solve takes it: contiguous, on this pipeline's device."""
         return torch.as_tensor(np.ascontiguousarray(a), device=self.device, dtype=dtype)
+
+    @torch.no_grad()
+    def _smoothed0(self, d0: np.ndarray, v0: np.ndarray, instances: np.ndarray) -> np.ndarray:
+        """core.solver.smoothed_disparity0 on the cues as the first solve will see them (as
+        _pair_masks)."""
+        return smoothed_disparity0(self._tensor(d0, self.dtype), self._tensor(v0), self._tensor(instances, torch.long),
+                                   self.config.solver).numpy()
 
     @torch.no_grad()
     def _pair_masks(self, d0: np.ndarray, d1: np.ndarray, v1: np.ndarray, flow: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -418,6 +429,7 @@ class SceneFlowPipeline:
             grey1=tens(cues.grey1, self.dtype),
             occluded=tens(cues.occluded) if cues.occluded is not None else None,
             smoothed_disparity1=tens(cues.smoothed_disparity1, self.dtype) if cues.smoothed_disparity1 is not None else None,
+            smoothed_disparity0=tens(cues.smoothed_disparity0, self.dtype) if cues.smoothed_disparity0 is not None else None,
         )
         matches = tens(cues.matches, self.dtype) if cues.matches is not None else None
         sparse = cues.measured_ego

@@ -111,7 +111,8 @@ def _odd_window(px: float, width: int) -> int:
 class DenseCues:
     """The dense cues of one pair as tensors on one device (H, W[, 2]); grey in [0, 1].
     ``occluded`` and ``smoothed_disparity1``: solver.pair_masks of these cues where the caller
-    computed them already (None: the solve does)."""
+    computed them already (None: the solve does); ``smoothed_disparity0`` likewise,
+    solver.smoothed_disparity0 on the first instance map."""
 
     camera: StereoCamera
     disparity0: torch.Tensor
@@ -124,6 +125,7 @@ class DenseCues:
     grey1: torch.Tensor
     occluded: torch.Tensor | None = None
     smoothed_disparity1: torch.Tensor | None = None
+    smoothed_disparity0: torch.Tensor | None = None
 
 
 def rigid_flow(camera: StereoCamera, motion: torch.Tensor, points: torch.Tensor, u: torch.Tensor, v: torch.Tensor):

@@ -166,16 +166,18 @@ def solve_scene(
     image1 = photometric_image(cues.grey1)
 
     def solve(ids: torch.Tensor, only: list[int] | None = None, given: dict[int, torch.Tensor] | None = None,
-              background_rotation: torch.Tensor | None = None) -> FrameSolution:
+              background_rotation: torch.Tensor | None = None, smoothed0: torch.Tensor | None = None) -> FrameSolution:
         return solve_frame(
             camera=camera, instance_map=ids, disparity0=cues.disparity0, valid0=cues.valid0,
             disparity1=cues.disparity1, valid1=cues.valid1, flow=cues.flow, flow_valid=cues.flow_valid,
             grey0=cues.grey0, grey1=cues.grey1, config=solver, matches=matches, instance_ids=only,
             occluded=occluded, smoothed_disparity1=smoothed1, image1=image1, given=given,
-            background_rotation=background_rotation,
+            background_rotation=background_rotation, smoothed_disparity0=smoothed0,
         )
 
-    first = solve(instance_map, given=None if measured_background is None else {0: measured_background.motion})
+    # The cues' smoothed D0 is on the first map (cues' instances): the first solve's only.
+    first = solve(instance_map, given=None if measured_background is None else {0: measured_background.motion},
+                  smoothed0=cues.smoothed_disparity0)
     if measured_background is not None and not first.statuses[first.index_of(0)].ok:
         first = _with_measured_background(first, measured_background)
     solution = _merge_static(camera, first, instance_map, cues, assign)

@@ -149,6 +149,7 @@ def solve_frame(
     image1: torch.Tensor | None = None,
     given: dict[int, torch.Tensor] | None = None,
     background_rotation: torch.Tensor | None = None,
+    smoothed_disparity0: torch.Tensor | None = None,
 ) -> FrameSolution:
     """Dense (H, W) cues of one pair -> a motion, covariance and status per instance.
 
@@ -161,6 +162,8 @@ def solve_frame(
     instance starts from instead of its RANSAC winner (ransac.with_given_motions).
     ``background_rotation`` (3, 3): the solved background's rotation, for the objects' unturned
     hypotheses when the background is not among ``instance_ids`` (a re-solve).
+    ``smoothed_disparity0``: :func:`smoothed_disparity0` of these cues and ``instance_map``, where
+    the caller has it (used when the background is among ``instance_ids``).
     """
     if instance_ids is None:
         instance_ids = [0] + [i for i in present_ids(instance_map) if i >= 0 and i != 0]
@@ -170,7 +173,11 @@ def solve_frame(
     if config.background_points is not None and 0 in instance_ids:
         keep &= background_grid(instance_map == 0, valid0 & keep, config.background_points)
     visible_before = _pixel_counts(instance_map, instance_ids, valid0)
-    d0 = _smoothed_disparity0(disparity0, valid0, instance_map, instance_ids, config)
+    whole = 0 in instance_ids or config.smooth_radius <= 0
+    if whole and smoothed_disparity0 is not None:
+        d0 = smoothed_disparity0
+    else:
+        d0 = _smoothed_disparity0(disparity0, valid0, instance_map, instance_ids, config)
     d1 = smoothed_disparity1
     problem = build_problem(
         camera=camera,
@@ -203,6 +210,14 @@ def _pixel_counts(ids: torch.Tensor, wanted: list[int], where: torch.Tensor) -> 
     return {i: counts[i - low + 1] if 0 <= i - low < len(counts) - 1 else 0 for i in wanted}
 
 
+def smoothed_disparity0(disparity0: torch.Tensor, valid0: torch.Tensor, instance_map: torch.Tensor,
+                        config: SolverConfig) -> torch.Tensor:
+    """D0 smoothed within each instance of ``instance_map`` (problem.smooth_disparity), as a solve
+    of all its instances reads it."""
+    return smooth_disparity(disparity0, valid0, config.smooth_radius, config.smooth_tolerance_px, instance_map,
+                            kernel=config.gauss_newton.kernel)
+
+
 def _smoothed_disparity0(disparity0: torch.Tensor, valid0: torch.Tensor, instance_map: torch.Tensor,
                          instance_ids: list[int], config: SolverConfig) -> torch.Tensor:
     """D0 smoothed within each instance (problem.smooth_disparity). Only the pixels of
@@ -211,7 +226,7 @@ def _smoothed_disparity0(disparity0: torch.Tensor, valid0: torch.Tensor, instanc
     (the same values there; elsewhere D0 as it was)."""
     r, kernel = config.smooth_radius, config.gauss_newton.kernel
     if 0 in instance_ids or r <= 0:
-        return smooth_disparity(disparity0, valid0, r, config.smooth_tolerance_px, instance_map, kernel=kernel)
+        return smoothed_disparity0(disparity0, valid0, instance_map, config)
     wanted = is_one_of(instance_map, instance_ids)
     box = bounding_box(wanted.cpu().numpy(), r)
     if box is None:

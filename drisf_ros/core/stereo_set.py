@@ -104,6 +104,9 @@ class Cues:
     # the solve computes them.
     occluded: np.ndarray | None = None
     smoothed_disparity1: np.ndarray | None = None
+    # D0 smoothed within each instance of ``instances`` (core.solver.smoothed_disparity0: the first
+    # solve's), likewise.
+    smoothed_disparity0: np.ndarray | None = None
 
     @property
     def measured_ego(self) -> SparseEgo | None:
