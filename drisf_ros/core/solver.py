@@ -10,6 +10,7 @@ import math
 
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 
 from drisf_ros.core.assign import bounding_box
@@ -202,9 +203,22 @@ def solve_frame(
 
 def _pixel_counts(ids: torch.Tensor, wanted: list[int], where: torch.Tensor) -> dict[int, int]:
     """How many of the ``where`` pixels of ``ids`` equal each of ``wanted``: one bincount, not a
-    pass per id (the other pixels go to a bin of their own, which costs less than gathering)."""
+    pass per id; on the CPU numpy's (~1.8 against torch's ~4.7 ms at 1226 x 370)."""
     if not ids.numel():
         return dict.fromkeys(wanted, 0)
+    return (_pixel_counts_numpy if ids.device.type == 'cpu' else _pixel_counts_torch)(ids, wanted, where)
+
+
+def _pixel_counts_numpy(ids: torch.Tensor, wanted: list[int], where: torch.Tensor) -> dict[int, int]:
+    """_pixel_counts of CPU tensors: the kept ids, then their bincount from the lowest id."""
+    low = int(ids.min())
+    kept = ids.numpy()[where.numpy()]
+    counts = np.bincount(kept - low).tolist() if kept.size else []
+    return {i: counts[i - low] if 0 <= i - low < len(counts) else 0 for i in wanted}
+
+
+def _pixel_counts_torch(ids: torch.Tensor, wanted: list[int], where: torch.Tensor) -> dict[int, int]:
+    """_pixel_counts on any device: the other pixels go to a bin of their own (cheaper than gathering)."""
     low = int(ids.min())
     counts = torch.bincount(torch.where(where, ids - (low - 1), 0).reshape(-1)).tolist()
     return {i: counts[i - low + 1] if 0 <= i - low < len(counts) - 1 else 0 for i in wanted}

@@ -6,7 +6,7 @@ from dataclasses import replace
 import pytest
 import torch
 
-from drisf_ros.core.solver import SolverConfig, background_grid
+from drisf_ros.core.solver import SolverConfig, _pixel_counts, _pixel_counts_numpy, _pixel_counts_torch, background_grid
 from drisf_ros.synthetic import make_pair
 
 from solver_scenes import motion_errors, pixel_counts, solve_pair
@@ -103,3 +103,15 @@ def test_parked_cars_move_with_the_background_and_moving_cars_keep_their_own_mot
         status = sol.statuses[sol.index_of(inst)]
         assert status.ok and status.reason == 'ok', status
         assert errors[inst][0] < 0.05, (inst, errors[inst])
+
+
+@pytest.mark.parametrize('counts', [_pixel_counts, _pixel_counts_numpy, _pixel_counts_torch])
+def test_pixel_counts_count_each_wanted_id_where_the_mask_holds(counts):
+    gen = torch.Generator().manual_seed(3)
+    ids = torch.randint(-2, 6, (40, 50), generator=gen)
+    where = torch.rand(40, 50, generator=gen) > 0.3
+    wanted = [0, 3, 5, 7, -2, -5]  # 7 and -5 are nowhere
+    want = {i: int(((ids == i) & where).sum()) for i in wanted}
+    assert counts(ids, wanted, where) == want
+    assert want[3] > 0 and want[-2] > 0
+    assert counts(ids, wanted, torch.zeros_like(where)) == dict.fromkeys(wanted, 0)
