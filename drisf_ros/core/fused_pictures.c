@@ -139,6 +139,13 @@ void drisf_wheel_colours(int64_t n, const float *uv, const float *angle, const u
     }
 }
 
+/* One channel of a disparity colour: w of knot a and rest of knot b, times 255, clipped, truncated. */
+static inline uint8_t disparity_channel(float w, float rest, float a, float b) {
+    float col = (w * a + rest * b) * 255.0f;
+    col = col < 0.0f ? 0.0f : (col > 255.0f ? 255.0f : col);
+    return (uint8_t)(int)col;
+}
+
 /* colour.py disparity_to_colour for n float32 disparities d (valid 0/1 or NULL): the devkit's
  * piecewise-linear false colours with the same float32 arithmetic in the same order as numpy
  * (the bin is found by comparing in double, as numpy's searchsorted against float64 edges does).
@@ -146,27 +153,33 @@ void drisf_wheel_colours(int64_t n, const float *uv, const float *angle, const u
  * reciprocals (float32), knots: 8 x 3 float32 colours. Unusable pixels are black. */
 void drisf_disparity_picture(int64_t n, const float *d, const uint8_t *valid, float max_disp, const double *edges,
                              const float *starts, const float *scales, const float *knots, uint8_t *out, int n_threads) {
+    /* Blocks as the wheel's colours: every pixel's colour without a branch (an unusable one from
+     * disparity 0, then painted black), so the loop vectorises. */
 #pragma omp parallel for num_threads(n_threads) schedule(static)
-    for (int64_t i = 0; i < n; ++i) {
-        uint8_t *rgb = out + i * 3;
-        const float x = d[i];
-        if (!isfinite(x) || (valid != NULL && valid[i] == 0)) {
-            rgb[0] = rgb[1] = rgb[2] = 0;
-            continue;
+    for (int64_t start = 0; start < n; start += WHEEL_BLOCK) {
+        const int count = (int)(n - start < WHEEL_BLOCK ? n - start : WHEEL_BLOCK);
+        const float *x = d + start;
+        uint8_t red[WHEEL_BLOCK], green[WHEEL_BLOCK], blue[WHEEL_BLOCK], usable[WHEEL_BLOCK];
+        for (int i = 0; i < count; ++i) {
+            const int ok = isfinite(x[i]) && (valid == NULL || valid[start + i] != 0);
+            float val = (ok ? x[i] : 0.0f) / max_disp;
+            val = val < 0.0f ? 0.0f : (val > 1.0f ? 1.0f : val);
+            /* numpy counts all 7 edges and clips to 6: counting the first 6 is the same. */
+            const double dv = (double)val;
+            const int k = (edges[0] <= dv) + (edges[1] <= dv) + (edges[2] <= dv) + (edges[3] <= dv) + (edges[4] <= dv) +
+                          (edges[5] <= dv);
+            const float w = 1.0f - (val - starts[k]) * scales[k];
+            const float rest = 1.0f - w;
+            red[i] = disparity_channel(w, rest, knots[k * 3], knots[(k + 1) * 3]);
+            green[i] = disparity_channel(w, rest, knots[k * 3 + 1], knots[(k + 1) * 3 + 1]);
+            blue[i] = disparity_channel(w, rest, knots[k * 3 + 2], knots[(k + 1) * 3 + 2]);
+            usable[i] = (uint8_t)ok;
         }
-        float val = x / max_disp;
-        val = val < 0.0f ? 0.0f : (val > 1.0f ? 1.0f : val);
-        int k = 0;
-        /* numpy counts all 7 edges and clips to 6: counting the first 6 is the same. */
-        for (int j = 0; j < 6; ++j) k += edges[j] <= (double)val;
-        const float w = 1.0f - (val - starts[k]) * scales[k];
-        const float rest = 1.0f - w;
-        for (int c = 0; c < 3; ++c) {
-            const float a = w * knots[k * 3 + c];
-            const float b = rest * knots[(k + 1) * 3 + c];
-            float col = (a + b) * 255.0f;
-            col = col < 0.0f ? 0.0f : (col > 255.0f ? 255.0f : col);
-            rgb[c] = (uint8_t)col;
+        uint8_t *rgb = out + 3 * start;
+        for (int i = 0; i < count; ++i) {
+            rgb[3 * i] = usable[i] ? red[i] : 0;
+            rgb[3 * i + 1] = usable[i] ? green[i] : 0;
+            rgb[3 * i + 2] = usable[i] ? blue[i] : 0;
         }
     }
 }
