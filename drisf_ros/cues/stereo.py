@@ -1,6 +1,8 @@
 """Classic stereo: OpenCV semi-global block matching with a left-right consistency check.
 
-The fast CPU disparity cue (paper §3.1 uses PSM-Net; this is the path without a GPU).
+The fast CPU disparity cue (paper §3.1 uses PSM-Net; this is the path without a GPU). In its
+three-way mode the matching itself runs in a compiled kernel where one serves
+(core/fused_sgbm.c: OpenCV's disparities to the bit on wider vectors); the rest is OpenCV's.
 Disparities are on the left grid, in pixels, corrected by ``camera.doffs``:
 ``d = x_l - x_r - doffs`` (see ``StereoCamera``).
 """
