@@ -20,7 +20,8 @@ pixels), ``ransac.ransac``, ``ransac.occlusion_mask``, ``geometry.backproject`` 
 kernel's interleaved image, ``fused_cloud.c`` for the point cloud of ``ros/outputs.py`` and
 ``fused_prior.c`` for the static-world flow of ``motion_prior.py`` (float32, no gradient; these
 last give the eager or numpy results to the bit), and ``fused_sgbm.c`` for OpenCV's three-way
-semi-global matching in ``cues/stereo.py`` (OpenCV's disparities to the bit, on twice the lanes).
+semi-global matching in ``cues/stereo.py`` (OpenCV's disparities to the bit, on 32 or 16 lanes where
+OpenCV's wheels use 8).
 
 Kernels: ``'auto'`` (default) uses it when it is available, the problem is on the CPU in
 float32/float64 and no gradient is recorded, and falls back to eager torch otherwise (with one

@@ -397,7 +397,7 @@ static int not_unique(const Params *p, const int16_t *total, int best_d, int min
     return 0;
 }
 
-static int run_stripe(const Params *p, Buffers *b, int stripe) {
+static void run_stripe(const Params *p, Buffers *b, int stripe) {
     const int D = p->d, width = p->width, width1 = p->width1, height = p->height;
     const int invalid = (p->min_d - 1) * SGBM_SCALE;
     int start = stripe * p->stripe_size - p->stripe_overlap;
@@ -463,7 +463,6 @@ static int run_stripe(const Params *p, Buffers *b, int stripe) {
                 row[x] = (int16_t)invalid;
         }
     }
-    return 0;
 }
 
 /* Room past the end for the last vector loads. */

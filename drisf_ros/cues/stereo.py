@@ -167,7 +167,7 @@ class SGBMStereo:
     def _compute(self, left: np.ndarray, right: np.ndarray, min_disparity: int) -> np.ndarray:
         """``StereoSGBM.compute``: OpenCV's fixed-point disparities. In the three-way mode the
         matching runs in the compiled kernel where it serves (the same disparities to the bit in
-        about half the time: OpenCV's wheels build it for 128-bit vectors only), then OpenCV's own
+        ~60 % of the time: OpenCV's wheels build it for 128-bit vectors only), then OpenCV's own
         median and speckle filters, as compute applies them."""
         if self.mode == 'sgbm_3way':
             fixed = fused.sgbm_3way(left, right, min_disparity=min_disparity, threads=cv2.getNumThreads(),
