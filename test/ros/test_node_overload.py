@@ -55,10 +55,14 @@ def test_overload_keeps_the_newest_and_odometry_continuous():
             assert h.spin_until(lambda: len(h.received['odom']) == n_odom, 5.0)
 
             # Bounded: one set waits at most; what could not be processed was dropped and counted.
+            # Every set was dispatched, or else one of its messages at least was counted as never
+            # joining a set (the synchroniser drops old incomplete sets when one image topic's
+            # callbacks lag far behind the other's, as on a loaded machine).
             assert node.queue.max_length == 1
             processed = node.counter('sets/processed') + node.counter('sets/primed')
-            assert node.counter('dispatched') == n_sets
-            assert node.queue.dropped == n_sets - processed
+            dispatched = node.counter('dispatched')
+            assert n_sets - node.counter('unmatched') <= dispatched <= n_sets
+            assert node.queue.dropped == dispatched - processed
             # At most one 150 ms solve at a time: most of the 30 Hz input was dropped.
             assert 10 < len(pipe.calls) <= elapsed / pipe.delay + 1
             assert node.queue.dropped > n_sets / 2
