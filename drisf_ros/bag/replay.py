@@ -144,6 +144,11 @@ def replay(input_path: str | Path, output_path: str | Path, *, pipeline_config: 
         try:
             bag = WindowedWriter(writer, options.window) if options.window is not None else writer  # a chunk
             output = ReplayOutput(bag, Topics(prefix=options.prefix), summary)
+            if hasattr(pipeline, 'start_workers'):
+                # The cue process (~1.5 s to import and build its providers) is ready before the
+                # first message is read, as the node's is: otherwise the first pairs wait for it
+                # inside the timed stream, and the first pair's cues are computed in this process.
+                pipeline.start_workers()
             run_sets(reader, output, roles, pipeline, stream_config, options, summary)
         finally:
             if built:

@@ -6,6 +6,7 @@ import dataclasses
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -455,3 +456,27 @@ def test_overlapped_cues_give_the_outputs_of_one_set_at_a_time(tmp_path, monkeyp
     assert {len(v) for k, v in outs[True].items() if k.endswith('/odom')} == {4}
     assert prefetched == {True: 3, False: 0}  # every pair after the first had its cues ready
     assert builders == {True: {'drisf-messages'}, False: {'MainThread'}}  # the output stage ran beside
+
+
+def test_the_cue_process_is_ready_before_the_first_message_is_read(tmp_path):
+    """The replay starts the cue process before it reads: no pair's cues are computed in the
+    replaying process (the first pair's were, while the child started), and the time to start
+    the child falls outside the timed stream (first message read to last output written)."""
+    from drisf_ros.pipeline import SceneFlowPipeline
+    from drisf_ros.synthetic import make_sequence
+
+    seq = make_sequence(3, width=160, height=64, seed=4, n_cars=1, n_parked=0, ego_speed=4.0)
+    src = _write_bag(tmp_path / 'in', seq)
+    pipe = SceneFlowPipeline(_config(instances='proposals'))
+    assert pipe.cue_worker_kind == 'process'
+    ready_at, here = [], []
+    start, resized = pipe.start_workers, pipe._resized_cues
+    pipe.start_workers = lambda *a, **k: (start(*a, **k), ready_at.append(time.perf_counter()))[0]
+    pipe._resized_cues = lambda *a, **k: (here.append(a[1].stamp), resized(*a, **k))[1]
+    try:
+        summary = replay(src, tmp_path / 'out', pipeline=pipe, options=ReplayOptions(progress=False), log=_quiet)
+    finally:
+        pipe.close()
+    assert summary.pairs == 2, summary.report()
+    assert len(ready_at) == 1 and ready_at[0] < summary.first_read_at
+    assert here == []  # every pair's cues came from the child
