@@ -21,7 +21,8 @@ kernel's interleaved image, ``fused_cloud.c`` for the point cloud of ``ros/outpu
 ``fused_prior.c`` for the static-world flow of ``motion_prior.py`` (float32, no gradient; these
 last give the eager or numpy results to the bit), and ``fused_sgbm.c`` for OpenCV's three-way
 semi-global matching in ``cues/stereo.py`` (OpenCV's disparities to the bit, on 32 or 16 lanes where
-OpenCV's wheels use 8).
+OpenCV's wheels use 8), and ``fused_flow.c`` for the forward-backward check of ``cues/flow.py``
+around OpenCV's remap (numpy's mask to the bit).
 
 Kernels: ``'auto'`` (default) uses it when it is available, the problem is on the CPU in
 float32/float64 and no gradient is recorded, and falls back to eager torch otherwise (with one
@@ -55,8 +56,9 @@ from drisf_ros.core import problem as _problem  # a module import: problem.py im
 KERNELS = ('auto', 'fused', 'eager')
 SOURCES = [Path(__file__).with_name(name) for name in ('fused_energies.c', 'fused_ransac.c', 'fused_problem.c', 'fused_compose.c',
                                                        'fused_residuals.c', 'fused_pictures.c', 'fused_gn.c',
-                                                       'fused_layout.c', 'fused_cloud.c', 'fused_prior.c', 'fused_sgbm.c')]
-ABI_VERSION = 8
+                                                       'fused_layout.c', 'fused_cloud.c', 'fused_prior.c', 'fused_sgbm.c',
+                                                       'fused_flow.c')]
+ABI_VERSION = 9
 # 256-bit vectors where gcc's tuning would pick 128 (x86 only: other targets reject the flag).
 _X86 = platform.machine().lower() in ('x86_64', 'amd64', 'i686', 'i386')
 FLAGS = ['-O3', '-march=native', *(['-mprefer-vector-width=256'] if _X86 else []), '-ffast-math', '-fopenmp', '-fPIC',
@@ -237,6 +239,10 @@ def _load(double: bool) -> ctypes.CDLL:
     lib.drisf_occlusion_mask.restype = None
     lib.drisf_static_flow.argtypes = [i64, i64, ptr, ptr, ptr, ptr, *[dbl] * 5, ptr, cint]
     lib.drisf_static_flow.restype = None
+    lib.drisf_flow_targets.argtypes = [i64, i64, ptr, ptr, ptr, ptr, cint]
+    lib.drisf_flow_targets.restype = None
+    lib.drisf_round_trip.argtypes = [i64, ptr, ptr, dbl, ptr, cint]
+    lib.drisf_round_trip.restype = None
     lib.drisf_sgbm_3way.argtypes = [i64, i64, ptr, ptr, *[cint] * 8, ptr, cint]
     lib.drisf_sgbm_3way.restype = lib.drisf_sgbm_lanes.restype = cint
     lib.drisf_sgbm_lanes.argtypes = []
@@ -688,6 +694,39 @@ def static_flow(camera, disparity, ray_u, ray_v, motion):
     lib.drisf_static_flow(h, w, d.ctypes.data, ru.ctypes.data, rv.ctypes.data, rt.ctypes.data, camera.fx, camera.fy,
                           camera.cx, camera.cy, camera.fxb, flow.ctypes.data, torch.get_num_threads())
     return flow
+
+
+def flow_targets(flow):
+    """flow.forward_backward_valid's first pass, compiled (numpy's to the bit): an (H, W, 2)
+    float32 forward flow -> its targets u, v (H, W) float32 (x + F_u, y + F_v, the maps remap
+    takes) and inside (H, W) bool (both finite and in the image); or None where the kernel cannot
+    serve (``DRISF_KERNEL=eager``, no compiler)."""
+    import numpy as np
+
+    lib = _numpy_library()
+    if lib is None:
+        return None
+    f = np.ascontiguousarray(flow, dtype=np.float32)
+    h, w = f.shape[:2]
+    u, v = np.empty((h, w), np.float32), np.empty((h, w), np.float32)
+    inside = np.empty((h, w), np.bool_)
+    lib.drisf_flow_targets(h, w, f.ctypes.data, u.ctypes.data, v.ctypes.data, inside.ctypes.data, torch.get_num_threads())
+    return u, v, inside
+
+
+def round_trip_within(flow, sampled, tolerance: float, inside) -> None:
+    """flow.forward_backward_valid's second pass, compiled, in place: ``inside`` (H, W) bool &=
+    |F + B(p + F)| <= ``tolerance`` (a float32, as numpy compares it), with the backward flow
+    ``sampled`` at the targets; both (H, W, 2) float32. Only after ``flow_targets`` served."""
+    import numpy as np
+
+    f = np.ascontiguousarray(flow, dtype=np.float32)
+    b = np.ascontiguousarray(sampled, dtype=np.float32)
+    if f.shape != b.shape or inside.shape != f.shape[:2] or inside.dtype != np.bool_ or not inside.flags.c_contiguous:
+        msg = f'round_trip_within needs two (H, W, 2) flows and a contiguous (H, W) bool mask, not {f.shape}, {b.shape}, {inside.shape}'
+        raise ValueError(msg)
+    library(False).drisf_round_trip(inside.size, f.ctypes.data, b.ctypes.data, float(tolerance), inside.ctypes.data,
+                                    torch.get_num_threads())
 
 
 def sgbm_3way(left, right, *, min_disparity: int, num_disparities: int, block_size: int, p1: int, p2: int,

@@ -159,7 +159,8 @@ class SGBMStereo:
             fixed = self._compute(left, right, min_disparity)[:, pad_l : pad_l + w]
         else:
             fixed = self._compute(left, right, min_disparity)
-        disp = fixed.astype(np.float32) / SGBM_SCALE
+        disp = fixed.astype(np.float32)
+        disp /= np.float32(SGBM_SCALE)  # in place: a fresh full-size array costs more than the division
         # OpenCV marks invalid pixels with (minDisparity - 1) * 16.
         disp[fixed < min_disparity * SGBM_SCALE] = np.nan
         return disp
@@ -204,7 +205,7 @@ class SGBMStereo:
         valid = np.isfinite(raw)
         if self.lr_check:
             valid &= left_right_consistent(raw, np.ascontiguousarray(raw_r), self.lr_tolerance)
-        disp = np.where(valid, raw - np.float32(camera.doffs), np.float32(0.0)).astype(np.float32)
+        disp = np.where(valid, raw - np.float32(camera.doffs), np.float32(0.0)).astype(np.float32, copy=False)
         valid &= disp > 0
         disp[~valid] = 0.0
         return disp, valid

@@ -138,3 +138,32 @@ def test_a_seed_of_the_wrong_size_is_refused_by_name() -> None:
     img0, img1 = translated_pair(2.0, 0.0)
     with pytest.raises(CueError, match=r'the predicted backward flow is \(4, 4, 2\), the images need \(128, 192, 2\)'):
         DISFlow().seeded_flow(img0, img1, np.zeros((H, W, 2), np.float32), np.zeros((4, 4, 2), np.float32))
+
+
+@pytest.mark.parametrize('tolerance', [1.0, 0.3, None])
+def test_the_compiled_check_is_numpy_s_to_the_bit(tolerance) -> None:
+    """core/fused_flow.c's passes give numpy's mask: flows leaving the image on every side,
+    NaN and infinite ones, round trips on the tolerance (0.3 is no float32: numpy compares
+    float32 there) and a backward flow sampled off-grid."""
+    from drisf_ros.core import fused
+    from drisf_ros.cues import flow as flow_module
+
+    rng = np.random.default_rng(3)
+    forward = (np.float32([1.5, -0.7]) + rng.normal(0.0, 0.2, (37, 53, 2))).astype(np.float32)
+    forward[::6, ::4] *= np.float32(30.0)  # some leave the image on every side
+    backward = (np.float32([-1.5, 0.7]) + rng.normal(0.0, 0.25, forward.shape)).astype(np.float32)
+    forward[::7, ::5, 0] = np.nan
+    forward[::11, ::3, 1] = np.inf
+    forward[5, ::4, 1] = -np.inf
+    forward[::9, 1, 0] = np.float32(51.0)  # exactly on the right edge: x 1 + 51 = W - 1
+    assert fused.flow_targets(forward) is not None  # the kernel serves here
+    got = forward_backward_valid(forward, backward, tolerance)
+    want = flow_module._forward_backward_valid_numpy(forward, backward, tolerance)
+    assert got.dtype == np.bool_ and got.shape == (37, 53)
+    np.testing.assert_array_equal(got, want)
+    assert 0.1 < got.mean() < 0.99
+    assert got[::9, 1].any() or tolerance is not None
+    # A tolerance map (RAFT's) takes numpy's path.
+    per_pixel = np.full((37, 53), 0.5, np.float32)
+    np.testing.assert_array_equal(forward_backward_valid(forward, backward, per_pixel),
+                                  flow_module._forward_backward_valid_numpy(forward, backward, per_pixel))
