@@ -122,6 +122,72 @@ def test_the_compiled_ego_residuals_match_eager_torch(pair, monkeypatch):
     np.testing.assert_array_equal(compiled, eager)
 
 
+def _hostile_residual_inputs(pair):
+    """Noisy flow and t1 disparity, targets far outside the image, NaN and infinite flows, targets
+    in the image's last pixels (the vector code leaves those to the scalar one)."""
+    import torch
+
+    from drisf_ros.core.geometry import backproject, from_rotation_translation, pixel_grid, se3_exp
+
+    rng = np.random.default_rng(4)
+    h, w = pair.instances.shape
+    d0 = torch.as_tensor(pair.disparity0, dtype=torch.float32)
+    u, v = pixel_grid(h, w, torch.float32)
+    x0, _ = backproject(pair.camera, u, v, d0)
+    flow = torch.as_tensor(np.nan_to_num(pair.flow) + rng.normal(0, 2.0, pair.flow.shape), dtype=torch.float32)
+    flow[:20, :40] = 500.0
+    flow[30:40, ::7, 0] = float('nan')
+    flow[45, ::3, 1] = float('inf')
+    flow[46, ::5, 0] = -float('inf')
+    flow[50, ::4, 0], flow[50, ::4, 1] = float('inf'), float('nan')  # hypotf(inf, NaN) is inf
+    flow[-1, -20:] = torch.tensor([0.4, 0.2])
+    d1 = torch.as_tensor(pair.disparity1 + rng.normal(0, 0.5, pair.disparity1.shape), dtype=torch.float32)
+    v1 = torch.as_tensor(rng.random((h, w)) > 0.1)
+    d1[~v1] = float('nan')
+    ego = se3_exp(torch.tensor([[0.02, -0.01, 1.1, 0.002, 0.01, -0.003]], dtype=torch.float64))[0].to(torch.float32)
+    return x0, flow, d1, v1, from_rotation_translation(ego[:3, :3], ego[:3, 3])
+
+
+def test_the_avx2_build_of_the_ego_residuals_gives_the_same_bits(pair, tmp_path):
+    """core/fused_residuals.c's sixteen-lane code (AVX-512) against its scalar code, compiled here
+    without AVX-512 (what an AVX2-only CPU runs): the same residuals to the bit."""
+    import ctypes
+    import os
+    import shutil
+    import subprocess
+
+    import torch
+
+    from drisf_ros.core import fused
+
+    if not fused.available('auto', torch.float32, torch.device('cpu')):
+        pytest.skip('no compiled kernel here')
+    if 'avx512f' not in open('/proc/cpuinfo').read():
+        pytest.skip('this CPU has no AVX-512: the library is the scalar build already')
+    compiler = os.environ.get('CC', 'cc')
+    if shutil.which(compiler) is None:
+        pytest.skip(f'no C compiler {compiler!r}')
+    target = tmp_path / 'residuals_scalar.so'
+    flags = [f for f in fused.FLAGS if f != '-shared'] + ['-shared', '-mno-avx512f']
+    source = fused.SOURCES[0].with_name('fused_residuals.c')
+    subprocess.run([compiler, *flags, '-o', str(target), str(source), '-lm'], check=True, capture_output=True, timeout=300)
+    scalar = ctypes.CDLL(str(target)).drisf_ego_residuals
+    scalar.argtypes = fused.library(False).drisf_ego_residuals.argtypes
+    x0, flow, d1, v1, ego = _hostile_residual_inputs(pair)
+    cam = pair.camera
+    vector = fused.ego_residuals(cam, ego, x0, flow, d1, v1, 2.0)
+    h, w = d1.shape
+    out = [torch.empty(h, w), torch.empty(h, w)]
+    v1_bytes = v1.to(torch.uint8).contiguous()
+    ego_rows = ego[:3, :4].contiguous()
+    scalar(h, w, x0.contiguous().data_ptr(), flow.contiguous().data_ptr(), d1.contiguous().data_ptr(), v1_bytes.data_ptr(),
+           ego_rows.data_ptr(), cam.fx, cam.fy, cam.cx, cam.cy, cam.fxb, 2.0, out[0].data_ptr(), out[1].data_ptr(), 1)
+    assert bool((out[0] == torch.finfo(torch.float32).max).any())  # the infinite flows
+    for a, b in zip(vector, out):
+        assert (b > 0).float().mean() > 0.5
+        assert torch.equal(a.view(torch.int32), b.view(torch.int32))
+
+
 def test_a_measured_static_motion_replaces_the_proposals_own_ego_ransac(pair, monkeypatch):
     """A pair that skipped sets brings its sparse ego motion: the proposals take the static world's
     motion from it (one RANSAC fewer, the candidates' own) and find the same moving cars; a
