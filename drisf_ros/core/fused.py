@@ -58,7 +58,7 @@ SOURCES = [Path(__file__).with_name(name) for name in ('fused_energies.c', 'fuse
                                                        'fused_residuals.c', 'fused_pictures.c', 'fused_gn.c',
                                                        'fused_layout.c', 'fused_cloud.c', 'fused_prior.c', 'fused_sgbm.c',
                                                        'fused_flow.c')]
-ABI_VERSION = 9
+ABI_VERSION = 10
 # 256-bit vectors where gcc's tuning would pick 128 (x86 only: other targets reject the flag).
 _X86 = platform.machine().lower() in ('x86_64', 'amd64', 'i686', 'i386')
 FLAGS = ['-O3', '-march=native', *(['-mprefer-vector-width=256'] if _X86 else []), '-ffast-math', '-fopenmp', '-fPIC',
@@ -227,7 +227,10 @@ def _load(double: bool) -> ctypes.CDLL:
     lib.drisf_ego_residuals.restype = None
     lib.drisf_gather_pixels.argtypes = [i64, i64, i64, *[ptr] * 8, *[dbl] * 7, *[ptr] * 8, cint]
     lib.drisf_gather_pixels.restype = None
-    lib.drisf_ransac_layout.argtypes = [i64, i64, *[ptr] * 4, ptr, *[dbl] * 5, *[ptr] * 7, cint]
+    lib.drisf_ransac_layout.argtypes = [i64, i64, ptr, ptr, cint, *[ptr] * 3, *[dbl] * 5, *[ptr] * 7, cint]
+    lib.drisf_ransac_layout.restype = None
+    lib.drisf_ransac_centres.argtypes = [i64, i64, ptr, ptr, cint, ptr, ptr, i64, ptr, ptr]
+    lib.drisf_ransac_centres.restype = None
     lib.drisf_ransac_layout.restype = None
     lib.drisf_backproject.argtypes = [i64, ptr, ptr, ptr, *[dbl] * 6, ptr, ptr, cint]
     lib.drisf_backproject.restype = None
@@ -507,20 +510,45 @@ def backproject(camera, u: torch.Tensor, v: torch.Tensor, disparity: torch.Tenso
     return points, ok
 
 
+def _points_in_place(points: torch.Tensor) -> tuple[torch.Tensor, int]:
+    """A (K, C, 3) point tensor as the layout kernels read it: contiguous float32 (single = 1)
+    or float64 (0), without a copy where it is one already."""
+    t = points.detach()
+    if t.dtype not in (torch.float32, torch.float64):
+        t = t.to(torch.float64)
+    return t.contiguous(), int(t.dtype == torch.float32)
+
+
+def ransac_centres(points0: torch.Tensor, points1: torch.Tensor, usable: torch.Tensor, chunk_instance: torch.Tensor,
+                   n_instances: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """ransac's centre sums, compiled: per instance (B, 3) float64 segment_sum((usable[..., None] *
+    X).sum(1)) of points0 and of points1 (K, C, 3) in float64 to the bit, without float64 copies
+    of the points (float32 ones are read as they are)."""
+    k, c = usable.shape
+    (p0, single), (p1, _) = _points_in_place(points0), _points_in_place(points1.to(points0.dtype))
+    flags = usable.to(torch.uint8).contiguous()
+    sums = [torch.empty(n_instances, 3, dtype=torch.float64) for _ in range(2)]
+    library(False).drisf_ransac_centres(k, c, p0.data_ptr(), p1.data_ptr(), single, flags.data_ptr(),
+                                        chunk_instance.to(torch.int64).contiguous().data_ptr(), n_instances,
+                                        sums[0].data_ptr(), sums[1].data_ptr())
+    return sums[0], sums[1]
+
+
 def ransac_layout(points0: torch.Tensor, points1: torch.Tensor, chunk_instance: torch.Tensor, ref0: torch.Tensor,
                   ref1: torch.Tensor, camera, config) -> tuple[torch.Tensor, ...]:
     """ransac.layout_points, compiled (the eager layout to the bit): points0/points1 (K, C, 3)
-    (as float64, as the eager layout centres them), chunk_instance (K,), ref0/ref1 (B, 3) float64
-    centres, the thresholds of ``config`` (RansacConfig) -> points (K, 7, C) and flat (K * C, 7)
-    [X0c; 1; X1c], ray_t (K, 3, C) and ray (K * C, 3), and the error weights a, b and precision
-    (K, C), all float32."""
+    (float32 or float64; read as float64, as the eager layout centres them), chunk_instance (K,),
+    ref0/ref1 (B, 3) float64 centres, the thresholds of ``config`` (RansacConfig) -> points
+    (K, 7, C) and flat (K * C, 7) [X0c; 1; X1c], ray_t (K, 3, C) and ray (K * C, 3), and the error
+    weights a, b and precision (K, C), all float32."""
     k, c = points0.shape[:2]
+    (p0, single), (p1, _) = _points_in_place(points0), _points_in_place(points1.to(points0.dtype))
     f64 = lambda t: t.detach().to(torch.float64).contiguous()  # noqa: E731
-    inputs = [f64(points0), f64(points1), chunk_instance.to(torch.int64).contiguous(), f64(ref0), f64(ref1)]
+    inputs = [chunk_instance.to(torch.int64).contiguous(), f64(ref0), f64(ref1)]
     shapes = [(k, 7, c), (k * c, 7), (k, 3, c), (k * c, 3), (k, c), (k, c), (k, c)]
     outputs = [torch.empty(shape, dtype=torch.float32) for shape in shapes]
-    library(False).drisf_ransac_layout(k, c, *(t.data_ptr() for t in inputs), camera.fx, camera.fxb,
-                                       float(config.threshold_m), float(config.threshold_disparity_px),
+    library(False).drisf_ransac_layout(k, c, p0.data_ptr(), p1.data_ptr(), single, *(t.data_ptr() for t in inputs),
+                                       camera.fx, camera.fxb, float(config.threshold_m), float(config.threshold_disparity_px),
                                        float(config.threshold_pixel_px), *(t.data_ptr() for t in outputs),
                                        torch.get_num_threads())
     return tuple(outputs)

@@ -116,14 +116,112 @@ void drisf_gather_pixels(int64_t n, int64_t h, int64_t w, const int64_t *index, 
     }
 }
 
-/* ransac()'s per-point layout, for k chunks of c points (points0/points1 (k, c, 3) float64) whose
+/* Entry i of a float32 (``single``) or float64 array, as float64 (exact either way). */
+static inline double coordinate(const void *points, int single, int64_t i) {
+    return single ? (double)((const float *)points)[i] : ((const double *)points)[i];
+}
+
+/* usable * X for point i, coordinate q of a chunk's (c, 3) run (float64, the product written
+ * out: 0 * NaN is NaN, as the eager product). */
+static inline double masked(const void *points, int single, const uint8_t *usable, int64_t first, int64_t i, int q) {
+    return (usable[first + i] ? 1.0 : 0.0) * coordinate(points, single, 3 * (first + i) + q);
+}
+
+static int64_t ceil_log2(int64_t x) {
+    if (x <= 2) return 1;
+    int64_t bits = 0;
+    for (uint64_t v = (uint64_t)(x - 1); v; v >>= 1) ++bits;
+    return bits;
+}
+
+/* torch's float64 sum over a chunk's c points of coordinate q (at::native's row_sum: four
+ * interleaved partial sums, each by multi_row_sum's four-level cascade, then added in order), so
+ * the centres are the eager ones to the bit. */
+static double chunk_sum(const void *points, int single, const uint8_t *usable, int64_t first, int64_t c, int q) {
+    enum { LEVELS = 4, ROWS = 4 };
+    const int64_t size = c / ROWS;
+    const int64_t power = ceil_log2(size) / LEVELS > 4 ? ceil_log2(size) / LEVELS : 4;
+    const int64_t step = (int64_t)1 << power, level_mask = step - 1;
+    double acc[LEVELS][ROWS] = {{0.0}};
+    int64_t i = 0;
+    while (i + step <= size) {
+        for (int64_t j = 0; j < step; ++j, ++i)
+            for (int r = 0; r < ROWS; ++r) acc[0][r] += masked(points, single, usable, first, i * ROWS + r, q);
+        for (int level = 1; level < LEVELS; ++level) {
+            for (int r = 0; r < ROWS; ++r) {
+                acc[level][r] += acc[level - 1][r];
+                acc[level - 1][r] = 0.0;
+            }
+            if ((i & (level_mask << (level * power))) != 0) break;
+        }
+    }
+    for (; i < size; ++i)
+        for (int r = 0; r < ROWS; ++r) acc[0][r] += masked(points, single, usable, first, i * ROWS + r, q);
+    for (int level = 1; level < LEVELS; ++level)
+        for (int r = 0; r < ROWS; ++r) acc[0][r] += acc[level][r];
+    for (int64_t j = size * ROWS; j < c; ++j) acc[0][0] += masked(points, single, usable, first, j, q);
+    return acc[0][0] + acc[0][1] + acc[0][2] + acc[0][3];
+}
+
+/* ransac()'s instance centres before the division by the counts: segment_sum((usable[..., None]
+ * * X).sum(1)) for points0 and points1 (k, c, 3) as in drisf_ransac_layout, to the bit: each
+ * chunk's sum as torch forms it (chunk_sum), then the chunks into their instance in chunk order
+ * from 0 (index_add). usable (k, c) 0/1; sum0/sum1 (b, 3). */
+void drisf_ransac_centres(int64_t k, int64_t c, const void *points0, const void *points1, int single,
+                          const uint8_t *usable, const int64_t *chunk_instance, int64_t b, double *sum0, double *sum1) {
+    for (int64_t i = 0; i < 3 * b; ++i) sum0[i] = sum1[i] = 0.0;
+    for (int64_t chunk = 0; chunk < k; ++chunk) {
+        double *out0 = sum0 + 3 * chunk_instance[chunk], *out1 = sum1 + 3 * chunk_instance[chunk];
+        for (int q = 0; q < 3; ++q) {
+            /* (0.0 + s: the reduction's output starts at +0 and is added to) */
+            out0[q] += 0.0 + chunk_sum(points0, single, usable, chunk * c, c, q);
+            out1[q] += 0.0 + chunk_sum(points1, single, usable, chunk * c, c, q);
+        }
+    }
+}
+
+/* ransac()'s per-point layout, for k chunks of c points (points0/points1 (k, c, 3), float32 where
+ * ``single``, else float64; read as float64 either way, exactly) whose
  * instances ``chunk_instance`` (k) are centred on ref0/ref1 (b, 3, float64):
  *   points (k, 7, c) and flat (k * c, 7): [X0 - ref0; 1; X1 - ref1] in float32 (centred in float64);
  *   ray_t (k, 3, c) and ray (k * c, 3): X1 / max(|X1|, 1e-9);
  *   a, b, precision (k * c): the error weights of ransac._error_weights and their sum,
  *   from z = max(z1, 1e-3), tau_d = threshold_m + z z (threshold_disparity_px / fxb) and
  *   tau_l = threshold_m + z (threshold_pixel_px / fx): a = 1 / tau_l^2, b = 1 / tau_d^2 - a. */
-void drisf_ransac_layout(int64_t k, int64_t c, const double *points0, const double *points1, const int64_t *chunk_instance,
+/* One chunk's points j = 0 .. c - 1 (float type T) into the chunk's rows (7, c) and rays (3, c)
+ * and the error weights: each point's operations as they were point by point, on all lanes at
+ * once (every one is correctly rounded, and nothing is reassociated or contracted here). */
+#define LAYOUT_CHUNK(T)                                                                                  \
+    do {                                                                                                 \
+        const T *p0 = (const T *)points0 + 3 * first, *p1 = (const T *)points1 + 3 * first;             \
+        _Pragma("omp simd")                                                                              \
+        for (int64_t j = 0; j < c; ++j) {                                                                \
+            const double dx = (double)p1[3 * j], dy = (double)p1[3 * j + 1], dz = (double)p1[3 * j + 2]; \
+            rows[j] = (float)((double)p0[3 * j] - r0[0]);                                               \
+            rows[c + j] = (float)((double)p0[3 * j + 1] - r0[1]);                                       \
+            rows[2 * c + j] = (float)((double)p0[3 * j + 2] - r0[2]);                                   \
+            rows[3 * c + j] = 1.0f;                                                                      \
+            rows[4 * c + j] = (float)(dx - r1[0]);                                                       \
+            rows[5 * c + j] = (float)(dy - r1[1]);                                                       \
+            rows[6 * c + j] = (float)(dz - r1[2]);                                                       \
+            double norm = sqrt(fma(dz, dz, fma(dy, dy, dx * dx)));                                       \
+            norm = norm > 1e-9 ? norm : 1e-9;                                                            \
+            rays[j] = (float)(dx / norm);                                                                \
+            rays[c + j] = (float)(dy / norm);                                                            \
+            rays[2 * c + j] = (float)(dz / norm);                                                        \
+            const double z = dz > 1e-3 ? dz : 1e-3;                                                      \
+            const double tau_d = z * z * depth_scale + threshold_m;                                      \
+            const double tau_l = z * lateral_scale + threshold_m;                                        \
+            const double wa = 1.0 / (tau_l * tau_l);                                                     \
+            const double wb = 1.0 / (tau_d * tau_d) - wa;                                                \
+            a[first + j] = (float)wa;                                                                    \
+            b[first + j] = (float)wb;                                                                    \
+            precision[first + j] = (float)(wa + wb);                                                     \
+        }                                                                                                \
+    } while (0)
+
+void drisf_ransac_layout(int64_t k, int64_t c, const void *points0, const void *points1, int single,
+                         const int64_t *chunk_instance,
                          const double *ref0, const double *ref1, double fx, double fxb, double threshold_m,
                          double threshold_disparity_px, double threshold_pixel_px, float *points, float *flat,
                          float *ray_t, float *ray, float *a, float *b, float *precision, int n_threads) {
@@ -132,40 +230,20 @@ void drisf_ransac_layout(int64_t k, int64_t c, const double *points0, const doub
     for (int64_t chunk = 0; chunk < k; ++chunk) {
         const double *r0 = ref0 + 3 * chunk_instance[chunk], *r1 = ref1 + 3 * chunk_instance[chunk];
         float *rows = points + chunk * 7 * c, *rays = ray_t + chunk * 3 * c;
+        const int64_t first = chunk * c;
+        if (single)
+            LAYOUT_CHUNK(float);
+        else
+            LAYOUT_CHUNK(double);
+        /* the same values point-major, for the subsets */
         for (int64_t j = 0; j < c; ++j) {
-            const int64_t i = chunk * c + j;
-            const double *s = points0 + 3 * i, *d = points1 + 3 * i;
-            const double dx = d[0], dy = d[1], dz = d[2];
-            float row[7];
-            row[0] = (float)(s[0] - r0[0]);
-            row[1] = (float)(s[1] - r0[1]);
-            row[2] = (float)(s[2] - r0[2]);
-            row[3] = 1.0f;
-            row[4] = (float)(dx - r1[0]);
-            row[5] = (float)(dy - r1[1]);
-            row[6] = (float)(dz - r1[2]);
-            for (int q = 0; q < 7; ++q) {
-                rows[q * c + j] = row[q];
-                flat[7 * i + q] = row[q];
-            }
-            double norm = sqrt(fma(dz, dz, fma(dy, dy, dx * dx)));
-            norm = norm > 1e-9 ? norm : 1e-9;
-            const float ray3[3] = {(float)(dx / norm), (float)(dy / norm), (float)(dz / norm)};
-            for (int q = 0; q < 3; ++q) {
-                rays[q * c + j] = ray3[q];
-                ray[3 * i + q] = ray3[q];
-            }
-            const double z = dz > 1e-3 ? dz : 1e-3;
-            const double tau_d = z * z * depth_scale + threshold_m;
-            const double tau_l = z * lateral_scale + threshold_m;
-            const double wa = 1.0 / (tau_l * tau_l);
-            const double wb = 1.0 / (tau_d * tau_d) - wa;
-            a[i] = (float)wa;
-            b[i] = (float)wb;
-            precision[i] = (float)(wa + wb);
+            for (int q = 0; q < 7; ++q) flat[7 * (first + j) + q] = rows[q * c + j];
+            for (int q = 0; q < 3; ++q) ray[3 * (first + j) + q] = rays[q * c + j];
         }
     }
 }
+
+#undef LAYOUT_CHUNK
 
 /* geometry.backproject for n pixels (u, v) with disparity d: points (n, 3) and ok (n) 0/1. */
 void drisf_backproject(int64_t n, const float *u, const float *v, const float *d, double fx_, double fy_, double cx_,

@@ -170,11 +170,8 @@ def ransac(problem: InstanceProblem, usable: torch.Tensor, config: RansacConfig)
     device = problem.points0.device
     f32, f64 = torch.float32, torch.float64
     compiled = fused.available(config.kernel, f32, torch.device(device))
-    src_all = problem.points0.detach().to(f64)
-    dst_all = problem.points1.detach().to(f64)
     k, c = usable.shape
     ci = problem.chunk_instance
-    mask = usable.to(f64)
 
     flat_usable = usable.reshape(-1)
     cand = torch.nonzero(flat_usable, as_tuple=False)[:, 0]
@@ -193,17 +190,24 @@ def ransac(problem: InstanceProblem, usable: torch.Tensor, config: RansacConfig)
         pos = (offsets.view(1, b, *([1] * len(shape))) + local).clamp(0, max(cand.numel() - 1, 0))
         return cand[pos] if cand.numel() else torch.zeros_like(pos)
 
-    # Centre each instance on the mean of its usable points (float64), then go to float32.
+    # Centre each instance on the mean of its usable points (float64), then go to float32. Per
+    # chunk: (K, 7, C) point matrix [X0c; 1; X1c], error weights (K, C) and rays (K, 3, C); the
+    # same per point (K * C, ...) for the subsets. Refits weight inliers by the inverse square of
+    # their depth tolerance, 1 / tau_d^2 = a + b: a point 80 m away has metres of depth noise and
+    # must not outvote the near ones. (The compiled kernels read the points as they are, the
+    # eager code from float64 copies: the same sums and layout.)
     n_use = counts.clamp_min(1).to(f64)[:, None]
-    ref0 = segment_sum((mask[..., None] * src_all).sum(1), ci, b) / n_use
-    ref1 = segment_sum((mask[..., None] * dst_all).sum(1), ci, b) / n_use
-    # Per chunk: (K, 7, C) point matrix [X0c; 1; X1c], error weights (K, C) and rays (K, 3, C);
-    # the same per point (K * C, ...) for the subsets. Refits weight inliers by the inverse square
-    # of their depth tolerance, 1 / tau_d^2 = a + b: a point 80 m away has metres of depth noise
-    # and must not outvote the near ones.
-    layout = fused.ransac_layout if compiled else layout_points
-    points, flat_points, ray_t, flat_ray, ea, eb, precision = layout(src_all, dst_all, ci, ref0, ref1, problem.camera,
-                                                                     config)
+    if compiled:
+        sum0, sum1 = fused.ransac_centres(problem.points0, problem.points1, usable, ci, b)
+        ref0, ref1 = sum0 / n_use, sum1 / n_use
+        layout = fused.ransac_layout(problem.points0, problem.points1, ci, ref0, ref1, problem.camera, config)
+    else:
+        src_all, dst_all = problem.points0.detach().to(f64), problem.points1.detach().to(f64)
+        mask = usable.to(f64)
+        ref0 = segment_sum((mask[..., None] * src_all).sum(1), ci, b) / n_use
+        ref1 = segment_sum((mask[..., None] * dst_all).sum(1), ci, b) / n_use
+        layout = layout_points(src_all, dst_all, ci, ref0, ref1, problem.camera, config)
+    points, flat_points, ray_t, flat_ray, ea, eb, precision = layout
 
     # Minimal samples -> hypotheses (R, B, H), fitted in centred float64 coordinates.
     idx = sample((hh, 3))

@@ -100,17 +100,46 @@ def test_ransac_layout_kernel_gives_the_eager_layout(dtype):
     cfg = RansacConfig()
     args = (src, dst, ci, ref0, ref1, CAM, cfg)
     names = ('points', 'flat', 'ray_t', 'ray', 'a', 'b', 'precision')
-    for name, want, got in zip(names, layout_points(*args), fused.ransac_layout(*args)):
+    # The kernel reads the problem's own points (float32 ones without a float64 copy).
+    as_they_are = (problem.points0, problem.points1, ci, ref0, ref1, CAM, cfg)
+    for name, want, got in zip(names, layout_points(*args), fused.ransac_layout(*as_they_are)):
         assert want.shape == got.shape and got.dtype == torch.float32, name
         assert torch.equal(want, got), (name, int((want != got).sum()))
 
 
+def _eager_centres(points0, points1, usable, chunk_instance, n_instances):
+    """ransac's centre sums as the eager code forms them."""
+    mask = usable.to(torch.float64)
+    return tuple(torch.zeros(n_instances, 3, dtype=torch.float64).index_add(
+        0, chunk_instance, (mask[..., None] * p.to(torch.float64)).sum(1)) for p in (points0, points1))
+
+
+@pytest.mark.parametrize('dtype', [torch.float32, torch.float64])
+def test_ransac_centre_kernel_gives_the_eager_sums(dtype):
+    """Per-instance sums over chunks of 256, to the bit, and a NaN point outside the usable mask
+    makes its instance's sum NaN in both (0 * NaN)."""
+    problem = build_problem(kernel='eager', chunk=256, **dense_cues(3, dtype))
+    usable = problem.rigid_valid
+    assert problem.n_instances > 1 and int(usable.sum()) > 1000
+    args = (problem.points0, problem.points1, usable, problem.chunk_instance, problem.n_instances)
+    for want, got in zip(_eager_centres(*args), fused.ransac_centres(*args)):
+        assert got.dtype == torch.float64 and torch.equal(want, got)
+    points0 = problem.points0.clone()
+    k, j = map(int, torch.nonzero(~usable)[0])
+    points0[k, j, 1] = float('nan')
+    args = (points0, problem.points1, usable, problem.chunk_instance, problem.n_instances)
+    want, got = _eager_centres(*args)[0], fused.ransac_centres(*args)[0]
+    assert bool(torch.isnan(want[problem.chunk_instance[k], 1])) and torch.equal(want.isnan(), got.isnan())
+    assert torch.equal(want.nan_to_num(), got.nan_to_num())
+
+
 def test_ransac_finds_the_same_motion_with_either_layout(monkeypatch):
-    """A whole RANSAC run: the compiled layout changes nothing (the scoring kernels stay on)."""
+    """A whole RANSAC run: the compiled centres and layout change nothing (the scoring kernels stay on)."""
     problem = build_problem(kernel='eager', chunk=256, **dense_cues(4))
     cfg = RansacConfig(seed=2)
     compiled = ransac(problem, problem.rigid_valid, cfg)
     monkeypatch.setattr(fused, 'ransac_layout', layout_points)
+    monkeypatch.setattr(fused, 'ransac_centres', _eager_centres)
     eager = ransac(problem, problem.rigid_valid, cfg)
     for name in ('rotation', 'translation', 'inliers', 'inlier_count', 'cost', 'ok'):
         assert torch.equal(getattr(compiled, name), getattr(eager, name)), name
