@@ -479,7 +479,7 @@ def fill_from(disparity: np.ndarray, source: np.ndarray, targets: np.ndarray, bo
     box's (disparity float32, filled) with the source pixels unchanged."""
     rows, cols = box
     src = source[rows, cols]
-    val = np.where(src, disparity[rows, cols], 0.0).astype(np.float32)
+    val = np.where(src, disparity[rows, cols], np.float32(0.0)).astype(np.float32, copy=False)
     weight = src.astype(np.float32)
     out = val.copy()
     need = targets[rows, cols] & ~src
@@ -490,7 +490,7 @@ def fill_from(disparity: np.ndarray, source: np.ndarray, targets: np.ndarray, bo
         num = cv2.blur(val, (size, size), borderType=cv2.BORDER_CONSTANT)
         den = cv2.blur(weight, (size, size), borderType=cv2.BORDER_CONSTANT)
         got = need & (den > 1e-3)
-        out[got] = num[got] / den[got]
+        np.divide(num, den, out=out, where=got)  # out[got] = num[got] / den[got], without three gathers
         filled |= got
         need &= ~got
     return out, filled

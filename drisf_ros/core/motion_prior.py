@@ -49,13 +49,14 @@ def extrapolate(ego: SolvedEgo, dt: float) -> np.ndarray:
 
 
 def _filled(disparity: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """``disparity`` with its holes (and values <= 0) filled from the valid pixels nearby."""
+    """``disparity`` with its holes (and values <= 0) filled from the valid pixels nearby:
+    float32 (fill_from's values; the median below is one too), or the float64 input itself
+    where it has no hole."""
     good = valid & np.isfinite(disparity) & (disparity > 0)
     if good.all():
-        return disparity.astype(np.float64)
+        return disparity.astype(np.float32 if disparity.dtype == np.float32 else np.float64)
     whole = (slice(None), slice(None))
     out, filled = fill_from(disparity, good, ~good, whole, _FILL_SIZES)
-    out = out.astype(np.float64)
     # No valid pixel anywhere near: far away (a small disparity moves least with the camera).
     # (The median of ~400 000 disparities is ~9 ms: only where such pixels exist.)
     left = ~good & ~filled
@@ -68,7 +69,12 @@ def static_flow(camera: StereoCamera, disparity: np.ndarray, valid: np.ndarray, 
     """(H, W, 2) float32 flow of the static world on ``disparity``'s grid under the point motion
     ``motion`` (X' = T X, (4, 4)); depth holes take their neighbours' depth."""
     h, w = disparity.shape
-    d = np.maximum(_filled(disparity, valid), camera.fxb / MAX_DEPTH).astype(np.float32)
+    # max(d, fxb / MAX_DEPTH) taken in float64 and rounded to float32, as it always was: the
+    # comparison with a float64 scalar is float64's, and only the floor itself is rounded.
+    floor = camera.fxb / MAX_DEPTH
+    filled = _filled(disparity, valid)
+    d = np.where(filled > np.float64(floor), filled, np.float32(floor)) if disparity.dtype == np.float32 \
+        else np.maximum(filled.astype(np.float64), floor).astype(np.float32)
     # X = z * ray with ray = ((u - cx) / fx, (v - cy) / fy, 1): each moved coordinate is
     # z * (R ray)_i + t_i, and R ray is a row term plus a column term plus a constant (float32:
     # the prediction only starts a search, 1e-4 px does not matter; ~4x faster than (H, W, 3) float64).
