@@ -19,6 +19,12 @@
 #pragma GCC optimize("no-math-errno")
 #pragma GCC optimize("no-trapping-math")
 
+/* 512-bit vectors where the CPU has them (gcc's tuning picks 256): every loop here computes each
+ * element on its own, so the width changes no bit. */
+#if defined(__AVX512F__)
+#pragma GCC target("prefer-vector-width=512")
+#endif
+
 #include <math.h>
 #include <stddef.h>
 #include <stdint.h>

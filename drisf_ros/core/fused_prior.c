@@ -13,6 +13,12 @@
 #pragma GCC optimize("no-fast-math")
 #pragma GCC optimize("fp-contract=off")
 
+/* 512-bit vectors where the CPU has them (gcc's tuning picks 256): every loop here computes each
+ * element on its own, so the width changes no bit. */
+#if defined(__AVX512F__)
+#pragma GCC target("prefer-vector-width=512")
+#endif
+
 #include <stdint.h>
 
 /* For every pixel of the (h, w) disparity d (> 0 everywhere: holes filled): z = fxb / d, the
