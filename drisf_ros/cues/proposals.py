@@ -181,9 +181,13 @@ class MotionProposals:
 
     @staticmethod
     def _height_above(x0: torch.Tensor, ground: torch.Tensor, ok: torch.Tensor) -> torch.Tensor:
-        """Approximate height (m) above the ground: camera y of the median ground point minus y."""
+        """Approximate height (m) above the ground: camera y of the median ground point minus y.
+        (torch's median, the lower one, by numpy's mask and partial sort: the same value in half
+        the time; the ground points are finite.)"""
         if bool(ground.any()):
-            ground_y = x0[..., 1][ground].median()
+            ys = x0.cpu().numpy()[..., 1][ground.cpu().numpy()]
+            lower = (ys.size - 1) // 2
+            ground_y = torch.tensor(np.partition(ys, lower)[lower], dtype=x0.dtype, device=x0.device)
         else:
             ground_y = torch.tensor(1.65, dtype=x0.dtype)
         return ground_y - x0[..., 1]
