@@ -162,6 +162,8 @@ def warp_disparity(disparity1: torch.Tensor, valid1: torch.Tensor, flow: torch.T
 def sample_disparity(disparity1: torch.Tensor, valid1: torch.Tensor, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """The (H, W) t1 disparity read bilinearly at the points (x, y) (any shape, px), NaN where a
     point leaves the image or is not finite, or any of its four neighbours is invalid."""
+    if x.shape == y.shape and fused.serves_cpu_float32(disparity1, x, y):
+        return fused.sample_disparity(disparity1, valid1, x, y)  # the same values, without full-image temporaries
     h, w = disparity1.shape
     ok = torch.isfinite(x) & torch.isfinite(y) & (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
     xs, ys = torch.where(ok, x, torch.zeros_like(x)), torch.where(ok, y, torch.zeros_like(y))

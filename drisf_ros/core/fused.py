@@ -16,8 +16,8 @@ loop (the damped step, the SQUAREM jump, acceptance and damping: ``GaussNewtonCo
 the energies run in the kernel,
 ``fused_pictures.c`` for the flow and scene-flow pictures of ``viz/colour.py``,
 ``fused_layout.c`` for the per-pixel and per-point passes of ``problem.build_problem`` (dense
-pixels), ``ransac.ransac``, ``ransac.occlusion_mask``, ``geometry.backproject`` and the energy
-kernel's interleaved image, ``fused_cloud.c`` for the point cloud of ``ros/outputs.py`` and
+pixels), ``ransac.ransac``, ``ransac.occlusion_mask``, ``geometry.backproject``,
+``compose.sample_disparity`` and the energy kernel's interleaved image, ``fused_cloud.c`` for the point cloud of ``ros/outputs.py`` and
 ``fused_prior.c`` for the static-world flow of ``motion_prior.py`` (float32, no gradient; these
 last give the eager or numpy results to the bit), and ``fused_sgbm.c`` for OpenCV's three-way
 semi-global matching in ``cues/stereo.py`` (OpenCV's disparities to the bit, on 32 or 16 lanes where
@@ -231,6 +231,8 @@ def _load(double: bool) -> ctypes.CDLL:
     lib.drisf_ransac_layout.restype = None
     lib.drisf_ransac_centres.argtypes = [i64, i64, ptr, ptr, cint, ptr, ptr, i64, ptr, ptr]
     lib.drisf_ransac_centres.restype = None
+    lib.drisf_sample_disparity.argtypes = [i64, i64, i64, ptr, ptr, ptr, ptr, ptr, cint]
+    lib.drisf_sample_disparity.restype = None
     lib.drisf_ransac_layout.restype = None
     lib.drisf_backproject.argtypes = [i64, ptr, ptr, ptr, *[dbl] * 6, ptr, ptr, cint]
     lib.drisf_backproject.restype = None
@@ -532,6 +534,19 @@ def ransac_centres(points0: torch.Tensor, points1: torch.Tensor, usable: torch.T
                                         chunk_instance.to(torch.int64).contiguous().data_ptr(), n_instances,
                                         sums[0].data_ptr(), sums[1].data_ptr())
     return sums[0], sums[1]
+
+
+def sample_disparity(disparity1: torch.Tensor, valid1: torch.Tensor, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """compose.sample_disparity, compiled (float32 CPU tensors, no gradient; the eager values to
+    the bit): the (H, W) t1 disparity read bilinearly at the points (x, y) (one shape, px)."""
+    h, w = disparity1.shape
+    d1 = disparity1.detach().contiguous()
+    flags = valid1.to(torch.bool).contiguous()
+    xs, ys = x.detach().contiguous(), y.detach().contiguous()
+    out = torch.empty(xs.shape, dtype=torch.float32)
+    library(False).drisf_sample_disparity(xs.numel(), h, w, d1.data_ptr(), flags.data_ptr(), xs.data_ptr(), ys.data_ptr(),
+                                          out.data_ptr(), torch.get_num_threads())
+    return out
 
 
 def ransac_layout(points0: torch.Tensor, points1: torch.Tensor, chunk_instance: torch.Tensor, ref0: torch.Tensor,

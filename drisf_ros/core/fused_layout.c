@@ -325,3 +325,34 @@ void drisf_occlusion_mask(int64_t h, int64_t w, const float *d0, const float *d1
         }
     }
 }
+
+/* compose.sample_disparity for n points (x, y) on the (h, w) t1 disparity d1 with valid1 0/1:
+ * the bilinear read, NaN where a point is not finite, leaves [0, w - 1] x [0, h - 1], or has an
+ * invalid or non-finite neighbour among its four. In the eager code's float32 operations and
+ * order (each rounded, none contracted), so the values are its to the bit. */
+void drisf_sample_disparity(int64_t n, int64_t h, int64_t w, const float *d1, const uint8_t *valid1, const float *x,
+                            const float *y, float *out, int n_threads) {
+    const float right = (float)(w - 1), bottom = (float)(h - 1);
+    const int64_t max_x0 = w - 2 > 0 ? w - 2 : 0, max_y0 = h - 2 > 0 ? h - 2 : 0;
+#pragma omp parallel for num_threads(n_threads) schedule(static)
+    for (int64_t i = 0; i < n; ++i) {
+        const float px = x[i], py = y[i];
+        const int inside = isfinite(px) && isfinite(py) && px >= 0.0f && px <= right && py >= 0.0f && py <= bottom;
+        const float xs = inside ? px : 0.0f, ys = inside ? py : 0.0f;
+        int64_t c0 = (int64_t)floorf(xs), r0 = (int64_t)floorf(ys);
+        c0 = c0 < 0 ? 0 : (c0 > max_x0 ? max_x0 : c0);
+        r0 = r0 < 0 ? 0 : (r0 > max_y0 ? max_y0 : r0);
+        const int64_t c1 = c0 + 1 < w - 1 ? c0 + 1 : w - 1, r1 = r0 + 1 < h - 1 ? r0 + 1 : h - 1;
+        const float fx = xs - (float)c0, fy = ys - (float)r0;
+        const int64_t p00 = r0 * w + c0, p01 = r0 * w + c1, p10 = r1 * w + c0, p11 = r1 * w + c1;
+#define GOOD(p) (valid1[p] && isfinite(d1[p]))
+        const int good = GOOD(p00) && GOOD(p01) && GOOD(p10) && GOOD(p11);
+        const float d00 = GOOD(p00) ? d1[p00] : 0.0f, d01 = GOOD(p01) ? d1[p01] : 0.0f;
+        const float d10 = GOOD(p10) ? d1[p10] : 0.0f, d11 = GOOD(p11) ? d1[p11] : 0.0f;
+#undef GOOD
+        const float gx = 1.0f - fx, gy = 1.0f - fy;
+        const float top = gx * d00 + fx * d01, low = gx * d10 + fx * d11;
+        const float value = gy * top + fy * low;
+        out[i] = inside && good ? value : NAN;
+    }
+}

@@ -189,3 +189,32 @@ def test_occlusion_mask_kernel_gives_the_eager_mask(monkeypatch):
     monkeypatch.setenv('DRISF_KERNEL', 'eager')
     want = occlusion_mask(d0, d1, flow, 2.0)
     assert torch.equal(got, want) and 0 < int(want.sum()) < want.numel()
+
+
+def test_sample_disparity_kernel_gives_the_eager_values(monkeypatch):
+    """compose.sample_disparity compiled (core/fused_layout.c) against its eager code: points
+    inside, on the last row and column exactly, outside on every side, NaN and infinite, and
+    neighbours that are invalid, NaN or infinite."""
+    from drisf_ros.core import compose
+
+    cues = dense_cues(6)
+    d1, v1 = cues['disparity1'], cues['valid1']
+    h, w = d1.shape
+    gen = torch.Generator().manual_seed(6)
+    x = torch.rand(5000, generator=gen) * (w + 20) - 10
+    y = torch.rand(5000, generator=gen) * (h + 20) - 10
+    x[:50], y[:50] = float(w - 1), torch.rand(50, generator=gen) * (h - 1)
+    x[50:100], y[50:100] = torch.rand(50, generator=gen) * (w - 1), float(h - 1)
+    x[100:120] = float('nan')
+    y[120:140] = float('inf')
+    x[140:160] = -float('inf')
+    calls = []
+    compiled = fused.sample_disparity
+    monkeypatch.setattr(fused, 'sample_disparity', lambda *a: calls.append(1) or compiled(*a))
+    got = compose.sample_disparity(d1, v1, x, y)
+    monkeypatch.setenv('DRISF_KERNEL', 'eager')
+    want = compose.sample_disparity(d1, v1, x, y)
+    assert calls == [1]
+    assert 0.2 < float(torch.isnan(want).float().mean()) < 0.9
+    assert torch.equal(torch.isnan(want), torch.isnan(got))
+    assert torch.equal(want.nan_to_num(), got.nan_to_num())
