@@ -345,11 +345,11 @@ void drisf_sample_disparity(int64_t n, int64_t h, int64_t w, const float *d1, co
         const int64_t c1 = c0 + 1 < w - 1 ? c0 + 1 : w - 1, r1 = r0 + 1 < h - 1 ? r0 + 1 : h - 1;
         const float fx = xs - (float)c0, fy = ys - (float)r0;
         const int64_t p00 = r0 * w + c0, p01 = r0 * w + c1, p10 = r1 * w + c0, p11 = r1 * w + c1;
-#define GOOD(p) (valid1[p] && isfinite(d1[p]))
-        const int good = GOOD(p00) && GOOD(p01) && GOOD(p10) && GOOD(p11);
-        const float d00 = GOOD(p00) ? d1[p00] : 0.0f, d01 = GOOD(p01) ? d1[p01] : 0.0f;
-        const float d10 = GOOD(p10) ? d1[p10] : 0.0f, d11 = GOOD(p11) ? d1[p11] : 0.0f;
-#undef GOOD
+        const int g00 = valid1[p00] && isfinite(d1[p00]), g01 = valid1[p01] && isfinite(d1[p01]);
+        const int g10 = valid1[p10] && isfinite(d1[p10]), g11 = valid1[p11] && isfinite(d1[p11]);
+        const int good = g00 && g01 && g10 && g11;
+        const float d00 = g00 ? d1[p00] : 0.0f, d01 = g01 ? d1[p01] : 0.0f;
+        const float d10 = g10 ? d1[p10] : 0.0f, d11 = g11 ? d1[p11] : 0.0f;
         const float gx = 1.0f - fx, gy = 1.0f - fy;
         const float top = gx * d00 + fx * d01, low = gx * d10 + fx * d11;
         const float value = gy * top + fy * low;

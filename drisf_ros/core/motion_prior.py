@@ -73,8 +73,7 @@ def static_flow(camera: StereoCamera, disparity: np.ndarray, valid: np.ndarray, 
     # comparison with a float64 scalar is float64's, and only the floor itself is rounded.
     floor = camera.fxb / MAX_DEPTH
     filled = _filled(disparity, valid)
-    d = np.where(filled > np.float64(floor), filled, np.float32(floor)) if disparity.dtype == np.float32 \
-        else np.maximum(filled.astype(np.float64), floor).astype(np.float32)
+    d = np.where(filled > np.float64(floor), filled, np.float32(floor)).astype(np.float32, copy=False)
     # X = z * ray with ray = ((u - cx) / fx, (v - cy) / fy, 1): each moved coordinate is
     # z * (R ray)_i + t_i, and R ray is a row term plus a column term plus a constant (float32:
     # the prediction only starts a search, 1e-4 px does not matter; ~4x faster than (H, W, 3) float64).

@@ -174,11 +174,7 @@ def solve_frame(
     if config.background_points is not None and 0 in instance_ids:
         keep &= background_grid(instance_map == 0, valid0 & keep, config.background_points)
     visible_before = _pixel_counts(instance_map, instance_ids, valid0)
-    whole = 0 in instance_ids or config.smooth_radius <= 0
-    if whole and smoothed_disparity0 is not None:
-        d0 = smoothed_disparity0
-    else:
-        d0 = _smoothed_disparity0(disparity0, valid0, instance_map, instance_ids, config)
+    d0 = _smoothed_disparity0(disparity0, valid0, instance_map, instance_ids, config, smoothed_disparity0)
     d1 = smoothed_disparity1
     problem = build_problem(
         camera=camera,
@@ -233,14 +229,15 @@ def smoothed_disparity0(disparity0: torch.Tensor, valid0: torch.Tensor, instance
 
 
 def _smoothed_disparity0(disparity0: torch.Tensor, valid0: torch.Tensor, instance_map: torch.Tensor,
-                         instance_ids: list[int], config: SolverConfig) -> torch.Tensor:
+                         instance_ids: list[int], config: SolverConfig, given: torch.Tensor | None = None) -> torch.Tensor:
     """D0 smoothed within each instance (problem.smooth_disparity). Only the pixels of
     ``instance_ids`` are read afterwards: without the background (a re-solve of a few objects)
     only their box, grown by the window's radius so each of their windows is whole, is smoothed
-    (the same values there; elsewhere D0 as it was)."""
+    (the same values there; elsewhere D0 as it was). ``given``: :func:`smoothed_disparity0` of
+    these cues and map where the caller has it, used where the whole map is smoothed."""
     r, kernel = config.smooth_radius, config.gauss_newton.kernel
     if 0 in instance_ids or r <= 0:
-        return smoothed_disparity0(disparity0, valid0, instance_map, config)
+        return given if given is not None else smoothed_disparity0(disparity0, valid0, instance_map, config)
     wanted = is_one_of(instance_map, instance_ids)
     box = bounding_box(wanted.cpu().numpy(), r)
     if box is None:
