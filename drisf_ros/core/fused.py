@@ -17,7 +17,7 @@ the energies run in the kernel,
 ``fused_pictures.c`` for the flow and scene-flow pictures of ``viz/colour.py``,
 ``fused_layout.c`` for the per-pixel and per-point passes of ``problem.build_problem`` (dense
 pixels), ``ransac.ransac``, ``ransac.occlusion_mask``, ``geometry.backproject``,
-``compose.sample_disparity`` and the energy kernel's interleaved image, ``fused_cloud.c`` for the point cloud of ``ros/outputs.py`` and
+``compose.sample_disparity``, the proposals' same-as-ego test and the energy kernel's interleaved image, ``fused_cloud.c`` for the point cloud of ``ros/outputs.py`` and
 ``fused_prior.c`` for the static-world flow of ``motion_prior.py`` (float32, no gradient; these
 last give the eager or numpy results to the bit), and ``fused_sgbm.c`` for OpenCV's three-way
 semi-global matching in ``cues/stereo.py`` (OpenCV's disparities to the bit, on 32 or 16 lanes where
@@ -233,7 +233,8 @@ def _load(double: bool) -> ctypes.CDLL:
     lib.drisf_ransac_centres.restype = None
     lib.drisf_sample_disparity.argtypes = [i64, i64, i64, ptr, ptr, ptr, ptr, ptr, cint]
     lib.drisf_sample_disparity.restype = None
-    lib.drisf_ransac_layout.restype = None
+    lib.drisf_motion_disagreement.argtypes = [i64, ptr, ptr, ptr, ptr, dbl, dbl, dbl, ptr]
+    lib.drisf_motion_disagreement.restype = i64
     lib.drisf_backproject.argtypes = [i64, ptr, ptr, ptr, *[dbl] * 6, ptr, ptr, cint]
     lib.drisf_backproject.restype = None
     lib.drisf_select_pixels.argtypes = [i64, ptr, ptr, ptr, ptr, i64, i64, ptr, i64, ptr, ptr, ptr, ptr]
@@ -547,6 +548,23 @@ def sample_disparity(disparity1: torch.Tensor, valid1: torch.Tensor, x: torch.Te
     library(False).drisf_sample_disparity(xs.numel(), h, w, d1.data_ptr(), flags.data_ptr(), xs.data_ptr(), ys.data_ptr(),
                                           out.data_ptr(), torch.get_num_threads())
     return out
+
+
+def motion_disagreement(camera, points: torch.Tensor, valid: torch.Tensor, motion_a: torch.Tensor,
+                        motion_b: torch.Tensor) -> torch.Tensor:
+    """proposals.MotionProposals._same_as_ego's per-point disagreement, compiled (float32 CPU
+    tensors, no gradient; the eager values to the bit): points (..., 3) where valid (...), two
+    (4, 4) motions -> (M,) for the M valid points in order, the norm of the difference (px) of
+    their (fx x / z, fy y / z, fxb / z) under the two motions."""
+    xs = points.detach().to(torch.float32).contiguous()
+    flags = valid.to(torch.bool).contiguous()
+    if flags.numel() * 3 != xs.numel():
+        raise ValueError(f'points {tuple(points.shape)} and valid {tuple(valid.shape)} do not match')
+    a, b = (m.detach().to(torch.float32)[:3, :].contiguous() for m in (motion_a, motion_b))
+    out = torch.empty(flags.numel(), dtype=torch.float32)
+    n = library(False).drisf_motion_disagreement(flags.numel(), xs.data_ptr(), flags.data_ptr(), a.data_ptr(),
+                                                 b.data_ptr(), camera.fx, camera.fy, camera.fxb, out.data_ptr())
+    return out[:n]
 
 
 def ransac_layout(points0: torch.Tensor, points1: torch.Tensor, chunk_instance: torch.Tensor, ref0: torch.Tensor,

@@ -356,3 +356,39 @@ void drisf_sample_disparity(int64_t n, int64_t h, int64_t w, const float *d1, co
         out[i] = inside && good ? value : NAN;
     }
 }
+
+/* One point's pixel-and-disparity image (fx x / z, fy y / z, fxb / z) under motion m (12,
+ * row-major [R | t]): torch's (N, 3) @ R^T sums each row's products in order without fusing
+ * them, clamp_min(0.1) keeps NaN, and fxb / z is torch's reciprocal-then-multiply. */
+static void moved_image(const float *m, float x, float y, float z, float fx, float fy, float fxb, float out[3]) {
+    const float xp = ((m[0] * x + m[1] * y) + m[2] * z) + m[3];
+    const float yp = ((m[4] * x + m[5] * y) + m[6] * z) + m[7];
+    const float zp = ((m[8] * x + m[9] * y) + m[10] * z) + m[11];
+    const float zc = zp < 0.1f ? 0.1f : zp;
+    out[0] = fx * xp / zc;
+    out[1] = fy * yp / zc;
+    out[2] = (1.0f / zc) * fxb;
+}
+
+/* proposals.MotionProposals._same_as_ego's per-point disagreement of two motions a and b (12,
+ * row-major): for each of the n points (n, 3) where valid, in order, the norm of the difference
+ * of their moved images (torch's norm of a 3-vector: sqrt(fma(z, z, fma(y, y, x x)))), written
+ * compacted to out (n floats: every slot is computed first, in vector lanes, then the valid
+ * ones are moved forward). Returns how many were written. */
+int64_t drisf_motion_disagreement(int64_t n, const float *points, const uint8_t *valid, const float *a, const float *b,
+                                  double fx_, double fy_, double fxb_, float *out) {
+    const float fx = (float)fx_, fy = (float)fy_, fxb = (float)fxb_;
+#pragma omp simd
+    for (int64_t i = 0; i < n; ++i) {
+        const float *X = points + 3 * i;
+        float pa[3], pb[3];
+        moved_image(a, X[0], X[1], X[2], fx, fy, fxb, pa);
+        moved_image(b, X[0], X[1], X[2], fx, fy, fxb, pb);
+        const float dx = pa[0] - pb[0], dy = pa[1] - pb[1], dz = pa[2] - pb[2];
+        out[i] = sqrtf(fmaf(dz, dz, fmaf(dy, dy, dx * dx)));
+    }
+    int64_t written = 0;
+    for (int64_t i = 0; i < n; ++i)
+        if (valid[i]) out[written++] = out[i];
+    return written;
+}

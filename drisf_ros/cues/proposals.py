@@ -171,7 +171,7 @@ class MotionProposals:
             # one contiguous run.
             first = int(chunk_start[k])
             chunks = slice(first, first + int(chunk_count[k]))
-            if self._same_as_ego(cam, motion, ego_inv, cand_problem.points0[chunks][cand_problem.valid[chunks]], cfg):
+            if self._same_as_ego(cam, motion, ego_inv, cand_problem.points0[chunks], cand_problem.valid[chunks], cfg):
                 continue
             region = cand_map == k + 1
             ids[region] = next_id
@@ -289,8 +289,23 @@ class MotionProposals:
         return [labels == k for k in range(1, n) if min_area <= stats[k, cv2.CC_STAT_AREA] <= max_area]
 
     @staticmethod
-    def _same_as_ego(cam, motion, ego_inv, points: torch.Tensor, cfg: ProposalConfig) -> bool:
-        """True when the candidate's motion moves its points like the static world does (in px)."""
+    def _same_as_ego(cam, motion, ego_inv, points: torch.Tensor, valid: torch.Tensor, cfg: ProposalConfig,
+                     kernel: str = 'auto') -> bool:
+        """True when the candidate's motion moves its ``valid`` points like the static world does:
+        the median disagreement of the two motions' images (px) is under ``static_flow_px``. By the
+        compiled kernel (core/fused_layout.c) where it serves, else eager torch."""
+        if fused.available(kernel, points.dtype, points.device) and points.dtype == torch.float32:
+            diff = fused.motion_disagreement(cam, points, valid, motion, ego_inv).numpy()
+            if diff.size == 0:
+                return True
+            if np.isnan(diff).any():
+                return False  # torch's median is NaN then, and NaN is not under the bound
+            lower = (diff.size - 1) // 2  # torch's median is the lower one
+            return float(np.partition(diff, lower)[lower]) < cfg.static_flow_px
+        return MotionProposals._same_as_ego_eager(cam, motion, ego_inv, points[valid], cfg)
+
+    @staticmethod
+    def _same_as_ego_eager(cam, motion, ego_inv, points: torch.Tensor, cfg: ProposalConfig) -> bool:
         if points.shape[0] == 0:
             return True
 
@@ -301,4 +316,3 @@ class MotionProposals:
 
         diff = (proj(motion) - proj(ego_inv)).norm(dim=-1)
         return float(diff.median()) < cfg.static_flow_px
-

@@ -188,6 +188,59 @@ def test_the_avx2_build_of_the_ego_residuals_gives_the_same_bits(pair, tmp_path)
         assert torch.equal(a.view(torch.int32), b.view(torch.int32))
 
 
+def _eager_disagreement(cam, points, motion_a, motion_b):
+    """_same_as_ego_eager's per-point values, written out here."""
+    import torch
+
+    def image(t):
+        xp = points @ t[:3, :3].T + t[:3, 3]
+        z = xp[:, 2].clamp_min(0.1)
+        return torch.stack([cam.fx * xp[:, 0] / z, cam.fy * xp[:, 1] / z, cam.fxb / z], dim=-1)
+
+    return (image(motion_a) - image(motion_b)).norm(dim=-1)
+
+
+def test_the_compiled_motion_disagreement_gives_the_eager_values_and_decisions():
+    """core/fused_layout.c's disagreement of a candidate's motion with the ego motion, to the bit:
+    point counts that fill no vector and several, points the motions move behind the camera (the
+    0.1 m depth floor), invalid slots skipped in order; and _same_as_ego's decision by it equals
+    the eager one, NaN motions included (torch's median is NaN: not the same as the ego)."""
+    import torch
+
+    from drisf_ros.core import fused
+    from drisf_ros.core.geometry import StereoCamera, from_rotation_translation, se3_exp
+    from drisf_ros.cues.proposals import ProposalConfig
+
+    cam = StereoCamera(fx=721.5, fy=721.5, cx=609.6, cy=172.9, baseline=0.54, width=1242, height=375)
+    gen = torch.Generator().manual_seed(3)
+    ego = se3_exp(torch.tensor([[0.02, -0.01, 1.1, 0.002, 0.01, -0.003]], dtype=torch.float64))[0].to(torch.float32)
+    car = se3_exp(torch.tensor([[0.3, 0.0, 0.4, 0.0, 0.05, 0.0]], dtype=torch.float64))[0].to(torch.float32)
+    ego, car = (from_rotation_translation(m[:3, :3], m[:3, 3]) for m in (ego, car))
+    cfg = ProposalConfig()
+    for n in (*range(1, 40), 933, 4097):
+        points = torch.randn(n, 3, generator=gen) * torch.tensor([8.0, 2.0, 1.0]) + torch.tensor([0.0, 1.0, 12.0])
+        points[::7, 2] = -1.5 - torch.rand(points[::7].shape[0], generator=gen)  # moved behind the camera
+        valid = torch.rand(n, generator=gen) > 0.2
+        points[~valid] = float('nan')  # padding slots hold anything
+        got = fused.motion_disagreement(cam, points, valid, car, ego)
+        want = _eager_disagreement(cam, points[valid], car, ego)
+        assert torch.equal(got.view(torch.int32), want.view(torch.int32)), n
+        for motion in (car, ego, ego + 1e-4):
+            assert (MotionProposals._same_as_ego(cam, motion, ego, points, valid, cfg, kernel='fused')
+                    == MotionProposals._same_as_ego_eager(cam, motion, ego, points[valid], cfg))
+    assert MotionProposals._same_as_ego(cam, car, ego, points, valid, cfg, kernel='fused') is False
+    assert MotionProposals._same_as_ego(cam, ego, ego, points, valid, cfg, kernel='fused') is True
+    for row in (0, 2):  # a NaN depth stays NaN through the floor
+        broken = car.clone()
+        broken[row, 3] = float('nan')
+        got = fused.motion_disagreement(cam, points, valid, broken, ego)
+        assert bool(torch.isnan(got).all()) and bool(torch.isnan(_eager_disagreement(cam, points[valid], broken, ego)).all())
+        assert MotionProposals._same_as_ego(cam, broken, ego, points, valid, cfg, kernel='fused') is False
+        assert MotionProposals._same_as_ego_eager(cam, broken, ego, points[valid], cfg) is False
+    none = torch.zeros(5, dtype=torch.bool)
+    assert MotionProposals._same_as_ego(cam, car, ego, points[:5], none, cfg, kernel='fused') is True
+
+
 def test_a_measured_static_motion_replaces_the_proposals_own_ego_ransac(pair, monkeypatch):
     """A pair that skipped sets brings its sparse ego motion: the proposals take the static world's
     motion from it (one RANSAC fewer, the candidates' own) and find the same moving cars; a
