@@ -235,6 +235,8 @@ def _load(double: bool) -> ctypes.CDLL:
     lib.drisf_sample_disparity.restype = None
     lib.drisf_motion_disagreement.argtypes = [i64, ptr, ptr, ptr, ptr, dbl, dbl, dbl, ptr]
     lib.drisf_motion_disagreement.restype = i64
+    lib.drisf_rigid_fit3_lanes.argtypes = lib.drisf_rigid_fit3.argtypes
+    lib.drisf_rigid_fit3_lanes.restype = cint
     lib.drisf_backproject.argtypes = [i64, ptr, ptr, ptr, *[dbl] * 6, ptr, ptr, cint]
     lib.drisf_backproject.restype = None
     lib.drisf_select_pixels.argtypes = [i64, ptr, ptr, ptr, ptr, i64, i64, ptr, i64, ptr, ptr, ptr, ptr]
@@ -595,7 +597,7 @@ def rigid_fit3(src: torch.Tensor, dst: torch.Tensor) -> tuple[torch.Tensor, torc
     s, d = (x.detach().to(torch.float64).reshape(n, 3, 3).contiguous() for x in (src, dst))
     rot = torch.empty(n, 3, 3, dtype=torch.float64)
     trans = torch.empty(n, 3, dtype=torch.float64)
-    library().drisf_rigid_fit3(n, s.data_ptr(), d.data_ptr(), rot.data_ptr(), trans.data_ptr(), torch.get_num_threads())
+    library().drisf_rigid_fit3_lanes(n, s.data_ptr(), d.data_ptr(), rot.data_ptr(), trans.data_ptr(), torch.get_num_threads())
     return rot.view(*lead, 3, 3), trans.view(*lead, 3)
 
 

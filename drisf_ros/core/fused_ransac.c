@@ -88,6 +88,12 @@ int drisf_ransac_refine(int64_t n_chunks, int64_t n_restarts, int64_t C, const f
     return 0;
 }
 
+/* The minimal fits, in strict IEEE arithmetic (no -ffast-math, no contracted multiply-adds):
+ * under -ffast-math gcc rearranges the scalar code and its lane version below differently, and
+ * the scalar code is the lane version's reference (test_fused.py compares their bits). */
+#pragma GCC push_options
+#pragma GCC optimize("no-fast-math")
+#pragma GCC optimize("fp-contract=off")
 /* Symmetric 4 x 4 eigenvector of the largest eigenvalue by cyclic Jacobi rotations. */
 static void largest_eigenvector4(double A[4][4], double v_out[4]) {
     double V[4][4] = {{1, 0, 0, 0}, {0, 1, 0, 0}, {0, 0, 1, 0}, {0, 0, 0, 1}};
@@ -131,7 +137,8 @@ static void largest_eigenvector4(double A[4][4], double v_out[4]) {
 /* Least-squares rigid fits dst ~ R src + t of n point triples (float64): Horn's closed form
  * (the rotation is the unit quaternion maximising q^T N q, N built from the cross-covariance),
  * which is the proper rotation Kabsch's SVD with its reflection fix gives, without a LAPACK call
- * per triple. src, dst (n, 3, 3) point-major; R (n, 9) row-major; t (n, 3). */
+ * per triple. src, dst (n, 3, 3) point-major; R (n, 9) row-major; t (n, 3). One fit at a time:
+ * the reference for drisf_rigid_fit3_lanes, which fused.rigid_fit3 calls. */
 int drisf_rigid_fit3(int64_t n, const double *src, const double *dst, double *R, double *t, int n_threads) {
 #pragma omp parallel for num_threads(n_threads) schedule(static)
     for (int64_t i = 0; i < n; ++i) {
@@ -163,3 +170,130 @@ int drisf_rigid_fit3(int64_t n, const double *src, const double *dst, double *R,
     }
     return 0;
 }
+
+/* drisf_rigid_fit3 on FIT_LANES fits at once: every statement of the scalar code above, in the
+ * same order, on one lane per fit (gcc vectorises each lane loop). The Jacobi sweeps run until
+ * every lane has converged; a lane that has (or whose pivot is 0, where the scalar code skips
+ * the rotation) keeps its values, so each lane's arithmetic is the scalar code's exactly. */
+#define FIT_LANES 8
+
+static void largest_eigenvector4_lanes(double A[4][4][FIT_LANES], double v_out[4][FIT_LANES]) {
+    double V[4][4][FIT_LANES];
+    int64_t active[FIT_LANES];
+    for (int p = 0; p < 4; ++p)
+        for (int q = 0; q < 4; ++q)
+            for (int l = 0; l < FIT_LANES; ++l) V[p][q][l] = p == q ? 1.0 : 0.0;
+    for (int l = 0; l < FIT_LANES; ++l) active[l] = 1;
+    for (int sweep = 0; sweep < 30; ++sweep) {
+        int64_t any = 0;
+#pragma omp simd reduction(| : any)
+        for (int l = 0; l < FIT_LANES; ++l) {
+            double off = 0, diag = 0;
+            for (int p = 0; p < 4; ++p) {
+                diag += A[p][p][l] * A[p][p][l];
+                for (int q = p + 1; q < 4; ++q) off += A[p][q][l] * A[p][q][l];
+            }
+            active[l] = active[l] && !(off <= 1e-30 * diag || off == 0);
+            any |= active[l];
+        }
+        if (!any) break;
+        for (int p = 0; p < 3; ++p) {
+            for (int q = p + 1; q < 4; ++q) {
+#pragma omp simd
+                for (int l = 0; l < FIT_LANES; ++l) {
+                    const int rotate = active[l] && A[p][q][l] != 0;
+                    const double theta = (A[q][q][l] - A[p][p][l]) / (2 * A[p][q][l]);
+                    const double t = (theta >= 0 ? 1.0 : -1.0) / (fabs(theta) + sqrt(theta * theta + 1));
+                    const double c = 1 / sqrt(t * t + 1), s = t * c;
+                    for (int k = 0; k < 4; ++k) { /* A <- A J */
+                        const double akp = A[k][p][l], akq = A[k][q][l];
+                        const double np = c * akp - s * akq, nq = s * akp + c * akq;
+                        A[k][p][l] = rotate ? np : akp;
+                        A[k][q][l] = rotate ? nq : akq;
+                    }
+                    for (int k = 0; k < 4; ++k) { /* A <- J^T A */
+                        const double apk = A[p][k][l], aqk = A[q][k][l];
+                        const double np = c * apk - s * aqk, nq = s * apk + c * aqk;
+                        A[p][k][l] = rotate ? np : apk;
+                        A[q][k][l] = rotate ? nq : aqk;
+                    }
+                    for (int k = 0; k < 4; ++k) { /* V <- V J */
+                        const double vkp = V[k][p][l], vkq = V[k][q][l];
+                        const double np = c * vkp - s * vkq, nq = s * vkp + c * vkq;
+                        V[k][p][l] = rotate ? np : vkp;
+                        V[k][q][l] = rotate ? nq : vkq;
+                    }
+                }
+            }
+        }
+    }
+    for (int l = 0; l < FIT_LANES; ++l) {
+        int best = 0;
+        for (int p = 1; p < 4; ++p)
+            if (A[p][p][l] > A[best][best][l]) best = p;
+        for (int k = 0; k < 4; ++k) v_out[k][l] = V[k][best][l];
+    }
+}
+
+/* FIT_LANES fits: src, dst (FIT_LANES, 3, 3) point-major, R (FIT_LANES, 9), t (FIT_LANES, 3). */
+static void rigid_fit3_lanes(const double *src, const double *dst, double *R, double *t) {
+    double cs[3][FIT_LANES], cd[3][FIT_LANES], S[3][3][FIT_LANES], N[4][4][FIT_LANES], q[4][FIT_LANES];
+#pragma omp simd
+    for (int l = 0; l < FIT_LANES; ++l) {
+        const double *s = src + 9 * l, *d = dst + 9 * l;
+        for (int a = 0; a < 3; ++a) {
+            cs[a][l] = (s[a] + s[3 + a] + s[6 + a]) / 3;
+            cd[a][l] = (d[a] + d[3 + a] + d[6 + a]) / 3;
+        }
+        for (int a = 0; a < 3; ++a)
+            for (int b = 0; b < 3; ++b) S[a][b][l] = 0;
+        for (int p = 0; p < 3; ++p)
+            for (int a = 0; a < 3; ++a)
+                for (int b = 0; b < 3; ++b) S[a][b][l] += (s[3 * p + a] - cs[a][l]) * (d[3 * p + b] - cd[b][l]);
+        const double sxx = S[0][0][l], sxy = S[0][1][l], sxz = S[0][2][l], syx = S[1][0][l], syy = S[1][1][l],
+                     syz = S[1][2][l], szx = S[2][0][l], szy = S[2][1][l], szz = S[2][2][l];
+        N[0][0][l] = sxx + syy + szz; N[0][1][l] = syz - szy; N[0][2][l] = szx - sxz; N[0][3][l] = sxy - syx;
+        N[1][0][l] = syz - szy; N[1][1][l] = sxx - syy - szz; N[1][2][l] = sxy + syx; N[1][3][l] = szx + sxz;
+        N[2][0][l] = szx - sxz; N[2][1][l] = sxy + syx; N[2][2][l] = -sxx + syy - szz; N[2][3][l] = syz + szy;
+        N[3][0][l] = sxy - syx; N[3][1][l] = szx + sxz; N[3][2][l] = syz + szy; N[3][3][l] = -sxx - syy + szz;
+    }
+    largest_eigenvector4_lanes(N, q);
+#pragma omp simd
+    for (int l = 0; l < FIT_LANES; ++l) {
+        const double w = q[0][l], x = q[1][l], y = q[2][l], z = q[3][l];
+        double *r = R + 9 * l;
+        r[0] = w * w + x * x - y * y - z * z; r[1] = 2 * (x * y - w * z); r[2] = 2 * (x * z + w * y);
+        r[3] = 2 * (x * y + w * z); r[4] = w * w - x * x + y * y - z * z; r[5] = 2 * (y * z - w * x);
+        r[6] = 2 * (x * z - w * y); r[7] = 2 * (y * z + w * x); r[8] = w * w - x * x - y * y + z * z;
+        for (int a = 0; a < 3; ++a)
+            t[3 * l + a] = cd[a][l] - (r[3 * a] * cs[0][l] + r[3 * a + 1] * cs[1][l] + r[3 * a + 2] * cs[2][l]);
+    }
+}
+
+/* drisf_rigid_fit3's fits, FIT_LANES at a time (~4x faster on one core); the last few through a
+ * padded block. */
+int drisf_rigid_fit3_lanes(int64_t n, const double *src, const double *dst, double *R, double *t, int n_threads) {
+    const int64_t blocks = (n + FIT_LANES - 1) / FIT_LANES;
+#pragma omp parallel for num_threads(n_threads) schedule(static)
+    for (int64_t b = 0; b < blocks; ++b) {
+        const int64_t first = b * FIT_LANES, here = n - first < FIT_LANES ? n - first : FIT_LANES;
+        if (here == FIT_LANES) {
+            rigid_fit3_lanes(src + 9 * first, dst + 9 * first, R + 9 * first, t + 3 * first);
+            continue;
+        }
+        double s[9 * FIT_LANES], d[9 * FIT_LANES], r[9 * FIT_LANES], tt[3 * FIT_LANES];
+        for (int64_t l = 0; l < FIT_LANES; ++l)
+            for (int k = 0; k < 9; ++k) {
+                const int64_t from = first + (l < here ? l : here - 1);
+                s[9 * l + k] = src[9 * from + k];
+                d[9 * l + k] = dst[9 * from + k];
+            }
+        rigid_fit3_lanes(s, d, r, tt);
+        for (int64_t l = 0; l < here; ++l) {
+            for (int k = 0; k < 9; ++k) R[9 * (first + l) + k] = r[9 * l + k];
+            for (int k = 0; k < 3; ++k) t[3 * (first + l) + k] = tt[3 * l + k];
+        }
+    }
+    return 0;
+}
+#pragma GCC pop_options

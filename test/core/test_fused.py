@@ -356,6 +356,36 @@ def test_ransac_kernel_scores_and_refines_like_eager_torch():
     assert float((got.inliers & bad).float().sum()) < 0.01 * float(bad.sum())
 
 
+def test_the_minimal_fits_on_lanes_give_the_one_at_a_time_bits():
+    """drisf_rigid_fit3_lanes (what fused.rigid_fit3 runs) against the scalar drisf_rigid_fit3, to
+    the bit: counts that fill no block of lanes and several, scales from millimetres to hundreds
+    of metres, collinear and coincident triples (no rotation axis, a zero matrix: lanes that stop
+    sweeping at once or never rotate), mixed in one call."""
+    gen = torch.Generator().manual_seed(8)
+    lib = fused.library()
+
+    def fit(entry, src, dst):
+        n = src.shape[0]
+        rot, trans = torch.empty(n, 3, 3, dtype=DT), torch.empty(n, 3, dtype=DT)
+        entry(n, src.data_ptr(), dst.data_ptr(), rot.data_ptr(), trans.data_ptr(), 1)
+        return rot, trans
+
+    for n in (1, 5, 8, 9, 23, 1000):
+        scale = 10.0 ** torch.randint(-3, 3, (n,), generator=gen)
+        src = torch.randn(n, 3, 3, generator=gen, dtype=DT) * scale[:, None, None]
+        src[::5, 2] = 0.5 * (src[::5, 0] + src[::5, 1])  # collinear
+        src[1::7] = src[1::7, :1]  # three times the same point
+        moved = se3_exp(torch.randn(n, 6, generator=gen, dtype=DT))
+        exact = (moved[:, None, :3, :3] @ src[..., None])[..., 0] + moved[:, None, :3, 3]
+        dst = (exact + 0.01 * torch.randn(exact.shape, generator=gen, dtype=DT)).contiguous()
+        want = fit(lib.drisf_rigid_fit3, src.contiguous(), dst)
+        got = fused.rigid_fit3(src, dst)
+        for a, b in zip(got, want):
+            assert torch.equal(a.view(torch.int64), b.view(torch.int64)), n
+    plain = (scale >= 1) & (torch.arange(n) % 5 != 0) & (torch.arange(n) % 7 != 1)
+    assert torch.allclose(fused.rigid_fit3(src[plain], exact[plain])[0], moved[plain, :3, :3], atol=1e-6)  # real fits
+
+
 @pytest.mark.parametrize('dtype', [torch.float32, torch.float64])
 def test_disparity_smoothing_kernel_matches_eager(dtype):
     """problem.smooth_disparity: the compiled pass equals the eager one (same sums, same order),
