@@ -58,7 +58,7 @@ SOURCES = [Path(__file__).with_name(name) for name in ('fused_energies.c', 'fuse
                                                        'fused_residuals.c', 'fused_pictures.c', 'fused_gn.c',
                                                        'fused_layout.c', 'fused_cloud.c', 'fused_prior.c', 'fused_sgbm.c',
                                                        'fused_flow.c')]
-ABI_VERSION = 10
+ABI_VERSION = 11
 # 256-bit vectors where gcc's tuning would pick 128 (x86 only: other targets reject the flag).
 _X86 = platform.machine().lower() in ('x86_64', 'amd64', 'i686', 'i386')
 FLAGS = ['-O3', '-march=native', *(['-mprefer-vector-width=256'] if _X86 else []), '-ffast-math', '-fopenmp', '-fPIC',
@@ -223,7 +223,7 @@ def _load(double: bool) -> ctypes.CDLL:
     lib.drisf_dense_compose.argtypes = [i64, i64, ptr, ptr, ptr, ptr, ptr, dbl, dbl, dbl, dbl, dbl, dbl,
                                         ptr, ptr, ptr, ptr, ptr, ptr, cint]
     lib.drisf_dense_compose.restype = None
-    lib.drisf_ego_residuals.argtypes = [i64, i64, ptr, ptr, ptr, ptr, ptr, dbl, dbl, dbl, dbl, dbl, dbl, ptr, ptr, cint]
+    lib.drisf_ego_residuals.argtypes = [i64, i64, ptr, ptr, ptr, ptr, ptr, ptr, dbl, dbl, dbl, dbl, dbl, dbl, ptr, ptr, cint]
     lib.drisf_ego_residuals.restype = None
     lib.drisf_gather_pixels.argtypes = [i64, i64, i64, *[ptr] * 8, *[dbl] * 7, *[ptr] * 8, cint]
     lib.drisf_gather_pixels.restype = None
@@ -645,16 +645,20 @@ def dense_compose(camera, row: torch.Tensor, motions: torch.Tensor, ids: torch.T
 
 
 def ego_residuals(camera, ego: torch.Tensor, points0: torch.Tensor, flow: torch.Tensor, disparity1: torch.Tensor,
-                  valid1: torch.Tensor, hidden_px: float) -> tuple[torch.Tensor, torch.Tensor]:
+                  valid1: torch.Tensor, hidden_px: float,
+                  wanted: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """The proposals' flow and t1-disparity residuals against the ego motion, compiled (float32
-    CPU tensors, no gradient): points0 (H, W, 3), flow (H, W, 2), ego (4, 4) -> two (H, W)."""
+    CPU tensors, no gradient): points0 (H, W, 3), flow (H, W, 2), ego (4, 4) -> two (H, W); with
+    ``wanted`` (H, W) bool, only there (0 elsewhere, and mostly not computed)."""
     h, w = disparity1.shape
     f32 = lambda t: t.detach().to(torch.float32).contiguous()  # noqa: E731
     x0, fl, d1 = f32(points0), f32(flow), f32(disparity1)
     flags = valid1.to(torch.bool).contiguous()
+    want = wanted.to(torch.bool).contiguous() if wanted is not None else None
     rt = f32(ego[:3, :].reshape(12))
     flow_res, disp_res = torch.empty(h, w, dtype=torch.float32), torch.empty(h, w, dtype=torch.float32)
-    library(False).drisf_ego_residuals(h, w, x0.data_ptr(), fl.data_ptr(), d1.data_ptr(), flags.data_ptr(), rt.data_ptr(),
+    library(False).drisf_ego_residuals(h, w, x0.data_ptr(), fl.data_ptr(), d1.data_ptr(), flags.data_ptr(),
+                                       want.data_ptr() if want is not None else None, rt.data_ptr(),
                                        camera.fx, camera.fy, camera.cx, camera.cy, camera.fxb, float(hidden_px),
                                        flow_res.data_ptr(), disp_res.data_ptr(), torch.get_num_threads())
     return flow_res, disp_res

@@ -11,6 +11,7 @@
 
 #include <float.h>
 #include <math.h>
+#include <stddef.h>
 #include <stdint.h>
 
 #if defined(__AVX512F__)
@@ -93,6 +94,11 @@ static __m512 hypot16(__m512 a, __m512 b) {
     return _mm512_mask_mov_ps(out, infinite, inf);
 }
 
+/* Whether the sixteen flags from w are all 0. */
+static int none_wanted16(const uint8_t *w) {
+    return _mm_testz_si128(_mm_loadu_si128((const __m128i *)w), _mm_set1_epi8(-1));
+}
+
 /* NaN -> 0, +inf -> the largest float (the residuals are >= 0 or NaN). */
 static __m512 finite16(__m512 v) {
     v = _mm512_maskz_mov_ps(_mm512_cmp_ps_mask(v, v, _CMP_ORD_Q), v);
@@ -156,9 +162,18 @@ static int residuals16(const Residuals *r, int64_t x, int64_t y) {
 }
 #endif
 
+/* Both residuals 0 at pixels x .. x + n - 1 of row y where wanted is 0. */
+static void unwanted_zero(const Residuals *r, const uint8_t *wanted, int64_t x, int64_t y, int64_t n) {
+    const int64_t p = y * r->w + x;
+    for (int64_t k = 0; k < n; ++k)
+        if (!wanted[p + k]) r->flow_res[p + k] = r->disp_res[p + k] = 0.0f;
+}
+
+/* wanted (h, w) 0/1 or NULL: the residuals only where it is 1 (0 elsewhere; a run of sixteen
+ * unwanted pixels is not computed at all). */
 void drisf_ego_residuals(int64_t h, int64_t w, const float *x0, const float *flow, const float *d1, const uint8_t *v1,
-                         const float *ego, double fx_, double fy_, double cx_, double cy_, double fxb_,
-                         double hidden_px_, float *flow_res, float *disp_res, int n_threads) {
+                         const uint8_t *wanted, const float *ego, double fx_, double fy_, double cx_, double cy_,
+                         double fxb_, double hidden_px_, float *flow_res, float *disp_res, int n_threads) {
     const Residuals r = {h, w, x0, flow, d1, v1, ego, (float)fx_, (float)fy_, (float)cx_, (float)cy_, (float)fxb_,
                          (float)hidden_px_, flow_res, disp_res};
 #if defined(__AVX512F__)
@@ -170,12 +185,23 @@ void drisf_ego_residuals(int64_t h, int64_t w, const float *x0, const float *flo
 #if defined(__AVX512F__)
         if (wide) {
             for (; x + 16 <= w; x += 16) {
+                if (wanted != NULL && none_wanted16(wanted + y * w + x)) {
+                    for (int64_t k = y * w + x; k < y * w + x + 16; ++k) flow_res[k] = disp_res[k] = 0.0f;
+                    continue;
+                }
                 if (!residuals16(&r, x, y)) {
                     for (int64_t k = x; k < x + 16; ++k) residual_at(&r, k, y);
                 }
+                if (wanted != NULL) unwanted_zero(&r, wanted, x, y, 16);
             }
         }
 #endif
-        for (; x < w; ++x) residual_at(&r, x, y);
+        for (; x < w; ++x) {
+            if (wanted != NULL && !wanted[y * w + x]) {
+                flow_res[y * w + x] = disp_res[y * w + x] = 0.0f;
+                continue;
+            }
+            residual_at(&r, x, y);
+        }
     }
 }

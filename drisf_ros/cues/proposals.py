@@ -69,6 +69,7 @@ class MotionProposals:
 
     def __init__(self, **options) -> None:
         self.config = ProposalConfig(**options)
+        self._constants: dict[tuple[int, int], tuple[np.ndarray, torch.Tensor, torch.Tensor]] = {}
 
     def instances(self, context: InstanceContext) -> InstanceMap:
         """Motion proposals for one pair (the module docstring lists the steps).
@@ -82,7 +83,9 @@ class MotionProposals:
         h, w = context.disparity0.shape
         dt = torch.float32
         d0 = torch.as_tensor(context.disparity0, dtype=dt)
-        v0 = torch.as_tensor(context.valid0) & torch.isfinite(d0) & (d0 > 0)
+        # The problems' gather keeps only finite, positive D0 itself, and ok0 (finite, above the
+        # far limit) implies both: the valid flags go as they are.
+        v0 = torch.as_tensor(context.valid0).to(torch.bool)
         d1 = torch.as_tensor(context.disparity1, dtype=dt)
         v1 = torch.as_tensor(context.valid1)
         flow = torch.as_tensor(context.flow, dtype=dt)
@@ -102,13 +105,10 @@ class MotionProposals:
                 classes[int(i)] = 'external'
 
         ground = ground_pixels(x0, ok0, cfg.ground_tolerance_m, cfg.seed)
-        # The ego motion only seeds the motion test: every other pixel in each direction is plenty.
-        sparse = np.full((h, w), -1, np.int64)
-        sparse[:: cfg.ego_stride, :: cfg.ego_stride] = 0
-        # 3D-3D correspondences only (RANSAC needs no brightness): one cue set for both problems.
-        no_grey = torch.zeros(h, w, dtype=dt)
+        above = ok0 & ~ground & (self._height_above(x0, ground, ok0) < cfg.max_object_height_m)
+        sparse, no_grey, no_image = self._constant_maps(h, w)
         cues = dict(camera=cam, disparity0=d0, valid0=v0, disparity1=d1, valid1=v1, flow=flow, flow_valid=fv,
-                    grey0=no_grey, grey1=no_grey, image1=torch.zeros(1, 3, h, w, dtype=dt))
+                    grey0=no_grey, grey1=no_grey, image1=no_image)
         if context.static_motion is not None:
             # Measured another way (the sparse ego motion of a pair that skipped sets): over such
             # spans most of the dense flow is wrong and a RANSAC on it settles near standing still.
@@ -121,13 +121,13 @@ class MotionProposals:
                 return InstanceMap(ids, classes)
             ego_inv = from_rotation_translation(rs.rotation[0], rs.translation[0])
 
-        flow_res, disp_res = self._ego_residuals(cam, ego_inv, x0, u, v, flow, d1, v1)
-        above = ok0 & ~ground & (self._height_above(x0, ground, ok0) < cfg.max_object_height_m)
+        # The residuals are read only above the ground: elsewhere they are 0 and mostly not computed.
+        flow_res, disp_res = self._ego_residuals(cam, ego_inv, x0, u, v, flow, d1, v1, wanted=above)
         moving = above & fv & ((flow_res > cfg.flow_residual_px) | (disp_res > cfg.disparity_residual_px))
         moving_np = moving.numpy() & ~taken
 
         # Cut the moving mask at depth discontinuities so touching objects separate.
-        d0_np = np.where(ok0.numpy(), context.disparity0, 0).astype(np.float32)
+        d0_np = np.where(ok0.numpy(), context.disparity0, 0).astype(np.float32, copy=False)
         gx = np.abs(cv2.Sobel(d0_np, cv2.CV_32F, 1, 0, ksize=3)) / 4
         gy = np.abs(cv2.Sobel(d0_np, cv2.CV_32F, 0, 1, ksize=3)) / 4
         edge = np.maximum(gx, gy) > cfg.depth_edge_px
@@ -154,9 +154,10 @@ class MotionProposals:
         if not candidates:
             return InstanceMap(ids, classes)
 
+        # A pixel in several candidates goes to the first: written last to first.
         cand_map = np.zeros((h, w), np.int64)
-        for k, region in enumerate(candidates, start=1):
-            cand_map[region & (cand_map == 0)] = k
+        for k in range(len(candidates), 0, -1):
+            cand_map[candidates[k - 1]] = k
         cand_problem = build_problem(instance_map=torch.as_tensor(cand_map), instance_ids=list(range(1, len(candidates) + 1)),
                                      **cues)
         crs = ransac(cand_problem, cand_problem.rigid_valid, RansacConfig(seed=cfg.seed + 1))
@@ -179,6 +180,18 @@ class MotionProposals:
             next_id += 1
         return InstanceMap(ids, classes)
 
+    def _constant_maps(self, h: int, w: int) -> tuple[np.ndarray, torch.Tensor, torch.Tensor]:
+        """For (h, w) images, built once (read only): the ego problem's pixel grid (0 on every
+        ``ego_stride``-th pixel each way, -1 elsewhere: the ego motion only seeds the motion test,
+        so that is plenty) and the zero brightness both problems are given (3D-3D
+        correspondences only: RANSAC needs no brightness)."""
+        key = (h, w)
+        if key not in self._constants:
+            sparse = np.full((h, w), -1, np.int64)
+            sparse[:: self.config.ego_stride, :: self.config.ego_stride] = 0
+            self._constants = {key: (sparse, torch.zeros(h, w), torch.zeros(1, 3, h, w))}
+        return self._constants[key]
+
     @staticmethod
     def _height_above(x0: torch.Tensor, ground: torch.Tensor, ok: torch.Tensor) -> torch.Tensor:
         """Approximate height (m) above the ground: camera y of the median ground point minus y.
@@ -193,12 +206,17 @@ class MotionProposals:
         return ground_y - x0[..., 1]
 
     @staticmethod
-    def _ego_residuals(cam, ego_inv, x0, u, v, flow, d1, v1, kernel: str = 'auto'):
-        """Flow (px) and t1-disparity (px) disagreement with the ego-motion prediction; by the
-        compiled kernel (core/fused_residuals.c) where it serves, else eager torch."""
+    def _ego_residuals(cam, ego_inv, x0, u, v, flow, d1, v1, wanted: torch.Tensor | None = None, kernel: str = 'auto'):
+        """Flow (px) and t1-disparity (px) disagreement with the ego-motion prediction, where
+        ``wanted`` (everywhere without it; 0 elsewhere); by the compiled kernel
+        (core/fused_residuals.c) where it serves, else eager torch."""
         if fused.available(kernel, x0.dtype, x0.device) and x0.dtype == torch.float32:
-            return fused.ego_residuals(cam, ego_inv, x0, flow, d1, v1, HIDDEN_DISPARITY_PX)
-        return MotionProposals._ego_residuals_eager(cam, ego_inv, x0, u, v, flow, d1, v1)
+            return fused.ego_residuals(cam, ego_inv, x0, flow, d1, v1, HIDDEN_DISPARITY_PX, wanted)
+        flow_res, disp_res = MotionProposals._ego_residuals_eager(cam, ego_inv, x0, u, v, flow, d1, v1)
+        if wanted is None:
+            return flow_res, disp_res
+        return (torch.where(wanted, flow_res, torch.zeros_like(flow_res)),
+                torch.where(wanted, disp_res, torch.zeros_like(disp_res)))
 
     @staticmethod
     def _ego_residuals_eager(cam, ego_inv, x0, u, v, flow, d1, v1):

@@ -115,6 +115,11 @@ def test_the_compiled_ego_residuals_match_eager_torch(pair, monkeypatch):
         assert (b > 0).float().mean() > 0.5  # a real test: most pixels have residuals
         close = torch.isclose(a, b, rtol=1e-4, atol=1e-3)
         assert close.float().mean() > 0.9999, (~close).sum()  # rounding at a pixel boundary aside
+    wanted = torch.as_tensor(rng.random((h, w)) > 0.5)
+    for kernel, full in (('fused', fast), ('eager', slow)):
+        masked = MotionProposals._ego_residuals(cam, ego, x0, u, v, flow, d1, v1, wanted=wanted, kernel=kernel)
+        for a, b in zip(masked, full):
+            assert torch.equal(a[wanted], b[wanted]) and not bool(a[~wanted].any())
     monkeypatch.delenv('DRISF_KERNEL', raising=False)
     compiled = MotionProposals().instances(context_from_pair(pair)).ids
     monkeypatch.setenv('DRISF_KERNEL', 'eager')
@@ -150,7 +155,8 @@ def _hostile_residual_inputs(pair):
 
 def test_the_avx2_build_of_the_ego_residuals_gives_the_same_bits(pair, tmp_path):
     """core/fused_residuals.c's sixteen-lane code (AVX-512) against its scalar code, compiled here
-    without AVX-512 (what an AVX2-only CPU runs): the same residuals to the bit."""
+    without AVX-512 (what an AVX2-only CPU runs): the same residuals to the bit, everywhere and
+    where a mask wants them (blocks of sixteen unwanted pixels skipped, partly wanted ones)."""
     import ctypes
     import os
     import shutil
@@ -175,17 +181,28 @@ def test_the_avx2_build_of_the_ego_residuals_gives_the_same_bits(pair, tmp_path)
     scalar.argtypes = fused.library(False).drisf_ego_residuals.argtypes
     x0, flow, d1, v1, ego = _hostile_residual_inputs(pair)
     cam = pair.camera
-    vector = fused.ego_residuals(cam, ego, x0, flow, d1, v1, 2.0)
     h, w = d1.shape
-    out = [torch.empty(h, w), torch.empty(h, w)]
     v1_bytes = v1.to(torch.uint8).contiguous()
     ego_rows = ego[:3, :4].contiguous()
-    scalar(h, w, x0.contiguous().data_ptr(), flow.contiguous().data_ptr(), d1.contiguous().data_ptr(), v1_bytes.data_ptr(),
-           ego_rows.data_ptr(), cam.fx, cam.fy, cam.cx, cam.cy, cam.fxb, 2.0, out[0].data_ptr(), out[1].data_ptr(), 1)
-    assert bool((out[0] == torch.finfo(torch.float32).max).any())  # the infinite flows
-    for a, b in zip(vector, out):
-        assert (b > 0).float().mean() > 0.5
-        assert torch.equal(a.view(torch.int32), b.view(torch.int32))
+    wanted = torch.rand(h, w, generator=torch.Generator().manual_seed(5)) > 0.3
+    wanted[:, 32:64] = False  # two whole blocks of every row
+    wanted[10:20] = False
+    for mask in (None, wanted):
+        vector = fused.ego_residuals(cam, ego, x0, flow, d1, v1, 2.0, mask)
+        out = [torch.empty(h, w), torch.empty(h, w)]
+        mask_bytes = mask.to(torch.uint8).contiguous() if mask is not None else None
+        scalar(h, w, x0.contiguous().data_ptr(), flow.contiguous().data_ptr(), d1.contiguous().data_ptr(),
+               v1_bytes.data_ptr(), mask_bytes.data_ptr() if mask is not None else None, ego_rows.data_ptr(), cam.fx,
+               cam.fy, cam.cx, cam.cy, cam.fxb, 2.0, out[0].data_ptr(), out[1].data_ptr(), 1)
+        assert bool((out[0] == torch.finfo(torch.float32).max).any())  # the infinite flows
+        for a, b in zip(vector, out):
+            assert (b > 0).float().mean() > 0.4
+            assert torch.equal(a.view(torch.int32), b.view(torch.int32))
+            if mask is not None:
+                assert not bool(a[~mask].any())
+    everywhere = fused.ego_residuals(cam, ego, x0, flow, d1, v1, 2.0)
+    for a, b in zip(vector, everywhere):
+        assert torch.equal(a[wanted].view(torch.int32), b[wanted].view(torch.int32))
 
 
 def _eager_disagreement(cam, points, motion_a, motion_b):
