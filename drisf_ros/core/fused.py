@@ -236,6 +236,10 @@ def _load(double: bool) -> ctypes.CDLL:
     lib.drisf_motion_disagreement.argtypes = [i64, ptr, ptr, ptr, ptr, dbl, dbl, dbl, ptr]
     lib.drisf_motion_disagreement.restype = i64
     lib.drisf_rigid_fit3_lanes.argtypes = lib.drisf_rigid_fit3.argtypes
+    lib.drisf_plane_counts.argtypes = [i64, i64, ptr, ptr, ptr, dbl, ptr]
+    lib.drisf_plane_counts.restype = None
+    lib.drisf_plane_band.argtypes = [i64, ptr, ptr, ptr, dbl, dbl, ptr, cint]
+    lib.drisf_plane_band.restype = None
     lib.drisf_rigid_fit3_lanes.restype = cint
     lib.drisf_backproject.argtypes = [i64, ptr, ptr, ptr, *[dbl] * 6, ptr, ptr, cint]
     lib.drisf_backproject.restype = None
@@ -513,6 +517,28 @@ def backproject(camera, u: torch.Tensor, v: torch.Tensor, disparity: torch.Tenso
                                      camera.cy, camera.fxb, float(min_disparity), points.data_ptr(), ok.data_ptr(),
                                      torch.get_num_threads())
     return points, ok
+
+
+def plane_counts(points: torch.Tensor, normals: torch.Tensor, offsets: torch.Tensor, tolerance: float) -> torch.Tensor:
+    """geometry.fit_ground_plane's support counts, compiled (float32 CPU tensors, no gradient; the
+    eager counts): points (N, 3), plane normals (M, 3) and offsets (M,) -> (M,) int64, the points
+    within ``tolerance`` of each plane."""
+    xs, nrm, off = (t.detach().contiguous() for t in (points, normals, offsets))
+    counts = torch.empty(nrm.shape[0], dtype=torch.int64)
+    library(False).drisf_plane_counts(xs.shape[0], nrm.shape[0], xs.data_ptr(), nrm.data_ptr(), off.data_ptr(),
+                                      float(tolerance), counts.data_ptr())
+    return counts
+
+
+def plane_band(points: torch.Tensor, ok: torch.Tensor, normal: torch.Tensor, offset: float,
+               tolerance: float) -> torch.Tensor:
+    """geometry.ground_pixels' band, compiled (float32 CPU tensors, no gradient; the eager mask):
+    points (..., 3), ok (...) -> (...) bool, ok and within ``tolerance`` of the plane."""
+    xs, flags, nrm = points.detach().contiguous(), ok.to(torch.bool).contiguous(), normal.detach().contiguous()
+    out = torch.empty(flags.shape, dtype=torch.bool)
+    library(False).drisf_plane_band(flags.numel(), xs.data_ptr(), flags.data_ptr(), nrm.data_ptr(), float(offset),
+                                    float(tolerance), out.data_ptr(), torch.get_num_threads())
+    return out
 
 
 def _points_in_place(points: torch.Tensor) -> tuple[torch.Tensor, int]:

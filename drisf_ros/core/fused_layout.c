@@ -392,3 +392,34 @@ int64_t drisf_motion_disagreement(int64_t n, const float *points, const uint8_t 
         if (valid[i]) out[written++] = out[i];
     return written;
 }
+
+/* geometry.fit_ground_plane's support counts: for each of the m planes (unit normals (m, 3),
+ * offsets (m,)), how many of the n points (n, 3) lie within tol of it. MKL's product of an
+ * (n, 3) by a (3, 200) matrix chains its three terms in fused multiply-adds, x first (the test
+ * checks this against torch), then torch subtracts the offset and compares in float32. */
+void drisf_plane_counts(int64_t n, int64_t m, const float *points, const float *normals, const float *offsets,
+                        double tol_, int64_t *counts) {
+    const float tol = (float)tol_;
+    for (int64_t j = 0; j < m; ++j) {
+        const float a = normals[3 * j], b = normals[3 * j + 1], c = normals[3 * j + 2], off = offsets[j];
+        int64_t count = 0;
+#pragma omp simd reduction(+ : count)
+        for (int64_t i = 0; i < n; ++i) {
+            const float s = fmaf(c, points[3 * i + 2], fmaf(b, points[3 * i + 1], a * points[3 * i]));
+            count += fabsf(s - off) < tol;
+        }
+        counts[j] = count;
+    }
+}
+
+/* geometry.ground_pixels' band: ok and |n . X - offset| < tol for the n points (n, 3), with
+ * torch's (n, 3) by (3,) product (MKL sums the three products in order, none fused). */
+void drisf_plane_band(int64_t n, const float *points, const uint8_t *ok, const float *normal, double offset_, double tol_,
+                      uint8_t *out, int n_threads) {
+    const float a = normal[0], b = normal[1], c = normal[2], off = (float)offset_, tol = (float)tol_;
+#pragma omp parallel for simd num_threads(n_threads) schedule(static)
+    for (int64_t i = 0; i < n; ++i) {
+        const float s = (a * points[3 * i] + b * points[3 * i + 1]) + c * points[3 * i + 2];
+        out[i] = (uint8_t)(ok[i] && fabsf(s - off) < tol);
+    }
+}

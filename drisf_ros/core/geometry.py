@@ -270,9 +270,7 @@ _COMPILED_BACKPROJECT_MIN = 16384
 def _compiled_backproject(u: torch.Tensor, v: torch.Tensor, disparity: torch.Tensor) -> bool:
     if disparity.numel() < _COMPILED_BACKPROJECT_MIN or not (u.shape == v.shape == disparity.shape):
         return False
-    from drisf_ros.core import fused
-
-    return fused.serves_cpu_float32(u, v, disparity)
+    return _fused_serves(u, v, disparity)
 
 
 def project(
@@ -319,7 +317,12 @@ def fit_ground_plane(points: torch.Tensor, ok: torch.Tensor, tolerance_m: float,
     normal = normal / norm.clamp_min(1e-12)
     offset = (normal * tri[:, 0]).sum(-1)
     sub = flat[lower[torch.randint(0, n, (min(4000, n),), generator=gen)]]
-    counts = ((sub @ normal.T - offset).abs() < tolerance_m).sum(0)
+    if _fused_serves(sub, normal, offset):
+        from drisf_ros.core import fused
+
+        counts = fused.plane_counts(sub, normal, offset, tolerance_m)
+    else:
+        counts = ((sub @ normal.T - offset).abs() < tolerance_m).sum(0)
     upright = normal[:, 1].abs() > 0.8
     counts = torch.where(good & upright, counts, torch.full_like(counts, -1))
     best = int(counts.argmax())
@@ -335,4 +338,15 @@ def ground_pixels(points: torch.Tensor, ok: torch.Tensor, tolerance_m: float, se
     if plane is None:
         return torch.zeros_like(ok)
     normal, offset = plane
+    if _fused_serves(points, normal, offset) and ok.shape == points.shape[:-1]:
+        from drisf_ros.core import fused
+
+        return fused.plane_band(points, ok, normal, float(offset), tolerance_m)
     return ok & ((points @ normal - offset).abs() < tolerance_m)
+
+
+def _fused_serves(*tensors: torch.Tensor) -> bool:
+    """Whether the compiled kernel of fused.py takes these float32 CPU tensors (no gradient)."""
+    from drisf_ros.core import fused  # here: fused imports this module
+
+    return fused.serves_cpu_float32(*tensors)

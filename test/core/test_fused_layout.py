@@ -218,3 +218,38 @@ def test_sample_disparity_kernel_gives_the_eager_values(monkeypatch):
     assert 0.2 < float(torch.isnan(want).float().mean()) < 0.9
     assert torch.equal(torch.isnan(want), torch.isnan(got))
     assert torch.equal(want.nan_to_num(), got.nan_to_num())
+
+
+def test_the_ground_plane_kernels_count_and_mark_the_eager_points(monkeypatch):
+    """geometry's ground-plane support counts and band (core/fused_layout.c) against the eager
+    code: tolerances taken from the eager distances themselves, so that a point sits exactly on
+    the bound (strictly inside is counted), where a product summed in another order would land
+    a last bit across; and the same plane and ground pixels from the whole fit."""
+    from drisf_ros.core import geometry
+
+    gen = torch.Generator().manual_seed(9)
+    points = torch.randn(4000, 3, generator=gen) * torch.tensor([10.0, 1.0, 20.0]) + torch.tensor([0.0, 1.6, 25.0])
+    normals = torch.nn.functional.normalize(torch.randn(200, 3, generator=gen) + torch.tensor([0.0, 3.0, 0.0]), dim=1)
+    offsets = (normals * points[:200]).sum(-1)
+    distance = (points @ normals.T - offsets).abs()  # what the eager count compares
+    picks = torch.randint(0, 4000 * 200, (40,), generator=gen)
+    for tol in [float(distance.reshape(-1)[i]) for i in picks] + [0.05, 0.15]:
+        want = (distance < tol).sum(0)
+        assert torch.equal(fused.plane_counts(points, normals, offsets, tol), want), tol
+    assert 0 < int(want.min()) and int(want.max()) < 4000
+    band = points.reshape(40, 100, 3)
+    ok = torch.rand(40, 100, generator=gen) > 0.1
+    band_distance = (band @ normals[0] - offsets[0]).abs()
+    for tol in [float(band_distance.reshape(-1)[i]) for i in torch.randint(0, 4000, (40,), generator=gen)] + [0.15]:
+        eager = ok & (band_distance < tol)
+        assert torch.equal(fused.plane_band(band, ok, normals[0], float(offsets[0]), tol), eager), tol
+
+    h, w = 96, 320
+    u, v = pixel_grid(h, w, torch.float32)
+    road = CAM.fxb * (v - CAM.cy) / (CAM.fy * 1.6)  # the road 1.6 m below the camera, a wall above it
+    d = torch.where(v > CAM.cy + 3, road, torch.full_like(road, 8.0)) + 0.05 * torch.randn(h, w, generator=gen)
+    x, valid = backproject(CAM, u, v, d)
+    got = geometry.ground_pixels(x, valid, 0.15, 0)
+    monkeypatch.setenv('DRISF_KERNEL', 'eager')
+    want = geometry.ground_pixels(x, valid, 0.15, 0)
+    assert torch.equal(got, want) and 0.2 < float(want.float().mean()) < 0.8
