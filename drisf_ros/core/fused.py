@@ -241,6 +241,8 @@ def _load(double: bool) -> ctypes.CDLL:
     lib.drisf_plane_band.argtypes = [i64, ptr, ptr, ptr, dbl, dbl, ptr, cint]
     lib.drisf_plane_band.restype = None
     lib.drisf_rigid_fit3_lanes.restype = cint
+    lib.drisf_rotation_from_covariance.argtypes = [i64, ptr, ptr, cint]
+    lib.drisf_rotation_from_covariance.restype = cint
     lib.drisf_backproject.argtypes = [i64, ptr, ptr, ptr, *[dbl] * 6, ptr, ptr, cint]
     lib.drisf_backproject.restype = None
     lib.drisf_select_pixels.argtypes = [i64, ptr, ptr, ptr, ptr, i64, i64, ptr, i64, ptr, ptr, ptr, ptr]
@@ -625,6 +627,18 @@ def rigid_fit3(src: torch.Tensor, dst: torch.Tensor) -> tuple[torch.Tensor, torc
     trans = torch.empty(n, 3, dtype=torch.float64)
     library().drisf_rigid_fit3_lanes(n, s.data_ptr(), d.data_ptr(), rot.data_ptr(), trans.data_ptr(), torch.get_num_threads())
     return rot.view(*lead, 3, 3), trans.view(*lead, 3)
+
+
+def rotation_from_covariance(cov: torch.Tensor) -> torch.Tensor:
+    """ransac's refit rotations, compiled: cross-covariances (..., 3, 3) sum (s - cs)(d - cd)^T ->
+    the proper rotations (..., 3, 3) float64 maximising their alignment (Horn's closed form, as
+    rigid_fit3; Kabsch's SVD with its reflection fix gives the same rotation)."""
+    lead = cov.shape[:-2]
+    n = math.prod(lead)
+    c = cov.detach().to(torch.float64).reshape(n, 3, 3).contiguous()
+    rot = torch.empty(n, 3, 3, dtype=torch.float64)
+    library().drisf_rotation_from_covariance(n, c.data_ptr(), rot.data_ptr(), torch.get_num_threads())
+    return rot.view(*lead, 3, 3)
 
 
 def smooth_disparity(disparity: torch.Tensor, valid: torch.Tensor, radius: int, tolerance: float,

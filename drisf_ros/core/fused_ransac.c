@@ -235,21 +235,12 @@ static void largest_eigenvector4_lanes(double A[4][4][FIT_LANES], double v_out[4
     }
 }
 
-/* FIT_LANES fits: src, dst (FIT_LANES, 3, 3) point-major, R (FIT_LANES, 9), t (FIT_LANES, 3). */
-static void rigid_fit3_lanes(const double *src, const double *dst, double *R, double *t) {
-    double cs[3][FIT_LANES], cd[3][FIT_LANES], S[3][3][FIT_LANES], N[4][4][FIT_LANES], q[4][FIT_LANES];
+/* Horn's rotation (drisf_rigid_fit3's) of FIT_LANES cross-covariances S[a][b] = sum (s_a - cs_a)
+ * (d_b - cd_b) -> R (FIT_LANES, 9) row-major. */
+static void horn_rotation_lanes(double S[3][3][FIT_LANES], double *R) {
+    double N[4][4][FIT_LANES], q[4][FIT_LANES];
 #pragma omp simd
     for (int l = 0; l < FIT_LANES; ++l) {
-        const double *s = src + 9 * l, *d = dst + 9 * l;
-        for (int a = 0; a < 3; ++a) {
-            cs[a][l] = (s[a] + s[3 + a] + s[6 + a]) / 3;
-            cd[a][l] = (d[a] + d[3 + a] + d[6 + a]) / 3;
-        }
-        for (int a = 0; a < 3; ++a)
-            for (int b = 0; b < 3; ++b) S[a][b][l] = 0;
-        for (int p = 0; p < 3; ++p)
-            for (int a = 0; a < 3; ++a)
-                for (int b = 0; b < 3; ++b) S[a][b][l] += (s[3 * p + a] - cs[a][l]) * (d[3 * p + b] - cd[b][l]);
         const double sxx = S[0][0][l], sxy = S[0][1][l], sxz = S[0][2][l], syx = S[1][0][l], syy = S[1][1][l],
                      syz = S[1][2][l], szx = S[2][0][l], szy = S[2][1][l], szz = S[2][2][l];
         N[0][0][l] = sxx + syy + szz; N[0][1][l] = syz - szy; N[0][2][l] = szx - sxz; N[0][3][l] = sxy - syx;
@@ -265,6 +256,29 @@ static void rigid_fit3_lanes(const double *src, const double *dst, double *R, do
         r[0] = w * w + x * x - y * y - z * z; r[1] = 2 * (x * y - w * z); r[2] = 2 * (x * z + w * y);
         r[3] = 2 * (x * y + w * z); r[4] = w * w - x * x + y * y - z * z; r[5] = 2 * (y * z - w * x);
         r[6] = 2 * (x * z - w * y); r[7] = 2 * (y * z + w * x); r[8] = w * w - x * x - y * y + z * z;
+    }
+}
+
+/* FIT_LANES fits: src, dst (FIT_LANES, 3, 3) point-major, R (FIT_LANES, 9), t (FIT_LANES, 3). */
+static void rigid_fit3_lanes(const double *src, const double *dst, double *R, double *t) {
+    double cs[3][FIT_LANES], cd[3][FIT_LANES], S[3][3][FIT_LANES];
+#pragma omp simd
+    for (int l = 0; l < FIT_LANES; ++l) {
+        const double *s = src + 9 * l, *d = dst + 9 * l;
+        for (int a = 0; a < 3; ++a) {
+            cs[a][l] = (s[a] + s[3 + a] + s[6 + a]) / 3;
+            cd[a][l] = (d[a] + d[3 + a] + d[6 + a]) / 3;
+        }
+        for (int a = 0; a < 3; ++a)
+            for (int b = 0; b < 3; ++b) S[a][b][l] = 0;
+        for (int p = 0; p < 3; ++p)
+            for (int a = 0; a < 3; ++a)
+                for (int b = 0; b < 3; ++b) S[a][b][l] += (s[3 * p + a] - cs[a][l]) * (d[3 * p + b] - cd[b][l]);
+    }
+    horn_rotation_lanes(S, R);
+#pragma omp simd
+    for (int l = 0; l < FIT_LANES; ++l) {
+        const double *r = R + 9 * l;
         for (int a = 0; a < 3; ++a)
             t[3 * l + a] = cd[a][l] - (r[3 * a] * cs[0][l] + r[3 * a + 1] * cs[1][l] + r[3 * a + 2] * cs[2][l]);
     }
@@ -293,6 +307,25 @@ int drisf_rigid_fit3_lanes(int64_t n, const double *src, const double *dst, doub
             for (int k = 0; k < 9; ++k) R[9 * (first + l) + k] = r[9 * l + k];
             for (int k = 0; k < 3; ++k) t[3 * (first + l) + k] = tt[3 * l + k];
         }
+    }
+    return 0;
+}
+/* The rotations of n cross-covariances cov (n, 3, 3) (ransac's weighted refits) -> R (n, 9), by
+ * Horn's closed form on FIT_LANES at a time; the last few through a padded block. */
+int drisf_rotation_from_covariance(int64_t n, const double *cov, double *R, int n_threads) {
+    const int64_t blocks = (n + FIT_LANES - 1) / FIT_LANES;
+#pragma omp parallel for num_threads(n_threads) schedule(static)
+    for (int64_t b = 0; b < blocks; ++b) {
+        const int64_t first = b * FIT_LANES, here = n - first < FIT_LANES ? n - first : FIT_LANES;
+        double S[3][3][FIT_LANES], r[9 * FIT_LANES];
+        for (int64_t l = 0; l < FIT_LANES; ++l) {
+            const double *c = cov + 9 * (first + (l < here ? l : here - 1));
+            for (int a = 0; a < 3; ++a)
+                for (int k = 0; k < 3; ++k) S[a][k][l] = c[3 * a + k];
+        }
+        horn_rotation_lanes(S, r);
+        for (int64_t l = 0; l < here; ++l)
+            for (int k = 0; k < 9; ++k) R[9 * (first + l) + k] = r[9 * l + k];
     }
     return 0;
 }

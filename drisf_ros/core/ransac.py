@@ -93,14 +93,20 @@ def kabsch(src: torch.Tensor, dst: torch.Tensor, weights: torch.Tensor | None = 
     return _rotation_from_covariance(cov, cs, cd)
 
 
-def _rotation_from_covariance(cov: torch.Tensor, cs: torch.Tensor, cd: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Kabsch from the cross-covariance sum (src - cs)(dst - cd)^T."""
-    u, _, vh = torch.linalg.svd(cov)
-    v = vh.transpose(-1, -2)
-    det = torch.det(v @ u.transpose(-1, -2))
-    fix = torch.ones_like(cs)
-    fix[..., 2] = torch.sign(det) + (det == 0).to(det.dtype)
-    rot = v @ (fix[..., :, None] * u.transpose(-1, -2))
+def _rotation_from_covariance(cov: torch.Tensor, cs: torch.Tensor, cd: torch.Tensor,
+                              compiled: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    """Kabsch from the cross-covariance sum (src - cs)(dst - cd)^T; ``compiled``: the rotation by
+    Horn's closed form in the kernel (float64 CPU; the same rotation, without a LAPACK SVD per
+    matrix)."""
+    if compiled:
+        rot = fused.rotation_from_covariance(cov)
+    else:
+        u, _, vh = torch.linalg.svd(cov)
+        v = vh.transpose(-1, -2)
+        det = torch.det(v @ u.transpose(-1, -2))
+        fix = torch.ones_like(cs)
+        fix[..., 2] = torch.sign(det) + (det == 0).to(det.dtype)
+        rot = v @ (fix[..., :, None] * u.transpose(-1, -2))
     t = cd - (rot @ cs[..., None])[..., 0]
     return rot, t
 
@@ -264,7 +270,7 @@ def ransac(problem: InstanceProblem, usable: torch.Tensor, config: RansacConfig)
         # Cross-covariance about the centroids: sum w (s - cs)(d - cd)^T.
         cov = mom[..., 0:3, 1:] - sw[..., None] * cs[..., :, None] * cd[..., None, :]
         refit_ok = n_inl >= 3
-        rot_new, trans_new = _rotation_from_covariance(cov, cs, cd)
+        rot_new, trans_new = _rotation_from_covariance(cov, cs, cd, compiled and cov.device.type == 'cpu')
         rot = torch.where(refit_ok[..., None, None], rot_new, rot)
         trans = torch.where(refit_ok[..., None], trans_new, trans)
 

@@ -386,6 +386,30 @@ def test_the_minimal_fits_on_lanes_give_the_one_at_a_time_bits():
     assert torch.allclose(fused.rigid_fit3(src[plain], exact[plain])[0], moved[plain, :3, :3], atol=1e-6)  # real fits
 
 
+def test_the_refit_rotations_are_kabschs():
+    """RANSAC's refit rotations by Horn's closed form (the kernel) against Kabsch's SVD with its
+    reflection fix: noisy weighted point sets, mirrored ones (the SVD alone would reflect) and a
+    count that fills no block of lanes; and NaN covariances give NaN, not an error."""
+    from drisf_ros.core.ransac import _rotation_from_covariance
+
+    gen = torch.Generator().manual_seed(11)
+    src = 3 * torch.randn(13, 40, 3, generator=gen, dtype=DT)
+    moved = se3_exp(torch.randn(13, 6, generator=gen, dtype=DT))
+    dst = (moved[:, None, :3, :3] @ src[..., None])[..., 0] + moved[:, None, :3, 3]
+    dst = dst + 0.1 * torch.randn(dst.shape, generator=gen, dtype=DT)
+    dst[:4] = src[:4] * torch.tensor([1.0, -1.0, 1.0], dtype=DT)  # mirror images
+    w = torch.rand(13, 40, generator=gen, dtype=DT)
+    cs = (w[..., None] * src).sum(1) / w.sum(1, keepdim=True)
+    cd = (w[..., None] * dst).sum(1) / w.sum(1, keepdim=True)
+    cov = (w[..., None] * (src - cs[:, None])).transpose(1, 2) @ (dst - cd[:, None])
+    want_r, want_t = _rotation_from_covariance(cov, cs, cd)
+    got_r, got_t = _rotation_from_covariance(cov, cs, cd, compiled=True)
+    assert torch.allclose(got_r, want_r, atol=1e-10) and torch.allclose(got_t, want_t, atol=1e-9)
+    assert torch.allclose(torch.det(got_r), torch.ones(13, dtype=DT))
+    assert torch.allclose(got_r[4:], moved[4:, :3, :3], atol=0.05)
+    assert bool(torch.isnan(fused.rotation_from_covariance(torch.full((2, 3, 3), float('nan'), dtype=DT))).all())
+
+
 @pytest.mark.parametrize('dtype', [torch.float32, torch.float64])
 def test_disparity_smoothing_kernel_matches_eager(dtype):
     """problem.smooth_disparity: the compiled pass equals the eager one (same sums, same order),
