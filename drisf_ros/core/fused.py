@@ -58,7 +58,7 @@ SOURCES = [Path(__file__).with_name(name) for name in ('fused_energies.c', 'fuse
                                                        'fused_residuals.c', 'fused_pictures.c', 'fused_gn.c',
                                                        'fused_layout.c', 'fused_cloud.c', 'fused_prior.c', 'fused_sgbm.c',
                                                        'fused_flow.c')]
-ABI_VERSION = 11
+ABI_VERSION = 12
 # 256-bit vectors where gcc's tuning would pick 128 (x86 only: other targets reject the flag).
 _X86 = platform.machine().lower() in ('x86_64', 'amd64', 'i686', 'i386')
 FLAGS = ['-O3', '-march=native', *(['-mprefer-vector-width=256'] if _X86 else []), '-ffast-math', '-fopenmp', '-fPIC',
@@ -226,7 +226,7 @@ def _load(double: bool) -> ctypes.CDLL:
     lib.drisf_ego_residuals.argtypes = [i64, i64, ptr, ptr, ptr, ptr, ptr, ptr, dbl, dbl, dbl, dbl, dbl, dbl, ptr, ptr, cint]
     lib.drisf_ego_residuals.restype = None
     lib.drisf_gather_pixels.argtypes = [i64, i64, i64, *[ptr] * 8, *[dbl] * 7, *[ptr] * 8, cint]
-    lib.drisf_gather_pixels.restype = None
+    lib.drisf_gather_pixels.restype = cint
     lib.drisf_ransac_layout.argtypes = [i64, i64, ptr, ptr, cint, *[ptr] * 3, *[dbl] * 5, *[ptr] * 7, cint]
     lib.drisf_ransac_layout.restype = None
     lib.drisf_ransac_centres.argtypes = [i64, i64, ptr, ptr, cint, ptr, ptr, i64, ptr, ptr]
@@ -713,8 +713,9 @@ def select_pixels(instance_map: torch.Tensor, instance_ids: list[int], valid0: t
     """problem.build_problem's pixels, compiled: the usable pixels of each wanted instance in scan
     order, each instance padded to whole chunks of ``chunk`` -> (gather (K * chunk,) pixel index,
     real (K * chunk,) bool, chunks per instance), the eager layout exactly; None where it cannot
-    serve (ids repeated or spread too widely, not int64, float32 and bool)."""
-    if (len(set(instance_ids)) != len(instance_ids) or instance_map.dtype != torch.int64
+    serve (ids repeated or spread too widely, not int64, float32 and bool, or an image of 2^31
+    pixels or more: the gather indexes pixels in 32 bits)."""
+    if (len(set(instance_ids)) != len(instance_ids) or instance_map.dtype != torch.int64 or instance_map.numel() >= 1 << 31
             or disparity0.dtype != torch.float32 or valid0.dtype != torch.bool or (keep is not None and keep.dtype != torch.bool)):
         return None
     lo = min(instance_ids) if instance_ids else 0
@@ -778,9 +779,12 @@ def gather_pixels(camera, index: torch.Tensor, real: torch.Tensor, disparity0: t
               f32(disparity1), flag(valid1)]
     floats = [torch.empty(n, k, dtype=torch.float32) for k in (2, 3, 3, 2)] + [torch.empty(n, dtype=torch.float32)]
     flags = [torch.empty(n, dtype=torch.bool) for _ in range(3)]
-    library(False).drisf_gather_pixels(n, h, w, *(t.data_ptr() for t in inputs), camera.fx, camera.fy, camera.cx,
-                                       camera.cy, camera.fxb, float(min_disparity), float(d1_edge_px),
-                                       *(t.data_ptr() for t in floats + flags), torch.get_num_threads())
+    failed = library(False).drisf_gather_pixels(n, h, w, *(t.data_ptr() for t in inputs), camera.fx, camera.fy,
+                                                camera.cx, camera.cy, camera.fxb, float(min_disparity),
+                                                float(d1_edge_px), *(t.data_ptr() for t in floats + flags),
+                                                torch.get_num_threads())
+    if failed:
+        raise MemoryError(f'the gather kernel could not allocate the flags of a {h} x {w} image')
     return (*floats, *flags)
 
 

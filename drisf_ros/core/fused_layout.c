@@ -15,6 +15,10 @@
 
 #pragma GCC optimize("no-fast-math")
 #pragma GCC optimize("fp-contract=off")
+/* No errno and no floating-point traps: the same results, and gcc may then vectorise floorf and
+ * the selects of the gather's lanes. */
+#pragma GCC optimize("no-math-errno")
+#pragma GCC optimize("no-trapping-math")
 
 /* 512-bit vectors where the CPU has them (gcc's tuning picks 256): every loop here computes each
  * element on its own, so the width changes no bit. */
@@ -26,6 +30,8 @@
 #include <math.h>
 #include <stddef.h>
 #include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
 
 /* torch.nan_to_num(x, 0.0): NaN -> 0, +-inf -> +-the largest float. */
 static float clean(float x) {
@@ -57,69 +63,118 @@ static float sample_coordinate(float q, int64_t n) {
     return x < (float)(n - 1) ? x : (float)(n - 1);
 }
 
-/* For each of n slots: ``index`` the pixel (row-major, < h * w) and ``real`` 0/1 whether the slot
- * holds one (padding slots read pixel ``index`` too, with D0 taken as 1, as the eager code does).
- * Inputs per pixel: d0, grey0, d1 (h * w), flow (h * w, 2), flow_ok and valid1 (0/1).
- * Outputs per slot: pixels (2), points0 (3), points1 (3), flow (2), intensity0, and the 0/1 flags
- * valid (real, D0 usable), flow_valid (also a finite valid flow) and rigid_valid (also a usable
- * D1 at q = p + flow: inside the image, its four bilinear neighbours valid and within
- * d1_edge_px of each other). */
-void drisf_gather_pixels(int64_t n, int64_t h, int64_t w, const int64_t *index, const uint8_t *real, const float *d0,
-                         const float *grey0, const float *flow, const uint8_t *flow_ok, const float *d1,
-                         const uint8_t *valid1, double fx_, double fy_, double cx_, double cy_, double fxb_,
-                         double min_disparity_, double d1_edge_px_, float *pixels, float *points0, float *points1,
-                         float *flow_out, float *intensity0, uint8_t *valid, uint8_t *flow_valid, uint8_t *rigid_valid,
-                         int n_threads) {
-    const float fx = (float)fx_, fy = (float)fy_, cx = (float)cx_, cy = (float)cy_, fxb = (float)fxb_;
-    const float min_disparity = (float)min_disparity_, d1_edge_px = (float)d1_edge_px_;
+/* c ? a : b for 0/1 c, on the bits: a float select on a flag lets gcc fold the isfinite of
+ * backproject's input into a boolean select that its vectoriser rejects. */
+static inline float pick(int c, float a, float b) {
+    int32_t ai, bi;
+    memcpy(&ai, &a, 4);
+    memcpy(&bi, &b, 4);
+    const int32_t take = -(int32_t)c, chosen = (ai & take) | (bi & ~take);
+    float out;
+    memcpy(&out, &chosen, 4);
+    return out;
+}
+
+/* The slots [first, last) of drisf_gather_pixels, in vector lanes: 32-bit pixel indices (the
+ * caller keeps images under 2^31 pixels), the row by a multiplication corrected by one where it
+ * rounds across a row, every read unconditional (each index is inside its array), and the
+ * per-pixel flags as 32-bit words (flag32: bit 0 valid1, bit 1 flow_ok), so that no lane needs a
+ * branch or a byte gather. */
+static void gather_slots(int64_t first, int64_t last, int32_t h, int32_t w, const int64_t *index, const uint8_t *real,
+                         const float *d0, const float *grey0, const float *flow, const float *d1, const int32_t *flag32,
+                         float fx, float fy, float cx, float cy, float fxb, float min_disparity, float d1_edge_px,
+                         float *pixels, float *points0, float *points1, float *flow_out, float *intensity0,
+                         uint8_t *valid, uint8_t *flow_valid, uint8_t *rigid_valid) {
     const float full_weight = (float)(1 - 1e-6);
-#pragma omp parallel for num_threads(n_threads) schedule(static)
-    for (int64_t i = 0; i < n; ++i) {
-        const int64_t p = index[i];
-        const float u = (float)(p % w), v = (float)(p / w);
+    const double inv_w = 1.0 / (double)w;
+    const float last_x = (float)(w - 1), last_y = (float)(h - 1);
+#pragma omp simd
+    for (int64_t i = first; i < last; ++i) {
+        const int32_t p = (int32_t)index[i];
+        int32_t row = (int32_t)((double)p * inv_w);
+        row -= row * w > p;
+        row += (row + 1) * w <= p;
+        const float u = (float)(p - row * w), v = (float)row;
         pixels[2 * i] = u;
         pixels[2 * i + 1] = v;
-        const int ok0 = backproject(u, v, real[i] ? d0[p] : 1.0f, fx, fy, cx, cy, fxb, min_disparity, points0 + 3 * i);
+        const int is_real = real[i] != 0;
+        const int ok0 = backproject(u, v, pick(is_real, d0[p], 1.0f), fx, fy, cx, cy, fxb, min_disparity, points0 + 3 * i);
         float fu = flow[2 * p], fv = flow[2 * p + 1];
-        const int fl_ok = flow_ok[p] && isfinite(fu) && isfinite(fv);
-        if (!fl_ok) fu = fv = 0.0f;
+        const int fl_ok = ((flag32[p] & 2) != 0) & isfinite(fu) & isfinite(fv);
+        fu = pick(fl_ok, fu, 0.0f);
+        fv = pick(fl_ok, fv, 0.0f);
         flow_out[2 * i] = fu;
         flow_out[2 * i + 1] = fv;
         intensity0[i] = grey0[p];
         const float qu = u + fu, qv = v + fv;
-        const int inside = qu >= 0.0f && qu <= (float)(w - 1) && qv >= 0.0f && qv <= (float)(h - 1);
+        const int inside = (qu >= 0.0f) & (qu <= last_x) & (qv >= 0.0f) & (qv <= last_y);
         /* Bilinear D1 and its validity weight at q (grid_sample: border padding, so the east and
          * south neighbours beyond the last column or row read 0 with weight 0). */
         const float x = sample_coordinate(qu, w), y = sample_coordinate(qv, h);
         const float xw = floorf(x), yn = floorf(y);
         const float tx = x - xw, e = 1.0f - tx, ty = y - yn, s = 1.0f - ty;
         const float nw = s * e, ne = s * tx, sw = ty * e, se = ty * tx;
-        const int64_t ix = (int64_t)xw, iy = (int64_t)yn;
+        const int32_t ix = (int32_t)xw, iy = (int32_t)yn;
         const int has_e = ix + 1 < w, has_s = iy + 1 < h;
-        const int64_t at = iy * w + ix;
-        const float d_nw = clean(d1[at]), d_ne = has_e ? clean(d1[at + 1]) : 0.0f;
-        const float d_sw = has_s ? clean(d1[at + w]) : 0.0f, d_se = has_e && has_s ? clean(d1[at + w + 1]) : 0.0f;
-        const float v_nw = valid1[at] ? 1.0f : 0.0f, v_ne = has_e && valid1[at + 1] ? 1.0f : 0.0f;
-        const float v_sw = has_s && valid1[at + w] ? 1.0f : 0.0f, v_se = has_e && has_s && valid1[at + w + 1] ? 1.0f : 0.0f;
+        const int32_t at = iy * w + ix;
+        const int32_t at_e = has_e ? at + 1 : at, at_s = has_s ? at + w : at, at_se = has_e & has_s ? at + w + 1 : at;
+        const float r_nw = clean(d1[at]), r_ne = clean(d1[at_e]), r_sw = clean(d1[at_s]), r_se = clean(d1[at_se]);
+        const float d_nw = r_nw, d_ne = has_e ? r_ne : 0.0f, d_sw = has_s ? r_sw : 0.0f, d_se = has_e & has_s ? r_se : 0.0f;
+        const int g_nw = flag32[at] & 1, g_ne = flag32[at_e] & 1, g_sw = flag32[at_s] & 1, g_se = flag32[at_se] & 1;
+        const float v_nw = g_nw ? 1.0f : 0.0f, v_ne = has_e & g_ne ? 1.0f : 0.0f;
+        const float v_sw = has_s & g_sw ? 1.0f : 0.0f, v_se = has_e & has_s & g_se ? 1.0f : 0.0f;
         /* torch's kernel sums the four products as a chain of fused multiply-adds. */
         const float d1q = fmaf(d_se, se, fmaf(d_sw, sw, fmaf(d_ne, ne, d_nw * nw)));
         const float weight = fmaf(v_se, se, fmaf(v_sw, sw, fmaf(v_ne, ne, v_nw * nw)));
         /* The 2 x 2 block at floor(q) clamped into the image, border replicated (problem._neighbour_spread). */
         float rf = floorf(qv), cf = floorf(qu);
-        rf = rf < 0.0f ? 0.0f : (rf > (float)(h - 1) ? (float)(h - 1) : rf);
-        cf = cf < 0.0f ? 0.0f : (cf > (float)(w - 1) ? (float)(w - 1) : cf);
-        const int64_t r0 = (int64_t)rf, c0 = (int64_t)cf;
-        const int64_t r1 = r0 + 1 < h ? r0 + 1 : h - 1, c1 = c0 + 1 < w ? c0 + 1 : w - 1;
+        rf = rf < 0.0f ? 0.0f : (rf > last_y ? last_y : rf);
+        cf = cf < 0.0f ? 0.0f : (cf > last_x ? last_x : cf);
+        const int32_t r0 = (int32_t)rf, c0 = (int32_t)cf;
+        const int32_t r1 = r0 + 1 < h ? r0 + 1 : h - 1, c1 = c0 + 1 < w ? c0 + 1 : w - 1;
         const float b0 = clean(d1[r0 * w + c0]), b1 = clean(d1[r0 * w + c1]);
         const float b2 = clean(d1[r1 * w + c0]), b3 = clean(d1[r1 * w + c1]);
-        const float hi = fmaxf(fmaxf(b0, b1), fmaxf(b2, b3)), lo = fminf(fminf(b0, b1), fminf(b2, b3));
-        const int d1_ok = weight > full_weight && inside && d1q > 0.0f && hi - lo <= d1_edge_px;
-        const int ok1 = backproject(qu, qv, d1_ok ? d1q : 1.0f, fx, fy, cx, cy, fxb, min_disparity, points1 + 3 * i);
-        const int is_valid = real[i] && ok0;
+        /* (the four are finite: plain compares give fmaxf's and fminf's values up to the sign of
+         * a zero, which hi - lo cannot show) */
+        const float hi01 = b0 > b1 ? b0 : b1, hi23 = b2 > b3 ? b2 : b3, lo01 = b0 < b1 ? b0 : b1, lo23 = b2 < b3 ? b2 : b3;
+        const float hi = hi01 > hi23 ? hi01 : hi23, lo = lo01 < lo23 ? lo01 : lo23;
+        const int d1_ok = (weight > full_weight) & inside & (d1q > 0.0f) & (hi - lo <= d1_edge_px);
+        const int ok1 = backproject(qu, qv, pick(d1_ok, d1q, 1.0f), fx, fy, cx, cy, fxb, min_disparity, points1 + 3 * i);
+        const int is_valid = is_real & ok0;
         valid[i] = (uint8_t)is_valid;
-        flow_valid[i] = (uint8_t)(is_valid && fl_ok);
-        rigid_valid[i] = (uint8_t)(is_valid && fl_ok && d1_ok && ok1);
+        flow_valid[i] = (uint8_t)(is_valid & fl_ok);
+        rigid_valid[i] = (uint8_t)(is_valid & fl_ok & d1_ok & ok1);
     }
+}
+
+/* For each of n slots: ``index`` the pixel (row-major, < h * w < 2^31) and ``real`` 0/1 whether the slot
+ * holds one (padding slots read pixel ``index`` too, with D0 taken as 1, as the eager code does).
+ * Inputs per pixel: d0, grey0, d1 (h * w), flow (h * w, 2), flow_ok and valid1 (0/1).
+ * Outputs per slot: pixels (2), points0 (3), points1 (3), flow (2), intensity0, and the 0/1 flags
+ * valid (real, D0 usable), flow_valid (also a finite valid flow) and rigid_valid (also a usable
+ * D1 at q = p + flow: inside the image, its four bilinear neighbours valid and within
+ * d1_edge_px of each other). Returns 1 where the flags' copy cannot be allocated (nothing
+ * written), else 0. */
+int drisf_gather_pixels(int64_t n, int64_t h, int64_t w, const int64_t *index, const uint8_t *real, const float *d0,
+                        const float *grey0, const float *flow, const uint8_t *flow_ok, const float *d1,
+                        const uint8_t *valid1, double fx_, double fy_, double cx_, double cy_, double fxb_,
+                        double min_disparity_, double d1_edge_px_, float *pixels, float *points0, float *points1,
+                        float *flow_out, float *intensity0, uint8_t *valid, uint8_t *flow_valid, uint8_t *rigid_valid,
+                        int n_threads) {
+    const float fx = (float)fx_, fy = (float)fy_, cx = (float)cx_, cy = (float)cy_, fxb = (float)fxb_;
+    const float min_disparity = (float)min_disparity_, d1_edge_px = (float)d1_edge_px_;
+    int32_t *flag32 = malloc(sizeof(int32_t) * (h * w > 0 ? h * w : 1));
+    if (flag32 == NULL) return 1;
+#pragma omp parallel for simd num_threads(n_threads) schedule(static)
+    for (int64_t p = 0; p < h * w; ++p) flag32[p] = (valid1[p] != 0) | ((flow_ok[p] != 0) << 1);
+    const int64_t block = 4096, blocks = (n + block - 1) / block;
+#pragma omp parallel for num_threads(n_threads) schedule(static)
+    for (int64_t b = 0; b < blocks; ++b)
+        gather_slots(b * block, b * block + block < n ? b * block + block : n, (int32_t)h, (int32_t)w, index, real, d0,
+                     grey0, flow, d1, flag32, fx, fy, cx, cy, fxb, min_disparity, d1_edge_px, pixels, points0, points1,
+                     flow_out, intensity0, valid, flow_valid, rigid_valid);
+    free(flag32);
+    return 0;
 }
 
 /* Entry i of a float32 (``single``) or float64 array, as float64 (exact either way). */

@@ -72,6 +72,26 @@ def test_gather_kernel_gives_the_eager_problem(seed, case):
     assert int(got.valid[got.chunk_instance == 3].sum()) <= 1 and int(got.valid[got.chunk_instance == 4].sum()) == 0
 
 
+def test_the_gathers_lanes_and_one_slot_at_a_time_code_give_the_same_bits():
+    """fused_layout.c's gather runs in vector lanes for many slots (after widening the flags)
+    and one slot at a time for few: the same slots in one call and in small calls agree to the
+    bit, padding slots and every hostile pixel of dense_cues included."""
+    cues = dense_cues(7)
+    h, w = CAM.height, CAM.width
+    gen = torch.Generator().manual_seed(7)
+    index = torch.cat([torch.randperm(h * w, generator=gen), torch.zeros(300, dtype=torch.int64)])
+    real = torch.rand(index.shape, generator=gen) > 0.05
+    real[-300:] = False  # padding
+    args = (cues['disparity0'], cues['grey0'], cues['flow'], cues['flow_valid'], cues['disparity1'], cues['valid1'],
+            CAM.fxb / MAX_DEPTH, 2.0)
+    whole = fused.gather_pixels(CAM, index, real, *args)  # h * w slots: the lanes
+    piece = h * w // 32  # under a sixteenth of the image: one slot at a time
+    parts = [fused.gather_pixels(CAM, index[k:k + piece], real[k:k + piece], *args) for k in range(0, index.numel(), piece)]
+    for field, got in zip(whole, zip(*parts)):
+        assert torch.equal(field.view(-1).view(torch.uint8), torch.cat(got).view(-1).view(torch.uint8))
+    assert 0 < int(whole[-1].sum()) < int(whole[-2].sum()) < int(whole[-3].sum())  # rigid < flow < valid
+
+
 def test_gather_kernel_serves_only_what_it_computes():
     cues = dense_cues(2)
     # A recorded gradient, float64 and sparse matches stay eager (the kernel would cut the graph).
