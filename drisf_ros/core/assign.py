@@ -35,7 +35,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from drisf_ros.core.geometry import StereoCamera, backproject, fit_ground_plane, pixel_grid, project
+from drisf_ros.core import fused
+from drisf_ros.core.geometry import MIN_DEPTH, StereoCamera, backproject, fit_ground_plane, pixel_grid, project
 from drisf_ros.core.problem import sample_image
 
 # KITTI's outlier rule for flow: an end point error above 3 px and above 5 % of the flow.
@@ -177,7 +178,16 @@ class _Pixels:
 
 
 def _costs(cues: DenseCues, px: _Pixels, motion: torch.Tensor, config: AssignConfig) -> torch.Tensor:
-    """Per pixel of ``px``, the cost in [0, 1] of explaining it by ``motion`` (motion_costs)."""
+    """Per pixel of ``px``, the cost in [0, 1] of explaining it by ``motion`` (motion_costs); by
+    the compiled kernel (core/fused_layout.c, the same costs) where it serves, else eager torch."""
+    if (fused.serves_cpu_float32(px.x0, motion, cues.disparity1, cues.grey1, px.flow, px.grey0)
+            and cues.disparity1.numel() < 1 << 31):  # the kernel indexes pixels in 32 bits
+        return fused.motion_costs(cues.camera, motion, px.u, px.v, px.x0, px.ok0, px.flow, px.flow_valid, px.grey0,
+                                  cues.disparity1, cues.valid1, cues.grey1, MIN_DEPTH, config)
+    return _costs_eager(cues, px, motion, config)
+
+
+def _costs_eager(cues: DenseCues, px: _Pixels, motion: torch.Tensor, config: AssignConfig) -> torch.Tensor:
     cam = cues.camera
     h, w = cues.disparity0.shape
     u, v = px.u, px.v

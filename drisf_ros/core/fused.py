@@ -240,6 +240,8 @@ def _load(double: bool) -> ctypes.CDLL:
     lib.drisf_plane_counts.restype = None
     lib.drisf_plane_band.argtypes = [i64, ptr, ptr, ptr, dbl, dbl, ptr, cint]
     lib.drisf_plane_band.restype = None
+    lib.drisf_motion_costs.argtypes = [i64, i64, i64, *[ptr] * 11, *[dbl] * 12, ptr, cint]
+    lib.drisf_motion_costs.restype = None
     lib.drisf_rigid_fit3_lanes.restype = cint
     lib.drisf_rotation_from_covariance.argtypes = [i64, ptr, ptr, cint]
     lib.drisf_rotation_from_covariance.restype = cint
@@ -540,6 +542,28 @@ def plane_band(points: torch.Tensor, ok: torch.Tensor, normal: torch.Tensor, off
     out = torch.empty(flags.shape, dtype=torch.bool)
     library(False).drisf_plane_band(flags.numel(), xs.data_ptr(), flags.data_ptr(), nrm.data_ptr(), float(offset),
                                     float(tolerance), out.data_ptr(), torch.get_num_threads())
+    return out
+
+
+def motion_costs(camera, motion: torch.Tensor, u: torch.Tensor, v: torch.Tensor, points0: torch.Tensor,
+                 ok0: torch.Tensor, flow: torch.Tensor, flow_valid: torch.Tensor, grey0: torch.Tensor,
+                 disparity1: torch.Tensor, valid1: torch.Tensor, grey1: torch.Tensor, min_depth: float, config) -> torch.Tensor:
+    """assign._costs, compiled (float32 CPU tensors, no gradient; the eager costs to the bit):
+    pixels (u, v) (...), their t0 points (..., 3), flags ok0 and flow_valid, flow (..., 2) and
+    grey0 (...), one (4, 4) motion, the (H, W) t1 maps and ``config``'s bounds and weights ->
+    (...) costs in [0, 1]."""
+    shape = u.shape
+    f32 = lambda t: t.detach().to(torch.float32).contiguous()  # noqa: E731
+    flag = lambda t: t.to(torch.bool).contiguous()  # noqa: E731
+    h, w = disparity1.shape
+    inputs = [f32(u), f32(v), f32(points0), flag(ok0), f32(flow), flag(flow_valid), f32(grey0), f32(disparity1),
+              flag(valid1), f32(grey1), f32(motion[:3, :].reshape(12))]
+    out = torch.empty(shape, dtype=torch.float32)
+    wf, wd, wb = config.weights
+    library(False).drisf_motion_costs(u.numel(), h, w, *(t.data_ptr() for t in inputs), camera.fx, camera.fy, camera.cx,
+                                      camera.cy, camera.fxb, float(min_depth), float(config.flow_px),
+                                      float(config.disparity_px), float(config.brightness), float(wf), float(wd),
+                                      float(wb), out.data_ptr(), torch.get_num_threads())
     return out
 
 

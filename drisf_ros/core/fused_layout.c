@@ -63,6 +63,30 @@ static float sample_coordinate(float q, int64_t n) {
     return x < (float)(n - 1) ? x : (float)(n - 1);
 }
 
+/* grid_sample's bilinear read (align_corners, border padding) at pixel coordinate (qu, qv) of an
+ * (h, w) image (under 2^31 pixels): the four corner weights, the north-west pixel and its east,
+ * south and south-east neighbours; one beyond the last column or row stays at the north-west
+ * pixel, its weight is 0 and the caller reads 0 there (has_e, has_s). */
+typedef struct {
+    float nw, ne, sw, se;
+    int32_t at, at_e, at_s, at_se;
+    int has_e, has_s;
+} Bilinear;
+
+static inline Bilinear bilinear_at(float qu, float qv, int32_t w, int32_t h) {
+    Bilinear b;
+    const float x = sample_coordinate(qu, w), y = sample_coordinate(qv, h);
+    const float xw = floorf(x), yn = floorf(y);
+    const float tx = x - xw, e = 1.0f - tx, ty = y - yn, s = 1.0f - ty;
+    b.nw = s * e, b.ne = s * tx, b.sw = ty * e, b.se = ty * tx;
+    const int32_t ix = (int32_t)xw, iy = (int32_t)yn;
+    b.has_e = ix + 1 < w, b.has_s = iy + 1 < h;
+    b.at = iy * w + ix;
+    b.at_e = b.has_e ? b.at + 1 : b.at, b.at_s = b.has_s ? b.at + w : b.at;
+    b.at_se = b.has_e & b.has_s ? b.at + w + 1 : b.at;
+    return b;
+}
+
 /* c ? a : b for 0/1 c, on the bits: a float select on a flag lets gcc fold the isfinite of
  * backproject's input into a boolean select that its vectoriser rejects. */
 static inline float pick(int c, float a, float b) {
@@ -108,24 +132,17 @@ static void gather_slots(int64_t first, int64_t last, int32_t h, int32_t w, cons
         intensity0[i] = grey0[p];
         const float qu = u + fu, qv = v + fv;
         const int inside = (qu >= 0.0f) & (qu <= last_x) & (qv >= 0.0f) & (qv <= last_y);
-        /* Bilinear D1 and its validity weight at q (grid_sample: border padding, so the east and
-         * south neighbours beyond the last column or row read 0 with weight 0). */
-        const float x = sample_coordinate(qu, w), y = sample_coordinate(qv, h);
-        const float xw = floorf(x), yn = floorf(y);
-        const float tx = x - xw, e = 1.0f - tx, ty = y - yn, s = 1.0f - ty;
-        const float nw = s * e, ne = s * tx, sw = ty * e, se = ty * tx;
-        const int32_t ix = (int32_t)xw, iy = (int32_t)yn;
-        const int has_e = ix + 1 < w, has_s = iy + 1 < h;
-        const int32_t at = iy * w + ix;
-        const int32_t at_e = has_e ? at + 1 : at, at_s = has_s ? at + w : at, at_se = has_e & has_s ? at + w + 1 : at;
-        const float r_nw = clean(d1[at]), r_ne = clean(d1[at_e]), r_sw = clean(d1[at_s]), r_se = clean(d1[at_se]);
-        const float d_nw = r_nw, d_ne = has_e ? r_ne : 0.0f, d_sw = has_s ? r_sw : 0.0f, d_se = has_e & has_s ? r_se : 0.0f;
-        const int g_nw = flag32[at] & 1, g_ne = flag32[at_e] & 1, g_sw = flag32[at_s] & 1, g_se = flag32[at_se] & 1;
-        const float v_nw = g_nw ? 1.0f : 0.0f, v_ne = has_e & g_ne ? 1.0f : 0.0f;
-        const float v_sw = has_s & g_sw ? 1.0f : 0.0f, v_se = has_e & has_s & g_se ? 1.0f : 0.0f;
+        /* Bilinear D1 and its validity weight at q. */
+        const Bilinear b = bilinear_at(qu, qv, w, h);
+        const float r_nw = clean(d1[b.at]), r_ne = clean(d1[b.at_e]), r_sw = clean(d1[b.at_s]), r_se = clean(d1[b.at_se]);
+        const float d_nw = r_nw, d_ne = b.has_e ? r_ne : 0.0f, d_sw = b.has_s ? r_sw : 0.0f;
+        const float d_se = b.has_e & b.has_s ? r_se : 0.0f;
+        const int g_nw = flag32[b.at] & 1, g_ne = flag32[b.at_e] & 1, g_sw = flag32[b.at_s] & 1, g_se = flag32[b.at_se] & 1;
+        const float v_nw = g_nw ? 1.0f : 0.0f, v_ne = b.has_e & g_ne ? 1.0f : 0.0f;
+        const float v_sw = b.has_s & g_sw ? 1.0f : 0.0f, v_se = b.has_e & b.has_s & g_se ? 1.0f : 0.0f;
         /* torch's kernel sums the four products as a chain of fused multiply-adds. */
-        const float d1q = fmaf(d_se, se, fmaf(d_sw, sw, fmaf(d_ne, ne, d_nw * nw)));
-        const float weight = fmaf(v_se, se, fmaf(v_sw, sw, fmaf(v_ne, ne, v_nw * nw)));
+        const float d1q = fmaf(d_se, b.se, fmaf(d_sw, b.sw, fmaf(d_ne, b.ne, d_nw * b.nw)));
+        const float weight = fmaf(v_se, b.se, fmaf(v_sw, b.sw, fmaf(v_ne, b.ne, v_nw * b.nw)));
         /* The 2 x 2 block at floor(q) clamped into the image, border replicated (problem._neighbour_spread). */
         float rf = floorf(qv), cf = floorf(qu);
         rf = rf < 0.0f ? 0.0f : (rf > last_y ? last_y : rf);
@@ -476,5 +493,69 @@ void drisf_plane_band(int64_t n, const float *points, const uint8_t *ok, const f
     for (int64_t i = 0; i < n; ++i) {
         const float s = (a * points[3 * i] + b * points[3 * i + 1]) + c * points[3 * i + 2];
         out[i] = (uint8_t)(ok[i] && fabsf(s - off) < tol);
+    }
+}
+
+/* torch.nan_to_num(x, 0.0) for a coordinate: NaN -> 0, +-inf -> +-the largest float. */
+#define NAN_TO_NUM(x) (isnan(x) ? 0.0f : (isinf(x) ? ((x) > 0 ? FLT_MAX : -FLT_MAX) : (x)))
+
+/* assign._costs for n pixels at (u, v) (floats) with t0 points x0 (n, 3), flags ok0 and
+ * flow_valid, measured flow (n, 2) and brightness grey0: the cost in [0, 1] of explaining each
+ * by motion m (12, row-major [R | t]), from the (h, w) t1 disparity d1 with valid1 and grey1.
+ * Torch's operations in its order: the (n, 3) by (3, 3) product's rows summed unfused,
+ * project's z floor (min_depth; 1 behind it) and fxb's reciprocal-then-multiply, nan_to_num,
+ * round half to even, true division by the scalar bounds, a 2-vector norm as
+ * sqrt(fma(y, y, x x)), grid_sample's bilinear read (border, align_corners: sample_image) as in
+ * the gather, and the weighted sum ((wf cf + wd cd) + wb cb) / sum, so the costs are the eager
+ * ones to the bit. Images under 2^31 pixels. */
+void drisf_motion_costs(int64_t n, int64_t h, int64_t w, const float *u, const float *v, const float *x0,
+                        const uint8_t *ok0, const float *flow, const uint8_t *flow_valid, const float *grey0,
+                        const float *d1, const uint8_t *valid1, const float *grey1, const float *m, double fx_,
+                        double fy_, double cx_, double cy_, double fxb_, double min_depth_, double flow_px_,
+                        double disparity_px_, double brightness_, double wf_, double wd_, double wb_, float *out,
+                        int n_threads) {
+    const float fx = (float)fx_, fy = (float)fy_, cx = (float)cx_, cy = (float)cy_, fxb = (float)fxb_;
+    const float min_depth = (float)min_depth_, flow_px = (float)flow_px_, disparity_px = (float)disparity_px_;
+    const float brightness = (float)brightness_, wf = (float)wf_, wd = (float)wd_, wb = (float)wb_;
+    const float weight_sum = (float)(wf_ + wd_ + wb_);
+    const float last_x = (float)(w - 1), last_y = (float)(h - 1);
+#pragma omp parallel for num_threads(n_threads) schedule(static)
+    for (int64_t i = 0; i < n; ++i) {
+        const float X = x0[3 * i], Y = x0[3 * i + 1], Z = x0[3 * i + 2];
+        const float xp = ((m[0] * X + m[1] * Y) + m[2] * Z) + m[3];
+        const float yp = ((m[4] * X + m[5] * Y) + m[6] * Z) + m[7];
+        const float zp = ((m[8] * X + m[9] * Y) + m[10] * Z) + m[11];
+        const int front = zp > min_depth;
+        const float zs = front ? zp : 1.0f;
+        const float pu = fx * xp / zs + cx, pv = fy * yp / zs + cy, pred_disp = (1.0f / zs) * fxb;
+        const float du = pu - u[i], dv = pv - v[i];  /* the predicted flow */
+        const float tu = u[i] + du, tv = v[i] + dv;  /* its target */
+        const int inside = front && tu >= 0.0f && tu <= last_x && tv >= 0.0f && tv <= last_y;
+        const int usable = ok0[i] && inside;
+        const float fu = flow[2 * i], fv = flow[2 * i + 1];
+        const int flow_ok = usable && flow_valid[i] && isfinite(fu) && isfinite(fv);
+        const float eu = du - NAN_TO_NUM(fu), ev = dv - NAN_TO_NUM(fv);
+        const float ratio_f = sqrtf(fmaf(ev, ev, eu * eu)) / flow_px;
+        const float c_flow = flow_ok ? (ratio_f > 1.0f ? 1.0f : ratio_f) : 0.5f;
+        const float su = NAN_TO_NUM(tu), sv = NAN_TO_NUM(tv);
+        float ru = rintf(su), rv = rintf(sv);
+        ru = ru < 0.0f ? 0.0f : (ru > last_x ? last_x : ru);
+        rv = rv < 0.0f ? 0.0f : (rv > last_y ? last_y : rv);
+        const int64_t q = (int64_t)rv * w + (int64_t)ru;
+        const float d1q = d1[q];
+        const int disp_ok = usable && valid1[q] && isfinite(d1q);
+        const float d1n = isnan(d1q) ? 0.0f : (isinf(d1q) ? (d1q > 0 ? FLT_MAX : -FLT_MAX) : d1q);
+        const int hidden = disp_ok && d1n - pred_disp > disparity_px;
+        const int seen = usable && !hidden;
+        const float ratio_d = fabsf(pred_disp - d1n) / disparity_px;
+        const float c_disp = disp_ok && seen ? (ratio_d > 1.0f ? 1.0f : ratio_d) : 0.5f;
+        /* sample_image's read of grey1 at the target, as the gather's of D1 */
+        const Bilinear b = bilinear_at(su, sv, (int32_t)w, (int32_t)h);
+        const float g_nw = grey1[b.at], g_ne = b.has_e ? grey1[b.at_e] : 0.0f;
+        const float g_sw = b.has_s ? grey1[b.at_s] : 0.0f, g_se = b.has_e && b.has_s ? grey1[b.at_se] : 0.0f;
+        const float g1 = fmaf(g_se, b.se, fmaf(g_sw, b.sw, fmaf(g_ne, b.ne, g_nw * b.nw)));
+        const float ratio_b = fabsf(g1 - grey0[i]) / brightness;
+        const float c_bright = seen ? (ratio_b > 1.0f ? 1.0f : ratio_b) : 0.5f;
+        out[i] = ((wf * c_flow + wd * c_disp) + wb * c_bright) / weight_sum;
     }
 }

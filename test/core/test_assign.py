@@ -427,3 +427,44 @@ def test_a_measured_background_stands_in_where_the_solve_has_no_points(pair) -> 
             if got.reason != 'static':
                 torch.testing.assert_close(scene.solution.motions[scene.solution.index_of(inst)],
                                            plain.solution.motions[plain.solution.index_of(inst)])
+
+
+def test_the_compiled_motion_costs_are_the_eager_ones(pair, monkeypatch) -> None:
+    """assign._costs by core/fused_layout.c against its eager code, to the bit: pixels gathered
+    one by one and as a box, under the true motion and under ones that send points behind the
+    camera and out of the image, with NaN and infinite flows and t1 disparities, invalid flags;
+    and refine_instances decides the same with either."""
+    from drisf_ros.core import assign
+    from drisf_ros.core.assign import _costs, _costs_eager, _Pixels
+
+    raw = cues_from_pair(pair, torch.float32)  # the kernel's dtype (the other tests solve in float64)
+    ids = raw.pop('instance_map')
+    cues = DenseCues(**raw)
+    gen = torch.Generator().manual_seed(12)
+    h, w = cues.disparity0.shape
+    flow = cues.flow.clone()
+    flow[torch.rand(h, w, generator=gen) < 0.03] = float('nan')
+    flow[torch.rand(h, w, generator=gen) < 0.01] = float('inf')
+    d1 = cues.disparity1.clone()
+    d1[torch.rand(h, w, generator=gen) < 0.03] = float('nan')
+    d1[torch.rand(h, w, generator=gen) < 0.01] = float('inf')
+    hostile = replace(cues, flow=flow, disparity1=d1, valid1=cues.valid1 & (torch.rand(h, w, generator=gen) > 0.1))
+    rows, cols = torch.randint(0, h, (5000,), generator=gen), torch.randint(0, w, (5000,), generator=gen)
+    background = torch.as_tensor(pair.instance_motions[0], dtype=torch.float32)
+    behind = background.clone()
+    behind[2, 3] -= 25.0  # most points behind the camera
+    aside = background.clone()
+    aside[0, 3] += 12.0  # most targets off the image
+    cfg = AssignConfig()
+    for px in (_Pixels.at(hostile, rows, cols), _Pixels.of_box(hostile, slice(10, 90), slice(30, 300))):
+        for motion in (background, behind, aside):
+            got, want = _costs(hostile, px, motion, cfg), _costs_eager(hostile, px, motion, cfg)
+            assert torch.equal(got.view(torch.int32), want.view(torch.int32))
+            assert 0.05 < float((want == 0.5 * (1 + 1 + 0.5) / 2.5).float().mean()) < 1.0 or motion is background
+    car = _moving_car(pair)
+    start, _ = _leaked_mask(ids, car, shrink=False)
+    motions = {k: torch.as_tensor(m, dtype=torch.float32) for k, m in pair.instance_motions.items()}
+    compiled = refine_instances(cues, torch.as_tensor(start), motions, cfg)
+    monkeypatch.setattr(assign, '_costs', _costs_eager)
+    eager = refine_instances(cues, torch.as_tensor(start), motions, cfg)
+    assert torch.equal(compiled.instance_map, eager.instance_map) and compiled.counts == eager.counts
