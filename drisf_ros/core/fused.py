@@ -58,7 +58,15 @@ SOURCES = [Path(__file__).with_name(name) for name in ('fused_energies.c', 'fuse
                                                        'fused_residuals.c', 'fused_pictures.c', 'fused_gn.c',
                                                        'fused_layout.c', 'fused_cloud.c', 'fused_prior.c', 'fused_sgbm.c',
                                                        'fused_flow.c')]
-ABI_VERSION = 12
+# Sources whose arithmetic must follow IEEE rules exactly (each gives eager torch's or numpy's
+# results to the bit, NaN and infinities included): compiled without -ffast-math. Their
+# "#pragma GCC optimize" lines cannot undo it alone: gcc folds isfinite and negated comparisons
+# under the command line's no-NaN assumption before the pragma applies, so a NaN passed as
+# finite (and an index computed from it could read outside an image). Multiply-adds stay
+# contracted as -ffast-math had them, where a file does not turn that off itself.
+IEEE_SOURCES = frozenset({'fused_cloud.c', 'fused_compose.c', 'fused_flow.c', 'fused_layout.c', 'fused_pictures.c',
+                          'fused_prior.c', 'fused_residuals.c'})
+ABI_VERSION = 13
 # 256-bit vectors where gcc's tuning would pick 128 (x86 only: other targets reject the flag).
 _X86 = platform.machine().lower() in ('x86_64', 'amd64', 'i686', 'i386')
 FLAGS = ['-O3', '-march=native', *(['-mprefer-vector-width=256'] if _X86 else []), '-ffast-math', '-fopenmp', '-fPIC',
@@ -137,11 +145,20 @@ def _machine_identity() -> str:
     return '\n'.join(ident)
 
 
+def flags_for(path: Path, double: bool = False) -> list[str]:
+    """The compiler flags of one kernel source (FLAGS, and -DDRISF_DOUBLE for the float64 build)."""
+    flags = FLAGS + (['-DDRISF_DOUBLE'] if double else [])
+    if path.name in IEEE_SOURCES:
+        flags = [f for f in flags if f != '-ffast-math'] + ['-ffp-contract=fast']
+    return flags
+
+
 def _compile(compiler: str, double: bool) -> Path:
     source = b'\0'.join(path.read_bytes() for path in SOURCES)
-    flags = FLAGS + (['-DDRISF_DOUBLE'] if double else [])
+    flag_sets = [flags_for(path, double) for path in SOURCES]
     version = subprocess.run([compiler, '--version'], capture_output=True, text=True, timeout=30).stdout
-    key = hashlib.sha256(b'\0'.join([source, ' '.join(flags).encode(), version.encode(), _machine_identity().encode()]))
+    key = hashlib.sha256(b'\0'.join([source, ' | '.join(' '.join(f) for f in flag_sets).encode(), version.encode(),
+                                     _machine_identity().encode()]))
     name = f"fused_energies_{'f64' if double else 'f32'}_{key.hexdigest()[:16]}.so"
     target = cache_dir() / name
     if target.exists():
@@ -150,16 +167,23 @@ def _compile(compiler: str, double: bool) -> Path:
     # Build next to the target and rename: concurrent first uses never load a half-written file.
     fd, tmp = tempfile.mkstemp(suffix='.so', dir=target.parent)
     os.close(fd)
+    objects = tempfile.mkdtemp(dir=target.parent)
     try:
-        cmd = [compiler, *flags, '-o', tmp, *(str(path) for path in SOURCES), '-lm']
-        done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-        if done.returncode != 0:
-            names = ' + '.join(path.name for path in SOURCES)
-            raise KernelUnavailable(f"compiling {names} failed ({' '.join(cmd)}):\n{done.stderr.strip()}")
+        # One object per source (each with its own flags), then one library.
+        steps = [[compiler, *[f for f in flags if f != '-shared'], '-c', '-o', os.path.join(objects, f'{k}.o'), str(path)]
+                 for k, (path, flags) in enumerate(zip(SOURCES, flag_sets))]
+        steps.append([compiler, '-shared', '-fopenmp', '-o', tmp, *(os.path.join(objects, f'{k}.o') for k in range(len(SOURCES))),
+                      '-lm'])
+        for cmd in steps:
+            done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+            if done.returncode != 0:
+                names = ' + '.join(path.name for path in SOURCES)
+                raise KernelUnavailable(f"compiling {names} failed ({' '.join(cmd)}):\n{done.stderr.strip()}")
         os.replace(tmp, target)
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        shutil.rmtree(objects, ignore_errors=True)
     _prune(target)
     return target
 
@@ -242,6 +266,8 @@ def _load(double: bool) -> ctypes.CDLL:
     lib.drisf_plane_band.restype = None
     lib.drisf_motion_costs.argtypes = [i64, i64, i64, *[ptr] * 11, *[dbl] * 12, ptr, cint]
     lib.drisf_motion_costs.restype = None
+    lib.drisf_raw_without_depth.argtypes = [i64, ptr, ptr, ptr, ptr, ptr, cint]
+    lib.drisf_raw_without_depth.restype = None
     lib.drisf_rigid_fit3_lanes.restype = cint
     lib.drisf_rotation_from_covariance.argtypes = [i64, ptr, ptr, cint]
     lib.drisf_rotation_from_covariance.restype = cint
@@ -565,6 +591,17 @@ def motion_costs(camera, motion: torch.Tensor, u: torch.Tensor, v: torch.Tensor,
                                       float(config.disparity_px), float(config.brightness), float(wf), float(wd),
                                       float(wb), out.data_ptr(), torch.get_num_threads())
     return out
+
+
+def raw_without_depth(raw: torch.Tensor, source: torch.Tensor, flow_rigid: torch.Tensor, flow_valid: torch.Tensor,
+                      flow: torch.Tensor) -> None:
+    """scene.solve_scene's pixels that keep their measured flow for want of depth, compiled: raw
+    (H, W) bool (contiguous, updated in place) |= source >= 0 (int64) without a finite rigid flow
+    (H, W, 2) float32, where the measured flow (H, W, 2) float32 is valid and finite."""
+    src, fr, fl = source.contiguous(), flow_rigid.detach().contiguous(), flow.detach().contiguous()
+    ok = flow_valid.to(torch.bool).contiguous()
+    library(False).drisf_raw_without_depth(raw.numel(), src.data_ptr(), fr.data_ptr(), ok.data_ptr(), fl.data_ptr(),
+                                           raw.data_ptr(), torch.get_num_threads())
 
 
 def _points_in_place(points: torch.Tensor) -> tuple[torch.Tensor, int]:

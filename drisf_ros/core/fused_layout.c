@@ -15,10 +15,6 @@
 
 #pragma GCC optimize("no-fast-math")
 #pragma GCC optimize("fp-contract=off")
-/* No errno and no floating-point traps: the same results, and gcc may then vectorise floorf and
- * the selects of the gather's lanes. */
-#pragma GCC optimize("no-math-errno")
-#pragma GCC optimize("no-trapping-math")
 
 /* 512-bit vectors where the CPU has them (gcc's tuning picks 256): every loop here computes each
  * element on its own, so the width changes no bit. */
@@ -76,7 +72,8 @@ typedef struct {
 static inline Bilinear bilinear_at(float qu, float qv, int32_t w, int32_t h) {
     Bilinear b;
     const float x = sample_coordinate(qu, w), y = sample_coordinate(qv, h);
-    const float xw = floorf(x), yn = floorf(y);
+    /* floor of coordinates in [0, n - 1]: the truncation (floorf would not vectorise) */
+    const float xw = (float)(int32_t)x, yn = (float)(int32_t)y;
     const float tx = x - xw, e = 1.0f - tx, ty = y - yn, s = 1.0f - ty;
     b.nw = s * e, b.ne = s * tx, b.sw = ty * e, b.se = ty * tx;
     const int32_t ix = (int32_t)xw, iy = (int32_t)yn;
@@ -144,9 +141,8 @@ static void gather_slots(int64_t first, int64_t last, int32_t h, int32_t w, cons
         const float d1q = fmaf(d_se, b.se, fmaf(d_sw, b.sw, fmaf(d_ne, b.ne, d_nw * b.nw)));
         const float weight = fmaf(v_se, b.se, fmaf(v_sw, b.sw, fmaf(v_ne, b.ne, v_nw * b.nw)));
         /* The 2 x 2 block at floor(q) clamped into the image, border replicated (problem._neighbour_spread). */
-        float rf = floorf(qv), cf = floorf(qu);
-        rf = rf < 0.0f ? 0.0f : (rf > last_y ? last_y : rf);
-        cf = cf < 0.0f ? 0.0f : (cf > last_x ? last_x : cf);
+        /* (clamped into the image, then truncated: the floor clamped, as the bounds are whole) */
+        const float rf = qv < 0.0f ? 0.0f : (qv > last_y ? last_y : qv), cf = qu < 0.0f ? 0.0f : (qu > last_x ? last_x : qu);
         const int32_t r0 = (int32_t)rf, c0 = (int32_t)cf;
         const int32_t r1 = r0 + 1 < h ? r0 + 1 : h - 1, c1 = c0 + 1 < w ? c0 + 1 : w - 1;
         const float b0 = clean(d1[r0 * w + c0]), b1 = clean(d1[r0 * w + c1]);
@@ -557,5 +553,20 @@ void drisf_motion_costs(int64_t n, int64_t h, int64_t w, const float *u, const f
         const float ratio_b = fabsf(g1 - grey0[i]) / brightness;
         const float c_bright = seen ? (ratio_b > 1.0f ? 1.0f : ratio_b) : 0.5f;
         out[i] = ((wf * c_flow + wd * c_disp) + wb * c_bright) / weight_sum;
+    }
+}
+
+/* scene.solve_scene's raw flow without depth, in one pass: raw |= the pixel took a motion
+ * (source >= 0) but has no finite rigid flow, and its measured flow is valid and finite.
+ * flow_rigid and flow (n, 2); raw (n,) 0/1, updated in place. */
+void drisf_raw_without_depth(int64_t n, const int64_t *source, const float *flow_rigid, const uint8_t *flow_valid,
+                             const float *flow, uint8_t *raw, int n_threads) {
+    /* (a plain parallel loop: gcc's combined "parallel for simd" loses this file's no-fast-math
+     * for isfinite, which then passes NaN) */
+#pragma omp parallel for num_threads(n_threads) schedule(static)
+    for (int64_t i = 0; i < n; ++i) {
+        const int rigid = isfinite(flow_rigid[2 * i]) & isfinite(flow_rigid[2 * i + 1]);
+        const int measured = (flow_valid[i] != 0) & isfinite(flow[2 * i]) & isfinite(flow[2 * i + 1]);
+        raw[i] = (uint8_t)((raw[i] != 0) | ((source[i] >= 0) & !rigid & measured));
     }
 }

@@ -239,8 +239,12 @@ def solve_scene(
         # A pixel without depth has no rigid flow although its instance has a motion; its
         # measured flow, where it passed the forward-backward check, is the best estimate there
         # is (and D1 warped by it). A rejected motion's pixels stay without output.
-        no_rigid = (dense.motion_source >= 0) & ~finite_vectors(dense.flow_rigid)
-        raw |= no_rigid & cues.flow_valid & finite_vectors(cues.flow)
+        if (fused.serves_cpu_float32(dense.flow_rigid, cues.flow) and dense.motion_source.dtype == torch.int64
+                and raw.dtype == torch.bool and raw.is_contiguous()):
+            fused.raw_without_depth(raw, dense.motion_source, dense.flow_rigid, cues.flow_valid, cues.flow)
+        else:
+            no_rigid = (dense.motion_source >= 0) & ~finite_vectors(dense.flow_rigid)
+            raw |= no_rigid & cues.flow_valid & finite_vectors(cues.flow)
     # (This pair's dense maps are composed above for it alone.)
     dense = keep_raw_cues(camera, dense, raw, cues.disparity1, cues.valid1, cues.flow,
                           in_place=not fused.records_gradient(dense.scene_flow, dense.flow_rigid, dense.disparity_warp))

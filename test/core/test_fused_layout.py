@@ -72,10 +72,10 @@ def test_gather_kernel_gives_the_eager_problem(seed, case):
     assert int(got.valid[got.chunk_instance == 3].sum()) <= 1 and int(got.valid[got.chunk_instance == 4].sum()) == 0
 
 
-def test_the_gathers_lanes_and_one_slot_at_a_time_code_give_the_same_bits():
-    """fused_layout.c's gather runs in vector lanes for many slots (after widening the flags)
-    and one slot at a time for few: the same slots in one call and in small calls agree to the
-    bit, padding slots and every hostile pixel of dense_cues included."""
+def test_the_gather_gives_the_same_bits_in_calls_of_any_size():
+    """fused_layout.c's gather over every pixel in one call and in calls of a few slots (the
+    vector loop's remainders): the same bits, padding slots and every hostile pixel of
+    dense_cues included, and no read outside the image."""
     cues = dense_cues(7)
     h, w = CAM.height, CAM.width
     gen = torch.Generator().manual_seed(7)
@@ -84,11 +84,14 @@ def test_the_gathers_lanes_and_one_slot_at_a_time_code_give_the_same_bits():
     real[-300:] = False  # padding
     args = (cues['disparity0'], cues['grey0'], cues['flow'], cues['flow_valid'], cues['disparity1'], cues['valid1'],
             CAM.fxb / MAX_DEPTH, 2.0)
-    whole = fused.gather_pixels(CAM, index, real, *args)  # h * w slots: the lanes
-    piece = h * w // 32  # under a sixteenth of the image: one slot at a time
-    parts = [fused.gather_pixels(CAM, index[k:k + piece], real[k:k + piece], *args) for k in range(0, index.numel(), piece)]
-    for field, got in zip(whole, zip(*parts)):
-        assert torch.equal(field.view(-1).view(torch.uint8), torch.cat(got).view(-1).view(torch.uint8))
+    whole = fused.gather_pixels(CAM, index, real, *args)
+    # Calls of 1, 3, 17 and 101 slots run the loops' short and remainder paths, where a NaN flow
+    # once passed as finite (a build with -ffast-math) and sent a read outside the image.
+    for piece in (1, 3, 17, 101, 4097):
+        m = min(index.numel(), 300 * piece)
+        parts = [fused.gather_pixels(CAM, index[k:k + piece], real[k:k + piece], *args) for k in range(0, m, piece)]
+        for field, got in zip(whole, zip(*parts)):
+            assert torch.equal(field[:m].reshape(-1).view(torch.uint8), torch.cat(got)[:m].reshape(-1).view(torch.uint8)), piece
     assert 0 < int(whole[-1].sum()) < int(whole[-2].sum()) < int(whole[-3].sum())  # rigid < flow < valid
 
 
@@ -273,3 +276,24 @@ def test_the_ground_plane_kernels_count_and_mark_the_eager_points(monkeypatch):
     monkeypatch.setenv('DRISF_KERNEL', 'eager')
     want = geometry.ground_pixels(x, valid, 0.15, 0)
     assert torch.equal(got, want) and 0.2 < float(want.float().mean()) < 0.8
+
+
+def test_the_raw_flow_without_depth_kernel_marks_the_eager_pixels():
+    """scene.solve_scene's pixels that keep their measured flow for want of depth, compiled
+    (core/fused_layout.c) against the eager expression: rigid and measured flows with NaN and
+    infinite components, pixels without a motion, pixels already raw."""
+    from drisf_ros.core.geometry import finite_vectors
+
+    gen = torch.Generator().manual_seed(13)
+    h, w = 37, 53
+    source = torch.randint(-1, 3, (h, w), generator=gen)
+    flow_rigid, flow = torch.randn(h, w, 2, generator=gen), torch.randn(h, w, 2, generator=gen)
+    for f in (flow_rigid, flow):
+        f[torch.rand(h, w, generator=gen) < 0.3, 0] = float('nan')
+        f[torch.rand(h, w, generator=gen) < 0.1, 1] = float('inf')
+    flow_valid = torch.rand(h, w, generator=gen) > 0.2
+    raw = torch.rand(h, w, generator=gen) > 0.9
+    want = raw | ((source >= 0) & ~finite_vectors(flow_rigid) & flow_valid & finite_vectors(flow))
+    got = raw.clone()
+    fused.raw_without_depth(got, source, flow_rigid, flow_valid, flow)
+    assert torch.equal(got, want) and int(want.sum()) > int(raw.sum()) + 50

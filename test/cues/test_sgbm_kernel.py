@@ -139,7 +139,7 @@ def test_avx2_build_gives_opencvs_disparities(tmp_path):
         pytest.skip(f'no C compiler {compiler!r}')
     source = fused.SOURCES[0].with_name('fused_sgbm.c')
     target = tmp_path / 'sgbm_avx2.so'
-    flags = [f for f in fused.FLAGS if f != '-shared'] + ['-shared', '-mno-avx512f']
+    flags = [f for f in fused.flags_for(fused.SOURCES[0].with_name('fused_sgbm.c')) if f != '-shared'] + ['-shared', '-mno-avx512f']
     subprocess.run([compiler, *flags, '-o', str(target), str(source)], check=True, capture_output=True, timeout=300)
     lib = ctypes.CDLL(str(target))
     lib.drisf_sgbm_3way.argtypes = [ctypes.c_int64, ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p,
