@@ -63,7 +63,8 @@ SOURCES = [Path(__file__).with_name(name) for name in ('fused_energies.c', 'fuse
 # "#pragma GCC optimize" lines cannot undo it alone: gcc folds isfinite and negated comparisons
 # under the command line's no-NaN assumption before the pragma applies, so a NaN passed as
 # finite (and an index computed from it could read outside an image). Multiply-adds stay
-# contracted as -ffast-math had them, where a file does not turn that off itself.
+# contracted as -ffast-math had them, where a file does not turn that off itself, and no errno
+# is set (sqrtf then vectorises; no value changes).
 IEEE_SOURCES = frozenset({'fused_cloud.c', 'fused_compose.c', 'fused_flow.c', 'fused_layout.c', 'fused_pictures.c',
                           'fused_prior.c', 'fused_residuals.c'})
 ABI_VERSION = 13
@@ -149,7 +150,7 @@ def flags_for(path: Path, double: bool = False) -> list[str]:
     """The compiler flags of one kernel source (FLAGS, and -DDRISF_DOUBLE for the float64 build)."""
     flags = FLAGS + (['-DDRISF_DOUBLE'] if double else [])
     if path.name in IEEE_SOURCES:
-        flags = [f for f in flags if f != '-ffast-math'] + ['-ffp-contract=fast']
+        flags = [f for f in flags if f != '-ffast-math'] + ['-ffp-contract=fast', '-fno-math-errno']
     return flags
 
 
