@@ -7,8 +7,9 @@ arithmetic, is its cost). It is plain C99 with no Python or torch headers, compi
 with the system C compiler (``$CC``, default ``cc``; a ROS 2 machine has one) into a per-user
 cache and called through ctypes. Chunks are split, by work, among the threads of torch's own
 OpenMP pool (the kernel links libgomp, which resolves to the copy torch has loaded).
-``fused_ransac.c`` does the same for RANSAC's hypothesis scoring and refinement passes
-(``ransac.py``), which are not differentiated and use it whenever it serves, and
+``fused_ransac.c`` does the same for RANSAC's hypothesis scoring and refinement passes, its
+minimal fits and refit rotations (``ransac.py``), which are not differentiated and use it
+whenever it serves, and
 ``fused_problem.c`` for ``problem.smooth_disparity`` (when no gradient is recorded),
 ``fused_compose.c`` for ``compose.dense_scene_flow`` (likewise), ``fused_residuals.c`` for the
 proposals' ego-motion residuals, ``fused_gn.c`` for the per-instance control of the Gauss-Newton
@@ -17,7 +18,8 @@ the energies run in the kernel,
 ``fused_pictures.c`` for the flow and scene-flow pictures of ``viz/colour.py``,
 ``fused_layout.c`` for the per-pixel and per-point passes of ``problem.build_problem`` (dense
 pixels), ``ransac.ransac``, ``ransac.occlusion_mask``, ``geometry.backproject``,
-``compose.sample_disparity``, the proposals' same-as-ego test and the energy kernel's interleaved image, ``fused_cloud.c`` for the point cloud of ``ros/outputs.py`` and
+``compose.sample_disparity``, the proposals' same-as-ego test, the ground plane of ``geometry``,
+``assign``'s motion costs, ``scene``'s raw flow without depth and the energy kernel's interleaved image, ``fused_cloud.c`` for the point cloud of ``ros/outputs.py`` and
 ``fused_prior.c`` for the static-world flow of ``motion_prior.py`` (float32, no gradient; these
 last give the eager or numpy results to the bit), and ``fused_sgbm.c`` for OpenCV's three-way
 semi-global matching in ``cues/stereo.py`` (OpenCV's disparities to the bit, on 32 or 16 lanes where

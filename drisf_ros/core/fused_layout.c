@@ -1,5 +1,8 @@
 /* Per-point layouts in one pass each (CPU, float32): problem.build_problem's gather of dense
- * pixels, and ransac.ransac's centred point matrix with its error weights.
+ * pixels, and ransac.ransac's centred point matrix with its error weights; and other per-pixel
+ * and per-point passes that must give the eager results to the bit (the proposals' same-as-ego
+ * disagreement, the ground plane's counts and band, assign's motion costs, scene's raw flow
+ * without depth, compose's D1 sample, the occlusion test, backproject).
  *
  * The eager versions make ~40 (gather) and ~15 (RANSAC) passes over the points, each writing a
  * new tensor (with a 100 000-point background that is ~10 and ~4 ms a problem on one core); here
@@ -7,8 +10,8 @@
  * operation and in the same order (backproject's reciprocal-then-multiply, grid_sample's
  * normalise-unnormalise round trip and its bilinear sum, a chain of fused multiply-adds in
  * torch's vectorised kernel, as is its norm of a 3-vector), so the results are the eager ones to
- * the bit. That is why this file is compiled without -ffast-math
- * and without contracted multiply-adds (below) other than the explicit fmaf.
+ * the bit. That is why this file is compiled without -ffast-math (fused.IEEE_SOURCES) and
+ * without contracted multiply-adds (below) other than the explicit fmaf.
  *
  * Compiled into one library with fused_energies.c by drisf_ros/core/fused.py.
  */
