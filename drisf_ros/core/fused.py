@@ -263,6 +263,7 @@ def _load(double: bool) -> ctypes.CDLL:
     lib.drisf_motion_disagreement.argtypes = [i64, ptr, ptr, ptr, ptr, dbl, dbl, dbl, ptr]
     lib.drisf_motion_disagreement.restype = i64
     lib.drisf_rigid_fit3_lanes.argtypes = lib.drisf_rigid_fit3.argtypes
+    lib.drisf_rigid_fit3_lanes.restype = cint
     lib.drisf_plane_counts.argtypes = [i64, i64, ptr, ptr, ptr, dbl, ptr]
     lib.drisf_plane_counts.restype = None
     lib.drisf_plane_band.argtypes = [i64, ptr, ptr, ptr, dbl, dbl, ptr, cint]
@@ -271,7 +272,6 @@ def _load(double: bool) -> ctypes.CDLL:
     lib.drisf_motion_costs.restype = None
     lib.drisf_raw_without_depth.argtypes = [i64, ptr, ptr, ptr, ptr, ptr, cint]
     lib.drisf_raw_without_depth.restype = None
-    lib.drisf_rigid_fit3_lanes.restype = cint
     lib.drisf_rotation_from_covariance.argtypes = [i64, ptr, ptr, cint]
     lib.drisf_rotation_from_covariance.restype = cint
     lib.drisf_backproject.argtypes = [i64, ptr, ptr, ptr, *[dbl] * 6, ptr, ptr, cint]

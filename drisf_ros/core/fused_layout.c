@@ -428,13 +428,20 @@ void drisf_sample_disparity(int64_t n, int64_t h, int64_t w, const float *d1, co
     }
 }
 
-/* One point's pixel-and-disparity image (fx x / z, fy y / z, fxb / z) under motion m (12,
- * row-major [R | t]): torch's (N, 3) @ R^T sums each row's products in order without fusing
- * them, clamp_min(0.1) keeps NaN, and fxb / z is torch's reciprocal-then-multiply. */
+/* Point (x, y, z) moved by m (12, row-major [R | t]) as torch's (N, 3) @ R^T + t computes it:
+ * each row's products summed in order, none fused, then t added. */
+static inline void rigid_move(const float *m, float x, float y, float z, float out[3]) {
+    out[0] = ((m[0] * x + m[1] * y) + m[2] * z) + m[3];
+    out[1] = ((m[4] * x + m[5] * y) + m[6] * z) + m[7];
+    out[2] = ((m[8] * x + m[9] * y) + m[10] * z) + m[11];
+}
+
+/* One point's pixel-and-disparity image (fx x / z, fy y / z, fxb / z) under motion m:
+ * clamp_min(0.1) keeps NaN, and fxb / z is torch's reciprocal-then-multiply. */
 static void moved_image(const float *m, float x, float y, float z, float fx, float fy, float fxb, float out[3]) {
-    const float xp = ((m[0] * x + m[1] * y) + m[2] * z) + m[3];
-    const float yp = ((m[4] * x + m[5] * y) + m[6] * z) + m[7];
-    const float zp = ((m[8] * x + m[9] * y) + m[10] * z) + m[11];
+    float moved[3];
+    rigid_move(m, x, y, z, moved);
+    const float xp = moved[0], yp = moved[1], zp = moved[2];
     const float zc = zp < 0.1f ? 0.1f : zp;
     out[0] = fx * xp / zc;
     out[1] = fy * yp / zc;
@@ -501,7 +508,7 @@ void drisf_plane_band(int64_t n, const float *points, const uint8_t *ok, const f
 /* assign._costs for n pixels at (u, v) (floats) with t0 points x0 (n, 3), flags ok0 and
  * flow_valid, measured flow (n, 2) and brightness grey0: the cost in [0, 1] of explaining each
  * by motion m (12, row-major [R | t]), from the (h, w) t1 disparity d1 with valid1 and grey1.
- * Torch's operations in its order: the (n, 3) by (3, 3) product's rows summed unfused,
+ * Torch's operations in its order: the (n, 3) by (3, 3) product's rows summed unfused (rigid_move),
  * project's z floor (min_depth; 1 behind it) and fxb's reciprocal-then-multiply, nan_to_num,
  * round half to even, true division by the scalar bounds, a 2-vector norm as
  * sqrt(fma(y, y, x x)), grid_sample's bilinear read (border, align_corners: sample_image) as in
@@ -520,10 +527,9 @@ void drisf_motion_costs(int64_t n, int64_t h, int64_t w, const float *u, const f
     const float last_x = (float)(w - 1), last_y = (float)(h - 1);
 #pragma omp parallel for num_threads(n_threads) schedule(static)
     for (int64_t i = 0; i < n; ++i) {
-        const float X = x0[3 * i], Y = x0[3 * i + 1], Z = x0[3 * i + 2];
-        const float xp = ((m[0] * X + m[1] * Y) + m[2] * Z) + m[3];
-        const float yp = ((m[4] * X + m[5] * Y) + m[6] * Z) + m[7];
-        const float zp = ((m[8] * X + m[9] * Y) + m[10] * Z) + m[11];
+        float moved[3];
+        rigid_move(m, x0[3 * i], x0[3 * i + 1], x0[3 * i + 2], moved);
+        const float xp = moved[0], yp = moved[1], zp = moved[2];
         const int front = zp > min_depth;
         const float zs = front ? zp : 1.0f;
         const float pu = fx * xp / zs + cx, pv = fy * yp / zs + cy, pred_disp = (1.0f / zs) * fxb;

@@ -310,6 +310,7 @@ int drisf_rigid_fit3_lanes(int64_t n, const double *src, const double *dst, doub
     }
     return 0;
 }
+
 /* The rotations of n cross-covariances cov (n, 3, 3) (ransac's weighted refits) -> R (n, 9), by
  * Horn's closed form on FIT_LANES at a time; the last few through a padded block. */
 int drisf_rotation_from_covariance(int64_t n, const double *cov, double *R, int n_threads) {

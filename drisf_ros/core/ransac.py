@@ -270,7 +270,7 @@ def ransac(problem: InstanceProblem, usable: torch.Tensor, config: RansacConfig)
         # Cross-covariance about the centroids: sum w (s - cs)(d - cd)^T.
         cov = mom[..., 0:3, 1:] - sw[..., None] * cs[..., :, None] * cd[..., None, :]
         refit_ok = n_inl >= 3
-        rot_new, trans_new = _rotation_from_covariance(cov, cs, cd, compiled and cov.device.type == 'cpu')
+        rot_new, trans_new = _rotation_from_covariance(cov, cs, cd, compiled)
         rot = torch.where(refit_ok[..., None, None], rot_new, rot)
         trans = torch.where(refit_ok[..., None], trans_new, trans)
 

@@ -199,8 +199,7 @@ class MotionProposals:
         the time; the ground points are finite.)"""
         if bool(ground.any()):
             ys = x0.cpu().numpy()[..., 1][ground.cpu().numpy()]
-            lower = (ys.size - 1) // 2
-            ground_y = torch.tensor(np.partition(ys, lower)[lower], dtype=x0.dtype, device=x0.device)
+            ground_y = torch.tensor(_lower_median(ys), dtype=x0.dtype, device=x0.device)
         else:
             ground_y = torch.tensor(1.65, dtype=x0.dtype)
         return ground_y - x0[..., 1]
@@ -318,8 +317,7 @@ class MotionProposals:
                 return True
             if np.isnan(diff).any():
                 return False  # torch's median is NaN then, and NaN is not under the bound
-            lower = (diff.size - 1) // 2  # torch's median is the lower one
-            return float(np.partition(diff, lower)[lower]) < cfg.static_flow_px
+            return _lower_median(diff) < cfg.static_flow_px
         return MotionProposals._same_as_ego_eager(cam, motion, ego_inv, points[valid], cfg)
 
     @staticmethod
@@ -334,3 +332,10 @@ class MotionProposals:
 
         diff = (proj(motion) - proj(ego_inv)).norm(dim=-1)
         return float(diff.median()) < cfg.static_flow_px
+
+
+def _lower_median(values: np.ndarray) -> float:
+    """torch.median's value (the lower of the two middle ones) of finite, non-empty ``values``,
+    by numpy's partial sort (a full torch median of a masked strided view cost twice as much)."""
+    lower = (values.size - 1) // 2
+    return float(np.partition(values, lower)[lower])
