@@ -321,9 +321,16 @@ class _InstancePoints:
         """One motion (X1 = T X0, float64) scored as ``ransac`` scores a hypothesis: (inliers on
         these chunks, mean MSAC cost over the usable points)."""
         res = self.src @ motion[:3, :3].T + motion[:3, 3] - self.dst
-        err = self.a * (res * res).sum(-1) + self.b * (res * self.ray).sum(-1) ** 2
+        err = self.a * _sum3(res * res) + self.b * _sum3(res * self.ray) ** 2
         cost = (err.clamp(max=1.0) * self.mine).sum() / self.mine.sum().clamp_min(1)
         return (err < 1.0) & self.mine, cost
+
+
+def _sum3(x: torch.Tensor) -> torch.Tensor:
+    """``x.sum(-1)`` for a last dim of 3 to the bit, without its reduction kernel (~3x faster on
+    the (K, C, 3) points of one instance): torch adds in order from +0 (tested), and adding +0
+    last gives the same as adding it first (it only turns a sum of negative zeros into +0)."""
+    return x[..., 0] + x[..., 1] + x[..., 2] + 0.0
 
 
 def _with_start(result: RansacResult, index: int, motion: torch.Tensor, chunks: torch.Tensor, inside: torch.Tensor,

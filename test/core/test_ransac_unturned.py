@@ -109,3 +109,27 @@ def test_a_re_solve_without_the_background_tests_the_hypothesis_under_the_rotati
     start = torch.eye(4, dtype=torch.float64)
     start[:3, :3], start[:3, 3] = out.rotation[0], out.translation[0]
     assert float((start @ centre_h - truth @ centre_h)[:3].norm()) < 0.05
+
+
+def test_the_three_term_sum_is_torchs_own_sum_to_the_bit():
+    # The scoring sums (K, C, 3) products by slices for speed; it must stay torch's sum(-1) exactly,
+    # signed zeros, infinities and NaN included, so a start scores as it always did.
+    from drisf_ros.core.ransac import _sum3
+
+    g = torch.Generator().manual_seed(3)
+    for shape in [(1, 1, 3), (2, 5, 3), (3, 1000, 3), (1, 4097, 3)]:
+        scale = torch.logspace(-30, 30, shape[1], dtype=torch.float64)[None, :, None]
+        x = torch.randn(shape, dtype=torch.float64, generator=g) * scale
+        x.view(-1)[::7] = -0.0
+        x[:, 0] = -0.0  # a whole row of negative zeros: torch's sum is +0
+        x.view(-1)[5::41] = float('inf')
+        x.view(-1)[9::53] = float('nan')
+        x.view(-1)[11::59] = -float('inf')
+        ref, got = x.sum(-1), _sum3(x)
+        assert torch.equal(ref.nan_to_num(123.0), got.nan_to_num(123.0))
+        assert torch.equal(ref.isnan(), got.isnan())
+        assert torch.equal(torch.signbit(ref), torch.signbit(got))
+        # A different order of the same three terms is caught by this data.
+        other = x[..., 0] + (x[..., 1] + x[..., 2])
+        if shape[1] >= 1000:
+            assert not torch.equal(ref.nan_to_num(123.0), other.nan_to_num(123.0))
