@@ -37,7 +37,7 @@ import torch.nn.functional as F
 
 from drisf_ros.core import fused
 from drisf_ros.core.geometry import MIN_DEPTH, StereoCamera, backproject, fit_ground_plane, pixel_grid, project
-from drisf_ros.core.problem import sample_image
+from drisf_ros.core.problem import is_one_of, sample_image
 
 # KITTI's outlier rule for flow: an end point error above 3 px and above 5 % of the flow.
 OUTLIER_PX = 3.0
@@ -284,7 +284,7 @@ def refine_instances(
         return Assignment(instance_map, {})
     kernel, hole_kernel = _disc(reach), _disc(hole_reach)
     # Pixels an object may claim: its own, and the background's within reach; never another object's mask.
-    claimable = (ids_np == 0) | ~np.isin(ids_np, list(motions))
+    claimable = (ids_np == 0) | ~_is_one_of(ids_np, list(motions))
     best = np.full((h, w), np.inf, np.float32)
     label = ids_np.copy()
     pixel_costs: dict[int, tuple[tuple[slice, slice], torch.Tensor, torch.Tensor]] = {}
@@ -338,7 +338,7 @@ def refine_instances(
         mine = label == k
         _, comp = cv2.connectedComponents(mine.astype(np.uint8), connectivity=8)
         seeds = np.unique(comp[mine & (ids_np == k)])
-        keep = np.isin(comp, seeds[seeds > 0]) & mine
+        keep = _is_one_of(comp, seeds[seeds > 0].tolist()) & mine
         label[mine & ~keep] = 0
         if (keep & has_depth).sum() < config.min_pixels:
             label[keep] = 0
@@ -359,6 +359,14 @@ def refine_instances(
     device = instance_map.device
     return Assignment(torch.as_tensor(label, dtype=instance_map.dtype, device=device), counts,
                       torch.as_tensor(depth_outliers, device=device))
+
+
+def _is_one_of(ids: np.ndarray, wanted: list[int]) -> np.ndarray:
+    """np.isin(ids, wanted) for integer ids: one comparison per id for a few (np.isin took ~20x
+    as long on a whole image), np.isin itself for many."""
+    if len(wanted) > 16:
+        return np.isin(ids, wanted)
+    return is_one_of(torch.from_numpy(ids), [int(i) for i in wanted]).numpy()
 
 
 def _enclosed(mask: np.ndarray) -> np.ndarray:

@@ -468,3 +468,15 @@ def test_the_compiled_motion_costs_are_the_eager_ones(pair, monkeypatch) -> None
     monkeypatch.setattr(assign, '_costs', _costs_eager)
     eager = refine_instances(cues, torch.as_tensor(start), motions, cfg)
     assert torch.equal(compiled.instance_map, eager.instance_map) and compiled.counts == eager.counts
+
+
+def test_is_one_of_matches_numpys_isin_for_few_and_many_ids():
+    from drisf_ros.core.assign import _is_one_of
+
+    rng = np.random.default_rng(4)
+    for dtype in (np.int64, np.int32):
+        ids = rng.integers(-3, 60, (37, 53)).astype(dtype)
+        for wanted in ([], [0], [5, 7, 99], list(range(0, 60, 3)), [-3, 2]):
+            got = _is_one_of(ids, wanted)
+            assert got.dtype == bool and got.shape == ids.shape
+            np.testing.assert_array_equal(got, np.isin(ids, wanted))
