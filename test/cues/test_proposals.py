@@ -286,3 +286,33 @@ def test_a_measured_static_motion_replaces_the_proposals_own_ego_ransac(pair, mo
     context.static_motion = wrong
     moved = MotionProposals().instances(context)
     assert (moved.ids > 0).mean() > 3 * (own.ids > 0).mean()
+
+
+def test_median_above_gives_numpys_median_test_on_every_input():
+    # The segment test decides by counts; it must answer as np.median(values[mask]) > t does:
+    # odd and even counts, ties at the threshold, a straddling pair whose mean decides, infinities,
+    # NaN (np.median is NaN: never above), an empty mask, float32 thresholds that round.
+    import warnings
+
+    from drisf_ros.cues.proposals import median_above
+
+    rng = np.random.default_rng(0)
+    pools = [np.array([0.3, 1.5, 2.0, np.inf, -np.inf, 3e38], np.float32), np.array([0.1, 0.2, 0.3], np.float64),
+             np.array([1.0, 1.5, 2.0, np.nan], np.float32), np.array([0.0, 1.5, 3.0], np.float32)]
+    straddled = 0
+    for trial in range(4000):
+        n = int(rng.integers(1, 30))
+        pool = pools[trial % len(pools)]
+        values = rng.choice(pool, n) if trial % 5 else rng.normal(size=n).astype(pool.dtype)
+        mask = rng.random(n) < 0.7
+        t = float(rng.choice([0.3, 1.5, 0.75, 0.15, 1e38, -1.0, float(values[0])]))
+        with warnings.catch_warnings():
+            warnings.simplefilter('ignore')
+            expected = bool(np.median(values[mask]) > t) if mask.any() else False
+        assert median_above(values, mask, t) == expected, (values[mask], t)
+        kept = values[mask]
+        straddled += kept.size % 2 == 0 and kept.size > 0 and int((kept > t).sum()) == kept.size // 2
+    assert straddled > 100  # the mean of the two middle values decided often enough
+    # (1.5 + 2) / 2 = 1.75: above 1.7, not above 1.75 or 1.8.
+    values, mask = np.array([1.5, 2.0, 9.0, 0.0], np.float32), np.array([True, True, False, False])
+    assert median_above(values, mask, 1.7) and not median_above(values, mask, 1.75)
