@@ -28,7 +28,7 @@ None of this uses ground truth. Torch (and numpy/OpenCV for connected components
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -155,7 +155,10 @@ class _Pixels:
     grey0: torch.Tensor
 
     @staticmethod
-    def of_box(cues: DenseCues, rows: slice, cols: slice) -> _Pixels:
+    def of_box(cues: DenseCues, rows: slice, cols: slice,
+               depth: tuple[torch.Tensor, torch.Tensor] | None = None) -> _Pixels:
+        """The pixels of the box ``rows`` x ``cols``; ``depth``: the box's own (disparity0,
+        valid0) in place of the cues' there (holes filled, ``_filled_depth``)."""
         h, w = cues.disparity0.shape
         dtype, device = cues.disparity0.dtype, cues.disparity0.device
         r0, r1, _ = rows.indices(h)
@@ -163,7 +166,7 @@ class _Pixels:
         # The box's own pixel coordinates (a whole-image grid per call cost more than the costs).
         v, u = torch.meshgrid(torch.arange(r0, r1, dtype=dtype, device=device),
                               torch.arange(c0, c1, dtype=dtype, device=device), indexing='ij')
-        return _Pixels._gathered(cues, u, v, lambda t: t[rows, cols])
+        return _Pixels._gathered(cues, u, v, lambda t: t[rows, cols], depth)
 
     @staticmethod
     def at(cues: DenseCues, rows: torch.Tensor, cols: torch.Tensor) -> _Pixels:
@@ -172,9 +175,11 @@ class _Pixels:
         return _Pixels._gathered(cues, cols.to(dtype), rows.to(dtype), lambda t: t[rows, cols])
 
     @staticmethod
-    def _gathered(cues: DenseCues, u: torch.Tensor, v: torch.Tensor, take) -> _Pixels:
-        x0, ok0 = backproject(cues.camera, u, v, take(cues.disparity0))
-        return _Pixels(u, v, x0, ok0 & take(cues.valid0), take(cues.flow), take(cues.flow_valid), take(cues.grey0))
+    def _gathered(cues: DenseCues, u: torch.Tensor, v: torch.Tensor, take,
+                  depth: tuple[torch.Tensor, torch.Tensor] | None = None) -> _Pixels:
+        disparity0, valid0 = depth if depth is not None else (take(cues.disparity0), take(cues.valid0))
+        x0, ok0 = backproject(cues.camera, u, v, disparity0)
+        return _Pixels(u, v, x0, ok0 & valid0, take(cues.flow), take(cues.flow_valid), take(cues.grey0))
 
 
 def _costs(cues: DenseCues, px: _Pixels, motion: torch.Tensor, config: AssignConfig) -> torch.Tensor:
@@ -219,13 +224,15 @@ def _costs_eager(cues: DenseCues, px: _Pixels, motion: torch.Tensor, config: Ass
     return (wf * c_flow + wd * c_disp + wb * c_bright) / (wf + wd + wb)
 
 
-def motion_costs(cues: DenseCues, motion: torch.Tensor, rows: slice, cols: slice, config: AssignConfig, window: int) -> torch.Tensor:
-    """Cost in [0, 1] of explaining each pixel of the box ``rows`` x ``cols`` by ``motion``.
+def motion_costs(cues: DenseCues, motion: torch.Tensor, rows: slice, cols: slice, config: AssignConfig, window: int,
+                 depth: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+    """Cost in [0, 1] of explaining each pixel of the box ``rows`` x ``cols`` by ``motion``
+    (``depth``: the box's own (disparity0, valid0) in place of the cues' there).
 
     Terms without data (no depth, no flow, target outside the image) cost 0.5, the same for every
     motion, so they do not decide. The window average makes the choice regionally consistent.
     """
-    return _box_mean(_costs(cues, _Pixels.of_box(cues, rows, cols), motion, config), window)
+    return _box_mean(_costs(cues, _Pixels.of_box(cues, rows, cols, depth), motion, config), window)
 
 
 def mean_costs_at(cues: DenseCues, motions: list[torch.Tensor], rows: torch.Tensor, cols: torch.Tensor,
@@ -308,8 +315,9 @@ def refine_instances(
         zone[rows, cols] &= ~has_depth[rows, cols] | same_depth
         # Each motion is tried at depths of its own: holes filled from its own pixels. The
         # per-pixel costs are kept for the edge band's second, finer decision.
-        pixel_bg = motion_costs(_with_filled_holes(cues, d_np, has_depth, label == 0, box), motions[0], rows, cols, config, 1)
-        pixel_k = motion_costs(_with_filled_holes(cues, d_np, has_depth, own, box), motions[k], rows, cols, config, 1)
+        pixel_bg = motion_costs(cues, motions[0], rows, cols, config, 1,
+                                _filled_depth(cues, d_np, has_depth, label[rows, cols] == 0, box))
+        pixel_k = motion_costs(cues, motions[k], rows, cols, config, 1, _filled_depth(cues, d_np, has_depth, own[rows, cols], box))
         pixel_costs[k] = (box, pixel_bg, pixel_k)
         c_bg, c_k = _box_mean(pixel_bg, window).cpu().numpy(), _box_mean(pixel_k, window).cpu().numpy()
         sub_zone = zone[rows, cols]
@@ -514,19 +522,19 @@ def fill_from(disparity: np.ndarray, source: np.ndarray, targets: np.ndarray, bo
     return out, filled
 
 
-def _with_filled_holes(cues: DenseCues, disparity: np.ndarray, has_depth: np.ndarray, source: np.ndarray,
-                       box: tuple[slice, slice]) -> DenseCues:
-    """``cues`` whose pixels without depth inside ``box`` get a disparity from ``source``'s."""
+def _filled_depth(cues: DenseCues, disparity: np.ndarray, has_depth: np.ndarray, source: np.ndarray,
+                  box: tuple[slice, slice]) -> tuple[torch.Tensor, torch.Tensor]:
+    """The box's (disparity0, valid0) of ``cues`` with its pixels without depth filled from the
+    box's ``source`` pixels (``source``: the box's own mask). Only the box is read and made."""
     rows, cols = box
-    sub, filled = fill_from(disparity, source & has_depth, ~has_depth, box)
+    sub_depth = has_depth[rows, cols]
+    whole = (slice(None), slice(None))
+    sub, filled = fill_from(disparity[rows, cols], source & sub_depth, ~sub_depth, whole)
+    d0, v0 = cues.disparity0[rows, cols], cues.valid0[rows, cols]
     if not filled.any():
-        return cues
-    d0 = cues.disparity0.clone()
-    v0 = cues.valid0.clone()
+        return d0, v0
     fill = torch.as_tensor(filled, device=d0.device)
-    d0[rows, cols] = torch.where(fill, torch.as_tensor(sub, dtype=d0.dtype, device=d0.device), d0[rows, cols])
-    v0[rows, cols] |= fill
-    return replace(cues, disparity0=d0, valid0=v0)
+    return torch.where(fill, torch.as_tensor(sub, dtype=d0.dtype, device=d0.device), d0), v0 | fill
 
 
 def rigid_agreement(flow_rigid: torch.Tensor, flow: torch.Tensor, mask: torch.Tensor) -> tuple[float, int]:
