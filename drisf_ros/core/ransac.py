@@ -317,13 +317,18 @@ class _InstancePoints:
         a, b, ray = _error_weights(problem.camera, dst, config)
         return _InstancePoints(chunks, src, dst, a, b, ray, usable[chunks])
 
-    def scored(self, motion: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def scored(self, motion: torch.Tensor, turned: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """One motion (X1 = T X0, float64) scored as ``ransac`` scores a hypothesis: (inliers on
-        these chunks, mean MSAC cost over the usable points)."""
-        res = self.src @ motion[:3, :3].T + motion[:3, 3] - self.dst
+        these chunks, mean MSAC cost over the usable points). ``turned``: ``self.turned(motion)``
+        where the caller has it (motions that differ in their translation only)."""
+        res = (self.turned(motion) if turned is None else turned) + motion[:3, 3] - self.dst
         err = self.a * _sum3(res * res) + self.b * _sum3(res * self.ray) ** 2
         cost = (err.clamp(max=1.0) * self.mine).sum() / self.mine.sum().clamp_min(1)
         return (err < 1.0) & self.mine, cost
+
+    def turned(self, motion: torch.Tensor) -> torch.Tensor:
+        """The points turned by ``motion``'s rotation, as ``scored`` computes them."""
+        return self.src @ motion[:3, :3].T
 
 
 def _sum3(x: torch.Tensor) -> torch.Tensor:
@@ -402,12 +407,13 @@ def with_unturned_objects(problem: InstanceProblem, usable: torch.Tensor, result
         points = _InstancePoints.of(problem, usable, index, config)
         if int(points.mine.sum()) < max(3, config.min_inliers):
             continue
-        shift = points.dst - points.src @ rot.T
         motion = torch.eye(4, dtype=torch.float64, device=rot.device)
         motion[:3, :3] = rot
+        turned = points.turned(motion)  # once: the refits change the translation only
+        shift = points.dst - turned
         motion[:3, 3] = shift[points.mine].median(dim=0).values
         for step in range(refits + 1):
-            inside, cost = points.scored(motion)
+            inside, cost = points.scored(motion, turned)
             if step == refits or int(inside.sum()) < 3:
                 break
             weight = (points.a + points.b) * inside  # the inverse square depth tolerance, as ransac's refits weigh
