@@ -470,6 +470,45 @@ def test_the_compiled_motion_costs_are_the_eager_ones(pair, monkeypatch) -> None
     assert torch.equal(compiled.instance_map, eager.instance_map) and compiled.counts == eager.counts
 
 
+
+def test_the_compiled_motion_costs_treat_a_point_exactly_on_the_hidden_bound_as_seen(pair) -> None:
+    """A point is hidden at t1 only when the disparity there is nearer by more than disparity_px:
+    on the bound itself (d1 - predicted == disparity_px exactly, in float32) its disparity and
+    brightness still count. Built so that many pixels sit exactly on the bound, the compiled
+    costs must be the eager ones there too (a `>` turned into `>=` in either fails this)."""
+    from drisf_ros.core.assign import _costs, _costs_eager, _Pixels, rigid_flow
+
+    raw = cues_from_pair(pair, torch.float32)
+    raw.pop('instance_map')
+    cues = DenseCues(**raw)
+    h, w = cues.disparity0.shape
+    cfg = AssignConfig()
+    motion = torch.as_tensor(pair.instance_motions[0], dtype=torch.float32)
+    px = _Pixels.of_box(cues, slice(0, h), slice(0, w))
+    pred, pred_disp, front = rigid_flow(cues.camera, motion, px.x0, px.u, px.v)
+    target = torch.stack([px.u, px.v], dim=-1) + pred
+    tu = target[..., 0].nan_to_num(0.0).round().clamp(0, w - 1).long()
+    tv = target[..., 1].nan_to_num(0.0).round().clamp(0, h - 1).long()
+    usable = px.ok0 & front & (target[..., 0] >= 0) & (target[..., 0] <= w - 1) & (target[..., 1] >= 0) \
+        & (target[..., 1] <= h - 1) & (pred_disp >= 2.0) & (pred_disp < 1e6)
+    # Each t1 pixel that one usable point lands on (alone) gets exactly that point's predicted
+    # disparity plus disparity_px; the point is then on the bound where the float32 sum is exact.
+    flat = (tv * w + tu)[usable]
+    counts = torch.bincount(flat, minlength=h * w)
+    alone = usable & (counts[(tv * w + tu).clamp(0, h * w - 1)] == 1)
+    d1 = cues.disparity1.clone()
+    d1[tv[alone], tu[alone]] = pred_disp[alone] + np.float32(cfg.disparity_px)
+    on_bound = alone & (d1[tv, tu] - pred_disp == np.float32(cfg.disparity_px))
+    assert int(on_bound.sum()) > 500
+    hostile = replace(cues, disparity1=d1, valid1=torch.ones_like(cues.valid1))
+    got, want = _costs(hostile, px, motion, cfg), _costs_eager(hostile, px, motion, cfg)
+    assert torch.equal(got.view(torch.int32), want.view(torch.int32))
+    # Seen on the bound: the disparity term costs |predicted - d1| / disparity_px = 1, not the 0.5
+    # of a hidden point, so these pixels cost more than they would hidden.
+    hidden_cost = _costs_eager(replace(hostile, disparity1=d1 + 1.0), px, motion, cfg)
+    assert bool((want[on_bound] > hidden_cost[on_bound]).all())
+
+
 def test_is_one_of_matches_numpys_isin_for_few_and_many_ids():
     from drisf_ros.core.assign import _is_one_of
 
