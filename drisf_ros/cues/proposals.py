@@ -62,25 +62,6 @@ class ProposalConfig:
     seed: int = 0
 
 
-
-def median_above(values: np.ndarray, mask: np.ndarray, threshold: float) -> bool:
-    """``np.median(values[mask]) > threshold`` (floating ``values``) by counts instead of a
-    partial sort, which was most of the segment tests' time; the same answer on every input
-    (tested): NaN among them makes np.median NaN, and no mask pixel makes it NaN too."""
-    n = int(np.count_nonzero(mask))
-    if n == 0 or bool((np.isnan(values) & mask).any()):
-        return False
-    above = (values > threshold) & mask  # the threshold cast to values' dtype, as np.median's result meets it
-    k = int(np.count_nonzero(above))
-    if n % 2:
-        return k >= (n + 1) // 2  # the middle value is above: so are all after it
-    if k != n // 2:
-        return k > n // 2
-    # The two middle values straddle the threshold: np.median's mean of them, in its dtype.
-    pair = np.array([values[mask & ~above].max(), values[above].min()], dtype=values.dtype)
-    with np.errstate(over='ignore', invalid='ignore'):  # inf + inf, inf - inf: as np.median gives them
-        return bool(np.mean(pair) > threshold)
-
 class MotionProposals:
     """Instance provider 'proposals': external masks (if any) plus moving-object proposals."""
 
@@ -358,3 +339,22 @@ def _lower_median(values: np.ndarray) -> float:
     by numpy's partial sort (a full torch median of a masked strided view cost twice as much)."""
     lower = (values.size - 1) // 2
     return float(np.partition(values, lower)[lower])
+
+
+def median_above(values: np.ndarray, mask: np.ndarray, threshold: float) -> bool:
+    """``np.median(values[mask]) > threshold`` (floating ``values``) by counts instead of a
+    partial sort, which was most of the segment tests' time; the same answer on every input
+    (tested): NaN among them makes np.median NaN, and no mask pixel makes it NaN too."""
+    n = int(np.count_nonzero(mask))
+    if n == 0 or bool((np.isnan(values) & mask).any()):
+        return False
+    above = (values > threshold) & mask  # the threshold cast to values' dtype, as np.median's result meets it
+    k = int(np.count_nonzero(above))
+    if n % 2:
+        return k >= (n + 1) // 2  # the middle value is above: so are all after it
+    if k != n // 2:
+        return k > n // 2
+    # The two middle values straddle the threshold: np.median's mean of them, in its dtype.
+    pair = np.array([values[mask & ~above].max(), values[above].min()], dtype=values.dtype)
+    with np.errstate(over='ignore', invalid='ignore'):  # inf + inf, inf - inf: as np.median gives them
+        return bool(np.mean(pair) > threshold)
