@@ -174,8 +174,8 @@ def test_the_avx2_build_of_the_ego_residuals_gives_the_same_bits(pair, tmp_path)
     if shutil.which(compiler) is None:
         pytest.skip(f'no C compiler {compiler!r}')
     target = tmp_path / 'residuals_scalar.so'
-    flags = [f for f in fused.flags_for(fused.SOURCES[0].with_name('fused_residuals.c')) if f != '-shared'] + ['-shared', '-mno-avx512f']
     source = fused.SOURCES[0].with_name('fused_residuals.c')
+    flags = [f for f in fused.flags_for(source) if f != '-shared'] + ['-shared', '-mno-avx512f']
     subprocess.run([compiler, *flags, '-o', str(target), str(source), '-lm'], check=True, capture_output=True, timeout=300)
     scalar = ctypes.CDLL(str(target)).drisf_ego_residuals
     scalar.argtypes = fused.library(False).drisf_ego_residuals.argtypes
