@@ -69,7 +69,7 @@ SOURCES = [Path(__file__).with_name(name) for name in ('fused_energies.c', 'fuse
 # is set (sqrtf then vectorises; no value changes).
 IEEE_SOURCES = frozenset({'fused_cloud.c', 'fused_compose.c', 'fused_flow.c', 'fused_layout.c', 'fused_pictures.c',
                           'fused_prior.c', 'fused_residuals.c'})
-ABI_VERSION = 13
+ABI_VERSION = 14
 # 256-bit vectors where gcc's tuning would pick 128 (x86 only: other targets reject the flag).
 _X86 = platform.machine().lower() in ('x86_64', 'amd64', 'i686', 'i386')
 FLAGS = ['-O3', '-march=native', *(['-mprefer-vector-width=256'] if _X86 else []), '-ffast-math', '-fopenmp', '-fPIC',
@@ -297,7 +297,7 @@ def _load(double: bool) -> ctypes.CDLL:
     lib.drisf_max_norm.restype = ctypes.c_double
     lib.drisf_wheel_vectors.argtypes = [i64, i64, ptr, ptr, cint, ctypes.c_double, ptr, ptr, ptr, cint]
     lib.drisf_wheel_vectors.restype = None
-    lib.drisf_wheel_colours.argtypes = [i64, ptr, ptr, ptr, ptr, i64, ptr, cint]
+    lib.drisf_wheel_colours.argtypes = [i64, ptr, ptr, ptr, ptr, ptr, i64, ptr, cint]
     lib.drisf_wheel_colours.restype = None
     lib.drisf_disparity_picture.argtypes = [i64, ptr, ptr, ctypes.c_float, ptr, ptr, ptr, ptr, ptr, cint]
     lib.drisf_disparity_picture.restype = None
@@ -1044,12 +1044,13 @@ def wheel_picture(vectors, valid, max_norm: float | None, wheel):
     out = np.empty((*x.shape[:-1], 3), np.uint8)
     uv = np.empty((n, 2), np.float32)
     need = np.empty(n, np.uint8)
+    grey = np.empty(n, np.uint8)
     threads = torch.get_num_threads()
     lib.drisf_wheel_vectors(n, components, x.ctypes.data, mask_ptr, components - 2, max(float(max_norm), 1e-9),
-                            uv.ctypes.data, need.ctypes.data, out.ctypes.data, threads)
+                            uv.ctypes.data, need.ctypes.data, grey.ctypes.data, threads)
     # The wheel angle by numpy's vectorised arctan2, as colour.py's _wheel_colour computes it.
     u, v = uv[:, 0], uv[:, 1]
     angle = np.ascontiguousarray(np.arctan2(-(v + np.float32(0.0)), -u) / np.float32(np.pi), dtype=np.float32)
-    lib.drisf_wheel_colours(n, uv.ctypes.data, angle.ctypes.data, need.ctypes.data, wheel.ctypes.data, len(wheel),
-                            out.ctypes.data, threads)
+    lib.drisf_wheel_colours(n, uv.ctypes.data, angle.ctypes.data, need.ctypes.data, grey.ctypes.data, wheel.ctypes.data,
+                            len(wheel), out.ctypes.data, threads)
     return out

@@ -31,26 +31,47 @@
 
 enum { FLOW_PICTURE = 0, SCENE_FLOW_PICTURE = 1 };
 
-/* Whether vector i (c components) is finite and valid, and its norm (float32, summed in order). */
-static int usable(const float *x, int64_t c, const uint8_t *valid, int64_t i, float *norm) {
-    const float *p = x + i * c;
-    float sq = 0.0f;
-    for (int64_t k = 0; k < c; ++k) {
-        if (!isfinite(p[k])) return 0;
-        sq += p[k] * p[k];
-    }
-    *norm = sqrtf(sq);
-    return valid == NULL || valid[i] != 0;
+/* Each pass below runs over all pixels without a branch (unusable vectors are computed too, and
+ * their results not selected), so gcc vectorises it; a per-pixel early exit kept it scalar. The
+ * flow (c = 2) and scene-flow (c = 3) vectors have loops of their own, and a missing mask reads
+ * as all valid. */
+static const uint8_t *mask_or_ones(const uint8_t *valid, int64_t start, uint8_t *ones, int count) {
+    if (valid != NULL) return valid + start;
+    for (int i = 0; i < count; ++i) ones[i] = 1;
+    return ones;
 }
 
-/* The largest norm of the usable vectors of x (n of c float32), or -1 when none is usable. */
+#define PIXEL_BLOCK 1024
+
+/* The largest norm of the usable (all components finite, valid) vectors of x (n of c float32, the
+ * squares summed in order), or -1 when none is usable. sqrtf is monotone and correctly rounded,
+ * so the root of the largest square is the largest root. */
 double drisf_max_norm(int64_t n, int64_t c, const float *x, const uint8_t *valid) {
     float best = -1.0f;
-    for (int64_t i = 0; i < n; ++i) {
-        float norm;
-        if (usable(x, c, valid, i, &norm) && norm > best) best = norm;
+    uint8_t ones[PIXEL_BLOCK];
+    for (int64_t start = 0; start < n; start += PIXEL_BLOCK) {
+        const int count = (int)(n - start < PIXEL_BLOCK ? n - start : PIXEL_BLOCK);
+        const uint8_t *ok = mask_or_ones(valid, start, ones, count);
+        const float *p = x + start * c;
+        if (c == 2) {
+#pragma omp simd reduction(max : best)
+            for (int i = 0; i < count; ++i) {
+                const float a = p[2 * i], b = p[2 * i + 1];
+                const float sq = a * a + b * b;
+                const int use = (ok[i] != 0) & isfinite(a) & isfinite(b);
+                best = use && sq > best ? sq : best;
+            }
+        } else {
+#pragma omp simd reduction(max : best)
+            for (int i = 0; i < count; ++i) {
+                const float a = p[3 * i], b = p[3 * i + 1], d = p[3 * i + 2];
+                const float sq = a * a + b * b + d * d;
+                const int use = (ok[i] != 0) & isfinite(a) & isfinite(b) & isfinite(d);
+                best = use && sq > best ? sq : best;
+            }
+        }
     }
-    return (double)best;
+    return best < 0.0f ? -1.0 : (double)sqrtf(best);
 }
 
 /* The wheel pictures in two passes around numpy's arctan2 (fused.wheel_picture): numpy's float32
@@ -58,42 +79,48 @@ double drisf_max_norm(int64_t n, int64_t c, const float *x, const uint8_t *valid
  * colours are exactly colour.py's.
  *
  * Pass 1: the unit-normalised (u, v) of every pixel that takes a wheel colour (need[i] = 1) into
- * uv (n x 2); the others are painted here: unusable pixels black, a scene-flow vector with no
- * ground-plane part grey by its magnitude (and u = v = 0). x: n vectors of c float32 (c = 2 for
- * FLOW_PICTURE, 3 for SCENE_FLOW_PICTURE), saturation at max_norm. */
+ * uv (n x 2); for the others need[i] = 0, uv = 0 and grey[i] their grey level: 0 (black) for an
+ * unusable pixel, by its magnitude for a scene-flow vector with no ground-plane part. x: n vectors
+ * of c float32 (c = 2 for FLOW_PICTURE, 3 for SCENE_FLOW_PICTURE), saturation at max_norm. */
 void drisf_wheel_vectors(int64_t n, int64_t c, const float *x, const uint8_t *valid, int mode, double max_norm,
-                         float *uv, uint8_t *need, uint8_t *out, int n_threads) {
+                         float *uv, uint8_t *need, uint8_t *grey, int n_threads) {
     const float scale_norm = (float)max_norm;
 #pragma omp parallel for num_threads(n_threads) schedule(static)
-    for (int64_t i = 0; i < n; ++i) {
-        uint8_t *rgb = out + i * 3;
-        float *q = uv + i * 2;
-        float mag;
-        q[0] = q[1] = 0.0f;
-        need[i] = 0;
-        if (!usable(x, c, valid, i, &mag)) {
-            rgb[0] = rgb[1] = rgb[2] = 0;
-            continue;
-        }
-        const float *p = x + i * c;
+    for (int64_t start = 0; start < n; start += PIXEL_BLOCK) {
+        const int count = (int)(n - start < PIXEL_BLOCK ? n - start : PIXEL_BLOCK);
+        uint8_t ones[PIXEL_BLOCK];
+        const uint8_t *ok = mask_or_ones(valid, start, ones, count);
+        const float *p = x + start * c;
+        float *q = uv + 2 * start;
+        uint8_t *wheel = need + start, *level = grey + start;
         if (mode == FLOW_PICTURE) {
-            q[0] = p[0] / scale_norm;
-            q[1] = p[1] / scale_norm;
-            need[i] = 1;
+            for (int i = 0; i < count; ++i) {
+                const float a = p[2 * i], b = p[2 * i + 1];
+                const int use = (ok[i] != 0) & isfinite(a) & isfinite(b);
+                q[2 * i] = use ? a / scale_norm : 0.0f;
+                q[2 * i + 1] = use ? b / scale_norm : 0.0f;
+                wheel[i] = (uint8_t)use;
+                level[i] = 0;
+            }
             continue;
         }
-        const float ground = sqrtf(p[0] * p[0] + p[2] * p[2]);
-        if (ground == 0.0f && mag > 0.0f) {  /* purely vertical motion */
+        for (int i = 0; i < count; ++i) {
+            const float a = p[3 * i], b = p[3 * i + 1], d = p[3 * i + 2];
+            const int use = (ok[i] != 0) & isfinite(a) & isfinite(b) & isfinite(d);
+            const float mag = sqrtf(a * a + b * b + d * d);
+            const float ground = sqrtf(a * a + d * d);
+            const int vertical = (ground == 0.0f) & (mag > 0.0f); /* purely vertical motion: grey */
             float g = mag / scale_norm;
             g = g < 0.0f ? 0.0f : (g > 1.0f ? 1.0f : g);
-            rgb[0] = rgb[1] = rgb[2] = (uint8_t)(255.0f * (1.0f - g));
-            continue;
+            const uint8_t vertical_grey = (uint8_t)(255.0f * (1.0f - g));
+            const float scale = ground > 0.0f ? mag / (ground * scale_norm) : 0.0f;
+            /* Wheel direction from (dx, -dz): the wheel's "v" points down the picture, towards the camera. */
+            const int on_wheel = use & !vertical;
+            q[2 * i] = on_wheel ? a * scale : 0.0f;
+            q[2 * i + 1] = on_wheel ? -d * scale : 0.0f;
+            wheel[i] = (uint8_t)on_wheel;
+            level[i] = use & vertical ? vertical_grey : 0;
         }
-        const float scale = ground > 0.0f ? mag / (ground * scale_norm) : 0.0f;
-        /* Wheel direction from (dx, -dz): the wheel's "v" points down the picture, towards the camera. */
-        q[0] = p[0] * scale;
-        q[1] = -p[2] * scale;
-        need[i] = 1;
     }
 }
 
@@ -101,7 +128,8 @@ void drisf_wheel_vectors(int64_t n, int64_t c, const float *x, const uint8_t *va
  * (numpy, float32); radius > 1 darkened by 0.75. Like numpy, the interpolation weight and the
  * colour are double (fk - k0 mixes float32 with an integer there). Each block's colours are
  * formed for every pixel without a branch (the compiler vectorises that loop; the others' uv and
- * angles are finite, their colours unused), then copied out where needed. */
+ * angles are finite, their colours unused), then written out: the wheel colour where need[i],
+ * grey[i] in all three channels elsewhere. */
 #define WHEEL_BLOCK 1024
 
 /* One channel of a wheel colour: between wheel entries w0 and w1 by f, whitened inside the unit
@@ -112,8 +140,8 @@ static inline uint8_t wheel_channel(float w0, float w1, double f, int inside, fl
     c = c < 0.0 ? 0.0 : (c > 1.0 ? 1.0 : c);
     return (uint8_t)(int)(c * 255.0);
 }
-void drisf_wheel_colours(int64_t n, const float *uv, const float *angle, const uint8_t *need, const float *wheel,
-                         int64_t ncols, uint8_t *out, int n_threads) {
+void drisf_wheel_colours(int64_t n, const float *uv, const float *angle, const uint8_t *need, const uint8_t *grey,
+                         const float *wheel, int64_t ncols, uint8_t *out, int n_threads) {
     const float half = (float)((ncols - 1) / 2.0);
     const int last = (int)ncols - 1;
 #pragma omp parallel for num_threads(n_threads) schedule(static)
@@ -134,13 +162,12 @@ void drisf_wheel_colours(int64_t n, const float *uv, const float *angle, const u
             green[i] = wheel_channel(wheel[k0 * 3 + 1], wheel[k1 * 3 + 1], f, inside, rad);
             blue[i] = wheel_channel(wheel[k0 * 3 + 2], wheel[k1 * 3 + 2], f, inside, rad);
         }
-        const uint8_t *wanted = need + start;
+        const uint8_t *wanted = need + start, *level = grey + start;
         uint8_t *rgb = out + 3 * start;
         for (int i = 0; i < count; ++i) {
-            if (!wanted[i]) continue;
-            rgb[3 * i] = red[i];
-            rgb[3 * i + 1] = green[i];
-            rgb[3 * i + 2] = blue[i];
+            rgb[3 * i] = wanted[i] ? red[i] : level[i];
+            rgb[3 * i + 1] = wanted[i] ? green[i] : level[i];
+            rgb[3 * i + 2] = wanted[i] ? blue[i] : level[i];
         }
     }
 }

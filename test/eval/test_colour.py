@@ -156,8 +156,8 @@ def test_scene_flow_colours(picture_path) -> None:
 
 def test_the_picture_kernel_paints_what_numpy_paints(monkeypatch) -> None:
     """The same colours from both paths, pixel for pixel, on a full-size random field with NaN,
-    inf, signed zeros, zero and purely vertical vectors and a validity mask (the kernel takes its
-    angles from numpy's arctan2)."""
+    inf, signed zeros, zero and purely vertical vectors, with and without a validity mask and a
+    given maximum (the kernel takes its angles from numpy's arctan2)."""
     if shutil.which(os.environ.get('CC', 'cc')) is None:
         pytest.skip('no C compiler on PATH: nothing to compare')
     rng = np.random.default_rng(3)
@@ -173,7 +173,7 @@ def test_the_picture_kernel_paints_what_numpy_paints(monkeypatch) -> None:
     flow[rng.random((h, w)) < 0.1] = np.inf
     valid = rng.random((h, w)) < 0.9
     for draw, field in ((maps.scene_flow_to_colour, sf), (maps.flow_to_colour, flow)):
-        for mask, top in ((None, None), (valid, 2.0)):
+        for mask, top in ((None, None), (valid, None), (None, 2.0), (valid, 2.0)):
             monkeypatch.delenv('DRISF_KERNEL', raising=False)
             fast = draw(field, mask, top)
             monkeypatch.setenv('DRISF_KERNEL', 'eager')
