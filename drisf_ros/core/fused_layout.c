@@ -375,26 +375,36 @@ void drisf_interleave_image(int64_t n, const float *planes, double fx_, double f
     }
 }
 
+/* torch.nan_to_num(x, 0.0) without a branch (for loops that vectorise): clean(x) as selects. */
+static inline float clean_select(float x) {
+    const float big = x > 0 ? FLT_MAX : -FLT_MAX;
+    return isnan(x) ? 0.0f : (isinf(x) ? big : x);
+}
+
+/* One row y of drisf_occlusion_mask (its own function: gcc vectorises the loop here, not inside
+ * the OpenMP region). */
+static void occlusion_row(int64_t h, int64_t w, int64_t y, const float *restrict d0, const float *restrict d1,
+                          const float *restrict flow, float threshold, uint8_t *restrict out) {
+    const float last_x = (float)(w - 1), last_y = (float)(h - 1), v = (float)y;
+    for (int64_t x = 0; x < w; ++x) {
+        const float qu = rintf((float)x + clean_select(flow[2 * x])), qv = rintf(v + clean_select(flow[2 * x + 1]));
+        const int outside = (qu < 0.0f) | (qu > last_x) | (qv < 0.0f) | (qv > last_y);
+        const float cu = qu < 0.0f ? 0.0f : (qu > last_x ? last_x : qu);
+        const float cv = qv < 0.0f ? 0.0f : (qv > last_y ? last_y : qv);
+        const float d1w = d1[(int64_t)(cv * (float)w + cu)];
+        const float d = d0[x];
+        out[x] = (uint8_t)(outside | (isfinite(d1w) & isfinite(d) & (fabsf(d1w - d) > threshold)));
+    }
+}
+
 /* ransac.occlusion_mask: for every pixel p, q = round(p + F(p)) (half to even, NaN flow 0, an
  * infinite one the largest float); occluded where q leaves the image or D1(q) is finite and
  * differs from a finite D0(p) by more than threshold px. d0, d1 (h, w); flow (h, w, 2). */
 void drisf_occlusion_mask(int64_t h, int64_t w, const float *d0, const float *d1, const float *flow, double threshold_,
                           uint8_t *out, int n_threads) {
     const float threshold = (float)threshold_;
-    const float last_x = (float)(w - 1), last_y = (float)(h - 1);
 #pragma omp parallel for num_threads(n_threads) schedule(static)
-    for (int64_t y = 0; y < h; ++y) {
-        for (int64_t x = 0; x < w; ++x) {
-            const int64_t p = y * w + x;
-            const float qu = rintf((float)x + clean(flow[2 * p])), qv = rintf((float)y + clean(flow[2 * p + 1]));
-            const int outside = qu < 0.0f || qu > last_x || qv < 0.0f || qv > last_y;
-            const float cu = qu < 0.0f ? 0.0f : (qu > last_x ? last_x : qu);
-            const float cv = qv < 0.0f ? 0.0f : (qv > last_y ? last_y : qv);
-            const float d1w = d1[(int64_t)(cv * (float)w + cu)];
-            const float d = d0[p];
-            out[p] = (uint8_t)(outside || (isfinite(d1w) && isfinite(d) && fabsf(d1w - d) > threshold));
-        }
-    }
+    for (int64_t y = 0; y < h; ++y) occlusion_row(h, w, y, d0 + y * w, d1, flow + 2 * y * w, threshold, out + y * w);
 }
 
 /* compose.sample_disparity for n points (x, y) on the (h, w) t1 disparity d1 with valid1 0/1:
