@@ -32,7 +32,7 @@ typedef float real;
  * instance id (-1 without a motion): every pixel's outputs are computed without a branch (one
  * without a usable point or motion is computed too, its results not selected), so the loop
  * vectorises. The arrays start at the run's first pixel (flow and scene_flow: its first vector). */
-static void compose_run(int64_t n, int64_t x0, int64_t y, const real *restrict d0, const uint8_t *restrict valid0,
+__attribute__((noinline)) static void compose_run(int64_t n, int64_t x0, int64_t y, const real *restrict d0, const uint8_t *restrict valid0,
                         const real *restrict m, int64_t id, real fx, real fy, real cx, real cy, real fxb, real min_depth,
                         real min_disparity, real *restrict d0_out, real *restrict d_warp, real *restrict flow,
                         real *restrict scene_flow, uint8_t *restrict valid, int64_t *restrict source) {

@@ -383,7 +383,7 @@ static inline float clean_select(float x) {
 
 /* One row y of drisf_occlusion_mask (its own function: gcc vectorises the loop here, not inside
  * the OpenMP region). */
-static void occlusion_row(int64_t h, int64_t w, int64_t y, const float *restrict d0, const float *restrict d1,
+__attribute__((noinline)) static void occlusion_row(int64_t h, int64_t w, int64_t y, const float *restrict d0, const float *restrict d1,
                           const float *restrict flow, float threshold, uint8_t *restrict out) {
     const float last_x = (float)(w - 1), last_y = (float)(h - 1), v = (float)y;
     for (int64_t x = 0; x < w; ++x) {
@@ -524,55 +524,91 @@ void drisf_plane_band(int64_t n, const float *points, const uint8_t *ok, const f
  * sqrt(fma(y, y, x x)), grid_sample's bilinear read (border, align_corners: sample_image) as in
  * the gather, and the weighted sum ((wf cf + wd cd) + wb cb) / sum, so the costs are the eager
  * ones to the bit. Images under 2^31 pixels. */
+/* flags[q] (0/1 bytes, n >= 4 of them) read as part of a 32-bit word (a byte cannot be gathered
+ * into a vector lane; the word may start anywhere up to n - 4). */
+static inline int flag_at(const uint8_t *restrict flags, int32_t q, int32_t last_word) {
+    const int32_t base = q < last_word ? q : last_word;
+    int32_t word;
+    memcpy(&word, flags + base, 4);
+    return (word >> (8 * (q - base))) & 0xff;
+}
+
+typedef struct {
+    float fx, fy, cx, cy, fxb, min_depth, flow_px, disparity_px, brightness, wf, wd, wb, weight_sum;
+} CostBounds;
+
+/* Pixels [first, last) of drisf_motion_costs in a function of its own (gcc vectorises the loop
+ * here, not inside the OpenMP region), every read unconditional (the bilinear corners are
+ * clamped indices; an unused one is not selected). */
+__attribute__((noinline)) static void motion_costs_range(int64_t first, int64_t last, int32_t h, int32_t w, const float *restrict u,
+                               const float *restrict v, const float *restrict x0, const uint8_t *restrict ok0,
+                               const float *restrict flow, const uint8_t *restrict flow_valid,
+                               const float *restrict grey0, const float *restrict d1, const uint8_t *restrict valid1,
+                               const float *restrict grey1, const float *restrict m, CostBounds k, float *restrict out) {
+    const float last_x = (float)(w - 1), last_y = (float)(h - 1);
+    const int32_t last_word = h * w < 4 ? 0 : h * w - 4;
+    for (int64_t i = first; i < last; ++i) {
+        /* rigid_move's sums, written out (an array for its result keeps the loop scalar) */
+        const float x = x0[3 * i], y = x0[3 * i + 1], z = x0[3 * i + 2];
+        const float xp = ((m[0] * x + m[1] * y) + m[2] * z) + m[3];
+        const float yp = ((m[4] * x + m[5] * y) + m[6] * z) + m[7];
+        const float zp = ((m[8] * x + m[9] * y) + m[10] * z) + m[11];
+        const int front = zp > k.min_depth;
+        const float zs = front ? zp : 1.0f;
+        const float pu = k.fx * xp / zs + k.cx, pv = k.fy * yp / zs + k.cy, pred_disp = (1.0f / zs) * k.fxb;
+        const float du = pu - u[i], dv = pv - v[i];  /* the predicted flow */
+        const float tu = u[i] + du, tv = v[i] + dv;  /* its target */
+        const int inside = front & (tu >= 0.0f) & (tu <= last_x) & (tv >= 0.0f) & (tv <= last_y);
+        const int usable = (ok0[i] != 0) & inside;
+        const float fu = flow[2 * i], fv = flow[2 * i + 1];
+        const int flow_ok = usable & (flow_valid[i] != 0) & isfinite(fu) & isfinite(fv);
+        const float eu = du - NAN_TO_NUM(fu), ev = dv - NAN_TO_NUM(fv);
+        const float ratio_f = sqrtf(fmaf(ev, ev, eu * eu)) / k.flow_px;
+        const float c_flow = flow_ok ? (ratio_f > 1.0f ? 1.0f : ratio_f) : 0.5f;
+        const float su = NAN_TO_NUM(tu), sv = NAN_TO_NUM(tv);
+        float ru = rintf(su), rv = rintf(sv);
+        ru = ru < 0.0f ? 0.0f : (ru > last_x ? last_x : ru);
+        rv = rv < 0.0f ? 0.0f : (rv > last_y ? last_y : rv);
+        const int32_t q = (int32_t)rv * w + (int32_t)ru;
+        const float d1q = d1[q];
+        const int disp_ok = usable & (flag_at(valid1, q, last_word) != 0) & isfinite(d1q);
+        const float d1n = NAN_TO_NUM(d1q);
+        const int hidden = disp_ok & (d1n - pred_disp > k.disparity_px);
+        const int seen = usable & !hidden;
+        const float ratio_d = fabsf(pred_disp - d1n) / k.disparity_px;
+        const float c_disp = disp_ok & seen ? (ratio_d > 1.0f ? 1.0f : ratio_d) : 0.5f;
+        /* sample_image's read of grey1 at the target, as the gather's of D1 */
+        const Bilinear b = bilinear_at(su, sv, w, h);
+        const float r_ne = grey1[b.at_e], r_sw = grey1[b.at_s], r_se = grey1[b.at_se];
+        const float g_nw = grey1[b.at], g_ne = b.has_e ? r_ne : 0.0f;
+        const float g_sw = b.has_s ? r_sw : 0.0f, g_se = b.has_e & b.has_s ? r_se : 0.0f;
+        const float g1 = fmaf(g_se, b.se, fmaf(g_sw, b.sw, fmaf(g_ne, b.ne, g_nw * b.nw)));
+        const float ratio_b = fabsf(g1 - grey0[i]) / k.brightness;
+        const float c_bright = seen ? (ratio_b > 1.0f ? 1.0f : ratio_b) : 0.5f;
+        out[i] = ((k.wf * c_flow + k.wd * c_disp) + k.wb * c_bright) / k.weight_sum;
+    }
+}
+
+#define COST_BLOCK 1024
+
 void drisf_motion_costs(int64_t n, int64_t h, int64_t w, const float *u, const float *v, const float *x0,
                         const uint8_t *ok0, const float *flow, const uint8_t *flow_valid, const float *grey0,
                         const float *d1, const uint8_t *valid1, const float *grey1, const float *m, double fx_,
                         double fy_, double cx_, double cy_, double fxb_, double min_depth_, double flow_px_,
                         double disparity_px_, double brightness_, double wf_, double wd_, double wb_, float *out,
                         int n_threads) {
-    const float fx = (float)fx_, fy = (float)fy_, cx = (float)cx_, cy = (float)cy_, fxb = (float)fxb_;
-    const float min_depth = (float)min_depth_, flow_px = (float)flow_px_, disparity_px = (float)disparity_px_;
-    const float brightness = (float)brightness_, wf = (float)wf_, wd = (float)wd_, wb = (float)wb_;
-    const float weight_sum = (float)(wf_ + wd_ + wb_);
-    const float last_x = (float)(w - 1), last_y = (float)(h - 1);
-#pragma omp parallel for num_threads(n_threads) schedule(static)
-    for (int64_t i = 0; i < n; ++i) {
-        float moved[3];
-        rigid_move(m, x0[3 * i], x0[3 * i + 1], x0[3 * i + 2], moved);
-        const float xp = moved[0], yp = moved[1], zp = moved[2];
-        const int front = zp > min_depth;
-        const float zs = front ? zp : 1.0f;
-        const float pu = fx * xp / zs + cx, pv = fy * yp / zs + cy, pred_disp = (1.0f / zs) * fxb;
-        const float du = pu - u[i], dv = pv - v[i];  /* the predicted flow */
-        const float tu = u[i] + du, tv = v[i] + dv;  /* its target */
-        const int inside = front && tu >= 0.0f && tu <= last_x && tv >= 0.0f && tv <= last_y;
-        const int usable = ok0[i] && inside;
-        const float fu = flow[2 * i], fv = flow[2 * i + 1];
-        const int flow_ok = usable && flow_valid[i] && isfinite(fu) && isfinite(fv);
-        const float eu = du - NAN_TO_NUM(fu), ev = dv - NAN_TO_NUM(fv);
-        const float ratio_f = sqrtf(fmaf(ev, ev, eu * eu)) / flow_px;
-        const float c_flow = flow_ok ? (ratio_f > 1.0f ? 1.0f : ratio_f) : 0.5f;
-        const float su = NAN_TO_NUM(tu), sv = NAN_TO_NUM(tv);
-        float ru = rintf(su), rv = rintf(sv);
-        ru = ru < 0.0f ? 0.0f : (ru > last_x ? last_x : ru);
-        rv = rv < 0.0f ? 0.0f : (rv > last_y ? last_y : rv);
-        const int64_t q = (int64_t)rv * w + (int64_t)ru;
-        const float d1q = d1[q];
-        const int disp_ok = usable && valid1[q] && isfinite(d1q);
-        const float d1n = isnan(d1q) ? 0.0f : (isinf(d1q) ? (d1q > 0 ? FLT_MAX : -FLT_MAX) : d1q);
-        const int hidden = disp_ok && d1n - pred_disp > disparity_px;
-        const int seen = usable && !hidden;
-        const float ratio_d = fabsf(pred_disp - d1n) / disparity_px;
-        const float c_disp = disp_ok && seen ? (ratio_d > 1.0f ? 1.0f : ratio_d) : 0.5f;
-        /* sample_image's read of grey1 at the target, as the gather's of D1 */
-        const Bilinear b = bilinear_at(su, sv, (int32_t)w, (int32_t)h);
-        const float g_nw = grey1[b.at], g_ne = b.has_e ? grey1[b.at_e] : 0.0f;
-        const float g_sw = b.has_s ? grey1[b.at_s] : 0.0f, g_se = b.has_e && b.has_s ? grey1[b.at_se] : 0.0f;
-        const float g1 = fmaf(g_se, b.se, fmaf(g_sw, b.sw, fmaf(g_ne, b.ne, g_nw * b.nw)));
-        const float ratio_b = fabsf(g1 - grey0[i]) / brightness;
-        const float c_bright = seen ? (ratio_b > 1.0f ? 1.0f : ratio_b) : 0.5f;
-        out[i] = ((wf * c_flow + wd * c_disp) + wb * c_bright) / weight_sum;
+    const CostBounds k = {(float)fx_, (float)fy_, (float)cx_, (float)cy_, (float)fxb_, (float)min_depth_,
+                          (float)flow_px_, (float)disparity_px_, (float)brightness_, (float)wf_, (float)wd_, (float)wb_,
+                          (float)(wf_ + wd_ + wb_)};
+    uint8_t tiny[4] = {0, 0, 0, 0}; /* an image under 4 pixels: its flags padded to one word */
+    if (h * w < 4) {
+        memcpy(tiny, valid1, (size_t)(h * w));
+        valid1 = tiny;
     }
+#pragma omp parallel for num_threads(n_threads) schedule(static)
+    for (int64_t first = 0; first < n; first += COST_BLOCK)
+        motion_costs_range(first, first + COST_BLOCK < n ? first + COST_BLOCK : n, (int32_t)h, (int32_t)w, u, v, x0,
+                           ok0, flow, flow_valid, grey0, d1, valid1, grey1, m, k, out);
 }
 
 /* scene.solve_scene's raw flow without depth, in one pass: raw |= the pixel took a motion

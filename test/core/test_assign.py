@@ -461,6 +461,13 @@ def test_the_compiled_motion_costs_are_the_eager_ones(pair, monkeypatch) -> None
             got, want = _costs(hostile, px, motion, cfg), _costs_eager(hostile, px, motion, cfg)
             assert torch.equal(got.view(torch.int32), want.view(torch.int32))
             assert 0.05 < float((want == 0.5 * (1 + 1 + 0.5) / 2.5).float().mean()) < 1.0 or motion is background
+    # An image of under four pixels (the kernel reads the t1 flags as 32-bit words), standing still.
+    strip = DenseCues(cues.camera, *(getattr(hostile, f)[100:101, 400:403].contiguous() for f in (
+        'disparity0', 'valid0', 'disparity1', 'valid1', 'flow', 'flow_valid', 'grey0', 'grey1')))
+    strip = replace(strip, valid1=torch.tensor([[True, False, True]]))
+    px = _Pixels.of_box(strip, slice(0, 1), slice(0, 3))
+    got, want = _costs(strip, px, torch.eye(4), cfg), _costs_eager(strip, px, torch.eye(4), cfg)
+    assert torch.equal(got.view(torch.int32), want.view(torch.int32))
     car = _moving_car(pair)
     start, _ = _leaked_mask(ids, car, shrink=False)
     motions = {k: torch.as_tensor(m, dtype=torch.float32) for k, m in pair.instance_motions.items()}
