@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import torch
 
 from drisf_ros.core import fused
+from drisf_ros.core.problem import flat_nonzero
 from drisf_ros.core.geometry import (
     MIN_DEPTH,
     StereoCamera,
@@ -196,25 +197,29 @@ def keep_raw_cues(
     if not bool(raw.any()):
         return dense
     dtype = dense.disparity0.dtype
-    rows, cols = torch.nonzero(raw, as_tuple=True)
-    f = flow[rows, cols].to(dtype)
+    # Flat indices and index_select / index_copy_: a third of the cost of (rows, cols) indexing.
+    h, w = raw.shape
+    at = flat_nonzero(raw)
+    rows, cols = at // w, at % w
+    f = flow.reshape(h * w, 2).index_select(0, at).to(dtype)
     u, v = cols.to(dtype), rows.to(dtype)
     d_warp = sample_disparity(disparity1.to(dtype), valid1, u + f[:, 0], v + f[:, 1])
-    d0 = dense.disparity0[rows, cols]
+    d0 = dense.disparity0.reshape(-1).index_select(0, at)
     x0, ok0 = backproject(camera, u, v, d0)
     x1, ok1 = backproject(camera, u + f[:, 0], v + f[:, 1], d_warp)
     flow_ok = torch.isfinite(f).all(-1)
     warp_ok = flow_ok & torch.isfinite(d_warp)
     sf_ok = warp_ok & torch.isfinite(d0) & ok0 & ok1
     nan = torch.tensor(float('nan'), dtype=dtype, device=raw.device)
-    own = (lambda t: t) if in_place else (lambda t: t.clone())  # noqa: E731
+    # Written through flat views: contiguous maps (dense's own where in_place and they are).
+    own = (lambda t: t.contiguous()) if in_place else (lambda t: t.clone(memory_format=torch.contiguous_format))  # noqa: E731
     disparity_warp, flow_rigid, scene_flow = own(dense.disparity_warp), own(dense.flow_rigid), own(dense.scene_flow)
     valid, source = own(dense.valid), own(dense.motion_source)
-    disparity_warp[rows, cols] = torch.where(warp_ok, d_warp, nan)
-    flow_rigid[rows, cols] = torch.where(flow_ok[:, None], f, nan)
-    scene_flow[rows, cols] = torch.where(sf_ok[:, None], x1 - x0, nan)
-    valid[rows, cols] = sf_ok
-    source[rows, cols] = -1
+    disparity_warp.view(-1).index_copy_(0, at, torch.where(warp_ok, d_warp, nan))
+    flow_rigid.view(h * w, 2).index_copy_(0, at, torch.where(flow_ok[:, None], f, nan))
+    scene_flow.view(h * w, 3).index_copy_(0, at, torch.where(sf_ok[:, None], x1 - x0, nan))
+    valid.view(-1).index_copy_(0, at, sf_ok)
+    source.view(-1).index_fill_(0, at, -1)
     return DenseSceneFlow(
         disparity0=dense.disparity0,
         disparity_warp=disparity_warp,

@@ -29,7 +29,7 @@ from drisf_ros.core.assign import (AssignConfig, DenseCues, bounding_box, fill_o
 from drisf_ros.core.compose import DenseSceneFlow, dense_scene_flow, keep_raw_cues
 from drisf_ros.core.gauss_newton import STATIC
 from drisf_ros.core.geometry import StereoCamera, backproject, finite_vectors
-from drisf_ros.core.problem import photometric_image, sample_image
+from drisf_ros.core.problem import flat_nonzero, photometric_image, sample_image
 from drisf_ros.core.solver import FrameSolution, SolverConfig, background_grid, pair_masks, present_ids, solve_frame
 from drisf_ros.core.sparse_ego import SPARSE_EGO
 
@@ -84,19 +84,21 @@ def ego_agreement(grey0: torch.Tensor, grey1: torch.Tensor, flow_rigid: torch.Te
     measured on at most about ``max_pixels`` of them (a regular grid; None: all)."""
     if max_pixels is not None:
         mask = mask & background_grid(mask, mask, max_pixels)
-    rows, cols = torch.nonzero(mask, as_tuple=True)
     h, w = mask.shape
-    target = torch.stack([cols.to(flow_rigid.dtype), rows.to(flow_rigid.dtype)], dim=-1) + flow_rigid[rows, cols]
+    at = flat_nonzero(mask)  # flat indices: index_select is ~3x faster than (rows, cols) indexing
+    rows, cols = at // w, at % w
+    target = torch.stack([cols.to(flow_rigid.dtype), rows.to(flow_rigid.dtype)], dim=-1)
+    target += flow_rigid.reshape(h * w, 2).index_select(0, at)
     inside = torch.isfinite(target).all(-1) & (target[:, 0] >= 0) & (target[:, 0] <= w - 1)
     inside &= (target[:, 1] >= 0) & (target[:, 1] <= h - 1)
     n = int(inside.sum())
     if n == 0:
         return EgoAgreement(float('nan'), float('nan'), 0)
-    rows, cols, target = rows[inside], cols[inside], target[inside]
+    at, target = at[inside], target[inside]
     warped = sample_image(grey1[None, None].to(flow_rigid.dtype), target)[:, 0]
-    before = grey0[rows, cols].to(warped.dtype)
+    before = grey0.reshape(-1).index_select(0, at).to(warped.dtype)
     residual = (warped - before).abs().median()
-    still = (grey1[rows, cols].to(warped.dtype) - before).abs().median()
+    still = (grey1.reshape(-1).index_select(0, at).to(warped.dtype) - before).abs().median()
     return EgoAgreement(float(residual), float(still), n)
 
 
@@ -298,8 +300,9 @@ def _unsupported(cues: DenseCues, own: torch.Tensor, background: torch.Tensor, r
 
 def _pixels_of(mask: torch.Tensor, box: tuple[slice, slice]) -> tuple[torch.Tensor, torch.Tensor]:
     """(rows, cols) in the whole image of the True pixels of ``mask`` (on ``box``), row-major."""
-    rows, cols = torch.nonzero(mask, as_tuple=True)
-    return rows + box[0].start, cols + box[1].start
+    at = flat_nonzero(mask)
+    width = mask.shape[1]
+    return at // width + box[0].start, at % width + box[1].start
 
 
 def _merge_static(camera: StereoCamera, solution: FrameSolution, instance_map: torch.Tensor, cues: DenseCues,
@@ -381,8 +384,9 @@ def _depth_unknown(dense: DenseSceneFlow, filled: torch.Tensor) -> DenseSceneFlo
     if not bool(filled.any()):
         return dense
     # Written at the filled pixels only (a where over the (H, W, 3) scene flow broadcasts the mask, ~3 ms).
-    rows, cols = torch.nonzero(filled, as_tuple=True)
-    disparity0, scene_flow = dense.disparity0.clone(), dense.scene_flow.clone()
-    disparity0[rows, cols] = float('nan')
-    scene_flow[rows, cols] = float('nan')
+    at = flat_nonzero(filled)
+    disparity0 = dense.disparity0.clone(memory_format=torch.contiguous_format)
+    scene_flow = dense.scene_flow.clone(memory_format=torch.contiguous_format)
+    disparity0.view(-1).index_fill_(0, at, float('nan'))
+    scene_flow.view(-1, 3).index_fill_(0, at, float('nan'))
     return replace(dense, disparity0=disparity0, scene_flow=scene_flow, valid=dense.valid & ~filled)
