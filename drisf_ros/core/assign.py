@@ -37,7 +37,7 @@ import torch.nn.functional as F
 
 from drisf_ros.core import fused
 from drisf_ros.core.geometry import MIN_DEPTH, StereoCamera, backproject, fit_ground_plane, pixel_grid, project
-from drisf_ros.core.problem import is_one_of, sample_image
+from drisf_ros.core.problem import flat_nonzero, is_one_of, sample_image
 
 # KITTI's outlier rule for flow: an end point error above 3 px and above 5 % of the flow.
 OUTLIER_PX = 3.0
@@ -540,8 +540,11 @@ def _filled_depth(cues: DenseCues, disparity: np.ndarray, has_depth: np.ndarray,
 def rigid_agreement(flow_rigid: torch.Tensor, flow: torch.Tensor, mask: torch.Tensor) -> tuple[float, int]:
     """(share, n): of the ``mask`` pixels where both flows are finite, the share whose rigid flow is
     within KITTI's outlier tolerance of the measured flow, and how many pixels were compared."""
-    # At the mask's pixels only (an object's few thousand, not the image's 450 000).
-    rigid, measured = flow_rigid[mask], flow[mask]
+    # At the mask's pixels only (an object's few thousand, not the image's 450 000), by flat
+    # indices (a third of the cost of boolean-mask indexing).
+    at = flat_nonzero(mask)
+    rigid = flow_rigid.reshape(-1, 2).index_select(0, at)
+    measured = flow.reshape(-1, 2).index_select(0, at)
     ok = torch.isfinite(rigid).all(-1) & torch.isfinite(measured).all(-1)
     n = int(ok.sum())
     if n == 0:
