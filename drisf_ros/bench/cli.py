@@ -4,6 +4,7 @@
     drisf-bench cues --kitti ROOT [--json FILE]      (per-provider accuracy and time)
     drisf-bench node [--sets N] [--scales 1.0 0.5]   (end-to-end latency and throughput)
     drisf-bench stages [--pairs 10] [--repeats 3] [--profile P]   (per-stage wall and CPU ms, one thread, real frames)
+    drisf-bench compare BASELINE [--pairs 10] [--rounds 8]   (this checkout's stages against another's, pair by pair)
     drisf-bench live [--rate 30] [--duration 45] [--runs 5]   (the node as its own process, live input)
     drisf-bench spans [--span 13 17 21] [--sets 600]   (the node's pairing at a fixed span of sets, offline)
     drisf-bench gpu-kit [--out gpu_kit]              (fp16 weights + two KITTI frames for a GPU machine)
@@ -15,9 +16,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from drisf_ros.bench import cues, gpu, gpu_kit, live, node, solver, spans, stages
+from drisf_ros.bench import compare, cues, gpu, gpu_kit, live, node, solver, spans, stages
 
-COMMANDS = {'solver': solver, 'cues': cues, 'node': node, 'stages': stages, 'live': live, 'spans': spans, 'gpu': gpu, 'gpu-kit': gpu_kit}
+COMMANDS = {'solver': solver, 'cues': cues, 'node': node, 'stages': stages, 'compare': compare, 'live': live, 'spans': spans, 'gpu': gpu, 'gpu-kit': gpu_kit}
 
 
 def main(argv: list[str] | None = None) -> int:
