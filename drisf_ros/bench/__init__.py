@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
+from typing import Any
 
 
 def sequence_folder(given: Path | None, command: str) -> Path | None:
@@ -15,3 +17,12 @@ def sequence_folder(given: Path | None, command: str) -> Path | None:
         print(f'drisf-bench {command}: no sequence folder at {sequence} (give --sequence)', file=sys.stderr)
         return None
     return sequence
+
+
+def publish(text: str, record: Any, json_path: Path | None) -> int:
+    """Print a command's report and write its record to ``json_path`` (if given); exit code 0."""
+    print(text)
+    if json_path is not None:
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        json_path.write_text(json.dumps(record, indent=1))
+    return 0

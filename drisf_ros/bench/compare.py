@@ -28,7 +28,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from drisf_ros.bench import sequence_folder
+from drisf_ros.bench import publish, sequence_folder
 
 COMMAND = 'compare'
 STAGES = ('cues', 'solve')
@@ -228,8 +228,4 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, OdometryError, CompareError) as err:
         print(f'drisf-bench compare: {err}', file=sys.stderr)
         return 2
-    print(report(record))
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(record, indent=1))
-    return 0
+    return publish(report(record), record, args.json)

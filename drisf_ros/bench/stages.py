@@ -14,7 +14,6 @@ the median over the repeats, wall and process CPU milliseconds.
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import sys
 import time
@@ -22,7 +21,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from drisf_ros.bench import sequence_folder
+from drisf_ros.bench import publish, sequence_folder
 
 COMMAND = 'stages'
 # The cue stage's parts as the pipeline times them (Cues.timings_ms), in the order they run.
@@ -130,8 +129,4 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, OdometryError) as err:
         print(f'drisf-bench stages: {err}', file=sys.stderr)
         return 2
-    print(report(record))
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(record, indent=1))
-    return 0
+    return publish(report(record), record, args.json)
