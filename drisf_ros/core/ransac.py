@@ -194,7 +194,7 @@ def ransac(problem: InstanceProblem, usable: torch.Tensor, config: RansacConfig)
         local = (draw * n).long()
         local = torch.minimum(local, (counts.clamp_min(1) - 1).view(1, b, *([1] * len(shape))))
         pos = (offsets.view(1, b, *([1] * len(shape))) + local).clamp(0, max(cand.numel() - 1, 0))
-        return cand[pos] if cand.numel() else torch.zeros_like(pos)
+        return cand.take(pos) if cand.numel() else torch.zeros_like(pos)
 
     # Centre each instance on the mean of its usable points (float64), then go to float32. Per
     # chunk: (K, 7, C) point matrix [X0c; 1; X1c], error weights (K, C) and rays (K, 3, C); the
@@ -217,15 +217,16 @@ def ransac(problem: InstanceProblem, usable: torch.Tensor, config: RansacConfig)
 
     # Minimal samples -> hypotheses (R, B, H), fitted in centred float64 coordinates.
     idx = sample((hh, 3))
-    s3, d3 = flat_points[idx][..., :3].to(f64), flat_points[idx][..., 4:].to(f64)
+    sampled = _rows(flat_points, idx)
+    s3, d3 = sampled[..., :3].to(f64), sampled[..., 4:].to(f64)
     area = torch.linalg.cross(s3[..., 1, :] - s3[..., 0, :], s3[..., 2, :] - s3[..., 0, :], dim=-1).norm(dim=-1)
     rot_h, t_h = fused.rigid_fit3(s3, d3) if compiled else kabsch(s3, d3)
     # Score on a random subset of each instance's points (preemptive scoring), shared by the
     # hypotheses of a restart: one (3H x 7) @ (7 x m) matmul per restart and instance.
     sub = sample((m,))  # (R, B, m)
-    sub_points = flat_points[sub].transpose(-1, -2)  # (R, B, 7, m)
-    sub_a, sub_b = ea.reshape(-1)[sub], eb.reshape(-1)[sub]
-    sub_ray = flat_ray[sub].transpose(-1, -2)  # (R, B, 3, m)
+    sub_points = _rows(flat_points, sub).transpose(-1, -2)  # (R, B, 7, m)
+    sub_a, sub_b = ea.reshape(-1).take(sub), eb.reshape(-1).take(sub)
+    sub_ray = _rows(flat_ray, sub).transpose(-1, -2)  # (R, B, 3, m)
     hyp = torch.cat([rot_h, t_h[..., None]], dim=-1).to(f32)  # (R, B, H, 3, 4)
     if compiled:
         flat = lambda t: t.reshape(r * b, *t.shape[2:]).contiguous()  # noqa: E731
@@ -295,6 +296,12 @@ def ransac(problem: InstanceProblem, usable: torch.Tensor, config: RansacConfig)
         cost=mean_cost[winner, ar],
         ok=ok,
     )
+
+
+def _rows(table: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """``table[index]`` for a (N, D) table and an integer index of any shape, by index_select (a
+    third of advanced indexing's time on the small batches of RANSAC's samples)."""
+    return table.index_select(0, index.reshape(-1)).view(*index.shape, table.shape[-1])
 
 
 @dataclass
