@@ -36,8 +36,8 @@ import torch
 import torch.nn.functional as F
 
 from drisf_ros.core import fused
-from drisf_ros.core.geometry import MIN_DEPTH, StereoCamera, backproject, fit_ground_plane, pixel_grid, project
-from drisf_ros.core.problem import flat_nonzero, is_one_of, sample_image
+from drisf_ros.core.geometry import MIN_DEPTH, StereoCamera, backproject, fit_ground_plane, flat_nonzero, pixel_grid, project
+from drisf_ros.core.problem import is_one_of, sample_image
 
 # KITTI's outlier rule for flow: an end point error above 3 px and above 5 % of the flow.
 OUTLIER_PX = 3.0

@@ -13,11 +13,11 @@ from dataclasses import dataclass
 import torch
 
 from drisf_ros.core import fused
-from drisf_ros.core.problem import flat_nonzero
 from drisf_ros.core.geometry import (
     MIN_DEPTH,
     StereoCamera,
     backproject,
+    flat_nonzero,
     hat,
     pixel_grid,
     se3_inverse,

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -167,15 +166,6 @@ def _neighbour_spread(image: torch.Tensor, rows: torch.Tensor, cols: torch.Tenso
 def inside_image(pixels: torch.Tensor, width: int, height: int) -> torch.Tensor:
     u, v = pixels[..., 0], pixels[..., 1]
     return (u >= 0) & (u <= width - 1) & (v >= 0) & (v <= height - 1)
-
-
-def flat_nonzero(mask: torch.Tensor) -> torch.Tensor:
-    """The flat (row-major) indices of ``mask``'s True entries, in order: torch.nonzero of the
-    flattened mask, on the CPU by numpy's flatnonzero (~4x faster on a 450 000-pixel mask)."""
-    flat = mask.reshape(-1)
-    if flat.device.type == 'cpu':
-        return torch.from_numpy(np.flatnonzero(flat.numpy()))
-    return torch.nonzero(flat, as_tuple=False)[:, 0]
 
 
 def is_one_of(ids: torch.Tensor, wanted: list[int]) -> torch.Tensor:

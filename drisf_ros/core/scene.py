@@ -28,8 +28,8 @@ from drisf_ros.core.assign import (AssignConfig, DenseCues, bounding_box, fill_o
                                    rigid_agreement, rigid_flow)
 from drisf_ros.core.compose import DenseSceneFlow, dense_scene_flow, keep_raw_cues
 from drisf_ros.core.gauss_newton import STATIC
-from drisf_ros.core.geometry import StereoCamera, backproject, finite_vectors
-from drisf_ros.core.problem import flat_nonzero, photometric_image, sample_image
+from drisf_ros.core.geometry import StereoCamera, backproject, finite_vectors, flat_nonzero
+from drisf_ros.core.problem import photometric_image, sample_image
 from drisf_ros.core.solver import FrameSolution, SolverConfig, background_grid, pair_masks, present_ids, solve_frame
 from drisf_ros.core.sparse_ego import SPARSE_EGO
 

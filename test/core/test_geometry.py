@@ -185,3 +185,12 @@ def test_ground_pixels_are_the_road_and_nothing_well_above_it():
     assert not (ground & above).any()
     # Too few points in the lower half: no plane, no ground.
     assert not g.ground_pixels(points, torch.zeros_like(ok), tolerance_m=0.25).any()
+
+
+def test_flat_nonzero_is_torch_nonzero_of_the_flattened_mask() -> None:
+    gen = torch.Generator().manual_seed(5)
+    mask = torch.rand(37, 53, generator=gen) < 0.3
+    for m in (mask, mask.T, mask[::2, 1::3], torch.zeros(4, 5, dtype=torch.bool), mask.to(torch.uint8)):
+        got = g.flat_nonzero(m)
+        assert got.dtype == torch.int64
+        assert torch.equal(got, torch.nonzero(m.reshape(-1), as_tuple=False)[:, 0])
