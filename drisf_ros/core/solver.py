@@ -206,11 +206,11 @@ def _pixel_counts(ids: torch.Tensor, wanted: list[int], where: torch.Tensor) -> 
 
 
 def _pixel_counts_numpy(ids: torch.Tensor, wanted: list[int], where: torch.Tensor) -> dict[int, int]:
-    """_pixel_counts of CPU tensors: the kept ids, then their bincount from the lowest id."""
+    """_pixel_counts of CPU tensors, as the torch version: the other pixels go to a bin of their
+    own (a multiplication by the mask, a third of the cost of gathering the kept ids)."""
     low = int(ids.min())
-    kept = ids.numpy()[where.numpy()]
-    counts = np.bincount(kept - low).tolist() if kept.size else []
-    return {i: counts[i - low] if 0 <= i - low < len(counts) else 0 for i in wanted}
+    counts = np.bincount((ids.numpy().reshape(-1) - (low - 1)) * where.numpy().reshape(-1)).tolist()
+    return {i: counts[i - low + 1] if 0 <= i - low < len(counts) - 1 else 0 for i in wanted}
 
 
 def _pixel_counts_torch(ids: torch.Tensor, wanted: list[int], where: torch.Tensor) -> dict[int, int]:
