@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 
 from drisf_ros.core import fused
-from drisf_ros.core.geometry import MAX_DEPTH, StereoCamera, backproject
+from drisf_ros.core.geometry import MAX_DEPTH, StereoCamera, backproject, flat_nonzero
 
 # Points per chunk: large enough for efficient bmm, small enough that padding waste stays low.
 DEFAULT_CHUNK = 2048
@@ -101,7 +101,7 @@ def compact_problem(
     k, c = keep.shape
     b = problem.n_instances
     device = ci.device
-    src = torch.nonzero(keep.reshape(-1), as_tuple=False)[:, 0]
+    src = flat_nonzero(keep)
     counts = problem.counts(keep).round().long()
     n_chunks = torch.clamp_min(-(-counts // chunk), 1)
     starts = (torch.cumsum(n_chunks, 0) - n_chunks) * chunk
@@ -262,7 +262,7 @@ def build_problem(
     # The usable points of any wanted instance, once; then each instance's among them (ascending,
     # as a scan of the whole map per instance gave them, at a fraction of its cost when the
     # instances cover a small part of the image).
-    candidates = torch.nonzero(is_one_of(flat_ids, instance_ids) & flat_usable, as_tuple=False)[:, 0]
+    candidates = flat_nonzero(is_one_of(flat_ids, instance_ids) & flat_usable)
     candidate_ids = flat_ids[candidates]
     index_lists = [candidates[candidate_ids == inst] for inst in instance_ids]
     # Pad each instance to a whole number of chunks (at least one, so empty instances keep a slot).

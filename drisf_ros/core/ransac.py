@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import torch
 
 from drisf_ros.core import fused
+from drisf_ros.core.geometry import flat_nonzero
 from drisf_ros.core.problem import InstanceProblem, segment_sum
 
 
@@ -180,7 +181,7 @@ def ransac(problem: InstanceProblem, usable: torch.Tensor, config: RansacConfig)
     ci = problem.chunk_instance
 
     flat_usable = usable.reshape(-1)
-    cand = torch.nonzero(flat_usable, as_tuple=False)[:, 0]
+    cand = flat_nonzero(flat_usable)
     # Chunks are contiguous per instance, so the candidates are grouped by instance already.
     counts = problem.counts(usable).round().long()
     offsets = torch.cumsum(counts, 0) - counts
