@@ -32,10 +32,12 @@ typedef float real;
  * instance id (-1 without a motion): every pixel's outputs are computed without a branch (one
  * without a usable point or motion is computed too, its results not selected), so the loop
  * vectorises. The arrays start at the run's first pixel (flow and scene_flow: its first vector). */
-__attribute__((noinline)) static void compose_run(int64_t n, int64_t x0, int64_t y, const real *restrict d0, const uint8_t *restrict valid0,
-                        const real *restrict m, int64_t id, real fx, real fy, real cx, real cy, real fxb, real min_depth,
-                        real min_disparity, real *restrict d0_out, real *restrict d_warp, real *restrict flow,
-                        real *restrict scene_flow, uint8_t *restrict valid, int64_t *restrict source) {
+__attribute__((noinline))
+static void compose_run(int64_t n, int64_t x0, int64_t y, const real *restrict d0, const uint8_t *restrict valid0,
+                        const real *restrict m, int64_t id, real fx, real fy, real cx, real cy, real fxb,
+                        real min_depth, real min_disparity, real *restrict d0_out, real *restrict d_warp,
+                        real *restrict flow, real *restrict scene_flow, uint8_t *restrict valid,
+                        int64_t *restrict source) {
     static const real no_motion[12] = {0};
     const int has_motion = m != NULL;
     const real *restrict t = has_motion ? m : no_motion;
@@ -85,9 +87,9 @@ void drisf_dense_compose(int64_t h, int64_t w, const real *d0, const uint8_t *va
             int64_t end = start + 1;
             while (end < w && rows[end] == r) ++end;
             const int64_t p = y * w + start;
-            compose_run(end - start, start, y, d0 + p, valid0 + p, r >= 0 ? motions + r * 12 : NULL, r >= 0 ? ids[r] : -1,
-                        fx, fy, cx, cy, fxb, min_depth, min_disparity, d0_out + p, d_warp + p, flow + 2 * p,
-                        scene_flow + 3 * p, valid + p, source + p);
+            compose_run(end - start, start, y, d0 + p, valid0 + p, r >= 0 ? motions + r * 12 : NULL,
+                        r >= 0 ? ids[r] : -1, fx, fy, cx, cy, fxb, min_depth, min_disparity, d0_out + p, d_warp + p,
+                        flow + 2 * p, scene_flow + 3 * p, valid + p, source + p);
             start = end;
         }
     }

@@ -383,7 +383,8 @@ static inline float clean_select(float x) {
 
 /* One row y of drisf_occlusion_mask (its own function: gcc vectorises the loop here, not inside
  * the OpenMP region). */
-__attribute__((noinline)) static void occlusion_row(int64_t h, int64_t w, int64_t y, const float *restrict d0, const float *restrict d1,
+__attribute__((noinline))
+static void occlusion_row(int64_t h, int64_t w, int64_t y, const float *restrict d0, const float *restrict d1,
                           const float *restrict flow, float threshold, uint8_t *restrict out) {
     const float last_x = (float)(w - 1), last_y = (float)(h - 1), v = (float)y;
     for (int64_t x = 0; x < w; ++x) {
@@ -540,11 +541,13 @@ typedef struct {
 /* Pixels [first, last) of drisf_motion_costs in a function of its own (gcc vectorises the loop
  * here, not inside the OpenMP region), every read unconditional (the bilinear corners are
  * clamped indices; an unused one is not selected). */
-__attribute__((noinline)) static void motion_costs_range(int64_t first, int64_t last, int32_t h, int32_t w, const float *restrict u,
+__attribute__((noinline))
+static void motion_costs_range(int64_t first, int64_t last, int32_t h, int32_t w, const float *restrict u,
                                const float *restrict v, const float *restrict x0, const uint8_t *restrict ok0,
                                const float *restrict flow, const uint8_t *restrict flow_valid,
                                const float *restrict grey0, const float *restrict d1, const uint8_t *restrict valid1,
-                               const float *restrict grey1, const float *restrict m, CostBounds k, float *restrict out) {
+                               const float *restrict grey1, const float *restrict m, CostBounds k,
+                               float *restrict out) {
     const float last_x = (float)(w - 1), last_y = (float)(h - 1);
     const int32_t last_word = h * w < 4 ? 0 : h * w - 4;
     for (int64_t i = first; i < last; ++i) {
