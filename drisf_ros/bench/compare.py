@@ -25,6 +25,7 @@ import os
 import statistics
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -117,16 +118,18 @@ class _Worker:
         self.root = root
         env = dict(os.environ, PYTHONPATH=str(root))
         mine = json.dumps(setup | {'root': str(root) + os.sep})
+        # Its stderr to a file: a pipe nobody reads until the end would stall a chatty worker.
+        self.errors = tempfile.TemporaryFile(mode='w+')
         self.proc = subprocess.Popen([sys.executable, '-c', WORKER, mine], cwd=root, env=env, text=True,
-                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self.errors)
 
     def _line(self) -> str:
         assert self.proc.stdout is not None
         line = self.proc.stdout.readline()
         if not line:
             self.proc.wait()
-            err = self.proc.stderr.read() if self.proc.stderr is not None else ''
-            tail = '\n'.join(err.strip().splitlines()[-5:])
+            self.errors.seek(0)
+            tail = '\n'.join(self.errors.read().strip().splitlines()[-5:])
             msg = f'the worker of {self.root} stopped (exit {self.proc.returncode}): {tail}'
             raise CompareError(msg)
         return line.strip()
@@ -149,6 +152,7 @@ class _Worker:
         except subprocess.TimeoutExpired:
             self.proc.kill()
             self.proc.wait()
+        self.errors.close()
 
 
 def summarise(this: list[list[float]], other: list[list[float]]) -> dict[str, Any]:
