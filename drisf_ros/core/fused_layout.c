@@ -32,12 +32,9 @@
 #include <stdlib.h>
 #include <string.h>
 
-/* torch.nan_to_num(x, 0.0): NaN -> 0, +-inf -> +-the largest float. */
-static float clean(float x) {
-    if (isnan(x)) return 0.0f;
-    if (isinf(x)) return x > 0 ? FLT_MAX : -FLT_MAX;
-    return x;
-}
+/* torch.nan_to_num(x, 0.0): NaN -> 0, +-inf -> +-the largest float; as selects, so the loops
+ * that use it vectorise. */
+#define NAN_TO_NUM(x) (isnan(x) ? 0.0f : (isinf(x) ? ((x) > 0 ? FLT_MAX : -FLT_MAX) : (x)))
 
 /* backproject(): X = ((u - cx) z / fx, (v - cy) z / fy, z) with z = (1 / d) fxb, where d is
  * finite and above min_disparity; elsewhere d is taken as 1 and the point is invalid. */
@@ -134,7 +131,8 @@ static void gather_slots(int64_t first, int64_t last, int32_t h, int32_t w, cons
         const int inside = (qu >= 0.0f) & (qu <= last_x) & (qv >= 0.0f) & (qv <= last_y);
         /* Bilinear D1 and its validity weight at q. */
         const Bilinear b = bilinear_at(qu, qv, w, h);
-        const float r_nw = clean(d1[b.at]), r_ne = clean(d1[b.at_e]), r_sw = clean(d1[b.at_s]), r_se = clean(d1[b.at_se]);
+        const float r_nw = NAN_TO_NUM(d1[b.at]), r_ne = NAN_TO_NUM(d1[b.at_e]);
+        const float r_sw = NAN_TO_NUM(d1[b.at_s]), r_se = NAN_TO_NUM(d1[b.at_se]);
         const float d_nw = r_nw, d_ne = b.has_e ? r_ne : 0.0f, d_sw = b.has_s ? r_sw : 0.0f;
         const float d_se = b.has_e & b.has_s ? r_se : 0.0f;
         const int g_nw = flag32[b.at] & 1, g_ne = flag32[b.at_e] & 1, g_sw = flag32[b.at_s] & 1, g_se = flag32[b.at_se] & 1;
@@ -148,8 +146,8 @@ static void gather_slots(int64_t first, int64_t last, int32_t h, int32_t w, cons
         const float rf = qv < 0.0f ? 0.0f : (qv > last_y ? last_y : qv), cf = qu < 0.0f ? 0.0f : (qu > last_x ? last_x : qu);
         const int32_t r0 = (int32_t)rf, c0 = (int32_t)cf;
         const int32_t r1 = r0 + 1 < h ? r0 + 1 : h - 1, c1 = c0 + 1 < w ? c0 + 1 : w - 1;
-        const float b0 = clean(d1[r0 * w + c0]), b1 = clean(d1[r0 * w + c1]);
-        const float b2 = clean(d1[r1 * w + c0]), b3 = clean(d1[r1 * w + c1]);
+        const float b0 = NAN_TO_NUM(d1[r0 * w + c0]), b1 = NAN_TO_NUM(d1[r0 * w + c1]);
+        const float b2 = NAN_TO_NUM(d1[r1 * w + c0]), b3 = NAN_TO_NUM(d1[r1 * w + c1]);
         /* (the four are finite: plain compares give fmaxf's and fminf's values up to the sign of
          * a zero, which hi - lo cannot show) */
         const float hi01 = b0 > b1 ? b0 : b1, hi23 = b2 > b3 ? b2 : b3, lo01 = b0 < b1 ? b0 : b1, lo23 = b2 < b3 ? b2 : b3;
@@ -375,12 +373,6 @@ void drisf_interleave_image(int64_t n, const float *planes, double fx_, double f
     }
 }
 
-/* torch.nan_to_num(x, 0.0) without a branch (for loops that vectorise): clean(x) as selects. */
-static inline float clean_select(float x) {
-    const float big = x > 0 ? FLT_MAX : -FLT_MAX;
-    return isnan(x) ? 0.0f : (isinf(x) ? big : x);
-}
-
 /* One row y of drisf_occlusion_mask (its own function: gcc vectorises the loop here, not inside
  * the OpenMP region). */
 __attribute__((noinline))
@@ -388,7 +380,7 @@ static void occlusion_row(int64_t h, int64_t w, int64_t y, const float *restrict
                           const float *restrict flow, float threshold, uint8_t *restrict out) {
     const float last_x = (float)(w - 1), last_y = (float)(h - 1), v = (float)y;
     for (int64_t x = 0; x < w; ++x) {
-        const float qu = rintf((float)x + clean_select(flow[2 * x])), qv = rintf(v + clean_select(flow[2 * x + 1]));
+        const float qu = rintf((float)x + NAN_TO_NUM(flow[2 * x])), qv = rintf(v + NAN_TO_NUM(flow[2 * x + 1]));
         const int outside = (qu < 0.0f) | (qu > last_x) | (qv < 0.0f) | (qv > last_y);
         const float cu = qu < 0.0f ? 0.0f : (qu > last_x ? last_x : qu);
         const float cv = qv < 0.0f ? 0.0f : (qv > last_y ? last_y : qv);
@@ -512,9 +504,6 @@ void drisf_plane_band(int64_t n, const float *points, const uint8_t *ok, const f
         out[i] = (uint8_t)(ok[i] && fabsf(s - off) < tol);
     }
 }
-
-/* torch.nan_to_num(x, 0.0) for a coordinate: NaN -> 0, +-inf -> +-the largest float. */
-#define NAN_TO_NUM(x) (isnan(x) ? 0.0f : (isinf(x) ? ((x) > 0 ? FLT_MAX : -FLT_MAX) : (x)))
 
 /* assign._costs for n pixels at (u, v) (floats) with t0 points x0 (n, 3), flags ok0 and
  * flow_valid, measured flow (n, 2) and brightness grey0: the cost in [0, 1] of explaining each

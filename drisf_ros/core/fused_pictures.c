@@ -130,8 +130,6 @@ void drisf_wheel_vectors(int64_t n, int64_t c, const float *x, const uint8_t *va
  * formed for every pixel without a branch (the compiler vectorises that loop; the others' uv and
  * angles are finite, their colours unused), then written out: the wheel colour where need[i],
  * grey[i] in all three channels elsewhere. */
-#define WHEEL_BLOCK 1024
-
 /* One channel of a wheel colour: between wheel entries w0 and w1 by f, whitened inside the unit
  * radius or darkened outside it, clipped to [0, 1], times 255 truncated. */
 static inline uint8_t wheel_channel(float w0, float w1, double f, int inside, float rad) {
@@ -145,10 +143,10 @@ void drisf_wheel_colours(int64_t n, const float *uv, const float *angle, const u
     const float half = (float)((ncols - 1) / 2.0);
     const int last = (int)ncols - 1;
 #pragma omp parallel for num_threads(n_threads) schedule(static)
-    for (int64_t start = 0; start < n; start += WHEEL_BLOCK) {
-        const int count = (int)(n - start < WHEEL_BLOCK ? n - start : WHEEL_BLOCK);
+    for (int64_t start = 0; start < n; start += PIXEL_BLOCK) {
+        const int count = (int)(n - start < PIXEL_BLOCK ? n - start : PIXEL_BLOCK);
         const float *q = uv + 2 * start, *a = angle + start;
-        uint8_t red[WHEEL_BLOCK], green[WHEEL_BLOCK], blue[WHEEL_BLOCK];
+        uint8_t red[PIXEL_BLOCK], green[PIXEL_BLOCK], blue[PIXEL_BLOCK];
         for (int i = 0; i < count; ++i) {
             const float u = q[2 * i], v = q[2 * i + 1];
             const float rad = sqrtf(u * u + v * v);
@@ -189,10 +187,10 @@ void drisf_disparity_picture(int64_t n, const float *d, const uint8_t *valid, fl
     /* Blocks as the wheel's colours: every pixel's colour without a branch (an unusable one from
      * disparity 0, then painted black), so the loop vectorises. */
 #pragma omp parallel for num_threads(n_threads) schedule(static)
-    for (int64_t start = 0; start < n; start += WHEEL_BLOCK) {
-        const int count = (int)(n - start < WHEEL_BLOCK ? n - start : WHEEL_BLOCK);
+    for (int64_t start = 0; start < n; start += PIXEL_BLOCK) {
+        const int count = (int)(n - start < PIXEL_BLOCK ? n - start : PIXEL_BLOCK);
         const float *x = d + start;
-        uint8_t red[WHEEL_BLOCK], green[WHEEL_BLOCK], blue[WHEEL_BLOCK], usable[WHEEL_BLOCK];
+        uint8_t red[PIXEL_BLOCK], green[PIXEL_BLOCK], blue[PIXEL_BLOCK], usable[PIXEL_BLOCK];
         for (int i = 0; i < count; ++i) {
             const int ok = isfinite(x[i]) && (valid == NULL || valid[start + i] != 0);
             float val = (ok ? x[i] : 0.0f) / max_disp;
