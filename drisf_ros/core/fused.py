@@ -69,7 +69,7 @@ SOURCES = [Path(__file__).with_name(name) for name in ('fused_energies.c', 'fuse
 # is set (sqrtf then vectorises; no value changes).
 IEEE_SOURCES = frozenset({'fused_cloud.c', 'fused_compose.c', 'fused_flow.c', 'fused_layout.c', 'fused_pictures.c',
                           'fused_prior.c', 'fused_residuals.c'})
-ABI_VERSION = 15
+ABI_VERSION = 16
 # 256-bit vectors where gcc's tuning would pick 128 (x86 only: other targets reject the flag).
 _X86 = platform.machine().lower() in ('x86_64', 'amd64', 'i686', 'i386')
 FLAGS = ['-O3', '-march=native', *(['-mprefer-vector-width=256'] if _X86 else []), '-ffast-math', '-fopenmp', '-fPIC',
@@ -303,6 +303,8 @@ def _load(double: bool) -> ctypes.CDLL:
     lib.drisf_disparity_picture.restype = None
     lib.drisf_table_picture.argtypes = [i64, ptr, i64, ptr, ptr, cint]
     lib.drisf_table_picture.restype = None
+    lib.drisf_component_stats.argtypes = [i64, i64, ptr, i64, ptr]
+    lib.drisf_component_stats.restype = None
     lib.drisf_ransac_score.restype = lib.drisf_ransac_refine.restype = lib.drisf_rigid_fit3.restype = cint
     lib.drisf_gn_propose.argtypes = [ctypes.POINTER(_GNState)]
     lib.drisf_gn_update.argtypes = [ctypes.POINTER(_GNState), ptr, ptr, ptr]
@@ -995,6 +997,21 @@ def table_picture(ids, lo: int, table):
     out = np.empty((*ids.shape, 3), np.uint8)
     lib.drisf_table_picture(ids.size, ids.ctypes.data, int(lo), table.ctypes.data, out.ctypes.data, torch.get_num_threads())
     return out
+
+
+def component_stats(labels, n: int):
+    """The (n, 5) int32 statistics cv2.connectedComponentsWithStats gives labels 1 .. n - 1 of the
+    int32 label image ``labels`` (its CC_STAT_* columns; row 0, the background's, is zeros),
+    compiled, or None where the kernel cannot serve."""
+    import numpy as np
+
+    lib = _numpy_library()
+    if lib is None:
+        return None
+    labels = np.ascontiguousarray(labels, dtype=np.int32)
+    stats = np.zeros((n, 5), np.int32)
+    lib.drisf_component_stats(labels.shape[0], labels.shape[1], labels.ctypes.data, int(n), stats.ctypes.data)
+    return stats
 
 
 def records_gradient(*tensors: torch.Tensor) -> bool:

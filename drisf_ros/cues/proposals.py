@@ -39,6 +39,18 @@ from drisf_ros.cues.base import InstanceContext, InstanceMap
 HIDDEN_DISPARITY_PX = 2.0
 
 
+def components(mask: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
+    """The 4-connected components of a uint8 ``mask``: their count (the background included),
+    int32 labels and (n, 5) statistics as cv2.connectedComponentsWithStats gives them (CC_STAT_*
+    columns; callers read rows 1 .. n - 1). OpenCV's labelling, and the compiled statistics where
+    they serve: OpenCV's own statistics pass costs ~6x its labelling."""
+    n, labels = cv2.connectedComponents(mask, connectivity=4, ltype=cv2.CV_32S)
+    stats = fused.component_stats(labels, n)
+    if stats is None:
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=4)
+    return n, labels, stats
+
+
 def _part_window(width: int) -> int:
     """The odd blur window of ``MotionProposals._moving_parts``: ~15 px at KITTI's 1242 px width."""
     return max(3, int(round(15 * width / 1242.0)) | 1)
@@ -133,7 +145,7 @@ class MotionProposals:
         edge = np.maximum(gx, gy) > cfg.depth_edge_px
         mask = (moving_np & ~edge).astype(np.uint8)
         mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
-        n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=4)
+        n, labels, stats = components(mask)
         min_area = max(20, int(cfg.min_area_fraction * h * w))
         grow_ok = above.numpy() & ~taken
         next_id = int(ids.max()) + 1
@@ -261,7 +273,7 @@ class MotionProposals:
         disparity residual is above the segment thresholds; a segment too large to be an object
         is searched for compact parts that stand out (``_moving_parts``)."""
         h, w = allowed.shape
-        n_seg, seg_labels, seg_stats, _ = cv2.connectedComponentsWithStats(allowed.astype(np.uint8), connectivity=4)
+        n_seg, seg_labels, seg_stats = components(allowed.astype(np.uint8))
         max_area = cfg.max_segment_fraction * h * w
         # Each segment is examined inside its bounding box, grown by the parts' blur window so
         # the window sums match the whole image's (a full-size mask per segment cost ~5 ms a pair).
@@ -302,7 +314,7 @@ class MotionProposals:
         count = cv2.blur(sel, (window, window))
         mean = cv2.blur(clipped, (window, window)) / np.maximum(count, 1e-6)
         hot = (region & (count > 0.5) & (mean > cfg.segment_flow_residual_px)).astype(np.uint8)
-        n, labels, stats, _ = cv2.connectedComponentsWithStats(hot, connectivity=4)
+        n, labels, stats = components(hot)
         return [labels == k for k in range(1, n) if min_area <= stats[k, cv2.CC_STAT_AREA] <= max_area]
 
     @staticmethod

@@ -316,3 +316,39 @@ def test_median_above_gives_numpys_median_test_on_every_input():
     # (1.5 + 2) / 2 = 1.75: above 1.7, not above 1.75 or 1.8.
     values, mask = np.array([1.5, 2.0, 9.0, 0.0], np.float32), np.array([True, True, False, False])
     assert median_above(values, mask, 1.7) and not median_above(values, mask, 1.75)
+
+
+def test_components_give_opencvs_labels_and_statistics(monkeypatch):
+    # core/fused_residuals.c's statistics against cv2.connectedComponentsWithStats, on masks with
+    # many small labels, one label everywhere, none, one row and one column, and labels whose
+    # rows are broken into several runs (a U shape: its box spans both arms).
+    import cv2
+    import torch
+
+    from drisf_ros.core import fused
+    from drisf_ros.cues.proposals import components
+
+    assert fused.available('auto', torch.float32, torch.device('cpu')), 'the compiled kernel must serve here'
+    rng = np.random.default_rng(3)
+    u_shape = np.zeros((9, 12), np.uint8)
+    u_shape[1:8, 2] = u_shape[1:8, 9] = u_shape[7, 2:10] = 1
+    masks = [(rng.random((41, 67)) < p).astype(np.uint8) for p in (0.2, 0.45, 0.6, 0.9)]
+    masks += [np.ones((5, 7), np.uint8), np.zeros((5, 7), np.uint8), (rng.random((1, 50)) < 0.5).astype(np.uint8),
+              (rng.random((50, 1)) < 0.5).astype(np.uint8), u_shape]
+
+    def compare(mask):
+        n, labels, stats = components(mask)
+        ref_n, ref_labels, ref_stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=4)
+        assert n == ref_n and np.array_equal(labels, ref_labels)
+        assert stats.shape == ref_stats.shape and np.array_equal(stats[1:], ref_stats[1:])
+        return n, stats
+
+    counts = [compare(m)[0] for m in masks]
+    assert max(counts) > 100  # many labels
+    _, stats = compare(u_shape)
+    assert stats[1].tolist() == [2, 1, 8, 7, 20]  # left, top, width, height, area
+    # Without the kernel, OpenCV's own statistics serve.
+    monkeypatch.setenv('DRISF_KERNEL', 'eager')
+    assert fused.component_stats(np.zeros((2, 2), np.int32), 1) is None
+    for m in masks:
+        compare(m)
