@@ -172,7 +172,10 @@ class _Pixels:
     def at(cues: DenseCues, rows: torch.Tensor, cols: torch.Tensor) -> _Pixels:
         """The pixels (rows[i], cols[i]), long index tensors."""
         dtype = cues.disparity0.dtype
-        return _Pixels._gathered(cues, cols.to(dtype), rows.to(dtype), lambda t: t[rows, cols])
+        # By flat indices: index_select is ~3x faster than advanced indexing by (rows, cols).
+        flat = rows * cues.disparity0.shape[1] + cols
+        return _Pixels._gathered(cues, cols.to(dtype), rows.to(dtype),
+                                 lambda t: t.reshape(-1, *t.shape[2:]).index_select(0, flat))
 
     @staticmethod
     def _gathered(cues: DenseCues, u: torch.Tensor, v: torch.Tensor, take,
@@ -253,6 +256,26 @@ def bounding_box(mask: np.ndarray, pad: int) -> tuple[slice, slice] | None:
     y0, y1 = int(rows.argmax()), h - 1 - int(rows[::-1].argmax())
     x0, x1 = int(cols.argmax()), w - 1 - int(cols[::-1].argmax())
     return (slice(max(0, y0 - pad), min(h, y1 + pad + 1)), slice(max(0, x0 - pad), min(w, x1 + pad + 1)))
+
+
+def object_boxes(ids: np.ndarray, wanted: list[int]) -> dict[int, tuple[slice, slice]]:
+    """``bounding_box(ids == k, 0)`` of each id k of ``wanted`` that holds a pixel of the (H, W)
+    int map ``ids``, in one pass over it by the compiled component statistics where they serve
+    (else a pass per id)."""
+    positive = [k for k in wanted if k > 0]
+    stats = None
+    if positive and max(positive) < 1 << 16 and ids.dtype in (np.int32, np.int64):
+        stats = fused.component_stats(ids, max(positive) + 1)
+    boxes = {}
+    for k in positive if stats is not None else []:
+        left, top, width, height, area = (int(x) for x in stats[k])
+        if area:
+            boxes[k] = (slice(top, top + height), slice(left, left + width))
+    for k in positive if stats is None else []:
+        box = bounding_box(ids == k, 0)
+        if box is not None:
+            boxes[k] = box
+    return boxes
 
 
 @dataclass

@@ -69,7 +69,7 @@ SOURCES = [Path(__file__).with_name(name) for name in ('fused_energies.c', 'fuse
 # is set (sqrtf then vectorises; no value changes).
 IEEE_SOURCES = frozenset({'fused_cloud.c', 'fused_compose.c', 'fused_flow.c', 'fused_layout.c', 'fused_pictures.c',
                           'fused_prior.c', 'fused_residuals.c'})
-ABI_VERSION = 16
+ABI_VERSION = 18
 # 256-bit vectors where gcc's tuning would pick 128 (x86 only: other targets reject the flag).
 _X86 = platform.machine().lower() in ('x86_64', 'amd64', 'i686', 'i386')
 FLAGS = ['-O3', '-march=native', *(['-mprefer-vector-width=256'] if _X86 else []), '-ffast-math', '-fopenmp', '-fPIC',
@@ -262,6 +262,8 @@ def _load(double: bool) -> ctypes.CDLL:
     lib.drisf_sample_disparity.restype = None
     lib.drisf_motion_disagreement.argtypes = [i64, ptr, ptr, ptr, ptr, dbl, dbl, dbl, ptr]
     lib.drisf_motion_disagreement.restype = i64
+    lib.drisf_static_apart.argtypes = [i64, ptr, ptr, ptr, *[dbl] * 7, ptr, ptr, ptr, ptr]
+    lib.drisf_static_apart.restype = i64
     lib.drisf_rigid_fit3_lanes.argtypes = lib.drisf_rigid_fit3.argtypes
     lib.drisf_rigid_fit3_lanes.restype = cint
     lib.drisf_plane_counts.argtypes = [i64, i64, ptr, ptr, ptr, dbl, ptr]
@@ -303,8 +305,8 @@ def _load(double: bool) -> ctypes.CDLL:
     lib.drisf_disparity_picture.restype = None
     lib.drisf_table_picture.argtypes = [i64, ptr, i64, ptr, ptr, cint]
     lib.drisf_table_picture.restype = None
-    lib.drisf_component_stats.argtypes = [i64, i64, ptr, i64, ptr]
-    lib.drisf_component_stats.restype = None
+    lib.drisf_component_stats.argtypes = lib.drisf_component_stats64.argtypes = [i64, i64, ptr, i64, ptr]
+    lib.drisf_component_stats.restype = lib.drisf_component_stats64.restype = None
     lib.drisf_ransac_score.restype = lib.drisf_ransac_refine.restype = lib.drisf_rigid_fit3.restype = cint
     lib.drisf_gn_propose.argtypes = [ctypes.POINTER(_GNState)]
     lib.drisf_gn_update.argtypes = [ctypes.POINTER(_GNState), ptr, ptr, ptr]
@@ -663,6 +665,24 @@ def motion_disagreement(camera, points: torch.Tensor, valid: torch.Tensor, motio
     return out[:n]
 
 
+def static_apart(camera, u: torch.Tensor, v: torch.Tensor, disparity: torch.Tensor, motion_a: torch.Tensor,
+                 motion_b: torch.Tensor, min_disparity: float, min_depth: float) -> torch.Tensor:
+    """scene._merge_static's disagreement of two motions, compiled (float32 CPU tensors, no
+    gradient; the eager values to the bit): pixels (u, v) (N,) with t0 disparity (N,), two (4, 4)
+    motions -> (M,) for the M pixels with a point (backproject), in order, the larger of the
+    difference of their rigid flows' norm and of their t1 disparities (px)."""
+    us, vs, ds = (t.detach().to(torch.float32).contiguous() for t in (u, v, disparity))
+    if not us.numel() == vs.numel() == ds.numel():
+        raise ValueError(f'u {tuple(u.shape)}, v {tuple(v.shape)} and disparity {tuple(disparity.shape)} do not match')
+    a, b = (m.detach().to(torch.float32)[:3, :].contiguous() for m in (motion_a, motion_b))
+    out = torch.empty(us.numel(), dtype=torch.float32)
+    kept = torch.empty(us.numel(), dtype=torch.uint8)
+    n = library(False).drisf_static_apart(us.numel(), us.data_ptr(), vs.data_ptr(), ds.data_ptr(), camera.fx, camera.fy,
+                                          camera.cx, camera.cy, camera.fxb, float(min_disparity), float(min_depth),
+                                          a.data_ptr(), b.data_ptr(), out.data_ptr(), kept.data_ptr())
+    return out[:n]
+
+
 def ransac_layout(points0: torch.Tensor, points1: torch.Tensor, chunk_instance: torch.Tensor, ref0: torch.Tensor,
                   ref1: torch.Tensor, camera, config) -> tuple[torch.Tensor, ...]:
     """ransac.layout_points, compiled (the eager layout to the bit): points0/points1 (K, C, 3)
@@ -1001,16 +1021,18 @@ def table_picture(ids, lo: int, table):
 
 def component_stats(labels, n: int):
     """The (n, 5) int32 statistics cv2.connectedComponentsWithStats gives labels 1 .. n - 1 of the
-    int32 label image ``labels`` (its CC_STAT_* columns; row 0, the background's, is zeros),
-    compiled, or None where the kernel cannot serve."""
+    (h, w) int32 or int64 label image ``labels`` (its CC_STAT_* columns; other values are not
+    counted, and row 0, the background's, is zeros), compiled, or None where the kernel cannot serve."""
     import numpy as np
 
     lib = _numpy_library()
     if lib is None:
         return None
-    labels = np.ascontiguousarray(labels, dtype=np.int32)
+    wide = np.asarray(labels).dtype == np.int64
+    labels = np.ascontiguousarray(labels, dtype=np.int64 if wide else np.int32)
     stats = np.zeros((n, 5), np.int32)
-    lib.drisf_component_stats(labels.shape[0], labels.shape[1], labels.ctypes.data, int(n), stats.ctypes.data)
+    stats_of = lib.drisf_component_stats64 if wide else lib.drisf_component_stats
+    stats_of(labels.shape[0], labels.shape[1], labels.ctypes.data, int(n), stats.ctypes.data)
     return stats
 
 

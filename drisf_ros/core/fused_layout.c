@@ -1,8 +1,8 @@
 /* Per-point layouts in one pass each (CPU, float32): problem.build_problem's gather of dense
  * pixels, and ransac.ransac's centred point matrix with its error weights; and other per-pixel
  * and per-point passes that must give the eager results to the bit (the proposals' same-as-ego
- * disagreement, the ground plane's counts and band, assign's motion costs, scene's raw flow
- * without depth, compose's D1 sample, the occlusion test, backproject).
+ * disagreement, the ground plane's counts and band, assign's motion costs, scene's static test
+ * and raw flow without depth, compose's D1 sample, the occlusion test, backproject).
  *
  * The eager versions make ~40 (gather) and ~15 (RANSAC) passes over the points, each writing a
  * new tensor (with a 100 000-point background that is ~10 and ~4 ms a problem on one core); here
@@ -471,6 +471,47 @@ int64_t drisf_motion_disagreement(int64_t n, const float *points, const uint8_t 
     int64_t written = 0;
     for (int64_t i = 0; i < n; ++i)
         if (valid[i]) out[written++] = out[i];
+    return written;
+}
+
+/* One point's rigid flow under motion m (12, row-major) as assign.rigid_flow forms it: the point
+ * moved (rigid_move), then project(): z at most min_depth taken as 1, u' = fx x / z + cx, v'
+ * likewise, D1 = (1 / z) fxb (torch's scalar / tensor); flow = (u' - u, v' - v). */
+static void rigid_flow_at(const float *m, const float *X, float u, float v, float fx, float fy, float cx, float cy,
+                          float fxb, float min_depth, float out[3]) {
+    float moved[3];
+    rigid_move(m, X[0], X[1], X[2], moved);
+    const float z = moved[2] > min_depth ? moved[2] : 1.0f;
+    out[0] = fx * moved[0] / z + cx - u;
+    out[1] = fy * moved[1] / z + cy - v;
+    out[2] = (1.0f / z) * fxb;
+}
+
+/* scene._merge_static's per-pixel disagreement of an object's motion a with the background's b
+ * (12 each, row-major): for each of the n pixels (u, v) with t0 disparity d where backproject()
+ * holds, in order, max(|flow_a - flow_b|, |D1_a - D1_b|) as the eager code forms it (rigid_flow_at;
+ * torch's norm of a 2-vector, sqrt(fma(y, y, x x)); torch.maximum's NaN), written compacted to out
+ * (n floats: every slot is computed first, in vector lanes, then the kept ones are moved forward).
+ * Returns how many were written. */
+int64_t drisf_static_apart(int64_t n, const float *u, const float *v, const float *d, double fx_, double fy_,
+                           double cx_, double cy_, double fxb_, double min_disparity_, double min_depth_, const float *a,
+                           const float *b, float *out, uint8_t *kept) {
+    const float fx = (float)fx_, fy = (float)fy_, cx = (float)cx_, cy = (float)cy_, fxb = (float)fxb_;
+    const float min_disparity = (float)min_disparity_, min_depth = (float)min_depth_;
+#pragma omp simd
+    for (int64_t i = 0; i < n; ++i) {
+        float X[3], fa[3], fb[3];
+        kept[i] = (uint8_t)backproject(u[i], v[i], d[i], fx, fy, cx, cy, fxb, min_disparity, X);
+        rigid_flow_at(a, X, u[i], v[i], fx, fy, cx, cy, fxb, min_depth, fa);
+        rigid_flow_at(b, X, u[i], v[i], fx, fy, cx, cy, fxb, min_depth, fb);
+        const float dx = fa[0] - fb[0], dy = fa[1] - fb[1];
+        const float flow_apart = sqrtf(fmaf(dy, dy, dx * dx)), disparity_apart = fabsf(fa[2] - fb[2]);
+        out[i] = (isnan(flow_apart) | isnan(disparity_apart)) ? NAN
+                 : (flow_apart > disparity_apart ? flow_apart : disparity_apart);
+    }
+    int64_t written = 0;
+    for (int64_t i = 0; i < n; ++i)
+        if (kept[i]) out[written++] = out[i];
     return written;
 }
 

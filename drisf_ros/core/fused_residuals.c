@@ -206,36 +206,43 @@ void drisf_ego_residuals(int64_t h, int64_t w, const float *x0, const float *flo
     }
 }
 
-/* The statistics OpenCV's connectedComponentsWithStats gives labels 1 .. n - 1 of an (h, w) int32
- * label image (its CC_STAT_* order: left, top, width, height, area), for the proposals' segments.
- * OpenCV's statistics pass costs ~6x its labelling (~3 ms against ~0.5 on a KITTI image here);
- * this one updates a label once per run of it along a row. Row 0 (the background) is left as it is. */
-void drisf_component_stats(int64_t h, int64_t w, const int32_t *labels, int64_t n, int32_t *stats) {
-    for (int64_t l = 1; l < n; ++l) {
-        int32_t *s = stats + l * 5;
-        s[0] = s[1] = INT32_MAX; /* left, top */
-        s[2] = s[3] = -1;        /* right, bottom until the end */
-        s[4] = 0;
+/* The statistics OpenCV's connectedComponentsWithStats gives labels 1 .. n - 1 of an (h, w) label
+ * image (its CC_STAT_* order: left, top, width, height, area), for the proposals' segments and the
+ * solve's object boxes. OpenCV's statistics pass costs ~6x its labelling (~3 ms against ~0.5 on a
+ * KITTI image here); this one updates a label once per run of it along a row. Other values (0,
+ * negative, n or more) are not counted; row 0 is left as it is. */
+#define COMPONENT_STATS(NAME, LABEL)                                                                   \
+    void NAME(int64_t h, int64_t w, const LABEL *labels, int64_t n, int32_t *stats) {                 \
+        for (int64_t l = 1; l < n; ++l) {                                                              \
+            int32_t *s = stats + l * 5;                                                                \
+            s[0] = s[1] = INT32_MAX; /* left, top */                                                   \
+            s[2] = s[3] = -1;        /* right, bottom until the end */                                 \
+            s[4] = 0;                                                                                  \
+        }                                                                                              \
+        for (int64_t y = 0; y < h; ++y) {                                                              \
+            const LABEL *row = labels + y * w;                                                         \
+            int64_t x = 0;                                                                             \
+            while (x < w) {                                                                            \
+                const LABEL l = row[x];                                                                \
+                const int64_t start = x;                                                               \
+                while (x < w && row[x] == l) ++x;                                                      \
+                if (l <= 0 || l >= n) continue;                                                        \
+                int32_t *s = stats + (int64_t)l * 5;                                                   \
+                if (start < s[0]) s[0] = (int32_t)start;                                               \
+                if (y < s[1]) s[1] = (int32_t)y;                                                       \
+                if (x - 1 > s[2]) s[2] = (int32_t)(x - 1);                                             \
+                s[3] = (int32_t)y; /* rows come in order */                                            \
+                s[4] += (int32_t)(x - start);                                                          \
+            }                                                                                          \
+        }                                                                                              \
+        for (int64_t l = 1; l < n; ++l) {                                                              \
+            int32_t *s = stats + l * 5;                                                                \
+            s[2] = s[2] - s[0] + 1;                                                                    \
+            s[3] = s[3] - s[1] + 1;                                                                    \
+        }                                                                                              \
     }
-    for (int64_t y = 0; y < h; ++y) {
-        const int32_t *row = labels + y * w;
-        int64_t x = 0;
-        while (x < w) {
-            const int32_t l = row[x];
-            const int64_t start = x;
-            while (x < w && row[x] == l) ++x;
-            if (l <= 0 || l >= n) continue;
-            int32_t *s = stats + (int64_t)l * 5;
-            if (start < s[0]) s[0] = (int32_t)start;
-            if (y < s[1]) s[1] = (int32_t)y;
-            if (x - 1 > s[2]) s[2] = (int32_t)(x - 1);
-            s[3] = (int32_t)y; /* rows come in order */
-            s[4] += (int32_t)(x - start);
-        }
-    }
-    for (int64_t l = 1; l < n; ++l) {
-        int32_t *s = stats + l * 5;
-        s[2] = s[2] - s[0] + 1;
-        s[3] = s[3] - s[1] + 1;
-    }
-}
+
+COMPONENT_STATS(drisf_component_stats, int32_t)
+COMPONENT_STATS(drisf_component_stats64, int64_t)
+
+#undef COMPONENT_STATS

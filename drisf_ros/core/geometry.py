@@ -35,6 +35,15 @@ def flat_nonzero(mask: torch.Tensor) -> torch.Tensor:
     return torch.nonzero(flat, as_tuple=False)[:, 0]
 
 
+def lower_median(values: np.ndarray) -> float:
+    """torch.median's value of a non-empty array: the lower of the two middle ones, NaN where any
+    is NaN; by numpy's partial sort (a torch median of a masked strided view cost twice as much)."""
+    if np.isnan(values).any():
+        return float('nan')
+    lower = (values.size - 1) // 2
+    return float(np.partition(values, lower)[lower])
+
+
 @functools.lru_cache(maxsize=32)
 def _constants(dtype: torch.dtype, device: torch.device) -> dict[str, torch.Tensor]:
     """Small constant tensors per dtype and device, made once: the Gauss-Newton loop calls

@@ -24,11 +24,11 @@ from dataclasses import dataclass, field, replace
 import torch
 
 from drisf_ros.core import fused
-from drisf_ros.core.assign import (AssignConfig, DenseCues, bounding_box, fill_object_disparity, mean_costs_at, refine_instances,
+from drisf_ros.core.assign import (AssignConfig, DenseCues, fill_object_disparity, mean_costs_at, object_boxes, refine_instances,
                                    rigid_agreement, rigid_flow)
 from drisf_ros.core.compose import DenseSceneFlow, dense_scene_flow, keep_raw_cues
 from drisf_ros.core.gauss_newton import STATIC
-from drisf_ros.core.geometry import StereoCamera, backproject, finite_vectors, flat_nonzero
+from drisf_ros.core.geometry import MAX_DEPTH, MIN_DEPTH, StereoCamera, backproject, finite_vectors, flat_nonzero, lower_median
 from drisf_ros.core.problem import photometric_image, sample_image
 from drisf_ros.core.solver import FrameSolution, SolverConfig, background_grid, pair_masks, present_ids, solve_frame
 from drisf_ros.core.sparse_ego import SPARSE_EGO
@@ -318,13 +318,12 @@ def _merge_static(camera: StereoCamera, solution: FrameSolution, instance_map: t
     statuses = list(solution.statuses)
     motions, cov = solution.motions.clone(), solution.covariances.clone()
     changed = False
-    ids = instance_map.cpu().numpy()
-    for index, status in enumerate(statuses):
-        if status.instance_id <= 0 or not status.ok or status.reason == STATIC:
-            continue
-        if only is not None and status.instance_id not in only:
-            continue
-        box = bounding_box(ids == status.instance_id, 0)
+    tested = [index for index, status in enumerate(statuses) if status.instance_id > 0 and status.ok
+              and status.reason != STATIC and (only is None or status.instance_id in only)]
+    boxes = object_boxes(instance_map.cpu().numpy(), [statuses[index].instance_id for index in tested])
+    for index in tested:
+        status = statuses[index]
+        box = boxes.get(status.instance_id)
         if box is None:
             continue
         # On the object's box: the same pixels in the same (row-major) order as on the whole map.
@@ -332,14 +331,10 @@ def _merge_static(camera: StereoCamera, solution: FrameSolution, instance_map: t
         sel = own & cues.valid0[box]
         rows, cols = _pixels_of(sel, box)
         pu, pv = cols.to(cues.disparity0.dtype), rows.to(cues.disparity0.dtype)
-        pts, ok = backproject(camera, pu, pv, cues.disparity0[box][sel])
-        if not bool(ok.any()):
+        apart = _apart(camera, pu, pv, cues.disparity0[box][sel], solution.motions[index], solution.motions[bg])
+        if apart is None:
             continue
-        pts, pu, pv = pts[ok], pu[ok], pv[ok]
-        f_k, d_k, _ = rigid_flow(camera, solution.motions[index], pts, pu, pv)
-        f_0, d_0, _ = rigid_flow(camera, solution.motions[bg], pts, pu, pv)
-        apart = torch.maximum((f_k - f_0).norm(dim=-1), (d_k - d_0).abs())
-        if float(apart.median()) < assign.static_flow_px or _unsupported(
+        if apart < assign.static_flow_px or _unsupported(
                 cues, solution.motions[index], solution.motions[bg], *_pixels_of(own, box), assign):
             statuses[index] = replace(status, reason=STATIC)
             motions[index], cov[index] = solution.motions[bg], solution.covariances[bg]
@@ -347,6 +342,23 @@ def _merge_static(camera: StereoCamera, solution: FrameSolution, instance_map: t
     if not changed:
         return solution
     return replace(solution, statuses=statuses, motions=motions, covariances=cov)
+
+
+def _apart(camera: StereoCamera, pu: torch.Tensor, pv: torch.Tensor, disparity: torch.Tensor, motion: torch.Tensor,
+           background: torch.Tensor) -> float | None:
+    """The median over pixels (pu, pv) with a t0 point of how far ``motion`` moves it from where
+    ``background`` does: the larger of the two rigid flows' difference and of the two t1
+    disparities' (px); None where no pixel has a point. By the compiled kernel where it serves."""
+    if fused.serves_cpu_float32(disparity, motion, background, pu, pv):
+        apart = fused.static_apart(camera, pu, pv, disparity, motion, background, camera.fxb / MAX_DEPTH, MIN_DEPTH)
+        return lower_median(apart.numpy()) if apart.numel() else None
+    pts, ok = backproject(camera, pu, pv, disparity)
+    if not bool(ok.any()):
+        return None
+    pts, pu, pv = pts[ok], pu[ok], pv[ok]
+    f_k, d_k, _ = rigid_flow(camera, motion, pts, pu, pv)
+    f_0, d_0, _ = rigid_flow(camera, background, pts, pu, pv)
+    return float(torch.maximum((f_k - f_0).norm(dim=-1), (d_k - d_0).abs()).median())
 
 
 def _splice(first: FrameSolution, resolved: FrameSolution | None, present: set[int]) -> FrameSolution:

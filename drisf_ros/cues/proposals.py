@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from drisf_ros.core import fused
-from drisf_ros.core.geometry import backproject, from_rotation_translation, ground_pixels, pixel_grid
+from drisf_ros.core.geometry import backproject, from_rotation_translation, ground_pixels, lower_median, pixel_grid
 from drisf_ros.core.problem import build_problem
 from drisf_ros.core.ransac import RansacConfig, ransac
 from drisf_ros.cues.base import InstanceContext, InstanceMap
@@ -211,7 +211,7 @@ class MotionProposals:
         the time; the ground points are finite.)"""
         if bool(ground.any()):
             ys = x0.cpu().numpy()[..., 1][ground.cpu().numpy()]
-            ground_y = torch.tensor(_lower_median(ys), dtype=x0.dtype, device=x0.device)
+            ground_y = torch.tensor(lower_median(ys), dtype=x0.dtype, device=x0.device)
         else:
             ground_y = torch.tensor(1.65, dtype=x0.dtype)
         return ground_y - x0[..., 1]
@@ -327,9 +327,7 @@ class MotionProposals:
             diff = fused.motion_disagreement(cam, points, valid, motion, ego_inv).numpy()
             if diff.size == 0:
                 return True
-            if np.isnan(diff).any():
-                return False  # torch's median is NaN then, and NaN is not under the bound
-            return _lower_median(diff) < cfg.static_flow_px
+            return lower_median(diff) < cfg.static_flow_px  # NaN (torch's median then) is not under it
         return MotionProposals._same_as_ego_eager(cam, motion, ego_inv, points[valid], cfg)
 
     @staticmethod
@@ -344,13 +342,6 @@ class MotionProposals:
 
         diff = (proj(motion) - proj(ego_inv)).norm(dim=-1)
         return float(diff.median()) < cfg.static_flow_px
-
-
-def _lower_median(values: np.ndarray) -> float:
-    """torch.median's value (the lower of the two middle ones) of finite, non-empty ``values``,
-    by numpy's partial sort (a full torch median of a masked strided view cost twice as much)."""
-    lower = (values.size - 1) // 2
-    return float(np.partition(values, lower)[lower])
 
 
 def median_above(values: np.ndarray, mask: np.ndarray, threshold: float) -> bool:

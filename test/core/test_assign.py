@@ -526,3 +526,20 @@ def test_is_one_of_matches_numpys_isin_for_few_and_many_ids():
             got = _is_one_of(ids, wanted)
             assert got.dtype == bool and got.shape == ids.shape
             np.testing.assert_array_equal(got, np.isin(ids, wanted))
+
+
+def test_object_boxes_are_each_ids_bounding_box(monkeypatch):
+    from drisf_ros.core.assign import bounding_box, object_boxes
+
+    rng = np.random.default_rng(4)
+    ids = rng.integers(-1, 6, (40, 70)).astype(np.int64)
+    ids[ids == 3] = 0  # id 3 is wanted but holds no pixel
+    ids[5, 60] = 9
+    wanted = [1, 2, 3, 4, 5, 9, 0, -1]
+    expected = {k: bounding_box(ids == k, 0) for k in wanted if k > 0 and (ids == k).any()}
+    assert set(expected) == {1, 2, 4, 5, 9} and expected[9] == (slice(5, 6), slice(60, 61))
+    for dtype in (np.int64, np.int32):
+        assert object_boxes(ids.astype(dtype), wanted) == expected
+    monkeypatch.setenv('DRISF_KERNEL', 'eager')  # a pass per id then
+    assert object_boxes(ids, wanted) == expected
+    assert object_boxes(ids, [1 << 20]) == {}

@@ -297,3 +297,52 @@ def test_the_raw_flow_without_depth_kernel_marks_the_eager_pixels():
     got = raw.clone()
     fused.raw_without_depth(got, source, flow_rigid, flow_valid, flow)
     assert torch.equal(got, want) and int(want.sum()) > int(raw.sum()) + 50
+
+
+def test_the_static_test_kernel_gives_the_eager_disagreement():
+    # scene._merge_static's per-pixel disagreement of an object's motion with the background's,
+    # to the bit: disparities with NaN, zeros and ones below the depth limit, calls under and over
+    # backproject's kernel size, an object motion that puts points behind the camera.
+    from drisf_ros.core import scene
+    from drisf_ros.core.assign import rigid_flow
+    from drisf_ros.core.geometry import MIN_DEPTH, se3_exp
+
+    cam = StereoCamera(721.5377, 721.5377, 609.5593, 172.854, 0.5327, 1242, 375)
+    gen = torch.Generator().manual_seed(11)
+    f64 = torch.float64
+    for trial, n in enumerate((1, 7, 500, 16383, 16384, 30000)):
+        u = torch.randint(0, 1242, (n,), generator=gen).float()
+        v = torch.randint(0, 375, (n,), generator=gen).float()
+        d = torch.rand(n, generator=gen) * 120
+        d[torch.rand(n, generator=gen) < 0.05] = float('nan')
+        d[torch.rand(n, generator=gen) < 0.02] = 0.0
+        d[torch.rand(n, generator=gen) < 0.01] = 1e-4
+        car = se3_exp(torch.randn(6, generator=gen, dtype=f64) * torch.tensor([0.5, 0.1, 1.5, 0.01, 0.05, 0.01], dtype=f64))
+        ego = se3_exp(torch.randn(6, generator=gen, dtype=f64) * torch.tensor([0.05, 0.01, 1.0, 0.002, 0.01, 0.002], dtype=f64))
+        car, ego = car.float(), ego.float()
+        if trial % 2:
+            car[2, 3] = -30.0  # behind the camera: project() takes such depths as 1
+        points, ok = backproject(cam, u, v, d)
+        if trial == 2:
+            # A car motion that puts the first point exactly at the depth limit (z + t = 0.1 in
+            # float32: the subtraction is exact, as z is within a factor 2 of it).
+            d[0] = 2500.0
+            points, ok = backproject(cam, u, v, d)
+            car = torch.eye(4)
+            car[2, 3] = torch.tensor(MIN_DEPTH, dtype=torch.float32) - points[0, 2]
+            assert float(points[0, 2] + car[2, 3]) == float(torch.tensor(MIN_DEPTH, dtype=torch.float32))
+        p, pu, pv = points[ok], u[ok], v[ok]
+        f_car, d_car, _ = rigid_flow(cam, car, p, pu, pv)
+        f_ego, d_ego, _ = rigid_flow(cam, ego, p, pu, pv)
+        eager = torch.maximum((f_car - f_ego).norm(dim=-1), (d_car - d_ego).abs())
+        got = fused.static_apart(cam, u, v, d, car, ego, cam.fxb / MAX_DEPTH, MIN_DEPTH)
+        assert got.shape == eager.shape and torch.equal(got.view(torch.int32), eager.view(torch.int32))
+        # The median the test decides by, either way (torch's lower median).
+        compiled = scene._apart(cam, u, v, d, car, ego)
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setenv('DRISF_KERNEL', 'eager')
+            assert scene._apart(cam, u, v, d, car, ego) == compiled == float(eager.median())
+    nothing = torch.full((5,), float('nan'))
+    assert scene._apart(cam, u[:5], v[:5], nothing, car, ego) is None
+    with pytest.raises(ValueError, match='do not match'):
+        fused.static_apart(cam, u, v[:3], d, car, ego, 0.05, MIN_DEPTH)

@@ -2,6 +2,7 @@
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -194,3 +195,13 @@ def test_flat_nonzero_is_torch_nonzero_of_the_flattened_mask() -> None:
         got = g.flat_nonzero(m)
         assert got.dtype == torch.int64
         assert torch.equal(got, torch.nonzero(m.reshape(-1), as_tuple=False)[:, 0])
+
+
+def test_lower_median_is_torch_median() -> None:
+    gen = torch.Generator().manual_seed(2)
+    for n in (1, 2, 3, 10, 11, 1000):
+        values = torch.randn(n, generator=gen)
+        assert g.lower_median(values.numpy()) == float(values.median())
+    with_nan = np.array([1.0, np.nan, 0.5], np.float32)
+    assert np.isnan(g.lower_median(with_nan)) and np.isnan(float(torch.from_numpy(with_nan).median()))
+    assert g.lower_median(np.array([3.0, 1.0, 2.0, 4.0])) == 2.0  # the lower middle, not 2.5
