@@ -47,6 +47,8 @@ The feature-row machinery (``InstanceSums``, layouts, row buffers, ``scaled_imag
 
 from __future__ import annotations
 
+import copy
+
 import torch
 import torch.nn.functional as F
 
@@ -145,6 +147,22 @@ class EnergyEvaluator:
         # The compiled kernel (fused.py) serves evaluations that record no gradient.
         self._use_fused = fused.available(kernel, dtype, torch.device(device))
         self._fused: fused.FusedSums | None = None
+
+    def at_penalty(self, robust: Charbonnier) -> EnergyEvaluator:
+        """This evaluator under another epsilon of the same alpha (a continuation stage): the
+        terms and the kernel's view of them are shared, as they depend on alpha alone."""
+        if robust.alpha != self.robust.alpha:
+            msg = f'at_penalty keeps alpha {self.robust.alpha}; got {robust.alpha}'
+            raise ValueError(msg)
+        if robust == self.robust:
+            return self
+        other = copy.copy(self)
+        other.robust = robust
+        other._buffers = {}
+        if self._fused is None:
+            self._fused = fused.FusedSums(self) if self._use_fused else None
+        other._fused = self._fused.at_eps(robust.eps) if self._fused is not None else None
+        return other
 
     def _term(self, name, lam, usable, layout) -> _Term | None:
         uses = lam > 0

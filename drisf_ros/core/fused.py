@@ -37,6 +37,7 @@ builds older than 30 days.
 
 from __future__ import annotations
 
+import copy
 import ctypes
 import hashlib
 import math
@@ -406,6 +407,13 @@ class FusedSums:
         total = float(work[-1]) if k else 0.0
         cuts = [int(torch.searchsorted(work, total * i / parts)) for i in range(1, parts)]
         self.bounds = torch.tensor([0, *sorted(min(max(cut, 0), k) for cut in cuts), k], dtype=torch.int64)
+
+    def at_eps(self, eps: float) -> FusedSums:
+        """The same view under another Charbonnier epsilon (the arrays are shared)."""
+        other = copy.copy(self)
+        other.problem = _Problem.from_buffer_copy(self.problem)
+        other.problem.eps2 = eps**2
+        return other
 
     def _motion(self, motion: torch.Tensor) -> torch.Tensor:
         mc = motion.detach().to(self.dtype)[self.chunk_instance]

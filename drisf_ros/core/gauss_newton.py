@@ -154,18 +154,25 @@ def solve(
         return _solve_stage(problem, init, alpha, weights, active, config)
     motion = init
     used = torch.zeros(problem.n_instances, dtype=torch.long, device=init.device)
+    # The stages differ only in epsilon: one evaluator of the whole problem serves them all.
+    whole = _evaluator(problem, alpha, weights, config)
     for eps in schedule:
         budget = max(1, config.max_iterations - int(used.max()))
         stage = replace(config, robust=replace(config.robust, eps=eps), max_iterations=budget)
-        out = _solve_stage(problem, motion, alpha, weights, active, stage, final=False)
+        out = _solve_stage(problem, motion, alpha, weights, active, stage, final=False, evaluator=whole.at_penalty(stage.robust))
         motion = torch.where(out.ok[:, None, None], out.motion, motion)
         used = used + out.iterations
     budget = max(1, config.max_iterations - int(used.max()))
-    out = _solve_stage(problem, motion, alpha, weights, active, replace(config, max_iterations=budget))
+    out = _solve_stage(problem, motion, alpha, weights, active, replace(config, max_iterations=budget),
+                       evaluator=whole.at_penalty(config.robust))
     out.iterations = out.iterations + used
     # A failed instance keeps the motion it came in with (RANSAC's), as without continuation.
     out.motion = torch.where(out.ok[:, None, None], out.motion, init)
     return out
+
+
+def _evaluator(problem: InstanceProblem, alpha: torch.Tensor, weights: torch.Tensor, config: GaussNewtonConfig) -> EnergyEvaluator:
+    return EnergyEvaluator(problem, alpha, weights, config.robust, alpha_on_flow=config.alpha_on_flow, kernel=config.kernel)
 
 
 def continuation_schedule(config: GaussNewtonConfig) -> list[float]:
@@ -188,10 +195,12 @@ def _solve_stage(
     config: GaussNewtonConfig,
     *,
     final: bool = True,
+    evaluator: EnergyEvaluator | None = None,
 ) -> GaussNewtonResult:
     """One IRLS Gauss-Newton run at config.robust on the (already compacted) problem;
     ``final=False`` skips the covariance (a continuation stage: only the motions, ok and
-    iterations are used).
+    iterations are used). ``evaluator``: the whole problem's, at config.robust, where the
+    caller has one.
 
     The per-instance steps (the damped step or SQUAREM jump, acceptance, damping, the stopping
     tests) are the control's (:class:`_EagerControl`, or fused.GaussNewtonControl where the
@@ -202,9 +211,10 @@ def _solve_stage(
     b = problem.n_instances
 
     def evaluator_of(p: InstanceProblem, a: torch.Tensor) -> EnergyEvaluator:
-        return EnergyEvaluator(p, a, weights, config.robust, alpha_on_flow=config.alpha_on_flow, kernel=config.kernel)
+        return _evaluator(p, a, weights, config)
 
-    evaluator = evaluator_of(problem, alpha)
+    if evaluator is None:
+        evaluator = evaluator_of(problem, alpha)
     # Steps evaluate only the chunks of instances still running: once some have stopped, a
     # smaller evaluator over the rest is built (the stopped ones' sums are never read again).
     stepper, stepper_chunks = evaluator, problem.points0.shape[0]

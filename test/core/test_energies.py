@@ -164,3 +164,27 @@ def test_the_t1_disparity_spread_at_points_is_the_2x2_block_range():
     got = _neighbour_spread(img, rows.reshape(-1), cols.reshape(-1)).reshape(37, 53)
     assert torch.equal(got, pooled)
     assert float(got[-1, -1]) == 0.0 and float(got[0, 0]) == float(img[:2, :2].max() - img[:2, :2].min())
+
+
+def test_an_evaluator_at_another_epsilon_gives_a_fresh_evaluators_sums(kernel):
+    # The continuation stages share one evaluator (at_penalty): its sums, covariance ones too,
+    # must be those of an evaluator built at that epsilon, to the bit, and its own must not move.
+    prob, _, _ = small_problem(2)
+    motion = se3_exp(torch.tensor([0.03, -0.01, 0.25, 0.01, -0.02, 0.005], dtype=DT)).expand(prob.n_instances, 4, 4)
+    alpha = torch.ones_like(prob.intensity0)
+    weights = torch.tensor([1.0, 1.0, 1.0], dtype=DT).expand(prob.n_instances, 3)
+    coarse, fine = Charbonnier(eps=1e-2), Charbonnier(eps=1e-5)
+    shared = EnergyEvaluator(prob, alpha, weights, fine, kernel=kernel)
+    before = shared.evaluate(motion)
+    for robust in (coarse, fine, Charbonnier(eps=1e-3)):
+        fresh = EnergyEvaluator(prob, alpha, weights, robust, kernel=kernel)
+        staged = shared.at_penalty(robust)
+        for covariance in (False, True):
+            want, got = fresh.evaluate(motion, covariance=covariance), staged.evaluate(motion, covariance=covariance)
+            for name in ('energy', 'hessian', 'gradient'):
+                assert torch.equal(getattr(got, name), getattr(want, name)), (robust, covariance, name)
+    assert not torch.equal(shared.at_penalty(coarse).evaluate(motion).energy, before.energy)
+    after = shared.evaluate(motion)
+    assert torch.equal(after.energy, before.energy) and torch.equal(after.hessian, before.hessian)
+    with pytest.raises(ValueError, match='keeps alpha'):
+        shared.at_penalty(Charbonnier(alpha=0.3, eps=1e-5))
