@@ -21,7 +21,7 @@ from drisf_ros.allocator import keep_freed_memory
 from drisf_ros.core import fused
 from drisf_ros.cue_process import CueProcess, CueProcessLost
 from drisf_ros.options import CUE_WORKER_CHOICES as CUE_WORKERS
-from drisf_ros.core.assign import AssignConfig, DenseCues
+from drisf_ros.core.assign import AssignConfig, DenseCues, road_pixels
 from drisf_ros.core.compose import DenseSceneFlow, EgoMotion, ObjectMotion, motion_outputs
 from drisf_ros.core.motion_prior import SolvedEgo, extrapolate, predicted_flows
 from drisf_ros.core.scene import EgoAgreement, EgoCheck, MeasuredBackground, SceneSolution, solve_scene
@@ -308,7 +308,7 @@ class SceneFlowPipeline:
         inst: InstanceMap = self.instance_provider.instances(context)
         timings['instances'] = (time.perf_counter() - t) * 1e3
         instances = inst.ids.astype(np.int64)
-        occluded = smoothed1 = smoothed0 = None
+        occluded = smoothed1 = smoothed0 = road = None
         if self.device == 'cpu':
             # The solve's inputs from the pair and its first instance map, here beside the
             # previous pair's solve (on a GPU the solve computes them there, faster than here
@@ -316,6 +316,8 @@ class SceneFlowPipeline:
             t = time.perf_counter()
             occluded, smoothed1 = self._pair_masks(d0, d1, v1, flow)
             smoothed0 = self._smoothed0(d0, v0, instances)
+            if self.config.assign.enabled:
+                road = road_pixels(frame0.camera, d0, v0, self.config.assign)
             timings['solve_inputs'] = (time.perf_counter() - t) * 1e3
         return Cues(
             disparity0=d0,
@@ -337,6 +339,7 @@ class SceneFlowPipeline:
             occluded=occluded,
             smoothed_disparity1=smoothed1,
             smoothed_disparity0=smoothed0,
+            road=road,
         )
 
     def _tensor(self, a: np.ndarray, dtype: torch.dtype | None = None) -> torch.Tensor:
@@ -430,6 +433,7 @@ class SceneFlowPipeline:
             occluded=tens(cues.occluded) if cues.occluded is not None else None,
             smoothed_disparity1=tens(cues.smoothed_disparity1, self.dtype) if cues.smoothed_disparity1 is not None else None,
             smoothed_disparity0=tens(cues.smoothed_disparity0, self.dtype) if cues.smoothed_disparity0 is not None else None,
+            road=tens(cues.road) if cues.road is not None else None,
         )
         matches = tens(cues.matches, self.dtype) if cues.matches is not None else None
         sparse = cues.measured_ego

@@ -1,5 +1,5 @@
-"""The solve's inputs from the pair (occlusion mask, smoothed D1) and its first instance map
-(smoothed D0) come with the cues on a CPU pipeline, and a solve from them equals the solve that
+"""The solve's inputs from the pair (occlusion mask, smoothed D1, the road) and its first instance
+map (smoothed D0) come with the cues on a CPU pipeline, and a solve from them equals the solve that
 computes them itself."""
 
 from __future__ import annotations
@@ -9,6 +9,7 @@ from dataclasses import replace
 import numpy as np
 import torch
 
+from drisf_ros.core.assign import road_pixels
 from drisf_ros.core.solver import pair_masks, smoothed_disparity0
 from drisf_ros.pipeline import PipelineConfig, SceneFlowPipeline
 from drisf_ros.synthetic import make_sequence
@@ -30,9 +31,12 @@ def test_cues_carry_the_pair_masks_and_the_solve_is_the_same_with_or_without_the
                                              torch.as_tensor(cues.instances), pipe.config.solver)
         np.testing.assert_array_equal(cues.smoothed_disparity0, want_smoothed0.numpy())
         assert not np.array_equal(cues.smoothed_disparity0, cues.disparity0)  # it smooths something
+        np.testing.assert_array_equal(cues.road, road_pixels(f0.camera, cues.disparity0, cues.valid0, pipe.config.assign))
+        assert 0.05 < cues.road.mean() < 0.95  # the road, not everything or nothing
 
         given = pipe.solve_scene(f0.camera, cues)
-        computed = pipe.solve_scene(f0.camera, replace(cues, occluded=None, smoothed_disparity1=None, smoothed_disparity0=None))
+        computed = pipe.solve_scene(f0.camera, replace(cues, occluded=None, smoothed_disparity1=None, smoothed_disparity0=None,
+                                                               road=None))
         for a, b in zip(given.solution.motions, computed.solution.motions):
             torch.testing.assert_close(a, b, rtol=0, atol=0)
         torch.testing.assert_close(given.dense.flow_rigid, computed.dense.flow_rigid, rtol=0, atol=0, equal_nan=True)

@@ -127,6 +127,8 @@ class DenseCues:
     occluded: torch.Tensor | None = None
     smoothed_disparity1: torch.Tensor | None = None
     smoothed_disparity0: torch.Tensor | None = None
+    # road_pixels of these cues (computed with them), or None: refine_instances computes it.
+    road: torch.Tensor | None = None
 
 
 def rigid_flow(camera: StereoCamera, motion: torch.Tensor, points: torch.Tensor, u: torch.Tensor, v: torch.Tensor):
@@ -356,8 +358,7 @@ def refine_instances(
         sub_best[sub_zone] = np.minimum(sub_best[sub_zone], c_bg[sub_zone])
         sub_label[wins] = k
         sub_best[wins] = c_k[wins] + config.margin
-    uses_ground = config.edge_px > 0 or config.notch_fraction > 0
-    ground = _road(cues.camera, d_np, has_depth, config) if uses_ground else np.zeros((h, w), bool)
+    ground = cues.road.cpu().numpy() if cues.road is not None else _road_of(cues.camera, d_np, has_depth, config)
     if config.edge_px > 0:
         _decide_edges(d_np, has_depth, ground, label, pixel_costs, config)
     # Each object keeps the connected parts that touch its first mask, if large enough, and
@@ -365,13 +366,22 @@ def refine_instances(
     # are part of it), but stereo on a textureless panel can match the wall behind it.
     counts: dict[int, int] = {}
     depth_outliers = np.zeros((h, w), bool)
+    # Each object's pixels, on their box: this loop changes only the object's own pixels and gives
+    # it background ones, so the boxes found now hold every object's when its turn comes.
+    boxes = object_boxes(label, objects)
     for k in objects:
-        mine = label == k
-        _, comp = cv2.connectedComponents(mine.astype(np.uint8), connectivity=8)
-        seeds = np.unique(comp[mine & (ids_np == k)])
-        keep = _is_one_of(comp, seeds[seeds > 0].tolist()) & mine
-        label[mine & ~keep] = 0
-        if (keep & has_depth).sum() < config.min_pixels:
+        keep = np.zeros((h, w), bool)
+        kept_with_depth = 0
+        if k in boxes:
+            rows, cols = boxes[k]
+            mine = label[rows, cols] == k
+            _, comp = cv2.connectedComponents(mine.astype(np.uint8), connectivity=8)
+            seeds = np.unique(comp[mine & (ids_np[rows, cols] == k)])
+            kept = _is_one_of(comp, seeds[seeds > 0].tolist()) & mine
+            label[rows, cols][mine & ~kept] = 0
+            keep[rows, cols] = kept
+            kept_with_depth = int((kept & has_depth[rows, cols]).sum())
+        if kept_with_depth < config.min_pixels:
             label[keep] = 0
             keep[:] = False
         elif config.fill_enclosed:
@@ -438,6 +448,20 @@ def _object_depth_offset(disparity: np.ndarray, own: np.ndarray, has_depth: np.n
 
 def _disc(radius: int) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+
+
+def road_pixels(camera: StereoCamera, disparity0: np.ndarray, valid0: np.ndarray, config: AssignConfig) -> np.ndarray:
+    """(H, W) bool: the road pixels refine_instances keeps objects' edges and notches off, from
+    the pair's D0 alone (DenseCues.road: the pipeline computes them with the cues)."""
+    d = np.asarray(disparity0).astype(np.float32)
+    has_depth = np.asarray(valid0) & np.isfinite(d) & (d > 0)
+    return _road_of(camera, d, has_depth, config)
+
+
+def _road_of(camera: StereoCamera, disparity: np.ndarray, has_depth: np.ndarray, config: AssignConfig) -> np.ndarray:
+    if config.edge_px > 0 or config.notch_fraction > 0:
+        return _road(camera, disparity, has_depth, config)
+    return np.zeros(disparity.shape, bool)
 
 
 def _road(camera: StereoCamera, disparity: np.ndarray, has_depth: np.ndarray, config: AssignConfig) -> np.ndarray:

@@ -107,6 +107,8 @@ class Cues:
     # D0 smoothed within each instance of ``instances`` (core.solver.smoothed_disparity0: the first
     # solve's), likewise.
     smoothed_disparity0: np.ndarray | None = None
+    # core.assign.road_pixels of D0 on the camera of the t0 set the cues came from, likewise.
+    road: np.ndarray | None = None
 
     @property
     def measured_ego(self) -> SparseEgo | None:

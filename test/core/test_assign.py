@@ -186,6 +186,23 @@ def test_a_notch_with_the_walls_depth_joins_the_car_but_one_in_front_does_not(pa
     assert not bool((result.instance_map[notch] == car).any())
 
 
+def test_a_given_road_is_the_one_refine_would_compute_and_refine_uses_it(pair) -> None:
+    """DenseCues.road (the pipeline computes it with the cues): the same map as refine's own, and
+    a road everywhere keeps the wall-depth notch off the car (notches never take road pixels)."""
+    from drisf_ros.core.assign import road_pixels
+
+    cues, start, notch, car = _notched(pair, 'wall')
+    motions = {i: torch.as_tensor(m, dtype=torch.float64) for i, m in pair.instance_motions.items() if i in (0, car)}
+    road = torch.as_tensor(road_pixels(cues.camera, cues.disparity0.numpy(), cues.valid0.numpy(), AssignConfig()))
+    assert 0.05 < float(road.float().mean()) < 0.95
+    computed = refine_instances(cues, start, motions, AssignConfig())
+    given = refine_instances(replace(cues, road=road), start, motions, AssignConfig())
+    assert torch.equal(given.instance_map, computed.instance_map)
+    assert int((computed.instance_map[notch] == car).sum()) >= 12
+    everywhere = refine_instances(replace(cues, road=torch.ones_like(road)), start, motions, AssignConfig())
+    assert not bool((everywhere.instance_map[notch] == car).any())
+
+
 def test_refine_needs_the_background_motion(pair) -> None:
     cues, truth = _cues(pair)
     with pytest.raises(ValueError, match='background motion'):
