@@ -105,15 +105,19 @@ def compact_problem(
     counts = problem.counts(keep).round().long()
     n_chunks = torch.clamp_min(-(-counts // chunk), 1)
     starts = (torch.cumsum(n_chunks, 0) - n_chunks) * chunk
-    first = torch.cumsum(counts, 0) - counts
-    inst = ci[torch.div(src, c, rounding_mode='floor')]
-    dst = starts[inst] + torch.arange(src.numel(), device=device) - first[inst]
     total = int(n_chunks.sum())
+    # The kept points come grouped by instance (src is in chunk order): each instance's are one
+    # run, copied to its first chunk's start (a slice copy each, not a scatter per point).
+    runs = [(int(s), int(n)) for s, n in zip(starts.tolist(), counts.tolist()) if n]
 
     def lay(t: torch.Tensor) -> torch.Tensor:
-        flat = t.reshape(k * c, *t.shape[2:])
+        picked = t.reshape(k * c, *t.shape[2:]).index_select(0, src)
         out = torch.zeros((total * chunk, *t.shape[2:]), dtype=t.dtype, device=t.device)
-        return out.index_put((dst,), flat[src]).reshape(total, chunk, *t.shape[2:])
+        first = 0
+        for start, n in runs:
+            out[start:start + n] = picked[first:first + n]
+            first += n
+        return out.reshape(total, chunk, *t.shape[2:])
 
     compact = problem.relaid(torch.repeat_interleave(torch.arange(b, device=device), n_chunks), lay)
     return compact, [lay(t) for t in carried]
@@ -376,3 +380,4 @@ def smooth_disparity(
             total = total + ok * nd
             count = count + ok
     return torch.where(valid & (count > 0), total / count.clamp_min(1.0), disparity)
+
