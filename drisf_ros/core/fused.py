@@ -70,7 +70,7 @@ SOURCES = [Path(__file__).with_name(name) for name in ('fused_energies.c', 'fuse
 # is set (sqrtf then vectorises; no value changes).
 IEEE_SOURCES = frozenset({'fused_cloud.c', 'fused_compose.c', 'fused_flow.c', 'fused_layout.c', 'fused_pictures.c',
                           'fused_prior.c', 'fused_residuals.c'})
-ABI_VERSION = 18
+ABI_VERSION = 19
 # 256-bit vectors where gcc's tuning would pick 128 (x86 only: other targets reject the flag).
 _X86 = platform.machine().lower() in ('x86_64', 'amd64', 'i686', 'i386')
 FLAGS = ['-O3', '-march=native', *(['-mprefer-vector-width=256'] if _X86 else []), '-ffast-math', '-fopenmp', '-fPIC',
@@ -307,6 +307,8 @@ def _load(double: bool) -> ctypes.CDLL:
     lib.drisf_table_picture.argtypes = [i64, ptr, i64, ptr, ptr, cint]
     lib.drisf_table_picture.restype = None
     lib.drisf_component_stats.argtypes = lib.drisf_component_stats64.argtypes = [i64, i64, ptr, i64, ptr]
+    lib.drisf_id_counts.argtypes = [i64, ptr, ptr, i64, i64, ptr]
+    lib.drisf_id_counts.restype = None
     lib.drisf_component_stats.restype = lib.drisf_component_stats64.restype = None
     lib.drisf_ransac_score.restype = lib.drisf_ransac_refine.restype = lib.drisf_rigid_fit3.restype = cint
     lib.drisf_gn_propose.argtypes = [ctypes.POINTER(_GNState)]
@@ -1042,6 +1044,18 @@ def component_stats(labels, n: int):
     stats_of = lib.drisf_component_stats64 if wide else lib.drisf_component_stats
     stats_of(labels.shape[0], labels.shape[1], labels.ctypes.data, int(n), stats.ctypes.data)
     return stats
+
+
+def id_counts(ids: torch.Tensor, where: torch.Tensor, lo: int, span: int) -> list[int] | None:
+    """How many pixels of the int64 CPU ``ids`` where the bool ``where`` hold each id lo .. lo +
+    span - 1, compiled, or None where the kernel cannot serve."""
+    lib = _numpy_library()
+    if lib is None or ids.dtype != torch.int64 or ids.device.type != 'cpu' or where.shape != ids.shape:
+        return None
+    flat, flags = ids.contiguous(), where.to(torch.bool).contiguous()
+    counts = torch.empty(span + 1, dtype=torch.int64)
+    lib.drisf_id_counts(flat.numel(), flat.data_ptr(), flags.data_ptr(), int(lo), int(span), counts.data_ptr())
+    return counts[:span].tolist()
 
 
 def records_gradient(*tensors: torch.Tensor) -> bool:

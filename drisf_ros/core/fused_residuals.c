@@ -246,3 +246,13 @@ COMPONENT_STATS(drisf_component_stats, int32_t)
 COMPONENT_STATS(drisf_component_stats64, int64_t)
 
 #undef COMPONENT_STATS
+
+/* How many of the n pixels where ``where`` (0/1) hold each id lo .. lo + span - 1 of ``ids``
+ * (int64): counts (span + 1), the last a bin for every other id (solver._pixel_counts). */
+void drisf_id_counts(int64_t n, const int64_t *ids, const uint8_t *where, int64_t lo, int64_t span, int64_t *counts) {
+    for (int64_t s = 0; s <= span; ++s) counts[s] = 0;
+    for (int64_t p = 0; p < n; ++p) {
+        const uint64_t at = (uint64_t)(ids[p] - lo); /* ids below lo wrap to large values */
+        counts[at < (uint64_t)span ? (int64_t)at : span] += where[p] != 0;
+    }
+}

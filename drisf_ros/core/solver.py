@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from drisf_ros.core import fused
 from drisf_ros.core.assign import bounding_box
 from drisf_ros.core.energies import EnergyEvaluator
 from drisf_ros.core.gauss_newton import (
@@ -198,10 +199,15 @@ def solve_frame(
 
 
 def _pixel_counts(ids: torch.Tensor, wanted: list[int], where: torch.Tensor) -> dict[int, int]:
-    """How many of the ``where`` pixels of ``ids`` equal each of ``wanted``: one bincount, not a
-    pass per id; on the CPU numpy's (~1.8 against torch's ~4.7 ms at 1226 x 370)."""
+    """How many of the ``where`` pixels of ``ids`` equal each of ``wanted``: one pass, not one per
+    id; by the compiled kernel where it serves (~0.5 ms at 1226 x 370), else one bincount, on the
+    CPU numpy's (~1.3 against torch's ~4.7 ms)."""
     if not ids.numel():
         return dict.fromkeys(wanted, 0)
+    if wanted and max(wanted) - min(wanted) < 1 << 16:
+        counts = fused.id_counts(ids, where, min(wanted), max(wanted) - min(wanted) + 1)
+        if counts is not None:
+            return {i: counts[i - min(wanted)] for i in wanted}
     return (_pixel_counts_numpy if ids.device.type == 'cpu' else _pixel_counts_torch)(ids, wanted, where)
 
 

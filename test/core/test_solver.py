@@ -109,9 +109,15 @@ def test_parked_cars_move_with_the_background_and_moving_cars_keep_their_own_mot
 def test_pixel_counts_count_each_wanted_id_where_the_mask_holds(counts):
     gen = torch.Generator().manual_seed(3)
     ids = torch.randint(-2, 6, (40, 50), generator=gen)
+    ids[0, :9], ids[1, :9] = 100, -100  # outside the wanted ids' range both ways
     where = torch.rand(40, 50, generator=gen) > 0.3
     wanted = [0, 3, 5, 7, -2, -5]  # 7 and -5 are nowhere
     want = {i: int(((ids == i) & where).sum()) for i in wanted}
     assert counts(ids, wanted, where) == want
     assert want[3] > 0 and want[-2] > 0
     assert counts(ids, wanted, torch.zeros_like(where)) == dict.fromkeys(wanted, 0)
+    if counts is _pixel_counts:  # the compiled kernel's counts (the last a bin for the others)
+        from drisf_ros.core import fused
+
+        got = fused.id_counts(ids, where, -5, 13)
+        assert got == [int(((ids == i) & where).sum()) for i in range(-5, 8)]
