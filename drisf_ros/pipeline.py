@@ -10,6 +10,7 @@ import time
 import zlib
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
+from collections import deque
 from collections.abc import Callable
 from typing import Any
 
@@ -41,6 +42,9 @@ SOLVED_KEPT = 8
 # Stereo maps (and, in the sparse matcher, features) kept for the last sets: t1, the newest set a
 # prefetch paired it with, and the t0 a failed pair keeps, whose next pair then reuses all three.
 RECENT_SETS = 3
+# Pairs whose cues may be queued at once (step's ``next_frame`` as a tuple): two, so that the cue
+# worker starts the pair after next as soon as it ends the next, while this step still solves.
+PREFETCH_DEPTH = 2
 
 
 @dataclass(frozen=True)
@@ -191,9 +195,10 @@ class SceneFlowPipeline:
         # stand in for this pipeline only while these are still the ones in use (_started_worker).
         self._configured_providers = self._provider_objects()  # (the objects: kept alive, compared by identity)
         self._stereo_cache: RecentCache[tuple[np.ndarray, np.ndarray]] = RecentCache(RECENT_SETS)
-        # The next pair's cues, computing on a second thread while this pair solves (step's
-        # ``next_frame``): (frame0, frame1, future). One worker: the providers are not shared.
-        self._prefetched: tuple[StereoFrame, StereoFrame, Future] | None = None
+        # The next pairs' cues, computing on a second thread or process while this pair solves
+        # (step's ``next_frame``), in order: (frame0, frame1, future), at most PREFETCH_DEPTH. One
+        # worker: the providers are not shared.
+        self._prefetched: deque[tuple[StereoFrame, StereoFrame, Future]] = deque()
         self._cue_worker: CueProcess | ThreadPoolExecutor | None = None
         if self.config.cue_worker not in CUE_WORKERS:
             msg = f"cue_worker must be one of {', '.join(CUE_WORKERS)}; got {self.config.cue_worker!r}"
@@ -467,23 +472,35 @@ class SceneFlowPipeline:
         return self._resized_cues(frame0, frame1, ego_prior, sparse_ego)
 
     def _take_prefetched(self, frame0: StereoFrame, frame1: StereoFrame) -> Cues | None:
-        """The prefetched cues when they are this pair's; otherwise wait for the prefetch to end
-        (the providers are not thread-safe) and drop it."""
-        if self._prefetched is None:
+        """The prefetched cues when the first queued are this pair's; otherwise wait for every
+        prefetch to end (the providers are not thread-safe) and drop them all (a stream that
+        pairs otherwise has left the order they were queued in)."""
+        if not self._prefetched:
             return None
-        p0, p1, future = self._prefetched
-        self._prefetched = None
-        try:
-            if p0 is frame0 and p1 is frame1:
+        p0, p1, future = self._prefetched[0]
+        if p0 is frame0 and p1 is frame1:
+            self._prefetched.popleft()
+            try:
                 return future.result()  # a provider error surfaces here, as it would have sequentially
-            future.result()
-        except CueProcessLost as err:
-            self._cue_process_lost(err)  # this pair's cues are then computed here
-        except Exception:  # noqa: BLE001 - another pair's cues: its error is not this pair's
-            if p0 is frame0 and p1 is frame1:
-                raise
-            LOG.debug('dropped prefetched cues whose computation raised', exc_info=True)
+            except CueProcessLost as err:
+                self._drop_prefetched()
+                self._cue_process_lost(err)  # this pair's cues are then computed here
+                return None
+        self._drop_prefetched()
         return None
+
+    def _drop_prefetched(self) -> None:
+        while self._prefetched:
+            _, _, future = self._prefetched.popleft()
+            try:
+                future.result()
+            except CueProcessLost as err:
+                self._cue_process_lost(err)
+            except Exception:  # noqa: BLE001 - another pair's cues: its error is not this pair's
+                LOG.debug('dropped prefetched cues whose computation raised', exc_info=True)
+
+    def _queued(self, frame0: StereoFrame, frame1: StereoFrame) -> bool:
+        return any(p0 is frame0 and p1 is frame1 for p0, p1, _ in self._prefetched)
 
     def start_workers(self, timeout: float | None = 120.0) -> None:
         """Start the cue worker now and wait until it is ready, rather than with the first
@@ -529,7 +546,7 @@ class SceneFlowPipeline:
             future = self._cue_worker.submit(frame0, frame1, ego_prior)
         else:
             future = self._cue_worker.submit(self._resized_cues, frame0, frame1, ego_prior)
-        self._prefetched = (frame0, frame1, future)
+        self._prefetched.append((frame0, frame1, future))
 
     def _cue_process_lost(self, err: BaseException) -> None:
         """The child died (killed, out of memory): the cues compute in this process from now on."""
@@ -555,14 +572,18 @@ class SceneFlowPipeline:
 
     @torch.inference_mode()
     def step(self, frame0: StereoFrame, frame1: StereoFrame,
-             next_frame: StereoFrame | Callable[[], StereoFrame | None] | None = None) -> SceneFlowResult:
+             next_frame: StereoFrame | Callable[[], StereoFrame | None] | tuple[StereoFrame, ...] | None = None,
+             ) -> SceneFlowResult:
         """Two stereo sets (t0, t1) -> the result; the stamps give dt.
 
         ``next_frame``: the set expected after t1, or a function asked for it once this pair's
         cues are done (the node takes the newest waiting set then). Its cues with t1 (the pair a
         stream forms next when this one succeeds) are computed on a second thread while this pair
         solves; the next step((frame1, next_frame)) takes them, any other pair computes its own
-        (same results).
+        (same results). A tuple of the sets expected after t1, in order (the replay reads two
+        ahead): the pair of the first two is queued behind the next one's too, where it skips no
+        sets (its cues then depend on no solve: no motion prior, no sparse ego motion), so the
+        cue worker need not wait for this step between two pairs (PREFETCH_DEPTH at most).
         """
         if frame0.left.shape != frame1.left.shape:
             msg = f'the two stereo sets differ in size: {frame0.left.shape} vs {frame1.left.shape}'
@@ -573,9 +594,21 @@ class SceneFlowPipeline:
         start = time.perf_counter()
         f0 = resize_frame(frame0, self.config.processing_scale)
         cues = self._take_prefetched(frame0, frame1) or self._cues_now(frame0, frame1, self.ego_prior(frame0, frame1))
-        upcoming = next_frame() if callable(next_frame) else next_frame
-        if upcoming is not None and upcoming.left.shape == frame1.left.shape and upcoming.stamp > frame1.stamp:
-            self._prefetch(frame1, upcoming, self.ego_prior(frame1, upcoming, previous_t0=frame0.stamp))
+        later: tuple[StereoFrame, ...] = ()
+        if isinstance(next_frame, tuple):
+            upcoming, later = (next_frame[0], next_frame[1:]) if next_frame else (None, ())
+        else:
+            upcoming = next_frame() if callable(next_frame) else next_frame
+        previous = frame1
+        for k, frame in enumerate((upcoming, *later) if upcoming is not None else ()):
+            if not (frame.left.shape == previous.left.shape and frame.stamp > previous.stamp):
+                break
+            if not self._queued(previous, frame):
+                # The pair after next only where its cues depend on no solve (none is done yet).
+                if k > 0 and (len(self._prefetched) >= PREFETCH_DEPTH or skips_sets(previous, frame)):
+                    break
+                self._prefetch(previous, frame, self.ego_prior(previous, frame, previous_t0=frame0.stamp) if k == 0 else None)
+            previous = frame
         t = time.perf_counter()
         scene = self.solve_scene(f0.camera, cues)
         ego, objects = motion_outputs(scene.solution, frame1.stamp - frame0.stamp, self.config.ego_systematic)
@@ -628,12 +661,7 @@ class SceneFlowPipeline:
         )
 
     def reset(self) -> None:
-        if self._prefetched is not None:
-            try:
-                self._prefetched[2].result()
-            except Exception:  # noqa: BLE001 - the dropped prefetch's own error is no one's
-                LOG.debug('dropped prefetched cues whose computation raised', exc_info=True)
-            self._prefetched = None
+        self._drop_prefetched()
         self._stereo_cache.clear()
         self._solved = []
 

@@ -34,7 +34,38 @@ def test_prefetched_cues_are_used_only_for_their_own_pair(frames):
     fresh.reset()
     np.testing.assert_array_equal(miss.flow_rigid, fresh.step(f1, f3).flow_rigid)
     np.testing.assert_array_equal(miss.cues.flow, fresh.step(f1, f3).cues.flow)
-    assert pipe._prefetched is None
+    assert not pipe._prefetched
+
+
+def test_two_sets_ahead_queue_two_pairs_with_the_sequential_results(frames):
+    """next_frame as a tuple (the replay reads two ahead): the pair after next is queued behind the
+    next one, and every pair's results are those of a pipeline that computes its cues in turn."""
+    from dataclasses import replace
+
+    f0, f1, f2, f3 = frames
+    pipe, fresh = _pipe(), _pipe()
+    first = pipe.step(f0, f1, next_frame=(f2, f3))
+    assert [(p0, p1) for p0, p1, _ in pipe._prefetched] == [(f1, f2), (f2, f3)]
+    second = pipe.step(f1, f2, next_frame=(f3,))  # (f2, f3) is queued already: nothing added
+    assert [(p0, p1) for p0, p1, _ in pipe._prefetched] == [(f2, f3)]
+    third = pipe.step(f2, f3, next_frame=())
+    assert not pipe._prefetched
+    for got, pair in ((first, (f0, f1)), (second, (f1, f2)), (third, (f2, f3))):
+        want = fresh.step(*pair)
+        np.testing.assert_array_equal(got.cues.flow, want.cues.flow)
+        np.testing.assert_array_equal(got.flow_rigid, want.flow_rigid)
+    # A pair after next that skips sets waits for the next step (its motion prior needs this
+    # pair solved); t0 kept after a failure drops both queued pairs.
+    s0, s1, s2, s3 = (replace(f, sequence=n) for f, n in zip(frames, (0, 1, 2, 5)))
+    pipe.reset()
+    pipe.step(s0, s1, next_frame=(s2, s3))
+    assert [(p0, p1) for p0, p1, _ in pipe._prefetched] == [(s1, s2)]
+    pipe.step(s0, s1, next_frame=(s2, replace(s3, sequence=3)))
+    assert len(pipe._prefetched) == 2
+    kept = pipe.step(s0, s2)  # neither queued pair
+    assert not pipe._prefetched
+    fresh.reset()
+    np.testing.assert_array_equal(kept.cues.flow, fresh.step(s0, s2).cues.flow)
 
 
 def test_cues_outside_the_prefetch_are_computed_by_the_worker_from_its_cached_maps(frames, monkeypatch):
@@ -59,7 +90,7 @@ def test_reset_waits_for_a_prefetch_and_drops_it(frames):
     pipe = _pipe()
     pipe.step(f0, f1, next_frame=f2)
     pipe.reset()
-    assert pipe._prefetched is None and pipe._stereo_cache == {}
+    assert not pipe._prefetched and pipe._stereo_cache == {}
 
 
 def test_next_frame_may_be_asked_for_once_the_cues_are_done(frames):
@@ -68,13 +99,13 @@ def test_next_frame_may_be_asked_for_once_the_cues_are_done(frames):
     asked = []
 
     def newest():
-        asked.append(pipe._prefetched)  # nothing prefetching yet: this pair's cues are done
+        asked.append(len(pipe._prefetched))  # nothing prefetching yet: this pair's cues are done
         return f2
 
     pipe.step(f0, f1, next_frame=newest)
-    assert asked == [None] and pipe._prefetched is not None and pipe._prefetched[1] is f2
+    assert asked == [0] and len(pipe._prefetched) == 1 and pipe._prefetched[0][1] is f2
     pipe.step(f1, f2, next_frame=lambda: None)
-    assert pipe._prefetched is None
+    assert not pipe._prefetched
 
 
 def test_the_cue_process_gives_the_sequential_results_and_the_parent_computes_none(frames, monkeypatch):
@@ -109,7 +140,7 @@ def test_a_cue_process_that_dies_costs_no_pair(frames, caplog, when):
     pipe, fresh = _pipe('process'), _pipe()
     try:
         pipe.step(f0, f1, next_frame=f2)
-        pipe._prefetched[2].result()  # the child is up
+        pipe._prefetched.popleft()[2].result()  # the child is up
         with caplog.at_level(logging.ERROR, logger='drisf_ros.pipeline'):
             if when == 'idle':
                 os.kill(pipe._cue_worker.pid, signal.SIGKILL)
@@ -119,7 +150,7 @@ def test_a_cue_process_that_dies_costs_no_pair(frames, caplog, when):
                 os.kill(pipe._cue_worker.pid, signal.SIGKILL)  # while it computes (or just after)
             got = pipe.step(f1, f2, next_frame=f3)
         assert 'the cue process ended unexpectedly' in caplog.text
-        assert pipe.cue_worker_kind == 'thread' and pipe._prefetched is not None  # (f2, f3) on a thread now
+        assert pipe.cue_worker_kind == 'thread' and len(pipe._prefetched) == 1  # (f2, f3) on a thread now
         fresh.step(f0, f1)
         np.testing.assert_array_equal(got.flow_rigid, fresh.step(f1, f2).flow_rigid)
         np.testing.assert_array_equal(pipe.step(f2, f3).flow_rigid, fresh.step(f2, f3).flow_rigid)

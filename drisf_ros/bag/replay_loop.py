@@ -34,6 +34,10 @@ LOG = logging.getLogger('drisf_ros.bag.replay')
 
 # Drops the assembler reports that are not a lost set (informational: nothing lost), or whose
 # sets the bookkeeper reports one by one as incomplete: counted, not recorded.
+# Sets read ahead of the one processed (overlap): the next pair's cues and, where it skips no
+# sets, the pair after's compute while a pair solves (SceneFlowPipeline.step's next_frame), so the
+# cue worker does not wait for the solve's end between two pairs.
+READ_AHEAD = 2
 _COUNTED_DROPS = ('time_jump', 'input_gap', 'instances_missing', 'unmatched')
 
 
@@ -124,7 +128,7 @@ class _SetLoop:
         self.ego_motions: list[tuple[SetRecord, np.ndarray]] = []
         self.first_stamp: int | None = None  # of the first primed set
         self.sets_done = 0
-        self.held: list[Any] = []  # the set read ahead (overlap)
+        self.held: list[Any] = []  # the sets read ahead (overlap)
         self.progress: Any = None  # the progress bar, while run() reads
 
     # ------------------------------------------------------------ reading
@@ -204,8 +208,9 @@ class _SetLoop:
         if not self._enough():
             self._handle(self.assembler.flush())
             self._incomplete(self.book.rest())
-        if self.held and not self.summary.interrupted:
-            self._process(self.held.pop(), None)
+        while self.held and not self.summary.interrupted:
+            event = self.held.pop(0)
+            self._process(event, tuple(e.frame for e in self.held) or None)
         summary = self.summary
         summary.counters = {**self.processor.counters, **{f'assembler/{k}': v for k, v in self.assembler_counts.items()}}
         summary.sets = self.sets_done
@@ -243,13 +248,15 @@ class _SetLoop:
             self.output.error('incomplete', dead_stamp, detail)
 
     def _queue(self, event: Any) -> None:
-        """Process an assembled set; with overlap, the held set once the next one is known."""
+        """Process an assembled set; with overlap, the oldest held set once READ_AHEAD sets after
+        it are known (their pairs' cues compute while it solves)."""
         if not self.options.overlap:
             self._process(event, None)
             return
-        if self.held:
-            self._process(self.held.pop(), event.frame)
         self.held.append(event)
+        if len(self.held) > READ_AHEAD:
+            first = self.held.pop(0)
+            self._process(first, tuple(e.frame for e in self.held))
 
     # ------------------------------------------------------------ sets
 

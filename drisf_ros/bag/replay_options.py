@@ -31,8 +31,8 @@ class ReplayOptions:
     max_sets: int | None = None  # stop after this many sets (None: all)
     prefix: str = OUTPUT_PREFIX  # output topic namespace (the node's is its name, /drisf_node)
     instances_timeout: float = 0.2  # s of log time a set waits for its instances mask (the node's parameter)
-    # Read one set ahead and compute its cues on a second thread while the current pair solves
-    # (SceneFlowPipeline.step's next_frame); the outputs are the same as without.
+    # Read two sets ahead and compute their pairs' cues in a second process while the current pair
+    # solves (SceneFlowPipeline.step's next_frame); the outputs are the same as without.
     overlap: bool = True
     # Only a part of the input (drisf-fleet's chunks; drisf_ros.bag.window); None: all of it.
     window: ReplayWindow | None = None

@@ -422,7 +422,7 @@ def test_overlapped_cues_give_the_outputs_of_one_set_at_a_time(tmp_path, monkeyp
 
     seq = make_sequence(6, width=160, height=64, seed=4, n_cars=1, n_parked=0, ego_speed=4.0)
     src = _write_bag(tmp_path / 'in', seq, skip=3)
-    outs, prefetched, order, builders = {}, {}, {}, {}
+    outs, prefetched, order, builders, depths = {}, {}, {}, {}, {}
     import threading
 
     from drisf_ros.ros import stream
@@ -438,9 +438,11 @@ def test_overlapped_cues_give_the_outputs_of_one_set_at_a_time(tmp_path, monkeyp
         pipe = SceneFlowPipeline(_config(instances='proposals'))
         assert pipe.cue_worker_kind == 'process'  # the default on the CPU
         calls = []  # pairs whose cues were ready, computed in the cue process while the last pair solved
+        queued = depths.setdefault(overlap, [])  # pairs queued in the cue process as each pair starts
         original = pipe._take_prefetched
-        pipe._take_prefetched = lambda f0, f1, original=original, calls=calls: (
-            lambda cues: (cues is not None and calls.append(f1.stamp), cues)[1])(original(f0, f1))
+        pipe._take_prefetched = lambda f0, f1, original=original, calls=calls, pipe=pipe, queued=queued: (
+            queued.append(len(pipe._prefetched)),
+            (lambda cues: (cues is not None and calls.append(f1.stamp), cues)[1])(original(f0, f1)))[1]
         out = tmp_path / f'out_{overlap}'
         try:
             summary = replay(src, out, pipeline=pipe, options=ReplayOptions(progress=False, overlap=overlap), log=_quiet)
@@ -455,6 +457,7 @@ def test_overlapped_cues_give_the_outputs_of_one_set_at_a_time(tmp_path, monkeyp
     assert any(topic == '/drisf/errors' for topic, _, _ in order[True])
     assert {len(v) for k, v in outs[True].items() if k.endswith('/odom')} == {4}
     assert prefetched == {True: 3, False: 0}  # every pair after the first had its cues ready
+    assert max(depths[True]) == 2 and max(depths[False]) == 0  # the pair after next queued too (READ_AHEAD)
     assert builders == {True: {'drisf-messages'}, False: {'MainThread'}}  # the output stage ran beside
 
 
