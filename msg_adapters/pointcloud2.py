@@ -218,7 +218,15 @@ def create_cloud_fields(
 
     Fields are packed in the given order; N must equal height * width (width defaults to N / height).
     """
-    packed = _as_structured(points)
+    packed, layout = _cloud_layout(points, height, width, None)
+    return layout._replace(data=packed.tobytes())
+
+
+def _cloud_layout(points: np.ndarray | Mapping[str, np.ndarray], height: int, width: int | None,
+                  is_dense: bool | None) -> tuple[np.ndarray, CloudFields]:
+    """(the packed contiguous points, their CloudFields without data); ``is_dense`` None: whether
+    every float is finite."""
+    packed = np.ascontiguousarray(_as_structured(points))
     n = packed.shape[0]
     if width is None:
         width = n // height if height > 0 else 0
@@ -226,13 +234,14 @@ def create_cloud_fields(
         msg = f'a {width}x{height} cloud needs height * width = {n} points; got {n} with height={height}, width={width}'
         raise PointCloudError(msg)
     fields = dtype_to_fields(packed.dtype)
-    is_dense = True
-    for name in packed.dtype.names:
-        col = packed[name]
-        if np.issubdtype(col.dtype, np.floating) and not np.isfinite(col).all():
-            is_dense = False
+    if is_dense is None:
+        is_dense = True
+        for name in packed.dtype.names:
+            col = packed[name]
+            if np.issubdtype(col.dtype, np.floating) and not np.isfinite(col).all():
+                is_dense = False
     step = packed.dtype.itemsize
-    return CloudFields(int(height), int(width), fields, False, step, step * int(width), packed.tobytes(), is_dense)
+    return packed, CloudFields(int(height), int(width), fields, False, step, step * int(width), b'', bool(is_dense))
 
 
 def create_cloud(
@@ -241,10 +250,13 @@ def create_cloud(
     *,
     height: int = 1,
     width: int | None = None,
+    is_dense: bool | None = None,
     types: MsgTypes = RCLPY_TYPES,
 ) -> Any:
-    """Points -> sensor_msgs/PointCloud2 of ``types`` with the caller's ``header``."""
-    c = create_cloud_fields(points, height=height, width=width)
+    """Points -> sensor_msgs/PointCloud2 of ``types`` with the caller's ``header``. ``is_dense``:
+    the caller's word that no float is NaN or infinite (None: every value is tested, ~3 ms for a
+    400 000-point cloud). A rosbags message's data is a view of the packed points, not a copy."""
+    packed, c = _cloud_layout(points, height, width, is_dense)
     fields = [
         new(types, 'sensor_msgs/msg/PointField', name=f.name, offset=f.offset, datatype=f.datatype, count=f.count)
         for f in c.fields
@@ -259,7 +271,7 @@ def create_cloud(
         is_bigendian=c.is_bigendian,
         point_step=c.point_step,
         row_step=c.row_step,
-        data=c.data,
+        data=packed.reshape(-1).view(np.uint8),
         is_dense=c.is_dense,
     )
 

@@ -222,7 +222,8 @@ def _dense_messages(result: Any, header0: Any, stereo: DisparityRange, topics: T
     ids = np.clip(result.instances, 0, None)
     out[name('instances')] = array_to_image(ids, '16UC1' if ids.max(initial=0) <= 65535 else '32SC1', header0, types=types)
     if with_points:
-        out[name('points')] = create_cloud(header0, _points(result, points_stride), types=types)
+        # (the records hold only pixels with a finite point and scene flow: a dense cloud)
+        out[name('points')] = create_cloud(header0, _points(result, points_stride), is_dense=True, types=types)
     # The processed grid's camera (processing_scale < 1 shrinks it), on the dense outputs' stamp.
     out[name('camera_info')] = camera_info_msgs_from_stereo(result.camera, header0, types=types)[0]
     if with_colour:

@@ -125,6 +125,21 @@ def test_nans_mark_not_dense_and_can_be_skipped() -> None:
     np.testing.assert_array_equal(kept['instance'], pts['instance'][[0, 2, 3]])
 
 
+@pytest.mark.parametrize('backend', BACKENDS)
+def test_a_caller_that_knows_its_cloud_is_dense_says_so_and_the_bytes_are_the_same(backend: str) -> None:
+    types = BACKENDS[backend]
+    pts = scene_points(6)
+    header = make_header(7, 'cam0', types=types)
+    tested, told = create_cloud(header, pts, types=types), create_cloud(header, pts, is_dense=True, types=types)
+    assert bool(tested.is_dense) and bool(told.is_dense)
+    assert bytes(told.data) == bytes(tested.data) == pts.tobytes() == create_cloud_fields(pts).data
+    pts['dz'][2] = np.inf
+    assert not bool(create_cloud(header, pts, types=types).is_dense)
+    assert not bool(create_cloud(header, pts, is_dense=False, types=types).is_dense)
+    if backend == 'rosbags':  # the packed points themselves, not a copy
+        assert np.shares_memory(create_cloud(header, pts, types=types).data, pts)
+
+
 def test_empty_cloud() -> None:
     cloud = create_cloud_fields(scene_points(0))
     assert (cloud.width, cloud.data) == (0, b'')
