@@ -39,7 +39,7 @@ def add_stream_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument('--progress', dest='progress', action='store_true', default=None, help='progress bar even without a terminal')
     ap.add_argument('--no-progress', dest='progress', action='store_false', help='no progress bar')
     ap.add_argument('--no-overlap', dest='overlap', action='store_false',
-                    help="one set at a time (default: the next set's cues are computed while a pair solves)")
+                    help="one set at a time (default: the next two pairs' cues are computed while a pair solves)")
     ap.add_argument('--quiet', '-q', action='store_true', help='print only errors')
 
 

@@ -285,9 +285,10 @@ class StreamProcessor:
     ) -> ProcessOutput:
         """Pair ``frame`` (t1) with t0 and build every output; ``stamp_ns`` defaults to frame.stamp;
         ``segment`` / ``sequence``: the set's place in the input stream (module docstring);
-        ``next_frame``: the set that will come next, if known (the replay reads one ahead), or a
-        function that gives it once this pair's cues are done (the node): its cues with this set
-        are computed while this pair solves (SceneFlowPipeline.step)."""
+        ``next_frame``: the set that will come next, if known, or a tuple of the sets that will
+        (the replay reads two ahead), or a function that gives it once this pair's cues are done
+        (the node): its cues with this set are computed while this pair solves
+        (SceneFlowPipeline.step)."""
         stamp1 = sec_to_ns(frame.stamp) if stamp_ns is None else int(stamp_ns)
         static = self.static_transform(frame.frame_id, stamp1)
         out = self._process(frame, stamp1, segment, sequence, with_points, with_colour, next_frame)
