@@ -26,6 +26,9 @@ drisf_node:
     matches: "none"
     # instance provider; external takes masks from the input (set at start)
     instances: proposals
+    proposals:
+      # the proposals' RANSAC restarts (their ego motion and each candidate's) (set at start)
+      ransac_restarts: 5
     # auto stereo picks psmnet even on CPU (slow) (set at start)
     prefer_accuracy: false
     # torch device: auto, cpu, cuda or cuda:N (set at start)

@@ -65,6 +65,8 @@ OPTIONS: tuple[Option, ...] = (
     Option('flow', 'dis', 'optical-flow provider; auto = raft on CUDA, dis on CPU', choices=FLOW_CHOICES),
     Option('matches', 'none', 'sparse match provider', choices=MATCH_CHOICES),
     Option('instances', 'proposals', 'instance provider; external takes masks from the input', choices=INSTANCE_CHOICES),
+    Option('proposals.ransac_restarts', 5, "the proposals' RANSAC restarts (their ego motion and each candidate's)",
+           low=1, high=100),
     Option('prefer_accuracy', False, 'auto stereo picks psmnet even on CPU (slow)'),
     Option('device', 'auto', 'torch device: auto, cpu, cuda or cuda:N'),
     Option('dtype', 'float32', 'solver precision', choices=('float32', 'float64')),
@@ -115,7 +117,8 @@ BY_NAME = {o.name: o for o in OPTIONS}
 PROFILES: dict[str, dict[str, Any]] = {
     'balanced': {'solver.background_points': 40_000, 'solver.max_iterations': 20, 'solver.continuation': 0.01},
     'fast': {'stereo': 'sgbm', 'stereo_lr_check': False, 'flow': 'dis', 'flow_preset': 'fast', 'solver.background_points': 10_000,
-             'solver.max_iterations': 20, 'solver.ransac_restarts': 2, 'solver.continuation': 0.01, 'sparse_ego_scale': 0.5},
+             'solver.max_iterations': 20, 'solver.ransac_restarts': 2, 'proposals.ransac_restarts': 2, 'solver.continuation': 0.01,
+             'sparse_ego_scale': 0.5},
     'accurate': {'prefer_accuracy': True, 'flow': 'raft'},
 }
 
@@ -188,10 +191,12 @@ def pipeline_config(values: Mapping[str, Any], *, torch_threads: int | None = No
     )
     flow_options = {'preset': v['flow_preset']} if v['flow_preset'] and v['flow'] in ('dis', 'auto') else {}
     stereo_options = {'lr_check': False} if v['stereo'] == 'sgbm' and not v['stereo_lr_check'] else {}
+    instances_options = {'ransac_restarts': int(v['proposals.ransac_restarts'])} if v['instances'] == 'proposals' else {}
     return PipelineConfig(
         stereo=v['stereo'], flow=v['flow'], matches=v['matches'], instances=v['instances'],
         prefer_accuracy=bool(v['prefer_accuracy']), device=v['device'], dtype=v['dtype'],
         processing_scale=float(v['processing_scale']), stereo_options=stereo_options, flow_options=flow_options,
+        instances_options=instances_options,
         torch_threads=torch_threads, solver=solver, cue_worker=v['cue_worker'], motion_prior=bool(v['motion_prior']),
         sparse_ego=SparseEgoConfig(enabled=bool(v['sparse_ego']), feature_scale=float(v['sparse_ego_scale'])),
     )

@@ -73,6 +73,10 @@ def test_profiles_set_cues_and_budget_and_explicit_values_win():
         assert values['processing_scale'] == 1.0  # every profile at full resolution
     config = options.pipeline_config(fast)
     assert config.flow_options == {'preset': 'fast'} and config.solver.background_points == 10_000
+    # The proposals' RANSAC has the solver's fast budget too; other instance providers take no such option.
+    assert fast['proposals.ransac_restarts'] == 2 and balanced['proposals.ransac_restarts'] == 5
+    assert config.instances_options == {'ransac_restarts': 2}
+    assert options.pipeline_config(options.resolve({'profile': 'fast', 'instances': 'external'})).instances_options == {}
     assert config.stereo == 'sgbm' and config.stereo_options == {'lr_check': False}
     assert options.pipeline_config(options.resolve({'profile': 'fast', 'stereo': 'psmnet'})).stereo_options == {}
     assert config.solver.gauss_newton.max_iterations == 20 and config.solver.ransac.restarts == 2

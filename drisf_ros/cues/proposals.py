@@ -71,6 +71,8 @@ class ProposalConfig:
     segment_disparity_residual_px: float = 0.5
     max_segment_fraction: float = 0.1
     ego_stride: int = 2
+    # RANSAC restarts of the ego motion and of each candidate's motion (the fast profile: 2).
+    ransac_restarts: int = 5
     seed: int = 0
 
 
@@ -128,7 +130,7 @@ class MotionProposals:
         else:
             grid = np.where(taken, -1, sparse) if context.external is not None else sparse
             bg_problem = build_problem(instance_map=torch.as_tensor(grid), instance_ids=[0], **cues)
-            rs = ransac(bg_problem, bg_problem.rigid_valid, RansacConfig(seed=cfg.seed))
+            rs = ransac(bg_problem, bg_problem.rigid_valid, RansacConfig(restarts=cfg.ransac_restarts, seed=cfg.seed))
             if not bool(rs.ok[0]):
                 return InstanceMap(ids, classes)
             ego_inv = from_rotation_translation(rs.rotation[0], rs.translation[0])
@@ -172,7 +174,7 @@ class MotionProposals:
             cand_map[candidates[k - 1]] = k
         cand_problem = build_problem(instance_map=torch.as_tensor(cand_map), instance_ids=list(range(1, len(candidates) + 1)),
                                      **cues)
-        crs = ransac(cand_problem, cand_problem.rigid_valid, RansacConfig(seed=cfg.seed + 1))
+        crs = ransac(cand_problem, cand_problem.rigid_valid, RansacConfig(restarts=cfg.ransac_restarts, seed=cfg.seed + 1))
         chunk_count = torch.bincount(cand_problem.chunk_instance, minlength=len(candidates))
         chunk_start = torch.cumsum(chunk_count, 0) - chunk_count
         for k in range(len(candidates)):

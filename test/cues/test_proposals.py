@@ -352,3 +352,17 @@ def test_components_give_opencvs_labels_and_statistics(monkeypatch):
     assert fused.component_stats(np.zeros((2, 2), np.int32), 1) is None
     for m in masks:
         compare(m)
+
+
+def test_the_proposals_ransac_restarts_reach_both_ransacs(pair, monkeypatch):
+    # The fast profile gives the proposals two restarts (options.PROFILES); both RANSACs (the ego
+    # motion's and the candidates') run with what the provider was given.
+    import drisf_ros.cues.proposals as proposals
+
+    seen = []
+    real = proposals.ransac
+    monkeypatch.setattr(proposals, 'ransac', lambda problem, usable, config: seen.append(config.restarts) or real(problem, usable, config))
+    found = MotionProposals(ransac_restarts=2).instances(context_from_pair(pair))
+    assert seen == [2, 2]
+    for car in moving_cars(pair):  # and the moving cars are still found
+        assert best_iou(found.ids, pair.instances == car)[0] > 0.5, car
