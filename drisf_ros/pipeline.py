@@ -99,6 +99,13 @@ class PipelineConfig:
     # residuals' covariance alone.
     ego_systematic: tuple[float, float] = (0.01, 0.01)
 
+    def with_external_instances(self) -> PipelineConfig:
+        """The input's masks instead of the proposals (a bag or stream that carries them); the
+        proposals' own options (``instances_options``) go with them."""
+        if self.instances != 'proposals':
+            return self
+        return replace(self, instances='external', instances_options={})
+
 
 @dataclass
 class SceneFlowResult:

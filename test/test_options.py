@@ -77,6 +77,13 @@ def test_profiles_set_cues_and_budget_and_explicit_values_win():
     assert fast['proposals.ransac_restarts'] == 2 and balanced['proposals.ransac_restarts'] == 5
     assert config.instances_options == {'ransac_restarts': 2}
     assert options.pipeline_config(options.resolve({'profile': 'fast', 'instances': 'external'})).instances_options == {}
+    # A bag with masks swaps the proposals for them (replay, fleet): their options go too.
+    from drisf_ros.cues import registry
+
+    external = config.with_external_instances()
+    assert (external.instances, external.instances_options) == ('external', {})
+    assert registry.make_instances(external.instances, **external.instances_options).name == 'external'
+    assert config.with_external_instances().solver == config.solver
     assert config.stereo == 'sgbm' and config.stereo_options == {'lr_check': False}
     assert options.pipeline_config(options.resolve({'profile': 'fast', 'stereo': 'psmnet'})).stereo_options == {}
     assert config.solver.gauss_newton.max_iterations == 20 and config.solver.ransac.restarts == 2

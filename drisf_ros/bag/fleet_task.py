@@ -60,8 +60,8 @@ def pipeline_for(values: dict[str, Any], *, external_instances: bool, torch_thre
     from drisf_ros.pipeline import SceneFlowPipeline
 
     cfg = pipeline_options.pipeline_config(values, torch_threads=torch_threads)
-    if external_instances and cfg.instances == 'proposals':
-        cfg = dataclasses.replace(cfg, instances='external')  # as the replay does for a bag with masks
+    if external_instances:
+        cfg = cfg.with_external_instances()  # as the replay does for a bag with masks
     key = repr(cfg)
     pipe = _PIPELINES.get(key)
     if pipe is None:

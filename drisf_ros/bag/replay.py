@@ -62,7 +62,6 @@ The code is split along its jobs: ``replay_options`` (ReplayOptions, ReplayError
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import logging
 import sys
@@ -189,8 +188,8 @@ def _build_pipeline(pipeline_config: Any, roles: TopicRoles) -> Any:
     from drisf_ros.pipeline import SceneFlowPipeline
 
     cfg = pipeline_config or pipeline_options.pipeline_config(pipeline_options.resolve({}))  # the default profile
-    if roles.instances and cfg.instances == 'proposals':
-        cfg = dataclasses.replace(cfg, instances='external')
+    if roles.instances:
+        cfg = cfg.with_external_instances()
     try:
         return SceneFlowPipeline(cfg)
     except (CueError, ValueError, RuntimeError, KeyError) as err:
