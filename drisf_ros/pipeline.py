@@ -490,8 +490,8 @@ class SceneFlowPipeline:
             try:
                 return future.result()  # a provider error surfaces here, as it would have sequentially
             except CueProcessLost as err:
-                self._drop_prefetched()
                 self._cue_process_lost(err)  # this pair's cues are then computed here
+                self._drop_prefetched()
                 return None
         self._drop_prefetched()
         return None
@@ -556,11 +556,13 @@ class SceneFlowPipeline:
         self._prefetched.append((frame0, frame1, future))
 
     def _cue_process_lost(self, err: BaseException) -> None:
-        """The child died (killed, out of memory): the cues compute in this process from now on."""
+        """The child died (killed, out of memory): the cues compute in this process from now on.
+        Reported once: the other requests queued in the dead child fail too, after it is gone."""
+        if not isinstance(self._cue_worker, CueProcess):
+            return
         LOG.error('the cue process ended unexpectedly (%s); computing cues in this process from now on', err)
-        if self._cue_worker is not None:
-            self._cue_worker.shutdown(wait=False)
-            self._cue_worker = None
+        self._cue_worker.shutdown(wait=False)
+        self._cue_worker = None
         self.cue_worker_kind = 'thread'
 
     def _close_worker(self) -> None:

@@ -158,6 +158,28 @@ def test_a_cue_process_that_dies_costs_no_pair(frames, caplog, when):
         pipe.close()
 
 
+def test_a_cue_process_that_dies_with_two_pairs_queued_is_reported_once(frames, caplog):
+    """Both queued pairs fail with the child: it is reported once, and both pairs still get the
+    sequential results (computed in this process)."""
+    f0, f1, f2, f3 = frames
+    pipe, fresh = _pipe('process'), _pipe()
+    try:
+        pipe.step(f0, f1, next_frame=f2)
+        pipe._prefetched.popleft()[2].result()  # the child is up
+        os.kill(pipe._cue_worker.pid, signal.SIGKILL)
+        pipe._prefetch(f1, f2)
+        pipe._prefetch(f2, f3)  # two pairs' work for a dead child
+        with caplog.at_level(logging.ERROR, logger='drisf_ros.pipeline'):
+            got = pipe.step(f1, f2, next_frame=(f3,))
+        assert caplog.text.count('the cue process ended unexpectedly') == 1
+        assert pipe.cue_worker_kind == 'thread' and len(pipe._prefetched) == 1  # (f2, f3) again, on a thread
+        fresh.step(f0, f1)
+        np.testing.assert_array_equal(got.flow_rigid, fresh.step(f1, f2).flow_rigid)
+        np.testing.assert_array_equal(pipe.step(f2, f3).flow_rigid, fresh.step(f2, f3).flow_rigid)
+    finally:
+        pipe.close()
+
+
 def test_start_workers_has_the_cue_process_ready_before_the_first_pair(frames):
     """The node starts the child at configure time: it has imported and built its providers
     before the first set arrives, and the first prefetch goes to that same child."""
