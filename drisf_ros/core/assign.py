@@ -268,16 +268,12 @@ def object_boxes(ids: np.ndarray, wanted: list[int]) -> dict[int, tuple[slice, s
     stats = None
     if positive and max(positive) < 1 << 16 and ids.dtype in (np.int32, np.int64):
         stats = fused.component_stats(ids, max(positive) + 1)
-    boxes = {}
-    for k in positive if stats is not None else []:
-        left, top, width, height, area = (int(x) for x in stats[k])
-        if area:
-            boxes[k] = (slice(top, top + height), slice(left, left + width))
-    for k in positive if stats is None else []:
-        box = bounding_box(ids == k, 0)
-        if box is not None:
-            boxes[k] = box
-    return boxes
+    if stats is None:
+        boxes = {k: bounding_box(ids == k, 0) for k in positive}
+        return {k: box for k, box in boxes.items() if box is not None}
+    rows = {k: [int(x) for x in stats[k]] for k in positive}  # left, top, width, height, area
+    return {k: (slice(top, top + height), slice(left, left + width)) for k, (left, top, width, height, area) in rows.items()
+            if area}
 
 
 @dataclass
@@ -309,8 +305,7 @@ def refine_instances(
     window, reach = config.scaled(w)
     hole_reach = max(reach, int(round(config.hole_reach_px * w / 1242.0)))
     ids_np = instance_map.detach().cpu().numpy()
-    d_np = cues.disparity0.detach().cpu().numpy().astype(np.float32)
-    has_depth = cues.valid0.cpu().numpy() & np.isfinite(d_np) & (d_np > 0)
+    d_np, has_depth = _depth_of(cues.disparity0.detach().cpu().numpy(), cues.valid0.cpu().numpy())
     objects = [i for i in motions if i > 0 and (ids_np == i).any()]
     if not objects:
         return Assignment(instance_map, {})
@@ -453,9 +448,13 @@ def _disc(radius: int) -> np.ndarray:
 def road_pixels(camera: StereoCamera, disparity0: np.ndarray, valid0: np.ndarray, config: AssignConfig) -> np.ndarray:
     """(H, W) bool: the road pixels refine_instances keeps objects' edges and notches off, from
     the pair's D0 alone (DenseCues.road: the pipeline computes them with the cues)."""
+    return _road_of(camera, *_depth_of(disparity0, valid0), config)
+
+
+def _depth_of(disparity0: np.ndarray, valid0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(D0 as float32, where it holds a depth: valid, finite and above 0)."""
     d = np.asarray(disparity0).astype(np.float32)
-    has_depth = np.asarray(valid0) & np.isfinite(d) & (d > 0)
-    return _road_of(camera, d, has_depth, config)
+    return d, np.asarray(valid0) & np.isfinite(d) & (d > 0)
 
 
 def _road_of(camera: StereoCamera, disparity: np.ndarray, has_depth: np.ndarray, config: AssignConfig) -> np.ndarray:
@@ -607,8 +606,7 @@ def fill_object_disparity(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Disparity for the object pixels (id > 0) that have none, from the same object's own
     disparities nearby. Returns (disparity with those holes filled, (H, W) bool: the pixels filled)."""
-    d = disparity0.detach().cpu().numpy().astype(np.float32)
-    ok = valid0.cpu().numpy() & np.isfinite(d) & (d > 0)
+    d, ok = _depth_of(disparity0.detach().cpu().numpy(), valid0.cpu().numpy())
     ids = instance_map.cpu().numpy()
     out = np.where(ok, d, 0.0).astype(np.float32)
     filled = np.zeros_like(ok)

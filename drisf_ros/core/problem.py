@@ -380,4 +380,3 @@ def smooth_disparity(
             total = total + ok * nd
             count = count + ok
     return torch.where(valid & (count > 0), total / count.clamp_min(1.0), disparity)
-
