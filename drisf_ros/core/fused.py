@@ -307,9 +307,9 @@ def _load(double: bool) -> ctypes.CDLL:
     lib.drisf_table_picture.argtypes = [i64, ptr, i64, ptr, ptr, cint]
     lib.drisf_table_picture.restype = None
     lib.drisf_component_stats.argtypes = lib.drisf_component_stats64.argtypes = [i64, i64, ptr, i64, ptr]
+    lib.drisf_component_stats.restype = lib.drisf_component_stats64.restype = None
     lib.drisf_id_counts.argtypes = [i64, ptr, ptr, i64, i64, ptr]
     lib.drisf_id_counts.restype = None
-    lib.drisf_component_stats.restype = lib.drisf_component_stats64.restype = None
     lib.drisf_ransac_score.restype = lib.drisf_ransac_refine.restype = lib.drisf_rigid_fit3.restype = cint
     lib.drisf_gn_propose.argtypes = [ctypes.POINTER(_GNState)]
     lib.drisf_gn_update.argtypes = [ctypes.POINTER(_GNState), ptr, ptr, ptr]

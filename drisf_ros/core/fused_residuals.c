@@ -1,5 +1,7 @@
 /* The proposals' ego-motion residuals (drisf_ros/cues/proposals.py, _ego_residuals) in one pass
- * over the pixels (CPU, float32), and their segments' statistics (drisf_component_stats, at the end).
+ * over the pixels (CPU, float32); and, at the end, two integer passes over a label map: the
+ * components' statistics (the proposals' segments, the solve's object boxes) and the pixels per id
+ * (the solve's pixel counts).
  *
  * The eager version streams ~30 full-size intermediates (~40 ms a pair at 1226 x 370 on one
  * core); here each pixel's prediction and both residuals stay in registers. Compiled without
