@@ -23,7 +23,8 @@ pixels), ``ransac.ransac``, ``ransac.occlusion_mask``, ``geometry.backproject``,
 ``fused_prior.c`` for the static-world flow of ``motion_prior.py`` (float32, no gradient; these
 last give the eager or numpy results to the bit), and ``fused_sgbm.c`` for OpenCV's three-way
 semi-global matching in ``cues/stereo.py`` (OpenCV's disparities to the bit, on 32 or 16 lanes where
-OpenCV's wheels use 8), and ``fused_flow.c`` for the forward-backward check of ``cues/flow.py``
+OpenCV's wheels use 8), its speckle filter and the step to float disparities (OpenCV's and numpy's to
+the bit), and ``fused_flow.c`` for the forward-backward check of ``cues/flow.py``
 around OpenCV's remap (numpy's mask to the bit).
 
 Kernels: ``'auto'`` (default) uses it when it is available, the problem is on the CPU in
@@ -70,7 +71,7 @@ SOURCES = [Path(__file__).with_name(name) for name in ('fused_energies.c', 'fuse
 # is set (sqrtf then vectorises; no value changes).
 IEEE_SOURCES = frozenset({'fused_cloud.c', 'fused_compose.c', 'fused_flow.c', 'fused_layout.c', 'fused_pictures.c',
                           'fused_prior.c', 'fused_residuals.c'})
-ABI_VERSION = 19
+ABI_VERSION = 20
 # 256-bit vectors where gcc's tuning would pick 128 (x86 only: other targets reject the flag).
 _X86 = platform.machine().lower() in ('x86_64', 'amd64', 'i686', 'i386')
 FLAGS = ['-O3', '-march=native', *(['-mprefer-vector-width=256'] if _X86 else []), '-ffast-math', '-fopenmp', '-fPIC',
@@ -294,6 +295,10 @@ def _load(double: bool) -> ctypes.CDLL:
     lib.drisf_sgbm_3way.argtypes = [i64, i64, ptr, ptr, *[cint] * 8, ptr, cint]
     lib.drisf_sgbm_3way.restype = lib.drisf_sgbm_lanes.restype = cint
     lib.drisf_sgbm_lanes.argtypes = []
+    lib.drisf_sgbm_disparity.argtypes = [i64, i64, i64, ptr, cint, dbl, ptr, ptr, ptr]
+    lib.drisf_sgbm_disparity.restype = None
+    lib.drisf_filter_speckles.argtypes = [i64, i64, i64, ptr, *[cint] * 3, ptr, ptr, ptr]
+    lib.drisf_filter_speckles.restype = None
     lib.drisf_cloud_records.argtypes = [i64, i64, i64, ptr, ptr, ptr, *[dbl] * 6, ptr]
     lib.drisf_cloud_records.restype = i64
     lib.drisf_max_norm.argtypes = [i64, i64, ptr, ptr]
@@ -963,6 +968,54 @@ def sgbm_3way(left, right, *, min_disparity: int, num_disparities: int, block_si
     if code == 2:
         raise MemoryError('the SGBM kernel could not allocate its row buffers')
     return out if code == 0 else None
+
+
+def sgbm_disparity(fixed, min_fixed: int, doffs: float, keep=None):
+    """stereo.py's disparity from the matcher's (H, W) int16 output (rows may be a padded image's,
+    any row stride), compiled (numpy's float32 steps to the bit): fixed / 16 - float32(doffs)
+    where fixed >= ``min_fixed``, ``keep`` (H, W) bool if given, and the result is above 0 ->
+    ((H, W) float32 disparity, 0.0 elsewhere; (H, W) bool valid), or None where the kernel cannot
+    serve."""
+    import numpy as np
+
+    lib = _numpy_library()
+    if lib is None:
+        return None
+    if fixed.dtype != np.int16 or fixed.ndim != 2 or fixed.strides[1] != 2 or fixed.strides[0] % 2:
+        fixed = np.ascontiguousarray(fixed, dtype=np.int16)
+    h, w = fixed.shape
+    kept = None
+    if keep is not None:
+        if keep.shape != (h, w):
+            msg = f'sgbm_disparity: keep is {keep.shape}, the disparities {fixed.shape}'
+            raise ValueError(msg)
+        kept = np.ascontiguousarray(keep, dtype=np.bool_)
+    disp = np.empty((h, w), np.float32)
+    valid = np.empty((h, w), np.bool_)
+    lib.drisf_sgbm_disparity(h, w, fixed.strides[0] // 2, fixed.ctypes.data, int(min_fixed), float(doffs),
+                             None if kept is None else kept.ctypes.data, disp.ctypes.data, valid.ctypes.data)
+    return disp, valid
+
+
+def filter_speckles(image, new_val: int, max_size: int, max_diff: int) -> bool:
+    """cv2.filterSpeckles(image, new_val, max_size, max_diff) on a C-contiguous (H, W) int16
+    image in place, compiled (OpenCV's pixels to the bit, in ~2/3 of its time). False
+    (the image untouched) where the kernel cannot serve."""
+    import numpy as np
+
+    if image.dtype != np.int16 or image.ndim != 2 or not image.flags.c_contiguous or not image.flags.writeable:
+        msg = f'filter_speckles takes a writable C-contiguous (H, W) int16 image, not {image.dtype} {image.shape}'
+        raise ValueError(msg)
+    lib = _numpy_library()
+    if lib is None:
+        return False
+    h, w = image.shape
+    labels = np.empty(h * w, np.int32)
+    parent = np.empty(h * w + 1, np.int32)
+    size = np.empty(h * w + 1, np.int32)
+    lib.drisf_filter_speckles(h, w, w, image.ctypes.data, int(new_val), int(max_size), int(max_diff), labels.ctypes.data,
+                              parent.ctypes.data, size.ctypes.data)
+    return True
 
 
 def sgbm_lanes() -> int:

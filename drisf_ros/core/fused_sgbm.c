@@ -10,7 +10,9 @@
  * the parabola's sub-pixel step, the one-map left-right check, the four fixed row stripes (each
  * warmed up on rows above it) and the choice of the lowest total cost among ties exactly as the
  * 8-lane code makes it. Its output is OpenCV's to the bit (test/cues/test_sgbm_kernel.py); the
- * median filter and the speckle filter that StereoSGBM::compute applies after it stay OpenCV's.
+ * median filter that StereoSGBM::compute applies after it stays OpenCV's. The speckle filter it
+ * applies then (drisf_filter_speckles) and stereo.py's step to float disparities
+ * (drisf_sgbm_disparity) are at the end of this file, plain C, each OpenCV's or numpy's to the bit.
  *
  * Stripes are independent, so they run on up to n_threads OpenMP threads with the same result.
  * Without AVX2 (other CPUs, or a compiler without -march=native support for it), for a number of
@@ -556,3 +558,87 @@ int drisf_sgbm_3way(int64_t height, int64_t width, const uint8_t *left, const ui
 }
 
 #endif
+
+/* stereo.py's last step on the matcher's int16 output, rows ``stride`` apart: the disparity
+ * fixed / 16 - doffs where fixed >= min_fixed (a match), keep (if given; (h, w) 0/1) and the
+ * result is above 0, else 0.0 and not valid. numpy's float32 steps to the bit: the division by
+ * 16 and the subtraction are each one rounding, as there (no contraction can change them: the
+ * quotient is exact). */
+void drisf_sgbm_disparity(int64_t h, int64_t w, int64_t stride, const int16_t *fixed, int min_fixed, double doffs,
+                          const uint8_t *keep, float *disp, uint8_t *valid) {
+    const float offset = (float)doffs;
+    for (int64_t y = 0; y < h; ++y) {
+        const int16_t *row = fixed + y * stride;
+        const uint8_t *kept = keep != NULL ? keep + y * w : NULL;
+        float *d_out = disp + y * w;
+        uint8_t *v_out = valid + y * w;
+        for (int64_t x = 0; x < w; ++x) {
+            const float d = (float)row[x] / 16.0f - offset;
+            const int ok = (row[x] >= min_fixed) & (kept != NULL ? kept[x] != 0 : 1) & (d > 0.0f);
+            d_out[x] = ok ? d : 0.0f;
+            v_out[x] = (uint8_t)ok;
+        }
+    }
+}
+
+static int32_t speckle_root(int32_t *parent, int32_t a) {
+    while (parent[a] != a) {
+        parent[a] = parent[parent[a]];
+        a = parent[a];
+    }
+    return a;
+}
+
+/* cv2.filterSpeckles on an int16 disparity image in place (rows ``stride`` apart), the same
+ * pixels to the bit: the 4-connected regions of pixels other than new_val whose neighbours differ
+ * by at most max_diff, of at most max_size pixels, become new_val. OpenCV grows each region from
+ * its first pixel by a stack; here each row's runs of joined pixels get a label, each run is
+ * joined to the runs above it that it touches (union-find, every set named by its lowest label:
+ * one join per pair of runs, not per pixel) and two more passes count and clear: the same
+ * regions. ``labels`` (h * w int32) and ``parent`` and ``size`` (h * w + 1 int32 each) are the
+ * caller's scratch. */
+void drisf_filter_speckles(int64_t h, int64_t w, int64_t stride, int16_t *image, int new_val, int max_size,
+                           int max_diff, int32_t *labels, int32_t *parent, int32_t *size) {
+    int32_t next = 1;
+    parent[0] = 0;
+    for (int64_t y = 0; y < h; ++y) {
+        const int16_t *row = image + y * stride, *above = row - stride;
+        int32_t *lab = labels + y * w, *lab_above = lab - w;
+        for (int64_t x = 0; x < w; ++x) {
+            const int d = row[x];
+            if (d == new_val) {
+                lab[x] = 0;
+            } else if (x > 0 && lab[x - 1] != 0 && abs(d - row[x - 1]) <= max_diff) {
+                lab[x] = lab[x - 1];
+                ++size[lab[x]];
+            } else {
+                parent[next] = next;
+                size[next] = 1;
+                lab[x] = next++;
+            }
+        }
+        if (y == 0) continue;
+        int32_t last_run = 0, last_above = 0;
+        for (int64_t x = 0; x < w; ++x) {
+            const int32_t run = lab[x], run_above = lab_above[x];
+            if (run == 0 || run_above == 0 || abs(row[x] - above[x]) > max_diff) continue;
+            if (run == last_run && run_above == last_above) continue;
+            last_run = run;
+            last_above = run_above;
+            const int32_t a = speckle_root(parent, run), b = speckle_root(parent, run_above);
+            if (a < b) parent[b] = a; else if (b < a) parent[a] = b;
+        }
+    }
+    /* A set's lowest label comes first, so one pass in label order names every label's set and
+     * adds its run's pixels to the set's. */
+    for (int32_t k = 1; k < next; ++k) {
+        parent[k] = parent[parent[k]];
+        if (parent[k] != k) size[parent[k]] += size[k];
+    }
+    for (int64_t y = 0; y < h; ++y) {
+        int16_t *row = image + y * stride;
+        const int32_t *lab = labels + y * w;
+        for (int64_t x = 0; x < w; ++x)
+            if (lab[x] != 0 && size[parent[lab[x]]] <= max_size) row[x] = (int16_t)new_val;
+    }
+}

@@ -2,7 +2,8 @@
 
 The fast CPU disparity cue (paper §3.1 uses PSM-Net; this is the path without a GPU). In its
 three-way mode the matching itself runs in a compiled kernel where one serves
-(core/fused_sgbm.c: OpenCV's disparities to the bit on wider vectors); the rest is OpenCV's.
+(core/fused_sgbm.c: OpenCV's disparities to the bit on wider vectors), and so do OpenCV's speckle
+filter and the step to float disparities (each to the bit); the median filter stays OpenCV's.
 Disparities are on the left grid, in pixels, corrected by ``camera.doffs``:
 ``d = x_l - x_r - doffs`` (see ``StereoCamera``).
 """
@@ -40,6 +41,15 @@ def grey_uint8(image: np.ndarray) -> np.ndarray:
         msg = f'expected an (H, W) grey or (H, W, 3) RGB image, got shape {image.shape}'
         raise CueError(msg)
     return to_uint8(to_grey(image))
+
+
+def _raw_from_fixed(fixed: np.ndarray, min_disparity: int) -> np.ndarray:
+    """OpenCV's fixed-point disparities -> float32 px, NaN where there is none (below
+    ``min_disparity * 16``: OpenCV marks those (minDisparity - 1) * 16)."""
+    disp = fixed.astype(np.float32)
+    disp /= np.float32(SGBM_SCALE)  # in place: a fresh full-size array costs more than the division
+    disp[fixed < min_disparity * SGBM_SCALE] = np.nan
+    return disp
 
 
 def left_right_consistent(disp_left: np.ndarray, disp_right: np.ndarray, tolerance: float) -> np.ndarray:
@@ -145,8 +155,9 @@ class SGBMStereo:
             mode=_MODES[mode],
         )
 
-    def _raw(self, left: np.ndarray, right: np.ndarray, min_disparity: int) -> np.ndarray:
-        """Raw disparity (H, W) float32 on the left grid, NaN where the matcher has none."""
+    def _fixed(self, left: np.ndarray, right: np.ndarray, min_disparity: int) -> np.ndarray:
+        """The matcher's (H, W) int16 disparities on the left grid (1/16 px; below
+        ``min_disparity * 16`` where it has none)."""
         # OpenCV leaves a border of min + num disparities (left) and -min (right) unmatched, even
         # where the true disparity is small. Pad it away; the padded columns are replicated edge
         # pixels, and matches that land in them are left to the uniqueness and left-right checks.
@@ -156,20 +167,19 @@ class SGBMStereo:
         if self.pad_border and (pad_l or pad_r):
             left = cv2.copyMakeBorder(left, 0, 0, pad_l, pad_r, cv2.BORDER_REPLICATE)
             right = cv2.copyMakeBorder(right, 0, 0, pad_l, pad_r, cv2.BORDER_REPLICATE)
-            fixed = self._compute(left, right, min_disparity)[:, pad_l : pad_l + w]
-        else:
-            fixed = self._compute(left, right, min_disparity)
-        disp = fixed.astype(np.float32)
-        disp /= np.float32(SGBM_SCALE)  # in place: a fresh full-size array costs more than the division
-        # OpenCV marks invalid pixels with (minDisparity - 1) * 16.
-        disp[fixed < min_disparity * SGBM_SCALE] = np.nan
-        return disp
+            return self._compute(left, right, min_disparity)[:, pad_l : pad_l + w]
+        return self._compute(left, right, min_disparity)
+
+    def _raw(self, left: np.ndarray, right: np.ndarray, min_disparity: int) -> np.ndarray:
+        """Raw disparity (H, W) float32 on the left grid, NaN where the matcher has none."""
+        return _raw_from_fixed(self._fixed(left, right, min_disparity), min_disparity)
 
     def _compute(self, left: np.ndarray, right: np.ndarray, min_disparity: int) -> np.ndarray:
         """``StereoSGBM.compute``: OpenCV's fixed-point disparities. In the three-way mode the
         matching runs in the compiled kernel where it serves (the same disparities to the bit in
-        ~60 % of the time: OpenCV's wheels build it for 128-bit vectors only), then OpenCV's own
-        median and speckle filters, as compute applies them."""
+        ~60 % of the time: OpenCV's wheels build it for 128-bit vectors only), then OpenCV's
+        median filter and the speckle filter (compiled: OpenCV's pixels in ~2/3 of its time), as
+        compute applies them."""
         if self.mode == 'sgbm_3way':
             fixed = fused.sgbm_3way(left, right, min_disparity=min_disparity, threads=cv2.getNumThreads(),
                                     **self._kernel_args)
@@ -177,7 +187,9 @@ class SGBMStereo:
                 fixed = cv2.medianBlur(fixed, 3)
                 window, spread = self._speckle
                 if window > 0:
-                    fixed, _ = cv2.filterSpeckles(fixed, (min_disparity - 1) * SGBM_SCALE, window, int(SGBM_SCALE) * spread)
+                    new_val, max_diff = (min_disparity - 1) * int(SGBM_SCALE), int(SGBM_SCALE) * spread
+                    if not fused.filter_speckles(fixed, new_val, window, max_diff):
+                        fixed, _ = cv2.filterSpeckles(fixed, new_val, window, max_diff)
                 return fixed
         return self._matcher.compute(left, right)
 
@@ -194,17 +206,23 @@ class SGBMStereo:
         min_disparity = math.floor(camera.doffs)
         self._matcher.setMinDisparity(min_disparity)
         try:
-            raw = self._raw(grey_l, grey_r, min_disparity)
+            fixed = self._fixed(grey_l, grey_r, min_disparity)
+            keep = None
             if self.lr_check:
                 # Right-grid disparity: matching the mirrored pair (right as reference) and
                 # mirroring back gives d_R(x_r) with x_l = x_r + d_R, same sign as d_L.
                 raw_r = self._raw(grey_r[:, ::-1].copy(), grey_l[:, ::-1].copy(), min_disparity)[:, ::-1]
+                keep = left_right_consistent(_raw_from_fixed(fixed, min_disparity), np.ascontiguousarray(raw_r),
+                                             self.lr_tolerance)
         except cv2.error as err:
             msg = f'OpenCV SGBM failed on a {w}x{h} pair: {err}'
             raise CueError(msg) from err
-        valid = np.isfinite(raw)
-        if self.lr_check:
-            valid &= left_right_consistent(raw, np.ascontiguousarray(raw_r), self.lr_tolerance)
+        # Matched (and consistent), corrected by doffs and above 0, else 0.0 and not valid.
+        done = fused.sgbm_disparity(fixed, min_disparity * int(SGBM_SCALE), camera.doffs, keep)
+        if done is not None:
+            return done
+        raw = _raw_from_fixed(fixed, min_disparity)
+        valid = np.isfinite(raw) if keep is None else keep
         disp = np.where(valid, raw - np.float32(camera.doffs), np.float32(0.0)).astype(np.float32, copy=False)
         valid &= disp > 0
         disp[~valid] = 0.0

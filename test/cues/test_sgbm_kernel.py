@@ -104,8 +104,9 @@ def test_threads_give_the_same_disparities():
 @needs_kernel
 @pytest.mark.parametrize('lr_check', [False, True])
 def test_stereo_cue_is_unchanged_by_the_kernel(monkeypatch, lr_check):
-    """SGBMStereo with the kernel (median and speckle filters by OpenCV after it) against the
-    same cue with DRISF_KERNEL=eager, which leaves all of it to OpenCV."""
+    """SGBMStereo with the kernels (OpenCV's median filter, then the compiled speckle filter and
+    disparity step) against the same cue with DRISF_KERNEL=eager, which leaves all of it to
+    OpenCV and numpy."""
     left, right = scene(11, 96, 320, 'blocks')
     camera = StereoCamera(fx=300.0, fy=300.0, cx=160.0, cy=48.0, baseline=0.5, width=320, height=96)
     stereo = SGBMStereo(max_disparity=64, lr_check=lr_check)
@@ -155,3 +156,74 @@ def test_kernel_refuses_images_of_two_sizes():
     with pytest.raises(ValueError, match='two grey images of one size'):
         fused.sgbm_3way(np.zeros((8, 64), np.uint8), np.zeros((8, 60), np.uint8), min_disparity=0, num_disparities=16,
                         block_size=3, p1=8, p2=32, pre_filter_cap=63, uniqueness=10, disp12_max_diff=1, threads=1)
+
+
+needs_library = pytest.mark.skipif(fused.sgbm_disparity(np.zeros((1, 1), np.int16), 0, 0.0) is None,
+                                   reason='the compiled kernels need a C compiler')
+
+
+def speckle_case(seed: int) -> tuple[np.ndarray, int, int, int]:
+    """A small int16 image of few levels (so regions join and split), some pixels already
+    new_val, and the filter's three parameters."""
+    rng = np.random.default_rng(seed)
+    h, w = (int(n) for n in rng.integers(1, 40, 2))
+    step = int(rng.integers(1, 4))
+    image = np.ascontiguousarray((rng.integers(-3, 4, (h, w)) * step).astype(np.int16))
+    return image, int(rng.integers(-3, 3)) * step, int(rng.integers(0, 30)), int(rng.integers(0, 2 * step + 1))
+
+
+@needs_library
+@pytest.mark.parametrize('seed', range(60))
+def test_speckle_filter_gives_opencvs_pixels(seed):
+    """fused.filter_speckles against cv2.filterSpeckles: the regions of 4-neighbours within
+    max_diff, up to max_size pixels, become new_val (one row, one column and U-shaped regions
+    that join late among them)."""
+    image, new_val, max_size, max_diff = speckle_case(seed)
+    want = image.copy()
+    cv2.filterSpeckles(want, new_val, max_size, max_diff)
+    got = image.copy()
+    assert fused.filter_speckles(got, new_val, max_size, max_diff)
+    np.testing.assert_array_equal(got, want)
+
+
+@needs_kernel
+@pytest.mark.parametrize('kind', ['texture', 'blocks'])
+def test_speckle_filter_on_matched_disparities(kind):
+    """On the matcher's own output, with the stereo cue's window and range: the same pixels, and
+    the filter does remove some (the comparison is not of an image it leaves alone)."""
+    left, right = scene(21, 120, 360, kind)
+    fixed = kernel(left, right, 0, 64, 5, 200, 800, 63, 10, 1)
+    want = fixed.copy()
+    cv2.filterSpeckles(want, -16, 100, 32)
+    got = fixed.copy()
+    assert fused.filter_speckles(got, -16, 100, 32)
+    assert (want != fixed).sum() > 10
+    np.testing.assert_array_equal(got, want)
+
+
+def test_speckle_filter_refuses_what_it_cannot_change_in_place():
+    with pytest.raises(ValueError, match='writable C-contiguous'):
+        fused.filter_speckles(np.zeros((8, 16), np.int16)[:, ::2], 0, 10, 1)
+    with pytest.raises(ValueError, match='int16'):
+        fused.filter_speckles(np.zeros((8, 16), np.float32), 0, 10, 1)
+
+
+@needs_library
+@pytest.mark.parametrize('with_keep', [False, True])
+def test_disparity_step_gives_numpys(with_keep):
+    """fused.sgbm_disparity on a padded image's columns (a row stride wider than the rows)
+    against stereo.py's numpy steps: fixed / 16 - float32(doffs) where matched, kept and above 0."""
+    rng = np.random.default_rng(4)
+    padded = rng.integers(-80, 400, (30, 90)).astype(np.int16)
+    fixed = padded[:, 17:77]
+    min_fixed, doffs = 16 * -1, 3.3
+    keep = rng.random(fixed.shape) > 0.3 if with_keep else None
+    disp, valid = fused.sgbm_disparity(fixed, min_fixed, doffs, keep)
+    raw = fixed.astype(np.float32) / np.float32(16.0)
+    want_valid = (fixed >= min_fixed) & (True if keep is None else keep)
+    want = np.where(want_valid, raw - np.float32(doffs), np.float32(0.0)).astype(np.float32)
+    want_valid &= want > 0
+    want[~want_valid] = 0.0
+    assert 0.2 < want_valid.mean() < 0.9 and (fixed < min_fixed).any() and ((raw - np.float32(doffs) <= 0) & (fixed >= min_fixed)).any()
+    np.testing.assert_array_equal(valid, want_valid)
+    np.testing.assert_array_equal(disp, want)
