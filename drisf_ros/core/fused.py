@@ -71,7 +71,7 @@ SOURCES = [Path(__file__).with_name(name) for name in ('fused_energies.c', 'fuse
 # is set (sqrtf then vectorises; no value changes).
 IEEE_SOURCES = frozenset({'fused_cloud.c', 'fused_compose.c', 'fused_flow.c', 'fused_layout.c', 'fused_pictures.c',
                           'fused_prior.c', 'fused_residuals.c'})
-ABI_VERSION = 20
+ABI_VERSION = 21
 # 256-bit vectors where gcc's tuning would pick 128 (x86 only: other targets reject the flag).
 _X86 = platform.machine().lower() in ('x86_64', 'amd64', 'i686', 'i386')
 FLAGS = ['-O3', '-march=native', *(['-mprefer-vector-width=256'] if _X86 else []), '-ffast-math', '-fopenmp', '-fPIC',
@@ -246,7 +246,7 @@ def _load(double: bool) -> ctypes.CDLL:
     lib.drisf_ransac_score.argtypes = [i64, i64, i64, ptr, ptr, ptr, ptr, ptr, ptr, cint]
     lib.drisf_ransac_refine.argtypes = [i64, i64, i64, ptr, ptr, ptr, ptr, ptr, ptr, ptr, ptr, ptr, cint]
     lib.drisf_rigid_fit3.argtypes = [i64, ptr, ptr, ptr, ptr, cint]
-    lib.drisf_smooth_disparity.argtypes = [i64, i64, ptr, ptr, ptr, i64, ctypes.c_double, ptr, ptr, cint]
+    lib.drisf_smooth_disparity.argtypes = [i64, i64, ptr, ptr, ptr, i64, ctypes.c_double, ptr, cint]
     lib.drisf_smooth_disparity.restype = cint
     dbl = ctypes.c_double
     lib.drisf_dense_compose.argtypes = [i64, i64, ptr, ptr, ptr, ptr, ptr, dbl, dbl, dbl, dbl, dbl, dbl,
@@ -747,17 +747,16 @@ def smooth_disparity(disparity: torch.Tensor, valid: torch.Tensor, radius: int, 
     """problem.smooth_disparity, compiled (float32/float64 CPU tensors, no gradient)."""
     h, w = disparity.shape
     dtype = disparity.dtype
-    d = torch.where(valid, disparity, torch.zeros_like(disparity)).contiguous()
+    d = disparity.contiguous()
     flags = valid.to(torch.uint8).contiguous()
     seg = segments.to(torch.int64).contiguous() if segments is not None else None
-    mean = torch.empty(h, w, dtype=dtype)
-    count = torch.empty(h, w, dtype=dtype)
+    out = torch.empty(h, w, dtype=dtype)
     code = library(dtype == torch.float64).drisf_smooth_disparity(
         h, w, d.data_ptr(), flags.data_ptr(), seg.data_ptr() if seg is not None else None, radius, float(tolerance),
-        mean.data_ptr(), count.data_ptr(), torch.get_num_threads())
+        out.data_ptr(), torch.get_num_threads())
     if code != 0:
         raise MemoryError('the disparity smoothing kernel could not allocate its row buffers')
-    return torch.where(valid & (count > 0), mean, disparity)
+    return out
 
 
 def dense_compose(camera, row: torch.Tensor, motions: torch.Tensor, ids: torch.Tensor, disparity0: torch.Tensor,

@@ -410,29 +410,69 @@ def test_the_refit_rotations_are_kabschs():
     assert bool(torch.isnan(fused.rotation_from_covariance(torch.full((2, 3, 3), float('nan'), dtype=DT))).all())
 
 
-@pytest.mark.parametrize('dtype', [torch.float32, torch.float64])
-def test_disparity_smoothing_kernel_matches_eager(dtype):
-    """problem.smooth_disparity: the compiled pass equals the eager one (same sums, same order),
-    with invalid pixels holding NaN, segments, the image border and the tolerance test."""
-    from drisf_ros.core.problem import smooth_disparity
-
-    gen = torch.Generator().manual_seed(7)
-    h, w = 37, 53
+def _smoothing_case(h: int, w: int, dtype, seed: int = 7):
+    """Disparities with a depth edge, NaN where invalid, and three column segments."""
+    gen = torch.Generator().manual_seed(seed)
     disparity = (20 + 3 * torch.rand(h, w, generator=gen, dtype=torch.float64)).to(dtype)
-    disparity[:, 30:] += 5.0  # a depth edge: across it the tolerance keeps the sides apart
+    disparity[:, (w * 4) // 7:] += 5.0  # a depth edge: across it the tolerance keeps the sides apart
     valid = torch.rand(h, w, generator=gen, dtype=torch.float64) > 0.2
     disparity[~valid] = float('nan')
     segments = (torch.arange(w)[None, :] // 17).expand(h, w).contiguous()
-    for radius, seg in ((2, segments), (1, None), (3, segments)):
+    return disparity, valid, segments
+
+
+@pytest.mark.parametrize('dtype', [torch.float32, torch.float64])
+@pytest.mark.parametrize('size', [(37, 53), (1, 40), (40, 1), (9, 20), (6, 100)])
+def test_disparity_smoothing_kernel_matches_eager(dtype, size):
+    """problem.smooth_disparity: the compiled pass equals the eager one to the bit (same sums, same
+    order), with invalid pixels holding NaN, segments, the image border, images narrower than a
+    block of 16 and the tolerance test."""
+    from drisf_ros.core.problem import smooth_disparity
+
+    disparity, valid, segments = _smoothing_case(*size, dtype)
+    for radius, seg in ((2, segments), (1, None), (3, segments), (2, None)):
         want = smooth_disparity(disparity, valid, radius, 2.0, seg, kernel='eager')
         got = smooth_disparity(disparity, valid, radius, 2.0, seg, kernel='fused')
-        assert torch.equal(torch.isnan(want), torch.isnan(got)) and bool(torch.isnan(got[~valid]).all())
-        rtol = 1e-6 if dtype == torch.float32 else 1e-13
-        assert torch.allclose(got[valid], want[valid], rtol=rtol), (radius, float((got - want)[valid].abs().max()))
+        assert bool(torch.isnan(got[~valid]).all())
+        assert torch.equal(got[valid], want[valid]), (radius, float((got - want)[valid].abs().max()))
+        if size == (37, 53):
+            assert (got[valid] != disparity[valid]).float().mean() > 0.9  # it does smooth
     # Recording a gradient keeps it differentiable (eager).
     d = disparity.nan_to_num(1.0).requires_grad_(True)
     smooth_disparity(d, valid, 2, 2.0, segments).sum().backward()
     assert d.grad is not None
+
+
+@pytest.mark.skipif('avx512f' not in open('/proc/cpuinfo').read(),
+                    reason='needs an AVX-512 CPU (elsewhere the row loop is the only path, tested above)')
+def test_disparity_smoothing_row_loop_build_matches_eager(tmp_path):
+    """fused_problem.c built without AVX-512 (the row loop alone, as other CPUs and the float64
+    build run it) gives the eager sums to the bit too."""
+    import ctypes
+    import shutil
+    import subprocess
+
+    from drisf_ros.core.problem import smooth_disparity
+
+    compiler = os.environ.get('CC', 'cc')
+    if shutil.which(compiler) is None:
+        pytest.skip(f'no C compiler {compiler!r}')
+    source = fused.SOURCES[0].with_name('fused_problem.c')
+    target = tmp_path / 'smooth_rows.so'
+    flags = [f for f in fused.flags_for(source) if f != '-shared'] + ['-shared', '-mno-avx512f']
+    subprocess.run([compiler, *flags, '-o', str(target), str(source), '-lm'], check=True, capture_output=True, timeout=300)
+    lib = ctypes.CDLL(str(target))
+    disparity, valid, segments = _smoothing_case(37, 53, torch.float32)
+    flags8 = valid.to(torch.uint8).contiguous()
+    for radius, seg in ((2, segments), (1, None)):
+        out = torch.empty_like(disparity)
+        code = lib.drisf_smooth_disparity(ctypes.c_int64(37), ctypes.c_int64(53), ctypes.c_void_p(disparity.data_ptr()),
+                                          ctypes.c_void_p(flags8.data_ptr()),
+                                          ctypes.c_void_p(seg.data_ptr() if seg is not None else None), ctypes.c_int64(radius),
+                                          ctypes.c_double(2.0), ctypes.c_void_p(out.data_ptr()), ctypes.c_int(1))
+        assert code == 0
+        want = smooth_disparity(disparity, valid, radius, 2.0, seg, kernel='eager')
+        assert torch.equal(out[valid], want[valid])
 
 
 def test_non_finite_and_huge_motions_cannot_crash_the_kernel():
