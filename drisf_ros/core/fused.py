@@ -71,7 +71,7 @@ SOURCES = [Path(__file__).with_name(name) for name in ('fused_energies.c', 'fuse
 # is set (sqrtf then vectorises; no value changes).
 IEEE_SOURCES = frozenset({'fused_cloud.c', 'fused_compose.c', 'fused_flow.c', 'fused_layout.c', 'fused_pictures.c',
                           'fused_prior.c', 'fused_residuals.c'})
-ABI_VERSION = 21
+ABI_VERSION = 22
 # 256-bit vectors where gcc's tuning would pick 128 (x86 only: other targets reject the flag).
 _X86 = platform.machine().lower() in ('x86_64', 'amd64', 'i686', 'i386')
 FLAGS = ['-O3', '-march=native', *(['-mprefer-vector-width=256'] if _X86 else []), '-ffast-math', '-fopenmp', '-fPIC',
@@ -290,8 +290,8 @@ def _load(double: bool) -> ctypes.CDLL:
     lib.drisf_static_flow.restype = None
     lib.drisf_flow_targets.argtypes = [i64, i64, ptr, ptr, ptr, ptr, cint]
     lib.drisf_flow_targets.restype = None
-    lib.drisf_round_trip.argtypes = [i64, ptr, ptr, dbl, ptr, cint]
-    lib.drisf_round_trip.restype = None
+    lib.drisf_forward_backward.argtypes = [i64, i64, ptr, ptr, dbl, ptr, cint]
+    lib.drisf_forward_backward.restype = None
     lib.drisf_sgbm_3way.argtypes = [i64, i64, ptr, ptr, *[cint] * 8, ptr, cint]
     lib.drisf_sgbm_3way.restype = lib.drisf_sgbm_lanes.restype = cint
     lib.drisf_sgbm_lanes.argtypes = []
@@ -925,19 +925,26 @@ def flow_targets(flow):
     return u, v, inside
 
 
-def round_trip_within(flow, sampled, tolerance: float, inside) -> None:
-    """flow.forward_backward_valid's second pass, compiled, in place: ``inside`` (H, W) bool &=
-    |F + B(p + F)| <= ``tolerance`` (a float32, as numpy compares it), with the backward flow
-    ``sampled`` at the targets; both (H, W, 2) float32. Only after ``flow_targets`` served."""
+def forward_backward(flow, backward, tolerance: float):
+    """flow.forward_backward_valid with one tolerance, compiled in one pass (its mask to the bit):
+    the (H, W) bool mask where the target p + F(p) is inside the image and |F(p) + B(p + F(p))|
+    <= ``tolerance``, with the backward flow sampled at the target as cv2.remap (INTER_LINEAR,
+    BORDER_REPLICATE) samples it; both flows (H, W, 2) float32. None where the kernel cannot serve."""
     import numpy as np
 
+    lib = _numpy_library()
+    if lib is None:
+        return None
     f = np.ascontiguousarray(flow, dtype=np.float32)
-    b = np.ascontiguousarray(sampled, dtype=np.float32)
-    if f.shape != b.shape or inside.shape != f.shape[:2] or inside.dtype != np.bool_ or not inside.flags.c_contiguous:
-        msg = f'round_trip_within needs two (H, W, 2) flows and a contiguous (H, W) bool mask, not {f.shape}, {b.shape}, {inside.shape}'
+    b = np.ascontiguousarray(backward, dtype=np.float32)
+    if f.ndim != 3 or f.shape[2] != 2 or b.shape != f.shape:
+        msg = f'forward_backward needs two (H, W, 2) flows of one size, not {f.shape} and {b.shape}'
         raise ValueError(msg)
-    library(False).drisf_round_trip(inside.size, f.ctypes.data, b.ctypes.data, float(tolerance), inside.ctypes.data,
-                                    torch.get_num_threads())
+    h, w = f.shape[:2]
+    inside = np.empty((h, w), np.bool_)
+    lib.drisf_forward_backward(h, w, f.ctypes.data, b.ctypes.data, float(tolerance), inside.ctypes.data,
+                               torch.get_num_threads())
+    return inside
 
 
 def sgbm_3way(left, right, *, min_disparity: int, num_disparities: int, block_size: int, p1: int, p2: int,

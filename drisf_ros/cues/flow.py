@@ -34,18 +34,20 @@ def forward_backward_valid(forward: np.ndarray, backward: np.ndarray, tolerance:
     is None, ``|F(p) + B(p + F(p))| <= tolerance`` with B sampled bilinearly. ``tolerance``: px,
     one value or an (H, W) map (e.g. growing with |F|).
 
-    (Around OpenCV's remap, a float32 flow with one tolerance goes through the compiled passes
-    of core/fused_flow.c: the same mask in ~a sixth of numpy's time.)
+    (A float32 flow with one tolerance goes through the compiled pass of core/fused_flow.c, which
+    samples B as OpenCV's remap does: numpy's mask to the bit, without remap's maps and output.)
     """
     if forward.dtype == np.float32 and backward.dtype == np.float32 and (tolerance is None or np.ndim(tolerance) == 0):
         from drisf_ros.core import fused  # torch: only when a flow is checked
 
-        targets = fused.flow_targets(forward)
-        if targets is not None:
-            u, v, valid = targets
-            if tolerance is not None:
-                fused.round_trip_within(forward, sample_flow(backward, u, v), float(tolerance), valid)
-            return valid
+        if tolerance is None:
+            targets = fused.flow_targets(forward)
+            if targets is not None:
+                return targets[2]
+        else:
+            valid = fused.forward_backward(forward, backward, float(tolerance))
+            if valid is not None:
+                return valid
     return _forward_backward_valid_numpy(forward, backward, tolerance)
 
 

@@ -142,9 +142,10 @@ def test_a_seed_of_the_wrong_size_is_refused_by_name() -> None:
 
 @pytest.mark.parametrize('tolerance', [1.0, 0.3, None])
 def test_the_compiled_check_is_numpy_s_to_the_bit(tolerance) -> None:
-    """core/fused_flow.c's passes give numpy's mask: flows leaving the image on every side,
-    NaN and infinite ones, round trips on the tolerance (0.3 is no float32: numpy compares
-    float32 there) and a backward flow sampled off-grid."""
+    """core/fused_flow.c's passes give numpy's mask (with cv2.remap's samples): flows leaving the
+    image on every side, NaN and infinite ones, round trips on the tolerance (0.3 is no float32:
+    numpy compares float32 there), a backward flow sampled off-grid, and targets halfway between
+    two of remap's 1/32 px steps (it rounds them half to even)."""
     from drisf_ros.core import fused
     from drisf_ros.cues import flow as flow_module
 
@@ -156,6 +157,9 @@ def test_the_compiled_check_is_numpy_s_to_the_bit(tolerance) -> None:
     forward[::11, ::3, 1] = np.inf
     forward[5, ::4, 1] = -np.inf
     forward[::9, 1, 0] = np.float32(51.0)  # exactly on the right edge: x 1 + 51 = W - 1
+    forward[2, :, 0] = np.float32(1.0 + 1 / 64) + np.arange(53, dtype=np.float32) % 4 / np.float32(32.0)  # ties
+    forward[4, :, 1] = np.float32(-0.5 - 3 / 64)
+    backward[1:4] = (np.arange(53, dtype=np.float32)[:, None] * np.float32([0.37, -0.21]) - 1.0)[None]  # a slope: the tie rounding shows
     assert fused.flow_targets(forward) is not None  # the kernel serves here
     got = forward_backward_valid(forward, backward, tolerance)
     want = flow_module._forward_backward_valid_numpy(forward, backward, tolerance)
@@ -167,3 +171,33 @@ def test_the_compiled_check_is_numpy_s_to_the_bit(tolerance) -> None:
     per_pixel = np.full((37, 53), 0.5, np.float32)
     np.testing.assert_array_equal(forward_backward_valid(forward, backward, per_pixel),
                                   flow_module._forward_backward_valid_numpy(forward, backward, per_pixel))
+
+
+def test_the_compiled_check_samples_the_backward_flow_as_remap() -> None:
+    """At a tolerance equal to a pixel's own round trip (numpy's, with cv2.remap's sample) the
+    pixel passes, and one float32 step below it fails: so the compiled sample is remap's to the
+    bit, at targets off remap's 1/32 px grid, on it and halfway between two of its steps."""
+    from drisf_ros.core import fused
+    from drisf_ros.cues import flow as flow_module
+
+    rng = np.random.default_rng(8)
+    h, w = 12, 20
+    forward = rng.uniform(-2.0, 2.0, (h, w, 2)).astype(np.float32)
+    forward[3, :, 0] = np.float32(1.0 + 1 / 64) + np.arange(w, dtype=np.float32) % 4 / np.float32(32.0)  # halfway
+    forward[5, :, 1] = np.float32(0.25)  # on the grid
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    backward = np.stack([0.9 * xx - 0.4 * yy, 0.3 * yy + 0.6 * xx], -1).astype(np.float32) - 5.0  # steep: every 1/32 px shows
+    u = xx + forward[..., 0]
+    v = yy + forward[..., 1]
+    inside = (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
+    trip = forward + flow_module.sample_flow(backward, u, v)
+    norm = np.sqrt(trip[..., 0] * trip[..., 0] + trip[..., 1] * trip[..., 1])
+    checked = 0
+    for y, x in [(3, k) for k in range(1, 12)] + [(5, k) for k in range(0, 20, 3)] + [(8, 4), (9, 11), (0, 0)]:
+        if not inside[y, x]:
+            continue
+        at = norm[y, x]
+        assert fused.forward_backward(forward, backward, float(at))[y, x]
+        assert not fused.forward_backward(forward, backward, float(np.nextafter(at, np.float32(0))))[y, x]
+        checked += 1
+    assert checked >= 15
