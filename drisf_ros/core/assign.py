@@ -467,7 +467,8 @@ def _road(camera: StereoCamera, disparity: np.ndarray, has_depth: np.ndarray, co
     """(H, W) bool: the pixels with depth on the road plane (within ground_tolerance_m). The plane
     is fitted to every other pixel in each direction (core.geometry.fit_ground_plane; a quarter
     of the points is plenty for one plane), and each pixel's distance to it is its depth times
-    its ray's, so no whole-image points are made: ~8 ms instead of ~25 ms on one thread."""
+    its ray's, so no whole-image points are made (~25 ms on one thread once), and that last
+    step is one compiled pass where the kernel serves (fused.road_band): ~1 ms in all."""
     h, w = disparity.shape
     u, v = pixel_grid(h, w, torch.float32)
     sub = (slice(None, None, 2), slice(None, None, 2))
@@ -478,8 +479,12 @@ def _road(camera: StereoCamera, disparity: np.ndarray, has_depth: np.ndarray, co
         return np.zeros((h, w), bool)
     normal, offset = (x.numpy() for x in plane)
     # n . X for X = z * ((u - cx) / fx, (v - cy) / fy, 1).
-    ray = (normal[0] * (np.arange(w, dtype=np.float32) - camera.cx) / camera.fx)[None, :] \
-        + (normal[1] * (np.arange(h, dtype=np.float32) - camera.cy) / camera.fy)[:, None] + normal[2]
+    ray_x = normal[0] * (np.arange(w, dtype=np.float32) - camera.cx) / camera.fx
+    ray_y = normal[1] * (np.arange(h, dtype=np.float32) - camera.cy) / camera.fy
+    band = fused.road_band(disparity, has_depth, ray_x, ray_y, normal[2], camera.fxb, offset, config.ground_tolerance_m)
+    if band is not None:
+        return band
+    ray = ray_x[None, :] + ray_y[:, None] + normal[2]
     with np.errstate(divide='ignore', invalid='ignore'):
         z = np.float32(camera.fxb) / disparity
     return has_depth & (np.abs(z * ray - offset) < config.ground_tolerance_m)

@@ -71,7 +71,7 @@ SOURCES = [Path(__file__).with_name(name) for name in ('fused_energies.c', 'fuse
 # is set (sqrtf then vectorises; no value changes).
 IEEE_SOURCES = frozenset({'fused_cloud.c', 'fused_compose.c', 'fused_flow.c', 'fused_layout.c', 'fused_pictures.c',
                           'fused_prior.c', 'fused_residuals.c'})
-ABI_VERSION = 22
+ABI_VERSION = 23
 # 256-bit vectors where gcc's tuning would pick 128 (x86 only: other targets reject the flag).
 _X86 = platform.machine().lower() in ('x86_64', 'amd64', 'i686', 'i386')
 FLAGS = ['-O3', '-march=native', *(['-mprefer-vector-width=256'] if _X86 else []), '-ffast-math', '-fopenmp', '-fPIC',
@@ -290,6 +290,8 @@ def _load(double: bool) -> ctypes.CDLL:
     lib.drisf_static_flow.restype = None
     lib.drisf_flow_targets.argtypes = [i64, i64, ptr, ptr, ptr, ptr, cint]
     lib.drisf_flow_targets.restype = None
+    lib.drisf_road_band.argtypes = [i64, i64, ptr, ptr, ptr, ptr, *[dbl] * 4, ptr, cint]
+    lib.drisf_road_band.restype = None
     lib.drisf_forward_backward.argtypes = [i64, i64, ptr, ptr, dbl, ptr, cint]
     lib.drisf_forward_backward.restype = None
     lib.drisf_sgbm_3way.argtypes = [i64, i64, ptr, ptr, *[cint] * 8, ptr, cint]
@@ -923,6 +925,29 @@ def flow_targets(flow):
     inside = np.empty((h, w), np.bool_)
     lib.drisf_flow_targets(h, w, f.ctypes.data, u.ctypes.data, v.ctypes.data, inside.ctypes.data, torch.get_num_threads())
     return u, v, inside
+
+
+def road_band(disparity, has_depth, ray_x, ray_y, ray_z: float, fxb: float, offset: float, tolerance: float):
+    """assign._road's last step, compiled (numpy's float32 to the bit): (H, W) bool ``has_depth``
+    & |fxb / D * ray - offset| < ``tolerance``, the ray of pixel (x, y) ``(ray_x[x] + ray_y[y]) +
+    ray_z`` ((W,) and (H,) float32); or None where the kernel cannot serve."""
+    import numpy as np
+
+    lib = _numpy_library()
+    if lib is None:
+        return None
+    d = np.ascontiguousarray(disparity, dtype=np.float32)
+    h, w = d.shape
+    flags = np.ascontiguousarray(has_depth, dtype=np.bool_)
+    rx = np.ascontiguousarray(ray_x, dtype=np.float32)
+    ry = np.ascontiguousarray(ray_y, dtype=np.float32)
+    if flags.shape != (h, w) or rx.shape != (w,) or ry.shape != (h,):
+        msg = f'road_band needs (H, W) disparity and depth flags, (W,) and (H,) rays, not {d.shape}, {flags.shape}, {rx.shape}, {ry.shape}'
+        raise ValueError(msg)
+    out = np.empty((h, w), np.bool_)
+    lib.drisf_road_band(h, w, d.ctypes.data, flags.ctypes.data, rx.ctypes.data, ry.ctypes.data, float(ray_z), float(fxb),
+                        float(offset), float(tolerance), out.ctypes.data, torch.get_num_threads())
+    return out
 
 
 def forward_backward(flow, backward, tolerance: float):

@@ -1,7 +1,7 @@
 /* Per-point layouts in one pass each (CPU, float32): problem.build_problem's gather of dense
  * pixels, and ransac.ransac's centred point matrix with its error weights; and other per-pixel
  * and per-point passes that must give the eager results to the bit (the proposals' same-as-ego
- * disagreement, the ground plane's counts and band, assign's motion costs, scene's static test
+ * disagreement, the ground plane's counts and band, assign's motion costs and road band, scene's static test
  * and raw flow without depth, compose's D1 sample, the occlusion test, backproject).
  *
  * The eager versions make ~40 (gather) and ~15 (RANSAC) passes over the points, each writing a
@@ -656,5 +656,23 @@ void drisf_raw_without_depth(int64_t n, const int64_t *source, const float *flow
         const int rigid = isfinite(flow_rigid[2 * i]) & isfinite(flow_rigid[2 * i + 1]);
         const int measured = (flow_valid[i] != 0) & isfinite(flow[2 * i]) & isfinite(flow[2 * i + 1]);
         raw[i] = (uint8_t)((raw[i] != 0) | ((source[i] >= 0) & !rigid & measured));
+    }
+}
+
+/* assign._road's last step: out = has_depth & |z * ray - offset| < tolerance, with z = fxb / d and
+ * each pixel's ray ray = (rx[x] + ry[y]) + n2, numpy's float32 operations in numpy's order (the
+ * ray's two terms are numpy's; fxb, n2, offset and tolerance are rounded to float32 as numpy
+ * rounds a float32 scalar and a Python number beside float32 arrays). */
+void drisf_road_band(int64_t h, int64_t w, const float *d, const uint8_t *has_depth, const float *rx, const float *ry,
+                     double n2_, double fxb_, double offset_, double tolerance_, uint8_t *out, int n_threads) {
+    const float n2 = (float)n2_, fxb = (float)fxb_, offset = (float)offset_, tolerance = (float)tolerance_;
+#pragma omp parallel for num_threads(n_threads) schedule(static)
+    for (int64_t y = 0; y < h; ++y) {
+        for (int64_t x = 0; x < w; ++x) {
+            const int64_t p = y * w + x;
+            const float ray = (rx[x] + ry[y]) + n2;
+            const float z = fxb / d[p];
+            out[p] = (uint8_t)(has_depth[p] & (fabsf(z * ray - offset) < tolerance));
+        }
     }
 }

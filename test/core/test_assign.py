@@ -203,6 +203,42 @@ def test_a_given_road_is_the_one_refine_would_compute_and_refine_uses_it(pair) -
     assert not bool((everywhere.instance_map[notch] == car).any())
 
 
+
+def test_the_compiled_road_band_is_numpy_s(pair, monkeypatch) -> None:
+    """road_pixels' last step (fused.road_band) against numpy's, to the pixel: a synthetic road
+    scene, and one with no depth (0 and NaN), infinite depth and depths on the band's edge."""
+    from drisf_ros.core import fused
+    from drisf_ros.core.assign import road_pixels
+
+    cues, _ = _cues(pair)
+    d0 = cues.disparity0.numpy().astype(np.float32)
+    rng = np.random.default_rng(1)
+    holes = d0.copy()
+    holes[rng.random(d0.shape) < 0.1] = 0.0
+    holes[rng.random(d0.shape) < 0.05] = np.nan
+    holes[rng.random(d0.shape) < 0.05] = np.float32(1e-30)  # depth past any float32
+    cases = [(d0, cues.valid0.numpy()), (holes, rng.random(d0.shape) < 0.9)]
+    got = [road_pixels(cues.camera, d, v, AssignConfig()) for d, v in cases]
+    assert fused.road_band(d0, np.ones(d0.shape, bool), np.zeros(d0.shape[1], np.float32),
+                           np.zeros(d0.shape[0], np.float32), 1.0, 1.0, 0.0, 1.0) is not None  # the kernel serves here
+    monkeypatch.setenv('DRISF_KERNEL', 'eager')
+    want = [road_pixels(cues.camera, d, v, AssignConfig()) for d, v in cases]
+    for g, w in zip(got, want):
+        np.testing.assert_array_equal(g, w)
+    assert 0.05 < got[0].mean() < 0.95 and got[1].any()
+    # On the band's edge: depths whose distance to the plane is the tolerance, one float32 step
+    # either side.
+    h, w = 4, 6
+    ray_x, ray_y = np.zeros(w, np.float32), np.zeros(h, np.float32)
+    tol = np.float32(0.25)
+    z = np.array([np.nextafter(tol, np.float32(0)), tol, np.nextafter(tol, np.float32(1))], np.float32)
+    disp = np.tile(np.float32(2.0) / z, (h, 2))  # z = fxb / D with fxb 2, ray 1, offset 0
+    monkeypatch.delenv('DRISF_KERNEL')
+    band = fused.road_band(disp, np.ones((h, w), bool), ray_x, ray_y, 1.0, 2.0, 0.0, float(tol))
+    ref = np.abs(np.float32(2.0) / disp * ((ray_x[None, :] + ray_y[:, None]) + np.float32(1.0)) - np.float32(0.0)) < tol
+    np.testing.assert_array_equal(band, ref)
+    assert ref.any() and not ref.all()
+
 def test_refine_needs_the_background_motion(pair) -> None:
     cues, truth = _cues(pair)
     with pytest.raises(ValueError, match='background motion'):
