@@ -1,8 +1,8 @@
 /* Per-point layouts in one pass each (CPU, float32): problem.build_problem's gather of dense
  * pixels, and ransac.ransac's centred point matrix with its error weights; and other per-pixel
  * and per-point passes that must give the eager results to the bit (the proposals' same-as-ego
- * disagreement, the ground plane's counts and band, assign's motion costs and road band, scene's static test
- * and raw flow without depth, compose's D1 sample, the occlusion test, backproject).
+ * disagreement, the ground plane's counts and band, assign's motion costs and road band, scene's static test,
+ * raw flow without depth and ego-check samples, compose's D1 sample, the occlusion test, backproject).
  *
  * The eager versions make ~40 (gather) and ~15 (RANSAC) passes over the points, each writing a
  * new tensor (with a 100 000-point background that is ~10 and ~4 ms a problem on one core); here
@@ -675,4 +675,40 @@ void drisf_road_band(int64_t h, int64_t w, const float *d, const uint8_t *has_de
             out[p] = (uint8_t)(has_depth[p] & (fabsf(z * ray - offset) < tolerance));
         }
     }
+}
+
+/* scene.ego_agreement's per-pixel part: of the ``mask`` pixels (on every stride-th row and column
+ * from the first, stride = max(1, floor(sqrt(count / max_pixels))) as solver.background_grid
+ * picks it; every one where max_pixels < 1) whose rigid-flow target p + F(p) (float32, as torch
+ * adds it) is finite and inside the image, in row-major order: |grey1(target) - grey0(p)| in
+ * ``moved`` (grid_sample's bilinear read, align_corners and border padding, as
+ * sample_image makes it) and |grey1(p) - grey0(p)| in ``still``. Returns how many. */
+int64_t drisf_ego_samples(int64_t h, int64_t w, const uint8_t *mask, const float *flow, const float *grey0,
+                          const float *grey1, int64_t max_pixels, float *moved, float *still) {
+    int64_t stride = 1;
+    if (max_pixels >= 1) {
+        int64_t count = 0;
+        for (int64_t p = 0; p < h * w; ++p) count += mask[p] != 0;
+        const double s = sqrt((double)count / (double)max_pixels);
+        stride = s >= 1.0 ? (int64_t)s : 1;
+    }
+    const float last_x = (float)(w - 1), last_y = (float)(h - 1);
+    int64_t n = 0;
+    for (int64_t y = 0; y < h; y += stride) {
+        for (int64_t x = 0; x < w; x += stride) {
+            const int64_t p = y * w + x;
+            if (!mask[p]) continue;
+            const float qu = (float)x + flow[2 * p], qv = (float)y + flow[2 * p + 1];
+            if (!(isfinite(qu) && isfinite(qv) && qu >= 0.0f && qu <= last_x && qv >= 0.0f && qv <= last_y)) continue;
+            const Bilinear b = bilinear_at(qu, qv, (int32_t)w, (int32_t)h);
+            const float g_nw = grey1[b.at], g_ne = b.has_e ? grey1[b.at_e] : 0.0f, g_sw = b.has_s ? grey1[b.at_s] : 0.0f;
+            const float g_se = b.has_e & b.has_s ? grey1[b.at_se] : 0.0f;
+            /* torch's kernel sums the four products as a chain of fused multiply-adds. */
+            const float warped = fmaf(g_se, b.se, fmaf(g_sw, b.sw, fmaf(g_ne, b.ne, g_nw * b.nw)));
+            moved[n] = fabsf(warped - grey0[p]);
+            still[n] = fabsf(grey1[p] - grey0[p]);
+            ++n;
+        }
+    }
+    return n;
 }

@@ -78,10 +78,15 @@ class EgoAgreement:
         return self.residual <= check.still_ratio * self.still_residual
 
 
-def ego_agreement(grey0: torch.Tensor, grey1: torch.Tensor, flow_rigid: torch.Tensor, mask: torch.Tensor,
-                  max_pixels: int | None = None) -> EgoAgreement:
-    """Photometric agreement of the ``mask`` pixels' rigid flow against no motion (EgoCheck),
-    measured on at most about ``max_pixels`` of them (a regular grid; None: all)."""
+def ego_samples(grey0: torch.Tensor, grey1: torch.Tensor, flow_rigid: torch.Tensor, mask: torch.Tensor,
+                max_pixels: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """What :func:`ego_agreement` measures, per pixel: |grey1(p + F(p)) - grey0(p)| and
+    |grey1(p) - grey0(p)| at the ``mask`` pixels of a regular grid of about ``max_pixels`` (None:
+    all) whose rigid-flow target is inside the image, in row-major order. In one compiled pass
+    where the kernel serves (fused.ego_samples, these values to the bit)."""
+    compiled = fused.ego_samples(grey0, grey1, flow_rigid, mask, max_pixels)
+    if compiled is not None:
+        return compiled
     if max_pixels is not None:
         mask = mask & background_grid(mask, mask, max_pixels)
     h, w = mask.shape
@@ -91,15 +96,23 @@ def ego_agreement(grey0: torch.Tensor, grey1: torch.Tensor, flow_rigid: torch.Te
     target += flow_rigid.reshape(h * w, 2).index_select(0, at)
     inside = torch.isfinite(target).all(-1) & (target[:, 0] >= 0) & (target[:, 0] <= w - 1)
     inside &= (target[:, 1] >= 0) & (target[:, 1] <= h - 1)
-    n = int(inside.sum())
-    if n == 0:
-        return EgoAgreement(float('nan'), float('nan'), 0)
     at, target = at[inside], target[inside]
     warped = sample_image(grey1[None, None].to(flow_rigid.dtype), target)[:, 0]
     before = grey0.reshape(-1).index_select(0, at).to(warped.dtype)
-    residual = (warped - before).abs().median()
-    still = (grey1.reshape(-1).index_select(0, at).to(warped.dtype) - before).abs().median()
-    return EgoAgreement(float(residual), float(still), n)
+    return (warped - before).abs(), (grey1.reshape(-1).index_select(0, at).to(warped.dtype) - before).abs()
+
+
+def ego_agreement(grey0: torch.Tensor, grey1: torch.Tensor, flow_rigid: torch.Tensor, mask: torch.Tensor,
+                  max_pixels: int | None = None) -> EgoAgreement:
+    """Photometric agreement of the ``mask`` pixels' rigid flow against no motion (EgoCheck),
+    measured on at most about ``max_pixels`` of them (a regular grid; None: all): the medians of
+    :func:`ego_samples` (torch's, the lower middle value)."""
+    moved, still = ego_samples(grey0, grey1, flow_rigid, mask, max_pixels)
+    if not moved.numel():
+        return EgoAgreement(float('nan'), float('nan'), 0)
+    if moved.device.type == 'cpu':
+        return EgoAgreement(lower_median(moved.numpy()), lower_median(still.numpy()), int(moved.numel()))
+    return EgoAgreement(float(moved.median()), float(still.median()), int(moved.numel()))
 
 
 @dataclass(frozen=True)
@@ -198,7 +211,11 @@ def solve_scene(
                 start = time.perf_counter()
                 # Only the objects whose masks changed are solved again; the background (it
                 # gave or took a few pixels at object edges) and the others keep their motions.
-                changed = [k for k in motions if k > 0 and not torch.equal(new_map == k, instance_map == k)]
+                # (An object's mask changed where the maps differ and either names it: one pass
+                # over the image, not two per object.)
+                moved = new_map != instance_map
+                touched = set(torch.cat([new_map[moved], instance_map[moved]]).unique().tolist())
+                changed = [k for k in motions if k > 0 and k in touched]
                 present = set(present_ids(new_map))
                 # Their unturned hypotheses take the solved background's rotation.
                 resolve = [k for k in changed if k in present]

@@ -600,3 +600,38 @@ def test_compiled_gauss_newton_control_takes_the_eager_steps(fixed, dtype):
         assert not bool(eager.running[5]) and int(eager.iterations[5]) == 1  # the plateau
     else:
         assert eager.iterations.tolist() == [6, 6, 6, 0, 6, 6] and torch.equal(eager.running, active)
+
+
+@pytest.mark.parametrize('max_pixels', [None, 300, 10**9])
+def test_ego_agreement_samples_are_eager_to_the_bit(max_pixels, monkeypatch):
+    """scene.ego_samples compiled against the eager path: the same samples to the bit (so the
+    same medians and count), with targets leaving the image on every side, NaN flows, targets
+    exactly on the last row and column (grid_sample's border) and off-grid ones; a grid of
+    about max_pixels."""
+    from drisf_ros.core.scene import ego_agreement, ego_samples
+
+    gen = torch.Generator().manual_seed(11)
+    h, w = 41, 67
+    grey0 = torch.rand(h, w, generator=gen)
+    grey1 = torch.rand(h, w, generator=gen)
+    flow = (torch.rand(h, w, 2, generator=gen) - 0.5) * 6
+    flow[::5, ::3] *= 20  # far outside
+    flow[3, ::4, 0] = float('nan')
+    xs = torch.arange(w, dtype=torch.float32)
+    flow[7, :, 0] = (w - 1) - xs  # onto the last column exactly
+    flow[9, :, 1] = float(h - 1 - 9)  # onto the last row exactly
+    mask = torch.rand(h, w, generator=gen) > 0.3
+    got = ego_agreement(grey0, grey1, flow, mask, max_pixels)
+    samples = fused.ego_samples(grey0, grey1, flow, mask, max_pixels)
+    assert samples is not None  # the kernel served
+    monkeypatch.setenv('DRISF_KERNEL', 'eager')
+    want = ego_agreement(grey0, grey1, flow, mask, max_pixels)
+    assert got == want
+    for a, b in zip(samples, ego_samples(grey0, grey1, flow, mask, max_pixels)):
+        assert torch.equal(a, b)
+    assert 100 < got.pixels < mask.sum() or max_pixels == 300
+    nothing = ego_agreement(grey0, grey1, flow, torch.zeros_like(mask), max_pixels)
+    monkeypatch.delenv('DRISF_KERNEL')
+    assert ego_agreement(grey0, grey1, flow, torch.zeros_like(mask), max_pixels).pixels == nothing.pixels == 0
+    with pytest.raises(ValueError, match='>= 1'):
+        ego_agreement(grey0, grey1, flow, mask, 0)
