@@ -115,16 +115,19 @@ def dense_scene_flow(
     lut = torch.full((lut_size,), bg, dtype=torch.long, device=device)
     rows = torch.arange(len(ids), device=device)
     lut[ids] = torch.where(ok, rows, torch.full_like(rows, bg))
+    motions = solution.motions.to(dtype)
+    if not fused.records_gradient(disparity0, motions) and fused.available(kernel, dtype, disparity0.device):
+        # The same rows, looked up per id (not per pixel) and per pixel in the kernel's pass:
+        # -1 where there is no motion, the failed background's row too.
+        rows_of = lut if bg < 0 or bool(ok[bg]) else torch.where(lut == bg, torch.full_like(lut, -1), lut)
+        d0, d_warp, flow, scene_flow, valid, source = fused.dense_compose(camera, instance_map, rows_of, motions, ids,
+                                                                          disparity0, valid0)
+        return DenseSceneFlow(disparity0=d0, disparity_warp=d_warp, flow_rigid=flow, scene_flow=scene_flow, valid=valid,
+                              instances=instance_map, motion_source=source, raw_kept=torch.zeros_like(valid))
     source_row = lut[instance_map.clamp_min(0)]
     has_motion = source_row >= 0
     if bg >= 0 and not bool(ok[bg]):
         has_motion = has_motion & (source_row != bg)
-    motions = solution.motions.to(dtype)
-    if not fused.records_gradient(disparity0, motions) and fused.available(kernel, dtype, disparity0.device):
-        d0, d_warp, flow, scene_flow, valid, source = fused.dense_compose(
-            camera, torch.where(has_motion, source_row, torch.full_like(source_row, -1)), motions, ids, disparity0, valid0)
-        return DenseSceneFlow(disparity0=d0, disparity_warp=d_warp, flow_rigid=flow, scene_flow=scene_flow, valid=valid,
-                              instances=instance_map, motion_source=source, raw_kept=torch.zeros_like(valid))
     row = source_row.clamp_min(0)
     u, v = pixel_grid(h, w, dtype, device)
     x0, ok0 = backproject(camera, u, v, disparity0)

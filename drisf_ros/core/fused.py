@@ -249,7 +249,7 @@ def _load(double: bool) -> ctypes.CDLL:
     lib.drisf_smooth_disparity.argtypes = [i64, i64, ptr, ptr, ptr, i64, ctypes.c_double, ptr, cint]
     lib.drisf_smooth_disparity.restype = cint
     dbl = ctypes.c_double
-    lib.drisf_dense_compose.argtypes = [i64, i64, ptr, ptr, ptr, ptr, ptr, dbl, dbl, dbl, dbl, dbl, dbl,
+    lib.drisf_dense_compose.argtypes = [i64, i64, ptr, ptr, ptr, ptr, ptr, ptr, dbl, dbl, dbl, dbl, dbl, dbl,
                                         ptr, ptr, ptr, ptr, ptr, ptr, cint]
     lib.drisf_dense_compose.restype = None
     lib.drisf_ego_residuals.argtypes = [i64, i64, ptr, ptr, ptr, ptr, ptr, ptr, dbl, dbl, dbl, dbl, dbl, dbl, ptr, ptr, cint]
@@ -763,25 +763,27 @@ def smooth_disparity(disparity: torch.Tensor, valid: torch.Tensor, radius: int, 
     return out
 
 
-def dense_compose(camera, row: torch.Tensor, motions: torch.Tensor, ids: torch.Tensor, disparity0: torch.Tensor,
-                  valid0: torch.Tensor) -> tuple[torch.Tensor, ...]:
+def dense_compose(camera, instances: torch.Tensor, rows_of: torch.Tensor, motions: torch.Tensor, ids: torch.Tensor,
+                  disparity0: torch.Tensor, valid0: torch.Tensor) -> tuple[torch.Tensor, ...]:
     """compose.dense_scene_flow's per-pixel part, compiled (CPU float32/float64, no gradient).
 
-    row (H, W): each pixel's row in ``motions`` (K, 4, 4), -1 where it has no usable motion; ids
+    instances (H, W) and rows_of (L,), longer than every id of ``instances``: pixel p's row in
+    ``motions`` (K, 4, 4) is rows_of[max(instances[p], 0)], -1 where it has no usable motion; ids
     (K,) -> disparity0 (NaN where invalid), disparity_warp, flow_rigid (H, W, 2), scene_flow
     (H, W, 3), valid (bool), motion_source (the pixel's instance id, -1 without a motion)."""
     h, w = disparity0.shape
     dtype = disparity0.dtype
     d = disparity0.detach().contiguous()
     flags = valid0.to(torch.bool).contiguous()
-    rows = row.to(torch.int64).contiguous()
+    id_map = instances.to(torch.int64).contiguous()
+    table = rows_of.to(torch.int64).contiguous()
     rt = motions.detach()[:, :3, :].reshape(-1, 12).to(dtype).contiguous()
     id_list = ids.to(torch.int64).contiguous()
     d0_out, d_warp = torch.empty(h, w, dtype=dtype), torch.empty(h, w, dtype=dtype)
     flow, scene_flow = torch.empty(h, w, 2, dtype=dtype), torch.empty(h, w, 3, dtype=dtype)
     valid, source = torch.empty(h, w, dtype=torch.bool), torch.empty(h, w, dtype=torch.int64)
     library(dtype == torch.float64).drisf_dense_compose(
-        h, w, d.data_ptr(), flags.data_ptr(), rows.data_ptr(), rt.data_ptr(), id_list.data_ptr(),
+        h, w, d.data_ptr(), flags.data_ptr(), id_map.data_ptr(), table.data_ptr(), rt.data_ptr(), id_list.data_ptr(),
         camera.fx, camera.fy, camera.cx, camera.cy, camera.fxb, MIN_DEPTH,
         d0_out.data_ptr(), d_warp.data_ptr(), flow.data_ptr(), scene_flow.data_ptr(), valid.data_ptr(), source.data_ptr(),
         torch.get_num_threads())

@@ -64,8 +64,9 @@ static void compose_run(int64_t n, int64_t x0, int64_t y, const real *restrict d
     }
 }
 
-/* For every pixel p = (u, v) of the (h, w) grid, with its row r = row[p] in motions (K x 12,
- * [R | t] row-major; r < 0: no usable motion):
+/* For every pixel p = (u, v) of the (h, w) grid, with its row r = rows_of[max(instances[p], 0)]
+ * in motions (K x 12, [R | t] row-major; r < 0: no usable motion; every id of ``instances`` is
+ * below the table's length):
  *   X0 = backproject(p, d0)   (valid when d0 is finite and > fxb / 1e4)
  *   X1 = R X0 + t, in front when z1 > min_depth
  *   disparity0_out = d0 where valid0 and X0 is valid, else NaN
@@ -73,19 +74,19 @@ static void compose_run(int64_t n, int64_t x0, int64_t y, const real *restrict d
  *   disparity_warp = fxb / z1, flow = pi(X1) - p, scene_flow = X1 - X0 where valid, else NaN
  *   source = ids[r] where r >= 0, else -1.
  * Each row goes in runs of pixels with one motion row (compose_run). */
-void drisf_dense_compose(int64_t h, int64_t w, const real *d0, const uint8_t *valid0, const int64_t *row,
-                         const real *motions, const int64_t *ids, double fx_, double fy_, double cx_, double cy_,
+void drisf_dense_compose(int64_t h, int64_t w, const real *d0, const uint8_t *valid0, const int64_t *instances,
+                         const int64_t *rows_of, const real *motions, const int64_t *ids, double fx_, double fy_, double cx_, double cy_,
                          double fxb_, double min_depth_, real *d0_out, real *d_warp, real *flow, real *scene_flow,
                          uint8_t *valid, int64_t *source, int n_threads) {
     const real fx = (real)fx_, fy = (real)fy_, cx = (real)cx_, cy = (real)cy_, fxb = (real)fxb_;
     const real min_depth = (real)min_depth_, min_disparity = (real)(fxb_ / 1e4);
 #pragma omp parallel for num_threads(n_threads) schedule(static)
     for (int64_t y = 0; y < h; ++y) {
-        const int64_t *rows = row + y * w;
+        const int64_t *id = instances + y * w;
         for (int64_t start = 0; start < w;) {
-            const int64_t r = rows[start];
+            const int64_t r = rows_of[id[start] > 0 ? id[start] : 0];
             int64_t end = start + 1;
-            while (end < w && rows[end] == r) ++end;
+            while (end < w && rows_of[id[end] > 0 ? id[end] : 0] == r) ++end;
             const int64_t p = y * w + start;
             compose_run(end - start, start, y, d0 + p, valid0 + p, r >= 0 ? motions + r * 12 : NULL,
                         r >= 0 ? ids[r] : -1, fx, fy, cx, cy, fxb, min_depth, min_disparity, d0_out + p, d_warp + p,

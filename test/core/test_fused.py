@@ -541,6 +541,17 @@ def test_dense_composition_kernel_matches_eager(dtype):
         a, b = getattr(got, name), getattr(want, name)
         assert a.dtype == b.dtype and a.shape == b.shape, name
         torch.testing.assert_close(a, b, equal_nan=True, **tol, msg=name)
+    # A failed background: its pixels, a negative id's (read as the background's) and the failed
+    # object's (which fall back to it) have no motion; the other objects keep theirs.
+    ids[90:, :30] = -1
+    no_bg = replace(sol, statuses=[replace(s, ok=False) if s.instance_id == 0 else s for s in sol.statuses])
+    with torch.no_grad():
+        got = dense_scene_flow(pair.camera, no_bg, ids, d0, valid0, kernel='fused')
+        want = dense_scene_flow(pair.camera, no_bg, ids, d0, valid0, kernel='eager')
+    assert torch.equal(got.valid, want.valid) and torch.equal(got.motion_source, want.motion_source)
+    assert (got.motion_source[(ids <= 0) | (ids == failed)] == -1).all() and (got.motion_source[ids == behind] == behind).all()
+    for name in ('disparity0', 'disparity_warp', 'flow_rigid', 'scene_flow'):
+        torch.testing.assert_close(getattr(got, name), getattr(want, name), equal_nan=True, **tol, msg=name)
     # With a gradient to record, the eager path runs (and keeps the graph).
     leaf = d0.clone().requires_grad_(True)
     traced = dense_scene_flow(pair.camera, sol, ids, leaf, valid0, kernel='auto')
