@@ -22,19 +22,26 @@
 #include <math.h>
 #include <stdint.h>
 
-/* For every pixel (x, y) of the forward flow F (h, w, 2): its target u = x + F_u, v = y + F_v
- * (float32 maps for remap), and inside = 1 where both are finite and in [0, w - 1] x [0, h - 1]. */
+/* Pixel (x, y)'s target u = x + F_u, v = y + F_v (float32) of the forward flow F at ``f`` (its
+ * two components), and whether both are finite and in [0, right] x [0, bottom]. */
+static inline int flow_target(int64_t x, int64_t y, const float *f, float right, float bottom, float *tu, float *tv) {
+    *tu = (float)x + f[0];
+    *tv = (float)y + f[1];
+    return isfinite(*tu) & isfinite(*tv) & (*tu >= 0.0f) & (*tu <= right) & (*tv >= 0.0f) & (*tv <= bottom);
+}
+
+/* For every pixel (x, y) of the forward flow F (h, w, 2): its target (flow_target; float32 maps
+ * for remap), and inside = 1 where it is inside the image. */
 void drisf_flow_targets(int64_t h, int64_t w, const float *flow, float *u, float *v, uint8_t *inside, int n_threads) {
     const float right = (float)(w - 1), bottom = (float)(h - 1);
 #pragma omp parallel for num_threads(n_threads) schedule(static)
     for (int64_t y = 0; y < h; ++y) {
         for (int64_t x = 0; x < w; ++x) {
             const int64_t p = y * w + x;
-            const float tu = (float)x + flow[2 * p], tv = (float)y + flow[2 * p + 1];
+            float tu, tv;
+            inside[p] = (uint8_t)flow_target(x, y, flow + 2 * p, right, bottom, &tu, &tv);
             u[p] = tu;
             v[p] = tv;
-            inside[p] = (uint8_t)(isfinite(tu) & isfinite(tv) & (tu >= 0.0f) & (tu <= right) & (tv >= 0.0f) &
-                                  (tv <= bottom));
         }
     }
 }
@@ -53,8 +60,8 @@ void drisf_forward_backward(int64_t h, int64_t w, const float *flow, const float
     for (int64_t y = 0; y < h; ++y) {
         for (int64_t x = 0; x < w; ++x) {
             const int64_t p = y * w + x;
-            const float tu = (float)x + flow[2 * p], tv = (float)y + flow[2 * p + 1];
-            if (!(isfinite(tu) & isfinite(tv) & (tu >= 0.0f) & (tu <= right) & (tv >= 0.0f) & (tv <= bottom))) {
+            float tu, tv;
+            if (!flow_target(x, y, flow + 2 * p, right, bottom, &tu, &tv)) {
                 inside[p] = 0;
                 continue;
             }
