@@ -24,8 +24,8 @@ pixels), ``ransac.ransac``, ``ransac.occlusion_mask``, ``geometry.backproject``,
 last give the eager or numpy results to the bit), and ``fused_sgbm.c`` for OpenCV's three-way
 semi-global matching in ``cues/stereo.py`` (OpenCV's disparities to the bit, on 32 or 16 lanes where
 OpenCV's wheels use 8), its speckle filter and the step to float disparities (OpenCV's and numpy's to
-the bit), and ``fused_flow.c`` for the forward-backward check of ``cues/flow.py``
-around OpenCV's remap (numpy's mask to the bit).
+the bit), and ``fused_flow.c`` for the forward-backward check of ``cues/flow.py``, its sample of
+the backward flow as OpenCV's remap makes it (numpy's mask to the bit).
 
 Kernels: ``'auto'`` (default) uses it when it is available, the problem is on the CPU in
 float32/float64 and no gradient is recorded, and falls back to eager torch otherwise (with one
@@ -71,7 +71,7 @@ SOURCES = [Path(__file__).with_name(name) for name in ('fused_energies.c', 'fuse
 # is set (sqrtf then vectorises; no value changes).
 IEEE_SOURCES = frozenset({'fused_cloud.c', 'fused_compose.c', 'fused_flow.c', 'fused_layout.c', 'fused_pictures.c',
                           'fused_prior.c', 'fused_residuals.c'})
-ABI_VERSION = 25
+ABI_VERSION = 26
 # 256-bit vectors where gcc's tuning would pick 128 (x86 only: other targets reject the flag).
 _X86 = platform.machine().lower() in ('x86_64', 'amd64', 'i686', 'i386')
 FLAGS = ['-O3', '-march=native', *(['-mprefer-vector-width=256'] if _X86 else []), '-ffast-math', '-fopenmp', '-fPIC',
@@ -932,24 +932,21 @@ def flow_targets(flow):
 
 
 def ego_samples(grey0: torch.Tensor, grey1: torch.Tensor, flow_rigid: torch.Tensor, mask: torch.Tensor,
-                max_pixels: int | None) -> tuple[torch.Tensor, torch.Tensor] | None:
+                stride: int) -> tuple[torch.Tensor, torch.Tensor] | None:
     """scene.ego_samples, compiled (its values to the bit): the absolute differences
-    grey1(p + F(p)) - grey0(p) and grey1(p) - grey0(p) at the ``mask`` pixels of the regular grid
-    of about ``max_pixels`` (None: all) whose target is inside the image, in row-major order;
-    (H, W) float32 greys and mask, (H, W, 2) float32 flow on the CPU. None where the kernel cannot
-    serve."""
+    grey1(p + F(p)) - grey0(p) and grey1(p) - grey0(p) at the ``mask`` pixels on every
+    ``stride``-th row and column whose target is inside the image, in row-major order; (H, W)
+    float32 greys and mask, (H, W, 2) float32 flow on the CPU. None where the kernel cannot serve."""
     if not (serves_cpu_float32(grey0, grey1, flow_rigid) and mask.dtype == torch.bool and mask.device.type == 'cpu'):
         return None
-    if max_pixels is not None and max_pixels < 1:
-        return None  # (the eager path names the error)
     lib = library(False)
     h, w = mask.shape
     g0, g1, fl = grey0.contiguous(), grey1.contiguous(), flow_rigid.detach().contiguous()
     flags = mask.contiguous().view(torch.uint8)
     moved = torch.empty(h * w, dtype=torch.float32)
     still = torch.empty(h * w, dtype=torch.float32)
-    n = lib.drisf_ego_samples(h, w, flags.data_ptr(), fl.data_ptr(), g0.data_ptr(), g1.data_ptr(),
-                              -1 if max_pixels is None else int(max_pixels), moved.data_ptr(), still.data_ptr())
+    n = lib.drisf_ego_samples(h, w, flags.data_ptr(), fl.data_ptr(), g0.data_ptr(), g1.data_ptr(), int(stride),
+                              moved.data_ptr(), still.data_ptr())
     return moved[:n], still[:n]
 
 

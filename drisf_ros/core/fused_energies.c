@@ -342,4 +342,4 @@ int drisf_covariance_sums(const Problem *p, const int64_t *bounds, int n_parts, 
     RUN_PARTS(COVARIANCE, out, NULL);
 }
 
-int drisf_abi_version(void) { return 25; }
+int drisf_abi_version(void) { return 26; }

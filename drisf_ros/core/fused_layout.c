@@ -677,21 +677,13 @@ void drisf_road_band(int64_t h, int64_t w, const float *d, const uint8_t *has_de
     }
 }
 
-/* scene.ego_agreement's per-pixel part: of the ``mask`` pixels (on every stride-th row and column
- * from the first, stride = max(1, floor(sqrt(count / max_pixels))) as solver.background_grid
- * picks it; every one where max_pixels < 1) whose rigid-flow target p + F(p) (float32, as torch
+/* scene.ego_samples's per-pixel part: of the ``mask`` pixels on every stride-th row and column
+ * from the first (solver.grid_stride picks it) whose rigid-flow target p + F(p) (float32, as torch
  * adds it) is finite and inside the image, in row-major order: |grey1(target) - grey0(p)| in
- * ``moved`` (grid_sample's bilinear read, align_corners and border padding, as
- * sample_image makes it) and |grey1(p) - grey0(p)| in ``still``. Returns how many. */
+ * ``moved`` (grid_sample's bilinear read, align_corners and border padding, as sample_image
+ * makes it) and |grey1(p) - grey0(p)| in ``still``. Returns how many. */
 int64_t drisf_ego_samples(int64_t h, int64_t w, const uint8_t *mask, const float *flow, const float *grey0,
-                          const float *grey1, int64_t max_pixels, float *moved, float *still) {
-    int64_t stride = 1;
-    if (max_pixels >= 1) {
-        int64_t count = 0;
-        for (int64_t p = 0; p < h * w; ++p) count += mask[p] != 0;
-        const double s = sqrt((double)count / (double)max_pixels);
-        stride = s >= 1.0 ? (int64_t)s : 1;
-    }
+                          const float *grey1, int64_t stride, float *moved, float *still) {
     const float last_x = (float)(w - 1), last_y = (float)(h - 1);
     int64_t n = 0;
     for (int64_t y = 0; y < h; y += stride) {

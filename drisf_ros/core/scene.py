@@ -30,7 +30,7 @@ from drisf_ros.core.compose import DenseSceneFlow, dense_scene_flow, keep_raw_cu
 from drisf_ros.core.gauss_newton import STATIC
 from drisf_ros.core.geometry import MAX_DEPTH, MIN_DEPTH, StereoCamera, backproject, finite_vectors, flat_nonzero, lower_median
 from drisf_ros.core.problem import photometric_image, sample_image
-from drisf_ros.core.solver import FrameSolution, SolverConfig, background_grid, pair_masks, present_ids, solve_frame
+from drisf_ros.core.solver import FrameSolution, SolverConfig, grid_at, grid_stride, pair_masks, present_ids, solve_frame
 from drisf_ros.core.sparse_ego import SPARSE_EGO
 
 NOT_RIGID = 'not_rigid'
@@ -84,11 +84,11 @@ def ego_samples(grey0: torch.Tensor, grey1: torch.Tensor, flow_rigid: torch.Tens
     |grey1(p) - grey0(p)| at the ``mask`` pixels of a regular grid of about ``max_pixels`` (None:
     all) whose rigid-flow target is inside the image, in row-major order. In one compiled pass
     where the kernel serves (fused.ego_samples, these values to the bit)."""
-    compiled = fused.ego_samples(grey0, grey1, flow_rigid, mask, max_pixels)
+    stride = 1 if max_pixels is None else grid_stride(int(mask.sum()), max_pixels)
+    compiled = fused.ego_samples(grey0, grey1, flow_rigid, mask, stride)
     if compiled is not None:
         return compiled
-    if max_pixels is not None:
-        mask = mask & background_grid(mask, mask, max_pixels)
+    mask = mask & grid_at(mask, stride)
     h, w = mask.shape
     at = flat_nonzero(mask)  # flat indices: index_select is ~3x faster than (rows, cols) indexing
     rows, cols = at // w, at % w

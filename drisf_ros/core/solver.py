@@ -51,14 +51,18 @@ class SolverConfig:
     gauss_newton: GaussNewtonConfig = field(default_factory=GaussNewtonConfig)
 
 
-def background_grid(background: torch.Tensor, usable: torch.Tensor, target: int) -> torch.Tensor:
-    """(H, W) bool: every pixel outside ``background``, and of the ``usable`` background pixels
-    those on the coarsest regular grid (every s-th row and column) that keeps >= ``target``."""
+def grid_stride(count: int, target: int) -> int:
+    """The step s of the coarsest regular grid (every s-th row and column) that keeps >= ``target``
+    of ``count`` evenly spread pixels."""
     if target < 1:
         msg = f'background_points must be >= 1 (or None for all); got {target}'
         raise ValueError(msg)
-    n = int((background & usable).sum())
-    stride = max(1, int(math.sqrt(n / target)))
+    return max(1, int(math.sqrt(count / target)))
+
+
+def grid_at(background: torch.Tensor, stride: int) -> torch.Tensor:
+    """(H, W) bool: every pixel outside ``background``, and of its pixels those on every
+    ``stride``-th row and column from the first."""
     if stride == 1:
         return torch.ones_like(background)
     h, w = background.shape
@@ -67,6 +71,12 @@ def background_grid(background: torch.Tensor, usable: torch.Tensor, target: int)
     rows[::stride] = True
     cols[::stride] = True
     return ~background | (rows[:, None] & cols[None, :])
+
+
+def background_grid(background: torch.Tensor, usable: torch.Tensor, target: int) -> torch.Tensor:
+    """(H, W) bool: every pixel outside ``background``, and of the ``usable`` background pixels
+    those on the coarsest regular grid (every s-th row and column) that keeps >= ``target``."""
+    return grid_at(background, grid_stride(int((background & usable).sum()), target))
 
 
 def _explained_by_background(problem, gn, weights, bg: int | None, active, config: SolverConfig) -> torch.Tensor:

@@ -633,8 +633,8 @@ def test_ego_agreement_samples_are_eager_to_the_bit(max_pixels, monkeypatch):
     flow[9, :, 1] = float(h - 1 - 9)  # onto the last row exactly
     mask = torch.rand(h, w, generator=gen) > 0.3
     got = ego_agreement(grey0, grey1, flow, mask, max_pixels)
-    samples = fused.ego_samples(grey0, grey1, flow, mask, max_pixels)
-    assert samples is not None  # the kernel served
+    samples = ego_samples(grey0, grey1, flow, mask, max_pixels)
+    assert fused.ego_samples(grey0, grey1, flow, mask, 1) is not None  # the kernel serves here
     monkeypatch.setenv('DRISF_KERNEL', 'eager')
     want = ego_agreement(grey0, grey1, flow, mask, max_pixels)
     assert got == want
